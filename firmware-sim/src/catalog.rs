@@ -1,0 +1,249 @@
+//! Collections of objects to render: a `<Class>/<model>.<ext>` tree of mesh files, or the built-in
+//! procedural set; and rendering a collection into a view-grid dataset, in parallel.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use metaview_runtime::dataset::{DatasetBuilder, ObjectRecord};
+use metaview_runtime::GridSpec;
+use rayon::prelude::*;
+
+use crate::mesh::{load_mesh, Alignment, Mesh, MeshError, MESH_EXTENSIONS};
+use crate::procedural::{procedural_object, PROCEDURAL_CLASSES};
+use crate::render::{render, Camera, RenderOptions};
+
+/// Where one object's mesh comes from.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum MeshSource {
+    File(PathBuf),
+    Procedural { class: usize, instance: u32 },
+}
+
+impl MeshSource {
+    /// Loads (and validates) the mesh, not yet normalised.
+    pub fn load(&self) -> Result<Mesh, MeshError> {
+        match self {
+            MeshSource::File(path) => load_mesh(path),
+            MeshSource::Procedural { class, instance } => Ok(procedural_object(*class, *instance)),
+        }
+    }
+
+    /// How the dataset records the source.
+    pub fn describe(&self) -> String {
+        match self {
+            MeshSource::File(path) => path.display().to_string(),
+            MeshSource::Procedural { class, instance } => {
+                format!("procedural:{}/{instance}", PROCEDURAL_CLASSES[*class])
+            }
+        }
+    }
+}
+
+/// One object of a catalog.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct CatalogEntry {
+    /// Index into [`Catalog::classes`].
+    pub class: usize,
+    /// Unique name, `<Class>/<model>`.
+    pub name: String,
+    pub source: MeshSource,
+}
+
+/// Objects to render, grouped into classes; classes and objects sorted by name.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Catalog {
+    pub classes: Vec<String>,
+    pub entries: Vec<CatalogEntry>,
+}
+
+/// A mesh tree that cannot be scanned.
+#[derive(Debug, thiserror::Error)]
+pub enum CatalogError {
+    #[error("{}: {source}", path.display())]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{}: no mesh files ({}) in any <Class>/ subfolder", path.display(), MESH_EXTENSIONS.join(", "))]
+    Empty { path: PathBuf },
+}
+
+impl Catalog {
+    /// Scans `root/<Class>/<model>.<ext>` for mesh files (extensions in [`MESH_EXTENSIONS`], any
+    /// case; other files ignored). Classes without a mesh file are left out.
+    pub fn scan(root: &Path) -> Result<Catalog, CatalogError> {
+        let mut catalog = Catalog::default();
+        for dir in sorted_entries(root)?.into_iter().filter(|p| p.is_dir()) {
+            let files: Vec<PathBuf> = sorted_entries(&dir)?
+                .into_iter()
+                .filter(|p| {
+                    p.is_file()
+                        && p.extension()
+                            .and_then(|e| e.to_str())
+                            .is_some_and(|e| MESH_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
+                })
+                .collect();
+            if files.is_empty() {
+                continue;
+            }
+            let class_name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            let class = catalog.classes.len();
+            for file in files {
+                let model = file.file_stem().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+                catalog.entries.push(CatalogEntry {
+                    class,
+                    name: format!("{class_name}/{model}"),
+                    source: MeshSource::File(file),
+                });
+            }
+            catalog.classes.push(class_name);
+        }
+        if catalog.entries.is_empty() {
+            return Err(CatalogError::Empty { path: root.to_path_buf() });
+        }
+        Ok(catalog)
+    }
+
+    /// The built-in procedural set: every class of [`PROCEDURAL_CLASSES`] with `instances` objects.
+    pub fn procedural(instances: u32) -> Catalog {
+        let classes: Vec<String> = PROCEDURAL_CLASSES.iter().map(|c| c.to_string()).collect();
+        let entries = (0..classes.len())
+            .flat_map(|class| {
+                (0..instances).map(move |instance| CatalogEntry {
+                    class,
+                    name: format!("{}/{instance:02}", PROCEDURAL_CLASSES[class]),
+                    source: MeshSource::Procedural { class, instance },
+                })
+            })
+            .collect();
+        Catalog { classes, entries }
+    }
+
+    /// Keeps only the classes named in `keep` (others dropped, labels renumbered).
+    pub fn retain_classes(&mut self, keep: &[String]) {
+        let kept: Vec<String> = self.classes.iter().filter(|c| keep.contains(c)).cloned().collect();
+        let remap: Vec<Option<usize>> = self.classes.iter().map(|c| kept.iter().position(|k| k == c)).collect();
+        self.entries.retain_mut(|e| match remap[e.class] {
+            Some(new) => {
+                e.class = new;
+                true
+            }
+            None => false,
+        });
+        self.classes = kept;
+    }
+}
+
+/// The paths in `dir`, sorted.
+fn sorted_entries(dir: &Path) -> Result<Vec<PathBuf>, CatalogError> {
+    let io = |source| CatalogError::Io { path: dir.to_path_buf(), source };
+    let mut paths =
+        std::fs::read_dir(dir).map_err(io)?.map(|e| e.map(|e| e.path()).map_err(io)).collect::<Result<Vec<_>, _>>()?;
+    paths.sort();
+    Ok(paths)
+}
+
+/// Renders every view of `mesh` (prepared: in the unit sphere) on `grid`:
+/// `[elevations, azimuths, size, size]` row-major.
+pub fn render_grid(mesh: &Mesh, grid: &GridSpec, options: &RenderOptions) -> Vec<u8> {
+    let mut out = Vec::with_capacity(grid.view_count() * (options.size * options.size) as usize);
+    for pose in grid.poses() {
+        let (e, a) = grid.angles_deg(pose);
+        out.extend(render(mesh, &Camera::orbit(e, a, options), options));
+    }
+    out
+}
+
+/// Settings of a bulk render.
+#[derive(Clone, Copy, Debug)]
+pub struct BulkRender {
+    pub grid: GridSpec,
+    pub options: RenderOptions,
+    pub alignment: Alignment,
+    /// Skip meshes that fail to load instead of stopping at the first.
+    pub skip_invalid: bool,
+}
+
+/// The result of [`render_catalog`]: the dataset and the meshes that were skipped.
+pub struct Rendered {
+    pub dataset: DatasetBuilder,
+    pub skipped: Vec<MeshError>,
+}
+
+/// Loads, prepares and renders every catalog entry on all cores; `progress` is called once per
+/// finished object (from worker threads). Without `skip_invalid` the first bad mesh is the error.
+pub fn render_catalog(
+    catalog: &Catalog,
+    settings: &BulkRender,
+    progress: &(dyn Fn() + Sync),
+) -> Result<Rendered, MeshError> {
+    let failed = AtomicBool::new(false);
+    // `None`: not attempted because another mesh already failed (without `skip_invalid`).
+    let results: Vec<Option<Result<Vec<u8>, MeshError>>> = catalog
+        .entries
+        .par_iter()
+        .map(|entry| {
+            if failed.load(Ordering::Relaxed) {
+                return None;
+            }
+            let result = entry.source.load().and_then(|mut mesh| {
+                let path = || PathBuf::from(entry.source.describe());
+                mesh.prepare(settings.alignment).map_err(|e| MeshError {
+                    path: path(),
+                    line: None,
+                    problem: e.to_string(),
+                })?;
+                Ok(render_grid(&mesh, &settings.grid, &settings.options))
+            });
+            if result.is_err() && !settings.skip_invalid {
+                failed.store(true, Ordering::Relaxed);
+            }
+            progress();
+            Some(result)
+        })
+        .collect();
+    let mut kept_classes = vec![false; catalog.classes.len()];
+    let mut views = Vec::with_capacity(results.len());
+    let mut skipped = Vec::new();
+    for (entry, result) in catalog.entries.iter().zip(results) {
+        match result {
+            Some(Ok(v)) => {
+                kept_classes[entry.class] = true;
+                views.push((entry, v));
+            }
+            Some(Err(e)) if settings.skip_invalid => skipped.push(e),
+            Some(Err(e)) => return Err(e),
+            None => {}
+        }
+    }
+    // Classes whose every mesh was skipped are dropped and the labels renumbered.
+    let class_map: Vec<Option<u32>> = kept_classes
+        .iter()
+        .scan(0u32, |next, &kept| {
+            Some(kept.then(|| {
+                *next += 1;
+                *next - 1
+            }))
+        })
+        .collect();
+    let classes = catalog.classes.iter().zip(&kept_classes).filter(|(_, &k)| k).map(|(c, _)| c.clone()).collect();
+    let mut dataset = DatasetBuilder::new(settings.grid, settings.options.size as usize, classes);
+    for (entry, v) in views {
+        let record = ObjectRecord {
+            name: entry.name.clone(),
+            class: class_map[entry.class].expect("a rendered object's class is kept"),
+            source: entry.source.describe(),
+        };
+        dataset.push(record, &v).map_err(|e| MeshError {
+            path: PathBuf::from(entry.source.describe()),
+            line: None,
+            problem: e.to_string(),
+        })?;
+    }
+    let o = settings.options;
+    dataset.provenance(
+        "renderer",
+        format!(
+            "metaview-sim software rasterizer: size {} supersample {} camera_distance {} margin {} ambient {} alignment {:?}",
+            o.size, o.supersample, o.camera_distance, o.margin, o.ambient, settings.alignment
+        ),
+    );
+    Ok(Rendered { dataset, skipped })
+}

@@ -1,0 +1,291 @@
+//! The `metaview-sim` command line. Data goes to stdout, progress and diagnostics to stderr; any
+//! error exits with code 2 after one `error: ...` line naming the file and the problem.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+use metaview_runtime::atomic::write_atomically;
+use metaview_runtime::dataset::ViewGridDataset;
+use metaview_runtime::split::ClassSplit;
+use metaview_runtime::GridSpec;
+
+use crate::catalog::{render_catalog, BulkRender, Catalog};
+use crate::mesh::Alignment;
+use crate::render::RenderOptions;
+use crate::sheet::contact_sheet;
+
+/// MetaView's simulated world: render meshes into view-grid datasets, import turntable photos,
+/// and look at the results.
+#[derive(Debug, Parser)]
+#[command(name = "metaview-sim", version)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Render every mesh of a `<Class>/<model>.<ext>` tree (OBJ, OFF, STL), or the built-in
+    /// procedural objects, into a packed view-grid dataset.
+    Render(RenderArgs),
+    /// Import real turntable photographs into a view-grid dataset.
+    ImportImages(ImportArgs),
+    /// Draw a contact sheet of objects' whole view grids as a PNG.
+    Sheet(SheetArgs),
+    /// Print a dataset's grid, classes and object counts.
+    Info {
+        /// The dataset file.
+        #[arg(long)]
+        dataset: PathBuf,
+    },
+    /// Draw a seeded meta-train / meta-validation / meta-test class split of a dataset and write
+    /// it as JSON.
+    Split(SplitArgs),
+}
+
+#[derive(Debug, clap::Args)]
+#[command(group(clap::ArgGroup::new("input").required(true).args(["meshes", "procedural"])))]
+pub struct RenderArgs {
+    /// Root folder of the mesh tree: one subfolder per class.
+    #[arg(long)]
+    pub meshes: Option<PathBuf>,
+    /// Render the built-in procedural objects instead of mesh files.
+    #[arg(long)]
+    pub procedural: bool,
+    /// Instances per class of the procedural set.
+    #[arg(long, default_value_t = 8)]
+    pub instances: u32,
+    /// Only these classes (comma-separated); default all.
+    #[arg(long, value_delimiter = ',')]
+    pub classes: Vec<String>,
+    /// Output dataset file (safetensors).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// View grid, ELEVATIONSxAZIMUTHS; elevations evenly spaced over [-60, 60] degrees.
+    #[arg(long, default_value = "5x6", value_parser = parse_grid)]
+    pub grid: GridSpec,
+    /// Side of each view in pixels.
+    #[arg(long, default_value_t = 32)]
+    pub size: u32,
+    /// Anti-aliasing samples per pixel along each axis.
+    #[arg(long, default_value_t = 4)]
+    pub supersample: u32,
+    /// Orientation normalisation before rendering.
+    #[arg(long, value_enum, default_value_t = Alignment::None)]
+    pub align: Alignment,
+    /// Skip meshes that fail to load (listed on stderr) instead of stopping at the first.
+    #[arg(long)]
+    pub skip_invalid: bool,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum Layout {
+    /// `obj<N>__<pose>.png`, pose p at azimuth 5p degrees (COIL-20).
+    Coil,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ImportArgs {
+    /// How the photos are named.
+    #[arg(long, value_enum)]
+    pub layout: Layout,
+    /// Folder of photos.
+    #[arg(long)]
+    pub dir: PathBuf,
+    /// Output dataset file (safetensors).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// View grid; turntable photos need one elevation.
+    #[arg(long, default_value = "1x12", value_parser = parse_grid)]
+    pub grid: GridSpec,
+    /// Side of each view in pixels (photos are centre-cropped and resized).
+    #[arg(long, default_value_t = 32)]
+    pub size: u32,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct SheetArgs {
+    /// The dataset file.
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// Object to draw, by index or name (repeat for several, stacked top to bottom).
+    #[arg(long, required = true)]
+    pub object: Vec<String>,
+    /// Output PNG.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Upscaling factor of each view.
+    #[arg(long, default_value_t = 4)]
+    pub scale: u32,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct SplitArgs {
+    /// The dataset file.
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// Meta-training classes.
+    #[arg(long)]
+    pub train: usize,
+    /// Meta-validation classes.
+    #[arg(long)]
+    pub val: usize,
+    /// Meta-test classes.
+    #[arg(long)]
+    pub test: usize,
+    /// Seed of the class permutation.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output JSON file.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+fn parse_grid(text: &str) -> Result<GridSpec, String> {
+    GridSpec::parse(text).map_err(|e| e.to_string())
+}
+
+/// Runs one command.
+pub fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Render(args) => render(args),
+        Command::ImportImages(args) => import(args),
+        Command::Sheet(args) => sheet(args),
+        Command::Info { dataset } => info(&dataset),
+        Command::Split(args) => split(args),
+    }
+}
+
+fn open_dataset(path: &Path) -> Result<ViewGridDataset> {
+    Ok(ViewGridDataset::open(path)?)
+}
+
+fn render(args: RenderArgs) -> Result<()> {
+    if args.size == 0 || args.supersample == 0 {
+        bail!("--size and --supersample must be positive");
+    }
+    let mut catalog = match &args.meshes {
+        Some(root) => Catalog::scan(root)?,
+        None => Catalog::procedural(args.instances),
+    };
+    if !args.classes.is_empty() {
+        if let Some(missing) = args.classes.iter().find(|c| !catalog.classes.contains(c)) {
+            bail!("--classes: no class `{missing}` (have: {})", catalog.classes.join(", "));
+        }
+        catalog.retain_classes(&args.classes);
+    }
+    let settings = BulkRender {
+        grid: args.grid,
+        options: RenderOptions { size: args.size, supersample: args.supersample, ..RenderOptions::default() },
+        alignment: args.align,
+        skip_invalid: args.skip_invalid,
+    };
+    eprintln!(
+        "rendering {} objects in {} classes on a {} grid at {}px, {} threads",
+        catalog.entries.len(),
+        catalog.classes.len(),
+        args.grid,
+        args.size,
+        rayon::current_num_threads()
+    );
+    let bar = ProgressBar::new(catalog.entries.len() as u64).with_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} meshes [{elapsed_precise}<{eta_precise}] {per_sec}")
+            .expect("valid template"),
+    );
+    let started = Instant::now();
+    let rendered = render_catalog(&catalog, &settings, &|| bar.inc(1))?;
+    bar.finish_and_clear();
+    let seconds = started.elapsed().as_secs_f64();
+    for skipped in &rendered.skipped {
+        eprintln!("skipped: {skipped}");
+    }
+    let mut dataset = rendered.dataset;
+    if dataset.is_empty() {
+        bail!("no mesh could be rendered");
+    }
+    dataset.provenance("command", std::env::args().collect::<Vec<_>>().join(" "));
+    dataset.write(&args.out)?;
+    eprintln!(
+        "rendered {} objects ({} views) in {seconds:.1} s, skipped {}",
+        dataset.len(),
+        dataset.len() * args.grid.view_count(),
+        rendered.skipped.len()
+    );
+    println!("{}", args.out.display());
+    Ok(())
+}
+
+fn import(args: ImportArgs) -> Result<()> {
+    if args.size == 0 {
+        bail!("--size must be positive");
+    }
+    let mut dataset = match args.layout {
+        Layout::Coil => crate::coil::import_coil(&args.dir, &args.grid, args.size)?,
+    };
+    dataset.provenance("command", std::env::args().collect::<Vec<_>>().join(" "));
+    dataset.write(&args.out)?;
+    eprintln!("imported {} objects on a {} grid", dataset.len(), args.grid);
+    println!("{}", args.out.display());
+    Ok(())
+}
+
+fn sheet(args: SheetArgs) -> Result<()> {
+    let dataset = open_dataset(&args.dataset)?;
+    let objects = args
+        .object
+        .iter()
+        .map(|id| {
+            let by_index = id.parse::<usize>().ok().filter(|&i| i < dataset.len());
+            by_index.or_else(|| dataset.find_object(id)).with_context(|| {
+                format!(
+                    "{}: no object `{id}` (give an index below {} or a name)",
+                    args.dataset.display(),
+                    dataset.len()
+                )
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let image = contact_sheet(&dataset, &objects, args.scale);
+    let mut png = Vec::new();
+    image
+        .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .context("encoding the contact sheet")?;
+    write_atomically(&args.out, &png).with_context(|| format!("{}: cannot write", args.out.display()))?;
+    for &o in &objects {
+        let record = &dataset.objects()[o];
+        eprintln!("object {o}: {} ({})", record.name, dataset.classes()[record.class as usize]);
+    }
+    println!("{}", args.out.display());
+    Ok(())
+}
+
+fn info(path: &Path) -> Result<()> {
+    let started = Instant::now();
+    let dataset = open_dataset(path)?;
+    let seconds = started.elapsed().as_secs_f64();
+    println!("dataset   {}", path.display());
+    println!("grid      {}", dataset.grid());
+    println!("size      {0}x{0}", dataset.image_size());
+    println!("objects   {}", dataset.len());
+    println!("classes   {}", dataset.classes().len());
+    for (c, name) in dataset.classes().iter().enumerate() {
+        println!("  {name:<28} {:>5}", dataset.objects_of_class(c).len());
+    }
+    for (key, value) in dataset.provenance() {
+        println!("{key:<9} {value}");
+    }
+    eprintln!("opened and verified in {:.3} s", seconds);
+    Ok(())
+}
+
+fn split(args: SplitArgs) -> Result<()> {
+    let dataset = open_dataset(&args.dataset)?;
+    let split = ClassSplit::seeded(dataset.classes(), args.train, args.val, args.test, args.seed)
+        .with_context(|| format!("{}", args.dataset.display()))?;
+    split.save(&args.out)?;
+    println!("{}", args.out.display());
+    Ok(())
+}

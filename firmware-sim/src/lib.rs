@@ -1,0 +1,17 @@
+//! MetaView's simulated world: meshes, a software renderer, view-grid datasets.
+//!
+//! - [`mesh`]: OBJ / OFF / STL loading, validation, unit-sphere and principal-axes normalisation.
+//! - [`procedural`]: built-in object meshes (no data needed).
+//! - [`render`]: the rasterizer, one grayscale view from any camera pose.
+//! - [`catalog`]: mesh trees and the procedural set, rendered into datasets in parallel.
+//! - [`coil`]: real turntable photographs (COIL-20 layout) into the same dataset format.
+//! - [`sheet`]: contact sheets of view grids for people to look at.
+//! - [`cli`]: the `metaview-sim` command line.
+
+pub mod catalog;
+pub mod cli;
+pub mod coil;
+pub mod mesh;
+pub mod procedural;
+pub mod render;
+pub mod sheet;
