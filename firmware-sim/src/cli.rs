@@ -44,6 +44,22 @@ pub enum Command {
     /// Draw a seeded meta-train / meta-validation / meta-test class split of a dataset and write
     /// it as JSON.
     Split(SplitArgs),
+    /// Measure the renderer (per-view time at several supersampling levels, side by side) and,
+    /// given a dataset, how long opening and verifying it takes.
+    Bench(BenchArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct BenchArgs {
+    /// Mesh files to time (default: the procedural mug and chair).
+    #[arg(long)]
+    pub mesh: Vec<PathBuf>,
+    /// A dataset to time opening.
+    #[arg(long)]
+    pub dataset: Option<PathBuf>,
+    /// Repetitions per measurement (the median is reported).
+    #[arg(long, default_value_t = 15)]
+    pub repeat: usize,
 }
 
 #[derive(Debug, clap::Args)]
@@ -156,6 +172,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Sheet(args) => sheet(args),
         Command::Info { dataset } => info(&dataset),
         Command::Split(args) => split(args),
+        Command::Bench(args) => bench(args),
     }
 }
 
@@ -287,5 +304,64 @@ fn split(args: SplitArgs) -> Result<()> {
         .with_context(|| format!("{}", args.dataset.display()))?;
     split.save(&args.out)?;
     println!("{}", args.out.display());
+    Ok(())
+}
+
+/// Median wall time of `repeat` runs of `f`, in seconds.
+fn median_seconds(repeat: usize, mut f: impl FnMut()) -> f64 {
+    let mut times: Vec<f64> = (0..repeat.max(1))
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            t.elapsed().as_secs_f64()
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    times[times.len() / 2]
+}
+
+fn bench(args: BenchArgs) -> Result<()> {
+    use crate::catalog::{render_grid, MeshSource};
+    let sources: Vec<MeshSource> = if args.mesh.is_empty() {
+        vec![MeshSource::Procedural { class: 3, instance: 0 }, MeshSource::Procedural { class: 1, instance: 0 }]
+    } else {
+        args.mesh.iter().cloned().map(MeshSource::File).collect()
+    };
+    let grid = GridSpec::PAPER;
+    println!("{:<48} {:>9} {:>4} {:>12} {:>8}", "mesh", "triangles", "ss", "us/view", "ratio");
+    for source in &sources {
+        let mut mesh = source.load()?;
+        mesh.prepare(Alignment::None)?;
+        let mut baseline = None;
+        for ss in [1, 2, 4] {
+            let options = RenderOptions { supersample: ss, ..RenderOptions::default() };
+            let seconds = median_seconds(args.repeat, || {
+                std::hint::black_box(render_grid(&mesh, &grid, &options));
+            }) / grid.view_count() as f64;
+            let base = *baseline.get_or_insert(seconds);
+            println!(
+                "{:<48} {:>9} {:>4} {:>12.1} {:>8.2}",
+                source.describe(),
+                mesh.triangles.len(),
+                ss,
+                seconds * 1e6,
+                seconds / base
+            );
+        }
+    }
+    if let Some(path) = &args.dataset {
+        let seconds = median_seconds(args.repeat, || {
+            std::hint::black_box(ViewGridDataset::open(path).map(|d| d.len()).unwrap_or(0));
+        });
+        let dataset = open_dataset(path)?;
+        let bytes = std::fs::metadata(path)?.len();
+        println!(
+            "open+verify {} ({} objects, {:.1} MB): {:.1} ms",
+            path.display(),
+            dataset.len(),
+            bytes as f64 / 1e6,
+            seconds * 1e3
+        );
+    }
     Ok(())
 }
