@@ -1,0 +1,288 @@
+//! Few-shot tasks ("episodes"), sampled as a pure function of a seed and a task index.
+//!
+//! A task is N-way K-shot: N labels; a support set of K items per label and a query set of Q items
+//! per label. An item is an object of the dataset plus the grid pose its first glimpse starts
+//! from (drawn uniformly). Three modes:
+//! - [`TaskMode::Category`]: labels are classes of a pool; support and query objects are
+//!   distinct objects of those classes.
+//! - [`TaskMode::IntraInstance`]: labels are instances of one class (a pool of one class);
+//!   support and query are the same instances from distinct start views.
+//! - [`TaskMode::InterInstance`]: each task first picks one class of the pool, then N of its
+//!   instances as labels, as above.
+
+use metaview_runtime::dataset::ViewGridDataset;
+use metaview_runtime::{GridSpec, Pose};
+use rand::seq::{IndexedRandom, SliceRandom};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+/// How labels are formed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum TaskMode {
+    /// Labels are classes; query objects are new objects of those classes.
+    Category,
+    /// Labels are instances of a single class; queries are the same instances from other views.
+    IntraInstance,
+    /// Pick a class per task, then its instances are the labels.
+    InterInstance,
+}
+
+/// The shape of a task.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TaskShape {
+    pub mode: TaskMode,
+    /// N: labels per task.
+    pub way: usize,
+    /// K: support items per label.
+    pub shot: usize,
+    /// Q: query items per label.
+    pub query: usize,
+}
+
+/// One object of a task, seen from a start pose.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct TaskItem {
+    /// Dataset object index.
+    pub object: usize,
+    /// Task label in `0..way`.
+    pub label: usize,
+    /// Pose of the first glimpse.
+    pub start: Pose,
+}
+
+/// A sampled task.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Episode {
+    pub way: usize,
+    /// `way * shot` items, label-major.
+    pub support: Vec<TaskItem>,
+    /// `way * query` items, label-major.
+    pub query: Vec<TaskItem>,
+}
+
+/// A pool that cannot supply the requested tasks.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum PoolError {
+    #[error("{mode:?} {way}-way {shot}-shot with {query} queries per label needs {need}, but the pool has {have}")]
+    TooSmall { mode: TaskMode, way: usize, shot: usize, query: usize, need: String, have: String },
+    #[error("way, shot and query must all be at least 1")]
+    EmptyShape,
+}
+
+/// The classes (each a list of dataset object indices) tasks are drawn from.
+#[derive(Clone, Debug)]
+pub struct TaskPool {
+    shape: TaskShape,
+    grid: GridSpec,
+    /// Category mode: candidate classes with at least `shot + query` objects. Instance modes:
+    /// candidate classes with at least `way` instances.
+    classes: Vec<Vec<usize>>,
+}
+
+impl TaskPool {
+    /// The pool of `classes` (dataset class indices) of `dataset`, checked against `shape`:
+    /// classes too small for the shape are left out; too few usable classes is an error.
+    pub fn new(dataset: &ViewGridDataset, classes: &[usize], shape: TaskShape) -> Result<TaskPool, PoolError> {
+        let objects: Vec<Vec<usize>> = classes.iter().map(|&c| dataset.objects_of_class(c).to_vec()).collect();
+        TaskPool::from_objects(*dataset.grid(), objects, shape)
+    }
+
+    /// As [`TaskPool::new`], from explicit object lists.
+    pub fn from_objects(grid: GridSpec, classes: Vec<Vec<usize>>, shape: TaskShape) -> Result<TaskPool, PoolError> {
+        let TaskShape { mode, way, shot, query } = shape;
+        if way == 0 || shot == 0 || query == 0 {
+            return Err(PoolError::EmptyShape);
+        }
+        let too_small = |need: String, have: String| PoolError::TooSmall { mode, way, shot, query, need, have };
+        let usable: Vec<Vec<usize>> = match mode {
+            TaskMode::Category => {
+                let usable: Vec<Vec<usize>> = classes.into_iter().filter(|c| c.len() >= shot + query).collect();
+                if usable.len() < way {
+                    return Err(too_small(
+                        format!("{way} classes with at least {} objects", shot + query),
+                        format!("{} such classes", usable.len()),
+                    ));
+                }
+                usable
+            }
+            TaskMode::IntraInstance | TaskMode::InterInstance => {
+                if shot + query > grid.view_count() {
+                    return Err(too_small(
+                        format!("{} distinct start views per instance", shot + query),
+                        format!("{} views per object", grid.view_count()),
+                    ));
+                }
+                let usable: Vec<Vec<usize>> = classes.into_iter().filter(|c| c.len() >= way).collect();
+                if usable.is_empty() {
+                    return Err(too_small(format!("a class with at least {way} instances"), "none".into()));
+                }
+                if mode == TaskMode::IntraInstance && usable.len() != 1 {
+                    return Err(too_small("exactly one class".into(), format!("{} classes", usable.len())));
+                }
+                usable
+            }
+        };
+        Ok(TaskPool { shape, grid, classes: usable })
+    }
+
+    pub fn shape(&self) -> TaskShape {
+        self.shape
+    }
+
+    /// Task number `index` of the stream `seed`: the same `(seed, index)` always gives the same
+    /// task, independent of any other task drawn.
+    pub fn sample(&self, seed: u64, index: u64) -> Episode {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(index);
+        let TaskShape { mode, way, shot, query } = self.shape;
+        let mut support = Vec::with_capacity(way * shot);
+        let mut queries = Vec::with_capacity(way * query);
+        let views = self.grid.view_count();
+        let pose = |i: usize| self.grid.pose_at(i).expect("index below view_count");
+        match mode {
+            TaskMode::Category => {
+                let picked: Vec<&Vec<usize>> = self.classes.choose_multiple(&mut rng, way).collect();
+                for (label, objects) in picked.into_iter().enumerate() {
+                    let chosen: Vec<usize> = objects.choose_multiple(&mut rng, shot + query).copied().collect();
+                    for (k, &object) in chosen.iter().enumerate() {
+                        let item = TaskItem { object, label, start: pose(rng.random_range(0..views)) };
+                        if k < shot {
+                            support.push(item);
+                        } else {
+                            queries.push(item);
+                        }
+                    }
+                }
+            }
+            TaskMode::IntraInstance | TaskMode::InterInstance => {
+                let class = self.classes.choose(&mut rng).expect("pool is never empty");
+                let instances: Vec<usize> = class.choose_multiple(&mut rng, way).copied().collect();
+                for (label, &object) in instances.iter().enumerate() {
+                    let mut starts: Vec<usize> = (0..views).collect();
+                    starts.shuffle(&mut rng);
+                    for (k, &start) in starts[..shot + query].iter().enumerate() {
+                        let item = TaskItem { object, label, start: pose(start) };
+                        if k < shot {
+                            support.push(item);
+                        } else {
+                            queries.push(item);
+                        }
+                    }
+                }
+            }
+        }
+        Episode { way, support, query: queries }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// 8 classes; class c has 3 + c objects, numbered consecutively.
+    fn classes() -> Vec<Vec<usize>> {
+        let mut next = 0;
+        (0..8)
+            .map(|c| {
+                let v: Vec<usize> = (next..next + 3 + c).collect();
+                next += 3 + c;
+                v
+            })
+            .collect()
+    }
+
+    fn class_of(object: usize) -> usize {
+        classes().iter().position(|c| c.contains(&object)).unwrap()
+    }
+
+    fn shape(mode: TaskMode, way: usize, shot: usize, query: usize) -> TaskShape {
+        TaskShape { mode, way, shot, query }
+    }
+
+    #[test]
+    fn too_small_pools_are_refused() {
+        let g = GridSpec::PAPER;
+        // Only classes 4..8 have at least 7 objects: 4 classes, not 5.
+        let e = TaskPool::from_objects(g, classes(), shape(TaskMode::Category, 5, 2, 5)).unwrap_err();
+        assert!(e.to_string().contains("4 such classes"), "{e}");
+        assert!(TaskPool::from_objects(g, classes(), shape(TaskMode::InterInstance, 11, 1, 1)).is_err());
+        assert!(
+            TaskPool::from_objects(GridSpec::TURNTABLE, classes(), shape(TaskMode::InterInstance, 2, 6, 7)).is_err()
+        );
+        assert!(
+            TaskPool::from_objects(g, classes(), shape(TaskMode::IntraInstance, 3, 1, 1)).is_err(),
+            "one class only"
+        );
+        assert!(TaskPool::from_objects(g, classes(), shape(TaskMode::Category, 0, 1, 1)).is_err());
+    }
+
+    proptest! {
+        #[test]
+        fn category_tasks_keep_their_invariants(seed in any::<u64>(), index in 0u64..1000, way in 1usize..=5, shot in 1usize..=2, query in 1usize..=3) {
+            let pool = TaskPool::from_objects(GridSpec::PAPER, classes(), shape(TaskMode::Category, way, shot, query)).unwrap();
+            let t = pool.sample(seed, index);
+            prop_assert_eq!(&t, &pool.sample(seed, index));
+            prop_assert_eq!(t.support.len(), way * shot);
+            prop_assert_eq!(t.query.len(), way * query);
+            // Each label is one class, different labels different classes, no object twice.
+            let mut objects: Vec<usize> = t.support.iter().chain(&t.query).map(|i| i.object).collect();
+            for label in 0..way {
+                let items: Vec<&TaskItem> = t.support.iter().chain(&t.query).filter(|i| i.label == label).collect();
+                prop_assert_eq!(items.len(), shot + query);
+                let c = class_of(items[0].object);
+                prop_assert!(items.iter().all(|i| class_of(i.object) == c));
+                let others = t.support.iter().chain(&t.query).filter(|i| i.label != label);
+                for o in others {
+                    prop_assert_ne!(class_of(o.object), c);
+                }
+            }
+            let n = objects.len();
+            objects.sort();
+            objects.dedup();
+            prop_assert_eq!(objects.len(), n);
+            prop_assert!(t.support.iter().chain(&t.query).all(|i| GridSpec::PAPER.contains(i.start)));
+        }
+
+        #[test]
+        fn instance_tasks_reuse_objects_from_new_views(seed in any::<u64>(), index in 0u64..1000, way in 2usize..=3, shot in 1usize..=3, query in 1usize..=4) {
+            let pool = TaskPool::from_objects(GridSpec::PAPER, classes(), shape(TaskMode::InterInstance, way, shot, query)).unwrap();
+            let t = pool.sample(seed, index);
+            let c = class_of(t.support[0].object);
+            for label in 0..way {
+                let s: Vec<&TaskItem> = t.support.iter().filter(|i| i.label == label).collect();
+                let q: Vec<&TaskItem> = t.query.iter().filter(|i| i.label == label).collect();
+                prop_assert_eq!((s.len(), q.len()), (shot, query));
+                let object = s[0].object;
+                prop_assert_eq!(class_of(object), c, "all instances from one class");
+                prop_assert!(s.iter().chain(&q).all(|i| i.object == object));
+                let mut starts: Vec<Pose> = s.iter().chain(&q).map(|i| i.start).collect();
+                starts.sort();
+                starts.dedup();
+                prop_assert_eq!(starts.len(), shot + query, "start views are distinct");
+            }
+            let mut labels_objects: Vec<usize> = (0..way).map(|l| t.support.iter().find(|i| i.label == l).unwrap().object).collect();
+            labels_objects.dedup();
+            prop_assert_eq!(labels_objects.len(), way);
+        }
+    }
+
+    #[test]
+    fn different_indices_give_different_tasks() {
+        let pool = TaskPool::from_objects(GridSpec::PAPER, classes(), shape(TaskMode::Category, 3, 1, 2)).unwrap();
+        let tasks: Vec<Episode> = (0..20).map(|i| pool.sample(5, i)).collect();
+        let distinct = tasks.iter().filter(|t| **t != tasks[0]).count();
+        assert!(distinct >= 18, "{distinct}");
+        // Every usable class shows up over many tasks.
+        let mut seen = [false; 8];
+        for i in 0..200 {
+            for item in pool.sample(5, i).support {
+                seen[class_of(item.object)] = true;
+            }
+        }
+        assert!(seen.iter().all(|&s| s));
+    }
+}

@@ -1,0 +1,313 @@
+//! Meta-learning MetaView (deployable variant): the network, its per-task head adaptation, the
+//! per-task loss, evaluation, checkpoints and the optimizer.
+//!
+//! Per-task loss on the query set after adapting the head on the support set:
+//! `CE + lambda1 * REINFORCE + lambda2 * (-entropy)`. REINFORCE rewards 1 for a correct final
+//! prediction; its baseline is the leave-one-out mean reward of the task's other queries, which
+//! removes the task's difficulty from the signal without a learned critic.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{DType, Device, Result, Tensor, Var, D};
+use candle_nn::{Init, VarBuilder, VarMap};
+use metaview_runtime::dataset::ViewGridDataset;
+use metaview_runtime::{GridSpec, MoveSet, Pose};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::episode::Episode;
+use crate::head::adapt;
+use crate::model::{MetaViewNet, ModelConfig, MovePolicy};
+
+/// Weights of the loss terms.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LossWeights {
+    /// lambda1, REINFORCE (paper: 10).
+    pub reinforce: f64,
+    /// lambda2, negative policy entropy (paper: 0.003).
+    pub entropy: f64,
+}
+
+impl Default for LossWeights {
+    fn default() -> Self {
+        LossWeights { reinforce: 10.0, entropy: 0.003 }
+    }
+}
+
+/// How the head adapts to a task.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AdaptationConfig {
+    /// Closed-form gradient steps after the prototype initialisation.
+    pub steps: usize,
+    /// Initial value of every meta-learned step size.
+    pub initial_step_size: f64,
+}
+
+impl Default for AdaptationConfig {
+    fn default() -> Self {
+        AdaptationConfig { steps: 1, initial_step_size: 0.1 }
+    }
+}
+
+/// Figures of one task.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct TaskStats {
+    pub loss: f64,
+    pub cross_entropy: f64,
+    pub reinforce: f64,
+    pub entropy: f64,
+    pub accuracy: f64,
+}
+
+/// The network, the adaptation step sizes, and all their variables.
+pub struct Learner {
+    pub varmap: VarMap,
+    pub net: MetaViewNet,
+    /// `[k]` meta-learned step sizes (`adapt.step_sizes`).
+    pub step_sizes: Tensor,
+}
+
+impl Learner {
+    /// A freshly initialised learner; `seed` fixes the initial weights.
+    pub fn new(
+        config: ModelConfig,
+        adaptation: AdaptationConfig,
+        grid: GridSpec,
+        moves: MoveSet,
+        image_size: usize,
+        seed: u64,
+    ) -> Result<Learner> {
+        let device = Device::Cpu;
+        device.set_seed(seed)?;
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
+        let net = MetaViewNet::new(config, grid, moves, image_size, vb.clone())?;
+        let step_sizes =
+            vb.get_with_hints(adaptation.steps, "adapt.step_sizes", Init::Const(adaptation.initial_step_size))?;
+        Ok(Learner { varmap, net, step_sizes })
+    }
+
+    /// Looks at a task's support and query objects (one batch per glimpse), adapts the head on
+    /// the support and returns the query logits `[Q, N]` with the rollout of the queries.
+    fn forward_task(
+        &self,
+        dataset: &ViewGridDataset,
+        task: &Episode,
+        glimpses: usize,
+        policy: MovePolicy,
+        no_revisit: bool,
+        train: bool,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(Tensor, crate::model::Rollout)> {
+        let items: Vec<_> = task.support.iter().chain(&task.query).collect();
+        let objects: Vec<usize> = items.iter().map(|i| i.object).collect();
+        let starts: Vec<Pose> = items.iter().map(|i| i.start).collect();
+        let rollout = self.net.rollout(dataset, &objects, &starts, glimpses, policy, no_revisit, train, rng)?;
+        let ns = task.support.len();
+        let nq = task.query.len();
+        let support = rollout.embedding.narrow(0, 0, ns)?;
+        let labels: Vec<usize> = task.support.iter().map(|i| i.label).collect();
+        let head = adapt(&support, &labels, task.way, &self.step_sizes)?;
+        let logits = head.logits(&rollout.embedding.narrow(0, ns, nq)?)?;
+        let query_rollout = crate::model::Rollout {
+            embedding: rollout.embedding.narrow(0, ns, nq)?,
+            log_prob: rollout.log_prob.narrow(0, ns, nq)?,
+            entropy: rollout.entropy.narrow(0, ns, nq)?,
+            paths: rollout.paths[ns..].to_vec(),
+        };
+        Ok((logits, query_rollout))
+    }
+
+    /// The meta-training loss of one task (training mode: batch statistics, sampled moves).
+    pub fn task_loss(
+        &self,
+        dataset: &ViewGridDataset,
+        task: &Episode,
+        policy: MovePolicy,
+        no_revisit: bool,
+        weights: LossWeights,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(Tensor, TaskStats)> {
+        let glimpses = self.net.config.glimpses;
+        let (logits, rollout) = self.forward_task(dataset, task, glimpses, policy, no_revisit, true, rng)?;
+        let labels: Vec<u32> = task.query.iter().map(|i| i.label as u32).collect();
+        let targets = Tensor::new(labels.as_slice(), logits.device())?;
+        let ce = candle_nn::loss::cross_entropy(&logits, &targets)?;
+        let predicted: Vec<u32> = logits.argmax(D::Minus1)?.to_vec1()?;
+        let rewards: Vec<f32> = predicted.iter().zip(&labels).map(|(p, l)| f32::from(u8::from(p == l))).collect();
+        let n = rewards.len();
+        let total: f32 = rewards.iter().sum();
+        let advantages: Vec<f32> =
+            rewards.iter().map(|&r| if n > 1 { r - (total - r) / (n - 1) as f32 } else { 0.0 }).collect();
+        let advantage = Tensor::new(advantages.as_slice(), logits.device())?;
+        let reinforce = (advantage * &rollout.log_prob)?.mean_all()?.neg()?;
+        let entropy = rollout.entropy.mean_all()?;
+        let loss = ((&ce + (&reinforce * weights.reinforce)?)? - (&entropy * weights.entropy)?)?;
+        let stats = TaskStats {
+            loss: loss.to_scalar::<f32>()? as f64,
+            cross_entropy: ce.to_scalar::<f32>()? as f64,
+            reinforce: reinforce.to_scalar::<f32>()? as f64,
+            entropy: entropy.to_scalar::<f32>()? as f64,
+            accuracy: total as f64 / n as f64,
+        };
+        Ok((loss, stats))
+    }
+
+    /// Query accuracy of one task in deployment mode (running statistics), moves by `policy`,
+    /// with the query paths.
+    pub fn evaluate_task(
+        &self,
+        dataset: &ViewGridDataset,
+        task: &Episode,
+        glimpses: usize,
+        policy: MovePolicy,
+        no_revisit: bool,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(f64, Vec<Vec<Pose>>)> {
+        let (logits, rollout) = self.forward_task(dataset, task, glimpses, policy, no_revisit, false, rng)?;
+        let predicted: Vec<u32> = logits.argmax(D::Minus1)?.to_vec1()?;
+        let correct = predicted.iter().zip(&task.query).filter(|(&p, i)| p as usize == i.label).count();
+        Ok((correct as f64 / task.query.len() as f64, rollout.paths))
+    }
+
+    /// Every variable by name (model, step sizes, BatchNorm running statistics).
+    pub fn named_vars(&self) -> Vec<(String, Var)> {
+        let data = self.varmap.data().lock().expect("var map lock");
+        let mut vars: Vec<(String, Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        vars
+    }
+}
+
+/// Adam (no weight decay) whose moments can be saved and restored, so a resumed run continues
+/// exactly; candle-nn's `AdamW` keeps its state private.
+pub struct Adam {
+    vars: Vec<(String, Var, Tensor, Tensor)>,
+    step: usize,
+    learning_rate: f64,
+}
+
+const BETA1: f64 = 0.9;
+const BETA2: f64 = 0.999;
+const EPSILON: f64 = 1e-8;
+
+impl Adam {
+    /// Optimises every trainable variable of `learner` (BatchNorm running statistics excluded).
+    pub fn new(learner: &Learner, learning_rate: f64) -> Result<Adam> {
+        let vars = learner
+            .named_vars()
+            .into_iter()
+            .filter(|(name, _)| !name.ends_with("running_mean") && !name.ends_with("running_var"))
+            .map(|(name, var)| {
+                let zeros = var.as_tensor().zeros_like()?;
+                Ok((name, var, zeros.clone(), zeros))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Adam { vars, step: 0, learning_rate })
+    }
+
+    pub fn step(&mut self, grads: &candle_core::backprop::GradStore) -> Result<()> {
+        self.step += 1;
+        let scale_m = 1.0 / (1.0 - BETA1.powi(self.step as i32));
+        let scale_v = 1.0 / (1.0 - BETA2.powi(self.step as i32));
+        for (_, var, m, v) in &mut self.vars {
+            let Some(g) = grads.get(var.as_tensor()) else { continue };
+            *m = ((&*m * BETA1)? + (g * (1.0 - BETA1))?)?;
+            *v = ((&*v * BETA2)? + (g.sqr()? * (1.0 - BETA2))?)?;
+            let update = ((&*m * scale_m)? / ((&*v * scale_v)?.sqrt()? + EPSILON)?)?;
+            var.set(&(var.as_tensor() - (update * self.learning_rate)?)?)?;
+        }
+        Ok(())
+    }
+
+    /// Moments as tensors named `adam.m.<var>` / `adam.v.<var>`, and the step count.
+    pub fn state(&self) -> (HashMap<String, Tensor>, usize) {
+        let mut map = HashMap::new();
+        for (name, _, m, v) in &self.vars {
+            map.insert(format!("adam.m.{name}"), m.clone());
+            map.insert(format!("adam.v.{name}"), v.clone());
+        }
+        (map, self.step)
+    }
+
+    /// Restores the moments saved by [`Adam::state`].
+    pub fn restore(&mut self, tensors: &HashMap<String, Tensor>, step: usize) -> Result<()> {
+        for (name, var, m, v) in &mut self.vars {
+            let get = |key: String| {
+                tensors.get(&key).cloned().ok_or_else(|| candle_core::Error::Msg(format!("checkpoint lacks `{key}`")))
+            };
+            *m = get(format!("adam.m.{name}"))?;
+            *v = get(format!("adam.v.{name}"))?;
+            if m.dims() != var.dims() || v.dims() != var.dims() {
+                candle_core::bail!("checkpoint moment of `{name}` has shape {:?}, want {:?}", m.dims(), var.dims());
+            }
+        }
+        self.step = step;
+        Ok(())
+    }
+}
+
+/// Writes the learner's variables (and optimizer state, when given) to a safetensors file,
+/// atomically.
+pub fn save_checkpoint(learner: &Learner, adam: Option<&Adam>, path: &Path) -> Result<()> {
+    let mut tensors: HashMap<String, Tensor> =
+        learner.named_vars().into_iter().map(|(k, v)| (k, v.as_tensor().clone())).collect();
+    if let Some(adam) = adam {
+        let (state, step) = adam.state();
+        tensors.extend(state);
+        tensors.insert("adam.step".into(), Tensor::new(&[step as u32], &Device::Cpu)?);
+    }
+    let tmp = path.with_extension("safetensors.tmp");
+    candle_core::safetensors::save(&tensors, &tmp)?;
+    std::fs::rename(&tmp, path)?;
+    Ok(())
+}
+
+/// Loads a checkpoint into `learner` (and `adam`, when given). Every variable must be present
+/// with its shape.
+pub fn load_checkpoint(learner: &Learner, adam: Option<&mut Adam>, path: &Path) -> Result<()> {
+    let tensors = candle_core::safetensors::load(path, &Device::Cpu)?;
+    for (name, var) in learner.named_vars() {
+        let t = tensors
+            .get(&name)
+            .ok_or_else(|| candle_core::Error::Msg(format!("{}: lacks tensor `{name}`", path.display())))?;
+        if t.dims() != var.dims() {
+            candle_core::bail!("{}: tensor `{name}` has shape {:?}, want {:?}", path.display(), t.dims(), var.dims());
+        }
+        var.set(t)?;
+    }
+    if let Some(adam) = adam {
+        let step = tensors
+            .get("adam.step")
+            .ok_or_else(|| candle_core::Error::Msg(format!("{}: lacks the optimizer state", path.display())))?
+            .to_vec1::<u32>()?[0] as usize;
+        adam.restore(&tensors, step)?;
+    }
+    Ok(())
+}
+
+/// The random stream for the moves of task `index` of a run seeded `seed`, independent of tasks'
+/// contents.
+pub fn move_rng(seed: u64, index: u64) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6d6f_7665_7321);
+    rng.set_stream(index);
+    rng
+}
+
+/// Mean and 95% confidence half-width (normal approximation) of per-task accuracies.
+pub fn mean_ci95(values: &[f64]) -> (f64, f64) {
+    let n = values.len() as f64;
+    if values.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let mean = values.iter().sum::<f64>() / n;
+    if values.len() < 2 {
+        return (mean, f64::NAN);
+    }
+    let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0);
+    (mean, 1.96 * (var / n).sqrt())
+}

@@ -1,0 +1,336 @@
+//! The MetaView network (the paper's pipeline) on candle.
+//!
+//! Per glimpse `t`: a Conv4 encoder (4 x Conv3x3-BatchNorm-ReLU-MaxPool2) turns the view
+//! `[B, 1, S, S]` into features `[B, F * (S/16)^2]`; the previous move's one-hot `[B, M]` goes
+//! through a linear embedding `[B, E]`; both are concatenated and fused by a linear layer + ReLU
+//! into `[B, U]`; a GRU cell updates the state `[B, H]`. Before the last glimpse a linear policy
+//! head gives move logits `[B, M]`. The final state is the object's embedding, classified by a
+//! head made per task (see [`crate::head`]).
+//!
+//! Tensor names (`vb.pp(..)`), shared by checkpoints and exported models:
+//! `encoder.{0..3}.conv.{weight,bias}`, `encoder.{0..3}.bn.{weight,bias,running_mean,running_var}`,
+//! `move_embedding.{weight,bias}`, `fusion.{weight,bias}`, `gru.input.{weight,bias}`,
+//! `gru.hidden.{weight,bias}`, `policy.{weight,bias}`.
+
+use candle_core::{DType, Device, Module, ModuleT, Result, Tensor, D};
+use candle_nn::{BatchNorm, Conv2d, Linear, VarBuilder};
+use metaview_runtime::dataset::ViewGridDataset;
+use metaview_runtime::{GridSpec, Move, MoveSet, Pose, ViewSet};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+/// Sizes of the network.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// Filters of every encoder convolution (the paper: 32; 64 optional).
+    pub filters: usize,
+    /// GRU state size H.
+    pub hidden: usize,
+    /// Move embedding size E.
+    pub move_embedding: usize,
+    /// Fused input size U of the GRU.
+    pub fusion: usize,
+    /// Glimpses T per object (at least 1).
+    pub glimpses: usize,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        ModelConfig { filters: 32, hidden: 256, move_embedding: 64, fusion: 256, glimpses: 3 }
+    }
+}
+
+/// 2x2 max pooling with a correct gradient: candle's `max_pool2d` backward returns a quarter of it.
+fn max_pool2x2(x: &Tensor) -> Result<Tensor> {
+    let (b, c, h, w) = x.dims4()?;
+    x.reshape((b, c, h / 2, 2, w / 2, 2))?.max(5)?.max(3)
+}
+
+/// One Conv3x3-BatchNorm-ReLU-MaxPool2 block.
+#[derive(Debug, Clone)]
+pub struct ConvBlock {
+    pub conv: Conv2d,
+    pub bn: BatchNorm,
+}
+
+impl ConvBlock {
+    pub fn new(in_channels: usize, out_channels: usize, vb: VarBuilder) -> Result<ConvBlock> {
+        let cfg = candle_nn::Conv2dConfig { padding: 1, ..Default::default() };
+        let conv = candle_nn::conv2d(in_channels, out_channels, 3, cfg, vb.pp("conv"))?;
+        let bn = candle_nn::batch_norm(out_channels, candle_nn::BatchNormConfig::default(), vb.pp("bn"))?;
+        Ok(ConvBlock { conv, bn })
+    }
+
+    /// `[B, C_in, S, S]` to `[B, C_out, S/2, S/2]`; `train` uses batch statistics and updates the
+    /// running ones, otherwise the running statistics are used (as the runtime does).
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        max_pool2x2(&self.bn.forward_t(&self.conv.forward(x)?, train)?.relu()?)
+    }
+}
+
+/// A GRU cell in plain ops (PyTorch's gate order r, z, n).
+#[derive(Debug, Clone)]
+pub struct GruCell {
+    pub input: Linear,
+    pub hidden: Linear,
+    size: usize,
+}
+
+impl GruCell {
+    pub fn new(input: usize, size: usize, vb: VarBuilder) -> Result<GruCell> {
+        Ok(GruCell {
+            input: candle_nn::linear(input, 3 * size, vb.pp("input"))?,
+            hidden: candle_nn::linear(size, 3 * size, vb.pp("hidden"))?,
+            size,
+        })
+    }
+
+    /// `x [B, U]`, `h [B, H]` to the new state `[B, H]`.
+    pub fn step(&self, x: &Tensor, h: &Tensor) -> Result<Tensor> {
+        let gi = self.input.forward(x)?;
+        let gh = self.hidden.forward(h)?;
+        let n = self.size;
+        let r = candle_nn::ops::sigmoid(&(gi.narrow(1, 0, n)? + gh.narrow(1, 0, n)?)?)?;
+        let z = candle_nn::ops::sigmoid(&(gi.narrow(1, n, n)? + gh.narrow(1, n, n)?)?)?;
+        let candidate = (gi.narrow(1, 2 * n, n)? + (r * gh.narrow(1, 2 * n, n)?)?)?.tanh()?;
+        // h' = (1 - z) * n + z * h = n + z * (h - n)
+        &candidate + (z * (h - &candidate)?)?
+    }
+}
+
+/// How the next view is chosen.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum MovePolicy {
+    /// Sample from the policy head (training).
+    Sample,
+    /// The policy head's most likely move (MetaView at test time).
+    Greedy,
+    /// A uniformly random move (RandomMultiView).
+    Random,
+    /// Always the largest move (LargestMultiView).
+    Largest,
+}
+
+/// What one pass over a batch of objects produced.
+#[derive(Debug)]
+pub struct Rollout {
+    /// Final states, `[B, H]`: the objects' embeddings.
+    pub embedding: Tensor,
+    /// Sum over steps of the log-probability of the chosen moves, `[B]` (zeros when no move
+    /// came from the policy head).
+    pub log_prob: Tensor,
+    /// Mean over steps of the policy's entropy, `[B]`.
+    pub entropy: Tensor,
+    /// The poses seen, per object, in order.
+    pub paths: Vec<Vec<Pose>>,
+}
+
+/// The MetaView network.
+#[derive(Debug, Clone)]
+pub struct MetaViewNet {
+    pub config: ModelConfig,
+    pub grid: GridSpec,
+    pub moves: MoveSet,
+    pub image_size: usize,
+    pub encoder: Vec<ConvBlock>,
+    pub move_embedding: Linear,
+    pub fusion: Linear,
+    pub gru: GruCell,
+    pub policy: Linear,
+}
+
+impl MetaViewNet {
+    /// Builds the network for `image_size` views (a multiple of 16) on `grid` with `moves`.
+    pub fn new(config: ModelConfig, grid: GridSpec, moves: MoveSet, image_size: usize, vb: VarBuilder) -> Result<Self> {
+        if image_size % 16 != 0 || image_size == 0 {
+            candle_core::bail!("image size {image_size} must be a positive multiple of 16 (four 2x2 poolings)");
+        }
+        if config.glimpses == 0 {
+            candle_core::bail!("glimpses must be at least 1");
+        }
+        let f = config.filters;
+        let encoder = (0..4)
+            .map(|i| ConvBlock::new(if i == 0 { 1 } else { f }, f, vb.pp("encoder").pp(i)))
+            .collect::<Result<Vec<_>>>()?;
+        let features = f * (image_size / 16) * (image_size / 16);
+        Ok(MetaViewNet {
+            config,
+            grid,
+            moves,
+            image_size,
+            encoder,
+            move_embedding: candle_nn::linear(moves.len(), config.move_embedding, vb.pp("move_embedding"))?,
+            fusion: candle_nn::linear(features + config.move_embedding, config.fusion, vb.pp("fusion"))?,
+            gru: GruCell::new(config.fusion, config.hidden, vb.pp("gru"))?,
+            policy: candle_nn::linear(config.hidden, moves.len(), vb.pp("policy"))?,
+        })
+    }
+
+    /// Encodes views `[B, 1, S, S]` (pixels / 255) into features `[B, F (S/16)^2]`.
+    pub fn encode(&self, views: &Tensor, train: bool) -> Result<Tensor> {
+        let mut x = views.clone();
+        for block in &self.encoder {
+            x = block.forward_t(&x, train)?;
+        }
+        x.flatten_from(1)
+    }
+
+    /// One glimpse: views `[B, 1, S, S]`, previous moves one-hot `[B, M]`, state `[B, H]` to the
+    /// new state `[B, H]` and the policy logits `[B, M]`.
+    pub fn step(&self, views: &Tensor, previous: &Tensor, state: &Tensor, train: bool) -> Result<(Tensor, Tensor)> {
+        let features = self.encode(views, train)?;
+        let moved = self.move_embedding.forward(previous)?;
+        let fused = self.fusion.forward(&Tensor::cat(&[features, moved], 1)?)?.relu()?;
+        let state = self.gru.step(&fused, state)?;
+        let logits = self.policy.forward(&state)?;
+        Ok((state, logits))
+    }
+
+    /// The views of `objects` at `poses` as `[B, 1, S, S]` floats in [0, 1].
+    pub fn gather_views(
+        &self,
+        dataset: &ViewGridDataset,
+        objects: &[usize],
+        poses: &[Pose],
+        device: &Device,
+    ) -> Result<Tensor> {
+        let s = self.image_size;
+        let mut data = Vec::with_capacity(objects.len() * s * s);
+        for (&o, &p) in objects.iter().zip(poses) {
+            data.extend(dataset.view(o, p).iter().map(|&v| v as f32 / 255.0));
+        }
+        Tensor::from_vec(data, (objects.len(), 1, s, s), device)
+    }
+
+    /// One-hot rows of move indices, `[B, M]`.
+    fn one_hot(&self, indices: &[usize], device: &Device) -> Result<Tensor> {
+        let m = self.moves.len();
+        let mut data = vec![0f32; indices.len() * m];
+        for (row, &i) in indices.iter().enumerate() {
+            data[row * m + i] = 1.0;
+        }
+        Tensor::from_vec(data, (indices.len(), m), device)
+    }
+
+    /// Looks at `objects` from `starts` for `glimpses` glimpses, choosing moves by `policy`.
+    /// With `no_revisit`, moves to an already-seen view are excluded while an unseen one is
+    /// reachable (for the learned and random policies).
+    #[allow(clippy::too_many_arguments)]
+    pub fn rollout(
+        &self,
+        dataset: &ViewGridDataset,
+        objects: &[usize],
+        starts: &[Pose],
+        glimpses: usize,
+        policy: MovePolicy,
+        no_revisit: bool,
+        train: bool,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Rollout> {
+        let device = Device::Cpu;
+        let b = objects.len();
+        let m = self.moves.len();
+        let mut state = Tensor::zeros((b, self.config.hidden), DType::F32, &device)?;
+        let mut previous = vec![self.moves.null_index(); b];
+        let mut poses = starts.to_vec();
+        let mut paths: Vec<Vec<Pose>> = starts.iter().map(|&p| vec![p]).collect();
+        let mut seen: Vec<ViewSet> = starts
+            .iter()
+            .map(|&p| {
+                let mut s = ViewSet::new();
+                s.insert(self.grid.view_index(p));
+                s
+            })
+            .collect();
+        let mut log_prob = Tensor::zeros(b, DType::F32, &device)?;
+        let mut entropy = Tensor::zeros(b, DType::F32, &device)?;
+        let mut policy_steps = 0usize;
+        for t in 0..glimpses {
+            let views = self.gather_views(dataset, objects, &poses, &device)?;
+            let (next, logits) = self.step(&views, &self.one_hot(&previous, &device)?, &state, train)?;
+            state = next;
+            if t + 1 == glimpses {
+                break;
+            }
+            // Moves that lead to a seen view are masked while some move leads to an unseen one.
+            let mut mask = vec![0f32; b * m];
+            if no_revisit && matches!(policy, MovePolicy::Sample | MovePolicy::Greedy | MovePolicy::Random) {
+                for i in 0..b {
+                    let targets: Vec<bool> = self
+                        .moves
+                        .iter()
+                        .map(|mv| seen[i].contains(self.grid.view_index(self.grid.apply(poses[i], mv))))
+                        .collect();
+                    if targets.iter().any(|&s| !s) {
+                        for (k, &s) in targets.iter().enumerate() {
+                            if s {
+                                mask[i * m + k] = -1e9;
+                            }
+                        }
+                    }
+                }
+            }
+            let chosen: Vec<usize> = match policy {
+                MovePolicy::Largest => {
+                    vec![self.moves.index(self.moves.largest()).expect("largest move is in the set"); b]
+                }
+                MovePolicy::Random => (0..b)
+                    .map(|i| {
+                        let allowed: Vec<usize> = (0..m).filter(|&k| mask[i * m + k] == 0.0).collect();
+                        allowed[rng.random_range(0..allowed.len())]
+                    })
+                    .collect(),
+                MovePolicy::Sample | MovePolicy::Greedy => {
+                    let masked = logits.broadcast_add(&Tensor::from_vec(mask, (b, m), &device)?)?;
+                    let log_p = candle_nn::ops::log_softmax(&masked, D::Minus1)?;
+                    let p = log_p.exp()?;
+                    // Entropy over allowed moves: masked ones have p = 0 and contribute nothing.
+                    let h = (p.clone() * log_p.clamp(-1e4f32, 0f32)?)?.sum(D::Minus1)?.neg()?;
+                    let probs: Vec<Vec<f32>> = p.to_vec2()?;
+                    let chosen: Vec<usize> = probs
+                        .iter()
+                        .map(|row| match policy {
+                            MovePolicy::Greedy => argmax(row),
+                            _ => sample_index(row, rng),
+                        })
+                        .collect();
+                    let idx = Tensor::from_vec(chosen.iter().map(|&c| c as u32).collect::<Vec<_>>(), (b, 1), &device)?;
+                    log_prob = (log_prob + log_p.gather(&idx, 1)?.squeeze(1)?)?;
+                    entropy = (entropy + h)?;
+                    policy_steps += 1;
+                    chosen
+                }
+            };
+            for i in 0..b {
+                let mv: Move = self.moves.get(chosen[i]).expect("index from the move set");
+                poses[i] = self.grid.apply(poses[i], mv);
+                seen[i].insert(self.grid.view_index(poses[i]));
+                paths[i].push(poses[i]);
+            }
+            previous = chosen;
+        }
+        if policy_steps > 0 {
+            entropy = (entropy / policy_steps as f64)?;
+        }
+        Ok(Rollout { embedding: state, log_prob, entropy, paths })
+    }
+}
+
+fn argmax(row: &[f32]) -> usize {
+    row.iter().enumerate().fold(0, |best, (i, &v)| if v > row[best] { i } else { best })
+}
+
+fn sample_index(row: &[f32], rng: &mut ChaCha8Rng) -> usize {
+    let total: f32 = row.iter().sum();
+    let mut u = rng.random::<f32>() * total;
+    for (i, &p) in row.iter().enumerate() {
+        if u < p {
+            return i;
+        }
+        u -= p;
+    }
+    argmax(row)
+}
