@@ -31,7 +31,7 @@ pub enum TaskMode {
 
 /// The shape of a task.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct TaskShape {
     pub mode: TaskMode,
     /// N: labels per task.
@@ -40,6 +40,13 @@ pub struct TaskShape {
     pub shot: usize,
     /// Q: query items per label.
     pub query: usize,
+}
+
+impl Default for TaskShape {
+    /// The paper's main setting: category level, 5-way 1-shot, 5 queries per class.
+    fn default() -> Self {
+        TaskShape { mode: TaskMode::Category, way: 5, shot: 1, query: 5 }
+    }
 }
 
 /// One object of a task, seen from a start pose.

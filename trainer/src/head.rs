@@ -9,7 +9,7 @@
 //! Being plain tensor ops, the steps pass the outer gradient through to the encoder (second
 //! order in the embeddings, exactly), and the no_std runtime can repeat them with the same numbers.
 
-use candle_core::{DType, Device, Result, Tensor, D};
+use candle_core::{Device, Result, Tensor, D};
 
 /// A linear classifier `[N, H]` weight and `[N]` bias.
 #[derive(Debug, Clone)]
@@ -53,7 +53,7 @@ pub fn one_hot(labels: &[usize], way: usize, device: &Device) -> Result<Tensor> 
 
 /// The prototype initialisation from support embeddings `[n, H]`.
 pub fn prototype_head(support: &Tensor, labels: &[usize], way: usize) -> Result<LinearHead> {
-    let means = class_average(labels, way, support.device())?.matmul(support)?;
+    let means = class_average(labels, way, support.device())?.to_dtype(support.dtype())?.matmul(support)?;
     let bias = means.sqr()?.sum(D::Minus1)?.neg()?;
     Ok(LinearHead { weight: (means * 2.0)?, bias })
 }
@@ -69,7 +69,7 @@ pub fn cross_entropy_gradient(head: &LinearHead, support: &Tensor, targets: &Ten
 /// The adapted head: prototypes, then one gradient step per entry of `step_sizes` (`[k]`).
 pub fn adapt(support: &Tensor, labels: &[usize], way: usize, step_sizes: &Tensor) -> Result<LinearHead> {
     let mut head = prototype_head(support, labels, way)?;
-    let targets = one_hot(labels, way, support.device())?.to_dtype(DType::F32)?;
+    let targets = one_hot(labels, way, support.device())?.to_dtype(support.dtype())?;
     for k in 0..step_sizes.dim(0)? {
         let alpha = step_sizes.get(k)?;
         let (dw, db) = cross_entropy_gradient(&head, support, &targets)?;

@@ -13,7 +13,7 @@ use candle_core::{DType, Device, Result, Tensor, Var, D};
 use candle_nn::{Init, VarBuilder, VarMap};
 use metaview_runtime::dataset::ViewGridDataset;
 use metaview_runtime::{GridSpec, MoveSet, Pose};
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
@@ -23,7 +23,7 @@ use crate::model::{MetaViewNet, ModelConfig, MovePolicy};
 
 /// Weights of the loss terms.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct LossWeights {
     /// lambda1, REINFORCE (paper: 10).
     pub reinforce: f64,
@@ -39,7 +39,7 @@ impl Default for LossWeights {
 
 /// How the head adapts to a task.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct AdaptationConfig {
     /// Closed-form gradient steps after the prototype initialisation.
     pub steps: usize,
@@ -54,7 +54,7 @@ impl Default for AdaptationConfig {
 }
 
 /// Figures of one task.
-#[derive(Clone, Copy, Debug, Default)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct TaskStats {
     pub loss: f64,
     pub cross_entropy: f64,
@@ -72,7 +72,7 @@ pub struct Learner {
 }
 
 impl Learner {
-    /// A freshly initialised learner; `seed` fixes the initial weights.
+    /// A freshly initialised F32 learner; `seed` fixes the initial weights.
     pub fn new(
         config: ModelConfig,
         adaptation: AdaptationConfig,
@@ -81,14 +81,49 @@ impl Learner {
         image_size: usize,
         seed: u64,
     ) -> Result<Learner> {
+        Learner::with_dtype(config, adaptation, grid, moves, image_size, seed, DType::F32)
+    }
+
+    /// As [`Learner::new`] with weights of `dtype` (F64 for gradient checks).
+    pub fn with_dtype(
+        config: ModelConfig,
+        adaptation: AdaptationConfig,
+        grid: GridSpec,
+        moves: MoveSet,
+        image_size: usize,
+        seed: u64,
+        dtype: DType,
+    ) -> Result<Learner> {
         let device = Device::Cpu;
-        device.set_seed(seed)?;
         let varmap = VarMap::new();
-        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
+        let vb = VarBuilder::from_varmap(&varmap, dtype, &device);
         let net = MetaViewNet::new(config, grid, moves, image_size, vb.clone())?;
         let step_sizes =
             vb.get_with_hints(adaptation.steps, "adapt.step_sizes", Init::Const(adaptation.initial_step_size))?;
-        Ok(Learner { varmap, net, step_sizes })
+        let learner = Learner { varmap, net, step_sizes };
+        learner.initialize(seed)?;
+        Ok(learner)
+    }
+
+    /// Re-draws every convolution and linear layer from a ChaCha8 stream seeded by `seed`
+    /// (candle's CPU generator cannot be seeded): weights and biases uniform in
+    /// `±1/sqrt(fan_in)`, PyTorch's default. BatchNorm and step sizes keep their constants.
+    fn initialize(&self, seed: u64) -> Result<()> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let vars = self.named_vars();
+        let fan_in: HashMap<String, usize> = vars
+            .iter()
+            .filter(|(name, var)| name.ends_with(".weight") && var.rank() >= 2)
+            .map(|(name, var)| (name.trim_end_matches(".weight").to_string(), var.elem_count() / var.dims()[0]))
+            .collect();
+        for (name, var) in vars {
+            let Some((layer, _)) = name.rsplit_once('.') else { continue };
+            let Some(&fan) = fan_in.get(layer) else { continue };
+            let bound = 1.0 / (fan as f32).sqrt();
+            let values: Vec<f32> = (0..var.elem_count()).map(|_| rng.random_range(-bound..bound)).collect();
+            var.set(&Tensor::from_vec(values, var.dims(), var.device())?.to_dtype(var.dtype())?)?;
+        }
+        Ok(())
     }
 
     /// Looks at a task's support and query objects (one batch per glimpse), adapts the head on
@@ -118,6 +153,7 @@ impl Learner {
             log_prob: rollout.log_prob.narrow(0, ns, nq)?,
             entropy: rollout.entropy.narrow(0, ns, nq)?,
             paths: rollout.paths[ns..].to_vec(),
+            moves: rollout.moves[ns..].to_vec(),
         };
         Ok((logits, query_rollout))
     }
@@ -143,22 +179,23 @@ impl Learner {
         let total: f32 = rewards.iter().sum();
         let advantages: Vec<f32> =
             rewards.iter().map(|&r| if n > 1 { r - (total - r) / (n - 1) as f32 } else { 0.0 }).collect();
-        let advantage = Tensor::new(advantages.as_slice(), logits.device())?;
+        let advantage = Tensor::new(advantages.as_slice(), logits.device())?.to_dtype(logits.dtype())?;
         let reinforce = (advantage * &rollout.log_prob)?.mean_all()?.neg()?;
         let entropy = rollout.entropy.mean_all()?;
         let loss = ((&ce + (&reinforce * weights.reinforce)?)? - (&entropy * weights.entropy)?)?;
+        let scalar = |t: &Tensor| t.to_dtype(DType::F64)?.to_scalar::<f64>();
         let stats = TaskStats {
-            loss: loss.to_scalar::<f32>()? as f64,
-            cross_entropy: ce.to_scalar::<f32>()? as f64,
-            reinforce: reinforce.to_scalar::<f32>()? as f64,
-            entropy: entropy.to_scalar::<f32>()? as f64,
+            loss: scalar(&loss)?,
+            cross_entropy: scalar(&ce)?,
+            reinforce: scalar(&reinforce)?,
+            entropy: scalar(&entropy)?,
             accuracy: total as f64 / n as f64,
         };
         Ok((loss, stats))
     }
 
     /// Query accuracy of one task in deployment mode (running statistics), moves by `policy`,
-    /// with the query paths.
+    /// with the queries' rollout.
     pub fn evaluate_task(
         &self,
         dataset: &ViewGridDataset,
@@ -167,11 +204,11 @@ impl Learner {
         policy: MovePolicy,
         no_revisit: bool,
         rng: &mut ChaCha8Rng,
-    ) -> Result<(f64, Vec<Vec<Pose>>)> {
+    ) -> Result<(f64, crate::model::Rollout)> {
         let (logits, rollout) = self.forward_task(dataset, task, glimpses, policy, no_revisit, false, rng)?;
         let predicted: Vec<u32> = logits.argmax(D::Minus1)?.to_vec1()?;
         let correct = predicted.iter().zip(&task.query).filter(|(&p, i)| p as usize == i.label).count();
-        Ok((correct as f64 / task.query.len() as f64, rollout.paths))
+        Ok((correct as f64 / task.query.len() as f64, rollout))
     }
 
     /// Every variable by name (model, step sizes, BatchNorm running statistics).

@@ -6,7 +6,9 @@
 //! - [`head`]: the per-task Proto-MAML classifier head and its closed-form adaptation steps.
 //! - [`learner`]: the meta-training loss, evaluation, checkpoints, the optimizer.
 
+pub mod config;
 pub mod episode;
 pub mod head;
 pub mod learner;
 pub mod model;
+pub mod run;

@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 
 /// Sizes of the network.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct ModelConfig {
     /// Filters of every encoder convolution (the paper: 32; 64 optional).
     pub filters: usize,
@@ -42,10 +42,22 @@ impl Default for ModelConfig {
     }
 }
 
-/// 2x2 max pooling with a correct gradient: candle's `max_pool2d` backward returns a quarter of it.
-fn max_pool2x2(x: &Tensor) -> Result<Tensor> {
+/// 2x2 max pooling whose gradient is right, also at ties.
+///
+/// candle's `max_pool2d` backward scales the gradient by the fraction of tied maxima (a quarter of
+/// the right value for a unique maximum), and `max` over a dimension hands the full gradient to
+/// every tied element. Ties are common here: the black background makes whole windows equal. So
+/// the output is written as `sum(x * w)` over each window, with constant weights `w` that split
+/// one unit evenly among the window's maxima: the value is the maximum, and the gradient a proper
+/// subgradient that sums to one per window.
+pub fn max_pool2x2(x: &Tensor) -> Result<Tensor> {
     let (b, c, h, w) = x.dims4()?;
-    x.reshape((b, c, h / 2, 2, w / 2, 2))?.max(5)?.max(3)
+    let plain = x.detach();
+    let maxima = plain.max_pool2d(2)?.upsample_nearest2d(h, w)?;
+    let mask = plain.eq(&maxima)?.to_dtype(x.dtype())?;
+    let ties = (mask.avg_pool2d(2)? * 4.0)?.upsample_nearest2d(h, w)?;
+    let weights = (mask / ties)?;
+    (x * weights)?.reshape((b, c, h / 2, 2, w / 2, 2))?.sum(5)?.sum(3)
 }
 
 /// One Conv3x3-BatchNorm-ReLU-MaxPool2 block.
@@ -126,6 +138,8 @@ pub struct Rollout {
     pub entropy: Tensor,
     /// The poses seen, per object, in order.
     pub paths: Vec<Vec<Pose>>,
+    /// The move indices chosen, per object, in order (`glimpses - 1` of them).
+    pub moves: Vec<Vec<usize>>,
 }
 
 /// The MetaView network.
@@ -140,6 +154,8 @@ pub struct MetaViewNet {
     pub fusion: Linear,
     pub gru: GruCell,
     pub policy: Linear,
+    /// Element type of the weights and activations (F32; F64 for gradient checks).
+    pub dtype: DType,
 }
 
 impl MetaViewNet {
@@ -166,6 +182,7 @@ impl MetaViewNet {
             fusion: candle_nn::linear(features + config.move_embedding, config.fusion, vb.pp("fusion"))?,
             gru: GruCell::new(config.fusion, config.hidden, vb.pp("gru"))?,
             policy: candle_nn::linear(config.hidden, moves.len(), vb.pp("policy"))?,
+            dtype: vb.dtype(),
         })
     }
 
@@ -202,7 +219,7 @@ impl MetaViewNet {
         for (&o, &p) in objects.iter().zip(poses) {
             data.extend(dataset.view(o, p).iter().map(|&v| v as f32 / 255.0));
         }
-        Tensor::from_vec(data, (objects.len(), 1, s, s), device)
+        Tensor::from_vec(data, (objects.len(), 1, s, s), device)?.to_dtype(self.dtype)
     }
 
     /// One-hot rows of move indices, `[B, M]`.
@@ -212,7 +229,7 @@ impl MetaViewNet {
         for (row, &i) in indices.iter().enumerate() {
             data[row * m + i] = 1.0;
         }
-        Tensor::from_vec(data, (indices.len(), m), device)
+        Tensor::from_vec(data, (indices.len(), m), device)?.to_dtype(self.dtype)
     }
 
     /// Looks at `objects` from `starts` for `glimpses` glimpses, choosing moves by `policy`.
@@ -233,7 +250,7 @@ impl MetaViewNet {
         let device = Device::Cpu;
         let b = objects.len();
         let m = self.moves.len();
-        let mut state = Tensor::zeros((b, self.config.hidden), DType::F32, &device)?;
+        let mut state = Tensor::zeros((b, self.config.hidden), self.dtype, &device)?;
         let mut previous = vec![self.moves.null_index(); b];
         let mut poses = starts.to_vec();
         let mut paths: Vec<Vec<Pose>> = starts.iter().map(|&p| vec![p]).collect();
@@ -245,9 +262,10 @@ impl MetaViewNet {
                 s
             })
             .collect();
-        let mut log_prob = Tensor::zeros(b, DType::F32, &device)?;
-        let mut entropy = Tensor::zeros(b, DType::F32, &device)?;
+        let mut log_prob = Tensor::zeros(b, self.dtype, &device)?;
+        let mut entropy = Tensor::zeros(b, self.dtype, &device)?;
         let mut policy_steps = 0usize;
+        let mut moves: Vec<Vec<usize>> = vec![Vec::new(); b];
         for t in 0..glimpses {
             let views = self.gather_views(dataset, objects, &poses, &device)?;
             let (next, logits) = self.step(&views, &self.one_hot(&previous, &device)?, &state, train)?;
@@ -284,12 +302,13 @@ impl MetaViewNet {
                     })
                     .collect(),
                 MovePolicy::Sample | MovePolicy::Greedy => {
-                    let masked = logits.broadcast_add(&Tensor::from_vec(mask, (b, m), &device)?)?;
+                    let masked =
+                        logits.broadcast_add(&Tensor::from_vec(mask, (b, m), &device)?.to_dtype(self.dtype)?)?;
                     let log_p = candle_nn::ops::log_softmax(&masked, D::Minus1)?;
                     let p = log_p.exp()?;
                     // Entropy over allowed moves: masked ones have p = 0 and contribute nothing.
-                    let h = (p.clone() * log_p.clamp(-1e4f32, 0f32)?)?.sum(D::Minus1)?.neg()?;
-                    let probs: Vec<Vec<f32>> = p.to_vec2()?;
+                    let h = (p.clone() * log_p.clamp(-1e4, 0.0)?)?.sum(D::Minus1)?.neg()?;
+                    let probs: Vec<Vec<f32>> = p.to_dtype(DType::F32)?.to_vec2()?;
                     let chosen: Vec<usize> = probs
                         .iter()
                         .map(|row| match policy {
@@ -309,13 +328,14 @@ impl MetaViewNet {
                 poses[i] = self.grid.apply(poses[i], mv);
                 seen[i].insert(self.grid.view_index(poses[i]));
                 paths[i].push(poses[i]);
+                moves[i].push(chosen[i]);
             }
             previous = chosen;
         }
         if policy_steps > 0 {
             entropy = (entropy / policy_steps as f64)?;
         }
-        Ok(Rollout { embedding: state, log_prob, entropy, paths })
+        Ok(Rollout { embedding: state, log_prob, entropy, paths, moves })
     }
 }
 

@@ -1,0 +1,209 @@
+//! The training configuration: a TOML file whose every field has the paper's default and can be
+//! overridden on the command line as `--set section.field=value`.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::episode::TaskShape;
+use crate::learner::{AdaptationConfig, LossWeights};
+use crate::model::{ModelConfig, MovePolicy};
+
+/// Where tasks come from.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DataConfig {
+    /// The view-grid dataset file.
+    pub dataset: PathBuf,
+    /// Class split JSON (meta_train / meta_val / meta_test); empty: a seeded split of the
+    /// dataset's classes, 60% / 15% / 25% (at least one class each), written into the run folder.
+    pub split: PathBuf,
+    /// Seed of the split when `split` is empty.
+    pub split_seed: u64,
+    pub task: TaskShape,
+}
+
+impl Default for DataConfig {
+    fn default() -> Self {
+        DataConfig { dataset: PathBuf::new(), split: PathBuf::new(), split_seed: 0, task: TaskShape::default() }
+    }
+}
+
+/// The optimisation schedule.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OptimConfig {
+    /// Meta-training tasks in all.
+    pub tasks: u64,
+    /// Tasks per outer step (paper: 2).
+    pub tasks_per_batch: u64,
+    /// Outer (Adam) learning rate beta (paper: 1e-3).
+    pub learning_rate: f64,
+    /// Seed of the weights, the task stream and the sampled moves.
+    pub seed: u64,
+    /// Move policy while training: `sample` (MetaView), `random` or `largest` (baselines).
+    pub policy: MovePolicy,
+    /// Never move to a view already seen while an unseen one is reachable.
+    pub no_revisit: bool,
+    /// Validate (and checkpoint) every this many tasks.
+    pub validate_every: u64,
+    /// Meta-validation tasks per validation.
+    pub validation_tasks: u64,
+}
+
+impl Default for OptimConfig {
+    fn default() -> Self {
+        OptimConfig {
+            tasks: 20_000,
+            tasks_per_batch: 2,
+            learning_rate: 1e-3,
+            seed: 0,
+            policy: MovePolicy::Sample,
+            no_revisit: true,
+            validate_every: 1_000,
+            validation_tasks: 200,
+        }
+    }
+}
+
+/// Everything a training run needs.
+#[derive(Clone, Debug, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    pub data: DataConfig,
+    pub model: ModelConfig,
+    pub adaptation: AdaptationConfig,
+    pub loss: LossWeights,
+    pub optim: OptimConfig,
+}
+
+/// A configuration that cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{}: {source}", path.display())]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{where_}: {message}")]
+    Parse { where_: String, message: String },
+    #[error("--set {0}: expected section.field=value")]
+    BadOverride(String),
+    #[error("field `{field}` is out of range: {message}")]
+    OutOfRange { field: &'static str, message: String },
+}
+
+impl TrainConfig {
+    /// Reads `path` (or the defaults when `None`), applies `overrides` (`a.b=value`, the value in
+    /// TOML syntax or a bare string) and validates the result.
+    pub fn load(path: Option<&Path>, overrides: &[String]) -> Result<TrainConfig, ConfigError> {
+        let (text, where_) = match path {
+            Some(p) => (
+                std::fs::read_to_string(p).map_err(|source| ConfigError::Io { path: p.into(), source })?,
+                p.display().to_string(),
+            ),
+            None => (String::new(), "defaults".to_string()),
+        };
+        let mut value: toml::Table =
+            toml::from_str(&text).map_err(|e| ConfigError::Parse { where_: where_.clone(), message: e.to_string() })?;
+        for o in overrides {
+            let (key, raw) = o.split_once('=').ok_or_else(|| ConfigError::BadOverride(o.clone()))?;
+            let parsed: toml::Value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+                .ok()
+                .and_then(|mut t| t.remove("v"))
+                .unwrap_or_else(|| toml::Value::String(raw.to_string()));
+            let mut table = &mut value;
+            let parts: Vec<&str> = key.trim().split('.').collect();
+            for part in &parts[..parts.len() - 1] {
+                table = table
+                    .entry(part.to_string())
+                    .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+                    .as_table_mut()
+                    .ok_or_else(|| ConfigError::BadOverride(o.clone()))?;
+            }
+            table.insert(parts[parts.len() - 1].to_string(), parsed);
+        }
+        let where_ = if overrides.is_empty() { where_ } else { format!("{where_} with --set overrides") };
+        let config: TrainConfig =
+            value.try_into().map_err(|e: toml::de::Error| ConfigError::Parse { where_, message: e.to_string() })?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Checks every field's range.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let range = |ok: bool, field: &'static str, message: &str| {
+            if ok {
+                Ok(())
+            } else {
+                Err(ConfigError::OutOfRange { field, message: message.to_string() })
+            }
+        };
+        let t = &self.data.task;
+        range(t.way >= 2, "data.task.way", "at least 2")?;
+        range(t.shot >= 1, "data.task.shot", "at least 1")?;
+        range(t.query >= 1, "data.task.query", "at least 1")?;
+        let m = &self.model;
+        range((1..=16).contains(&m.glimpses), "model.glimpses", "1 to 16")?;
+        range(m.filters >= 1 && m.filters <= 512, "model.filters", "1 to 512")?;
+        range(m.hidden >= 1 && m.hidden <= 4096, "model.hidden", "1 to 4096")?;
+        range(m.move_embedding >= 1, "model.move_embedding", "at least 1")?;
+        range(m.fusion >= 1, "model.fusion", "at least 1")?;
+        range(self.adaptation.steps <= 20, "adaptation.steps", "0 to 20")?;
+        range(self.adaptation.initial_step_size.is_finite(), "adaptation.initial_step_size", "finite")?;
+        let l = &self.loss;
+        range(l.reinforce.is_finite() && l.reinforce >= 0.0, "loss.reinforce", "finite, >= 0")?;
+        range(l.entropy.is_finite() && l.entropy >= 0.0, "loss.entropy", "finite, >= 0")?;
+        let o = &self.optim;
+        range(o.tasks >= 1, "optim.tasks", "at least 1")?;
+        range(o.tasks_per_batch >= 1, "optim.tasks_per_batch", "at least 1")?;
+        range(o.learning_rate.is_finite() && o.learning_rate > 0.0, "optim.learning_rate", "finite, > 0")?;
+        range(o.policy != MovePolicy::Greedy, "optim.policy", "sample, random or largest while training")?;
+        range(o.validate_every >= 1, "optim.validate_every", "at least 1")?;
+        range(o.validation_tasks >= 1, "optim.validation_tasks", "at least 1")?;
+        range(!self.data.dataset.as_os_str().is_empty(), "data.dataset", "a dataset file is required")?;
+        Ok(())
+    }
+
+    /// The configuration as TOML, for the run folder.
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("a configuration always encodes as TOML")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_papers_and_overrides_apply() {
+        let c =
+            TrainConfig::load(None, &["data.dataset=x.safetensors".into(), "optim.learning_rate=0.01".into()]).unwrap();
+        assert_eq!(c.loss, LossWeights { reinforce: 10.0, entropy: 0.003 });
+        assert_eq!(c.optim.tasks_per_batch, 2);
+        assert_eq!(c.optim.learning_rate, 0.01);
+        assert_eq!(c.model.glimpses, 3);
+        assert_eq!(c.data.dataset, PathBuf::from("x.safetensors"));
+        // The written form reads back to the same configuration.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.toml");
+        std::fs::write(&path, c.to_toml()).unwrap();
+        assert_eq!(TrainConfig::load(Some(&path), &[]).unwrap(), c);
+    }
+
+    #[test]
+    fn bad_fields_are_named() {
+        let d = "data.dataset=x".to_string();
+        let e = TrainConfig::load(None, &[d.clone(), "optim.learnig_rate=0.1".into()]).unwrap_err();
+        assert!(e.to_string().contains("learnig_rate"), "{e}");
+        let e = TrainConfig::load(None, &[d.clone(), "model.glimpses=0".into()]).unwrap_err();
+        assert!(e.to_string().contains("model.glimpses"), "{e}");
+        let e = TrainConfig::load(None, &[d.clone(), "data.task.mode=\"sideways\"".into()]).unwrap_err();
+        assert!(e.to_string().contains("sideways"), "{e}");
+        let e = TrainConfig::load(None, &[d, "optim.policy=greedy".into()]).unwrap_err();
+        assert!(e.to_string().contains("optim.policy"), "{e}");
+        assert!(TrainConfig::load(None, &[]).is_err(), "a dataset is required");
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.toml");
+        std::fs::write(&path, "[optim]\ntasks = -3\n").unwrap();
+        let e = TrainConfig::load(Some(&path), &[]).unwrap_err();
+        assert!(e.to_string().contains("c.toml"), "{e}");
+    }
+}

@@ -1,0 +1,169 @@
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+use metaview_runtime::split::SplitPart;
+use metaview_trainer::config::TrainConfig;
+use metaview_trainer::episode::{TaskMode, TaskShape};
+use metaview_trainer::model::MovePolicy;
+use metaview_trainer::run::{self, deploy_policy, evaluate, TaskData, TrainedRun};
+
+/// MetaView's meta-trainer: learns a view-selection policy and a recognizer that adapt to unseen
+/// classes from a few examples. Without a subcommand, trains.
+#[derive(Debug, Parser)]
+#[command(name = "metaview-train", version, args_conflicts_with_subcommands = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+    /// Training configuration (TOML); every field defaults to the paper's value.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Override a configuration field, e.g. `--set optim.tasks=5000` (repeatable).
+    #[arg(long = "set", value_name = "FIELD=VALUE")]
+    overrides: Vec<String>,
+    /// Run folder to create.
+    #[arg(long, required_unless_present = "resume")]
+    out: Option<PathBuf>,
+    /// Continue the run in this folder from its last checkpoint.
+    #[arg(long, conflicts_with_all = ["config", "overrides", "out"])]
+    resume: Option<PathBuf>,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Evaluate a trained run on a split part: accuracy over many tasks with a 95% confidence
+    /// interval, and how varied the moves are.
+    Eval(EvalArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct EvalArgs {
+    /// Run folder (its config.toml and best.safetensors).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Dataset (default: the run's).
+    #[arg(long)]
+    dataset: Option<PathBuf>,
+    /// Split part.
+    #[arg(long, default_value = "meta-test", value_parser = parse_part)]
+    part: SplitPart,
+    /// Task mode (default: the run's).
+    #[arg(long, value_enum)]
+    mode: Option<TaskMode>,
+    /// N (default: the run's).
+    #[arg(long)]
+    way: Option<usize>,
+    /// K (default: the run's).
+    #[arg(long)]
+    shot: Option<usize>,
+    /// Queries per label (default: the run's).
+    #[arg(long)]
+    query: Option<usize>,
+    /// Number of test tasks.
+    #[arg(long, default_value_t = 1000)]
+    tasks: u64,
+    /// Move policy (default: greedy for a learned policy, the training rule for baselines).
+    #[arg(long, value_enum)]
+    policy: Option<MovePolicy>,
+    /// Glimpses (default: the run's).
+    #[arg(long)]
+    glimpses: Option<usize>,
+    /// Seed of the test task stream (the same seed gives every method the same tasks).
+    #[arg(long, default_value_t = 2024)]
+    seed: u64,
+    /// Print JSON instead of a table row.
+    #[arg(long)]
+    json: bool,
+}
+
+fn parse_part(text: &str) -> Result<SplitPart, String> {
+    match text {
+        "meta-train" => Ok(SplitPart::MetaTrain),
+        "meta-val" => Ok(SplitPart::MetaVal),
+        "meta-test" => Ok(SplitPart::MetaTest),
+        _ => Err("expected meta-train, meta-val or meta-test".into()),
+    }
+}
+
+fn eval(args: EvalArgs) -> Result<()> {
+    let run_config = TrainConfig::load(Some(&args.checkpoint.join("config.toml")), &[])?;
+    let mut config = run_config.clone();
+    if let Some(d) = &args.dataset {
+        config.data.dataset = d.clone();
+    }
+    let data = TaskData::open(&config)?;
+    let trained = TrainedRun::load(&args.checkpoint, &data.dataset)?;
+    let t = run_config.data.task;
+    let shape = TaskShape {
+        mode: args.mode.unwrap_or(t.mode),
+        way: args.way.unwrap_or(t.way),
+        shot: args.shot.unwrap_or(t.shot),
+        query: args.query.unwrap_or(t.query),
+    };
+    let pool = data.pool(args.part, shape, config.data.split_seed)?;
+    let policy = args.policy.unwrap_or(deploy_policy(run_config.optim.policy));
+    let glimpses = args.glimpses.unwrap_or(run_config.model.glimpses);
+    let e = evaluate(
+        &trained.learner,
+        &data.dataset,
+        &pool,
+        args.tasks,
+        args.seed,
+        glimpses,
+        policy,
+        run_config.optim.no_revisit,
+    )?;
+    if args.json {
+        let out = serde_json::json!({
+            "run": args.checkpoint, "dataset": config.data.dataset, "part": args.part.key(),
+            "shape": shape, "policy": policy, "glimpses": glimpses, "seed": args.seed, "evaluation": e,
+        });
+        println!("{out}");
+    } else {
+        println!(
+            "{:<32} {:?} {}-way {}-shot T={} {:?}: {:.2} +- {:.2} % over {} tasks; distinct moves per step {:?}",
+            args.checkpoint.display(),
+            shape.mode,
+            shape.way,
+            shape.shot,
+            glimpses,
+            policy,
+            100.0 * e.accuracy,
+            100.0 * e.ci95,
+            e.tasks,
+            e.distinct_moves_per_step
+        );
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Some(Command::Eval(args)) => eval(args),
+        None => match (&cli.resume, &cli.out) {
+            (Some(dir), _) => run::resume(dir, !cli.quiet).map(|s| eprintln!("done: {} tasks", s.tasks_done)),
+            (None, Some(dir)) => TrainConfig::load(cli.config.as_deref(), &cli.overrides)
+                .map_err(anyhow::Error::from)
+                .and_then(|config| run::start(config, dir, !cli.quiet))
+                .map(|s| {
+                    eprintln!(
+                        "done: {} tasks, best validation accuracy {:.3} at {}",
+                        s.tasks_done, s.best_validation_accuracy, s.best_at_tasks
+                    )
+                }),
+            (None, None) => Err(anyhow::anyhow!("give --out RUN to train or --resume RUN to continue")),
+        },
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}

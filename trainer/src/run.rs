@@ -1,0 +1,344 @@
+//! Training runs: a run folder, the meta-training loop, resuming, evaluation on a split part.
+//!
+//! A run folder holds `config.toml` (the resolved configuration), `split.json` (the class split
+//! used), `metrics.csv` (one row per validation), `latest.safetensors` (weights + optimizer state
+//! at the last validation), `best.safetensors` (weights with the best validation accuracy) and
+//! `state.json` (tasks done, best accuracy). Every file is replaced atomically. Task `i` and its
+//! sampled moves depend only on the seed and `i`, so a resumed run repeats an uninterrupted one.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use metaview_runtime::atomic::write_atomically;
+use metaview_runtime::dataset::ViewGridDataset;
+use metaview_runtime::split::{ClassSplit, InstanceSplit, SplitPart};
+use metaview_runtime::MoveSet;
+use serde::{Deserialize, Serialize};
+
+use crate::config::TrainConfig;
+use crate::episode::{TaskMode, TaskPool, TaskShape};
+use crate::learner::{load_checkpoint, mean_ci95, move_rng, save_checkpoint, Adam, Learner, TaskStats};
+use crate::model::MovePolicy;
+
+/// Seed offset of the validation task stream (disjoint from training's).
+const VALIDATION_STREAM: u64 = 0x7661_6c69_6461_7465;
+
+/// Progress saved beside the checkpoint.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct RunState {
+    pub tasks_done: u64,
+    pub best_validation_accuracy: f64,
+    pub best_at_tasks: u64,
+}
+
+/// One validation row of `metrics.csv`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MetricsRow {
+    pub tasks: u64,
+    pub seconds: f64,
+    pub train: TaskStats,
+    pub validation_accuracy: f64,
+    pub validation_ci95: f64,
+    pub validation_entropy: f64,
+    pub distinct_first_moves: usize,
+}
+
+const METRICS_HEADER: &str = "tasks,seconds,loss,cross_entropy,reinforce,entropy,train_accuracy,val_accuracy,val_ci95,val_policy_entropy,val_distinct_first_moves";
+
+impl MetricsRow {
+    fn csv(&self) -> String {
+        let t = &self.train;
+        format!(
+            "{},{:.1},{:.5},{:.5},{:.5},{:.5},{:.4},{:.4},{:.4},{:.4},{}",
+            self.tasks,
+            self.seconds,
+            t.loss,
+            t.cross_entropy,
+            t.reinforce,
+            t.entropy,
+            t.accuracy,
+            self.validation_accuracy,
+            self.validation_ci95,
+            self.validation_entropy,
+            self.distinct_first_moves
+        )
+    }
+}
+
+/// The class object lists of one part: for category and inter-instance tasks the split's
+/// classes; for intra-instance tasks the single class of the split part, with its instances cut
+/// 60 / 15 / 25 % into train / validation / test by `split_seed`.
+pub fn part_classes(
+    dataset: &ViewGridDataset,
+    split: &ClassSplit,
+    part: SplitPart,
+    mode: TaskMode,
+    split_seed: u64,
+) -> Result<Vec<Vec<usize>>> {
+    let classes = split.class_indices(dataset, part)?;
+    if mode != TaskMode::IntraInstance {
+        return Ok(classes.iter().map(|&c| dataset.objects_of_class(c).to_vec()).collect());
+    }
+    // The one class of intra-instance experiments is the first class of the meta-train part.
+    let class = split.class_indices(dataset, SplitPart::MetaTrain)?[0];
+    let objects = dataset.objects_of_class(class);
+    let outer = InstanceSplit::seeded(objects, 0.25, split_seed);
+    let inner = InstanceSplit::seeded(&outer.seen, 0.2, split_seed.wrapping_add(1));
+    Ok(vec![match part {
+        SplitPart::MetaTrain => inner.seen,
+        SplitPart::MetaVal => inner.held_out,
+        SplitPart::MetaTest => outer.held_out,
+    }])
+}
+
+/// A dataset with its split, ready to draw tasks from.
+pub struct TaskData {
+    pub dataset: ViewGridDataset,
+    pub split: ClassSplit,
+}
+
+impl TaskData {
+    /// Opens `config.data.dataset` and the split (file, or seeded 60 / 15 / 25 %).
+    pub fn open(config: &TrainConfig) -> Result<TaskData> {
+        let dataset = ViewGridDataset::open(&config.data.dataset)?;
+        let split = if config.data.split.as_os_str().is_empty() {
+            let n = dataset.classes().len();
+            let test = (n / 4).max(1);
+            let val = (n * 15 / 100).max(1);
+            ClassSplit::seeded(dataset.classes(), n.saturating_sub(test + val), val, test, config.data.split_seed)
+                .with_context(|| format!("{}: a seeded split", config.data.dataset.display()))?
+        } else {
+            ClassSplit::load(&config.data.split)?
+        };
+        Ok(TaskData { dataset, split })
+    }
+
+    pub fn pool(&self, part: SplitPart, shape: TaskShape, split_seed: u64) -> Result<TaskPool> {
+        let classes = part_classes(&self.dataset, &self.split, part, shape.mode, split_seed)?;
+        TaskPool::from_objects(*self.dataset.grid(), classes, shape)
+            .with_context(|| format!("{} part of {}", part.key(), self.dataset.path().display()))
+    }
+}
+
+/// Builds a learner shaped for `config` on `dataset`.
+pub fn learner_for(config: &TrainConfig, dataset: &ViewGridDataset) -> Result<Learner> {
+    let moves = MoveSet::for_grid(dataset.grid());
+    Ok(Learner::new(config.model, config.adaptation, *dataset.grid(), moves, dataset.image_size(), config.optim.seed)?)
+}
+
+/// Results of evaluating on many tasks.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Evaluation {
+    pub tasks: usize,
+    pub accuracy: f64,
+    pub ci95: f64,
+    /// Per glimpse step before the last: how many distinct moves the queries made.
+    pub distinct_moves_per_step: Vec<usize>,
+    /// Per step: entropy (nats) of the empirical distribution of the moves made.
+    pub move_entropy_per_step: Vec<f64>,
+}
+
+/// Accuracy over tasks `0..tasks` of `pool`'s stream `seed`, deployment mode.
+pub fn evaluate(
+    learner: &Learner,
+    dataset: &ViewGridDataset,
+    pool: &TaskPool,
+    tasks: u64,
+    seed: u64,
+    glimpses: usize,
+    policy: MovePolicy,
+    no_revisit: bool,
+) -> Result<Evaluation> {
+    let mut accuracies = Vec::with_capacity(tasks as usize);
+    let steps = glimpses.saturating_sub(1);
+    let mut counts = vec![vec![0usize; learner.net.moves.len()]; steps];
+    for i in 0..tasks {
+        let task = pool.sample(seed, i);
+        let mut rng = move_rng(seed, i);
+        let (accuracy, rollout) = learner.evaluate_task(dataset, &task, glimpses, policy, no_revisit, &mut rng)?;
+        accuracies.push(accuracy);
+        for moves in &rollout.moves {
+            for (t, &m) in moves.iter().enumerate() {
+                counts[t][m] += 1;
+            }
+        }
+    }
+    let (accuracy, ci95) = mean_ci95(&accuracies);
+    let distinct_moves_per_step = counts.iter().map(|c| c.iter().filter(|&&k| k > 0).count()).collect();
+    let move_entropy_per_step = counts
+        .iter()
+        .map(|c| {
+            let total: usize = c.iter().sum();
+            c.iter()
+                .filter(|&&k| k > 0)
+                .map(|&k| {
+                    let p = k as f64 / total as f64;
+                    -p * p.ln()
+                })
+                .sum()
+        })
+        .collect();
+    Ok(Evaluation { tasks: tasks as usize, accuracy, ci95, distinct_moves_per_step, move_entropy_per_step })
+}
+
+fn write_text(path: &Path, text: &str) -> Result<()> {
+    write_atomically(path, text.as_bytes()).with_context(|| format!("{}: cannot write", path.display()))
+}
+
+/// Reads `metrics.csv` rows (as text) up to `tasks`.
+fn metrics_rows_until(dir: &Path, tasks: u64) -> Vec<String> {
+    let Ok(text) = std::fs::read_to_string(dir.join("metrics.csv")) else { return Vec::new() };
+    text.lines()
+        .skip(1)
+        .filter(|l| l.split(',').next().and_then(|t| t.parse::<u64>().ok()).is_some_and(|t| t <= tasks))
+        .map(str::to_string)
+        .collect()
+}
+
+/// Starts a run in `dir` (which must not hold a run yet).
+pub fn start(config: TrainConfig, dir: &Path, progress: bool) -> Result<RunState> {
+    if dir.join("state.json").exists() {
+        bail!("{}: already holds a run; use --resume to continue it", dir.display());
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+    write_text(&dir.join("config.toml"), &config.to_toml())?;
+    train(dir, &config, progress)
+}
+
+/// Continues the run in `dir` from its last checkpoint.
+pub fn resume(dir: &Path, progress: bool) -> Result<RunState> {
+    let config = TrainConfig::load(Some(&dir.join("config.toml")), &[])?;
+    train(dir, &config, progress)
+}
+
+fn train(dir: &Path, config: &TrainConfig, progress: bool) -> Result<RunState> {
+    let data = TaskData::open(config)?;
+    data.split.save(&dir.join("split.json"))?;
+    let shape = config.data.task;
+    let train_pool = data.pool(SplitPart::MetaTrain, shape, config.data.split_seed)?;
+    let val_pool = data.pool(SplitPart::MetaVal, shape, config.data.split_seed)?;
+    let learner = learner_for(config, &data.dataset)?;
+    let mut adam = Adam::new(&learner, config.optim.learning_rate)?;
+    let state_path = dir.join("state.json");
+    let mut state: RunState = match std::fs::read_to_string(&state_path) {
+        Ok(text) => {
+            let state: RunState =
+                serde_json::from_str(&text).with_context(|| format!("{}: corrupt run state", state_path.display()))?;
+            load_checkpoint(&learner, Some(&mut adam), &dir.join("latest.safetensors"))?;
+            state
+        }
+        Err(_) => RunState::default(),
+    };
+    let mut rows = metrics_rows_until(dir, state.tasks_done);
+    let o = &config.optim;
+    let bar = if progress { indicatif::ProgressBar::new(o.tasks) } else { indicatif::ProgressBar::hidden() };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:30} {pos}/{len} tasks [{elapsed_precise}<{eta_precise}] {per_sec} {msg}",
+        )
+        .expect("valid template"),
+    );
+    bar.set_position(state.tasks_done);
+    let started = Instant::now();
+    let mut interval = (TaskStats::default(), 0u64);
+    while state.tasks_done < o.tasks {
+        let batch = o.tasks_per_batch.min(o.tasks - state.tasks_done);
+        let mut losses = Vec::with_capacity(batch as usize);
+        for j in 0..batch {
+            let index = state.tasks_done + j;
+            let task = train_pool.sample(o.seed, index);
+            let mut rng = move_rng(o.seed, index);
+            let (loss, stats) =
+                learner.task_loss(&data.dataset, &task, o.policy, o.no_revisit, config.loss, &mut rng)?;
+            losses.push(loss);
+            let s = &mut interval.0;
+            s.loss += stats.loss;
+            s.cross_entropy += stats.cross_entropy;
+            s.reinforce += stats.reinforce;
+            s.entropy += stats.entropy;
+            s.accuracy += stats.accuracy;
+            interval.1 += 1;
+        }
+        let loss = (candle_core::Tensor::stack(&losses, 0)?.mean_all())?;
+        let grads = loss.backward()?;
+        adam.step(&grads)?;
+        let before = state.tasks_done;
+        state.tasks_done += batch;
+        bar.set_position(state.tasks_done);
+        let n = interval.1.max(1) as f64;
+        bar.set_message(format!("loss {:.3} acc {:.3}", interval.0.loss / n, interval.0.accuracy / n));
+        let crossed = state.tasks_done / o.validate_every > before / o.validate_every;
+        if crossed || state.tasks_done == o.tasks {
+            let val_seed = o.seed ^ VALIDATION_STREAM;
+            let eval = evaluate(
+                &learner,
+                &data.dataset,
+                &val_pool,
+                o.validation_tasks,
+                val_seed,
+                config.model.glimpses,
+                deploy_policy(o.policy),
+                o.no_revisit,
+            )?;
+            let s = interval.0;
+            let row = MetricsRow {
+                tasks: state.tasks_done,
+                seconds: started.elapsed().as_secs_f64(),
+                train: TaskStats {
+                    loss: s.loss / n,
+                    cross_entropy: s.cross_entropy / n,
+                    reinforce: s.reinforce / n,
+                    entropy: s.entropy / n,
+                    accuracy: s.accuracy / n,
+                },
+                validation_accuracy: eval.accuracy,
+                validation_ci95: eval.ci95,
+                validation_entropy: eval.move_entropy_per_step.first().copied().unwrap_or(0.0),
+                distinct_first_moves: eval.distinct_moves_per_step.first().copied().unwrap_or(0),
+            };
+            bar.println(format!(
+                "tasks {:>7}: train loss {:.3} acc {:.3} | val acc {:.3} +- {:.3}, first-move entropy {:.2} ({} distinct)",
+                row.tasks, row.train.loss, row.train.accuracy, row.validation_accuracy, row.validation_ci95, row.validation_entropy, row.distinct_first_moves
+            ));
+            rows.push(row.csv());
+            interval = (TaskStats::default(), 0);
+            if eval.accuracy > state.best_validation_accuracy || state.best_at_tasks == 0 {
+                state.best_validation_accuracy = eval.accuracy;
+                state.best_at_tasks = state.tasks_done;
+                save_checkpoint(&learner, None, &dir.join("best.safetensors"))?;
+            }
+            save_checkpoint(&learner, Some(&adam), &dir.join("latest.safetensors"))?;
+            write_text(&dir.join("metrics.csv"), &format!("{METRICS_HEADER}\n{}\n", rows.join("\n")))?;
+            write_text(&state_path, &serde_json::to_string_pretty(&state)?)?;
+        }
+    }
+    bar.finish_and_clear();
+    Ok(state)
+}
+
+/// The policy a model trained with `training` uses at test time: greedy for the learned policy,
+/// the same rule for the baselines.
+pub fn deploy_policy(training: MovePolicy) -> MovePolicy {
+    match training {
+        MovePolicy::Sample => MovePolicy::Greedy,
+        other => other,
+    }
+}
+
+/// A trained run loaded for evaluation: its config and best weights.
+pub struct TrainedRun {
+    pub dir: PathBuf,
+    pub config: TrainConfig,
+    pub learner: Learner,
+}
+
+impl TrainedRun {
+    /// Loads `dir/config.toml` and `dir/best.safetensors`; the learner is shaped for `dataset`.
+    pub fn load(dir: &Path, dataset: &ViewGridDataset) -> Result<TrainedRun> {
+        let config = TrainConfig::load(Some(&dir.join("config.toml")), &[])?;
+        let learner = learner_for(&config, dataset)?;
+        load_checkpoint(&learner, None, &dir.join("best.safetensors"))?;
+        Ok(TrainedRun { dir: dir.to_path_buf(), config, learner })
+    }
+}

@@ -1,0 +1,225 @@
+//! Meta-training end to end with tiny models: the gradient of the whole loss, exact resume, and a
+//! short run on real meshes that beats chance.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Tensor};
+use metaview_firmware_sim::catalog::{render_catalog, BulkRender, Catalog};
+use metaview_firmware_sim::mesh::Alignment;
+use metaview_firmware_sim::render::RenderOptions;
+use metaview_runtime::dataset::ViewGridDataset;
+use metaview_runtime::split::SplitPart;
+use metaview_runtime::GridSpec;
+use metaview_trainer::config::TrainConfig;
+use metaview_trainer::learner::Learner;
+use metaview_trainer::learner::{move_rng, LossWeights};
+use metaview_trainer::model::MovePolicy;
+use metaview_trainer::run::{self, evaluate, TaskData};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// The procedural set at 16 px: 5 classes x `instances`.
+fn procedural(dir: &Path, instances: u32) -> PathBuf {
+    let path = dir.join("procedural.safetensors");
+    let settings = BulkRender {
+        grid: GridSpec::PAPER,
+        options: RenderOptions { size: 16, supersample: 2, ..RenderOptions::default() },
+        alignment: Alignment::None,
+        skip_invalid: false,
+    };
+    render_catalog(&Catalog::procedural(instances), &settings, &|| {}).unwrap().dataset.write(&path).unwrap();
+    path
+}
+
+/// A split of the five procedural classes that serves 2-way tasks in training and validation.
+fn procedural_split(dataset: &Path) -> PathBuf {
+    let path = dataset.with_file_name("procedural-split.json");
+    if !path.exists() {
+        let names = |n: &[&str]| n.iter().map(|s| s.to_string()).collect();
+        let split = metaview_runtime::split::ClassSplit {
+            meta_train: names(&["bottle", "chair"]),
+            meta_val: names(&["lamp", "mug"]),
+            meta_test: names(&["table"]),
+            seed: None,
+        };
+        split.save(&path).unwrap();
+    }
+    path
+}
+
+fn tiny_config(dataset: &Path, extra: &[&str]) -> TrainConfig {
+    let mut sets: Vec<String> = vec![
+        format!("data.dataset={}", dataset.display()),
+        format!("data.split={}", procedural_split(dataset).display()),
+        "data.task.way=2".into(),
+        "data.task.query=2".into(),
+        "model.filters=4".into(),
+        "model.hidden=8".into(),
+        "model.move_embedding=4".into(),
+        "model.fusion=8".into(),
+        "optim.validation_tasks=4".into(),
+    ];
+    sets.extend(extra.iter().map(|s| s.to_string()));
+    TrainConfig::load(None, &sets).unwrap()
+}
+
+/// Autograd's directional derivative of the whole per-task loss (CE + REINFORCE surrogate +
+/// entropy, through two adaptation steps, three glimpses of GRU and encoder with BatchNorm in
+/// training mode) equals central finite differences, in F64 along fixed random directions.
+#[test]
+fn whole_loss_gradient_matches_finite_differences() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = tiny_config(&procedural(dir.path(), 4), &["adaptation.steps=2"]);
+    let data = TaskData::open(&config).unwrap();
+    let pool = data.pool(SplitPart::MetaTrain, config.data.task, 0).unwrap();
+    let d = &data.dataset;
+    let moves = metaview_runtime::MoveSet::for_grid(d.grid());
+    let learner =
+        Learner::with_dtype(config.model, config.adaptation, *d.grid(), moves, d.image_size(), 5, DType::F64).unwrap();
+    let weights = LossWeights { reinforce: 1.0, entropy: 0.5 };
+    let vars: Vec<_> = learner
+        .named_vars()
+        .into_iter()
+        .filter(|(n, _)| !n.ends_with("running_mean") && !n.ends_with("running_var"))
+        .collect();
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    for task_index in 0..3 {
+        let task = pool.sample(3, task_index);
+        let loss_of = || {
+            let (loss, _) =
+                learner.task_loss(d, &task, MovePolicy::Sample, true, weights, &mut move_rng(1, task_index)).unwrap();
+            loss
+        };
+        let loss_at = |scale: f64, direction: &[Tensor]| -> f64 {
+            let saved: Vec<Tensor> = vars.iter().map(|(_, v)| v.as_tensor().copy().unwrap()).collect();
+            for (((_, v), dir), s) in vars.iter().zip(direction).zip(&saved) {
+                v.set(&(s + (dir * scale).unwrap()).unwrap()).unwrap();
+            }
+            let loss = loss_of().to_scalar::<f64>().unwrap();
+            for ((_, v), s) in vars.iter().zip(saved) {
+                v.set(&s).unwrap();
+            }
+            loss
+        };
+        let direction: Vec<Tensor> = vars
+            .iter()
+            .map(|(_, v)| {
+                let values: Vec<f64> = (0..v.elem_count()).map(|_| rng.random_range(-1.0..1.0)).collect();
+                Tensor::from_vec(values, v.dims(), v.device()).unwrap()
+            })
+            .collect();
+        let grads = loss_of().backward().unwrap();
+        let analytic: f64 = vars
+            .iter()
+            .zip(&direction)
+            .map(|((_, v), dir)| {
+                grads
+                    .get(v.as_tensor())
+                    .map_or(0.0, |g| (g * dir).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap())
+            })
+            .sum();
+        // The loss is sharply curved (BatchNorm over six objects): larger steps see the curvature.
+        let eps = 1e-6;
+        let numeric = (loss_at(eps, &direction) - loss_at(-eps, &direction)) / (2.0 * eps);
+        let tolerance = 1e-3 * analytic.abs().max(numeric.abs()) + 1e-6;
+        assert!(
+            (analytic - numeric).abs() < tolerance,
+            "task {task_index}: autograd {analytic} vs finite differences {numeric}"
+        );
+        assert!(analytic.abs() > 1e-3, "a vanishing gradient proves nothing");
+    }
+}
+
+/// A run stopped after 2 tasks and resumed to 4 ends with exactly the weights of a run that went
+/// to 4 without stopping.
+#[test]
+fn resume_repeats_an_uninterrupted_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = procedural(dir.path(), 4);
+    let straight = dir.path().join("straight");
+    run::start(tiny_config(&dataset, &["optim.tasks=4", "optim.validate_every=2"]), &straight, false).unwrap();
+    let resumed = dir.path().join("resumed");
+    run::start(tiny_config(&dataset, &["optim.tasks=2", "optim.validate_every=2"]), &resumed, false).unwrap();
+    let config = std::fs::read_to_string(resumed.join("config.toml")).unwrap().replace("tasks = 2\n", "tasks = 4\n");
+    std::fs::write(resumed.join("config.toml"), config).unwrap();
+    let state = run::resume(&resumed, false).unwrap();
+    assert_eq!(state.tasks_done, 4);
+    let a = candle_core::safetensors::load(straight.join("latest.safetensors"), &candle_core::Device::Cpu).unwrap();
+    let b = candle_core::safetensors::load(resumed.join("latest.safetensors"), &candle_core::Device::Cpu).unwrap();
+    assert_eq!(a.len(), b.len());
+    for (name, t) in &a {
+        let diff = (t.to_dtype(candle_core::DType::F32).unwrap() - b[name].to_dtype(candle_core::DType::F32).unwrap())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert_eq!(diff, 0.0, "tensor {name} differs after resume");
+    }
+    let rows = |d: &Path| std::fs::read_to_string(d.join("metrics.csv")).unwrap().lines().count();
+    assert_eq!(rows(&straight), rows(&resumed));
+    // A run folder is never overwritten by a new start.
+    assert!(run::start(tiny_config(&dataset, &["optim.tasks=2"]), &straight, false).is_err());
+}
+
+/// A short run on real INFOMR meshes (4 small classes per part) beats chance on unseen classes.
+#[test]
+fn short_run_on_real_meshes_beats_chance() {
+    let Some(data) = metaview_tests_data() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let mut catalog = Catalog::scan(&data.join("infomr")).unwrap();
+    let train = ["Bird", "Bottle", "Cup", "Door", "Knife", "Mug", "Spoon", "Sword"];
+    let val = ["Glasses", "Guitar", "Bicycle"];
+    let test = ["Hat", "Fish", "Chess"];
+    let keep: Vec<String> = train.iter().chain(&val).chain(&test).map(|s| s.to_string()).collect();
+    catalog.retain_classes(&keep);
+    let settings = BulkRender {
+        grid: GridSpec::PAPER,
+        options: RenderOptions { size: 16, supersample: 2, ..RenderOptions::default() },
+        alignment: Alignment::Pca,
+        skip_invalid: false,
+    };
+    let dataset = dir.path().join("slice.safetensors");
+    render_catalog(&catalog, &settings, &|| {}).unwrap().dataset.write(&dataset).unwrap();
+    let split = metaview_runtime::split::ClassSplit {
+        meta_train: train.map(String::from).to_vec(),
+        meta_val: val.map(String::from).to_vec(),
+        meta_test: test.map(String::from).to_vec(),
+        seed: None,
+    };
+    split.save(&dir.path().join("split.json")).unwrap();
+    let split_set = format!("data.split={}", dir.path().join("split.json").display());
+    let config = tiny_config(
+        &dataset,
+        &[
+            &split_set,
+            "data.task.way=3",
+            "data.task.query=3",
+            "model.filters=8",
+            "model.hidden=32",
+            "optim.tasks=120",
+            "optim.validate_every=60",
+            "optim.learning_rate=0.003",
+        ],
+    );
+    let run_dir = dir.path().join("run");
+    run::start(config.clone(), &run_dir, false).unwrap();
+    let opened = ViewGridDataset::open(&dataset).unwrap();
+    let trained = run::TrainedRun::load(&run_dir, &opened).unwrap();
+    let data = TaskData::open(&config).unwrap();
+    let pool = data.pool(SplitPart::MetaTest, config.data.task, 0).unwrap();
+    let e = evaluate(&trained.learner, &data.dataset, &pool, 100, 7, 3, MovePolicy::Greedy, true).unwrap();
+    let chance = 1.0 / 3.0;
+    assert!(e.accuracy - e.ci95 > chance, "3-way accuracy {} +- {} does not beat chance", e.accuracy, e.ci95);
+}
+
+fn metaview_tests_data() -> Option<PathBuf> {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data");
+    if path.join("README.md").is_file() {
+        return Some(path);
+    }
+    assert!(std::env::var_os("CI").is_none(), "CI must have the real data at {}", path.display());
+    None
+}
