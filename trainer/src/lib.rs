@@ -4,11 +4,13 @@
 //! - [`model`]: the network (Conv4 encoder, move embedding, fusion, GRU cell, policy head) and
 //!   its rollouts over the view grid.
 //! - [`head`]: the per-task Proto-MAML classifier head and its closed-form adaptation steps.
+//! - [`kernels`]: CPU ops candle lacks or gets wrong: tie-correct 2x2 max pooling, 3x3 unfold.
 //! - [`learner`]: the meta-training loss, evaluation, checkpoints, the optimizer.
 
 pub mod config;
 pub mod episode;
 pub mod head;
+pub mod kernels;
 pub mod learner;
 pub mod model;
 pub mod run;

@@ -9,6 +9,11 @@ use metaview_trainer::episode::{TaskMode, TaskShape};
 use metaview_trainer::model::MovePolicy;
 use metaview_trainer::run::{self, deploy_policy, evaluate, TaskData, TrainedRun};
 
+/// candle allocates a fresh buffer for every op: glibc's allocator returns the large ones to the
+/// system each time, paying page faults on every reuse; mimalloc keeps them.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 /// MetaView's meta-trainer: learns a view-selection policy and a recognizer that adapt to unseen
 /// classes from a few examples. Without a subcommand, trains.
 #[derive(Debug, Parser)]
@@ -38,6 +43,21 @@ enum Command {
     /// Evaluate a trained run on a split part: accuracy over many tasks with a 95% confidence
     /// interval, and how varied the moves are.
     Eval(EvalArgs),
+    /// Measure meta-training throughput: per-task forward, backward and optimizer time.
+    Bench(BenchArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct BenchArgs {
+    /// Training configuration (TOML); defaults as for training.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Override a configuration field (repeatable).
+    #[arg(long = "set", value_name = "FIELD=VALUE")]
+    overrides: Vec<String>,
+    /// Tasks to time (after two warm-up tasks).
+    #[arg(long, default_value_t = 10)]
+    tasks: u64,
 }
 
 #[derive(Debug, clap::Args)]
@@ -141,10 +161,52 @@ fn eval(args: EvalArgs) -> Result<()> {
     Ok(())
 }
 
+fn bench(args: BenchArgs) -> Result<()> {
+    use std::time::Instant;
+    let config = TrainConfig::load(args.config.as_deref(), &args.overrides)?;
+    let data = TaskData::open(&config)?;
+    let pool = data.pool(SplitPart::MetaTrain, config.data.task, config.data.split_seed)?;
+    let learner = run::learner_for(&config, &data.dataset)?;
+    let mut adam = metaview_trainer::learner::Adam::new(&learner, config.optim.learning_rate)?;
+    let (mut forward, mut backward, mut step) = (0.0, 0.0, 0.0);
+    for i in 0..args.tasks + 2 {
+        let task = pool.sample(config.optim.seed, i);
+        let mut rng = metaview_trainer::learner::move_rng(config.optim.seed, i);
+        let t0 = Instant::now();
+        let (loss, _) = learner.task_loss(
+            &data.dataset,
+            &task,
+            config.optim.policy,
+            config.optim.no_revisit,
+            config.loss,
+            &mut rng,
+        )?;
+        let t1 = Instant::now();
+        let grads = loss.backward()?;
+        let t2 = Instant::now();
+        adam.step(&grads)?;
+        let t3 = Instant::now();
+        if i >= 2 {
+            forward += (t1 - t0).as_secs_f64();
+            backward += (t2 - t1).as_secs_f64();
+            step += (t3 - t2).as_secs_f64();
+        }
+    }
+    let n = args.tasks as f64;
+    let t = config.data.task;
+    println!(
+        "{}-way {}-shot, {} queries per class, T={}, filters {}, hidden {}: forward {:.1} ms, backward {:.1} ms, optimizer {:.1} ms per task; {:.2} tasks/s",
+        t.way, t.shot, t.query, config.model.glimpses, config.model.filters, config.model.hidden,
+        1e3 * forward / n, 1e3 * backward / n, 1e3 * step / n, n / (forward + backward + step)
+    );
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Some(Command::Eval(args)) => eval(args),
+        Some(Command::Bench(args)) => bench(args),
         None => match (&cli.resume, &cli.out) {
             (Some(dir), _) => run::resume(dir, !cli.quiet).map(|s| eprintln!("done: {} tasks", s.tasks_done)),
             (None, Some(dir)) => TrainConfig::load(cli.config.as_deref(), &cli.overrides)

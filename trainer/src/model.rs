@@ -20,6 +20,8 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::kernels::{conv3x3, max_pool2x2};
+
 /// Sizes of the network.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -42,24 +44,6 @@ impl Default for ModelConfig {
     }
 }
 
-/// 2x2 max pooling whose gradient is right, also at ties.
-///
-/// candle's `max_pool2d` backward scales the gradient by the fraction of tied maxima (a quarter of
-/// the right value for a unique maximum), and `max` over a dimension hands the full gradient to
-/// every tied element. Ties are common here: the black background makes whole windows equal. So
-/// the output is written as `sum(x * w)` over each window, with constant weights `w` that split
-/// one unit evenly among the window's maxima: the value is the maximum, and the gradient a proper
-/// subgradient that sums to one per window.
-pub fn max_pool2x2(x: &Tensor) -> Result<Tensor> {
-    let (b, c, h, w) = x.dims4()?;
-    let plain = x.detach();
-    let maxima = plain.max_pool2d(2)?.upsample_nearest2d(h, w)?;
-    let mask = plain.eq(&maxima)?.to_dtype(x.dtype())?;
-    let ties = (mask.avg_pool2d(2)? * 4.0)?.upsample_nearest2d(h, w)?;
-    let weights = (mask / ties)?;
-    (x * weights)?.reshape((b, c, h / 2, 2, w / 2, 2))?.sum(5)?.sum(3)
-}
-
 /// One Conv3x3-BatchNorm-ReLU-MaxPool2 block.
 #[derive(Debug, Clone)]
 pub struct ConvBlock {
@@ -78,7 +62,8 @@ impl ConvBlock {
     /// `[B, C_in, S, S]` to `[B, C_out, S/2, S/2]`; `train` uses batch statistics and updates the
     /// running ones, otherwise the running statistics are used (as the runtime does).
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        max_pool2x2(&self.bn.forward_t(&self.conv.forward(x)?, train)?.relu()?)
+        let z = conv3x3(x, self.conv.weight(), self.conv.bias())?;
+        max_pool2x2(&self.bn.forward_t(&z, train)?.relu()?)
     }
 }
 
