@@ -4,6 +4,8 @@
 //!   batched matrix product; its backward is two matrix products and a `fold`. candle's own
 //!   convolution backward runs a direct transposed convolution that dominated training time.
 //! - [`max_pool2x2`]: 2x2 max pooling with a gradient that is right also at ties.
+//! - [`batch_norm_train`]: training-mode batch normalisation in one pass each way, with its
+//!   closed-form backward (candle-nn's is a chain of broadcasts and strided reductions).
 //!
 //! Max pooling: candle's `max_pool2d` backward scales the gradient by the fraction of tied maxima (a quarter of
 //! the right value for a unique maximum), and `max` over a dimension hands the full gradient to
@@ -11,7 +13,7 @@
 //! op splits each window's gradient evenly among its maxima (a proper subgradient that sums to
 //! one per window), in one pass forward and one backward.
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
 /// `[B, C, H, W]` (H, W even) to `[B, C, H/2, W/2]`, the maximum of each 2x2 window.
 pub fn max_pool2x2(x: &Tensor) -> Result<Tensor> {
@@ -124,38 +126,45 @@ impl CustomOp2 for MaxPoolBackward {
 }
 
 /// 3x3 convolution, stride 1, zero padding 1: `x [B, C, H, W]`, `weight [O, C, 3, 3]`,
-/// `bias [O]` to `[B, O, H, W]`.
+/// `bias [O]` to `[B, O, H, W]`, as `weight [O, C*9] x unfold(x) [C*9, B*H*W]`: one plain matrix
+/// product (no broadcast batch, whose backward would need a slow strided reduction).
 pub fn conv3x3(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
     let (b, c, h, w) = x.dims4()?;
     let o = weight.dim(0)?;
-    let columns = x.contiguous()?.apply_op1(Unfold)?; // [B, C*9, H*W]
-    let out = weight.reshape((o, c * 9))?.broadcast_matmul(&columns)?; // [B, O, H*W]
+    let columns = x.contiguous()?.apply_op1(Unfold)?;
+    let out = weight.reshape((o, c * 9))?.matmul(&columns)?; // [O, B*H*W]
     let out = match bias {
         Some(bias) => out.broadcast_add(&bias.reshape((o, 1))?)?,
         None => out,
     };
-    out.reshape((b, o, h, w))
+    out.reshape((o, b, h, w))?.transpose(0, 1)
 }
 
-/// `[B, C, H, W]` to `[B, C*9, H*W]`: row `c*9 + 3*ky + kx`, column `y*W + x` holds
-/// `x[c, y + ky - 1, x + kx - 1]`, zero outside the image.
+/// `[B, C, H, W]` to `[C*9, B*H*W]`: row `c*9 + 3*ky + kx`, column `(b*H + y)*W + x` holds
+/// `x[b, c, y + ky - 1, x + kx - 1]`, zero outside the image.
 struct Unfold;
 /// The adjoint of [`Unfold`]: sums each column entry back into the pixel it came from.
 struct Fold {
+    batch: usize,
+    channels: usize,
     height: usize,
     width: usize,
 }
 
 macro_rules! unfold {
     ($data:expr, $layout:expr, $t:ty) => {{
-        let (planes, h, w, start, plane) = dims($layout)?;
-        let data = &$data[start..start + planes * plane];
-        let mut out: Vec<$t> = vec![0 as $t; planes * 9 * plane];
-        for p in 0..planes {
-            let src = &data[p * plane..(p + 1) * plane];
-            for ky in 0..3 {
-                for kx in 0..3 {
-                    let row = &mut out[(p * 9 + ky * 3 + kx) * plane..(p * 9 + ky * 3 + kx + 1) * plane];
+        let (batch, channels, h, w) = $layout.shape().dims4()?;
+        let (_, _, _, start, plane) = dims($layout)?;
+        let data = &$data[start..start + batch * channels * plane];
+        let columns = batch * plane;
+        let mut out: Vec<$t> = vec![0 as $t; channels * 9 * columns];
+        for b in 0..batch {
+            for c in 0..channels {
+                let src = &data[(b * channels + c) * plane..(b * channels + c + 1) * plane];
+                for k in 0..9 {
+                    let (ky, kx) = (k / 3, k % 3);
+                    let row = (c * 9 + k) * columns + b * plane;
+                    let row = &mut out[row..row + plane];
                     for y in 0..h {
                         let sy = y as isize + ky as isize - 1;
                         if sy < 0 || sy >= h as isize {
@@ -177,20 +186,21 @@ macro_rules! unfold {
 }
 
 macro_rules! fold {
-    ($data:expr, $layout:expr, $h:expr, $w:expr, $t:ty) => {{
-        let (rows, hw) = $layout.shape().dims3().map(|(b, r, n)| (b * r, n))?;
-        let (start, _) = $layout
-            .contiguous_offsets()
-            .ok_or_else(|| candle_core::Error::Msg("fold: input must be contiguous".into()))?;
-        let data = &$data[start..start + rows * hw];
-        let (h, w) = ($h, $w);
-        let planes = rows / 9;
-        let mut out: Vec<$t> = vec![0 as $t; planes * hw];
-        for p in 0..planes {
-            let dst = &mut out[p * hw..(p + 1) * hw];
-            for ky in 0..3 {
-                for kx in 0..3 {
-                    let row = &data[(p * 9 + ky * 3 + kx) * hw..(p * 9 + ky * 3 + kx + 1) * hw];
+    ($data:expr, $layout:expr, $op:expr, $t:ty) => {{
+        let Fold { batch, channels, height: h, width: w } = *$op;
+        let plane = h * w;
+        let columns = batch * plane;
+        let (start, _) =
+            $layout.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("fold: input must be contiguous".into()))?;
+        let data = &$data[start..start + channels * 9 * columns];
+        let mut out: Vec<$t> = vec![0 as $t; batch * channels * plane];
+        for b in 0..batch {
+            for c in 0..channels {
+                let dst = &mut out[(b * channels + c) * plane..(b * channels + c + 1) * plane];
+                for k in 0..9 {
+                    let (ky, kx) = (k / 3, k % 3);
+                    let row = (c * 9 + k) * columns + b * plane;
+                    let row = &data[row..row + plane];
                     for y in 0..h {
                         let sy = y as isize + ky as isize - 1;
                         if sy < 0 || sy >= h as isize {
@@ -221,7 +231,7 @@ impl CustomOp1 for Unfold {
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         let (b, c, h, w) = layout.shape().dims4()?;
-        let shape = Shape::from((b, c * 9, h * w));
+        let shape = Shape::from((c * 9, b * h * w));
         match storage {
             CpuStorage::F32(d) => Ok((CpuStorage::F32(unfold!(d, layout, f32)), shape)),
             CpuStorage::F64(d) => Ok((CpuStorage::F64(unfold!(d, layout, f64)), shape)),
@@ -230,9 +240,9 @@ impl CustomOp1 for Unfold {
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
-        let (_, _, height, width) = arg.dims4()?;
-        let folded = grad_res.contiguous()?.apply_op1_no_bwd(&Fold { height, width })?;
-        Ok(Some(folded.reshape(arg.shape())?))
+        let (batch, channels, height, width) = arg.dims4()?;
+        let folded = grad_res.contiguous()?.apply_op1_no_bwd(&Fold { batch, channels, height, width })?;
+        Ok(Some(folded))
     }
 }
 
@@ -242,12 +252,212 @@ impl CustomOp1 for Fold {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (b, rows, _) = layout.shape().dims3()?;
-        let shape = Shape::from((b, rows / 9, self.height * self.width));
+        let shape = Shape::from((self.batch, self.channels, self.height, self.width));
         match storage {
-            CpuStorage::F32(d) => Ok((CpuStorage::F32(fold!(d, layout, self.height, self.width, f32)), shape)),
-            CpuStorage::F64(d) => Ok((CpuStorage::F64(fold!(d, layout, self.height, self.width, f64)), shape)),
+            CpuStorage::F32(d) => Ok((CpuStorage::F32(fold!(d, layout, self, f32)), shape)),
+            CpuStorage::F64(d) => Ok((CpuStorage::F64(fold!(d, layout, self, f64)), shape)),
             _ => candle_core::bail!("fold supports F32 and F64"),
+        }
+    }
+}
+
+/// Training-mode batch normalisation of `x [B, C, H, W]` over `(B, H, W)` per channel:
+/// `y = (x - mean) / sqrt(var + eps) * weight + bias` with the batch's biased variance.
+/// Returns `y` and the batch `[C]` mean and biased variance (detached), for the running
+/// statistics.
+pub fn batch_norm_train(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<(Tensor, Tensor, Tensor)> {
+    let x = x.contiguous()?;
+    let moments = x.apply_op1_no_bwd(&ChannelMoments)?; // [2, C]
+    let y = x.apply_op3(&weight.contiguous()?, &bias.contiguous()?, BatchNormTrain { eps })?;
+    Ok((y, moments.get(0)?, moments.get(1)?))
+}
+
+struct ChannelMoments;
+struct BatchNormTrain {
+    eps: f64,
+}
+/// `(x, weight, dy)` to `[dx (B*C*H*W) | dweight (C) | dbias (C)]`.
+struct BatchNormBackward {
+    eps: f64,
+}
+
+/// Per-channel mean and biased variance of a contiguous `[B, C, ...]` buffer, in f64.
+fn channel_moments<T: Copy + Into<f64>>(data: &[T], batch: usize, channels: usize, inner: usize) -> Vec<(f64, f64)> {
+    let n = (batch * inner) as f64;
+    (0..channels)
+        .map(|c| {
+            let mut sum = 0.0;
+            let mut sq = 0.0;
+            for b in 0..batch {
+                for &v in &data[(b * channels + c) * inner..(b * channels + c + 1) * inner] {
+                    let v: f64 = v.into();
+                    sum += v;
+                    sq += v * v;
+                }
+            }
+            let mean = sum / n;
+            (mean, (sq / n - mean * mean).max(0.0))
+        })
+        .collect()
+}
+
+fn bn_dims(layout: &Layout) -> Result<(usize, usize, usize, usize)> {
+    let dims = layout.shape().dims();
+    if dims.len() < 2 {
+        candle_core::bail!("batch norm needs [B, C, ...], got {dims:?}");
+    }
+    let (start, _) =
+        layout.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("batch norm: input must be contiguous".into()))?;
+    Ok((dims[0], dims[1], dims[2..].iter().product(), start))
+}
+
+macro_rules! bn_forward {
+    ($x:expr, $lx:expr, $w:expr, $lw:expr, $b:expr, $lb:expr, $eps:expr, $t:ty) => {{
+        let (batch, channels, inner, start) = bn_dims($lx)?;
+        let x = &$x[start..start + batch * channels * inner];
+        let w = &$w[$lw.start_offset()..$lw.start_offset() + channels];
+        let bias = &$b[$lb.start_offset()..$lb.start_offset() + channels];
+        let moments = channel_moments(x, batch, channels, inner);
+        let mut y: Vec<$t> = vec![0 as $t; x.len()];
+        for c in 0..channels {
+            let (mean, var) = moments[c];
+            let scale = (w[c] as f64 / (var + $eps).sqrt()) as $t;
+            let shift = (bias[c] as f64 - mean * scale as f64) as $t;
+            for b in 0..batch {
+                let range = (b * channels + c) * inner..(b * channels + c + 1) * inner;
+                for (o, &v) in y[range.clone()].iter_mut().zip(&x[range]) {
+                    *o = v * scale + shift;
+                }
+            }
+        }
+        y
+    }};
+}
+
+macro_rules! bn_backward {
+    ($x:expr, $lx:expr, $w:expr, $lw:expr, $dy:expr, $ldy:expr, $eps:expr, $t:ty) => {{
+        let (batch, channels, inner, start) = bn_dims($lx)?;
+        let total = batch * channels * inner;
+        let x = &$x[start..start + total];
+        let w = &$w[$lw.start_offset()..$lw.start_offset() + channels];
+        let dy = &$dy[$ldy.start_offset()..$ldy.start_offset() + total];
+        let moments = channel_moments(x, batch, channels, inner);
+        let n = (batch * inner) as f64;
+        let mut out: Vec<$t> = vec![0 as $t; total + 2 * channels];
+        for c in 0..channels {
+            let (mean, var) = moments[c];
+            let inv_std = 1.0 / (var + $eps).sqrt();
+            let (mut dbias, mut dweight) = (0.0f64, 0.0f64);
+            for b in 0..batch {
+                let range = (b * channels + c) * inner..(b * channels + c + 1) * inner;
+                for (&g, &v) in dy[range.clone()].iter().zip(&x[range]) {
+                    dbias += g as f64;
+                    dweight += g as f64 * (v as f64 - mean) * inv_std;
+                }
+            }
+            let k = w[c] as f64 * inv_std / n;
+            for b in 0..batch {
+                let range = (b * channels + c) * inner..(b * channels + c + 1) * inner;
+                for i in range {
+                    let xhat = (x[i] as f64 - mean) * inv_std;
+                    out[i] = (k * (n * dy[i] as f64 - dbias - xhat * dweight)) as $t;
+                }
+            }
+            out[total + c] = dweight as $t;
+            out[total + channels + c] = dbias as $t;
+        }
+        out
+    }};
+}
+
+impl CustomOp1 for ChannelMoments {
+    fn name(&self) -> &'static str {
+        "channel-moments"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (batch, channels, inner, start) = bn_dims(layout)?;
+        let shape = Shape::from((2, channels));
+        let flat = |m: Vec<(f64, f64)>| m.iter().map(|p| p.0).chain(m.iter().map(|p| p.1)).collect::<Vec<f64>>();
+        let n = batch * channels * inner;
+        match storage {
+            CpuStorage::F32(d) => {
+                let m = flat(channel_moments(&d[start..start + n], batch, channels, inner));
+                Ok((CpuStorage::F32(m.into_iter().map(|v| v as f32).collect()), shape))
+            }
+            CpuStorage::F64(d) => Ok((CpuStorage::F64(flat(channel_moments(&d[start..start + n], batch, channels, inner))), shape)),
+            _ => candle_core::bail!("batch norm supports F32 and F64"),
+        }
+    }
+}
+
+impl CustomOp3 for BatchNormTrain {
+    fn name(&self) -> &'static str {
+        "batch-norm-train"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let shape = l1.shape().clone();
+        match (s1, s2, s3) {
+            (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(b)) => {
+                Ok((CpuStorage::F32(bn_forward!(x, l1, w, l2, b, l3, self.eps, f32)), shape))
+            }
+            (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(b)) => {
+                Ok((CpuStorage::F64(bn_forward!(x, l1, w, l2, b, l3, self.eps, f64)), shape))
+            }
+            _ => candle_core::bail!("batch norm supports F32 and F64, all arguments alike"),
+        }
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        weight: &Tensor,
+        _bias: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let total = x.elem_count();
+        let c = weight.elem_count();
+        let all = x.apply_op3_no_bwd(weight, &grad.contiguous()?, &BatchNormBackward { eps: self.eps })?;
+        let dx = all.narrow(0, 0, total)?.reshape(x.shape())?;
+        let dweight = all.narrow(0, total, c)?.reshape(weight.shape())?;
+        let dbias = all.narrow(0, total + c, c)?.reshape(weight.shape())?;
+        Ok((Some(dx), Some(dweight), Some(dbias)))
+    }
+}
+
+impl CustomOp3 for BatchNormBackward {
+    fn name(&self) -> &'static str {
+        "batch-norm-train-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let n = l1.shape().elem_count() + 2 * l2.shape().elem_count();
+        match (s1, s2, s3) {
+            (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(g)) => {
+                Ok((CpuStorage::F32(bn_backward!(x, l1, w, l2, g, l3, self.eps, f32)), Shape::from(n)))
+            }
+            (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(g)) => {
+                Ok((CpuStorage::F64(bn_backward!(x, l1, w, l2, g, l3, self.eps, f64)), Shape::from(n)))
+            }
+            _ => candle_core::bail!("batch norm supports F32 and F64, all arguments alike"),
         }
     }
 }
@@ -303,6 +513,32 @@ mod tests {
         let g2 = (theirs * &r).unwrap().sum_all().unwrap().backward().unwrap();
         for v in [&x, &w, &b] {
             assert!(diff(g1.get(v.as_tensor()).unwrap(), g2.get(v.as_tensor()).unwrap()) < 1e-10);
+        }
+    }
+
+    /// The fused batch norm equals candle-nn's training-mode batch norm, and so do the gradients.
+    #[test]
+    fn batch_norm_matches_candle_nn() {
+        use candle_core::{DType, ModuleT};
+        let d = Device::Cpu;
+        let x = Var::from_tensor(&Tensor::randn(0.5f64, 2.0, (4, 3, 5, 2), &d).unwrap()).unwrap();
+        let varmap = candle_nn::VarMap::new();
+        let vb = candle_nn::VarBuilder::from_varmap(&varmap, DType::F64, &d);
+        let bn = candle_nn::batch_norm(3, candle_nn::BatchNormConfig::default(), vb).unwrap();
+        let (w, b) = bn.weight_and_bias().unwrap();
+        let (w, b) = (w.clone(), b.clone());
+        let r = Tensor::randn(0f64, 1.0, (4, 3, 5, 2), &d).unwrap();
+        let (ours, mean, var) = batch_norm_train(x.as_tensor(), &w, &b, 1e-5).unwrap();
+        let theirs = bn.forward_t(x.as_tensor(), true).unwrap();
+        let diff = |a: &Tensor, b: &Tensor| (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
+        assert!(diff(&ours, &theirs) < 1e-10);
+        let flat = x.as_tensor().transpose(0, 1).unwrap().flatten_from(1).unwrap();
+        assert!(diff(&mean, &flat.mean(1).unwrap()) < 1e-12);
+        assert!(diff(&var, &flat.var(1).unwrap().affine(39.0 / 40.0, 0.0).unwrap()) < 1e-12);
+        let g1 = (ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = (theirs * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        for t in [x.as_tensor(), &w, &b] {
+            assert!(diff(g1.get(t).unwrap(), g2.get(t).unwrap()) < 1e-9);
         }
     }
 

@@ -12,15 +12,15 @@
 //! `move_embedding.{weight,bias}`, `fusion.{weight,bias}`, `gru.input.{weight,bias}`,
 //! `gru.hidden.{weight,bias}`, `policy.{weight,bias}`.
 
-use candle_core::{DType, Device, Module, ModuleT, Result, Tensor, D};
-use candle_nn::{BatchNorm, Conv2d, Linear, VarBuilder};
+use candle_core::{DType, Device, Module, Result, Tensor, Var, D};
+use candle_nn::{Conv2d, Init, Linear, VarBuilder};
 use metaview_runtime::dataset::ViewGridDataset;
 use metaview_runtime::{GridSpec, Move, MoveSet, Pose, ViewSet};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::kernels::{conv3x3, max_pool2x2};
+use crate::kernels::{batch_norm_train, conv3x3, max_pool2x2};
 
 /// Sizes of the network.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -44,18 +44,61 @@ impl Default for ModelConfig {
     }
 }
 
+/// Batch normalisation over `[B, C, H, W]` per channel, with running statistics (momentum 0.1,
+/// unbiased variance, as PyTorch and candle-nn keep them) for deployment.
+#[derive(Debug, Clone)]
+pub struct BatchNorm2d {
+    pub weight: Tensor,
+    pub bias: Tensor,
+    pub running_mean: Var,
+    pub running_var: Var,
+    pub eps: f64,
+    pub momentum: f64,
+}
+
+impl BatchNorm2d {
+    pub fn new(channels: usize, vb: VarBuilder) -> Result<BatchNorm2d> {
+        Ok(BatchNorm2d {
+            weight: vb.get_with_hints(channels, "weight", Init::Const(1.0))?,
+            bias: vb.get_with_hints(channels, "bias", Init::Const(0.0))?,
+            running_mean: Var::from_tensor(&vb.get_with_hints(channels, "running_mean", Init::Const(0.0))?)?,
+            running_var: Var::from_tensor(&vb.get_with_hints(channels, "running_var", Init::Const(1.0))?)?,
+            eps: 1e-5,
+            momentum: 0.1,
+        })
+    }
+
+    /// Training: batch statistics, and the running ones updated. Otherwise the running statistics.
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let c = self.weight.elem_count();
+        if train {
+            let (y, mean, var) = batch_norm_train(x, &self.weight, &self.bias, self.eps)?;
+            let n = (x.elem_count() / c) as f64;
+            let unbiased = (var * (n / (n - 1.0).max(1.0)))?;
+            let m = self.momentum;
+            self.running_mean.set(&((self.running_mean.as_detached_tensor() * (1.0 - m))? + (mean * m)?)?)?;
+            self.running_var.set(&((self.running_var.as_detached_tensor() * (1.0 - m))? + (unbiased * m)?)?)?;
+            return Ok(y);
+        }
+        let shape = (1, c, 1, 1);
+        let scale = (self.running_var.as_detached_tensor() + self.eps)?.sqrt()?.recip()?.mul(&self.weight)?;
+        let shift = (&self.bias - (self.running_mean.as_detached_tensor() * &scale)?)?;
+        x.broadcast_mul(&scale.reshape(shape)?)?.broadcast_add(&shift.reshape(shape)?)
+    }
+}
+
 /// One Conv3x3-BatchNorm-ReLU-MaxPool2 block.
 #[derive(Debug, Clone)]
 pub struct ConvBlock {
     pub conv: Conv2d,
-    pub bn: BatchNorm,
+    pub bn: BatchNorm2d,
 }
 
 impl ConvBlock {
     pub fn new(in_channels: usize, out_channels: usize, vb: VarBuilder) -> Result<ConvBlock> {
         let cfg = candle_nn::Conv2dConfig { padding: 1, ..Default::default() };
         let conv = candle_nn::conv2d(in_channels, out_channels, 3, cfg, vb.pp("conv"))?;
-        let bn = candle_nn::batch_norm(out_channels, candle_nn::BatchNormConfig::default(), vb.pp("bn"))?;
+        let bn = BatchNorm2d::new(out_channels, vb.pp("bn"))?;
         Ok(ConvBlock { conv, bn })
     }
 
