@@ -307,7 +307,8 @@ pub fn save_checkpoint(learner: &Learner, adam: Option<&Adam>, path: &Path) -> R
 /// Loads a checkpoint into `learner` (and `adam`, when given). Every variable must be present
 /// with its shape.
 pub fn load_checkpoint(learner: &Learner, adam: Option<&mut Adam>, path: &Path) -> Result<()> {
-    let tensors = candle_core::safetensors::load(path, &Device::Cpu)?;
+    let tensors = candle_core::safetensors::load(path, &Device::Cpu)
+        .map_err(|e| candle_core::Error::Msg(format!("{}: not a readable checkpoint: {e}", path.display())))?;
     for (name, var) in learner.named_vars() {
         let t = tensors
             .get(&name)

@@ -167,7 +167,7 @@ fn resume_repeats_an_uninterrupted_run() {
 /// A short run on real INFOMR meshes (4 small classes per part) beats chance on unseen classes.
 #[test]
 fn short_run_on_real_meshes_beats_chance() {
-    let Some(data) = metaview_tests_data() else { return };
+    let Some(data) = metaview_tests::shared_data() else { return };
     let dir = tempfile::tempdir().unwrap();
     let mut catalog = Catalog::scan(&data.join("infomr")).unwrap();
     let train = ["Bird", "Bottle", "Cup", "Door", "Knife", "Mug", "Spoon", "Sword"];
@@ -213,13 +213,4 @@ fn short_run_on_real_meshes_beats_chance() {
     let e = evaluate(&trained.learner, &data.dataset, &pool, 100, 7, 3, MovePolicy::Greedy, true).unwrap();
     let chance = 1.0 / 3.0;
     assert!(e.accuracy - e.ci95 > chance, "3-way accuracy {} +- {} does not beat chance", e.accuracy, e.ci95);
-}
-
-fn metaview_tests_data() -> Option<PathBuf> {
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data");
-    if path.join("README.md").is_file() {
-        return Some(path);
-    }
-    assert!(std::env::var_os("CI").is_none(), "CI must have the real data at {}", path.display());
-    None
 }
