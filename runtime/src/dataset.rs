@@ -90,6 +90,7 @@ pub struct DatasetBuilder {
     image_size: usize,
     classes: Vec<String>,
     objects: Vec<ObjectRecord>,
+    names: std::collections::HashSet<String>,
     views: Vec<u8>,
     provenance: BTreeMap<String, String>,
 }
@@ -102,6 +103,7 @@ impl DatasetBuilder {
             image_size,
             classes,
             objects: Vec::new(),
+            names: Default::default(),
             views: Vec::new(),
             provenance: BTreeMap::new(),
         }
@@ -128,7 +130,7 @@ impl DatasetBuilder {
                 classes: self.classes.len(),
             });
         }
-        if self.objects.iter().any(|o| o.name == object.name) {
+        if !self.names.insert(object.name.clone()) {
             return Err(BuildError::DuplicateName(object.name));
         }
         self.objects.push(object);

@@ -190,8 +190,9 @@ macro_rules! fold {
         let Fold { batch, channels, height: h, width: w } = *$op;
         let plane = h * w;
         let columns = batch * plane;
-        let (start, _) =
-            $layout.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("fold: input must be contiguous".into()))?;
+        let (start, _) = $layout
+            .contiguous_offsets()
+            .ok_or_else(|| candle_core::Error::Msg("fold: input must be contiguous".into()))?;
         let data = &$data[start..start + channels * 9 * columns];
         let mut out: Vec<$t> = vec![0 as $t; batch * channels * plane];
         for b in 0..batch {
@@ -306,8 +307,9 @@ fn bn_dims(layout: &Layout) -> Result<(usize, usize, usize, usize)> {
     if dims.len() < 2 {
         candle_core::bail!("batch norm needs [B, C, ...], got {dims:?}");
     }
-    let (start, _) =
-        layout.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("batch norm: input must be contiguous".into()))?;
+    let (start, _) = layout
+        .contiguous_offsets()
+        .ok_or_else(|| candle_core::Error::Msg("batch norm: input must be contiguous".into()))?;
     Ok((dims[0], dims[1], dims[2..].iter().product(), start))
 }
 
@@ -385,7 +387,9 @@ impl CustomOp1 for ChannelMoments {
                 let m = flat(channel_moments(&d[start..start + n], batch, channels, inner));
                 Ok((CpuStorage::F32(m.into_iter().map(|v| v as f32).collect()), shape))
             }
-            CpuStorage::F64(d) => Ok((CpuStorage::F64(flat(channel_moments(&d[start..start + n], batch, channels, inner))), shape)),
+            CpuStorage::F64(d) => {
+                Ok((CpuStorage::F64(flat(channel_moments(&d[start..start + n], batch, channels, inner))), shape))
+            }
             _ => candle_core::bail!("batch norm supports F32 and F64"),
         }
     }
@@ -530,7 +534,8 @@ mod tests {
         let r = Tensor::randn(0f64, 1.0, (4, 3, 5, 2), &d).unwrap();
         let (ours, mean, var) = batch_norm_train(x.as_tensor(), &w, &b, 1e-5).unwrap();
         let theirs = bn.forward_t(x.as_tensor(), true).unwrap();
-        let diff = |a: &Tensor, b: &Tensor| (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
+        let diff =
+            |a: &Tensor, b: &Tensor| (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
         assert!(diff(&ours, &theirs) < 1e-10);
         let flat = x.as_tensor().transpose(0, 1).unwrap().flatten_from(1).unwrap();
         assert!(diff(&mean, &flat.mean(1).unwrap()) < 1e-12);

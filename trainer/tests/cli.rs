@@ -55,9 +55,25 @@ fn a_corrupt_checkpoint_is_an_error_naming_it() {
     let data = format!("data.dataset={}", dataset(dir.path()));
     let run = dir.path().join("run");
     let o = train(&[
-        "--set", &data, "--set", "data.task.mode=\"inter-instance\"", "--set", "data.task.way=2", "--set", "data.task.query=1", "--set", "model.filters=4",
-        "--set", "model.hidden=8", "--set", "optim.tasks=2", "--set", "optim.validation_tasks=2",
-        "--out", run.to_str().unwrap(), "--quiet",
+        "--set",
+        &data,
+        "--set",
+        "data.task.mode=\"inter-instance\"",
+        "--set",
+        "data.task.way=2",
+        "--set",
+        "data.task.query=1",
+        "--set",
+        "model.filters=4",
+        "--set",
+        "model.hidden=8",
+        "--set",
+        "optim.tasks=2",
+        "--set",
+        "optim.validation_tasks=2",
+        "--out",
+        run.to_str().unwrap(),
+        "--quiet",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let best = run.join("best.safetensors");
