@@ -120,6 +120,9 @@ pub struct ImportArgs {
     /// Side of each view in pixels (photos are centre-cropped and resized).
     #[arg(long, default_value_t = 32)]
     pub size: u32,
+    /// Put every object into this one class (for intra-instance tasks) instead of a class each.
+    #[arg(long)]
+    pub one_class: Option<String>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -240,7 +243,7 @@ fn import(args: ImportArgs) -> Result<()> {
         bail!("--size must be positive");
     }
     let mut dataset = match args.layout {
-        Layout::Coil => crate::coil::import_coil(&args.dir, &args.grid, args.size)?,
+        Layout::Coil => crate::coil::import_coil(&args.dir, &args.grid, args.size, args.one_class.as_deref())?,
     };
     dataset.provenance("command", std::env::args().collect::<Vec<_>>().join(" "));
     dataset.write(&args.out)?;

@@ -53,8 +53,14 @@ fn parse_name(name: &str) -> Option<(u32, u32)> {
 }
 
 /// Imports every object of a COIL-style folder onto `grid` (1 x A, A dividing 72) at `size` pixels.
-/// Each object is its own class, named `obj<N>`, in numeric order.
-pub fn import_coil(dir: &Path, grid: &GridSpec, size: u32) -> Result<DatasetBuilder, ImportError> {
+/// Objects are named `obj<N>`, in numeric order. Each is its own class, or with `one_class` all
+/// are instances of that one class (for intra-instance tasks).
+pub fn import_coil(
+    dir: &Path,
+    grid: &GridSpec,
+    size: u32,
+    one_class: Option<&str>,
+) -> Result<DatasetBuilder, ImportError> {
     let poses = coil_poses_for_grid(grid)?;
     let io = |source| ImportError::Io { path: dir.to_path_buf(), source };
     let mut photos: BTreeMap<u32, BTreeMap<u32, PathBuf>> = BTreeMap::new();
@@ -89,12 +95,16 @@ pub fn import_coil(dir: &Path, grid: &GridSpec, size: u32) -> Result<DatasetBuil
             Ok(to_view(&image, size))
         })
         .collect::<Result<_, ImportError>>()?;
-    let classes: Vec<String> = photos.keys().map(|n| format!("obj{n}")).collect();
-    let mut dataset = DatasetBuilder::new(*grid, size as usize, classes.clone());
-    for (class, (name, object_views)) in classes.iter().zip(views.chunks(poses.len())).enumerate() {
+    let names: Vec<String> = photos.keys().map(|n| format!("obj{n}")).collect();
+    let classes = match one_class {
+        Some(class) => vec![class.to_string()],
+        None => names.clone(),
+    };
+    let mut dataset = DatasetBuilder::new(*grid, size as usize, classes);
+    for (index, (name, object_views)) in names.iter().zip(views.chunks(poses.len())).enumerate() {
         let record = ObjectRecord {
             name: name.clone(),
-            class: class as u32,
+            class: if one_class.is_some() { 0 } else { index as u32 },
             source: format!("{}/{name}__<pose>.png", dir.display()),
         };
         dataset.push(record, &object_views.concat()).expect("views sized by the grid, classes unique");
@@ -132,11 +142,13 @@ mod tests {
                     .unwrap();
             }
         }
-        let built = import_coil(dir.path(), &GridSpec::TURNTABLE, 8).unwrap();
+        let built = import_coil(dir.path(), &GridSpec::TURNTABLE, 8, None).unwrap();
         let path = dir.path().join("coil.safetensors");
         built.write(&path).unwrap();
         let d = metaview_runtime::dataset::ViewGridDataset::open(&path).unwrap();
         assert_eq!(d.classes(), &["obj2".to_string(), "obj10".to_string()]);
+        let single = import_coil(dir.path(), &GridSpec::TURNTABLE, 8, Some("coil")).unwrap();
+        assert_eq!(single.len(), 2);
         for (o, object) in [2u32, 10].into_iter().enumerate() {
             for j in 0..12 {
                 let view = d.view(o, d.grid().pose(0, j).unwrap());
@@ -144,10 +156,10 @@ mod tests {
             }
         }
         std::fs::remove_file(dir.path().join("obj2__30.png")).unwrap();
-        let e = import_coil(dir.path(), &GridSpec::TURNTABLE, 8).unwrap_err();
+        let e = import_coil(dir.path(), &GridSpec::TURNTABLE, 8, None).unwrap_err();
         assert!(matches!(e, ImportError::MissingPose { object: 2, pose: 30, .. }), "{e}");
         std::fs::write(dir.path().join("obj2__30.png"), b"not a png").unwrap();
-        let e = import_coil(dir.path(), &GridSpec::TURNTABLE, 8).unwrap_err();
+        let e = import_coil(dir.path(), &GridSpec::TURNTABLE, 8, None).unwrap_err();
         assert!(e.to_string().contains("obj2__30.png"), "{e}");
     }
 }

@@ -53,7 +53,7 @@ fn coil_photos_import_onto_the_turntable_grid() {
     let Some(data) = shared_data() else { return };
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("coil.safetensors");
-    import_coil(&data.join("coil-20"), &GridSpec::TURNTABLE, 32).unwrap().write(&path).unwrap();
+    import_coil(&data.join("coil-20"), &GridSpec::TURNTABLE, 32, None).unwrap().write(&path).unwrap();
     let d = ViewGridDataset::open(&path).unwrap();
     assert_eq!((d.len(), d.classes().len(), d.grid().view_count()), (20, 20, 12));
     assert_eq!(d.classes()[0], "obj1");

@@ -18,14 +18,22 @@ pub struct DataConfig {
     /// Class split JSON (meta_train / meta_val / meta_test); empty: a seeded split of the
     /// dataset's classes, 60% / 15% / 25% (at least one class each), written into the run folder.
     pub split: PathBuf,
-    /// Seed of the split when `split` is empty.
+    /// Seed of the split when `split` is empty, and of the instance split.
     pub split_seed: u64,
+    /// The class whose instances are the labels of intra-instance tasks.
+    pub intra_class: String,
     pub task: TaskShape,
 }
 
 impl Default for DataConfig {
     fn default() -> Self {
-        DataConfig { dataset: PathBuf::new(), split: PathBuf::new(), split_seed: 0, task: TaskShape::default() }
+        DataConfig {
+            dataset: PathBuf::new(),
+            split: PathBuf::new(),
+            split_seed: 0,
+            intra_class: String::new(),
+            task: TaskShape::default(),
+        }
     }
 }
 
@@ -159,6 +167,8 @@ impl TrainConfig {
         range(o.validate_every >= 1, "optim.validate_every", "at least 1")?;
         range(o.validation_tasks >= 1, "optim.validation_tasks", "at least 1")?;
         range(!self.data.dataset.as_os_str().is_empty(), "data.dataset", "a dataset file is required")?;
+        let intra = t.mode == crate::episode::TaskMode::IntraInstance;
+        range(!intra || !self.data.intra_class.is_empty(), "data.intra_class", "intra-instance tasks need a class")?;
         Ok(())
     }
 

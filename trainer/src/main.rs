@@ -124,7 +124,7 @@ fn eval(args: EvalArgs) -> Result<()> {
         shot: args.shot.unwrap_or(t.shot),
         query: args.query.unwrap_or(t.query),
     };
-    let pool = data.pool(args.part, shape, config.data.split_seed)?;
+    let pool = data.pool(args.part, shape)?;
     let policy = args.policy.unwrap_or(deploy_policy(run_config.optim.policy));
     let glimpses = args.glimpses.unwrap_or(run_config.model.glimpses);
     let e = evaluate(
@@ -165,7 +165,7 @@ fn bench(args: BenchArgs) -> Result<()> {
     use std::time::Instant;
     let config = TrainConfig::load(args.config.as_deref(), &args.overrides)?;
     let data = TaskData::open(&config)?;
-    let pool = data.pool(SplitPart::MetaTrain, config.data.task, config.data.split_seed)?;
+    let pool = data.pool(SplitPart::MetaTrain, config.data.task)?;
     let learner = run::learner_for(&config, &data.dataset)?;
     let mut adam = metaview_trainer::learner::Adam::new(&learner, config.optim.learning_rate)?;
     let (mut forward, mut backward, mut step) = (0.0, 0.0, 0.0);

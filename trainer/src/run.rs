@@ -1,7 +1,7 @@
 //! Training runs: a run folder, the meta-training loop, resuming, evaluation on a split part.
 //!
 //! A run folder holds `config.toml` (the resolved configuration), `split.json` (the class split
-//! used), `metrics.csv` (one row per validation), `latest.safetensors` (weights + optimizer state
+//! used; `instances.json` for intra-instance runs), `metrics.csv` (one row per validation), `latest.safetensors` (weights + optimizer state
 //! at the last validation), `best.safetensors` (weights with the best validation accuracy) and
 //! `state.json` (tasks done, best accuracy). Every file is replaced atomically. Task `i` and its
 //! sampled moves depend only on the seed and `i`, so a resumed run repeats an uninterrupted one.
@@ -66,56 +66,89 @@ impl MetricsRow {
     }
 }
 
-/// The class object lists of one part: for category and inter-instance tasks the split's
-/// classes; for intra-instance tasks the single class of the split part, with its instances cut
-/// 60 / 15 / 25 % into train / validation / test by `split_seed`.
-pub fn part_classes(
-    dataset: &ViewGridDataset,
-    split: &ClassSplit,
-    part: SplitPart,
-    mode: TaskMode,
-    split_seed: u64,
-) -> Result<Vec<Vec<usize>>> {
-    let classes = split.class_indices(dataset, part)?;
-    if mode != TaskMode::IntraInstance {
-        return Ok(classes.iter().map(|&c| dataset.objects_of_class(c).to_vec()).collect());
-    }
-    // The one class of intra-instance experiments is the first class of the meta-train part.
-    let class = split.class_indices(dataset, SplitPart::MetaTrain)?[0];
-    let objects = dataset.objects_of_class(class);
-    let outer = InstanceSplit::seeded(objects, 0.25, split_seed);
-    let inner = InstanceSplit::seeded(&outer.seen, 0.2, split_seed.wrapping_add(1));
-    Ok(vec![match part {
-        SplitPart::MetaTrain => inner.seen,
-        SplitPart::MetaVal => inner.held_out,
-        SplitPart::MetaTest => outer.held_out,
-    }])
+/// How a dataset's objects are divided among meta-training, meta-validation and meta-testing.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Partition {
+    /// Disjoint classes (category and inter-category instance tasks).
+    Classes(ClassSplit),
+    /// The instances of one class, cut 60 / 15 / 25 % into train / validation / test
+    /// (intra-category instance tasks).
+    Instances { class: usize, train: Vec<usize>, val: Vec<usize>, test: Vec<usize> },
 }
 
-/// A dataset with its split, ready to draw tasks from.
+impl Partition {
+    /// The instance partition of `class`, drawn with `seed`.
+    pub fn instances(dataset: &ViewGridDataset, class: usize, seed: u64) -> Partition {
+        let outer = InstanceSplit::seeded(dataset.objects_of_class(class), 0.25, seed);
+        let inner = InstanceSplit::seeded(&outer.seen, 0.2, seed.wrapping_add(1));
+        Partition::Instances { class, train: inner.seen, val: inner.held_out, test: outer.held_out }
+    }
+
+    /// The object lists (one per class) of `part`.
+    pub fn part_classes(&self, dataset: &ViewGridDataset, part: SplitPart) -> Result<Vec<Vec<usize>>> {
+        match self {
+            Partition::Classes(split) => {
+                let classes = split.class_indices(dataset, part)?;
+                Ok(classes.iter().map(|&c| dataset.objects_of_class(c).to_vec()).collect())
+            }
+            Partition::Instances { train, val, test, .. } => Ok(vec![match part {
+                SplitPart::MetaTrain => train.clone(),
+                SplitPart::MetaVal => val.clone(),
+                SplitPart::MetaTest => test.clone(),
+            }]),
+        }
+    }
+
+    /// Writes the partition into a run folder: `split.json`, or `instances.json` with the
+    /// class name and the object names of each part.
+    pub fn save(&self, dataset: &ViewGridDataset, dir: &Path) -> Result<()> {
+        match self {
+            Partition::Classes(split) => Ok(split.save(&dir.join("split.json"))?),
+            Partition::Instances { class, train, val, test } => {
+                let names =
+                    |objects: &[usize]| objects.iter().map(|&o| dataset.objects()[o].name.clone()).collect::<Vec<_>>();
+                let json = serde_json::json!({
+                    "class": dataset.classes()[*class], "meta_train": names(train), "meta_val": names(val), "meta_test": names(test),
+                });
+                write_text(&dir.join("instances.json"), &serde_json::to_string_pretty(&json)?)
+            }
+        }
+    }
+}
+
+/// A dataset with its partition, ready to draw tasks from.
 pub struct TaskData {
     pub dataset: ViewGridDataset,
-    pub split: ClassSplit,
+    pub partition: Partition,
 }
 
 impl TaskData {
-    /// Opens `config.data.dataset` and the split (file, or seeded 60 / 15 / 25 %).
+    /// Opens `config.data.dataset` and its partition: for intra-instance tasks the instances of
+    /// `data.intra_class`; otherwise the class split file, or a seeded 60 / 15 / 25 % split.
     pub fn open(config: &TrainConfig) -> Result<TaskData> {
         let dataset = ViewGridDataset::open(&config.data.dataset)?;
-        let split = if config.data.split.as_os_str().is_empty() {
+        let partition = if config.data.task.mode == TaskMode::IntraInstance {
+            let name = &config.data.intra_class;
+            let class = dataset
+                .class_index(name)
+                .with_context(|| format!("data.intra_class: no class `{name}` in {}", config.data.dataset.display()))?;
+            Partition::instances(&dataset, class, config.data.split_seed)
+        } else if config.data.split.as_os_str().is_empty() {
             let n = dataset.classes().len();
             let test = (n / 4).max(1);
             let val = (n * 15 / 100).max(1);
-            ClassSplit::seeded(dataset.classes(), n.saturating_sub(test + val), val, test, config.data.split_seed)
-                .with_context(|| format!("{}: a seeded split", config.data.dataset.display()))?
+            Partition::Classes(
+                ClassSplit::seeded(dataset.classes(), n.saturating_sub(test + val), val, test, config.data.split_seed)
+                    .with_context(|| format!("{}: a seeded split", config.data.dataset.display()))?,
+            )
         } else {
-            ClassSplit::load(&config.data.split)?
+            Partition::Classes(ClassSplit::load(&config.data.split)?)
         };
-        Ok(TaskData { dataset, split })
+        Ok(TaskData { dataset, partition })
     }
 
-    pub fn pool(&self, part: SplitPart, shape: TaskShape, split_seed: u64) -> Result<TaskPool> {
-        let classes = part_classes(&self.dataset, &self.split, part, shape.mode, split_seed)?;
+    pub fn pool(&self, part: SplitPart, shape: TaskShape) -> Result<TaskPool> {
+        let classes = self.partition.part_classes(&self.dataset, part)?;
         TaskPool::from_objects(*self.dataset.grid(), classes, shape)
             .with_context(|| format!("{} part of {}", part.key(), self.dataset.path().display()))
     }
@@ -214,10 +247,10 @@ pub fn resume(dir: &Path, progress: bool) -> Result<RunState> {
 
 fn train(dir: &Path, config: &TrainConfig, progress: bool) -> Result<RunState> {
     let data = TaskData::open(config)?;
-    data.split.save(&dir.join("split.json"))?;
+    data.partition.save(&data.dataset, dir)?;
     let shape = config.data.task;
-    let train_pool = data.pool(SplitPart::MetaTrain, shape, config.data.split_seed)?;
-    let val_pool = data.pool(SplitPart::MetaVal, shape, config.data.split_seed)?;
+    let train_pool = data.pool(SplitPart::MetaTrain, shape)?;
+    let val_pool = data.pool(SplitPart::MetaVal, shape)?;
     let learner = learner_for(config, &data.dataset)?;
     let mut adam = Adam::new(&learner, config.optim.learning_rate)?;
     let state_path = dir.join("state.json");

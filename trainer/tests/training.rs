@@ -71,7 +71,7 @@ fn whole_loss_gradient_matches_finite_differences() {
     let dir = tempfile::tempdir().unwrap();
     let config = tiny_config(&procedural(dir.path(), 4), &["adaptation.steps=2"]);
     let data = TaskData::open(&config).unwrap();
-    let pool = data.pool(SplitPart::MetaTrain, config.data.task, 0).unwrap();
+    let pool = data.pool(SplitPart::MetaTrain, config.data.task).unwrap();
     let d = &data.dataset;
     let moves = metaview_runtime::MoveSet::for_grid(d.grid());
     let learner =
@@ -209,8 +209,37 @@ fn short_run_on_real_meshes_beats_chance() {
     let opened = ViewGridDataset::open(&dataset).unwrap();
     let trained = run::TrainedRun::load(&run_dir, &opened).unwrap();
     let data = TaskData::open(&config).unwrap();
-    let pool = data.pool(SplitPart::MetaTest, config.data.task, 0).unwrap();
+    let pool = data.pool(SplitPart::MetaTest, config.data.task).unwrap();
     let e = evaluate(&trained.learner, &data.dataset, &pool, 100, 7, 3, MovePolicy::Greedy, true).unwrap();
     let chance = 1.0 / 3.0;
     assert!(e.accuracy - e.ci95 > chance, "3-way accuracy {} +- {} does not beat chance", e.accuracy, e.ci95);
+}
+
+/// Intra-instance tasks: the instances of one class, cut into disjoint train / val / test parts
+/// that are written down in the run folder.
+#[test]
+fn intra_instance_runs_use_disjoint_instances_of_one_class() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = procedural(dir.path(), 12);
+    let config = tiny_config(&dataset, &["data.task.mode=\"intra-instance\"", "data.intra_class=mug", "optim.tasks=2"]);
+    let run_dir = dir.path().join("run");
+    run::start(config, &run_dir, false).unwrap();
+    let parts: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("instances.json")).unwrap()).unwrap();
+    assert_eq!(parts["class"], "mug");
+    let names =
+        |k: &str| parts[k].as_array().unwrap().iter().map(|v| v.as_str().unwrap().to_string()).collect::<Vec<_>>();
+    let (train, val, test) = (names("meta_train"), names("meta_val"), names("meta_test"));
+    assert_eq!((train.len(), val.len(), test.len()), (7, 2, 3));
+    let mut all: Vec<String> = [train, val, test].concat();
+    assert!(all.iter().all(|n| n.starts_with("mug/")));
+    all.sort();
+    all.dedup();
+    assert_eq!(all.len(), 12);
+    let e = TrainConfig::load(
+        None,
+        &[format!("data.dataset={}", dataset.display()), "data.task.mode=\"intra-instance\"".into()],
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("data.intra_class"), "{e}");
 }
