@@ -8,30 +8,14 @@
 # Writes runs/ (checkpoints, not committed) and experiments/results/*.json (committed).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+source experiments/common.sh
 tasks=${1:-10000}
-data=../shared/data
-dataset=runs/infomr-pca.safetensors
-mkdir -p runs experiments/results
-cargo build --release --bin metaview-sim --bin metaview-train
-[ -f "$dataset" ] || target/release/metaview-sim render --meshes "$data/infomr" --align pca --out "$dataset"
-
-train() { # name, extra --set flags...
-  local name=$1; shift
-  local dir=runs/cat5w1s-$name
-  if [ -f "$dir/state.json" ]; then
-    target/release/metaview-train --resume "$dir" --quiet
-  else
-    target/release/metaview-train --quiet --out "$dir" \
-      --set data.dataset="$dataset" --set data.split="$data/infomr-split.json" \
-      --set optim.tasks="$tasks" "$@"
-  fi
-}
 export RAYON_NUM_THREADS=1  # two single-threaded runs at a time use both cores best
-train metaview --set optim.policy=sample & train random --set optim.policy=random & wait
-train largest --set optim.policy=largest & train oneview --set optim.policy=random --set model.glimpses=1 & wait
-
+train cat5w1s-metaview "$tasks" --set optim.policy=sample & train cat5w1s-random "$tasks" --set optim.policy=random & wait
+train cat5w1s-largest "$tasks" --set optim.policy=largest & train cat5w1s-oneview "$tasks" --set optim.policy=random --set model.glimpses=1 & wait
 for name in metaview random largest oneview; do
-  target/release/metaview-train eval --checkpoint runs/cat5w1s-$name --tasks 1000 --seed 2024 --json \
-    > experiments/results/cat5w1s-$name.json
-  cat experiments/results/cat5w1s-$name.json
+  evaluate cat5w1s-$name
 done
+# The MetaView network with other move rules, on the same tasks.
+evaluate_as cat5w1s-metaview-random-moves cat5w1s-metaview --policy random
+evaluate_as cat5w1s-metaview-largest-moves cat5w1s-metaview --policy largest

@@ -170,6 +170,9 @@ pub struct Evaluation {
     pub distinct_moves_per_step: Vec<usize>,
     /// Per step: entropy (nats) of the empirical distribution of the moves made.
     pub move_entropy_per_step: Vec<f64>,
+    /// Per step: the most frequent move `(d_elevation, d_azimuth)` and the fraction of queries
+    /// that made it.
+    pub most_common_move_per_step: Vec<(i8, i8, f64)>,
 }
 
 /// Accuracy over tasks `0..tasks` of `pool`'s stream `seed`, deployment mode.
@@ -212,7 +215,23 @@ pub fn evaluate(
                 .sum()
         })
         .collect();
-    Ok(Evaluation { tasks: tasks as usize, accuracy, ci95, distinct_moves_per_step, move_entropy_per_step })
+    let most_common_move_per_step = counts
+        .iter()
+        .map(|c| {
+            let total: usize = c.iter().sum();
+            let (best, &n) = c.iter().enumerate().max_by_key(|(_, &k)| k).expect("a move set is never empty");
+            let mv = learner.net.moves.get(best).expect("index from the move set");
+            (mv.d_elevation, mv.d_azimuth, n as f64 / total.max(1) as f64)
+        })
+        .collect();
+    Ok(Evaluation {
+        tasks: tasks as usize,
+        accuracy,
+        ci95,
+        distinct_moves_per_step,
+        move_entropy_per_step,
+        most_common_move_per_step,
+    })
 }
 
 fn write_text(path: &Path, text: &str) -> Result<()> {

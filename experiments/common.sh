@@ -1,0 +1,34 @@
+# Shared by the experiment scripts: build, render the INFOMR dataset once, train resumably, evaluate.
+# Source from the repository root after `set -euo pipefail`.
+data=../shared/data
+dataset=runs/infomr-pca.safetensors
+mkdir -p runs experiments/results
+cargo build --release --bin metaview-sim --bin metaview-train
+[ -f "$dataset" ] || target/release/metaview-sim render --meshes "$data/infomr" --align pca --out "$dataset"
+
+# train RUN_NAME TASKS [--set FIELD=VALUE ...]: trains runs/RUN_NAME, or resumes it.
+train() {
+  local dir=runs/$1 tasks=$2; shift 2
+  if [ -f "$dir/state.json" ]; then
+    target/release/metaview-train --resume "$dir" --quiet
+  else
+    target/release/metaview-train --quiet --out "$dir" \
+      --set data.dataset="$dataset" --set data.split="$data/infomr-split.json" \
+      --set optim.tasks="$tasks" "$@"
+  fi
+}
+
+# evaluate_as LABEL RUN_NAME [eval flags ...]: 1,000 meta-test tasks (seed 2024, the same tasks for
+# every run), JSON into experiments/results/LABEL.json.
+evaluate_as() {
+  local label=$1 name=$2; shift 2
+  target/release/metaview-train eval --checkpoint "runs/$name" --tasks 1000 --seed 2024 --json "$@" \
+    > "experiments/results/$label.json"
+  cat "experiments/results/$label.json"
+}
+
+# evaluate RUN_NAME [eval flags ...]: as evaluate_as, labelled by the run's name.
+evaluate() {
+  local name=$1; shift
+  evaluate_as "$name" "$name" "$@"
+}
