@@ -1,8 +1,9 @@
 //! Training runs: a run folder, the meta-training loop, resuming, evaluation on a split part.
 //!
 //! A run folder holds `config.toml` (the resolved configuration), `split.json` (the class split
-//! used; `instances.json` for intra-instance runs), `metrics.csv` (one row per validation), `latest.safetensors` (weights + optimizer state
-//! at the last validation), `best.safetensors` (weights with the best validation accuracy) and
+//! used; `instances.json` for intra-instance runs), `metrics.csv` (one row per validation),
+//! `latest.safetensors` (weights + optimizer state at the last validation), `best.safetensors`
+//! (weights with the best validation accuracy) and
 //! `state.json` (tasks done, best accuracy). Every file is replaced atomically. Task `i` and its
 //! sampled moves depend only on the seed and `i`, so a resumed run repeats an uninterrupted one.
 
