@@ -330,7 +330,8 @@ pub fn parse_off(reader: impl BufRead) -> Result<Mesh, (Option<usize>, String)> 
         if n < 3 {
             return Err((Some(line), format!("face {f} has {n} vertices; a face needs at least 3")));
         }
-        let mut corners = Vec::with_capacity(n);
+        // `n` comes from the file: reserve no more than the line could hold.
+        let mut corners = Vec::with_capacity(n.min(text.len()));
         for _ in 0..n {
             let i: u32 = fields.next().and_then(|t| t.parse().ok()).ok_or_else(bad)?;
             if i as usize >= vertex_count {
@@ -396,6 +397,13 @@ mod tests {
             assert_eq!(got_line, line, "{text:?}: {message}");
             assert!(message.contains(needle), "{text:?}: `{message}` lacks `{needle}`");
         }
+    }
+
+    #[test]
+    fn an_absurd_face_size_is_an_error_not_an_allocation() {
+        let (line, message) = off("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n999999999999999 0 1 2\n").unwrap_err();
+        assert_eq!(line, Some(6));
+        assert!(message.contains("expected `n i1 .. in`"), "{message}");
     }
 
     #[test]

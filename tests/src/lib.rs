@@ -15,3 +15,20 @@ pub fn shared_data() -> Option<PathBuf> {
     eprintln!("skipping: no real data at {}", path.display());
     None
 }
+
+/// Renders the procedural set (5 classes x `instances`) at 16 x 16 on the paper's grid into
+/// `dir/procedural.safetensors`: a small real dataset for tests that train.
+pub fn procedural_dataset(dir: &std::path::Path, instances: u32) -> PathBuf {
+    use metaview_firmware_sim::catalog::{render_catalog, BulkRender, Catalog};
+    let path = dir.join("procedural.safetensors");
+    let settings = BulkRender {
+        grid: metaview_runtime::GridSpec::PAPER,
+        options: metaview_firmware_sim::render::RenderOptions { size: 16, supersample: 2, ..Default::default() },
+        alignment: metaview_firmware_sim::mesh::Alignment::None,
+        skip_invalid: false,
+    };
+    let rendered =
+        render_catalog(&Catalog::procedural(instances), &settings, &|| {}).expect("procedural meshes render");
+    rendered.dataset.write(&path).expect("the test folder is writable");
+    path
+}

@@ -11,6 +11,7 @@ use std::path::Path;
 
 use candle_core::{DType, Device, Result, Tensor, Var, D};
 use candle_nn::{Init, VarBuilder, VarMap};
+use metaview_runtime::atomic::write_atomically;
 use metaview_runtime::dataset::ViewGridDataset;
 use metaview_runtime::{GridSpec, MoveSet, Pose};
 use rand::{Rng, SeedableRng};
@@ -298,9 +299,9 @@ pub fn save_checkpoint(learner: &Learner, adam: Option<&Adam>, path: &Path) -> R
         tensors.extend(state);
         tensors.insert("adam.step".into(), Tensor::new(&[step as u32], &Device::Cpu)?);
     }
-    let tmp = path.with_extension("safetensors.tmp");
-    candle_core::safetensors::save(&tensors, &tmp)?;
-    std::fs::rename(&tmp, path)?;
+    let bytes = safetensors::serialize(tensors.iter(), None)
+        .map_err(|e| candle_core::Error::Msg(format!("{}: cannot encode the checkpoint: {e}", path.display())))?;
+    write_atomically(path, &bytes).map_err(|e| candle_core::Error::Msg(format!("{}: {e}", path.display())))?;
     Ok(())
 }
 

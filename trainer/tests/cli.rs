@@ -12,16 +12,7 @@ fn stderr(o: &Output) -> String {
 }
 
 fn dataset(dir: &Path) -> String {
-    let path = dir.join("d.safetensors");
-    let settings = metaview_firmware_sim::catalog::BulkRender {
-        grid: metaview_runtime::GridSpec::PAPER,
-        options: metaview_firmware_sim::render::RenderOptions { size: 16, supersample: 1, ..Default::default() },
-        alignment: metaview_firmware_sim::mesh::Alignment::None,
-        skip_invalid: false,
-    };
-    let catalog = metaview_firmware_sim::catalog::Catalog::procedural(3);
-    metaview_firmware_sim::catalog::render_catalog(&catalog, &settings, &|| {}).unwrap().dataset.write(&path).unwrap();
-    path.display().to_string()
+    metaview_tests::procedural_dataset(dir, 3).display().to_string()
 }
 
 #[test]

@@ -20,15 +20,7 @@ use rand_chacha::ChaCha8Rng;
 
 /// The procedural set at 16 px: 5 classes x `instances`.
 fn procedural(dir: &Path, instances: u32) -> PathBuf {
-    let path = dir.join("procedural.safetensors");
-    let settings = BulkRender {
-        grid: GridSpec::PAPER,
-        options: RenderOptions { size: 16, supersample: 2, ..RenderOptions::default() },
-        alignment: Alignment::None,
-        skip_invalid: false,
-    };
-    render_catalog(&Catalog::procedural(instances), &settings, &|| {}).unwrap().dataset.write(&path).unwrap();
-    path
+    metaview_tests::procedural_dataset(dir, instances)
 }
 
 /// A split of the five procedural classes that serves 2-way tasks in training and validation.
