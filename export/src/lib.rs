@@ -1,2 +1,208 @@
-//! MetaView model export (issue #4): the meta-learned initialization and adaptation step as ONNX
-//! plus a manifest. Not written yet; the crate holds the workspace place the design gives it.
+//! MetaView model export: a trained run's meta-learned initialization and adaptation step as a
+//! model folder the runtime loads (see `metaview_runtime::model` for the format).
+//!
+//! [`export_run`] writes `perception.onnx` ([`onnx::perception_graph`]), `adaptation.safetensors`
+//! and `manifest.json`, and verifies the graph as part of every export: on real views with random
+//! states and previous moves, tract (through the runtime's own engine) and candle-onnx must both
+//! agree with the trainer's candle network within the tolerance, or the export fails and writes
+//! no manifest.
+
+pub mod onnx;
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, Tensor};
+use metaview_runtime::atomic::write_atomically;
+use metaview_runtime::dataset::ViewGridDataset;
+use metaview_runtime::engine::{PerceptionEngine, TractEngine};
+use metaview_runtime::model::{
+    adaptation_file, sha256_hex, AdaptationSpec, ImageSpec, Manifest, ModelBundle, Producer, Verification,
+    ADAPTATION_FILE, INPUT_PREVIOUS_MOVE, INPUT_STATE, INPUT_VIEW, MANIFEST_FILE, MODEL_FORMAT, MODEL_FORMAT_VERSION,
+    OUTPUT_POLICY, OUTPUT_STATE, PERCEPTION_FILE,
+};
+use metaview_trainer::run::TrainedRun;
+use prost::Message;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// What to export and how to check it.
+#[derive(Clone, Debug)]
+pub struct ExportOptions {
+    /// The trainer's run folder (its `config.toml` and `best.safetensors`).
+    pub run: PathBuf,
+    /// The model folder to write.
+    pub out: PathBuf,
+    /// Dataset of real views for the verification (default: the run's).
+    pub dataset: Option<PathBuf>,
+    /// Glimpse steps compared.
+    pub samples: usize,
+    /// Largest allowed absolute difference of any output.
+    pub tolerance: f32,
+    /// Softmax confidence below which the runtime answers "unknown".
+    pub unknown_below: f32,
+    /// The command line, recorded in the manifest.
+    pub command: String,
+}
+
+/// Differences found by the verification.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Differences {
+    pub tract: f32,
+    pub candle_onnx: f32,
+}
+
+fn revision() -> String {
+    std::process::Command::new("git")
+        .args(["describe", "--always", "--dirty"])
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .unwrap_or_else(|| "unknown".into())
+}
+
+fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(if a.len() == b.len() { 0.0 } else { f32::INFINITY }, f32::max)
+}
+
+/// Exports `options.run` into `options.out` and returns the manifest written.
+pub fn export_run(options: &ExportOptions) -> Result<Manifest> {
+    let config_path = options.run.join("config.toml");
+    let run_config = std::fs::read_to_string(&config_path).with_context(|| format!("{}: cannot read", config_path.display()))?;
+    let dataset_path = match &options.dataset {
+        Some(p) => p.clone(),
+        None => metaview_trainer::config::TrainConfig::load(Some(&config_path), &[])?.data.dataset,
+    };
+    let dataset = ViewGridDataset::open(&dataset_path)?;
+    let trained = TrainedRun::load(&options.run, &dataset)?;
+    let learner = &trained.learner;
+    let net = &learner.net;
+    let step_sizes: Vec<f32> = learner.step_sizes.to_dtype(candle_core::DType::F32)?.to_vec1()?;
+    let revision = revision();
+    let graph = onnx::perception_graph(net, &revision)?;
+    let perception = graph.encode_to_vec();
+    let adaptation = adaptation_file(&step_sizes);
+
+    let mut manifest = Manifest {
+        format: MODEL_FORMAT.into(),
+        format_version: MODEL_FORMAT_VERSION,
+        elevations_deg: net.grid.elevations_deg().to_vec(),
+        azimuths: net.grid.azimuth_count(),
+        move_radius: [net.moves.elevation_radius(), net.moves.azimuth_radius()],
+        moves: net.moves.iter().map(|m| [m.d_elevation, m.d_azimuth]).collect(),
+        glimpses: net.config.glimpses,
+        image: ImageSpec {
+            size: net.image_size,
+            color: "grayscale".into(),
+            crop: "centre-square".into(),
+            resize: "triangle".into(),
+            scale: 1.0 / 255.0,
+            offset: 0.0,
+        },
+        hidden: net.config.hidden,
+        adaptation: AdaptationSpec { head_init: "prototype".into(), steps: step_sizes.len() },
+        unknown_below: options.unknown_below,
+        onnx_opset: onnx::OPSET,
+        onnx_ir_version: onnx::IR_VERSION,
+        producer: Producer {
+            command: options.command.clone(),
+            revision,
+            run: options.run.display().to_string(),
+            training_config: run_config,
+        },
+        verification: Verification {
+            samples: options.samples,
+            max_abs_diff_tract: f32::NAN,
+            max_abs_diff_candle_onnx: f32::NAN,
+            tolerance: options.tolerance,
+        },
+        files: BTreeMap::from([
+            (PERCEPTION_FILE.to_string(), sha256_hex(&perception)),
+            (ADAPTATION_FILE.to_string(), sha256_hex(&adaptation)),
+        ]),
+    };
+    let bundle = ModelBundle {
+        dir: options.out.clone(),
+        grid: net.grid,
+        moves: net.moves,
+        step_sizes,
+        id: String::new(),
+        manifest: manifest.clone(),
+        perception: perception.clone(),
+    };
+    let differences = verify(&trained, &dataset, &bundle, options.samples, 0)?;
+    manifest.verification.max_abs_diff_tract = differences.tract;
+    manifest.verification.max_abs_diff_candle_onnx = differences.candle_onnx;
+    if !(differences.tract <= options.tolerance && differences.candle_onnx <= options.tolerance) {
+        bail!(
+            "verification failed: max abs diff tract {:.3e}, candle-onnx {:.3e} against candle, tolerance {:.1e}",
+            differences.tract,
+            differences.candle_onnx,
+            options.tolerance
+        );
+    }
+    std::fs::create_dir_all(&options.out).with_context(|| format!("{}: cannot create", options.out.display()))?;
+    let write = |name: &str, bytes: &[u8]| {
+        let path = options.out.join(name);
+        write_atomically(&path, bytes).with_context(|| format!("{}: cannot write", path.display()))
+    };
+    write(PERCEPTION_FILE, &perception)?;
+    write(ADAPTATION_FILE, &adaptation)?;
+    write(MANIFEST_FILE, (serde_json::to_string_pretty(&manifest)? + "\n").as_bytes())?;
+    ModelBundle::load(&options.out)?;
+    Ok(manifest)
+}
+
+/// Runs `samples` glimpse steps (real views of `dataset`, random states and previous moves,
+/// stream `seed`) through the candle network, tract and candle-onnx, and returns the largest
+/// differences against candle.
+pub fn verify(trained: &TrainedRun, dataset: &ViewGridDataset, bundle: &ModelBundle, samples: usize, seed: u64) -> Result<Differences> {
+    let net = &trained.learner.net;
+    let (s, m, h) = (net.image_size, net.moves.len(), net.config.hidden);
+    let mut engine = TractEngine::new(bundle)?;
+    let onnx_path = tempfile::Builder::new().suffix(".onnx").tempfile()?;
+    std::fs::write(onnx_path.path(), &bundle.perception)?;
+    let candle_graph = candle_onnx::read_file(onnx_path.path())?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut worst = Differences { tract: 0.0, candle_onnx: 0.0 };
+    let device = Device::Cpu;
+    for _ in 0..samples {
+        let object = rng.random_range(0..dataset.len());
+        let pose = dataset.grid().pose_at(rng.random_range(0..dataset.grid().view_count())).expect("index below count");
+        let view = bundle.normalize(dataset.view(object, pose));
+        let previous = rng.random_range(0..m);
+        let state: Vec<f32> = (0..h).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+        let mut one_hot = vec![0f32; m];
+        one_hot[previous] = 1.0;
+        let view_t = Tensor::from_vec(view.clone(), (1, 1, s, s), &device)?;
+        let move_t = Tensor::from_vec(one_hot, (1, m), &device)?;
+        let state_t = Tensor::from_vec(state.clone(), (1, h), &device)?;
+        let (next, logits) = net.step(&view_t, &move_t, &state_t, false)?;
+        let reference: Vec<f32> = [next.flatten_all()?.to_vec1::<f32>()?, logits.flatten_all()?.to_vec1::<f32>()?].concat();
+
+        let mut tract_state = state.clone();
+        let mut tract_logits = vec![0f32; m];
+        engine.step(&view, previous, &mut tract_state, &mut tract_logits)?;
+        worst.tract = worst.tract.max(max_abs_diff(&[tract_state, tract_logits].concat(), &reference));
+
+        let inputs = HashMap::from([
+            (INPUT_VIEW.to_string(), view_t),
+            (INPUT_PREVIOUS_MOVE.to_string(), move_t),
+            (INPUT_STATE.to_string(), state_t),
+        ]);
+        let outputs = candle_onnx::simple_eval(&candle_graph, inputs)?;
+        let get = |name: &str| -> Result<Vec<f32>> {
+            Ok(outputs.get(name).with_context(|| format!("candle-onnx gave no `{name}`"))?.flatten_all()?.to_vec1::<f32>()?)
+        };
+        let onnx_values = [get(OUTPUT_STATE)?, get(OUTPUT_POLICY)?].concat();
+        worst.candle_onnx = worst.candle_onnx.max(max_abs_diff(&onnx_values, &reference));
+    }
+    Ok(worst)
+}
+
+/// The manifest of the model folder at `dir`, for reports.
+pub fn read_manifest(dir: &Path) -> Result<Manifest> {
+    Ok(ModelBundle::load(dir)?.manifest)
+}

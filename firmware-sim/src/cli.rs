@@ -47,6 +47,38 @@ pub enum Command {
     /// Measure the renderer (per-view time at several supersampling levels, side by side) and,
     /// given a dataset, how long opening and verifying it takes.
     Bench(BenchArgs),
+    /// Be a camera rig for `metaview-runtime`'s `rig:` source: a simulated turntable around a
+    /// mesh, a procedural object or a dataset object, speaking the rig protocol on stdin/stdout.
+    Rig(RigArgs),
+}
+
+#[derive(Debug, clap::Args)]
+#[command(group(clap::ArgGroup::new("world").required(true).multiple(false)))]
+pub struct RigArgs {
+    /// A mesh file (OBJ, OFF, STL) on the turntable.
+    #[arg(long, group = "world")]
+    pub mesh: Option<PathBuf>,
+    /// A built-in procedural object, `CLASS:INSTANCE` (bottle, chair, lamp, mug, table).
+    #[arg(long, group = "world")]
+    pub procedural: Option<String>,
+    /// An object of a view-grid dataset, `FILE#OBJECT` (name or index): serves its stored views.
+    #[arg(long, group = "world")]
+    pub dataset: Option<String>,
+    /// The view grid for meshes (a dataset brings its own).
+    #[arg(long, default_value = "5x6", value_parser = parse_grid)]
+    pub grid: GridSpec,
+    /// Start pose `E,A` (grid indices).
+    #[arg(long, default_value = "2,0")]
+    pub start: String,
+    /// Side of the rendered frames, pixels (the runtime converts frames to its view size).
+    #[arg(long, default_value_t = 64)]
+    pub frame_size: u32,
+    /// Supersampling of the renders.
+    #[arg(long, default_value_t = 4)]
+    pub supersample: u32,
+    /// Pose normalisation of meshes.
+    #[arg(long, value_enum, default_value_t = Alignment::None)]
+    pub align: Alignment,
 }
 
 #[derive(Debug, clap::Args)]
@@ -176,7 +208,40 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Info { dataset } => info(&dataset),
         Command::Split(args) => split(args),
         Command::Bench(args) => bench(args),
+        Command::Rig(args) => rig(args),
     }
+}
+
+fn rig(args: RigArgs) -> Result<()> {
+    use crate::rig::{parse_start, serve, World};
+    let options = RenderOptions { size: args.frame_size, supersample: args.supersample, ..Default::default() };
+    let prepare = |mut mesh: crate::mesh::Mesh, name: &str| -> Result<World> {
+        mesh.prepare(args.align).map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
+        Ok(World::Mesh { mesh, options })
+    };
+    let (world, grid) = if let Some(path) = &args.mesh {
+        (prepare(crate::mesh::load_mesh(path)?, &path.display().to_string())?, args.grid)
+    } else if let Some(spec) = &args.procedural {
+        let (class, instance) = spec.split_once(':').unwrap_or((spec, "0"));
+        let index = crate::procedural::PROCEDURAL_CLASSES
+            .iter()
+            .position(|c| *c == class)
+            .with_context(|| format!("--procedural `{spec}`: classes are {:?}", crate::procedural::PROCEDURAL_CLASSES))?;
+        let instance: u32 = instance.parse().with_context(|| format!("--procedural `{spec}`: bad instance number"))?;
+        (prepare(crate::procedural::procedural_object(index, instance), spec)?, args.grid)
+    } else {
+        let spec = args.dataset.as_deref().expect("clap requires one world");
+        let (file, object) = spec.rsplit_once('#').with_context(|| format!("--dataset `{spec}`: expected FILE#OBJECT"))?;
+        let dataset = open_dataset(Path::new(file))?;
+        let object = dataset
+            .find_object(object)
+            .or_else(|| object.parse::<usize>().ok().filter(|&i| i < dataset.len()))
+            .with_context(|| format!("{file}: no object `{object}`"))?;
+        let grid = *dataset.grid();
+        (World::Dataset { dataset, object }, grid)
+    };
+    let start = parse_start(&grid, &args.start)?;
+    serve(&world, grid, start, std::io::stdin().lock(), std::io::stdout().lock())
 }
 
 fn open_dataset(path: &Path) -> Result<ViewGridDataset> {

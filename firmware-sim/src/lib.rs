@@ -14,4 +14,5 @@ pub mod coil;
 pub mod mesh;
 pub mod procedural;
 pub mod render;
+pub mod rig;
 pub mod sheet;

@@ -329,24 +329,3 @@ pub fn load_checkpoint(learner: &Learner, adam: Option<&mut Adam>, path: &Path) 
     Ok(())
 }
 
-/// The random stream for the moves of task `index` of a run seeded `seed`, independent of tasks'
-/// contents.
-pub fn move_rng(seed: u64, index: u64) -> ChaCha8Rng {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6d6f_7665_7321);
-    rng.set_stream(index);
-    rng
-}
-
-/// Mean and 95% confidence half-width (normal approximation) of per-task accuracies.
-pub fn mean_ci95(values: &[f64]) -> (f64, f64) {
-    let n = values.len() as f64;
-    if values.is_empty() {
-        return (f64::NAN, f64::NAN);
-    }
-    let mean = values.iter().sum::<f64>() / n;
-    if values.len() < 2 {
-        return (mean, f64::NAN);
-    }
-    let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0);
-    (mean, 1.96 * (var / n).sqrt())
-}

@@ -1,6 +1,6 @@
 //! MetaView's offline meta-trainer on candle.
 //!
-//! - [`episode`]: N-way K-shot tasks, sampled as a pure function of a seed.
+//! - [`episode`]: N-way K-shot tasks (re-exported from the runtime, whose `eval` draws the same ones).
 //! - [`model`]: the network (Conv4 encoder, move embedding, fusion, GRU cell, policy head) and
 //!   its rollouts over the view grid.
 //! - [`head`]: the per-task Proto-MAML classifier head and its closed-form adaptation steps.
@@ -8,9 +8,10 @@
 //! - [`learner`]: the meta-training loss, evaluation, checkpoints, the optimizer.
 
 pub mod config;
-pub mod episode;
 pub mod head;
 pub mod kernels;
 pub mod learner;
 pub mod model;
 pub mod run;
+
+pub use metaview_runtime::episode;

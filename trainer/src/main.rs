@@ -171,7 +171,7 @@ fn bench(args: BenchArgs) -> Result<()> {
     let (mut forward, mut backward, mut step) = (0.0, 0.0, 0.0);
     for i in 0..args.tasks + 2 {
         let task = pool.sample(config.optim.seed, i);
-        let mut rng = metaview_trainer::learner::move_rng(config.optim.seed, i);
+        let mut rng = metaview_trainer::episode::move_rng(config.optim.seed, i);
         let t0 = Instant::now();
         let (loss, _) = learner.task_loss(
             &data.dataset,

@@ -19,7 +19,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::TrainConfig;
 use crate::episode::{TaskMode, TaskPool, TaskShape};
-use crate::learner::{load_checkpoint, mean_ci95, move_rng, save_checkpoint, Adam, Learner, TaskStats};
+use crate::episode::{mean_ci95, move_rng};
+use crate::learner::{load_checkpoint, save_checkpoint, Adam, Learner, TaskStats};
 use crate::model::MovePolicy;
 
 /// Seed offset of the validation task stream (disjoint from training's).

@@ -10,8 +10,8 @@
 //! - [`TaskMode::InterInstance`]: each task first picks one class of the pool, then N of its
 //!   instances as labels, as above.
 
-use metaview_runtime::dataset::ViewGridDataset;
-use metaview_runtime::{GridSpec, Pose};
+use crate::dataset::ViewGridDataset;
+use crate::{GridSpec, Pose};
 use rand::seq::{IndexedRandom, SliceRandom};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -26,6 +26,7 @@ pub enum TaskMode {
     /// Labels are instances of a single class; queries are the same instances from other views.
     IntraInstance,
     /// Pick a class per task, then its instances are the labels.
+    #[value(alias = "instance")]
     InterInstance,
 }
 
@@ -183,6 +184,28 @@ impl TaskPool {
         }
         Episode { way, support, query: queries }
     }
+}
+
+/// The random stream for the moves of task `index` of a run seeded `seed`, independent of tasks'
+/// contents.
+pub fn move_rng(seed: u64, index: u64) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6d6f_7665_7321);
+    rng.set_stream(index);
+    rng
+}
+
+/// Mean and 95% confidence half-width (normal approximation) of per-task accuracies.
+pub fn mean_ci95(values: &[f64]) -> (f64, f64) {
+    let n = values.len() as f64;
+    if values.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let mean = values.iter().sum::<f64>() / n;
+    if values.len() < 2 {
+        return (mean, f64::NAN);
+    }
+    let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0);
+    (mean, 1.96 * (var / n).sqrt())
 }
 
 #[cfg(test)]

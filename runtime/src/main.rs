@@ -1,0 +1,408 @@
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use metaview_runtime::dataset::ViewGridDataset;
+use metaview_runtime::engine::TractEngine;
+use metaview_runtime::episode::{TaskMode, TaskPool, TaskShape};
+use metaview_runtime::gallery_file::{load_gallery, save_gallery, HostGallery};
+use metaview_runtime::model::ModelBundle;
+use metaview_runtime::recognizer::{evaluate, observe, Glimpse, Observation, RuntimePolicy};
+use metaview_runtime::source::open_source;
+use metaview_runtime::split::{ClassSplit, SplitPart};
+use metaview_runtime::trace::draw_trace;
+use metaview_runtime::{GridSpec, Pose};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde_json::json;
+
+/// MetaView's on-device runtime: enroll a few objects from a camera, then recognize objects by
+/// choosing where to look next. Data goes to stdout, progress and diagnostics to stderr.
+#[derive(Debug, Parser)]
+#[command(name = "metaview-runtime", version)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, clap::Args)]
+struct Common {
+    /// Model folder (manifest.json, perception.onnx, adaptation.safetensors).
+    #[arg(long, default_value = "models/default")]
+    model: PathBuf,
+    /// Start pose `E,A` (elevation and azimuth grid indices) for sources that do not report their
+    /// pose (grid:, dataset:, -).
+    #[arg(long, default_value = "2,0", value_parser = parse_pose_indices)]
+    start: (usize, usize),
+    /// Seconds to wait for a rig driver's answer.
+    #[arg(long, default_value_t = 10.0)]
+    rig_timeout: f64,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Look at support objects (T glimpses each, steered by the policy), adapt, and save the
+    /// gallery.
+    Enroll {
+        #[command(flatten)]
+        common: Common,
+        /// A support object: its label and source (grid:DIR, dataset:FILE#OBJECT, rig:COMMAND or
+        /// -); repeat a label for K shots of it.
+        #[arg(long = "object", value_name = "NAME=SOURCE", required = true)]
+        objects: Vec<String>,
+        /// Gallery file to write.
+        #[arg(long)]
+        gallery: PathBuf,
+        /// Extend the existing gallery (re-adapting over all its objects) instead of replacing it.
+        #[arg(long)]
+        add: bool,
+    },
+    /// T glimpses of the object in front of a source, greedy moves, then its label. JSON lines
+    /// on stdout: each glimpse, then the decision.
+    Recognize {
+        #[command(flatten)]
+        common: Common,
+        #[arg(long)]
+        gallery: PathBuf,
+        /// grid:DIR, dataset:FILE#OBJECT, rig:COMMAND or - (encoded frames on stdin).
+        #[arg(long)]
+        source: String,
+        /// How to choose moves.
+        #[arg(long, value_enum, default_value = "metaview")]
+        policy: RuntimePolicy,
+        /// Human-readable output instead of JSON lines.
+        #[arg(long)]
+        pretty: bool,
+        /// Draw the view grid with the views seen, numbered in order, as a PNG.
+        #[arg(long)]
+        trace: Option<PathBuf>,
+    },
+    /// List or edit a gallery.
+    Gallery {
+        #[command(subcommand)]
+        action: GalleryAction,
+    },
+    /// Run whole enroll/recognize episodes on a dataset's tasks and print the accuracy with a 95%
+    /// confidence interval.
+    Eval(EvalArgs),
+    /// Enroll procedural objects through the simulated rig (`metaview-sim rig`) and recognize
+    /// new objects of their classes, printing what happens.
+    Demo {
+        #[arg(long, default_value = "models/default")]
+        model: PathBuf,
+        /// The simulator binary (default: `metaview-sim` beside this binary).
+        #[arg(long)]
+        sim: Option<PathBuf>,
+        /// New objects recognized per class.
+        #[arg(long, default_value_t = 2)]
+        queries: u32,
+        /// Seed of the start views.
+        #[arg(long, default_value_t = 7)]
+        seed: u64,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum GalleryAction {
+    /// Print the labels and how many objects each has.
+    List {
+        #[arg(long, default_value = "models/default")]
+        model: PathBuf,
+        #[arg(long)]
+        gallery: PathBuf,
+    },
+    /// Remove a label and all its objects.
+    Remove {
+        #[arg(long, default_value = "models/default")]
+        model: PathBuf,
+        #[arg(long)]
+        gallery: PathBuf,
+        name: String,
+    },
+}
+
+#[derive(Debug, clap::Args)]
+struct EvalArgs {
+    #[arg(long, default_value = "models/default")]
+    model: PathBuf,
+    /// View-grid dataset.
+    #[arg(long)]
+    dataset: PathBuf,
+    /// Class split (JSON); tasks use the classes of `--part`. Default: every class.
+    #[arg(long)]
+    split: Option<PathBuf>,
+    #[arg(long, default_value = "meta-test", value_parser = parse_part)]
+    part: SplitPart,
+    #[arg(long, value_enum, default_value = "category")]
+    mode: TaskMode,
+    #[arg(long, default_value_t = 5)]
+    way: usize,
+    #[arg(long, default_value_t = 1)]
+    shot: usize,
+    /// Queries per label.
+    #[arg(long, default_value_t = 5)]
+    query: usize,
+    #[arg(long, default_value_t = 1000)]
+    tasks: u64,
+    #[arg(long, value_enum, default_value = "metaview")]
+    policy: RuntimePolicy,
+    /// Seed of the task stream (the trainer's `eval --seed` gives the same tasks).
+    #[arg(long, default_value_t = 2024)]
+    seed: u64,
+    #[arg(long)]
+    json: bool,
+}
+
+fn parse_part(text: &str) -> Result<SplitPart, String> {
+    SplitPart::ALL
+        .into_iter()
+        .find(|p| p.key().replace('_', "-") == text)
+        .ok_or_else(|| "expected meta-train, meta-val or meta-test".into())
+}
+
+fn parse_pose_indices(text: &str) -> Result<(usize, usize), String> {
+    let (e, a) = text.split_once(',').ok_or("expected E,A")?;
+    Ok((e.trim().parse().map_err(|_| "bad elevation index")?, a.trim().parse().map_err(|_| "bad azimuth index")?))
+}
+
+fn start_pose(grid: &GridSpec, (e, a): (usize, usize)) -> Result<Pose> {
+    grid.pose(e, a).with_context(|| format!("start pose {e},{a}"))
+}
+
+fn glimpse_line(object: Option<&str>, step: usize, g: &Glimpse) -> serde_json::Value {
+    json!({"event": "glimpse", "object": object, "step": step, "pose": [g.pose.0, g.pose.1],
+           "elevation_deg": g.elevation_deg, "azimuth_deg": g.azimuth_deg, "moved": g.moved.map(|m| [m.0, m.1]),
+           "capture_ms": g.capture_ms, "network_ms": g.network_ms})
+}
+
+struct Runtime {
+    bundle: ModelBundle,
+    engine: TractEngine,
+}
+
+impl Runtime {
+    fn load(model: &Path) -> Result<Runtime> {
+        let bundle = ModelBundle::load(model)?;
+        let engine = TractEngine::new(&bundle).with_context(|| format!("{}", model.display()))?;
+        Ok(Runtime { bundle, engine })
+    }
+
+    fn look(&mut self, spec: &str, common_start: Pose, timeout: Duration, policy: RuntimePolicy, rng: &mut ChaCha8Rng, mut report: impl FnMut(usize, &Glimpse)) -> Result<Observation> {
+        let mut source = open_source(spec, self.bundle.grid, common_start, timeout)?;
+        let mut step = 0;
+        let seen = observe(&self.bundle, &mut self.engine, source.as_mut(), policy, rng, |g| {
+            report(step, g);
+            step += 1;
+        })?;
+        Ok(seen)
+    }
+}
+
+fn enroll(common: Common, objects: Vec<String>, gallery_path: PathBuf, add: bool) -> Result<()> {
+    let mut rt = Runtime::load(&common.model)?;
+    let start = start_pose(&rt.bundle.grid, common.start)?;
+    let timeout = Duration::from_secs_f64(common.rig_timeout);
+    let mut gallery = if add {
+        load_gallery(&gallery_path, &rt.bundle.id, rt.bundle.manifest.hidden, &rt.bundle.step_sizes)?
+    } else {
+        Box::new(HostGallery::new(rt.bundle.manifest.hidden))
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut out = std::io::stdout().lock();
+    for spec in &objects {
+        let (name, source) = spec.split_once('=').with_context(|| format!("--object `{spec}`: expected NAME=SOURCE"))?;
+        let seen = rt.look(source, start, timeout, RuntimePolicy::Metaview, &mut rng, |step, g| {
+            let _ = writeln!(out, "{}", glimpse_line(Some(name), step, g));
+        })?;
+        gallery.enroll(name, &seen.embedding).with_context(|| format!("enrolling `{name}`"))?;
+        eprintln!("enrolled `{name}` from {source}");
+    }
+    gallery.adapt(&rt.bundle.step_sizes)?;
+    save_gallery(&gallery, &rt.bundle.id, &gallery_path)?;
+    let labels: Vec<&str> = gallery.labels().iter().map(|l| l.as_str()).collect();
+    writeln!(out, "{}", json!({"event": "gallery", "file": gallery_path, "objects": gallery.len(), "labels": labels}))?;
+    Ok(())
+}
+
+fn recognize(common: Common, gallery_path: PathBuf, source: String, policy: RuntimePolicy, pretty: bool, trace: Option<PathBuf>) -> Result<()> {
+    let mut rt = Runtime::load(&common.model)?;
+    let start = start_pose(&rt.bundle.grid, common.start)?;
+    let gallery = load_gallery(&gallery_path, &rt.bundle.id, rt.bundle.manifest.hidden, &rt.bundle.step_sizes)?;
+    if gallery.is_empty() {
+        bail!("{}: the gallery is empty; enroll objects first", gallery_path.display());
+    }
+    let clock = Instant::now();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut out = std::io::stdout().lock();
+    let mut frames = Vec::new();
+    let seen = rt.look(&source, start, Duration::from_secs_f64(common.rig_timeout), policy, &mut rng, |step, g| {
+        if pretty {
+            let moved = g.moved.map(|m| format!("after move ({:+}, {:+}) ", m.0, m.1)).unwrap_or_default();
+            let _ = writeln!(out, "glimpse {}: {moved}at elevation {} deg, azimuth {} deg ({:.1} ms network)", step + 1, g.elevation_deg, g.azimuth_deg, g.network_ms);
+        } else {
+            let _ = writeln!(out, "{}", glimpse_line(None, step, g));
+        }
+        frames.push(g.pose);
+    })?;
+    let mut scores = vec![0f32; gallery.labels().len()];
+    let threshold = rt.bundle.manifest.unknown_below;
+    let decision = gallery.classify(&seen.embedding, threshold, &mut scores)?;
+    let label = gallery.labels()[decision.class].as_str();
+    let total_ms = clock.elapsed().as_secs_f64() * 1e3;
+    if pretty {
+        let answer = if decision.known { label.to_string() } else { format!("unknown (closest: {label})") };
+        writeln!(out, "=> {answer}, confidence {:.1}% ({total_ms:.1} ms in all)", 100.0 * decision.confidence)?;
+    } else {
+        let all: serde_json::Map<String, serde_json::Value> =
+            gallery.labels().iter().zip(&scores).map(|(l, &p)| (l.to_string(), json!(p))).collect();
+        writeln!(out, "{}", json!({"event": "decision", "label": if decision.known { Some(label) } else { None }, "closest": label,
+            "confidence": decision.confidence, "known": decision.known, "scores": all, "total_ms": total_ms}))?;
+    }
+    if let Some(path) = trace {
+        draw_trace(&rt.bundle.grid, &seen, &path)?;
+        eprintln!("trace written to {}", path.display());
+    }
+    Ok(())
+}
+
+fn gallery_action(action: GalleryAction) -> Result<()> {
+    match action {
+        GalleryAction::List { model, gallery } => {
+            let bundle = ModelBundle::load(&model)?;
+            let g = load_gallery(&gallery, &bundle.id, bundle.manifest.hidden, &bundle.step_sizes)?;
+            for (c, label) in g.labels().iter().enumerate() {
+                let n = g.objects().iter().filter(|o| o.class == c).count();
+                println!("{label}\t{n}");
+            }
+        }
+        GalleryAction::Remove { model, gallery, name } => {
+            let bundle = ModelBundle::load(&model)?;
+            let mut g = load_gallery(&gallery, &bundle.id, bundle.manifest.hidden, &bundle.step_sizes)?;
+            let removed = g.remove(&name);
+            if removed == 0 {
+                bail!("{}: no label `{name}`", gallery.display());
+            }
+            if !g.is_empty() {
+                g.adapt(&bundle.step_sizes)?;
+            }
+            save_gallery(&g, &bundle.id, &gallery)?;
+            eprintln!("removed `{name}` ({removed} objects)");
+        }
+    }
+    Ok(())
+}
+
+fn eval(args: EvalArgs) -> Result<()> {
+    let mut rt = Runtime::load(&args.model)?;
+    let dataset = Arc::new(ViewGridDataset::open(&args.dataset)?);
+    if *dataset.grid() != rt.bundle.grid {
+        bail!("{}: grid {} is not the model's {}", args.dataset.display(), dataset.grid(), rt.bundle.grid);
+    }
+    let classes: Vec<usize> = match &args.split {
+        Some(path) => ClassSplit::load(path)?.class_indices(&dataset, args.part)?,
+        None => (0..dataset.classes().len()).collect(),
+    };
+    let shape = TaskShape { mode: args.mode, way: args.way, shot: args.shot, query: args.query };
+    let pool = TaskPool::new(&dataset, &classes, shape).with_context(|| args.dataset.display().to_string())?;
+    let clock = Instant::now();
+    let result = evaluate(&rt.bundle, &mut rt.engine, dataset, &pool, args.tasks, args.seed, args.policy)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&result)?);
+    } else {
+        println!(
+            "{:?} {}-way {}-shot, policy {:?}: {:.2} +- {:.2} % over {} tasks ({:.2} ms per glimpse, {:.1} s)",
+            args.mode,
+            args.way,
+            args.shot,
+            args.policy,
+            100.0 * result.accuracy,
+            100.0 * result.ci95,
+            result.tasks,
+            result.network_ms_per_glimpse,
+            clock.elapsed().as_secs_f64()
+        );
+    }
+    Ok(())
+}
+
+fn demo(model: PathBuf, sim: Option<PathBuf>, queries: u32, seed: u64) -> Result<()> {
+    let sim = match sim {
+        Some(p) => p,
+        None => std::env::current_exe()?.with_file_name("metaview-sim"),
+    };
+    if !sim.exists() {
+        bail!("{}: the simulator is not built (run `cargo build --release` first, or pass --sim)", sim.display());
+    }
+    let mut rt = Runtime::load(&model)?;
+    let grid = rt.bundle.grid;
+    let m = &rt.bundle.manifest;
+    println!("model {}: {} glimpses on a {} grid, {} moves, trained by `{}`", model.display(), m.glimpses, grid, rt.bundle.moves.len(), m.producer.run);
+    let classes = ["bottle", "chair", "lamp", "mug", "table"];
+    let timeout = Duration::from_secs(30);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let start_of = |rng: &mut ChaCha8Rng| {
+        use rand::Rng;
+        grid.pose_at(rng.random_range(0..grid.view_count())).expect("index below count")
+    };
+    let rig = |class: &str, instance: u32, start: Pose| {
+        format!("rig:'{}' rig --procedural {class}:{instance} --start {},{}", sim.display(), start.elevation, start.azimuth)
+    };
+    let describe = |g: &Glimpse| format!("({:+.0},{:.0})", g.elevation_deg, g.azimuth_deg);
+    let mut gallery = Box::new(HostGallery::new(m.hidden));
+    println!("\nenrolling one object of each class through the simulated turntable rig:");
+    for class in classes {
+        let start = start_of(&mut rng);
+        let mut path = Vec::new();
+        let seen = rt.look(&rig(class, 0, start), start, timeout, RuntimePolicy::Metaview, &mut rng, |_, g| path.push(describe(g)))?;
+        gallery.enroll(class, &seen.embedding)?;
+        println!("  {class:<7} views (elevation, azimuth) {}", path.join(" -> "));
+    }
+    gallery.adapt(&rt.bundle.step_sizes)?;
+    println!("\nrecognizing {queries} new objects of each class from random start views:");
+    let mut correct = 0;
+    let mut total = 0;
+    let mut scores = vec![0f32; classes.len()];
+    for class in classes {
+        for instance in 1..=queries {
+            let start = start_of(&mut rng);
+            let mut path = Vec::new();
+            let clock = Instant::now();
+            let seen = rt.look(&rig(class, instance, start), start, timeout, RuntimePolicy::Metaview, &mut rng, |_, g| path.push(describe(g)))?;
+            let d = gallery.classify(&seen.embedding, 0.0, &mut scores)?;
+            let answer = gallery.labels()[d.class].as_str();
+            correct += usize::from(answer == class);
+            total += 1;
+            println!(
+                "  {class:<7} #{instance}: {} => {answer} ({:.0}%) {} [{:.0} ms]",
+                path.join(" -> "),
+                100.0 * d.confidence,
+                if answer == class { "right" } else { "wrong" },
+                clock.elapsed().as_secs_f64() * 1e3
+            );
+        }
+    }
+    println!("\n{correct} of {total} recognized ({:.0}%; chance {:.0}%)", 100.0 * correct as f64 / total as f64, 100.0 / classes.len() as f64);
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Enroll { common, objects, gallery, add } => enroll(common, objects, gallery, add),
+        Command::Recognize { common, gallery, source, policy, pretty, trace } => recognize(common, gallery, source, policy, pretty, trace),
+        Command::Gallery { action } => gallery_action(action),
+        Command::Eval(args) => eval(args),
+        Command::Demo { model, sim, queries, seed } => demo(model, sim, queries, seed),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("metaview-runtime: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}

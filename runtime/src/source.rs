@@ -1,0 +1,532 @@
+//! Where views come from: one trait for every camera, so enroll, recognize and eval share a path.
+//!
+//! A source is written as text on the command line:
+//! - `grid:DIR`: a captured view grid, one image per pose named `e<E>_a<A>.<ext>` with `E` the
+//!   elevation index (0 = lowest) and `A` the azimuth index (0 = azimuth 0 degrees), `ext` one of
+//!   png, jpg, jpeg, ppm, pgm, pnm. The walk starts at the `start` pose.
+//! - `dataset:FILE#OBJECT`: an object (name or index) of a view-grid dataset, from `start`.
+//! - `rig:COMMAND`: a camera rig driver, started with `sh -c COMMAND`, speaking the rig protocol
+//!   (see [`RigSource`]).
+//! - `-`: a camera feed on stdin, a stream of encoded frames (PNG, JPEG or PNM back to back, as
+//!   `ffmpeg -f image2pipe` writes them); the first frame is taken at `start`, and before each
+//!   next frame the move to make is printed on stderr for the operator or robot.
+
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, ChildStdin, Command, Stdio};
+use std::sync::mpsc::{Receiver, RecvTimeoutError};
+use std::sync::Arc;
+use std::time::Duration;
+
+use image::DynamicImage;
+
+use crate::dataset::ViewGridDataset;
+use crate::geometry::{GridSpec, Move, Pose};
+
+/// A source that cannot deliver a view.
+#[derive(Debug, thiserror::Error)]
+#[error("{source_name}: {message}")]
+pub struct SourceError {
+    pub source_name: String,
+    pub message: String,
+}
+
+/// A camera that can be moved over the view grid.
+pub trait ViewSource {
+    /// A name for messages.
+    fn name(&self) -> String;
+    /// The first frame and the pose it was taken at.
+    fn start(&mut self) -> Result<(Pose, DynamicImage), SourceError>;
+    /// Moves by `mv` (azimuth wraps, elevation clamps), then the frame and the new pose.
+    fn step(&mut self, mv: Move) -> Result<(Pose, DynamicImage), SourceError>;
+}
+
+/// Opens the source written as `spec` (see the module documentation).
+pub fn open_source(spec: &str, grid: GridSpec, start: Pose, rig_timeout: Duration) -> Result<Box<dyn ViewSource>, SourceError> {
+    let bad = |message: String| SourceError { source_name: spec.to_string(), message };
+    if spec == "-" {
+        return Ok(Box::new(FrameStreamSource::new("stdin", Box::new(std::io::stdin().lock()), grid, start)));
+    }
+    if let Some(dir) = spec.strip_prefix("grid:") {
+        let dir = PathBuf::from(dir);
+        if !dir.is_dir() {
+            return Err(bad("not a folder".into()));
+        }
+        return Ok(Box::new(GridFolderSource { dir, grid, pose: start }));
+    }
+    if let Some(rest) = spec.strip_prefix("dataset:") {
+        let (file, object) = rest.rsplit_once('#').ok_or_else(|| bad("expected dataset:FILE#OBJECT".into()))?;
+        let dataset = ViewGridDataset::open(Path::new(file)).map_err(|e| bad(e.to_string()))?;
+        if *dataset.grid() != grid {
+            return Err(bad(format!("the dataset's grid {} is not the model's grid {grid}", dataset.grid())));
+        }
+        let index = dataset
+            .find_object(object)
+            .or_else(|| object.parse::<usize>().ok().filter(|&i| i < dataset.len()))
+            .ok_or_else(|| bad(format!("no object `{object}` (by name or index below {})", dataset.len())))?;
+        return Ok(Box::new(DatasetSource::new(Arc::new(dataset), index, start)));
+    }
+    if let Some(command) = spec.strip_prefix("rig:") {
+        return Ok(Box::new(RigSource::spawn(command, grid, rig_timeout)?));
+    }
+    Err(bad("unknown source: expected grid:DIR, dataset:FILE#OBJECT, rig:COMMAND or -".into()))
+}
+
+/// An object of a view-grid dataset.
+pub struct DatasetSource {
+    dataset: Arc<ViewGridDataset>,
+    object: usize,
+    pose: Pose,
+}
+
+impl DatasetSource {
+    pub fn new(dataset: Arc<ViewGridDataset>, object: usize, start: Pose) -> DatasetSource {
+        DatasetSource { dataset, object, pose: start }
+    }
+
+    fn frame(&self) -> DynamicImage {
+        let s = self.dataset.image_size() as u32;
+        let pixels = self.dataset.view(self.object, self.pose).to_vec();
+        DynamicImage::ImageLuma8(image::GrayImage::from_raw(s, s, pixels).expect("a dataset view is size x size"))
+    }
+}
+
+impl ViewSource for DatasetSource {
+    fn name(&self) -> String {
+        format!("{}#{}", self.dataset.path().display(), self.dataset.objects()[self.object].name)
+    }
+
+    fn start(&mut self) -> Result<(Pose, DynamicImage), SourceError> {
+        Ok((self.pose, self.frame()))
+    }
+
+    fn step(&mut self, mv: Move) -> Result<(Pose, DynamicImage), SourceError> {
+        self.pose = self.dataset.grid().apply(self.pose, mv);
+        Ok((self.pose, self.frame()))
+    }
+}
+
+/// A folder of captured views, `e<E>_a<A>.<ext>`.
+pub struct GridFolderSource {
+    dir: PathBuf,
+    grid: GridSpec,
+    pose: Pose,
+}
+
+/// File name stem of a pose's image in a grid folder.
+pub fn grid_file_stem(pose: Pose) -> String {
+    format!("e{}_a{}", pose.elevation, pose.azimuth)
+}
+
+impl GridFolderSource {
+    fn frame(&self) -> Result<(Pose, DynamicImage), SourceError> {
+        let stem = grid_file_stem(self.pose);
+        for ext in ["png", "jpg", "jpeg", "ppm", "pgm", "pnm"] {
+            let path = self.dir.join(format!("{stem}.{ext}"));
+            if path.exists() {
+                let image = image::open(&path).map_err(|e| SourceError {
+                    source_name: path.display().to_string(),
+                    message: format!("cannot decode: {e}"),
+                })?;
+                return Ok((self.pose, image));
+            }
+        }
+        Err(SourceError { source_name: self.name(), message: format!("no image {stem}.png (or .jpg, .ppm, .pgm)") })
+    }
+}
+
+impl ViewSource for GridFolderSource {
+    fn name(&self) -> String {
+        self.dir.display().to_string()
+    }
+
+    fn start(&mut self) -> Result<(Pose, DynamicImage), SourceError> {
+        self.frame()
+    }
+
+    fn step(&mut self, mv: Move) -> Result<(Pose, DynamicImage), SourceError> {
+        self.pose = self.grid.apply(self.pose, mv);
+        self.frame()
+    }
+}
+
+/// Reads one encoded frame (PNG, JPEG or binary/ASCII PNM) from a stream of frames written back
+/// to back. `Ok(None)` at a clean end of stream.
+pub fn read_encoded_frame(reader: &mut dyn BufRead) -> std::io::Result<Option<Vec<u8>>> {
+    let invalid = |m: &str| std::io::Error::new(std::io::ErrorKind::InvalidData, m.to_string());
+    if reader.fill_buf()?.is_empty() {
+        return Ok(None);
+    }
+    let mut frame = Vec::new();
+    let mut byte = [0u8; 1];
+    let take = |reader: &mut dyn BufRead, frame: &mut Vec<u8>, n: usize| -> std::io::Result<()> {
+        let start = frame.len();
+        frame.resize(start + n, 0);
+        reader.read_exact(&mut frame[start..]).map_err(|_| invalid("the stream ends inside a frame"))
+    };
+    take(reader, &mut frame, 2)?;
+    match [frame[0], frame[1]] {
+        [0x89, b'P'] => {
+            take(reader, &mut frame, 6)?;
+            loop {
+                let at = frame.len();
+                take(reader, &mut frame, 8)?;
+                let length = u32::from_be_bytes(frame[at..at + 4].try_into().expect("4 bytes")) as usize;
+                let kind = [frame[at + 4], frame[at + 5], frame[at + 6], frame[at + 7]];
+                take(reader, &mut frame, length + 4)?;
+                if &kind == b"IEND" {
+                    return Ok(Some(frame));
+                }
+            }
+        }
+        [0xFF, 0xD8] => {
+            // Marker segments carry their length; entropy-coded scan data escapes 0xFF as 0xFF 0x00
+            // (and restart markers), so the marker after a scan is found by scanning.
+            let mut pending: Option<u8> = None;
+            loop {
+                let marker = match pending.take() {
+                    Some(m) => m,
+                    None => {
+                        if read_byte(reader, &mut frame)? != 0xFF {
+                            return Err(invalid("corrupt JPEG: expected a marker"));
+                        }
+                        next_marker(reader, &mut frame)?
+                    }
+                };
+                match marker {
+                    0xD9 => return Ok(Some(frame)),
+                    0x01 | 0xD0..=0xD7 => continue,
+                    _ => {}
+                }
+                let length = u16::from_be_bytes([read_byte(reader, &mut frame)?, read_byte(reader, &mut frame)?]);
+                take(reader, &mut frame, (length as usize).saturating_sub(2))?;
+                if marker == 0xDA {
+                    loop {
+                        if read_byte(reader, &mut frame)? != 0xFF {
+                            continue;
+                        }
+                        match next_marker(reader, &mut frame)? {
+                            0x00 | 0xD0..=0xD7 => continue,
+                            m => {
+                                pending = Some(m);
+                                break;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        [b'P', kind @ b'1'..=b'6'] => {
+            // Header: magic, width, height, (maxval), each separated by whitespace or comments.
+            let fields = if matches!(kind, b'1' | b'4') { 2 } else { 3 };
+            let mut values = Vec::new();
+            let mut current = String::new();
+            while values.len() < fields {
+                reader.read_exact(&mut byte).map_err(|_| invalid("the stream ends inside a PNM header"))?;
+                frame.push(byte[0]);
+                match byte[0] {
+                    b'#' => loop {
+                        reader.read_exact(&mut byte).map_err(|_| invalid("the stream ends inside a PNM header"))?;
+                        frame.push(byte[0]);
+                        if byte[0] == b'\n' {
+                            break;
+                        }
+                    },
+                    c if c.is_ascii_whitespace() => {
+                        if !current.is_empty() {
+                            values.push(current.parse::<usize>().map_err(|_| invalid("corrupt PNM header"))?);
+                            current.clear();
+                        }
+                    }
+                    c if c.is_ascii_digit() => current.push(c as char),
+                    _ => return Err(invalid("corrupt PNM header")),
+                }
+            }
+            if !current.is_empty() {
+                return Err(invalid("corrupt PNM header"));
+            }
+            let (w, h) = (values[0], values[1]);
+            let depth = if fields == 3 && values[2] > 255 { 2 } else { 1 };
+            let body = match kind {
+                b'4' => w.div_ceil(8) * h,
+                b'5' => w * h * depth,
+                b'6' => 3 * w * h * depth,
+                _ => return Err(invalid("ASCII PNM frames cannot be delimited in a stream; use P5 or P6")),
+            };
+            if body > 1 << 28 {
+                return Err(invalid("PNM frame too large"));
+            }
+            take(reader, &mut frame, body)?;
+            Ok(Some(frame))
+        }
+        _ => Err(invalid("not a PNG, JPEG or PNM frame")),
+    }
+}
+
+fn read_byte(reader: &mut dyn BufRead, frame: &mut Vec<u8>) -> std::io::Result<u8> {
+    let mut byte = [0u8; 1];
+    reader
+        .read_exact(&mut byte)
+        .map_err(|_| std::io::Error::new(std::io::ErrorKind::InvalidData, "the stream ends inside a frame"))?;
+    frame.push(byte[0]);
+    Ok(byte[0])
+}
+
+/// The marker code after a 0xFF, skipping fill bytes.
+fn next_marker(reader: &mut dyn BufRead, frame: &mut Vec<u8>) -> std::io::Result<u8> {
+    loop {
+        let m = read_byte(reader, frame)?;
+        if m != 0xFF {
+            return Ok(m);
+        }
+    }
+}
+
+/// A stream of encoded frames (stdin); poses are tracked from the start pose.
+pub struct FrameStreamSource {
+    name: String,
+    reader: Box<dyn BufRead>,
+    grid: GridSpec,
+    pose: Pose,
+    frames: usize,
+}
+
+impl FrameStreamSource {
+    pub fn new(name: &str, reader: Box<dyn BufRead>, grid: GridSpec, start: Pose) -> FrameStreamSource {
+        FrameStreamSource { name: name.to_string(), reader, grid, pose: start, frames: 0 }
+    }
+
+    fn next_frame(&mut self) -> Result<(Pose, DynamicImage), SourceError> {
+        let number = self.frames;
+        let fail = |message: String| SourceError { source_name: format!("{} frame {number}", self.name), message };
+        let bytes = read_encoded_frame(&mut self.reader)
+            .map_err(|e| fail(e.to_string()))?
+            .ok_or_else(|| fail("the stream ended before this frame".into()))?;
+        let image = image::load_from_memory(&bytes).map_err(|e| fail(format!("cannot decode: {e}")))?;
+        self.frames += 1;
+        Ok((self.pose, image))
+    }
+}
+
+impl ViewSource for FrameStreamSource {
+    fn name(&self) -> String {
+        self.name.clone()
+    }
+
+    fn start(&mut self) -> Result<(Pose, DynamicImage), SourceError> {
+        self.next_frame()
+    }
+
+    fn step(&mut self, mv: Move) -> Result<(Pose, DynamicImage), SourceError> {
+        self.pose = self.grid.apply(self.pose, mv);
+        let (e, a) = self.grid.angles_deg(self.pose);
+        eprintln!(
+            "move the camera by ({:+}, {:+}) grid steps to elevation {e} deg, azimuth {a} deg, then send frame {}",
+            mv.d_elevation, mv.d_azimuth, self.frames
+        );
+        self.next_frame()
+    }
+}
+
+/// A camera rig driver as a child process, speaking the rig protocol (version 1) on its stdin
+/// and stdout, one request and one answer at a time:
+///
+/// - on start the driver prints `METAVIEW-RIG 1 <grid>` (e.g. `METAVIEW-RIG 1 5x6`, the grid as
+///   `elevations x azimuths`);
+/// - `CAPTURE` asks for a frame at the current pose; `MOVE <d_elevation> <d_azimuth>` moves (the
+///   driver wraps the azimuth and clamps the elevation) and asks for a frame;
+/// - the driver answers `FRAME <elevation index> <azimuth index> <byte count>`, a newline, then
+///   that many bytes of an encoded image (PNG, JPEG or PNM); or `ERROR <message>`;
+/// - `QUIT` ends the session; the driver exits.
+///
+/// A driver that dies, sends anything else, or takes longer than the timeout is an error.
+pub struct RigSource {
+    command: String,
+    child: Child,
+    stdin: Option<ChildStdin>,
+    answers: Receiver<Result<(usize, usize, Vec<u8>), String>>,
+    grid: GridSpec,
+    timeout: Duration,
+    frames: usize,
+}
+
+impl RigSource {
+    /// Starts `command` with `sh -c` and checks its greeting.
+    pub fn spawn(command: &str, grid: GridSpec, timeout: Duration) -> Result<RigSource, SourceError> {
+        let fail = |message: String| SourceError { source_name: format!("rig `{command}`"), message };
+        let mut child = Command::new("sh")
+            .arg("-c")
+            .arg(command)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .map_err(|e| fail(format!("cannot start: {e}")))?;
+        let stdout = child.stdout.take().expect("piped");
+        let stdin = child.stdin.take();
+        let (greeting_tx, greeting_rx) = std::sync::mpsc::channel();
+        let (tx, answers) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let mut reader = BufReader::new(stdout);
+            let mut line = String::new();
+            let ok = reader.read_line(&mut line).is_ok();
+            if greeting_tx.send(if ok { line.clone() } else { String::new() }).is_err() {
+                return;
+            }
+            loop {
+                let answer = read_rig_answer(&mut reader);
+                let end = answer.is_err();
+                if tx.send(answer).is_err() || end {
+                    return;
+                }
+            }
+        });
+        let mut rig = RigSource { command: command.to_string(), child, stdin, answers, grid, timeout, frames: 0 };
+        let greeting = match greeting_rx.recv_timeout(timeout) {
+            Ok(line) if line.is_empty() => return Err(fail("exited before its greeting".into())),
+            Ok(line) => line,
+            Err(RecvTimeoutError::Timeout) => return Err(fail(format!("no greeting within {timeout:?}"))),
+            Err(RecvTimeoutError::Disconnected) => return Err(fail("exited before its greeting".into())),
+        };
+        let expected = format!("METAVIEW-RIG 1 {}x{}", grid.elevation_count(), grid.azimuth_count());
+        if greeting.trim_end() != expected {
+            let _ = rig.child.kill();
+            return Err(fail(format!("greeted `{}`, expected `{expected}`", greeting.trim_end())));
+        }
+        Ok(rig)
+    }
+
+    fn request(&mut self, line: &str) -> Result<(Pose, DynamicImage), SourceError> {
+        let number = self.frames;
+        let command = self.command.clone();
+        let fail = |message: String| SourceError { source_name: format!("rig `{command}` frame {number}"), message };
+        let stdin = self.stdin.as_mut().ok_or_else(|| fail("closed".into()))?;
+        stdin.write_all(line.as_bytes()).and_then(|_| stdin.flush()).map_err(|e| fail(format!("cannot send: {e}")))?;
+        let (e, a, bytes) = match self.answers.recv_timeout(self.timeout) {
+            Ok(Ok(frame)) => frame,
+            Ok(Err(message)) => return Err(fail(message)),
+            Err(RecvTimeoutError::Timeout) => return Err(fail(format!("no answer within {:?}", self.timeout))),
+            Err(RecvTimeoutError::Disconnected) => return Err(fail("the driver exited".into())),
+        };
+        let pose = self.grid.pose(e, a).map_err(|err| fail(format!("reported pose ({e}, {a}): {err}")))?;
+        let image = image::load_from_memory(&bytes).map_err(|err| fail(format!("cannot decode the frame: {err}")))?;
+        self.frames += 1;
+        Ok((pose, image))
+    }
+}
+
+/// One answer of a rig driver: `(elevation, azimuth, encoded bytes)` or why it is not one.
+fn read_rig_answer(reader: &mut impl BufRead) -> Result<(usize, usize, Vec<u8>), String> {
+    let mut line = String::new();
+    match reader.read_line(&mut line) {
+        Ok(0) => return Err("the driver closed its output".into()),
+        Ok(_) => {}
+        Err(e) => return Err(format!("unreadable answer: {e}")),
+    }
+    let line = line.trim_end();
+    if let Some(message) = line.strip_prefix("ERROR ") {
+        return Err(format!("the driver reports: {message}"));
+    }
+    let fields: Vec<&str> = line.split(' ').collect();
+    let parsed = match fields.as_slice() {
+        ["FRAME", e, a, n] => e.parse::<usize>().ok().zip(a.parse::<usize>().ok()).zip(n.parse::<usize>().ok()),
+        _ => None,
+    };
+    let Some(((e, a), n)) = parsed else {
+        return Err(format!("garbage from the driver: `{}`", line.chars().take(80).collect::<String>()));
+    };
+    if n > 64 << 20 {
+        return Err(format!("a frame of {n} bytes"));
+    }
+    let mut bytes = vec![0; n];
+    reader.read_exact(&mut bytes).map_err(|_| "the driver stopped inside a frame".to_string())?;
+    Ok((e, a, bytes))
+}
+
+impl ViewSource for RigSource {
+    fn name(&self) -> String {
+        format!("rig `{}`", self.command)
+    }
+
+    fn start(&mut self) -> Result<(Pose, DynamicImage), SourceError> {
+        self.request("CAPTURE\n")
+    }
+
+    fn step(&mut self, mv: Move) -> Result<(Pose, DynamicImage), SourceError> {
+        self.request(&format!("MOVE {} {}\n", mv.d_elevation, mv.d_azimuth))
+    }
+}
+
+impl Drop for RigSource {
+    fn drop(&mut self) {
+        if let Some(mut stdin) = self.stdin.take() {
+            let _ = stdin.write_all(b"QUIT\n");
+        }
+        // A driver that does not leave promptly is stopped.
+        for _ in 0..20 {
+            if matches!(self.child.try_wait(), Ok(Some(_))) {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn encode(image: &DynamicImage, format: image::ImageFormat) -> Vec<u8> {
+        let mut bytes = std::io::Cursor::new(Vec::new());
+        image.write_to(&mut bytes, format).unwrap();
+        bytes.into_inner()
+    }
+
+    #[test]
+    fn splits_a_stream_of_mixed_frames() {
+        let a = DynamicImage::ImageLuma8(image::GrayImage::from_fn(17, 9, |x, y| image::Luma([(x * 13 + y * 7) as u8])));
+        let b = DynamicImage::ImageRgb8(image::RgbImage::from_fn(20, 20, |x, y| image::Rgb([x as u8 * 12, y as u8 * 9, 0xFF])));
+        let frames =
+            [encode(&a, image::ImageFormat::Png), encode(&b, image::ImageFormat::Jpeg), encode(&a, image::ImageFormat::Pnm)];
+        let stream: Vec<u8> = frames.concat();
+        let mut reader = std::io::Cursor::new(stream);
+        for f in &frames {
+            assert_eq!(read_encoded_frame(&mut reader).unwrap().as_ref(), Some(f));
+        }
+        assert!(read_encoded_frame(&mut reader).unwrap().is_none());
+        let mut truncated = std::io::Cursor::new(frames[0][..frames[0].len() - 3].to_vec());
+        assert!(read_encoded_frame(&mut truncated).is_err());
+        let mut garbage = std::io::Cursor::new(b"hello".to_vec());
+        assert!(read_encoded_frame(&mut garbage).unwrap_err().to_string().contains("not a PNG"));
+    }
+
+    #[test]
+    fn a_stream_source_names_the_bad_frame() {
+        let a = DynamicImage::ImageLuma8(image::GrayImage::new(8, 8));
+        let mut stream = encode(&a, image::ImageFormat::Png);
+        stream.extend_from_slice(b"\x89PNG\r\n\x1a\n\0\0\0\x0dIHDR garbage");
+        let grid = GridSpec::PAPER;
+        let mut source = FrameStreamSource::new("test", Box::new(std::io::Cursor::new(stream)), grid, grid.pose(2, 0).unwrap());
+        assert_eq!(source.start().unwrap().0, grid.pose(2, 0).unwrap());
+        let e = source.step(Move::new(1, -1)).unwrap_err();
+        assert!(e.to_string().contains("frame 1"), "{e}");
+    }
+
+    #[test]
+    fn rig_failures_are_errors() {
+        let grid = GridSpec::PAPER;
+        let t = Duration::from_millis(500);
+        let e = RigSource::spawn("echo hello", grid, t).err().unwrap();
+        assert!(e.to_string().contains("greeted `hello`"), "{e}");
+        let e = RigSource::spawn("sleep 5", grid, t).err().unwrap();
+        assert!(e.to_string().contains("no greeting"), "{e}");
+        let mut rig = RigSource::spawn("echo 'METAVIEW-RIG 1 5x6'; read line; echo nonsense", grid, t).unwrap();
+        assert!(rig.start().unwrap_err().to_string().contains("garbage"));
+        let mut rig = RigSource::spawn("echo 'METAVIEW-RIG 1 5x6'; read line", grid, t).unwrap();
+        assert!(rig.start().unwrap_err().to_string().contains("closed"));
+        let mut rig = RigSource::spawn("echo 'METAVIEW-RIG 1 5x6'; read line; sleep 5", grid, t).unwrap();
+        assert!(rig.start().unwrap_err().to_string().contains("no answer"));
+    }
+}
