@@ -97,8 +97,19 @@ mod tests {
         let input = b"CAPTURE\nMOVE 1 -1\nJUMP\nMOVE x 0\nMOVE 9 0\nQUIT\nCAPTURE\n".as_slice();
         let mut out = Vec::new();
         serve(&world, grid, grid.pose(2, 0).unwrap(), input, &mut out).unwrap();
-        let text = String::from_utf8_lossy(&out);
-        let headers: Vec<&str> = text.lines().filter(|l| l.starts_with("FRAME") || l.starts_with("ERROR") || l.starts_with("METAVIEW")).collect();
+        // Header lines, skipping each frame's bytes.
+        let mut headers = Vec::new();
+        let mut rest = out.as_slice();
+        while let Some(end) = rest.iter().position(|&b| b == b'\n') {
+            let line = String::from_utf8(rest[..end].to_vec()).unwrap();
+            rest = &rest[end + 1..];
+            if let Some(n) = line.strip_prefix("FRAME ").and_then(|f| f.rsplit(' ').next()) {
+                let n: usize = n.parse().unwrap();
+                assert!(image::load_from_memory(&rest[..n]).is_ok(), "a decodable frame");
+                rest = &rest[n..];
+            }
+            headers.push(line);
+        }
         assert_eq!(headers[0], "METAVIEW-RIG 1 5x6");
         assert!(headers[1].starts_with("FRAME 2 0 "));
         assert!(headers[2].starts_with("FRAME 3 5 "), "azimuth wraps: {}", headers[2]);

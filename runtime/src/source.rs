@@ -259,6 +259,36 @@ pub fn read_encoded_frame(reader: &mut dyn BufRead) -> std::io::Result<Option<Ve
             take(reader, &mut frame, body)?;
             Ok(Some(frame))
         }
+        [b'P', b'7'] => {
+            // PAM: `KEY value` header lines up to ENDHDR.
+            let (mut width, mut height, mut depth, mut maxval) = (0usize, 0usize, 0usize, 0usize);
+            loop {
+                let mut line = Vec::new();
+                while line.last() != Some(&b'\n') {
+                    line.push(read_byte(reader, &mut frame)?);
+                    if line.len() > 256 {
+                        return Err(invalid("corrupt PAM header"));
+                    }
+                }
+                let text = String::from_utf8_lossy(&line);
+                let mut words = text.split_whitespace();
+                let (key, value) = (words.next().unwrap_or(""), words.next().and_then(|v| v.parse::<usize>().ok()));
+                match (key, value) {
+                    ("ENDHDR", _) => break,
+                    ("WIDTH", Some(v)) => width = v,
+                    ("HEIGHT", Some(v)) => height = v,
+                    ("DEPTH", Some(v)) => depth = v,
+                    ("MAXVAL", Some(v)) => maxval = v,
+                    _ => {}
+                }
+            }
+            let body = width * height * depth * if maxval > 255 { 2 } else { 1 };
+            if body == 0 || body > 1 << 28 {
+                return Err(invalid("corrupt PAM header"));
+            }
+            take(reader, &mut frame, body)?;
+            Ok(Some(frame))
+        }
         _ => Err(invalid("not a PNG, JPEG or PNM frame")),
     }
 }
@@ -492,8 +522,9 @@ mod tests {
             [encode(&a, image::ImageFormat::Png), encode(&b, image::ImageFormat::Jpeg), encode(&a, image::ImageFormat::Pnm)];
         let stream: Vec<u8> = frames.concat();
         let mut reader = std::io::Cursor::new(stream);
-        for f in &frames {
-            assert_eq!(read_encoded_frame(&mut reader).unwrap().as_ref(), Some(f));
+        for (i, f) in frames.iter().enumerate() {
+            let got = read_encoded_frame(&mut reader).unwrap_or_else(|e| panic!("frame {i}: {e} {:?}", &f[..12]));
+            assert_eq!(got.as_ref(), Some(f), "frame {i}");
         }
         assert!(read_encoded_frame(&mut reader).unwrap().is_none());
         let mut truncated = std::io::Cursor::new(frames[0][..frames[0].len() - 3].to_vec());

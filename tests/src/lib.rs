@@ -32,3 +32,36 @@ pub fn procedural_dataset(dir: &std::path::Path, instances: u32) -> PathBuf {
     rendered.dataset.write(&path).expect("the test folder is writable");
     path
 }
+
+/// The meta-train, meta-validation and meta-test classes of [`infomr_slice`].
+pub const SLICE_TRAIN: [&str; 8] = ["Bird", "Bottle", "Cup", "Door", "Knife", "Mug", "Spoon", "Sword"];
+pub const SLICE_VAL: [&str; 3] = ["Glasses", "Guitar", "Bicycle"];
+pub const SLICE_TEST: [&str; 3] = ["Hat", "Fish", "Chess"];
+
+/// Renders a 14-class slice of the real INFOMR meshes under `data` (16 x 16, PCA-aligned, the
+/// paper's grid) into `dir/slice.safetensors` and writes its class split as `dir/split.json`.
+/// Returns both paths.
+pub fn infomr_slice(data: &std::path::Path, dir: &std::path::Path) -> (PathBuf, PathBuf) {
+    use metaview_firmware_sim::catalog::{render_catalog, BulkRender, Catalog};
+    let mut catalog = Catalog::scan(&data.join("infomr")).expect("the INFOMR meshes scan");
+    let names = |n: &[&str]| n.iter().map(|s| s.to_string()).collect::<Vec<String>>();
+    let keep: Vec<String> = [names(&SLICE_TRAIN), names(&SLICE_VAL), names(&SLICE_TEST)].concat();
+    catalog.retain_classes(&keep);
+    let settings = BulkRender {
+        grid: metaview_runtime::GridSpec::PAPER,
+        options: metaview_firmware_sim::render::RenderOptions { size: 16, supersample: 2, ..Default::default() },
+        alignment: metaview_firmware_sim::mesh::Alignment::Pca,
+        skip_invalid: false,
+    };
+    let dataset = dir.join("slice.safetensors");
+    render_catalog(&catalog, &settings, &|| {}).expect("the slice renders").dataset.write(&dataset).expect("writable");
+    let split = metaview_runtime::split::ClassSplit {
+        meta_train: names(&SLICE_TRAIN),
+        meta_val: names(&SLICE_VAL),
+        meta_test: names(&SLICE_TEST),
+        seed: None,
+    };
+    let split_path = dir.join("split.json");
+    split.save(&split_path).expect("writable");
+    (dataset, split_path)
+}

@@ -4,12 +4,8 @@
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Tensor};
-use metaview_firmware_sim::catalog::{render_catalog, BulkRender, Catalog};
-use metaview_firmware_sim::mesh::Alignment;
-use metaview_firmware_sim::render::RenderOptions;
 use metaview_runtime::dataset::ViewGridDataset;
 use metaview_runtime::split::SplitPart;
-use metaview_runtime::GridSpec;
 use metaview_trainer::config::TrainConfig;
 use metaview_trainer::learner::Learner;
 use metaview_trainer::episode::move_rng;
@@ -162,28 +158,8 @@ fn resume_repeats_an_uninterrupted_run() {
 fn short_run_on_real_meshes_beats_chance() {
     let Some(data) = metaview_tests::shared_data() else { return };
     let dir = tempfile::tempdir().unwrap();
-    let mut catalog = Catalog::scan(&data.join("infomr")).unwrap();
-    let train = ["Bird", "Bottle", "Cup", "Door", "Knife", "Mug", "Spoon", "Sword"];
-    let val = ["Glasses", "Guitar", "Bicycle"];
-    let test = ["Hat", "Fish", "Chess"];
-    let keep: Vec<String> = train.iter().chain(&val).chain(&test).map(|s| s.to_string()).collect();
-    catalog.retain_classes(&keep);
-    let settings = BulkRender {
-        grid: GridSpec::PAPER,
-        options: RenderOptions { size: 16, supersample: 2, ..RenderOptions::default() },
-        alignment: Alignment::Pca,
-        skip_invalid: false,
-    };
-    let dataset = dir.path().join("slice.safetensors");
-    render_catalog(&catalog, &settings, &|| {}).unwrap().dataset.write(&dataset).unwrap();
-    let split = metaview_runtime::split::ClassSplit {
-        meta_train: train.map(String::from).to_vec(),
-        meta_val: val.map(String::from).to_vec(),
-        meta_test: test.map(String::from).to_vec(),
-        seed: None,
-    };
-    split.save(&dir.path().join("split.json")).unwrap();
-    let split_set = format!("data.split={}", dir.path().join("split.json").display());
+    let (dataset, split) = metaview_tests::infomr_slice(&data, dir.path());
+    let split_set = format!("data.split={}", split.display());
     let config = tiny_config(
         &dataset,
         &[

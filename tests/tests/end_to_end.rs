@@ -1,0 +1,247 @@
+//! The whole product on real meshes: train a tiny model, export and verify it, enroll through the
+//! simulated rig (`metaview-sim rig`, a child process), recognize; and the runtime's accuracy on
+//! the same tasks as the trainer's evaluation.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::{Arc, OnceLock};
+use std::time::Duration;
+
+use metaview_export::{export_run, ExportOptions};
+use metaview_runtime::dataset::ViewGridDataset;
+use metaview_runtime::engine::TractEngine;
+use metaview_runtime::episode::TaskPool;
+use metaview_runtime::gallery_file::{load_gallery, save_gallery, HostGallery};
+use metaview_runtime::model::ModelBundle;
+use metaview_runtime::recognizer::{evaluate as runtime_evaluate, observe, RuntimePolicy};
+use metaview_runtime::source::{DatasetSource, RigSource};
+use metaview_runtime::split::{ClassSplit, SplitPart};
+use metaview_trainer::config::TrainConfig;
+use metaview_trainer::model::MovePolicy;
+use metaview_trainer::run::{self, evaluate as trainer_evaluate, TaskData, TrainedRun};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+struct Fixture {
+    _dir: tempfile::TempDir,
+    dataset: PathBuf,
+    split: PathBuf,
+    run: PathBuf,
+    model: PathBuf,
+}
+
+/// Renders the INFOMR slice, trains a tiny model on it (seconds) and exports it; once per test
+/// binary. `None` without the real data.
+fn fixture() -> Option<&'static Fixture> {
+    static FIXTURE: OnceLock<Option<Fixture>> = OnceLock::new();
+    FIXTURE
+        .get_or_init(|| {
+            let data = metaview_tests::shared_data()?;
+            let dir = tempfile::tempdir().unwrap();
+            let (dataset, split) = metaview_tests::infomr_slice(&data, dir.path());
+            let sets: Vec<String> = [
+                format!("data.dataset={}", dataset.display()),
+                format!("data.split={}", split.display()),
+                "data.task.way=3".into(),
+                "data.task.query=3".into(),
+                "model.filters=8".into(),
+                "model.hidden=32".into(),
+                "model.move_embedding=4".into(),
+                "model.fusion=16".into(),
+                "optim.tasks=120".into(),
+                "optim.validate_every=60".into(),
+                "optim.validation_tasks=8".into(),
+                "optim.learning_rate=0.003".into(),
+            ]
+            .into();
+            let config = TrainConfig::load(None, &sets).unwrap();
+            let run = dir.path().join("run");
+            run::start(config, &run, false).unwrap();
+            let model = dir.path().join("model");
+            let options = ExportOptions {
+                run: run.clone(),
+                out: model.clone(),
+                dataset: None,
+                samples: 64,
+                tolerance: 1e-4,
+                unknown_below: 0.0,
+                command: "end-to-end test".into(),
+            };
+            let manifest = export_run(&options).unwrap();
+            assert!(manifest.verification.max_abs_diff_tract <= 1e-4);
+            assert!(manifest.verification.max_abs_diff_candle_onnx <= 1e-4);
+            Some(Fixture { _dir: dir, dataset, split, run, model })
+        })
+        .as_ref()
+}
+
+/// A binary of this workspace, built beside the test binary (`target/<profile>/`).
+fn workspace_binary(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().unwrap();
+    let dir = exe.parent().and_then(Path::parent).unwrap();
+    let path = dir.join(name);
+    if !path.exists() {
+        let package = if name == "metaview-sim" { "metaview-firmware-sim" } else { "metaview-runtime" };
+        let status = Command::new(env!("CARGO"))
+            .args(["build", "-p", package, "--bin", name])
+            .status()
+            .expect("cargo runs");
+        assert!(status.success(), "building {name}");
+    }
+    path
+}
+
+#[test]
+fn enroll_and_recognize_through_the_simulated_rig() {
+    let Some(f) = fixture() else { return };
+    let bundle = ModelBundle::load(&f.model).unwrap();
+    let mut engine = TractEngine::new(&bundle).unwrap();
+    let dataset = Arc::new(ViewGridDataset::open(&f.dataset).unwrap());
+    let sim = workspace_binary("metaview-sim");
+    let split = ClassSplit::load(&f.split).unwrap();
+    let test_classes = split.class_indices(&dataset, SplitPart::MetaTest).unwrap();
+    let grid = bundle.grid;
+    let start = grid.pose(1, 3).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let rig_for = |object: usize| {
+        let command = format!(
+            "'{}' rig --dataset '{}#{}' --start 1,3",
+            sim.display(),
+            f.dataset.display(),
+            dataset.objects()[object].name
+        );
+        RigSource::spawn(&command, grid, Duration::from_secs(20)).unwrap()
+    };
+
+    let mut gallery = Box::new(HostGallery::new(bundle.manifest.hidden));
+    for &class in &test_classes {
+        let object = dataset.objects_of_class(class)[0];
+        let mut rig = rig_for(object);
+        let through_rig = observe(&bundle, &mut engine, &mut rig, RuntimePolicy::Metaview, &mut rng, |_| {}).unwrap();
+        // The rig's PNG frames are the dataset's views: the same walk and the same embedding.
+        let mut direct = DatasetSource::new(dataset.clone(), object, start);
+        let reference = observe(&bundle, &mut engine, &mut direct, RuntimePolicy::Metaview, &mut rng, |_| {}).unwrap();
+        assert_eq!(through_rig.embedding, reference.embedding);
+        assert_eq!(through_rig.glimpses.len(), bundle.manifest.glimpses);
+        let mut poses: Vec<_> = through_rig.glimpses.iter().map(|g| g.pose).collect();
+        assert_eq!(poses[0], (1, 3), "the rig reports its start pose");
+        poses.dedup();
+        assert_eq!(poses.len(), bundle.manifest.glimpses, "greedy moves never revisit a view");
+        gallery.enroll(&dataset.classes()[class], &through_rig.embedding).unwrap();
+    }
+    gallery.adapt(&bundle.step_sizes).unwrap();
+
+    // The gallery survives the file round trip, and refuses another model.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("gallery.safetensors");
+    save_gallery(&gallery, &bundle.id, &path).unwrap();
+    let loaded = load_gallery(&path, &bundle.id, bundle.manifest.hidden, &bundle.step_sizes).unwrap();
+    assert_eq!(loaded.labels(), gallery.labels());
+    assert!(load_gallery(&path, "another model", bundle.manifest.hidden, &bundle.step_sizes).is_err());
+
+    // Recognize other objects of the enrolled classes through the rig.
+    let mut scores = vec![0f32; gallery.labels().len()];
+    for &class in &test_classes {
+        let object = dataset.objects_of_class(class)[1];
+        let mut rig = rig_for(object);
+        let seen = observe(&bundle, &mut engine, &mut rig, RuntimePolicy::Metaview, &mut rng, |_| {}).unwrap();
+        let d = loaded.classify(&seen.embedding, 0.0, &mut scores).unwrap();
+        assert!(d.class < test_classes.len() && (0.0..=1.0).contains(&d.confidence));
+        assert!((scores.iter().sum::<f32>() - 1.0).abs() < 1e-4);
+    }
+}
+
+#[test]
+fn the_runtime_binary_enrolls_and_recognizes_through_the_rig() {
+    let Some(f) = fixture() else { return };
+    let runtime = workspace_binary("metaview-runtime");
+    let sim = workspace_binary("metaview-sim");
+    let dataset = ViewGridDataset::open(&f.dataset).unwrap();
+    let object = |class: &str, k: usize| {
+        let c = dataset.class_index(class).unwrap();
+        dataset.objects()[dataset.objects_of_class(c)[k]].name.clone()
+    };
+    let rig = |name: &str| format!("rig:'{}' rig --dataset '{}#{name}'", sim.display(), f.dataset.display());
+    let dir = tempfile::tempdir().unwrap();
+    let gallery = dir.path().join("gallery.safetensors");
+    let mut enroll = Command::new(&runtime);
+    enroll.args(["enroll", "--model"]).arg(&f.model).arg("--gallery").arg(&gallery);
+    for class in ["Hat", "Fish"] {
+        enroll.arg("--object").arg(format!("{class}={}", rig(&object(class, 0))));
+    }
+    let out = enroll.output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let lines: Vec<serde_json::Value> =
+        String::from_utf8_lossy(&out.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.iter().filter(|l| l["event"] == "glimpse").count(), 6, "3 glimpses per object");
+    assert_eq!(lines.last().unwrap()["labels"], serde_json::json!(["Hat", "Fish"]));
+
+    let before = std::fs::read(&gallery).unwrap();
+    let add = Command::new(&runtime)
+        .args(["enroll", "--add", "--model"])
+        .arg(&f.model)
+        .arg("--gallery")
+        .arg(&gallery)
+        .arg("--object")
+        .arg("Chess=rig:sh -c 'echo METAVIEW-RIG 1 5x6; read line; echo garbage'")
+        .output()
+        .unwrap();
+    assert_eq!(add.status.code(), Some(2), "a rig sending garbage is an error");
+    assert!(String::from_utf8_lossy(&add.stderr).contains("garbage"));
+    assert_eq!(std::fs::read(&gallery).unwrap(), before, "a failed enrollment leaves the gallery alone");
+
+    let trace = dir.path().join("trace.png");
+    let out = Command::new(&runtime)
+        .args(["recognize", "--model"])
+        .arg(&f.model)
+        .arg("--gallery")
+        .arg(&gallery)
+        .arg("--source")
+        .arg(rig(&object("Fish", 1)))
+        .arg("--trace")
+        .arg(&trace)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let last: serde_json::Value =
+        serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().last().unwrap()).unwrap();
+    assert_eq!(last["event"], "decision");
+    assert!(["Hat", "Fish"].contains(&last["closest"].as_str().unwrap()));
+    assert!(image::open(&trace).is_ok(), "the trace is a picture");
+
+    // Truncated gallery: a clear error, exit 2.
+    std::fs::write(&gallery, &before[..before.len() / 2]).unwrap();
+    let out = Command::new(&runtime)
+        .args(["gallery", "list", "--model"])
+        .arg(&f.model)
+        .arg("--gallery")
+        .arg(&gallery)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("gallery.safetensors"));
+}
+
+#[test]
+fn runtime_accuracy_equals_the_trainers_on_the_same_tasks() {
+    let Some(f) = fixture() else { return };
+    let config = TrainConfig::load(Some(&f.run.join("config.toml")), &[]).unwrap();
+    let data = TaskData::open(&config).unwrap();
+    let trained = TrainedRun::load(&f.run, &data.dataset).unwrap();
+    let pool: TaskPool = data.pool(SplitPart::MetaTest, config.data.task).unwrap();
+    let (tasks, seed) = (200, 11);
+    let glimpses = config.model.glimpses;
+    let reference =
+        trainer_evaluate(&trained.learner, &data.dataset, &pool, tasks, seed, glimpses, MovePolicy::Greedy, true).unwrap();
+    let bundle = ModelBundle::load(&f.model).unwrap();
+    let mut engine = TractEngine::new(&bundle).unwrap();
+    let dataset = Arc::new(ViewGridDataset::open(&f.dataset).unwrap());
+    let runtime = runtime_evaluate(&bundle, &mut engine, dataset, &pool, tasks, seed, RuntimePolicy::Metaview).unwrap();
+    assert_eq!(runtime.tasks, 200);
+    assert!(
+        (runtime.accuracy - reference.accuracy).abs() <= 0.01,
+        "runtime {:.4} vs trainer {:.4} over {tasks} tasks",
+        runtime.accuracy,
+        reference.accuracy
+    );
+}
