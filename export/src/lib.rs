@@ -10,7 +10,7 @@
 pub mod onnx;
 
 use std::collections::{BTreeMap, HashMap};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor};
@@ -46,11 +46,15 @@ pub struct ExportOptions {
     pub command: String,
 }
 
-/// Differences found by the verification.
+/// Differences found by the verification, and the time per glimpse step (microseconds, mean)
+/// of each implementation in the same run.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Differences {
     pub tract: f32,
     pub candle_onnx: f32,
+    pub candle_us: f64,
+    pub tract_us: f64,
+    pub candle_onnx_us: f64,
 }
 
 fn revision() -> String {
@@ -67,8 +71,9 @@ fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(if a.len() == b.len() { 0.0 } else { f32::INFINITY }, f32::max)
 }
 
-/// Exports `options.run` into `options.out` and returns the manifest written.
-pub fn export_run(options: &ExportOptions) -> Result<Manifest> {
+/// Exports `options.run` into `options.out` and returns the manifest written, with the
+/// verification's figures.
+pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
     let config_path = options.run.join("config.toml");
     let run_config = std::fs::read_to_string(&config_path).with_context(|| format!("{}: cannot read", config_path.display()))?;
     let dataset_path = match &options.dataset {
@@ -152,7 +157,7 @@ pub fn export_run(options: &ExportOptions) -> Result<Manifest> {
     write(ADAPTATION_FILE, &adaptation)?;
     write(MANIFEST_FILE, (serde_json::to_string_pretty(&manifest)? + "\n").as_bytes())?;
     ModelBundle::load(&options.out)?;
-    Ok(manifest)
+    Ok((manifest, differences))
 }
 
 /// Runs `samples` glimpse steps (real views of `dataset`, random states and previous moves,
@@ -166,7 +171,8 @@ pub fn verify(trained: &TrainedRun, dataset: &ViewGridDataset, bundle: &ModelBun
     std::fs::write(onnx_path.path(), &bundle.perception)?;
     let candle_graph = candle_onnx::read_file(onnx_path.path())?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut worst = Differences { tract: 0.0, candle_onnx: 0.0 };
+    let mut worst = Differences { tract: 0.0, candle_onnx: 0.0, candle_us: 0.0, tract_us: 0.0, candle_onnx_us: 0.0 };
+    let micros = |clock: std::time::Instant| clock.elapsed().as_secs_f64() * 1e6 / samples as f64;
     let device = Device::Cpu;
     for _ in 0..samples {
         let object = rng.random_range(0..dataset.len());
@@ -179,12 +185,16 @@ pub fn verify(trained: &TrainedRun, dataset: &ViewGridDataset, bundle: &ModelBun
         let view_t = Tensor::from_vec(view.clone(), (1, 1, s, s), &device)?;
         let move_t = Tensor::from_vec(one_hot, (1, m), &device)?;
         let state_t = Tensor::from_vec(state.clone(), (1, h), &device)?;
+        let clock = std::time::Instant::now();
         let (next, logits) = net.step(&view_t, &move_t, &state_t, false)?;
+        worst.candle_us += micros(clock);
         let reference: Vec<f32> = [next.flatten_all()?.to_vec1::<f32>()?, logits.flatten_all()?.to_vec1::<f32>()?].concat();
 
         let mut tract_state = state.clone();
         let mut tract_logits = vec![0f32; m];
+        let clock = std::time::Instant::now();
         engine.step(&view, previous, &mut tract_state, &mut tract_logits)?;
+        worst.tract_us += micros(clock);
         worst.tract = worst.tract.max(max_abs_diff(&[tract_state, tract_logits].concat(), &reference));
 
         let inputs = HashMap::from([
@@ -192,7 +202,9 @@ pub fn verify(trained: &TrainedRun, dataset: &ViewGridDataset, bundle: &ModelBun
             (INPUT_PREVIOUS_MOVE.to_string(), move_t),
             (INPUT_STATE.to_string(), state_t),
         ]);
+        let clock = std::time::Instant::now();
         let outputs = candle_onnx::simple_eval(&candle_graph, inputs)?;
+        worst.candle_onnx_us += micros(clock);
         let get = |name: &str| -> Result<Vec<f32>> {
             Ok(outputs.get(name).with_context(|| format!("candle-onnx gave no `{name}`"))?.flatten_all()?.to_vec1::<f32>()?)
         };
@@ -200,9 +212,4 @@ pub fn verify(trained: &TrainedRun, dataset: &ViewGridDataset, bundle: &ModelBun
         worst.candle_onnx = worst.candle_onnx.max(max_abs_diff(&onnx_values, &reference));
     }
     Ok(worst)
-}
-
-/// The manifest of the model folder at `dir`, for reports.
-pub fn read_manifest(dir: &Path) -> Result<Manifest> {
-    Ok(ModelBundle::load(dir)?.manifest)
 }

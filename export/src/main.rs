@@ -48,7 +48,7 @@ fn main() -> ExitCode {
         command,
     };
     match export_run(&options) {
-        Ok(manifest) => {
+        Ok((manifest, d)) => {
             let v = &manifest.verification;
             println!(
                 "{}: verified on {} glimpse steps: max abs diff tract {:.2e}, candle-onnx {:.2e} (tolerance {:.0e})",
@@ -57,6 +57,13 @@ fn main() -> ExitCode {
                 v.max_abs_diff_tract,
                 v.max_abs_diff_candle_onnx,
                 v.tolerance
+            );
+            eprintln!(
+                "glimpse step, batch 1, same run: candle {:.0} us, tract {:.0} us ({:.2}x candle), candle-onnx {:.0} us",
+                d.candle_us,
+                d.tract_us,
+                d.candle_us / d.tract_us,
+                d.candle_onnx_us
             );
             ExitCode::SUCCESS
         }

@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use metaview_runtime::dataset::ViewGridDataset;
-use metaview_runtime::engine::TractEngine;
+use metaview_runtime::engine::{PerceptionEngine, TractEngine};
 use metaview_runtime::episode::{TaskMode, TaskPool, TaskShape};
 use metaview_runtime::gallery_file::{load_gallery, save_gallery, HostGallery};
 use metaview_runtime::model::ModelBundle;
@@ -89,6 +89,15 @@ enum Command {
     /// Run whole enroll/recognize episodes on a dataset's tasks and print the accuracy with a 95%
     /// confidence interval.
     Eval(EvalArgs),
+    /// Measure the runtime's parts on this machine (median of repetitions): frame conversion, one
+    /// glimpse of the network, the adaptation step, the decision.
+    Bench {
+        #[arg(long, default_value = "models/default")]
+        model: PathBuf,
+        /// Repetitions per measurement.
+        #[arg(long, default_value_t = 200)]
+        repeat: usize,
+    },
     /// Enroll procedural objects through the simulated rig (`metaview-sim rig`) and recognize
     /// new objects of their classes, printing what happens.
     Demo {
@@ -389,6 +398,72 @@ fn demo(model: PathBuf, sim: Option<PathBuf>, queries: u32, seed: u64) -> Result
     Ok(())
 }
 
+/// Median wall time of `f` over `repeat` runs, microseconds.
+fn median_us(repeat: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+    let mut times = Vec::with_capacity(repeat);
+    for _ in 0..repeat.max(1) {
+        let clock = Instant::now();
+        f()?;
+        times.push(clock.elapsed().as_secs_f64() * 1e6);
+    }
+    times.sort_by(f64::total_cmp);
+    Ok(times[times.len() / 2])
+}
+
+fn bench(model: PathBuf, repeat: usize) -> Result<()> {
+    use rand::Rng;
+    let mut rt = Runtime::load(&model)?;
+    let (h, m, s) = (rt.bundle.manifest.hidden, rt.bundle.moves.len(), rt.bundle.manifest.image.size);
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let frame = image::RgbImage::from_fn(640, 480, |x, y| image::Rgb([(x % 256) as u8, (y % 256) as u8, ((x + y) % 256) as u8]));
+    let mut png = std::io::Cursor::new(Vec::new());
+    image::DynamicImage::ImageRgb8(frame.clone()).write_to(&mut png, image::ImageFormat::Png)?;
+    let mut jpeg = std::io::Cursor::new(Vec::new());
+    image::DynamicImage::ImageRgb8(frame).write_to(&mut jpeg, image::ImageFormat::Jpeg)?;
+    let size = s as u32;
+    let decode_png = median_us(repeat, || {
+        std::hint::black_box(metaview_runtime::view::to_view(&image::load_from_memory(png.get_ref())?, size));
+        Ok(())
+    })?;
+    let decode_jpeg = median_us(repeat, || {
+        std::hint::black_box(metaview_runtime::view::to_view(&image::load_from_memory(jpeg.get_ref())?, size));
+        Ok(())
+    })?;
+    let view: Vec<f32> = (0..s * s).map(|_| rng.random_range(0.0..1.0)).collect();
+    let mut state = vec![0f32; h];
+    let mut logits = vec![0f32; m];
+    let glimpse = median_us(repeat, || {
+        state.fill(0.1);
+        Ok(rt.engine.step(&view, 3, &mut state, &mut logits)?)
+    })?;
+    let mut rows = vec![
+        ("frame 640x480 PNG -> view (decode, gray, crop, resize)".to_string(), decode_png),
+        ("frame 640x480 JPEG -> view".to_string(), decode_jpeg),
+        ("one glimpse of the network (tract, batch 1)".to_string(), glimpse),
+    ];
+    for (way, shot) in [(5, 1), (5, 5), (20, 5)] {
+        let embeddings: Vec<Vec<f32>> = (0..way * shot).map(|_| (0..h).map(|_| rng.random_range(-1.0..1.0)).collect()).collect();
+        let mut gallery = Box::new(HostGallery::new(h));
+        for (i, e) in embeddings.iter().enumerate() {
+            gallery.enroll(&format!("class {}", i % way), e)?;
+        }
+        let adapt = median_us(repeat, || Ok(gallery.adapt(&rt.bundle.step_sizes)?))?;
+        let mut scores = vec![0f32; way];
+        let decide = median_us(repeat, || {
+            gallery.classify(&embeddings[0], 0.0, &mut scores)?;
+            Ok(())
+        })?;
+        rows.push((format!("adaptation step, {way}-way {shot}-shot ({} steps)", rt.bundle.step_sizes.len()), adapt));
+        rows.push((format!("decision, {way} labels"), decide));
+    }
+    println!("| measurement | median (us) |");
+    println!("|---|---:|");
+    for (name, us) in rows {
+        println!("| {name} | {us:.1} |");
+    }
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
@@ -397,6 +472,7 @@ fn main() -> ExitCode {
         Command::Gallery { action } => gallery_action(action),
         Command::Eval(args) => eval(args),
         Command::Demo { model, sim, queries, seed } => demo(model, sim, queries, seed),
+        Command::Bench { model, repeat } => bench(model, repeat),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -67,7 +67,7 @@ fn fixture() -> Option<&'static Fixture> {
                 unknown_below: 0.0,
                 command: "end-to-end test".into(),
             };
-            let manifest = export_run(&options).unwrap();
+            let (manifest, _) = export_run(&options).unwrap();
             assert!(manifest.verification.max_abs_diff_tract <= 1e-4);
             assert!(manifest.verification.max_abs_diff_candle_onnx <= 1e-4);
             Some(Fixture { _dir: dir, dataset, split, run, model })
@@ -238,6 +238,7 @@ fn runtime_accuracy_equals_the_trainers_on_the_same_tasks() {
     let dataset = Arc::new(ViewGridDataset::open(&f.dataset).unwrap());
     let runtime = runtime_evaluate(&bundle, &mut engine, dataset, &pool, tasks, seed, RuntimePolicy::Metaview).unwrap();
     assert_eq!(runtime.tasks, 200);
+    eprintln!("runtime {:.4} vs trainer {:.4} over {tasks} tasks", runtime.accuracy, reference.accuracy);
     assert!(
         (runtime.accuracy - reference.accuracy).abs() <= 0.01,
         "runtime {:.4} vs trainer {:.4} over {tasks} tasks",
