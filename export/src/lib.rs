@@ -75,7 +75,8 @@ fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
 /// verification's figures.
 pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
     let config_path = options.run.join("config.toml");
-    let run_config = std::fs::read_to_string(&config_path).with_context(|| format!("{}: cannot read", config_path.display()))?;
+    let run_config =
+        std::fs::read_to_string(&config_path).with_context(|| format!("{}: cannot read", config_path.display()))?;
     let dataset_path = match &options.dataset {
         Some(p) => p.clone(),
         None => metaview_trainer::config::TrainConfig::load(Some(&config_path), &[])?.data.dataset,
@@ -163,7 +164,13 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
 /// Runs `samples` glimpse steps (real views of `dataset`, random states and previous moves,
 /// stream `seed`) through the candle network, tract and candle-onnx, and returns the largest
 /// differences against candle.
-pub fn verify(trained: &TrainedRun, dataset: &ViewGridDataset, bundle: &ModelBundle, samples: usize, seed: u64) -> Result<Differences> {
+pub fn verify(
+    trained: &TrainedRun,
+    dataset: &ViewGridDataset,
+    bundle: &ModelBundle,
+    samples: usize,
+    seed: u64,
+) -> Result<Differences> {
     let net = &trained.learner.net;
     let (s, m, h) = (net.image_size, net.moves.len(), net.config.hidden);
     let mut engine = TractEngine::new(bundle)?;
@@ -188,7 +195,8 @@ pub fn verify(trained: &TrainedRun, dataset: &ViewGridDataset, bundle: &ModelBun
         let clock = std::time::Instant::now();
         let (next, logits) = net.step(&view_t, &move_t, &state_t, false)?;
         worst.candle_us += micros(clock);
-        let reference: Vec<f32> = [next.flatten_all()?.to_vec1::<f32>()?, logits.flatten_all()?.to_vec1::<f32>()?].concat();
+        let reference: Vec<f32> =
+            [next.flatten_all()?.to_vec1::<f32>()?, logits.flatten_all()?.to_vec1::<f32>()?].concat();
 
         let mut tract_state = state.clone();
         let mut tract_logits = vec![0f32; m];
@@ -206,7 +214,11 @@ pub fn verify(trained: &TrainedRun, dataset: &ViewGridDataset, bundle: &ModelBun
         let outputs = candle_onnx::simple_eval(&candle_graph, inputs)?;
         worst.candle_onnx_us += micros(clock);
         let get = |name: &str| -> Result<Vec<f32>> {
-            Ok(outputs.get(name).with_context(|| format!("candle-onnx gave no `{name}`"))?.flatten_all()?.to_vec1::<f32>()?)
+            Ok(outputs
+                .get(name)
+                .with_context(|| format!("candle-onnx gave no `{name}`"))?
+                .flatten_all()?
+                .to_vec1::<f32>()?)
         };
         let onnx_values = [get(OUTPUT_STATE)?, get(OUTPUT_POLICY)?].concat();
         worst.candle_onnx = worst.candle_onnx.max(max_abs_diff(&onnx_values, &reference));

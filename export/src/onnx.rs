@@ -49,7 +49,12 @@ fn value_info(name: &str, dims: &[usize]) -> ValueInfoProto {
 }
 
 fn ints(name: &str, values: &[i64]) -> AttributeProto {
-    AttributeProto { name: name.into(), r#type: AttributeType::Ints as i32, ints: values.to_vec(), ..Default::default() }
+    AttributeProto {
+        name: name.into(),
+        r#type: AttributeType::Ints as i32,
+        ints: values.to_vec(),
+        ..Default::default()
+    }
 }
 
 fn int(name: &str, value: i64) -> AttributeProto {
@@ -116,7 +121,11 @@ pub fn perception_graph(net: &MetaViewNet, producer_version: &str) -> candle_cor
     let s = net.image_size;
     let (m, h) = (net.moves.len(), net.config.hidden);
     let mut g = GraphBuilder { graph: GraphProto { name: "metaview_perception".into(), ..Default::default() } };
-    g.graph.input = vec![value_info(INPUT_VIEW, &[1, 1, s, s]), value_info(INPUT_PREVIOUS_MOVE, &[1, m]), value_info(INPUT_STATE, &[1, h])];
+    g.graph.input = vec![
+        value_info(INPUT_VIEW, &[1, 1, s, s]),
+        value_info(INPUT_PREVIOUS_MOVE, &[1, m]),
+        value_info(INPUT_STATE, &[1, h]),
+    ];
     g.graph.output = vec![value_info(OUTPUT_STATE, &[1, h]), value_info(OUTPUT_POLICY, &[1, m])];
 
     let mut x = INPUT_VIEW.to_string();
@@ -154,7 +163,10 @@ pub fn perception_graph(net: &MetaViewNet, producer_version: &str) -> candle_cor
     let gi = g.linear(&fused, &net.gru.input, "gru.input")?;
     let gh = g.linear(INPUT_STATE, &net.gru.hidden, "gru.hidden")?;
     let gate = |gate: &str, k: usize, g: &mut GraphBuilder| {
-        (g.columns(&gi, k * h, h, &format!("gru.input.{gate}")), g.columns(&gh, k * h, h, &format!("gru.hidden.{gate}")))
+        (
+            g.columns(&gi, k * h, h, &format!("gru.input.{gate}")),
+            g.columns(&gh, k * h, h, &format!("gru.hidden.{gate}")),
+        )
     };
     let (ir, hr) = gate("r", 0, &mut g);
     let (iz, hz) = gate("z", 1, &mut g);

@@ -223,15 +223,15 @@ fn rig(args: RigArgs) -> Result<()> {
         (prepare(crate::mesh::load_mesh(path)?, &path.display().to_string())?, args.grid)
     } else if let Some(spec) = &args.procedural {
         let (class, instance) = spec.split_once(':').unwrap_or((spec, "0"));
-        let index = crate::procedural::PROCEDURAL_CLASSES
-            .iter()
-            .position(|c| *c == class)
-            .with_context(|| format!("--procedural `{spec}`: classes are {:?}", crate::procedural::PROCEDURAL_CLASSES))?;
+        let index = crate::procedural::PROCEDURAL_CLASSES.iter().position(|c| *c == class).with_context(|| {
+            format!("--procedural `{spec}`: classes are {:?}", crate::procedural::PROCEDURAL_CLASSES)
+        })?;
         let instance: u32 = instance.parse().with_context(|| format!("--procedural `{spec}`: bad instance number"))?;
         (prepare(crate::procedural::procedural_object(index, instance), spec)?, args.grid)
     } else {
         let spec = args.dataset.as_deref().expect("clap requires one world");
-        let (file, object) = spec.rsplit_once('#').with_context(|| format!("--dataset `{spec}`: expected FILE#OBJECT"))?;
+        let (file, object) =
+            spec.rsplit_once('#').with_context(|| format!("--dataset `{spec}`: expected FILE#OBJECT"))?;
         let dataset = open_dataset(Path::new(file))?;
         let object = dataset
             .find_object(object)

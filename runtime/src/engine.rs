@@ -17,7 +17,8 @@ pub trait PerceptionEngine {
     fn move_count(&self) -> usize;
     /// `view`: `S * S` input values; `previous`: the index of the previous move; `state`: `[H]`,
     /// replaced by the new state; `logits`: `[M]`, filled with the policy's move logits.
-    fn step(&mut self, view: &[f32], previous: usize, state: &mut [f32], logits: &mut [f32]) -> Result<(), EngineError>;
+    fn step(&mut self, view: &[f32], previous: usize, state: &mut [f32], logits: &mut [f32])
+        -> Result<(), EngineError>;
 }
 
 #[cfg(feature = "tract")]
@@ -55,15 +56,23 @@ mod tract_engine {
             let model = tract_onnx::onnx()
                 .model_for_read(&mut bundle.perception.as_slice())
                 .map_err(fail("perception.onnx is not a readable ONNX model"))?;
-            let inputs: Vec<String> =
-                model.input_outlets().map_err(fail("inputs"))?.iter().map(|o| model.node(o.node).name.clone()).collect();
+            let inputs: Vec<String> = model
+                .input_outlets()
+                .map_err(fail("inputs"))?
+                .iter()
+                .map(|o| model.node(o.node).name.clone())
+                .collect();
             if inputs != [INPUT_VIEW, INPUT_PREVIOUS_MOVE, INPUT_STATE] {
                 return Err(EngineError(format!(
                     "perception.onnx has inputs {inputs:?}, expected [{INPUT_VIEW}, {INPUT_PREVIOUS_MOVE}, {INPUT_STATE}]"
                 )));
             }
-            let outputs: Vec<String> =
-                model.output_outlets().map_err(fail("outputs"))?.iter().map(|o| model.outlet_label(*o).unwrap_or(&model.node(o.node).name).to_string()).collect();
+            let outputs: Vec<String> = model
+                .output_outlets()
+                .map_err(fail("outputs"))?
+                .iter()
+                .map(|o| model.outlet_label(*o).unwrap_or(&model.node(o.node).name).to_string())
+                .collect();
             if outputs != [OUTPUT_STATE, OUTPUT_POLICY] {
                 return Err(EngineError(format!(
                     "perception.onnx has outputs {outputs:?}, expected [{OUTPUT_STATE}, {OUTPUT_POLICY}]"
@@ -90,7 +99,13 @@ mod tract_engine {
             self.moves
         }
 
-        fn step(&mut self, view: &[f32], previous: usize, state: &mut [f32], logits: &mut [f32]) -> Result<(), EngineError> {
+        fn step(
+            &mut self,
+            view: &[f32],
+            previous: usize,
+            state: &mut [f32],
+            logits: &mut [f32],
+        ) -> Result<(), EngineError> {
             let s = self.image_size;
             self.one_hot.fill(0.0);
             self.one_hot[previous] = 1.0;

@@ -232,7 +232,8 @@ impl<const OBJECTS: usize, const DIM: usize, const CLASSES: usize> Gallery<OBJEC
     fn softmax_into(&self, embedding: &[f32], out: &mut [f32]) {
         let mut max = f32::NEG_INFINITY;
         for (c, p) in out.iter_mut().enumerate() {
-            let logit: f32 = self.bias[c] + self.weight[c][..self.dim].iter().zip(embedding).map(|(w, x)| w * x).sum::<f32>();
+            let logit: f32 =
+                self.bias[c] + self.weight[c][..self.dim].iter().zip(embedding).map(|(w, x)| w * x).sum::<f32>();
             *p = logit;
             max = max.max(logit);
         }

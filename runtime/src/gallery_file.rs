@@ -59,16 +59,22 @@ pub fn save_gallery(gallery: &HostGallery, model_id: &str, path: &Path) -> Resul
     ];
     let bytes = safetensors::serialize(views, Some(metadata))
         .map_err(|e| GalleryFileError { path: path.into(), message: e.to_string() })?;
-    write_atomically(path, &bytes).map_err(|e| GalleryFileError { path: path.into(), message: format!("cannot write: {e}") })
+    write_atomically(path, &bytes)
+        .map_err(|e| GalleryFileError { path: path.into(), message: format!("cannot write: {e}") })
 }
 
 /// Reads the gallery at `path`, checking it was made with model `model_id` (embedding size
 /// `dim`), and adapts its head with `step_sizes`.
-pub fn load_gallery(path: &Path, model_id: &str, dim: usize, step_sizes: &[f32]) -> Result<Box<HostGallery>, GalleryFileError> {
+pub fn load_gallery(
+    path: &Path,
+    model_id: &str,
+    dim: usize,
+    step_sizes: &[f32],
+) -> Result<Box<HostGallery>, GalleryFileError> {
     let fail = |message: String| GalleryFileError { path: path.to_path_buf(), message };
     let bytes = std::fs::read(path).map_err(|e| fail(format!("cannot read: {e}")))?;
-    let (_, header) =
-        SafeTensors::read_metadata(&bytes).map_err(|e| fail(format!("not a readable gallery (truncated or corrupt?): {e}")))?;
+    let (_, header) = SafeTensors::read_metadata(&bytes)
+        .map_err(|e| fail(format!("not a readable gallery (truncated or corrupt?): {e}")))?;
     let meta = header.metadata().clone().unwrap_or_default();
     let entry = |key: &str| meta.get(key).cloned().ok_or_else(|| fail(format!("not a MetaView gallery (no `{key}`)")));
     if entry("format")? != GALLERY_FORMAT {
@@ -76,7 +82,9 @@ pub fn load_gallery(path: &Path, model_id: &str, dim: usize, step_sizes: &[f32])
     }
     let version = entry("format_version")?;
     if version != GALLERY_FORMAT_VERSION.to_string() {
-        return Err(fail(format!("gallery format version {version} is not supported (this build reads {GALLERY_FORMAT_VERSION})")));
+        return Err(fail(format!(
+            "gallery format version {version} is not supported (this build reads {GALLERY_FORMAT_VERSION})"
+        )));
     }
     let made_with = entry("model")?;
     if made_with != model_id {
@@ -86,7 +94,8 @@ pub fn load_gallery(path: &Path, model_id: &str, dim: usize, step_sizes: &[f32])
             &model_id[..model_id.len().min(12)]
         )));
     }
-    let labels: Vec<String> = serde_json::from_str(&entry("labels")?).map_err(|e| fail(format!("bad `labels`: {e}")))?;
+    let labels: Vec<String> =
+        serde_json::from_str(&entry("labels")?).map_err(|e| fail(format!("bad `labels`: {e}")))?;
     let tensors = SafeTensors::deserialize(&bytes).map_err(|e| fail(format!("corrupt: {e}")))?;
     let embeddings = tensors.tensor("embeddings").map_err(|_| fail("lacks `embeddings`".into()))?;
     let classes = tensors.tensor("classes").map_err(|_| fail("lacks `classes`".into()))?;
@@ -97,14 +106,20 @@ pub fn load_gallery(path: &Path, model_id: &str, dim: usize, step_sizes: &[f32])
     }
     let n = classes.shape().first().copied().unwrap_or(0);
     if embeddings.dtype() != Dtype::F32 || embeddings.shape() != [n, dim] || classes.dtype() != Dtype::U32 {
-        return Err(fail(format!("`embeddings` should be F32 [{n}, {dim}], found {:?} {:?}", embeddings.dtype(), embeddings.shape())));
+        return Err(fail(format!(
+            "`embeddings` should be F32 [{n}, {dim}], found {:?} {:?}",
+            embeddings.dtype(),
+            embeddings.shape()
+        )));
     }
     let values: Vec<f32> =
         embeddings.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-    let class_of: Vec<usize> = classes.data().chunks_exact(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]) as usize).collect();
+    let class_of: Vec<usize> =
+        classes.data().chunks_exact(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]) as usize).collect();
     let mut gallery = Box::new(HostGallery::new(dim));
     for (i, &c) in class_of.iter().enumerate() {
-        let label = labels.get(c).ok_or_else(|| fail(format!("object {i} has class {c} of {} labels", labels.len())))?;
+        let label =
+            labels.get(c).ok_or_else(|| fail(format!("object {i} has class {c} of {} labels", labels.len())))?;
         gallery.enroll(label, &values[i * dim..(i + 1) * dim]).map_err(|e| fail(e.to_string()))?;
         // Labels are created in first-enrollment order, which is the saved class order.
         if gallery.objects()[i].class != c {

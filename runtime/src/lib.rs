@@ -27,22 +27,22 @@ pub mod atomic;
 #[cfg(feature = "std")]
 pub mod dataset;
 #[cfg(feature = "std")]
-pub mod split;
-#[cfg(feature = "std")]
-pub mod view;
+pub mod engine;
 #[cfg(feature = "std")]
 pub mod episode;
 #[cfg(feature = "std")]
-pub mod model;
-#[cfg(feature = "std")]
-pub mod engine;
-#[cfg(feature = "std")]
-pub mod source;
-#[cfg(feature = "std")]
 pub mod gallery_file;
+#[cfg(feature = "std")]
+pub mod model;
 #[cfg(feature = "std")]
 pub mod recognizer;
 #[cfg(feature = "std")]
+pub mod source;
+#[cfg(feature = "std")]
+pub mod split;
+#[cfg(feature = "std")]
 pub mod trace;
+#[cfg(feature = "std")]
+pub mod view;
 
 pub use geometry::{GridError, GridSpec, Move, MoveSet, Pose, ViewSet};

@@ -182,10 +182,15 @@ fn start_pose(grid: &GridSpec, (e, a): (usize, usize)) -> Result<Pose> {
     grid.pose(e, a).with_context(|| format!("start pose {e},{a}"))
 }
 
+/// Milliseconds to the microsecond, for output.
+fn round_ms(ms: f64) -> f64 {
+    (ms * 1e3).round() / 1e3
+}
+
 fn glimpse_line(object: Option<&str>, step: usize, g: &Glimpse) -> serde_json::Value {
     json!({"event": "glimpse", "object": object, "step": step, "pose": [g.pose.0, g.pose.1],
            "elevation_deg": g.elevation_deg, "azimuth_deg": g.azimuth_deg, "moved": g.moved.map(|m| [m.0, m.1]),
-           "capture_ms": g.capture_ms, "network_ms": g.network_ms})
+           "capture_ms": round_ms(g.capture_ms), "network_ms": round_ms(g.network_ms)})
 }
 
 struct Runtime {
@@ -200,7 +205,15 @@ impl Runtime {
         Ok(Runtime { bundle, engine })
     }
 
-    fn look(&mut self, spec: &str, common_start: Pose, timeout: Duration, policy: RuntimePolicy, rng: &mut ChaCha8Rng, mut report: impl FnMut(usize, &Glimpse)) -> Result<Observation> {
+    fn look(
+        &mut self,
+        spec: &str,
+        common_start: Pose,
+        timeout: Duration,
+        policy: RuntimePolicy,
+        rng: &mut ChaCha8Rng,
+        mut report: impl FnMut(usize, &Glimpse),
+    ) -> Result<Observation> {
         let mut source = open_source(spec, self.bundle.grid, common_start, timeout)?;
         let mut step = 0;
         let seen = observe(&self.bundle, &mut self.engine, source.as_mut(), policy, rng, |g| {
@@ -223,7 +236,8 @@ fn enroll(common: Common, objects: Vec<String>, gallery_path: PathBuf, add: bool
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut out = std::io::stdout().lock();
     for spec in &objects {
-        let (name, source) = spec.split_once('=').with_context(|| format!("--object `{spec}`: expected NAME=SOURCE"))?;
+        let (name, source) =
+            spec.split_once('=').with_context(|| format!("--object `{spec}`: expected NAME=SOURCE"))?;
         let seen = rt.look(source, start, timeout, RuntimePolicy::Metaview, &mut rng, |step, g| {
             let _ = writeln!(out, "{}", glimpse_line(Some(name), step, g));
         })?;
@@ -237,7 +251,14 @@ fn enroll(common: Common, objects: Vec<String>, gallery_path: PathBuf, add: bool
     Ok(())
 }
 
-fn recognize(common: Common, gallery_path: PathBuf, source: String, policy: RuntimePolicy, pretty: bool, trace: Option<PathBuf>) -> Result<()> {
+fn recognize(
+    common: Common,
+    gallery_path: PathBuf,
+    source: String,
+    policy: RuntimePolicy,
+    pretty: bool,
+    trace: Option<PathBuf>,
+) -> Result<()> {
     let mut rt = Runtime::load(&common.model)?;
     let start = start_pose(&rt.bundle.grid, common.start)?;
     let gallery = load_gallery(&gallery_path, &rt.bundle.id, rt.bundle.manifest.hidden, &rt.bundle.step_sizes)?;
@@ -251,7 +272,14 @@ fn recognize(common: Common, gallery_path: PathBuf, source: String, policy: Runt
     let seen = rt.look(&source, start, Duration::from_secs_f64(common.rig_timeout), policy, &mut rng, |step, g| {
         if pretty {
             let moved = g.moved.map(|m| format!("after move ({:+}, {:+}) ", m.0, m.1)).unwrap_or_default();
-            let _ = writeln!(out, "glimpse {}: {moved}at elevation {} deg, azimuth {} deg ({:.1} ms network)", step + 1, g.elevation_deg, g.azimuth_deg, g.network_ms);
+            let _ = writeln!(
+                out,
+                "glimpse {}: {moved}at elevation {} deg, azimuth {} deg ({:.1} ms network)",
+                step + 1,
+                g.elevation_deg,
+                g.azimuth_deg,
+                g.network_ms
+            );
         } else {
             let _ = writeln!(out, "{}", glimpse_line(None, step, g));
         }
@@ -268,8 +296,12 @@ fn recognize(common: Common, gallery_path: PathBuf, source: String, policy: Runt
     } else {
         let all: serde_json::Map<String, serde_json::Value> =
             gallery.labels().iter().zip(&scores).map(|(l, &p)| (l.to_string(), json!(p))).collect();
-        writeln!(out, "{}", json!({"event": "decision", "label": if decision.known { Some(label) } else { None }, "closest": label,
-            "confidence": decision.confidence, "known": decision.known, "scores": all, "total_ms": total_ms}))?;
+        writeln!(
+            out,
+            "{}",
+            json!({"event": "decision", "label": if decision.known { Some(label) } else { None }, "closest": label,
+            "confidence": decision.confidence, "known": decision.known, "scores": all, "total_ms": round_ms(total_ms)})
+        )?;
     }
     if let Some(path) = trace {
         draw_trace(&rt.bundle.grid, &seen, &path)?;
@@ -349,7 +381,14 @@ fn demo(model: PathBuf, sim: Option<PathBuf>, queries: u32, seed: u64) -> Result
     let mut rt = Runtime::load(&model)?;
     let grid = rt.bundle.grid;
     let m = &rt.bundle.manifest;
-    println!("model {}: {} glimpses on a {} grid, {} moves, trained by `{}`", model.display(), m.glimpses, grid, rt.bundle.moves.len(), m.producer.run);
+    println!(
+        "model {}: {} glimpses on a {} grid, {} moves, trained by `{}`",
+        model.display(),
+        m.glimpses,
+        grid,
+        rt.bundle.moves.len(),
+        m.producer.run
+    );
     let classes = ["bottle", "chair", "lamp", "mug", "table"];
     let timeout = Duration::from_secs(30);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -358,7 +397,12 @@ fn demo(model: PathBuf, sim: Option<PathBuf>, queries: u32, seed: u64) -> Result
         grid.pose_at(rng.random_range(0..grid.view_count())).expect("index below count")
     };
     let rig = |class: &str, instance: u32, start: Pose| {
-        format!("rig:'{}' rig --procedural {class}:{instance} --start {},{}", sim.display(), start.elevation, start.azimuth)
+        format!(
+            "rig:'{}' rig --procedural {class}:{instance} --start {},{}",
+            sim.display(),
+            start.elevation,
+            start.azimuth
+        )
     };
     let describe = |g: &Glimpse| format!("({:+.0},{:.0})", g.elevation_deg, g.azimuth_deg);
     let mut gallery = Box::new(HostGallery::new(m.hidden));
@@ -366,7 +410,9 @@ fn demo(model: PathBuf, sim: Option<PathBuf>, queries: u32, seed: u64) -> Result
     for class in classes {
         let start = start_of(&mut rng);
         let mut path = Vec::new();
-        let seen = rt.look(&rig(class, 0, start), start, timeout, RuntimePolicy::Metaview, &mut rng, |_, g| path.push(describe(g)))?;
+        let seen = rt.look(&rig(class, 0, start), start, timeout, RuntimePolicy::Metaview, &mut rng, |_, g| {
+            path.push(describe(g))
+        })?;
         gallery.enroll(class, &seen.embedding)?;
         println!("  {class:<7} views (elevation, azimuth) {}", path.join(" -> "));
     }
@@ -380,7 +426,10 @@ fn demo(model: PathBuf, sim: Option<PathBuf>, queries: u32, seed: u64) -> Result
             let start = start_of(&mut rng);
             let mut path = Vec::new();
             let clock = Instant::now();
-            let seen = rt.look(&rig(class, instance, start), start, timeout, RuntimePolicy::Metaview, &mut rng, |_, g| path.push(describe(g)))?;
+            let seen =
+                rt.look(&rig(class, instance, start), start, timeout, RuntimePolicy::Metaview, &mut rng, |_, g| {
+                    path.push(describe(g))
+                })?;
             let d = gallery.classify(&seen.embedding, 0.0, &mut scores)?;
             let answer = gallery.labels()[d.class].as_str();
             correct += usize::from(answer == class);
@@ -394,7 +443,11 @@ fn demo(model: PathBuf, sim: Option<PathBuf>, queries: u32, seed: u64) -> Result
             );
         }
     }
-    println!("\n{correct} of {total} recognized ({:.0}%; chance {:.0}%)", 100.0 * correct as f64 / total as f64, 100.0 / classes.len() as f64);
+    println!(
+        "\n{correct} of {total} recognized ({:.0}%; chance {:.0}%)",
+        100.0 * correct as f64 / total as f64,
+        100.0 / classes.len() as f64
+    );
     Ok(())
 }
 
@@ -415,7 +468,9 @@ fn bench(model: PathBuf, repeat: usize) -> Result<()> {
     let mut rt = Runtime::load(&model)?;
     let (h, m, s) = (rt.bundle.manifest.hidden, rt.bundle.moves.len(), rt.bundle.manifest.image.size);
     let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let frame = image::RgbImage::from_fn(640, 480, |x, y| image::Rgb([(x % 256) as u8, (y % 256) as u8, ((x + y) % 256) as u8]));
+    let frame = image::RgbImage::from_fn(640, 480, |x, y| {
+        image::Rgb([(x % 256) as u8, (y % 256) as u8, ((x + y) % 256) as u8])
+    });
     let mut png = std::io::Cursor::new(Vec::new());
     image::DynamicImage::ImageRgb8(frame.clone()).write_to(&mut png, image::ImageFormat::Png)?;
     let mut jpeg = std::io::Cursor::new(Vec::new());
@@ -442,7 +497,8 @@ fn bench(model: PathBuf, repeat: usize) -> Result<()> {
         ("one glimpse of the network (tract, batch 1)".to_string(), glimpse),
     ];
     for (way, shot) in [(5, 1), (5, 5), (20, 5)] {
-        let embeddings: Vec<Vec<f32>> = (0..way * shot).map(|_| (0..h).map(|_| rng.random_range(-1.0..1.0)).collect()).collect();
+        let embeddings: Vec<Vec<f32>> =
+            (0..way * shot).map(|_| (0..h).map(|_| rng.random_range(-1.0..1.0)).collect()).collect();
         let mut gallery = Box::new(HostGallery::new(h));
         for (i, e) in embeddings.iter().enumerate() {
             gallery.enroll(&format!("class {}", i % way), e)?;
@@ -468,7 +524,9 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Enroll { common, objects, gallery, add } => enroll(common, objects, gallery, add),
-        Command::Recognize { common, gallery, source, policy, pretty, trace } => recognize(common, gallery, source, policy, pretty, trace),
+        Command::Recognize { common, gallery, source, policy, pretty, trace } => {
+            recognize(common, gallery, source, policy, pretty, trace)
+        }
         Command::Gallery { action } => gallery_action(action),
         Command::Eval(args) => eval(args),
         Command::Demo { model, sim, queries, seed } => demo(model, sim, queries, seed),

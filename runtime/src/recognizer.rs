@@ -139,8 +139,9 @@ fn next_move(
         RuntimePolicy::Metaview | RuntimePolicy::OneView => greedy_move(grid, moves, pose, seen, logits),
         RuntimePolicy::Largest => moves.index(moves.largest()).expect("the largest move is in the set"),
         RuntimePolicy::Random => {
-            let unseen: Vec<usize> =
-                (0..moves.len()).filter(|&k| !seen.contains(grid.view_index(grid.apply(pose, moves.get(k).expect("k < len"))))).collect();
+            let unseen: Vec<usize> = (0..moves.len())
+                .filter(|&k| !seen.contains(grid.view_index(grid.apply(pose, moves.get(k).expect("k < len")))))
+                .collect();
             let pool: Vec<usize> = if unseen.is_empty() { (0..moves.len()).collect() } else { unseen };
             pool[rng.random_range(0..pool.len())]
         }

@@ -7,9 +7,7 @@ use crate::geometry::{GridSpec, MoveSet, Pose, ViewSet};
 /// that reach a view not in `seen`; among all moves when every reachable view was seen. Ties go
 /// to the lower index, as the trainer's argmax.
 pub fn greedy_move(grid: &GridSpec, moves: &MoveSet, pose: Pose, seen: &ViewSet, logits: &[f32]) -> usize {
-    let unseen = |k: usize| {
-        moves.get(k).is_some_and(|mv| !seen.contains(grid.view_index(grid.apply(pose, mv))))
-    };
+    let unseen = |k: usize| moves.get(k).is_some_and(|mv| !seen.contains(grid.view_index(grid.apply(pose, mv))));
     let any_unseen = (0..moves.len()).any(unseen);
     let mut best: Option<usize> = None;
     for (k, &logit) in logits.iter().enumerate().take(moves.len()) {

@@ -42,7 +42,12 @@ pub trait ViewSource {
 }
 
 /// Opens the source written as `spec` (see the module documentation).
-pub fn open_source(spec: &str, grid: GridSpec, start: Pose, rig_timeout: Duration) -> Result<Box<dyn ViewSource>, SourceError> {
+pub fn open_source(
+    spec: &str,
+    grid: GridSpec,
+    start: Pose,
+    rig_timeout: Duration,
+) -> Result<Box<dyn ViewSource>, SourceError> {
     let bad = |message: String| SourceError { source_name: spec.to_string(), message };
     if spec == "-" {
         return Ok(Box::new(FrameStreamSource::new("stdin", Box::new(std::io::stdin().lock()), grid, start)));
@@ -516,10 +521,16 @@ mod tests {
 
     #[test]
     fn splits_a_stream_of_mixed_frames() {
-        let a = DynamicImage::ImageLuma8(image::GrayImage::from_fn(17, 9, |x, y| image::Luma([(x * 13 + y * 7) as u8])));
-        let b = DynamicImage::ImageRgb8(image::RgbImage::from_fn(20, 20, |x, y| image::Rgb([x as u8 * 12, y as u8 * 9, 0xFF])));
-        let frames =
-            [encode(&a, image::ImageFormat::Png), encode(&b, image::ImageFormat::Jpeg), encode(&a, image::ImageFormat::Pnm)];
+        let a =
+            DynamicImage::ImageLuma8(image::GrayImage::from_fn(17, 9, |x, y| image::Luma([(x * 13 + y * 7) as u8])));
+        let b = DynamicImage::ImageRgb8(image::RgbImage::from_fn(20, 20, |x, y| {
+            image::Rgb([x as u8 * 12, y as u8 * 9, 0xFF])
+        }));
+        let frames = [
+            encode(&a, image::ImageFormat::Png),
+            encode(&b, image::ImageFormat::Jpeg),
+            encode(&a, image::ImageFormat::Pnm),
+        ];
         let stream: Vec<u8> = frames.concat();
         let mut reader = std::io::Cursor::new(stream);
         for (i, f) in frames.iter().enumerate() {
@@ -539,7 +550,8 @@ mod tests {
         let mut stream = encode(&a, image::ImageFormat::Png);
         stream.extend_from_slice(b"\x89PNG\r\n\x1a\n\0\0\0\x0dIHDR garbage");
         let grid = GridSpec::PAPER;
-        let mut source = FrameStreamSource::new("test", Box::new(std::io::Cursor::new(stream)), grid, grid.pose(2, 0).unwrap());
+        let mut source =
+            FrameStreamSource::new("test", Box::new(std::io::Cursor::new(stream)), grid, grid.pose(2, 0).unwrap());
         assert_eq!(source.start().unwrap().0, grid.pose(2, 0).unwrap());
         let e = source.step(Move::new(1, -1)).unwrap_err();
         assert!(e.to_string().contains("frame 1"), "{e}");

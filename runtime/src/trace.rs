@@ -38,7 +38,11 @@ fn draw_number(canvas: &mut GrayImage, x0: u32, y0: u32, number: usize, scale: u
                 if bits & (4 >> col) != 0 {
                     for dy in 0..scale {
                         for dx in 0..scale {
-                            canvas.put_pixel(gx + (col + 1) * scale + dx, y0 + (row as u32 + 1) * scale + dy, Luma([255]));
+                            canvas.put_pixel(
+                                gx + (col + 1) * scale + dx,
+                                y0 + (row as u32 + 1) * scale + dy,
+                                Luma([255]),
+                            );
                         }
                     }
                 }
@@ -53,7 +57,16 @@ pub fn draw_trace(grid: &GridSpec, seen: &Observation, path: &Path) -> std::io::
     let zoom = (96 / size).max(1);
     let cell = size * zoom + 4;
     let (rows, cols) = (grid.elevation_count() as u32, grid.azimuth_count() as u32);
-    let mut canvas = GrayImage::from_pixel(cols * cell + 4, rows * cell + 4, Luma([40]));
+    let mut canvas = GrayImage::from_pixel(cols * cell + 4, rows * cell + 4, Luma([25]));
+    for r in 0..rows {
+        for c in 0..cols {
+            for y in 0..size * zoom {
+                for x in 0..size * zoom {
+                    canvas.put_pixel(4 + c * cell + x, 4 + r * cell + y, Luma([55]));
+                }
+            }
+        }
+    }
     for (step, (g, view)) in seen.glimpses.iter().zip(&seen.views).enumerate() {
         let (e, a) = (g.pose.0 as u32, g.pose.1 as u32);
         let (x0, y0) = (4 + a * cell, 4 + (rows - 1 - e) * cell);

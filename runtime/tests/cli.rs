@@ -113,7 +113,11 @@ fn enrolls_from_a_grid_folder_and_a_frame_stream() {
             let img = image::RgbImage::from_fn(64, 48, |x, y| {
                 let (dx, dy) = (x as i32 - 32 - shift, y as i32 - 24);
                 let inside = if disc { dx * dx + dy * dy < 150 } else { dx.abs() < 10 && dy.abs() < 10 };
-                if inside { image::Rgb([230, 200, 180]) } else { image::Rgb([20, 20, 20]) }
+                if inside {
+                    image::Rgb([230, 200, 180])
+                } else {
+                    image::Rgb([20, 20, 20])
+                }
             });
             let stem = metaview_runtime::source::grid_file_stem(pose);
             img.save(folder.join(format!("{stem}.png"))).unwrap();
@@ -176,8 +180,15 @@ fn enrolls_from_a_grid_folder_and_a_frame_stream() {
     assert!(String::from_utf8_lossy(&out.stdout).contains("=> disc"), "{}", String::from_utf8_lossy(&out.stdout));
 
     // Remove one label; the list shows what is left.
-    let out = runtime().args(["gallery", "remove", "square", "--model"]).arg(&model).arg("--gallery").arg(&gallery).output().unwrap();
+    let out = runtime()
+        .args(["gallery", "remove", "square", "--model"])
+        .arg(&model)
+        .arg("--gallery")
+        .arg(&gallery)
+        .output()
+        .unwrap();
     assert!(out.status.success());
-    let out = runtime().args(["gallery", "list", "--model"]).arg(&model).arg("--gallery").arg(&gallery).output().unwrap();
+    let out =
+        runtime().args(["gallery", "list", "--model"]).arg(&model).arg("--gallery").arg(&gallery).output().unwrap();
     assert_eq!(String::from_utf8_lossy(&out.stdout), "disc\t1\n");
 }

@@ -82,10 +82,8 @@ fn workspace_binary(name: &str) -> PathBuf {
     let path = dir.join(name);
     if !path.exists() {
         let package = if name == "metaview-sim" { "metaview-firmware-sim" } else { "metaview-runtime" };
-        let status = Command::new(env!("CARGO"))
-            .args(["build", "-p", package, "--bin", name])
-            .status()
-            .expect("cargo runs");
+        let status =
+            Command::new(env!("CARGO")).args(["build", "-p", package, "--bin", name]).status().expect("cargo runs");
         assert!(status.success(), "building {name}");
     }
     path
@@ -232,7 +230,8 @@ fn runtime_accuracy_equals_the_trainers_on_the_same_tasks() {
     let (tasks, seed) = (200, 11);
     let glimpses = config.model.glimpses;
     let reference =
-        trainer_evaluate(&trained.learner, &data.dataset, &pool, tasks, seed, glimpses, MovePolicy::Greedy, true).unwrap();
+        trainer_evaluate(&trained.learner, &data.dataset, &pool, tasks, seed, glimpses, MovePolicy::Greedy, true)
+            .unwrap();
     let bundle = ModelBundle::load(&f.model).unwrap();
     let mut engine = TractEngine::new(&bundle).unwrap();
     let dataset = Arc::new(ViewGridDataset::open(&f.dataset).unwrap());

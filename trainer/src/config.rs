@@ -186,7 +186,7 @@ mod tests {
     fn defaults_are_the_papers_and_overrides_apply() {
         let c =
             TrainConfig::load(None, &["data.dataset=x.safetensors".into(), "optim.learning_rate=0.01".into()]).unwrap();
-        assert_eq!(c.loss, LossWeights { reinforce: 10.0, entropy: 0.003 });
+        assert_eq!(c.loss, LossWeights { reinforce: 10.0, entropy: 0.003, reward: crate::learner::Reward::Correct });
         assert_eq!(c.optim.tasks_per_batch, 2);
         assert_eq!(c.optim.learning_rate, 0.01);
         assert_eq!(c.model.glimpses, 3);

@@ -22,6 +22,19 @@ use crate::episode::Episode;
 use crate::head::adapt;
 use crate::model::{MetaViewNet, ModelConfig, MovePolicy};
 
+/// What the policy is rewarded for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Reward {
+    /// The paper: 1 if the final prediction is right, for every move; leave-one-out baseline
+    /// over the task's queries.
+    Correct,
+    /// Per move, what the rest of the walk added to the log-probability of the true class
+    /// (`log p_T(y) - log p_t(y)`, the head applied to the state after each glimpse); leave-one-out
+    /// baseline per step over the task's queries.
+    LogProbGain,
+}
+
 /// Weights of the loss terms.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -30,12 +43,21 @@ pub struct LossWeights {
     pub reinforce: f64,
     /// lambda2, negative policy entropy (paper: 0.003).
     pub entropy: f64,
+    /// The policy's reward (paper: `correct`).
+    pub reward: Reward,
 }
 
 impl Default for LossWeights {
     fn default() -> Self {
-        LossWeights { reinforce: 10.0, entropy: 0.003 }
+        LossWeights { reinforce: 10.0, entropy: 0.003, reward: Reward::Correct }
     }
+}
+
+/// `values[i] - mean of the others`, the leave-one-out baseline (zeros for a single value).
+fn leave_one_out(values: &[f32]) -> Vec<f32> {
+    let n = values.len();
+    let total: f32 = values.iter().sum();
+    values.iter().map(|&v| if n > 1 { v - (total - v) / (n - 1) as f32 } else { 0.0 }).collect()
 }
 
 /// How the head adapts to a task.
@@ -139,6 +161,23 @@ impl Learner {
         train: bool,
         rng: &mut ChaCha8Rng,
     ) -> Result<(Tensor, crate::model::Rollout)> {
+        let (logits, rollout, _) =
+            self.forward_task_with_head(dataset, task, glimpses, policy, no_revisit, train, rng)?;
+        Ok((logits, rollout))
+    }
+
+    /// As [`Learner::forward_task`], with the adapted head.
+    #[allow(clippy::too_many_arguments)]
+    fn forward_task_with_head(
+        &self,
+        dataset: &ViewGridDataset,
+        task: &Episode,
+        glimpses: usize,
+        policy: MovePolicy,
+        no_revisit: bool,
+        train: bool,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(Tensor, crate::model::Rollout, crate::head::LinearHead)> {
         let items: Vec<_> = task.support.iter().chain(&task.query).collect();
         let objects: Vec<usize> = items.iter().map(|i| i.object).collect();
         let starts: Vec<Pose> = items.iter().map(|i| i.start).collect();
@@ -152,11 +191,13 @@ impl Learner {
         let query_rollout = crate::model::Rollout {
             embedding: rollout.embedding.narrow(0, ns, nq)?,
             log_prob: rollout.log_prob.narrow(0, ns, nq)?,
+            step_log_probs: rollout.step_log_probs.iter().map(|t| t.narrow(0, ns, nq)).collect::<Result<_>>()?,
+            states: rollout.states.iter().map(|t| t.narrow(0, ns, nq)).collect::<Result<_>>()?,
             entropy: rollout.entropy.narrow(0, ns, nq)?,
             paths: rollout.paths[ns..].to_vec(),
             moves: rollout.moves[ns..].to_vec(),
         };
-        Ok((logits, query_rollout))
+        Ok((logits, query_rollout, head))
     }
 
     /// The meta-training loss of one task (training mode: batch statistics, sampled moves).
@@ -170,7 +211,8 @@ impl Learner {
         rng: &mut ChaCha8Rng,
     ) -> Result<(Tensor, TaskStats)> {
         let glimpses = self.net.config.glimpses;
-        let (logits, rollout) = self.forward_task(dataset, task, glimpses, policy, no_revisit, true, rng)?;
+        let (logits, rollout, head) =
+            self.forward_task_with_head(dataset, task, glimpses, policy, no_revisit, true, rng)?;
         let labels: Vec<u32> = task.query.iter().map(|i| i.label as u32).collect();
         let targets = Tensor::new(labels.as_slice(), logits.device())?;
         let ce = candle_nn::loss::cross_entropy(&logits, &targets)?;
@@ -178,10 +220,25 @@ impl Learner {
         let rewards: Vec<f32> = predicted.iter().zip(&labels).map(|(p, l)| f32::from(u8::from(p == l))).collect();
         let n = rewards.len();
         let total: f32 = rewards.iter().sum();
-        let advantages: Vec<f32> =
-            rewards.iter().map(|&r| if n > 1 { r - (total - r) / (n - 1) as f32 } else { 0.0 }).collect();
-        let advantage = Tensor::new(advantages.as_slice(), logits.device())?.to_dtype(logits.dtype())?;
-        let reinforce = (advantage * &rollout.log_prob)?.mean_all()?.neg()?;
+        let as_tensor = |v: &[f32]| Tensor::new(v, logits.device())?.to_dtype(logits.dtype());
+        let reinforce = match weights.reward {
+            Reward::Correct => (as_tensor(&leave_one_out(&rewards))? * &rollout.log_prob)?.mean_all()?.neg()?,
+            Reward::LogProbGain => {
+                let targets = Tensor::new(labels.as_slice(), logits.device())?.unsqueeze(1)?;
+                let true_log_prob = |state: &Tensor| -> Result<Vec<f32>> {
+                    let lp = candle_nn::ops::log_softmax(&head.logits(&state.detach())?, D::Minus1)?;
+                    lp.gather(&targets, 1)?.squeeze(1)?.to_dtype(DType::F32)?.to_vec1::<f32>()
+                };
+                let last = true_log_prob(rollout.states.last().expect("at least one glimpse"))?;
+                let mut surrogate = Tensor::zeros(n, logits.dtype(), logits.device())?;
+                for (t, step_log_prob) in rollout.step_log_probs.iter().enumerate() {
+                    let before = true_log_prob(&rollout.states[t])?;
+                    let gain: Vec<f32> = last.iter().zip(&before).map(|(l, b)| l - b).collect();
+                    surrogate = (surrogate + (as_tensor(&leave_one_out(&gain))? * step_log_prob)?)?;
+                }
+                surrogate.mean_all()?.neg()?
+            }
+        };
         let entropy = rollout.entropy.mean_all()?;
         let loss = ((&ce + (&reinforce * weights.reinforce)?)? - (&entropy * weights.entropy)?)?;
         let scalar = |t: &Tensor| t.to_dtype(DType::F64)?.to_scalar::<f64>();
@@ -328,4 +385,3 @@ pub fn load_checkpoint(learner: &Learner, adam: Option<&mut Adam>, path: &Path) 
     }
     Ok(())
 }
-

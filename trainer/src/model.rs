@@ -164,6 +164,11 @@ pub struct Rollout {
     pub log_prob: Tensor,
     /// Mean over steps of the policy's entropy, `[B]`.
     pub entropy: Tensor,
+    /// Per policy step, the log-probability of the chosen move, `[B]` each (empty when no move
+    /// came from the policy head).
+    pub step_log_probs: Vec<Tensor>,
+    /// The state after each glimpse, `[B, H]` each (the last is `embedding`).
+    pub states: Vec<Tensor>,
     /// The poses seen, per object, in order.
     pub paths: Vec<Vec<Pose>>,
     /// The move indices chosen, per object, in order (`glimpses - 1` of them).
@@ -294,10 +299,13 @@ impl MetaViewNet {
         let mut entropy = Tensor::zeros(b, self.dtype, &device)?;
         let mut policy_steps = 0usize;
         let mut moves: Vec<Vec<usize>> = vec![Vec::new(); b];
+        let mut step_log_probs = Vec::new();
+        let mut states = Vec::with_capacity(glimpses);
         for t in 0..glimpses {
             let views = self.gather_views(dataset, objects, &poses, &device)?;
             let (next, logits) = self.step(&views, &self.one_hot(&previous, &device)?, &state, train)?;
             state = next;
+            states.push(state.clone());
             if t + 1 == glimpses {
                 break;
             }
@@ -345,7 +353,9 @@ impl MetaViewNet {
                         })
                         .collect();
                     let idx = Tensor::from_vec(chosen.iter().map(|&c| c as u32).collect::<Vec<_>>(), (b, 1), &device)?;
-                    log_prob = (log_prob + log_p.gather(&idx, 1)?.squeeze(1)?)?;
+                    let chosen_log_p = log_p.gather(&idx, 1)?.squeeze(1)?;
+                    log_prob = (log_prob + &chosen_log_p)?;
+                    step_log_probs.push(chosen_log_p);
                     entropy = (entropy + h)?;
                     policy_steps += 1;
                     chosen
@@ -363,7 +373,7 @@ impl MetaViewNet {
         if policy_steps > 0 {
             entropy = (entropy / policy_steps as f64)?;
         }
-        Ok(Rollout { embedding: state, log_prob, entropy, paths, moves })
+        Ok(Rollout { embedding: state, log_prob, entropy, step_log_probs, states, paths, moves })
     }
 }
 

@@ -18,8 +18,8 @@ use metaview_runtime::MoveSet;
 use serde::{Deserialize, Serialize};
 
 use crate::config::TrainConfig;
-use crate::episode::{TaskMode, TaskPool, TaskShape};
 use crate::episode::{mean_ci95, move_rng};
+use crate::episode::{TaskMode, TaskPool, TaskShape};
 use crate::learner::{load_checkpoint, save_checkpoint, Adam, Learner, TaskStats};
 use crate::model::MovePolicy;
 

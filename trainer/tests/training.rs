@@ -7,8 +7,8 @@ use candle_core::{DType, Tensor};
 use metaview_runtime::dataset::ViewGridDataset;
 use metaview_runtime::split::SplitPart;
 use metaview_trainer::config::TrainConfig;
-use metaview_trainer::learner::Learner;
 use metaview_trainer::episode::move_rng;
+use metaview_trainer::learner::Learner;
 use metaview_trainer::learner::LossWeights;
 use metaview_trainer::model::MovePolicy;
 use metaview_trainer::run::{self, evaluate, TaskData};
@@ -65,7 +65,7 @@ fn whole_loss_gradient_matches_finite_differences() {
     let moves = metaview_runtime::MoveSet::for_grid(d.grid());
     let learner =
         Learner::with_dtype(config.model, config.adaptation, *d.grid(), moves, d.image_size(), 5, DType::F64).unwrap();
-    let weights = LossWeights { reinforce: 1.0, entropy: 0.5 };
+    let weights = LossWeights { reinforce: 1.0, entropy: 0.5, reward: metaview_trainer::learner::Reward::Correct };
     let vars: Vec<_> = learner
         .named_vars()
         .into_iter()
