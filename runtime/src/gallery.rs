@@ -164,6 +164,8 @@ impl<const OBJECTS: usize, const DIM: usize, const CLASSES: usize> Gallery<OBJEC
 
     /// Builds the head from the support objects: prototypes, then one closed-form gradient step
     /// per entry of `step_sizes`.
+    // Class indices address several parallel arrays at once.
+    #[allow(clippy::needless_range_loop)]
     pub fn adapt(&mut self, step_sizes: &[f32]) -> Result<(), GalleryError> {
         if self.objects.is_empty() {
             return Err(GalleryError::Empty);

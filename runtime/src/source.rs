@@ -379,7 +379,7 @@ pub struct RigSource {
     command: String,
     child: Child,
     stdin: Option<ChildStdin>,
-    answers: Receiver<Result<(usize, usize, Vec<u8>), String>>,
+    answers: Receiver<Result<RigFrame, String>>,
     grid: GridSpec,
     timeout: Duration,
     frames: usize,
@@ -450,8 +450,11 @@ impl RigSource {
     }
 }
 
-/// One answer of a rig driver: `(elevation, azimuth, encoded bytes)` or why it is not one.
-fn read_rig_answer(reader: &mut impl BufRead) -> Result<(usize, usize, Vec<u8>), String> {
+/// A rig driver's frame: elevation index, azimuth index, encoded image bytes.
+type RigFrame = (usize, usize, Vec<u8>);
+
+/// One answer of a rig driver, or why it is not one.
+fn read_rig_answer(reader: &mut impl BufRead) -> Result<RigFrame, String> {
     let mut line = String::new();
     match reader.read_line(&mut line) {
         Ok(0) => return Err("the driver closed its output".into()),

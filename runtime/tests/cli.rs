@@ -50,7 +50,7 @@ fn damaged_models_are_refused_by_name() {
     std::fs::write(&manifest, text.replacen("\"format_version\": 1", "\"format_version\": 9", 1)).unwrap();
     fails_with(&mut recognize(model.path()), "format version 9");
     std::fs::write(&manifest, text.replacen("\"hidden\": ", "\"hidden\": 1", 1)).unwrap();
-    fails_with(&mut runtime().arg("demo").arg("--model").arg(model.path()), "does not fit the manifest's shapes");
+    fails_with(runtime().arg("demo").arg("--model").arg(model.path()), "does not fit the manifest's shapes");
 }
 
 #[test]

@@ -150,25 +150,9 @@ impl Learner {
     }
 
     /// Looks at a task's support and query objects (one batch per glimpse), adapts the head on
-    /// the support and returns the query logits `[Q, N]` with the rollout of the queries.
-    fn forward_task(
-        &self,
-        dataset: &ViewGridDataset,
-        task: &Episode,
-        glimpses: usize,
-        policy: MovePolicy,
-        no_revisit: bool,
-        train: bool,
-        rng: &mut ChaCha8Rng,
-    ) -> Result<(Tensor, crate::model::Rollout)> {
-        let (logits, rollout, _) =
-            self.forward_task_with_head(dataset, task, glimpses, policy, no_revisit, train, rng)?;
-        Ok((logits, rollout))
-    }
-
-    /// As [`Learner::forward_task`], with the adapted head.
+    /// the support and returns the query logits `[Q, N]`, the rollout of the queries and the head.
     #[allow(clippy::too_many_arguments)]
-    fn forward_task_with_head(
+    fn forward_task(
         &self,
         dataset: &ViewGridDataset,
         task: &Episode,
@@ -211,8 +195,7 @@ impl Learner {
         rng: &mut ChaCha8Rng,
     ) -> Result<(Tensor, TaskStats)> {
         let glimpses = self.net.config.glimpses;
-        let (logits, rollout, head) =
-            self.forward_task_with_head(dataset, task, glimpses, policy, no_revisit, true, rng)?;
+        let (logits, rollout, head) = self.forward_task(dataset, task, glimpses, policy, no_revisit, true, rng)?;
         let labels: Vec<u32> = task.query.iter().map(|i| i.label as u32).collect();
         let targets = Tensor::new(labels.as_slice(), logits.device())?;
         let ce = candle_nn::loss::cross_entropy(&logits, &targets)?;
@@ -263,7 +246,7 @@ impl Learner {
         no_revisit: bool,
         rng: &mut ChaCha8Rng,
     ) -> Result<(f64, crate::model::Rollout)> {
-        let (logits, rollout) = self.forward_task(dataset, task, glimpses, policy, no_revisit, false, rng)?;
+        let (logits, rollout, _) = self.forward_task(dataset, task, glimpses, policy, no_revisit, false, rng)?;
         let predicted: Vec<u32> = logits.argmax(D::Minus1)?.to_vec1()?;
         let correct = predicted.iter().zip(&task.query).filter(|(&p, i)| p as usize == i.label).count();
         Ok((correct as f64 / task.query.len() as f64, rollout))
