@@ -88,10 +88,11 @@ pub fn load_gallery(
     }
     let made_with = entry("model")?;
     if made_with != model_id {
+        let short = |id: &str| id.chars().take(12).collect::<String>();
         return Err(fail(format!(
             "made with another model ({}...), not this one ({}...): enroll the objects again",
-            &made_with[..made_with.len().min(12)],
-            &model_id[..model_id.len().min(12)]
+            short(&made_with),
+            short(model_id)
         )));
     }
     let labels: Vec<String> =

@@ -178,6 +178,9 @@ pub fn read_encoded_frame(reader: &mut dyn BufRead) -> std::io::Result<Option<Ve
                 take(reader, &mut frame, 8)?;
                 let length = u32::from_be_bytes(frame[at..at + 4].try_into().expect("4 bytes")) as usize;
                 let kind = [frame[at + 4], frame[at + 5], frame[at + 6], frame[at + 7]];
+                if length > 1 << 28 {
+                    return Err(invalid("corrupt PNG: a chunk of more than 256 MiB"));
+                }
                 take(reader, &mut frame, length + 4)?;
                 if &kind == b"IEND" {
                     return Ok(Some(frame));
