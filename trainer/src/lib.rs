@@ -5,6 +5,7 @@
 //!   its rollouts over the view grid.
 //! - [`head`]: the per-task Proto-MAML classifier head and its closed-form adaptation steps.
 //! - [`kernels`]: CPU ops candle lacks or gets wrong: tie-correct 2x2 max pooling, 3x3 unfold.
+//! - [`plot`]: the run folder's accuracy and entropy curves as PNG.
 //! - [`learner`]: the meta-training loss, evaluation, checkpoints, the optimizer.
 
 pub mod config;
@@ -12,6 +13,7 @@ pub mod head;
 pub mod kernels;
 pub mod learner;
 pub mod model;
+pub mod plot;
 pub mod run;
 
 pub use metaview_runtime::episode;

@@ -43,6 +43,11 @@ enum Command {
     /// Evaluate a trained run on a split part: accuracy over many tasks with a 95% confidence
     /// interval, and how varied the moves are.
     Eval(EvalArgs),
+    /// Redraw a run folder's `accuracy.png` and `entropy.png` from its `metrics.csv`.
+    Plot {
+        /// Run folder.
+        run: PathBuf,
+    },
     /// Measure meta-training throughput: per-task forward, backward and optimizer time.
     Bench(BenchArgs),
 }
@@ -207,6 +212,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Some(Command::Eval(args)) => eval(args),
         Some(Command::Bench(args)) => bench(args),
+        Some(Command::Plot { run }) => metaview_trainer::plot::draw_run_plots(&run),
         None => match (&cli.resume, &cli.out) {
             (Some(dir), _) => run::resume(dir, !cli.quiet).map(|s| eprintln!("done: {} tasks", s.tasks_done)),
             (None, Some(dir)) => TrainConfig::load(cli.config.as_deref(), &cli.overrides)

@@ -1,7 +1,7 @@
 //! Training runs: a run folder, the meta-training loop, resuming, evaluation on a split part.
 //!
 //! A run folder holds `config.toml` (the resolved configuration), `split.json` (the class split
-//! used; `instances.json` for intra-instance runs), `metrics.csv` (one row per validation),
+//! used; `instances.json` for intra-instance runs), `metrics.csv` (one row per validation), `accuracy.png` and `entropy.png` (its curves),
 //! `latest.safetensors` (weights + optimizer state at the last validation), `best.safetensors`
 //! (weights with the best validation accuracy) and
 //! `state.json` (tasks done, best accuracy). Every file is replaced atomically. Task `i` and its
@@ -364,6 +364,7 @@ fn train(dir: &Path, config: &TrainConfig, progress: bool) -> Result<RunState> {
             }
             save_checkpoint(&learner, Some(&adam), &dir.join("latest.safetensors"))?;
             write_text(&dir.join("metrics.csv"), &format!("{METRICS_HEADER}\n{}\n", rows.join("\n")))?;
+            crate::plot::draw_run_plots(dir)?;
             write_text(&state_path, &serde_json::to_string_pretty(&state)?)?;
         }
     }

@@ -175,6 +175,10 @@ fn short_run_on_real_meshes_beats_chance() {
     );
     let run_dir = dir.path().join("run");
     run::start(config.clone(), &run_dir, false).unwrap();
+    for plot in ["accuracy.png", "entropy.png"] {
+        let image = image::open(run_dir.join(plot)).unwrap();
+        assert!(image.width() > 100 && image.height() > 100, "{plot} is drawn");
+    }
     let opened = ViewGridDataset::open(&dataset).unwrap();
     let trained = run::TrainedRun::load(&run_dir, &opened).unwrap();
     let data = TaskData::open(&config).unwrap();
