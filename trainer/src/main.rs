@@ -1,7 +1,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use metaview_runtime::split::SplitPart;
 use metaview_trainer::config::TrainConfig;
@@ -43,6 +43,9 @@ enum Command {
     /// Evaluate a trained run on a split part: accuracy over many tasks with a 95% confidence
     /// interval, and how varied the moves are.
     Eval(EvalArgs),
+    /// Draw the paper's figure 5: the view grids of meta-test objects, one row each, with the
+    /// views chosen by the run's learned policy (left) and by random moves (right) numbered.
+    Trajectories(TrajectoryArgs),
     /// Redraw a run folder's `accuracy.png` and `entropy.png` from its `metrics.csv`.
     Plot {
         /// Run folder.
@@ -103,6 +106,74 @@ struct EvalArgs {
     /// Print JSON instead of a table row.
     #[arg(long)]
     json: bool,
+}
+
+#[derive(Debug, clap::Args)]
+struct TrajectoryArgs {
+    /// Run folder.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Dataset (default: the run's).
+    #[arg(long)]
+    dataset: Option<PathBuf>,
+    #[arg(long, default_value = "meta-test", value_parser = parse_part)]
+    part: SplitPart,
+    /// Objects drawn, one per class in turn.
+    #[arg(long, default_value_t = 6)]
+    objects: usize,
+    /// Seed of the objects and start views.
+    #[arg(long, default_value_t = 2024)]
+    seed: u64,
+    /// The PNG to write.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+fn trajectories(args: TrajectoryArgs) -> Result<()> {
+    use metaview_runtime::trace::{compose, save_png, walk_panel};
+    use rand::{Rng, SeedableRng};
+    let mut config = TrainConfig::load(Some(&args.checkpoint.join("config.toml")), &[])?;
+    if let Some(d) = &args.dataset {
+        config.data.dataset = d.clone();
+    }
+    let data = TaskData::open(&config)?;
+    let trained = TrainedRun::load(&args.checkpoint, &data.dataset)?;
+    let net = &trained.learner.net;
+    let classes = data.partition.part_classes(&data.dataset, args.part)?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
+    let grid = *data.dataset.grid();
+    let objects: Vec<usize> = (0..args.objects)
+        .map(|i| classes[i % classes.len()][rng.random_range(0..classes[i % classes.len()].len())])
+        .collect();
+    let starts: Vec<metaview_runtime::Pose> = objects
+        .iter()
+        .map(|_| grid.pose_at(rng.random_range(0..grid.view_count())).expect("index below count"))
+        .collect();
+    let glimpses = config.model.glimpses;
+    let no_revisit = config.optim.no_revisit;
+    let walks = |policy: MovePolicy, rng: &mut rand_chacha::ChaCha8Rng| {
+        net.rollout(&data.dataset, &objects, &starts, glimpses, policy, no_revisit, false, rng).map(|r| r.paths)
+    };
+    let learned = walks(deploy_policy(config.optim.policy), &mut rng)?;
+    let random = walks(MovePolicy::Random, &mut rng)?;
+    let size = data.dataset.image_size() as u32;
+    let rows: Vec<_> = objects
+        .iter()
+        .enumerate()
+        .map(|(i, &o)| {
+            let view_of = |p| Some(data.dataset.view(o, p));
+            vec![walk_panel(&grid, size, view_of, &learned[i]), walk_panel(&grid, size, view_of, &random[i])]
+        })
+        .collect();
+    save_png(&compose(&rows), &args.out).with_context(|| format!("{}: cannot write", args.out.display()))?;
+    for (i, &o) in objects.iter().enumerate() {
+        let name = &data.dataset.objects()[o].name;
+        let fmt = |path: &[metaview_runtime::Pose]| {
+            path.iter().map(|p| format!("({},{})", p.elevation, p.azimuth)).collect::<Vec<_>>().join(" -> ")
+        };
+        eprintln!("{name:<28} learned {}   random {}", fmt(&learned[i]), fmt(&random[i]));
+    }
+    Ok(())
 }
 
 fn parse_part(text: &str) -> Result<SplitPart, String> {
@@ -212,6 +283,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Some(Command::Eval(args)) => eval(args),
         Some(Command::Bench(args)) => bench(args),
+        Some(Command::Trajectories(args)) => trajectories(args),
         Some(Command::Plot { run }) => metaview_trainer::plot::draw_run_plots(&run),
         None => match (&cli.resume, &cli.out) {
             (Some(dir), _) => run::resume(dir, !cli.quiet).map(|s| eprintln!("done: {} tasks", s.tasks_done)),
