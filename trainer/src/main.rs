@@ -68,8 +68,9 @@ struct BenchArgs {
     tasks: u64,
 }
 
+/// A trained run to look at, on a part of its split.
 #[derive(Debug, clap::Args)]
-struct EvalArgs {
+struct RunArgs {
     /// Run folder (its config.toml and best.safetensors).
     #[arg(long)]
     checkpoint: PathBuf,
@@ -79,6 +80,26 @@ struct EvalArgs {
     /// Split part.
     #[arg(long, default_value = "meta-test", value_parser = parse_part)]
     part: SplitPart,
+}
+
+impl RunArgs {
+    /// The run's own config, the config with the dataset override, its data and weights.
+    fn open(&self) -> Result<(TrainConfig, TrainConfig, TaskData, TrainedRun)> {
+        let run_config = TrainConfig::load(Some(&self.checkpoint.join("config.toml")), &[])?;
+        let mut config = run_config.clone();
+        if let Some(d) = &self.dataset {
+            config.data.dataset = d.clone();
+        }
+        let data = TaskData::open(&config)?;
+        let trained = TrainedRun::load(&self.checkpoint, &data.dataset)?;
+        Ok((run_config, config, data, trained))
+    }
+}
+
+#[derive(Debug, clap::Args)]
+struct EvalArgs {
+    #[command(flatten)]
+    run: RunArgs,
     /// Task mode (default: the run's).
     #[arg(long, value_enum)]
     mode: Option<TaskMode>,
@@ -110,14 +131,8 @@ struct EvalArgs {
 
 #[derive(Debug, clap::Args)]
 struct TrajectoryArgs {
-    /// Run folder.
-    #[arg(long)]
-    checkpoint: PathBuf,
-    /// Dataset (default: the run's).
-    #[arg(long)]
-    dataset: Option<PathBuf>,
-    #[arg(long, default_value = "meta-test", value_parser = parse_part)]
-    part: SplitPart,
+    #[command(flatten)]
+    run: RunArgs,
     /// Objects drawn, one per class in turn.
     #[arg(long, default_value_t = 6)]
     objects: usize,
@@ -132,14 +147,9 @@ struct TrajectoryArgs {
 fn trajectories(args: TrajectoryArgs) -> Result<()> {
     use metaview_runtime::trace::{compose, save_png, walk_panel};
     use rand::{Rng, SeedableRng};
-    let mut config = TrainConfig::load(Some(&args.checkpoint.join("config.toml")), &[])?;
-    if let Some(d) = &args.dataset {
-        config.data.dataset = d.clone();
-    }
-    let data = TaskData::open(&config)?;
-    let trained = TrainedRun::load(&args.checkpoint, &data.dataset)?;
+    let (_, config, data, trained) = args.run.open()?;
     let net = &trained.learner.net;
-    let classes = data.partition.part_classes(&data.dataset, args.part)?;
+    let classes = data.partition.part_classes(&data.dataset, args.run.part)?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
     let grid = *data.dataset.grid();
     let objects: Vec<usize> = (0..args.objects)
@@ -186,13 +196,7 @@ fn parse_part(text: &str) -> Result<SplitPart, String> {
 }
 
 fn eval(args: EvalArgs) -> Result<()> {
-    let run_config = TrainConfig::load(Some(&args.checkpoint.join("config.toml")), &[])?;
-    let mut config = run_config.clone();
-    if let Some(d) = &args.dataset {
-        config.data.dataset = d.clone();
-    }
-    let data = TaskData::open(&config)?;
-    let trained = TrainedRun::load(&args.checkpoint, &data.dataset)?;
+    let (run_config, config, data, trained) = args.run.open()?;
     let t = run_config.data.task;
     let shape = TaskShape {
         mode: args.mode.unwrap_or(t.mode),
@@ -200,7 +204,7 @@ fn eval(args: EvalArgs) -> Result<()> {
         shot: args.shot.unwrap_or(t.shot),
         query: args.query.unwrap_or(t.query),
     };
-    let pool = data.pool(args.part, shape)?;
+    let pool = data.pool(args.run.part, shape)?;
     let policy = args.policy.unwrap_or(deploy_policy(run_config.optim.policy));
     let glimpses = args.glimpses.unwrap_or(run_config.model.glimpses);
     let e = evaluate(
@@ -215,14 +219,14 @@ fn eval(args: EvalArgs) -> Result<()> {
     )?;
     if args.json {
         let out = serde_json::json!({
-            "run": args.checkpoint, "dataset": config.data.dataset, "part": args.part.key(),
+            "run": args.run.checkpoint, "dataset": config.data.dataset, "part": args.run.part.key(),
             "shape": shape, "policy": policy, "glimpses": glimpses, "seed": args.seed, "evaluation": e,
         });
         println!("{out}");
     } else {
         println!(
             "{:<32} {:?} {}-way {}-shot T={} {:?}: {:.2} +- {:.2} % over {} tasks; distinct moves per step {:?}",
-            args.checkpoint.display(),
+            args.run.checkpoint.display(),
             shape.mode,
             shape.way,
             shape.shot,
