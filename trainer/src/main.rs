@@ -149,7 +149,11 @@ fn trajectories(args: TrajectoryArgs) -> Result<()> {
     use rand::{Rng, SeedableRng};
     let (_, config, data, trained) = args.run.open()?;
     let net = &trained.learner.net;
-    let classes = data.partition.part_classes(&data.dataset, args.run.part)?;
+    let classes: Vec<Vec<usize>> =
+        data.partition.part_classes(&data.dataset, args.run.part)?.into_iter().filter(|c| !c.is_empty()).collect();
+    if classes.is_empty() {
+        anyhow::bail!("{}: the split part {} has no objects", args.run.checkpoint.display(), args.run.part.key());
+    }
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
     let grid = *data.dataset.grid();
     let objects: Vec<usize> = (0..args.objects)
