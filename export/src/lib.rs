@@ -83,6 +83,13 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
     };
     let dataset = ViewGridDataset::open(&dataset_path)?;
     let trained = TrainedRun::load(&options.run, &dataset)?;
+    if trained.config.optim.objective != metaview_trainer::config::Objective::Meta {
+        bail!(
+            "{}: a many-shot baseline run; the runtime's adaptation step is the meta-learned one, so only \
+             meta-trained runs export",
+            options.run.display()
+        );
+    }
     let learner = &trained.learner;
     let net = &learner.net;
     let step_sizes: Vec<f32> = learner.step_sizes.to_dtype(candle_core::DType::F32)?.to_vec1()?;

@@ -37,6 +37,20 @@ impl Default for DataConfig {
     }
 }
 
+/// What the network is trained for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Objective {
+    /// Meta-learning (MetaView and the view-selection baselines): the loss of each task's queries
+    /// after adapting the head on its support.
+    Meta,
+    /// The many-shot active recognizer (LookAhead-style baseline): every object of a training
+    /// task is classified among all meta-training labels by one learned linear layer
+    /// (`classifier.*`), with the same REINFORCE and entropy terms. At test time that layer is
+    /// replaced by a fresh one fine-tuned on the support set (`adaptation.fine_tune_*`).
+    ManyShot,
+}
+
 /// The optimisation schedule.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -49,6 +63,9 @@ pub struct OptimConfig {
     pub learning_rate: f64,
     /// Seed of the weights, the task stream and the sampled moves.
     pub seed: u64,
+    /// `meta` (MetaView and the view-selection baselines) or `many-shot` (the fine-tuned
+    /// many-shot baseline).
+    pub objective: Objective,
     /// Move policy while training: `sample` (MetaView), `random` or `largest` (baselines).
     pub policy: MovePolicy,
     /// Never move to a view already seen while an unseen one is reachable.
@@ -66,6 +83,7 @@ impl Default for OptimConfig {
             tasks_per_batch: 2,
             learning_rate: 1e-3,
             seed: 0,
+            objective: Objective::Meta,
             policy: MovePolicy::Sample,
             no_revisit: true,
             validate_every: 1_000,
@@ -156,9 +174,13 @@ impl TrainConfig {
         range(m.fusion >= 1, "model.fusion", "at least 1")?;
         range(self.adaptation.steps <= 20, "adaptation.steps", "0 to 20")?;
         range(self.adaptation.initial_step_size.is_finite(), "adaptation.initial_step_size", "finite")?;
+        let a = &self.adaptation;
+        range(a.fine_tune_rate.is_finite() && a.fine_tune_rate > 0.0, "adaptation.fine_tune_rate", "finite, > 0")?;
         let l = &self.loss;
         range(l.reinforce.is_finite() && l.reinforce >= 0.0, "loss.reinforce", "finite, >= 0")?;
         range(l.entropy.is_finite() && l.entropy >= 0.0, "loss.entropy", "finite, >= 0")?;
+        range(l.lookahead.is_finite() && l.lookahead >= 0.0, "loss.lookahead", "finite, >= 0")?;
+        range(l.lookahead_objects >= 1, "loss.lookahead_objects", "at least 1")?;
         let o = &self.optim;
         range(o.tasks >= 1, "optim.tasks", "at least 1")?;
         range(o.tasks_per_batch >= 1, "optim.tasks_per_batch", "at least 1")?;
@@ -186,7 +208,10 @@ mod tests {
     fn defaults_are_the_papers_and_overrides_apply() {
         let c =
             TrainConfig::load(None, &["data.dataset=x.safetensors".into(), "optim.learning_rate=0.01".into()]).unwrap();
-        assert_eq!(c.loss, LossWeights { reinforce: 10.0, entropy: 0.003, reward: crate::learner::Reward::Correct });
+        assert_eq!(
+            c.loss,
+            LossWeights { reinforce: 10.0, entropy: 0.003, reward: crate::learner::Reward::Correct, lookahead: 0.0, lookahead_objects: 5 }
+        );
         assert_eq!(c.optim.tasks_per_batch, 2);
         assert_eq!(c.optim.learning_rate, 0.01);
         assert_eq!(c.model.glimpses, 3);

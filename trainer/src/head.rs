@@ -81,6 +81,24 @@ pub fn adapt(support: &Tensor, labels: &[usize], way: usize, step_sizes: &Tensor
     Ok(head)
 }
 
+/// A fresh head fitted to the support alone, as a many-shot recognizer's replaced last layer:
+/// zero weights and biases, then `iterations` steps of gradient descent at `rate` on the mean
+/// support cross-entropy. The embeddings are detached: nothing flows back.
+pub fn fine_tuned_head(support: &Tensor, labels: &[usize], way: usize, iterations: usize, rate: f64) -> Result<LinearHead> {
+    let support = support.detach();
+    let (h, dtype, device) = (support.dim(1)?, support.dtype(), support.device());
+    let mut head = LinearHead {
+        weight: Tensor::zeros((way, h), dtype, device)?,
+        bias: Tensor::zeros(way, dtype, device)?,
+    };
+    let targets = one_hot(labels, way, device)?.to_dtype(dtype)?;
+    for _ in 0..iterations {
+        let (dw, db) = cross_entropy_gradient(&head, &support, &targets)?;
+        head = LinearHead { weight: (&head.weight - (dw * rate)?)?, bias: (&head.bias - (db * rate)?)? };
+    }
+    Ok(head)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -141,5 +159,17 @@ mod tests {
         let (l0, l1, l3) = (loss(&[]), loss(&[0.2]), loss(&[0.2, 0.2, 0.2]));
         assert!(l1 < l0 && l3 < l1, "{l0} {l1} {l3}");
         assert!(class_average(&[0, 0], 2, &Device::Cpu).is_err(), "a class without support is an error");
+    }
+
+    #[test]
+    fn fine_tuning_fits_the_support() {
+        // 6 points in 8-D are always linearly separable.
+        let e = Tensor::randn(0f32, 1.0, (6, 8), &Device::Cpu).unwrap();
+        let labels = [0, 1, 2, 0, 1, 2];
+        let head = fine_tuned_head(&e, &labels, 3, 0, 1.0).unwrap();
+        assert_eq!(head.weight.to_vec2::<f32>().unwrap(), vec![vec![0.0; 8]; 3], "starts from zero");
+        let head = fine_tuned_head(&e, &labels, 3, 500, 1.0).unwrap();
+        let predicted: Vec<u32> = head.logits(&e).unwrap().argmax(D::Minus1).unwrap().to_vec1().unwrap();
+        assert_eq!(predicted, vec![0, 1, 2, 0, 1, 2]);
     }
 }

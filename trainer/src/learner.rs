@@ -13,7 +13,7 @@ use candle_core::{DType, Device, Result, Tensor, Var, D};
 use candle_nn::{Init, VarBuilder, VarMap};
 use metaview_runtime::atomic::write_atomically;
 use metaview_runtime::dataset::ViewGridDataset;
-use metaview_runtime::{GridSpec, MoveSet, Pose};
+use metaview_runtime::{GridSpec, MoveSet, Pose, ViewSet};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -45,11 +45,19 @@ pub struct LossWeights {
     pub entropy: f64,
     /// The policy's reward (paper: `correct`).
     pub reward: Reward,
+    /// lambda3, imitation of a one-step look-ahead teacher (not in the paper; 0 = off): per move
+    /// of a query object, the cross-entropy of the policy against the allowed move whose next
+    /// glimpse would give the true class the highest probability under the task's adapted head.
+    /// Training only: the deployed policy is the same head, greedy.
+    pub lookahead: f64,
+    /// Query objects per task that the look-ahead teacher scores (evenly spaced over the query
+    /// list; at most all of them): each costs one encoding of every view of the grid.
+    pub lookahead_objects: usize,
 }
 
 impl Default for LossWeights {
     fn default() -> Self {
-        LossWeights { reinforce: 10.0, entropy: 0.003, reward: Reward::Correct }
+        LossWeights { reinforce: 10.0, entropy: 0.003, reward: Reward::Correct, lookahead: 0.0, lookahead_objects: 5 }
     }
 }
 
@@ -68,22 +76,62 @@ pub struct AdaptationConfig {
     pub steps: usize,
     /// Initial value of every meta-learned step size.
     pub initial_step_size: f64,
+    /// Many-shot baseline: gradient-descent iterations of the fresh last layer on the support
+    /// (validation during training; `metaview-train eval` tunes it on meta-validation tasks).
+    pub fine_tune_iterations: usize,
+    /// Many-shot baseline: the fine-tuning learning rate.
+    pub fine_tune_rate: f64,
 }
 
 impl Default for AdaptationConfig {
     fn default() -> Self {
-        AdaptationConfig { steps: 1, initial_step_size: 0.1 }
+        AdaptationConfig { steps: 1, initial_step_size: 0.1, fine_tune_iterations: 50, fine_tune_rate: 0.1 }
     }
 }
 
-/// Figures of one task.
+/// How a task's head is made from its support embeddings.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum HeadRule {
+    /// Prototypes, then the meta-learned closed-form steps ([`crate::head::adapt`]).
+    MetaLearned,
+    /// A fresh layer fine-tuned on the support ([`crate::head::fine_tuned_head`]).
+    FineTuned { iterations: usize, rate: f64 },
+}
+
+/// Figures of one task (or their sum or mean over tasks).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct TaskStats {
     pub loss: f64,
     pub cross_entropy: f64,
     pub reinforce: f64,
     pub entropy: f64,
+    /// The look-ahead imitation cross-entropy (0 when off).
+    pub lookahead: f64,
     pub accuracy: f64,
+}
+
+impl TaskStats {
+    /// Field-wise sum.
+    pub fn add(&mut self, other: &TaskStats) {
+        self.loss += other.loss;
+        self.cross_entropy += other.cross_entropy;
+        self.reinforce += other.reinforce;
+        self.entropy += other.entropy;
+        self.lookahead += other.lookahead;
+        self.accuracy += other.accuracy;
+    }
+
+    /// Every field divided by `n`.
+    pub fn divided(&self, n: f64) -> TaskStats {
+        TaskStats {
+            loss: self.loss / n,
+            cross_entropy: self.cross_entropy / n,
+            reinforce: self.reinforce / n,
+            entropy: self.entropy / n,
+            lookahead: self.lookahead / n,
+            accuracy: self.accuracy / n,
+        }
+    }
 }
 
 /// The network, the adaptation step sizes, and all their variables.
@@ -92,6 +140,11 @@ pub struct Learner {
     pub net: MetaViewNet,
     /// `[k]` meta-learned step sizes (`adapt.step_sizes`).
     pub step_sizes: Tensor,
+    /// How evaluation makes a task's head.
+    pub head_rule: HeadRule,
+    /// The many-shot classifier over all training labels (`classifier.{weight,bias}`), when
+    /// trained so: [`Learner::task_loss`] then classifies every object of the task with it.
+    pub classifier: Option<crate::head::LinearHead>,
 }
 
 impl Learner {
@@ -123,7 +176,7 @@ impl Learner {
         let net = MetaViewNet::new(config, grid, moves, image_size, vb.clone())?;
         let step_sizes =
             vb.get_with_hints(adaptation.steps, "adapt.step_sizes", Init::Const(adaptation.initial_step_size))?;
-        let learner = Learner { varmap, net, step_sizes };
+        let learner = Learner { varmap, net, step_sizes, head_rule: HeadRule::MetaLearned, classifier: None };
         learner.initialize(seed)?;
         Ok(learner)
     }
@@ -149,10 +202,51 @@ impl Learner {
         Ok(())
     }
 
-    /// Looks at a task's support and query objects (one batch per glimpse), adapts the head on
-    /// the support and returns the query logits `[Q, N]`, the rollout of the queries and the head.
+    /// Adds the many-shot classifier over `labels` training labels (zero weights), its
+    /// variables named `classifier.weight` `[labels, H]` and `classifier.bias` `[labels]`.
+    pub fn add_classifier(&mut self, labels: usize) -> Result<()> {
+        let vb = VarBuilder::from_varmap(&self.varmap, self.net.dtype, &Device::Cpu).pp("classifier");
+        let weight = vb.get_with_hints((labels, self.net.config.hidden), "weight", Init::Const(0.0))?;
+        let bias = vb.get_with_hints(labels, "bias", Init::Const(0.0))?;
+        self.classifier = Some(crate::head::LinearHead { weight, bias });
+        Ok(())
+    }
+
+    /// The head of a task from its support embeddings `[n, H]`, by [`Learner::head_rule`].
+    pub fn task_head(&self, support: &Tensor, labels: &[usize], way: usize) -> Result<crate::head::LinearHead> {
+        match self.head_rule {
+            HeadRule::MetaLearned => adapt(support, labels, way, &self.step_sizes),
+            HeadRule::FineTuned { iterations, rate } => {
+                crate::head::fine_tuned_head(support, labels, way, iterations, rate)
+            }
+        }
+    }
+
+    /// Looks at a task's support and query objects (one batch per glimpse) and returns the
+    /// rollout of all of them, support first.
     #[allow(clippy::too_many_arguments)]
-    fn forward_task(
+    pub fn look_at_task(
+        &self,
+        dataset: &ViewGridDataset,
+        task: &Episode,
+        glimpses: usize,
+        policy: MovePolicy,
+        no_revisit: bool,
+        train: bool,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<crate::model::Rollout> {
+        let items: Vec<_> = task.support.iter().chain(&task.query).collect();
+        let objects: Vec<usize> = items.iter().map(|i| i.object).collect();
+        let starts: Vec<Pose> = items.iter().map(|i| i.start).collect();
+        self.net.rollout(dataset, &objects, &starts, glimpses, policy, no_revisit, train, rng)
+    }
+
+    /// Looks at a task's support and query objects (one batch per glimpse), makes the head from
+    /// the support and returns the query logits `[Q, N]`, the rollout of the queries and the head.
+    /// With the many-shot classifier, the task has no support and its queries are classified by
+    /// the classifier.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_task(
         &self,
         dataset: &ViewGridDataset,
         task: &Episode,
@@ -162,20 +256,22 @@ impl Learner {
         train: bool,
         rng: &mut ChaCha8Rng,
     ) -> Result<(Tensor, crate::model::Rollout, crate::head::LinearHead)> {
-        let items: Vec<_> = task.support.iter().chain(&task.query).collect();
-        let objects: Vec<usize> = items.iter().map(|i| i.object).collect();
-        let starts: Vec<Pose> = items.iter().map(|i| i.start).collect();
-        let rollout = self.net.rollout(dataset, &objects, &starts, glimpses, policy, no_revisit, train, rng)?;
+        let rollout = self.look_at_task(dataset, task, glimpses, policy, no_revisit, train, rng)?;
         let ns = task.support.len();
         let nq = task.query.len();
-        let support = rollout.embedding.narrow(0, 0, ns)?;
-        let labels: Vec<usize> = task.support.iter().map(|i| i.label).collect();
-        let head = adapt(&support, &labels, task.way, &self.step_sizes)?;
+        let head = match (&self.classifier, train) {
+            (Some(classifier), true) => classifier.clone(),
+            _ => {
+                let labels: Vec<usize> = task.support.iter().map(|i| i.label).collect();
+                self.task_head(&rollout.embedding.narrow(0, 0, ns)?, &labels, task.way)?
+            }
+        };
         let logits = head.logits(&rollout.embedding.narrow(0, ns, nq)?)?;
         let query_rollout = crate::model::Rollout {
             embedding: rollout.embedding.narrow(0, ns, nq)?,
             log_prob: rollout.log_prob.narrow(0, ns, nq)?,
             step_log_probs: rollout.step_log_probs.iter().map(|t| t.narrow(0, ns, nq)).collect::<Result<_>>()?,
+            step_log_policies: rollout.step_log_policies.iter().map(|t| t.narrow(0, ns, nq)).collect::<Result<_>>()?,
             states: rollout.states.iter().map(|t| t.narrow(0, ns, nq)).collect::<Result<_>>()?,
             entropy: rollout.entropy.narrow(0, ns, nq)?,
             paths: rollout.paths[ns..].to_vec(),
@@ -197,6 +293,21 @@ impl Learner {
         let glimpses = self.net.config.glimpses;
         let (logits, rollout, head) = self.forward_task(dataset, task, glimpses, policy, no_revisit, true, rng)?;
         let labels: Vec<u32> = task.query.iter().map(|i| i.label as u32).collect();
+        let lookahead = if weights.lookahead > 0.0 && !rollout.step_log_policies.is_empty() {
+            let nq = task.query.len();
+            let count = weights.lookahead_objects.clamp(1, nq);
+            let scored: Vec<usize> = (0..count).map(|i| i * nq / count).collect();
+            let teacher = self.lookahead_moves(dataset, task, &scored, &rollout, &head, no_revisit)?;
+            let rows = Tensor::new(scored.iter().map(|&i| i as u32).collect::<Vec<_>>().as_slice(), logits.device())?;
+            let mut total = Tensor::zeros((), logits.dtype(), logits.device())?;
+            for (log_policy, best) in rollout.step_log_policies.iter().zip(&teacher) {
+                let idx = Tensor::new(best.as_slice(), logits.device())?.unsqueeze(1)?;
+                total = (total + log_policy.index_select(&rows, 0)?.gather(&idx, 1)?.mean_all()?.neg()?)?;
+            }
+            (total / teacher.len() as f64)?
+        } else {
+            Tensor::zeros((), logits.dtype(), logits.device())?
+        };
         let targets = Tensor::new(labels.as_slice(), logits.device())?;
         let ce = candle_nn::loss::cross_entropy(&logits, &targets)?;
         let predicted: Vec<u32> = logits.argmax(D::Minus1)?.to_vec1()?;
@@ -224,15 +335,81 @@ impl Learner {
         };
         let entropy = rollout.entropy.mean_all()?;
         let loss = ((&ce + (&reinforce * weights.reinforce)?)? - (&entropy * weights.entropy)?)?;
+        let loss = (loss + (&lookahead * weights.lookahead)?)?;
         let scalar = |t: &Tensor| t.to_dtype(DType::F64)?.to_scalar::<f64>();
         let stats = TaskStats {
             loss: scalar(&loss)?,
             cross_entropy: scalar(&ce)?,
             reinforce: scalar(&reinforce)?,
             entropy: scalar(&entropy)?,
+            lookahead: scalar(&lookahead)?,
             accuracy: total as f64 / n as f64,
         };
         Ok((loss, stats))
+    }
+
+    /// The one-step look-ahead teacher: per policy step of `rollout` (the walks of the task's
+    /// queries), per query of `scored`, the index of the allowed move whose next glimpse gives
+    /// the true class the highest log-probability under `head`. Every view of every scored object
+    /// is encoded once (deployment BatchNorm); states and head are detached, so the teacher passes
+    /// no gradient.
+    pub fn lookahead_moves(
+        &self,
+        dataset: &ViewGridDataset,
+        task: &Episode,
+        scored: &[usize],
+        rollout: &crate::model::Rollout,
+        head: &crate::head::LinearHead,
+        no_revisit: bool,
+    ) -> Result<Vec<Vec<u32>>> {
+        let objects: Vec<usize> = scored.iter().map(|&i| task.query[i].object).collect();
+        let labels: Vec<u32> = scored.iter().map(|&i| task.query[i].label as u32).collect();
+        let net = &self.net;
+        let device = Device::Cpu;
+        let grid = net.grid;
+        let (q, m, v) = (objects.len(), net.moves.len(), grid.view_count());
+        let hidden = net.config.hidden;
+        let grid_poses: Vec<Pose> = grid.poses().collect();
+        let every_object: Vec<usize> = objects.iter().flat_map(|&o| std::iter::repeat_n(o, v)).collect();
+        let every_pose: Vec<Pose> = (0..q).flat_map(|_| grid_poses.iter().copied()).collect();
+        let features = net.encode(&net.gather_views(dataset, &every_object, &every_pose, &device)?, false)?.detach();
+        let head = crate::head::LinearHead { weight: head.weight.detach(), bias: head.bias.detach() };
+        let all_moves: Vec<usize> = (0..m).collect();
+        let previous = net.one_hot(&all_moves, &device)?.repeat((q, 1))?;
+        let true_class: Vec<u32> = labels.iter().flat_map(|&l| std::iter::repeat_n(l, m)).collect();
+        let true_class = Tensor::new(true_class.as_slice(), &device)?.unsqueeze(1)?;
+        let scored_rows = Tensor::new(scored.iter().map(|&i| i as u32).collect::<Vec<_>>().as_slice(), &device)?;
+        let mut teacher = Vec::with_capacity(rollout.step_log_policies.len());
+        for t in 0..rollout.step_log_policies.len() {
+            let state = rollout.states[t].detach().index_select(&scored_rows, 0)?;
+            let state = state.unsqueeze(1)?.broadcast_as((q, m, hidden))?.reshape((q * m, hidden))?;
+            let mut rows = Vec::with_capacity(q * m);
+            let mut allowed = Vec::with_capacity(q);
+            for (i, &query) in scored.iter().enumerate() {
+                let path = &rollout.paths[query];
+                let pose = path[t];
+                let mut seen = ViewSet::new();
+                for &p in &path[..=t] {
+                    seen.insert(grid.view_index(p));
+                }
+                allowed.push(if no_revisit { net.unvisited_moves(pose, &seen) } else { vec![true; m] });
+                rows.extend(net.moves.iter().map(|mv| (i * v + grid.view_index(grid.apply(pose, mv))) as u32));
+            }
+            let glimpsed = features.index_select(&Tensor::new(rows.as_slice(), &device)?, 0)?;
+            let (next, _) = net.step_encoded(&glimpsed, &previous, &state)?;
+            let log_p = candle_nn::ops::log_softmax(&head.logits(&next)?, D::Minus1)?;
+            let score: Vec<f32> = log_p.gather(&true_class, 1)?.squeeze(1)?.to_dtype(DType::F32)?.to_vec1()?;
+            let best = (0..q)
+                .map(|i| {
+                    (0..m)
+                        .filter(|&k| allowed[i][k])
+                        .max_by(|&a, &b| score[i * m + a].total_cmp(&score[i * m + b]))
+                        .map_or(0, |k| k as u32)
+                })
+                .collect();
+            teacher.push(best);
+        }
+        Ok(teacher)
     }
 
     /// Query accuracy of one task in deployment mode (running statistics), moves by `policy`,

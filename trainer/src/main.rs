@@ -4,7 +4,8 @@ use std::process::ExitCode;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use metaview_runtime::split::SplitPart;
-use metaview_trainer::config::TrainConfig;
+use metaview_trainer::config::{Objective, TrainConfig};
+use metaview_trainer::learner::HeadRule;
 use metaview_trainer::episode::{TaskMode, TaskShape};
 use metaview_trainer::model::MovePolicy;
 use metaview_trainer::run::{self, deploy_policy, evaluate, TaskData, TrainedRun};
@@ -211,8 +212,28 @@ fn eval(args: EvalArgs) -> Result<()> {
     let pool = data.pool(args.run.part, shape)?;
     let policy = args.policy.unwrap_or(deploy_policy(run_config.optim.policy));
     let glimpses = args.glimpses.unwrap_or(run_config.model.glimpses);
+    let mut learner = trained.learner;
+    // The many-shot baseline's fine-tuning is tuned on meta-validation tasks of the same shape.
+    let fine_tuning = if run_config.optim.objective == Objective::ManyShot {
+        let val_pool = data.pool(SplitPart::MetaVal, shape)?;
+        let seed = run::validation_seed(run_config.optim.seed);
+        let tasks = run_config.optim.validation_tasks;
+        let no_revisit = run_config.optim.no_revisit;
+        let scores = run::tune_fine_tuning(&learner, &data.dataset, &val_pool, tasks, seed, glimpses, policy, no_revisit)?;
+        let best = scores[0];
+        eprintln!(
+            "fine-tuning: {} iterations at rate {} ({:.2} % on {tasks} meta-validation tasks)",
+            best.iterations,
+            best.rate,
+            100.0 * best.accuracy
+        );
+        learner.head_rule = HeadRule::FineTuned { iterations: best.iterations, rate: best.rate };
+        Some(scores)
+    } else {
+        None
+    };
     let e = evaluate(
-        &trained.learner,
+        &learner,
         &data.dataset,
         &pool,
         args.tasks,
@@ -225,6 +246,7 @@ fn eval(args: EvalArgs) -> Result<()> {
         let out = serde_json::json!({
             "run": args.run.checkpoint, "dataset": config.data.dataset, "part": args.run.part.key(),
             "shape": shape, "policy": policy, "glimpses": glimpses, "seed": args.seed, "evaluation": e,
+            "fine_tuning_on_meta_val": fine_tuning,
         });
         println!("{out}");
     } else {

@@ -167,6 +167,9 @@ pub struct Rollout {
     /// Per policy step, the log-probability of the chosen move, `[B]` each (empty when no move
     /// came from the policy head).
     pub step_log_probs: Vec<Tensor>,
+    /// Per policy step, the log-probabilities of every move, `[B, M]` each (revisiting moves at
+    /// about -1e9 when masked).
+    pub step_log_policies: Vec<Tensor>,
     /// The state after each glimpse, `[B, H]` each (the last is `embedding`).
     pub states: Vec<Tensor>,
     /// The poses seen, per object, in order.
@@ -231,9 +234,13 @@ impl MetaViewNet {
     /// One glimpse: views `[B, 1, S, S]`, previous moves one-hot `[B, M]`, state `[B, H]` to the
     /// new state `[B, H]` and the policy logits `[B, M]`.
     pub fn step(&self, views: &Tensor, previous: &Tensor, state: &Tensor, train: bool) -> Result<(Tensor, Tensor)> {
-        let features = self.encode(views, train)?;
+        self.step_encoded(&self.encode(views, train)?, previous, state)
+    }
+
+    /// [`MetaViewNet::step`] from encoded views `[B, F (S/16)^2]` (see [`MetaViewNet::encode`]).
+    pub fn step_encoded(&self, features: &Tensor, previous: &Tensor, state: &Tensor) -> Result<(Tensor, Tensor)> {
         let moved = self.move_embedding.forward(previous)?;
-        let fused = self.fusion.forward(&Tensor::cat(&[features, moved], 1)?)?.relu()?;
+        let fused = self.fusion.forward(&Tensor::cat(&[features, &moved], 1)?)?.relu()?;
         let state = self.gru.step(&fused, state)?;
         let logits = self.policy.forward(&state)?;
         Ok((state, logits))
@@ -256,13 +263,25 @@ impl MetaViewNet {
     }
 
     /// One-hot rows of move indices, `[B, M]`.
-    fn one_hot(&self, indices: &[usize], device: &Device) -> Result<Tensor> {
+    pub fn one_hot(&self, indices: &[usize], device: &Device) -> Result<Tensor> {
         let m = self.moves.len();
         let mut data = vec![0f32; indices.len() * m];
         for (row, &i) in indices.iter().enumerate() {
             data[row * m + i] = 1.0;
         }
         Tensor::from_vec(data, (indices.len(), m), device)?.to_dtype(self.dtype)
+    }
+
+    /// Per move of the set, whether it may be taken from `pose` without revisiting a view of
+    /// `seen`; every move when all reachable views have been seen.
+    pub fn unvisited_moves(&self, pose: Pose, seen: &ViewSet) -> Vec<bool> {
+        let allowed: Vec<bool> =
+            self.moves.iter().map(|mv| !seen.contains(self.grid.view_index(self.grid.apply(pose, mv)))).collect();
+        if allowed.iter().any(|&a| a) {
+            allowed
+        } else {
+            vec![true; allowed.len()]
+        }
     }
 
     /// Looks at `objects` from `starts` for `glimpses` glimpses, choosing moves by `policy`.
@@ -300,6 +319,7 @@ impl MetaViewNet {
         let mut policy_steps = 0usize;
         let mut moves: Vec<Vec<usize>> = vec![Vec::new(); b];
         let mut step_log_probs = Vec::new();
+        let mut step_log_policies = Vec::new();
         let mut states = Vec::with_capacity(glimpses);
         for t in 0..glimpses {
             let views = self.gather_views(dataset, objects, &poses, &device)?;
@@ -309,20 +329,12 @@ impl MetaViewNet {
             if t + 1 == glimpses {
                 break;
             }
-            // Moves that lead to a seen view are masked while some move leads to an unseen one.
             let mut mask = vec![0f32; b * m];
             if no_revisit && matches!(policy, MovePolicy::Sample | MovePolicy::Greedy | MovePolicy::Random) {
                 for i in 0..b {
-                    let targets: Vec<bool> = self
-                        .moves
-                        .iter()
-                        .map(|mv| seen[i].contains(self.grid.view_index(self.grid.apply(poses[i], mv))))
-                        .collect();
-                    if targets.iter().any(|&s| !s) {
-                        for (k, &s) in targets.iter().enumerate() {
-                            if s {
-                                mask[i * m + k] = -1e9;
-                            }
+                    for (k, allowed) in self.unvisited_moves(poses[i], &seen[i]).into_iter().enumerate() {
+                        if !allowed {
+                            mask[i * m + k] = -1e9;
                         }
                     }
                 }
@@ -356,6 +368,7 @@ impl MetaViewNet {
                     let chosen_log_p = log_p.gather(&idx, 1)?.squeeze(1)?;
                     log_prob = (log_prob + &chosen_log_p)?;
                     step_log_probs.push(chosen_log_p);
+                    step_log_policies.push(log_p);
                     entropy = (entropy + h)?;
                     policy_steps += 1;
                     chosen
@@ -373,7 +386,7 @@ impl MetaViewNet {
         if policy_steps > 0 {
             entropy = (entropy / policy_steps as f64)?;
         }
-        Ok(Rollout { embedding: state, log_prob, entropy, step_log_probs, states, paths, moves })
+        Ok(Rollout { embedding: state, log_prob, entropy, step_log_probs, step_log_policies, states, paths, moves })
     }
 }
 

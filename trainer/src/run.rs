@@ -7,6 +7,7 @@
 //! `state.json` (tasks done, best accuracy). Every file is replaced atomically. Task `i` and its
 //! sampled moves depend only on the seed and `i`, so a resumed run repeats an uninterrupted one.
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -17,10 +18,10 @@ use metaview_runtime::split::{ClassSplit, InstanceSplit, SplitPart};
 use metaview_runtime::MoveSet;
 use serde::{Deserialize, Serialize};
 
-use crate::config::TrainConfig;
+use crate::config::{Objective, TrainConfig};
 use crate::episode::{mean_ci95, move_rng};
-use crate::episode::{TaskMode, TaskPool, TaskShape};
-use crate::learner::{load_checkpoint, save_checkpoint, Adam, Learner, TaskStats};
+use crate::episode::{Episode, TaskItem, TaskMode, TaskPool, TaskShape};
+use crate::learner::{load_checkpoint, save_checkpoint, Adam, HeadRule, Learner, TaskStats};
 use crate::model::MovePolicy;
 
 /// Seed offset of the validation task stream (disjoint from training's).
@@ -46,13 +47,13 @@ pub struct MetricsRow {
     pub distinct_first_moves: usize,
 }
 
-const METRICS_HEADER: &str = "tasks,seconds,loss,cross_entropy,reinforce,entropy,train_accuracy,val_accuracy,val_ci95,val_policy_entropy,val_distinct_first_moves";
+const METRICS_HEADER: &str = "tasks,seconds,loss,cross_entropy,reinforce,entropy,train_accuracy,val_accuracy,val_ci95,val_policy_entropy,val_distinct_first_moves,lookahead";
 
 impl MetricsRow {
     fn csv(&self) -> String {
         let t = &self.train;
         format!(
-            "{},{:.1},{:.5},{:.5},{:.5},{:.5},{:.4},{:.4},{:.4},{:.4},{}",
+            "{},{:.1},{:.5},{:.5},{:.5},{:.5},{:.4},{:.4},{:.4},{:.4},{},{:.5}",
             self.tasks,
             self.seconds,
             t.loss,
@@ -63,7 +64,8 @@ impl MetricsRow {
             self.validation_accuracy,
             self.validation_ci95,
             self.validation_entropy,
-            self.distinct_first_moves
+            self.distinct_first_moves,
+            t.lookahead
         )
     }
 }
@@ -147,6 +149,19 @@ impl TaskData {
             Partition::Classes(ClassSplit::load(&config.data.split)?)
         };
         Ok(TaskData { dataset, partition })
+    }
+
+    /// The many-shot baseline's labels of the meta-training objects: the index of the object's
+    /// class among the meta-training classes (category tasks), or one label per object
+    /// (instance tasks, where instances are the labels).
+    pub fn many_shot_labels(&self, mode: TaskMode) -> Result<HashMap<usize, usize>> {
+        let classes = self.partition.part_classes(&self.dataset, SplitPart::MetaTrain)?;
+        Ok(match mode {
+            TaskMode::Category => {
+                classes.iter().enumerate().flat_map(|(k, objects)| objects.iter().map(move |&o| (o, k))).collect()
+            }
+            _ => classes.iter().flatten().enumerate().map(|(k, &o)| (o, k)).collect(),
+        })
     }
 
     pub fn pool(&self, part: SplitPart, shape: TaskShape) -> Result<TaskPool> {
@@ -272,7 +287,17 @@ fn train(dir: &Path, config: &TrainConfig, progress: bool) -> Result<RunState> {
     let shape = config.data.task;
     let train_pool = data.pool(SplitPart::MetaTrain, shape)?;
     let val_pool = data.pool(SplitPart::MetaVal, shape)?;
-    let learner = learner_for(config, &data.dataset)?;
+    let mut learner = learner_for(config, &data.dataset)?;
+    let many_shot = match config.optim.objective {
+        Objective::Meta => None,
+        Objective::ManyShot => {
+            let labels = data.many_shot_labels(config.data.task.mode)?;
+            let count = labels.values().max().map_or(0, |&l| l + 1);
+            learner.add_classifier(count)?;
+            learner.head_rule = fine_tuning_rule(config);
+            Some((labels, count))
+        }
+    };
     let mut adam = Adam::new(&learner, config.optim.learning_rate)?;
     let state_path = dir.join("state.json");
     let mut state: RunState = match std::fs::read_to_string(&state_path) {
@@ -301,17 +326,19 @@ fn train(dir: &Path, config: &TrainConfig, progress: bool) -> Result<RunState> {
         let mut losses = Vec::with_capacity(batch as usize);
         for j in 0..batch {
             let index = state.tasks_done + j;
-            let task = train_pool.sample(o.seed, index);
+            let mut task = train_pool.sample(o.seed, index);
+            if let Some((labels, count)) = &many_shot {
+                task = Episode {
+                    way: *count,
+                    support: Vec::new(),
+                    query: task.support.iter().chain(&task.query).map(|i| TaskItem { label: labels[&i.object], ..*i }).collect(),
+                };
+            }
             let mut rng = move_rng(o.seed, index);
             let (loss, stats) =
                 learner.task_loss(&data.dataset, &task, o.policy, o.no_revisit, config.loss, &mut rng)?;
             losses.push(loss);
-            let s = &mut interval.0;
-            s.loss += stats.loss;
-            s.cross_entropy += stats.cross_entropy;
-            s.reinforce += stats.reinforce;
-            s.entropy += stats.entropy;
-            s.accuracy += stats.accuracy;
+            interval.0.add(&stats);
             interval.1 += 1;
         }
         let loss = (candle_core::Tensor::stack(&losses, 0)?.mean_all())?;
@@ -324,7 +351,7 @@ fn train(dir: &Path, config: &TrainConfig, progress: bool) -> Result<RunState> {
         bar.set_message(format!("loss {:.3} acc {:.3}", interval.0.loss / n, interval.0.accuracy / n));
         let crossed = state.tasks_done / o.validate_every > before / o.validate_every;
         if crossed || state.tasks_done == o.tasks {
-            let val_seed = o.seed ^ VALIDATION_STREAM;
+            let val_seed = validation_seed(o.seed);
             let eval = evaluate(
                 &learner,
                 &data.dataset,
@@ -339,13 +366,7 @@ fn train(dir: &Path, config: &TrainConfig, progress: bool) -> Result<RunState> {
             let row = MetricsRow {
                 tasks: state.tasks_done,
                 seconds: started.elapsed().as_secs_f64(),
-                train: TaskStats {
-                    loss: s.loss / n,
-                    cross_entropy: s.cross_entropy / n,
-                    reinforce: s.reinforce / n,
-                    entropy: s.entropy / n,
-                    accuracy: s.accuracy / n,
-                },
+                train: s.divided(n),
                 validation_accuracy: eval.accuracy,
                 validation_ci95: eval.ci95,
                 validation_entropy: eval.move_entropy_per_step.first().copied().unwrap_or(0.0),
@@ -381,6 +402,70 @@ pub fn deploy_policy(training: MovePolicy) -> MovePolicy {
     }
 }
 
+/// The head rule of a many-shot run as configured (`adaptation.fine_tune_*`).
+pub fn fine_tuning_rule(config: &TrainConfig) -> HeadRule {
+    let a = &config.adaptation;
+    HeadRule::FineTuned { iterations: a.fine_tune_iterations, rate: a.fine_tune_rate }
+}
+
+/// The fine-tuning grid searched by [`tune_fine_tuning`]: iterations x learning rates.
+pub const FINE_TUNING_GRID: ([usize; 4], [f64; 4]) = ([10, 30, 100, 300], [0.03, 0.1, 0.3, 1.0]);
+
+/// Meta-validation accuracy of one fine-tuning setting.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct FineTuningScore {
+    pub iterations: usize,
+    pub rate: f64,
+    pub accuracy: f64,
+}
+
+/// Tunes the many-shot baseline's fine-tuning (iterations and rate, [`FINE_TUNING_GRID`]) on
+/// tasks `0..tasks` of `pool` (meta-validation) with stream `seed`: every task is looked at
+/// once (deployment mode, moves by `policy`) and every setting fits its head to the same support
+/// embeddings. Returns the scores, best first.
+#[allow(clippy::too_many_arguments)]
+pub fn tune_fine_tuning(
+    learner: &Learner,
+    dataset: &ViewGridDataset,
+    pool: &TaskPool,
+    tasks: u64,
+    seed: u64,
+    glimpses: usize,
+    policy: MovePolicy,
+    no_revisit: bool,
+) -> Result<Vec<FineTuningScore>> {
+    let (iteration_grid, rate_grid) = FINE_TUNING_GRID;
+    let settings: Vec<(usize, f64)> =
+        iteration_grid.iter().flat_map(|&i| rate_grid.iter().map(move |&r| (i, r))).collect();
+    let mut totals = vec![0.0; settings.len()];
+    for i in 0..tasks {
+        let task = pool.sample(seed, i);
+        let rollout = learner.look_at_task(dataset, &task, glimpses, policy, no_revisit, false, &mut move_rng(seed, i))?;
+        let ns = task.support.len();
+        let support = rollout.embedding.narrow(0, 0, ns)?;
+        let query = rollout.embedding.narrow(0, ns, task.query.len())?;
+        let labels: Vec<usize> = task.support.iter().map(|i| i.label).collect();
+        for (total, &(iterations, rate)) in totals.iter_mut().zip(&settings) {
+            let head = crate::head::fine_tuned_head(&support, &labels, task.way, iterations, rate)?;
+            let predicted: Vec<u32> = head.logits(&query)?.argmax(candle_core::D::Minus1)?.to_vec1()?;
+            let correct = predicted.iter().zip(&task.query).filter(|(&p, q)| p as usize == q.label).count();
+            *total += correct as f64 / task.query.len() as f64;
+        }
+    }
+    let mut scores: Vec<FineTuningScore> = settings
+        .iter()
+        .zip(totals)
+        .map(|(&(iterations, rate), total)| FineTuningScore { iterations, rate, accuracy: total / tasks.max(1) as f64 })
+        .collect();
+    scores.sort_by(|a, b| b.accuracy.total_cmp(&a.accuracy));
+    Ok(scores)
+}
+
+/// The validation task stream of a run seeded `seed`.
+pub fn validation_seed(seed: u64) -> u64 {
+    seed ^ VALIDATION_STREAM
+}
+
 /// A trained run loaded for evaluation: its config and best weights.
 pub struct TrainedRun {
     pub dir: PathBuf,
@@ -392,8 +477,11 @@ impl TrainedRun {
     /// Loads `dir/config.toml` and `dir/best.safetensors`; the learner is shaped for `dataset`.
     pub fn load(dir: &Path, dataset: &ViewGridDataset) -> Result<TrainedRun> {
         let config = TrainConfig::load(Some(&dir.join("config.toml")), &[])?;
-        let learner = learner_for(&config, dataset)?;
+        let mut learner = learner_for(&config, dataset)?;
         load_checkpoint(&learner, None, &dir.join("best.safetensors"))?;
+        if config.optim.objective == Objective::ManyShot {
+            learner.head_rule = fine_tuning_rule(&config);
+        }
         Ok(TrainedRun { dir: dir.to_path_buf(), config, learner })
     }
 }

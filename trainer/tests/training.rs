@@ -53,7 +53,7 @@ fn tiny_config(dataset: &Path, extra: &[&str]) -> TrainConfig {
 }
 
 /// Autograd's directional derivative of the whole per-task loss (CE + REINFORCE surrogate +
-/// entropy, through two adaptation steps, three glimpses of GRU and encoder with BatchNorm in
+/// entropy + look-ahead imitation, through two adaptation steps, three glimpses of GRU and encoder with BatchNorm in
 /// training mode) equals central finite differences, in F64 along fixed random directions.
 #[test]
 fn whole_loss_gradient_matches_finite_differences() {
@@ -65,7 +65,13 @@ fn whole_loss_gradient_matches_finite_differences() {
     let moves = metaview_runtime::MoveSet::for_grid(d.grid());
     let learner =
         Learner::with_dtype(config.model, config.adaptation, *d.grid(), moves, d.image_size(), 5, DType::F64).unwrap();
-    let weights = LossWeights { reinforce: 1.0, entropy: 0.5, reward: metaview_trainer::learner::Reward::Correct };
+    let weights = LossWeights {
+        reinforce: 1.0,
+        entropy: 0.5,
+        reward: metaview_trainer::learner::Reward::Correct,
+        lookahead: 0.7,
+        lookahead_objects: 3,
+    };
     let vars: Vec<_> = learner
         .named_vars()
         .into_iter()
@@ -74,7 +80,13 @@ fn whole_loss_gradient_matches_finite_differences() {
     let mut rng = ChaCha8Rng::seed_from_u64(11);
     for task_index in 0..3 {
         let task = pool.sample(3, task_index);
+        // Every call starts from the same BatchNorm running statistics (the teacher uses them).
+        let running: Vec<_> = learner.named_vars().into_iter().filter(|(n, _)| n.contains("running_")).collect();
+        let saved_running: Vec<Tensor> = running.iter().map(|(_, v)| v.as_tensor().copy().unwrap()).collect();
         let loss_of = || {
+            for ((_, v), s) in running.iter().zip(&saved_running) {
+                v.set(s).unwrap();
+            }
             let (loss, _) =
                 learner.task_loss(d, &task, MovePolicy::Sample, true, weights, &mut move_rng(1, task_index)).unwrap();
             loss
@@ -117,6 +129,55 @@ fn whole_loss_gradient_matches_finite_differences() {
         );
         assert!(analytic.abs() > 1e-3, "a vanishing gradient proves nothing");
     }
+}
+
+/// The batched look-ahead teacher (every view encoded once, all moves in one GRU batch) picks,
+/// for every query and policy step, the allowed move that a direct evaluation (one glimpse step
+/// per candidate, views gathered afresh) scores best, and never a revisit.
+#[test]
+fn lookahead_teacher_picks_the_best_next_glimpse() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = tiny_config(&procedural(dir.path(), 4), &[]);
+    let data = TaskData::open(&config).unwrap();
+    let pool = data.pool(SplitPart::MetaTrain, config.data.task).unwrap();
+    let d = &data.dataset;
+    let grid = *d.grid();
+    let moves = metaview_runtime::MoveSet::for_grid(&grid);
+    let learner = Learner::with_dtype(config.model, config.adaptation, grid, moves, d.image_size(), 5, DType::F64).unwrap();
+    let net = &learner.net;
+    let mut compared = 0;
+    for task_index in 0..3 {
+        let task = pool.sample(4, task_index);
+        let mut rng = move_rng(2, task_index);
+        let (_, rollout, head) = learner.forward_task(d, &task, 3, MovePolicy::Sample, true, true, &mut rng).unwrap();
+        let scored: Vec<usize> = (0..task.query.len()).collect();
+        let teacher = learner.lookahead_moves(d, &task, &scored, &rollout, &head, true).unwrap();
+        assert_eq!(teacher.len(), 2, "one target per policy step");
+        for (t, targets) in teacher.iter().enumerate() {
+            for (&i, &chosen) in scored.iter().zip(targets) {
+                let path = &rollout.paths[i];
+                let mut seen = metaview_runtime::ViewSet::new();
+                path[..=t].iter().for_each(|&p| {
+                    seen.insert(grid.view_index(p));
+                });
+                let allowed = net.unvisited_moves(path[t], &seen);
+                let score = |k: usize| -> f64 {
+                    let pose = grid.apply(path[t], moves.get(k).unwrap());
+                    let views = net.gather_views(d, &[task.query[i].object], &[pose], &candle_core::Device::Cpu).unwrap();
+                    let previous = net.one_hot(&[k], &candle_core::Device::Cpu).unwrap();
+                    let state = rollout.states[t].narrow(0, i, 1).unwrap();
+                    let (next, _) = net.step(&views, &previous, &state, false).unwrap();
+                    let log_p = candle_nn::ops::log_softmax(&head.logits(&next).unwrap(), 1).unwrap();
+                    log_p.to_vec2::<f64>().unwrap()[0][task.query[i].label]
+                };
+                let best = (0..moves.len()).filter(|&k| allowed[k]).map(score).fold(f64::NEG_INFINITY, f64::max);
+                assert!(allowed[chosen as usize], "task {task_index} step {t} query {i}: the teacher revisits");
+                assert!((score(chosen as usize) - best).abs() < 1e-9, "task {task_index} step {t} query {i}");
+                compared += 1;
+            }
+        }
+    }
+    assert_eq!(compared, 3 * 2 * 4);
 }
 
 /// A run stopped after 2 tasks and resumed to 4 ends with exactly the weights of a run that went
@@ -215,4 +276,30 @@ fn intra_instance_runs_use_disjoint_instances_of_one_class() {
     )
     .unwrap_err();
     assert!(e.to_string().contains("data.intra_class"), "{e}");
+}
+
+/// The many-shot baseline: a classifier over the meta-training classes is trained (and saved),
+/// validation and evaluation replace it by a head fine-tuned on each task's support, and the
+/// fine-tuning grid is scored on meta-validation tasks, best first.
+#[test]
+fn many_shot_baseline_trains_a_classifier_and_fine_tunes_a_fresh_head() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = procedural(dir.path(), 4);
+    let config =
+        tiny_config(&dataset, &["optim.objective=\"many-shot\"", "optim.tasks=4", "optim.validate_every=2"]);
+    let run_dir = dir.path().join("run");
+    run::start(config.clone(), &run_dir, false).unwrap();
+    let saved = candle_core::safetensors::load(run_dir.join("best.safetensors"), &candle_core::Device::Cpu).unwrap();
+    assert_eq!(saved["classifier.weight"].dims(), &[2, 8], "one row per meta-training class (bottle, chair)");
+    let trained = run::TrainedRun::load(&run_dir, &ViewGridDataset::open(&dataset).unwrap()).unwrap();
+    assert_eq!(trained.learner.head_rule, metaview_trainer::learner::HeadRule::FineTuned { iterations: 50, rate: 0.1 });
+    let data = TaskData::open(&config).unwrap();
+    let pool = data.pool(SplitPart::MetaVal, config.data.task).unwrap();
+    let scores =
+        run::tune_fine_tuning(&trained.learner, &data.dataset, &pool, 6, 1, 3, MovePolicy::Greedy, true).unwrap();
+    assert_eq!(scores.len(), 16);
+    assert!(scores.windows(2).all(|w| w[0].accuracy >= w[1].accuracy), "best first");
+    assert!(scores.iter().all(|s| (0.0..=1.0).contains(&s.accuracy)));
+    // The meta-learned step sizes stay untouched by many-shot training (no task adaptation).
+    assert_eq!(saved["adapt.step_sizes"].to_vec1::<f32>().unwrap(), vec![0.1]);
 }
