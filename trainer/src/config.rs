@@ -22,6 +22,9 @@ pub struct DataConfig {
     pub split_seed: u64,
     /// The class whose instances are the labels of intra-instance tasks.
     pub intra_class: String,
+    /// Intra-instance tasks: the fraction of the class's instances held out for meta-testing,
+    /// then the fraction of the rest held out for meta-validation (rounded, at least one each).
+    pub instance_fractions: [f64; 2],
     pub task: TaskShape,
 }
 
@@ -32,6 +35,7 @@ impl Default for DataConfig {
             split: PathBuf::new(),
             split_seed: 0,
             intra_class: String::new(),
+            instance_fractions: [0.25, 0.2],
             task: TaskShape::default(),
         }
     }
@@ -189,6 +193,8 @@ impl TrainConfig {
         range(o.validate_every >= 1, "optim.validate_every", "at least 1")?;
         range(o.validation_tasks >= 1, "optim.validation_tasks", "at least 1")?;
         range(!self.data.dataset.as_os_str().is_empty(), "data.dataset", "a dataset file is required")?;
+        let fractions_ok = self.data.instance_fractions.iter().all(|f| (0.0..1.0).contains(f) && *f > 0.0);
+        range(fractions_ok, "data.instance_fractions", "two fractions in (0, 1)")?;
         let intra = t.mode == crate::episode::TaskMode::IntraInstance;
         range(!intra || !self.data.intra_class.is_empty(), "data.intra_class", "intra-instance tasks need a class")?;
         Ok(())

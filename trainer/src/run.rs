@@ -75,16 +75,17 @@ impl MetricsRow {
 pub enum Partition {
     /// Disjoint classes (category and inter-category instance tasks).
     Classes(ClassSplit),
-    /// The instances of one class, cut 60 / 15 / 25 % into train / validation / test
-    /// (intra-category instance tasks).
+    /// The instances of one class, cut into train / validation / test (by default 60 / 15 /
+    /// 25 %; intra-category instance tasks).
     Instances { class: usize, train: Vec<usize>, val: Vec<usize>, test: Vec<usize> },
 }
 
 impl Partition {
-    /// The instance partition of `class`, drawn with `seed`.
-    pub fn instances(dataset: &ViewGridDataset, class: usize, seed: u64) -> Partition {
-        let outer = InstanceSplit::seeded(dataset.objects_of_class(class), 0.25, seed);
-        let inner = InstanceSplit::seeded(&outer.seen, 0.2, seed.wrapping_add(1));
+    /// The instance partition of `class`, drawn with `seed`: `fractions[0]` of the instances
+    /// held out for meta-testing, then `fractions[1]` of the rest for meta-validation.
+    pub fn instances(dataset: &ViewGridDataset, class: usize, fractions: [f64; 2], seed: u64) -> Partition {
+        let outer = InstanceSplit::seeded(dataset.objects_of_class(class), fractions[0], seed);
+        let inner = InstanceSplit::seeded(&outer.seen, fractions[1], seed.wrapping_add(1));
         Partition::Instances { class, train: inner.seen, val: inner.held_out, test: outer.held_out }
     }
 
@@ -136,7 +137,7 @@ impl TaskData {
             let class = dataset
                 .class_index(name)
                 .with_context(|| format!("data.intra_class: no class `{name}` in {}", config.data.dataset.display()))?;
-            Partition::instances(&dataset, class, config.data.split_seed)
+            Partition::instances(&dataset, class, config.data.instance_fractions, config.data.split_seed)
         } else if config.data.split.as_os_str().is_empty() {
             let n = dataset.classes().len();
             let test = (n / 4).max(1);
