@@ -83,10 +83,13 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
     };
     let dataset = ViewGridDataset::open(&dataset_path)?;
     let trained = TrainedRun::load(&options.run, &dataset)?;
-    if trained.config.optim.objective != metaview_trainer::config::Objective::Meta {
+    let c = &trained.config;
+    if c.optim.objective != metaview_trainer::config::Objective::Meta
+        || c.adaptation.variant != metaview_trainer::learner::Variant::Heads
+    {
         bail!(
-            "{}: a many-shot baseline run; the runtime's adaptation step is the meta-learned one, so only \
-             meta-trained runs export",
+            "{}: the runtime's adaptation step is the deployable variant's (heads only, meta-learned), \
+             so only runs with optim.objective = meta and adaptation.variant = heads export",
             options.run.display()
         );
     }

@@ -179,6 +179,19 @@ impl TrainConfig {
         range(self.adaptation.steps <= 20, "adaptation.steps", "0 to 20")?;
         range(self.adaptation.initial_step_size.is_finite(), "adaptation.initial_step_size", "finite")?;
         let a = &self.adaptation;
+        let all = a.variant == crate::learner::Variant::AllParameters;
+        range(a.inner_rate.is_finite() && a.inner_rate > 0.0, "adaptation.inner_rate", "finite, > 0")?;
+        range(
+            !all || a.first_order,
+            "adaptation.first_order",
+            "the all-parameter variant is first-order only (the custom kernels have no double backward)",
+        )?;
+        range(
+            !all || self.optim.objective == Objective::Meta,
+            "adaptation.variant",
+            "all-parameters is a meta-learning variant (optim.objective = meta)",
+        )?;
+        range(!all || self.loss.lookahead == 0.0, "loss.lookahead", "not with the all-parameter variant")?;
         range(a.fine_tune_rate.is_finite() && a.fine_tune_rate > 0.0, "adaptation.fine_tune_rate", "finite, > 0")?;
         let l = &self.loss;
         range(l.reinforce.is_finite() && l.reinforce >= 0.0, "loss.reinforce", "finite, >= 0")?;

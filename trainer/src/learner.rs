@@ -61,6 +61,55 @@ impl Default for LossWeights {
     }
 }
 
+/// The paper's per-object loss of a set of objects, averaged:
+/// `CE + lambda1 * REINFORCE + lambda2 * (-entropy)` from their logits `[B, N]` under `head`,
+/// their rollout and true labels (the look-ahead term is not included).
+pub fn recognition_loss(
+    logits: &Tensor,
+    rollout: &crate::model::Rollout,
+    labels: &[u32],
+    head: &crate::head::LinearHead,
+    weights: LossWeights,
+) -> Result<(Tensor, TaskStats)> {
+    let targets = Tensor::new(labels, logits.device())?;
+    let ce = candle_nn::loss::cross_entropy(logits, &targets)?;
+    let predicted: Vec<u32> = logits.argmax(D::Minus1)?.to_vec1()?;
+    let rewards: Vec<f32> = predicted.iter().zip(labels).map(|(p, l)| f32::from(u8::from(p == l))).collect();
+    let n = rewards.len();
+    let total: f32 = rewards.iter().sum();
+    let as_tensor = |v: &[f32]| Tensor::new(v, logits.device())?.to_dtype(logits.dtype());
+    let reinforce = match weights.reward {
+        Reward::Correct => (as_tensor(&leave_one_out(&rewards))? * &rollout.log_prob)?.mean_all()?.neg()?,
+        Reward::LogProbGain => {
+            let targets = Tensor::new(labels, logits.device())?.unsqueeze(1)?;
+            let true_log_prob = |state: &Tensor| -> Result<Vec<f32>> {
+                let lp = candle_nn::ops::log_softmax(&head.logits(&state.detach())?, D::Minus1)?;
+                lp.gather(&targets, 1)?.squeeze(1)?.to_dtype(DType::F32)?.to_vec1::<f32>()
+            };
+            let last = true_log_prob(rollout.states.last().expect("at least one glimpse"))?;
+            let mut surrogate = Tensor::zeros(n, logits.dtype(), logits.device())?;
+            for (t, step_log_prob) in rollout.step_log_probs.iter().enumerate() {
+                let before = true_log_prob(&rollout.states[t])?;
+                let gain: Vec<f32> = last.iter().zip(&before).map(|(l, b)| l - b).collect();
+                surrogate = (surrogate + (as_tensor(&leave_one_out(&gain))? * step_log_prob)?)?;
+            }
+            surrogate.mean_all()?.neg()?
+        }
+    };
+    let entropy = rollout.entropy.mean_all()?;
+    let loss = ((&ce + (&reinforce * weights.reinforce)?)? - (&entropy * weights.entropy)?)?;
+    let scalar = |t: &Tensor| t.to_dtype(DType::F64)?.to_scalar::<f64>();
+    let stats = TaskStats {
+        loss: scalar(&loss)?,
+        cross_entropy: scalar(&ce)?,
+        reinforce: scalar(&reinforce)?,
+        entropy: scalar(&entropy)?,
+        lookahead: 0.0,
+        accuracy: total as f64 / n as f64,
+    };
+    Ok((loss, stats))
+    }
+
 /// `values[i] - mean of the others`, the leave-one-out baseline (zeros for a single value).
 fn leave_one_out(values: &[f32]) -> Vec<f32> {
     let n = values.len();
@@ -76,6 +125,16 @@ pub struct AdaptationConfig {
     pub steps: usize,
     /// Initial value of every meta-learned step size.
     pub initial_step_size: f64,
+    /// `heads` (deployable: prototypes and the meta-learned closed-form steps) or
+    /// `all-parameters` (the paper: one SGD step of every weight on the support loss, with a
+    /// meta-learned N-way head `maml_head.*` that the step adapts too).
+    pub variant: Variant,
+    /// All-parameter variant: the inner learning rate alpha (paper: 1e-3).
+    pub inner_rate: f64,
+    /// All-parameter variant: treat the inner gradient as a constant (first-order MAML). The
+    /// second-order form needs the double backward of the custom kernels, which they lack, so
+    /// `false` is refused.
+    pub first_order: bool,
     /// Many-shot baseline: gradient-descent iterations of the fresh last layer on the support
     /// (validation during training; `metaview-train eval` tunes it on meta-validation tasks).
     pub fine_tune_iterations: usize,
@@ -85,8 +144,36 @@ pub struct AdaptationConfig {
 
 impl Default for AdaptationConfig {
     fn default() -> Self {
-        AdaptationConfig { steps: 1, initial_step_size: 0.1, fine_tune_iterations: 50, fine_tune_rate: 0.1 }
+        AdaptationConfig {
+            steps: 1,
+            initial_step_size: 0.1,
+            variant: Variant::Heads,
+            inner_rate: 1e-3,
+            first_order: true,
+            fine_tune_iterations: 50,
+            fine_tune_rate: 0.1,
+        }
     }
+}
+
+/// Which parameters a task adapts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Variant {
+    /// The deployable variant: only the head, from prototypes, by meta-learned closed-form steps.
+    Heads,
+    /// The paper's MAML: every weight, one gradient step of the per-object loss on the support.
+    AllParameters,
+}
+
+/// The paper's inner step: the meta-learned N-way head and the step's rate and loss weights.
+#[derive(Clone, Debug)]
+pub struct AllParameterStep {
+    /// `maml_head.{weight,bias}`, `[N, H]` and `[N]`.
+    pub head: crate::head::LinearHead,
+    pub rate: f64,
+    /// The support loss of the inner step (the same per-object loss as the outer one).
+    pub weights: LossWeights,
 }
 
 /// How a task's head is made from its support embeddings.
@@ -145,6 +232,8 @@ pub struct Learner {
     /// The many-shot classifier over all training labels (`classifier.{weight,bias}`), when
     /// trained so: [`Learner::task_loss`] then classifies every object of the task with it.
     pub classifier: Option<crate::head::LinearHead>,
+    /// The paper's all-parameter variant, when set: every task adapts all weights.
+    pub all_parameters: Option<AllParameterStep>,
 }
 
 impl Learner {
@@ -176,7 +265,7 @@ impl Learner {
         let net = MetaViewNet::new(config, grid, moves, image_size, vb.clone())?;
         let step_sizes =
             vb.get_with_hints(adaptation.steps, "adapt.step_sizes", Init::Const(adaptation.initial_step_size))?;
-        let learner = Learner { varmap, net, step_sizes, head_rule: HeadRule::MetaLearned, classifier: None };
+        let learner = Learner { varmap, net, step_sizes, head_rule: HeadRule::MetaLearned, classifier: None, all_parameters: None };
         learner.initialize(seed)?;
         Ok(learner)
     }
@@ -210,6 +299,50 @@ impl Learner {
         let bias = vb.get_with_hints(labels, "bias", Init::Const(0.0))?;
         self.classifier = Some(crate::head::LinearHead { weight, bias });
         Ok(())
+    }
+
+    /// Switches to the paper's all-parameter variant for `way`-way tasks: adds the N-way head
+    /// (zero weights) named `maml_head.weight` `[way, H]` and `maml_head.bias` `[way]`.
+    pub fn use_all_parameter_step(&mut self, way: usize, rate: f64, weights: LossWeights) -> Result<()> {
+        let vb = VarBuilder::from_varmap(&self.varmap, self.net.dtype, &Device::Cpu).pp("maml_head");
+        let weight = vb.get_with_hints((way, self.net.config.hidden), "weight", Init::Const(0.0))?;
+        let bias = vb.get_with_hints(way, "bias", Init::Const(0.0))?;
+        let head = crate::head::LinearHead { weight, bias };
+        self.all_parameters = Some(AllParameterStep { head, rate, weights });
+        Ok(())
+    }
+
+    /// The paper's inner step on a task's support: the network and N-way head after one
+    /// first-order gradient step of the support's per-object loss on every weight, and the
+    /// support's rollout. Deployment mode (`train = false`) looks greedily and uses running
+    /// BatchNorm statistics, as a device adapting on its own would.
+    #[allow(clippy::too_many_arguments)]
+    pub fn all_parameter_step(
+        &self,
+        step: &AllParameterStep,
+        dataset: &ViewGridDataset,
+        task: &Episode,
+        glimpses: usize,
+        policy: MovePolicy,
+        no_revisit: bool,
+        train: bool,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(MetaViewNet, crate::head::LinearHead)> {
+        let objects: Vec<usize> = task.support.iter().map(|i| i.object).collect();
+        let starts: Vec<Pose> = task.support.iter().map(|i| i.start).collect();
+        let rollout = self.net.rollout(dataset, &objects, &starts, glimpses, policy, no_revisit, train, rng)?;
+        let labels: Vec<u32> = task.support.iter().map(|i| i.label as u32).collect();
+        let logits = step.head.logits(&rollout.embedding)?;
+        let (loss, _) = recognition_loss(&logits, &rollout, &labels, &step.head, step.weights)?;
+        let grads = loss.backward()?;
+        let mut adapt = |w: &Tensor| -> Result<Tensor> {
+            match grads.get(w) {
+                Some(g) => w - (g.detach() * step.rate)?,
+                None => Ok(w.clone()),
+            }
+        };
+        let head = crate::head::LinearHead { weight: adapt(&step.head.weight)?, bias: adapt(&step.head.bias)? };
+        Ok((self.net.map_weights(&mut adapt)?, head))
     }
 
     /// The head of a task from its support embeddings `[n, H]`, by [`Learner::head_rule`].
@@ -256,6 +389,13 @@ impl Learner {
         train: bool,
         rng: &mut ChaCha8Rng,
     ) -> Result<(Tensor, crate::model::Rollout, crate::head::LinearHead)> {
+        if let Some(step) = &self.all_parameters {
+            let (net, head) = self.all_parameter_step(step, dataset, task, glimpses, policy, no_revisit, train, rng)?;
+            let objects: Vec<usize> = task.query.iter().map(|i| i.object).collect();
+            let starts: Vec<Pose> = task.query.iter().map(|i| i.start).collect();
+            let rollout = net.rollout(dataset, &objects, &starts, glimpses, policy, no_revisit, train, rng)?;
+            return Ok((head.logits(&rollout.embedding)?, rollout, head));
+        }
         let rollout = self.look_at_task(dataset, task, glimpses, policy, no_revisit, train, rng)?;
         let ns = task.support.len();
         let nq = task.query.len();
@@ -308,43 +448,10 @@ impl Learner {
         } else {
             Tensor::zeros((), logits.dtype(), logits.device())?
         };
-        let targets = Tensor::new(labels.as_slice(), logits.device())?;
-        let ce = candle_nn::loss::cross_entropy(&logits, &targets)?;
-        let predicted: Vec<u32> = logits.argmax(D::Minus1)?.to_vec1()?;
-        let rewards: Vec<f32> = predicted.iter().zip(&labels).map(|(p, l)| f32::from(u8::from(p == l))).collect();
-        let n = rewards.len();
-        let total: f32 = rewards.iter().sum();
-        let as_tensor = |v: &[f32]| Tensor::new(v, logits.device())?.to_dtype(logits.dtype());
-        let reinforce = match weights.reward {
-            Reward::Correct => (as_tensor(&leave_one_out(&rewards))? * &rollout.log_prob)?.mean_all()?.neg()?,
-            Reward::LogProbGain => {
-                let targets = Tensor::new(labels.as_slice(), logits.device())?.unsqueeze(1)?;
-                let true_log_prob = |state: &Tensor| -> Result<Vec<f32>> {
-                    let lp = candle_nn::ops::log_softmax(&head.logits(&state.detach())?, D::Minus1)?;
-                    lp.gather(&targets, 1)?.squeeze(1)?.to_dtype(DType::F32)?.to_vec1::<f32>()
-                };
-                let last = true_log_prob(rollout.states.last().expect("at least one glimpse"))?;
-                let mut surrogate = Tensor::zeros(n, logits.dtype(), logits.device())?;
-                for (t, step_log_prob) in rollout.step_log_probs.iter().enumerate() {
-                    let before = true_log_prob(&rollout.states[t])?;
-                    let gain: Vec<f32> = last.iter().zip(&before).map(|(l, b)| l - b).collect();
-                    surrogate = (surrogate + (as_tensor(&leave_one_out(&gain))? * step_log_prob)?)?;
-                }
-                surrogate.mean_all()?.neg()?
-            }
-        };
-        let entropy = rollout.entropy.mean_all()?;
-        let loss = ((&ce + (&reinforce * weights.reinforce)?)? - (&entropy * weights.entropy)?)?;
+        let (loss, mut stats) = recognition_loss(&logits, &rollout, &labels, &head, weights)?;
         let loss = (loss + (&lookahead * weights.lookahead)?)?;
-        let scalar = |t: &Tensor| t.to_dtype(DType::F64)?.to_scalar::<f64>();
-        let stats = TaskStats {
-            loss: scalar(&loss)?,
-            cross_entropy: scalar(&ce)?,
-            reinforce: scalar(&reinforce)?,
-            entropy: scalar(&entropy)?,
-            lookahead: scalar(&lookahead)?,
-            accuracy: total as f64 / n as f64,
-        };
+        stats.lookahead = lookahead.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        stats.loss = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
         Ok((loss, stats))
     }
 

@@ -5,7 +5,7 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use metaview_runtime::split::SplitPart;
 use metaview_trainer::config::{Objective, TrainConfig};
-use metaview_trainer::learner::HeadRule;
+use metaview_trainer::learner::{HeadRule, Variant};
 use metaview_trainer::episode::{TaskMode, TaskShape};
 use metaview_trainer::model::MovePolicy;
 use metaview_trainer::run::{self, deploy_policy, evaluate, TaskData, TrainedRun};
@@ -209,6 +209,14 @@ fn eval(args: EvalArgs) -> Result<()> {
         shot: args.shot.unwrap_or(t.shot),
         query: args.query.unwrap_or(t.query),
     };
+    if run_config.adaptation.variant == Variant::AllParameters && shape.way != t.way {
+        anyhow::bail!(
+            "{}: an all-parameter run has a fixed {}-way head; --way {} does not fit it",
+            args.run.checkpoint.display(),
+            t.way,
+            shape.way
+        );
+    }
     let pool = data.pool(args.run.part, shape)?;
     let policy = args.policy.unwrap_or(deploy_policy(run_config.optim.policy));
     let glimpses = args.glimpses.unwrap_or(run_config.model.glimpses);

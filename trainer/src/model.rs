@@ -222,6 +222,32 @@ impl MetaViewNet {
         })
     }
 
+    /// A copy of the network whose every weight and bias `w` is replaced by `f(w)` (for an
+    /// adapted copy, `w - alpha * grad(w)`); BatchNorm running statistics stay shared.
+    pub fn map_weights(&self, f: &mut dyn FnMut(&Tensor) -> Result<Tensor>) -> Result<MetaViewNet> {
+        fn linear(l: &Linear, f: &mut dyn FnMut(&Tensor) -> Result<Tensor>) -> Result<Linear> {
+            Ok(Linear::new(f(l.weight())?, l.bias().map(&mut *f).transpose()?))
+        }
+        let encoder = self
+            .encoder
+            .iter()
+            .map(|block| {
+                let c = &block.conv;
+                let conv = Conv2d::new(f(c.weight())?, c.bias().map(&mut *f).transpose()?, *c.config());
+                let bn = BatchNorm2d { weight: f(&block.bn.weight)?, bias: f(&block.bn.bias)?, ..block.bn.clone() };
+                Ok(ConvBlock { conv, bn })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(MetaViewNet {
+            encoder,
+            move_embedding: linear(&self.move_embedding, f)?,
+            fusion: linear(&self.fusion, f)?,
+            gru: GruCell { input: linear(&self.gru.input, f)?, hidden: linear(&self.gru.hidden, f)?, size: self.gru.size },
+            policy: linear(&self.policy, f)?,
+            ..self.clone()
+        })
+    }
+
     /// Encodes views `[B, 1, S, S]` (pixels / 255) into features `[B, F (S/16)^2]`.
     pub fn encode(&self, views: &Tensor, train: bool) -> Result<Tensor> {
         let mut x = views.clone();

@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::{Objective, TrainConfig};
 use crate::episode::{mean_ci95, move_rng};
 use crate::episode::{Episode, TaskItem, TaskMode, TaskPool, TaskShape};
-use crate::learner::{load_checkpoint, save_checkpoint, Adam, HeadRule, Learner, TaskStats};
+use crate::learner::{load_checkpoint, save_checkpoint, Adam, HeadRule, Learner, TaskStats, Variant};
 use crate::model::MovePolicy;
 
 /// Seed offset of the validation task stream (disjoint from training's).
@@ -175,7 +175,12 @@ impl TaskData {
 /// Builds a learner shaped for `config` on `dataset`.
 pub fn learner_for(config: &TrainConfig, dataset: &ViewGridDataset) -> Result<Learner> {
     let moves = MoveSet::for_grid(dataset.grid());
-    Ok(Learner::new(config.model, config.adaptation, *dataset.grid(), moves, dataset.image_size(), config.optim.seed)?)
+    let a = config.adaptation;
+    let mut learner = Learner::new(config.model, a, *dataset.grid(), moves, dataset.image_size(), config.optim.seed)?;
+    if a.variant == Variant::AllParameters {
+        learner.use_all_parameter_step(config.data.task.way, a.inner_rate, config.loss)?;
+    }
+    Ok(learner)
 }
 
 /// Results of evaluating on many tasks.

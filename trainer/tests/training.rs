@@ -303,3 +303,43 @@ fn many_shot_baseline_trains_a_classifier_and_fine_tunes_a_fresh_head() {
     // The meta-learned step sizes stay untouched by many-shot training (no task adaptation).
     assert_eq!(saved["adapt.step_sizes"].to_vec1::<f32>().unwrap(), vec![0.1]);
 }
+
+/// The paper's all-parameter variant: one first-order step of every weight (and of the N-way
+/// head) on the support lowers the support's cross-entropy, and a short run trains and
+/// evaluates (the inner step runs at test time too).
+#[test]
+fn all_parameter_step_lowers_the_support_loss() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = procedural(dir.path(), 4);
+    let sets = ["adaptation.variant=\"all-parameters\"", "adaptation.inner_rate=0.5", "optim.tasks=2"];
+    let config = tiny_config(&dataset, &sets);
+    let data = TaskData::open(&config).unwrap();
+    let pool = data.pool(SplitPart::MetaTrain, config.data.task).unwrap();
+    let d = &data.dataset;
+    let learner = run::learner_for(&config, d).unwrap();
+    let step = learner.all_parameters.clone().expect("the variant is set");
+    assert_eq!(step.head.weight.dims(), &[2, 8], "a fixed 2-way head");
+    // A zero head (the initial one) passes no gradient to the network: start from a random one.
+    let head_var = learner.named_vars().into_iter().find(|(n, _)| n == "maml_head.weight").unwrap().1;
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let values: Vec<f32> = (0..16).map(|_| rng.random_range(-1.0..1.0)).collect();
+    head_var.set(&Tensor::from_vec(values, (2, 8), &candle_core::Device::Cpu).unwrap()).unwrap();
+    let support_loss = |net: &metaview_trainer::model::MetaViewNet, head: &metaview_trainer::head::LinearHead, task: &metaview_trainer::episode::Episode| {
+        let objects: Vec<usize> = task.support.iter().map(|i| i.object).collect();
+        let starts: Vec<_> = task.support.iter().map(|i| i.start).collect();
+        let mut rng = move_rng(0, 0);
+        let r = net.rollout(d, &objects, &starts, 3, MovePolicy::Largest, true, false, &mut rng).unwrap();
+        let labels: Vec<u32> = task.support.iter().map(|i| i.label as u32).collect();
+        let targets = Tensor::new(labels.as_slice(), &candle_core::Device::Cpu).unwrap();
+        candle_nn::loss::cross_entropy(&head.logits(&r.embedding).unwrap(), &targets).unwrap().to_scalar::<f32>().unwrap()
+    };
+    for task_index in 0..3 {
+        let task = pool.sample(9, task_index);
+        let mut rng = move_rng(9, task_index);
+        let (net, head) =
+            learner.all_parameter_step(&step, d, &task, 3, MovePolicy::Largest, true, false, &mut rng).unwrap();
+        let (before, after) = (support_loss(&learner.net, &step.head, &task), support_loss(&net, &head, &task));
+        assert!(after < before - 1e-5, "task {task_index}: support loss {before} -> {after}");
+    }
+    run::start(config, &dir.path().join("run"), false).unwrap();
+}
