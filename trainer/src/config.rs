@@ -229,7 +229,13 @@ mod tests {
             TrainConfig::load(None, &["data.dataset=x.safetensors".into(), "optim.learning_rate=0.01".into()]).unwrap();
         assert_eq!(
             c.loss,
-            LossWeights { reinforce: 10.0, entropy: 0.003, reward: crate::learner::Reward::Correct, lookahead: 0.0, lookahead_objects: 5 }
+            LossWeights {
+                reinforce: 10.0,
+                entropy: 0.003,
+                reward: crate::learner::Reward::Correct,
+                lookahead: 0.0,
+                lookahead_objects: 5
+            }
         );
         assert_eq!(c.optim.tasks_per_batch, 2);
         assert_eq!(c.optim.learning_rate, 0.01);

@@ -84,13 +84,17 @@ pub fn adapt(support: &Tensor, labels: &[usize], way: usize, step_sizes: &Tensor
 /// A fresh head fitted to the support alone, as a many-shot recognizer's replaced last layer:
 /// zero weights and biases, then `iterations` steps of gradient descent at `rate` on the mean
 /// support cross-entropy. The embeddings are detached: nothing flows back.
-pub fn fine_tuned_head(support: &Tensor, labels: &[usize], way: usize, iterations: usize, rate: f64) -> Result<LinearHead> {
+pub fn fine_tuned_head(
+    support: &Tensor,
+    labels: &[usize],
+    way: usize,
+    iterations: usize,
+    rate: f64,
+) -> Result<LinearHead> {
     let support = support.detach();
     let (h, dtype, device) = (support.dim(1)?, support.dtype(), support.device());
-    let mut head = LinearHead {
-        weight: Tensor::zeros((way, h), dtype, device)?,
-        bias: Tensor::zeros(way, dtype, device)?,
-    };
+    let mut head =
+        LinearHead { weight: Tensor::zeros((way, h), dtype, device)?, bias: Tensor::zeros(way, dtype, device)? };
     let targets = one_hot(labels, way, device)?.to_dtype(dtype)?;
     for _ in 0..iterations {
         let (dw, db) = cross_entropy_gradient(&head, &support, &targets)?;

@@ -108,7 +108,7 @@ pub fn recognition_loss(
         accuracy: total as f64 / n as f64,
     };
     Ok((loss, stats))
-    }
+}
 
 /// `values[i] - mean of the others`, the leave-one-out baseline (zeros for a single value).
 fn leave_one_out(values: &[f32]) -> Vec<f32> {
@@ -265,7 +265,14 @@ impl Learner {
         let net = MetaViewNet::new(config, grid, moves, image_size, vb.clone())?;
         let step_sizes =
             vb.get_with_hints(adaptation.steps, "adapt.step_sizes", Init::Const(adaptation.initial_step_size))?;
-        let learner = Learner { varmap, net, step_sizes, head_rule: HeadRule::MetaLearned, classifier: None, all_parameters: None };
+        let learner = Learner {
+            varmap,
+            net,
+            step_sizes,
+            head_rule: HeadRule::MetaLearned,
+            classifier: None,
+            all_parameters: None,
+        };
         learner.initialize(seed)?;
         Ok(learner)
     }

@@ -5,8 +5,8 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use metaview_runtime::split::SplitPart;
 use metaview_trainer::config::{Objective, TrainConfig};
-use metaview_trainer::learner::{HeadRule, Variant};
 use metaview_trainer::episode::{TaskMode, TaskShape};
+use metaview_trainer::learner::{HeadRule, Variant};
 use metaview_trainer::model::MovePolicy;
 use metaview_trainer::run::{self, deploy_policy, evaluate, TaskData, TrainedRun};
 
@@ -227,7 +227,8 @@ fn eval(args: EvalArgs) -> Result<()> {
         let seed = run::validation_seed(run_config.optim.seed);
         let tasks = run_config.optim.validation_tasks;
         let no_revisit = run_config.optim.no_revisit;
-        let scores = run::tune_fine_tuning(&learner, &data.dataset, &val_pool, tasks, seed, glimpses, policy, no_revisit)?;
+        let scores =
+            run::tune_fine_tuning(&learner, &data.dataset, &val_pool, tasks, seed, glimpses, policy, no_revisit)?;
         let best = scores[0];
         eprintln!(
             "fine-tuning: {} iterations at rate {} ({:.2} % on {tasks} meta-validation tasks)",
@@ -240,16 +241,8 @@ fn eval(args: EvalArgs) -> Result<()> {
     } else {
         None
     };
-    let e = evaluate(
-        &learner,
-        &data.dataset,
-        &pool,
-        args.tasks,
-        args.seed,
-        glimpses,
-        policy,
-        run_config.optim.no_revisit,
-    )?;
+    let e =
+        evaluate(&learner, &data.dataset, &pool, args.tasks, args.seed, glimpses, policy, run_config.optim.no_revisit)?;
     if args.json {
         let out = serde_json::json!({
             "run": args.run.checkpoint, "dataset": config.data.dataset, "part": args.run.part.key(),

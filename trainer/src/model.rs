@@ -242,7 +242,11 @@ impl MetaViewNet {
             encoder,
             move_embedding: linear(&self.move_embedding, f)?,
             fusion: linear(&self.fusion, f)?,
-            gru: GruCell { input: linear(&self.gru.input, f)?, hidden: linear(&self.gru.hidden, f)?, size: self.gru.size },
+            gru: GruCell {
+                input: linear(&self.gru.input, f)?,
+                hidden: linear(&self.gru.hidden, f)?,
+                size: self.gru.size,
+            },
             policy: linear(&self.policy, f)?,
             ..self.clone()
         })

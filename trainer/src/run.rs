@@ -337,7 +337,12 @@ fn train(dir: &Path, config: &TrainConfig, progress: bool) -> Result<RunState> {
                 task = Episode {
                     way: *count,
                     support: Vec::new(),
-                    query: task.support.iter().chain(&task.query).map(|i| TaskItem { label: labels[&i.object], ..*i }).collect(),
+                    query: task
+                        .support
+                        .iter()
+                        .chain(&task.query)
+                        .map(|i| TaskItem { label: labels[&i.object], ..*i })
+                        .collect(),
                 };
             }
             let mut rng = move_rng(o.seed, index);
@@ -446,7 +451,8 @@ pub fn tune_fine_tuning(
     let mut totals = vec![0.0; settings.len()];
     for i in 0..tasks {
         let task = pool.sample(seed, i);
-        let rollout = learner.look_at_task(dataset, &task, glimpses, policy, no_revisit, false, &mut move_rng(seed, i))?;
+        let rollout =
+            learner.look_at_task(dataset, &task, glimpses, policy, no_revisit, false, &mut move_rng(seed, i))?;
         let ns = task.support.len();
         let support = rollout.embedding.narrow(0, 0, ns)?;
         let query = rollout.embedding.narrow(0, ns, task.query.len())?;

@@ -143,7 +143,8 @@ fn lookahead_teacher_picks_the_best_next_glimpse() {
     let d = &data.dataset;
     let grid = *d.grid();
     let moves = metaview_runtime::MoveSet::for_grid(&grid);
-    let learner = Learner::with_dtype(config.model, config.adaptation, grid, moves, d.image_size(), 5, DType::F64).unwrap();
+    let learner =
+        Learner::with_dtype(config.model, config.adaptation, grid, moves, d.image_size(), 5, DType::F64).unwrap();
     let net = &learner.net;
     let mut compared = 0;
     for task_index in 0..3 {
@@ -163,7 +164,8 @@ fn lookahead_teacher_picks_the_best_next_glimpse() {
                 let allowed = net.unvisited_moves(path[t], &seen);
                 let score = |k: usize| -> f64 {
                     let pose = grid.apply(path[t], moves.get(k).unwrap());
-                    let views = net.gather_views(d, &[task.query[i].object], &[pose], &candle_core::Device::Cpu).unwrap();
+                    let views =
+                        net.gather_views(d, &[task.query[i].object], &[pose], &candle_core::Device::Cpu).unwrap();
                     let previous = net.one_hot(&[k], &candle_core::Device::Cpu).unwrap();
                     let state = rollout.states[t].narrow(0, i, 1).unwrap();
                     let (next, _) = net.step(&views, &previous, &state, false).unwrap();
@@ -285,8 +287,7 @@ fn intra_instance_runs_use_disjoint_instances_of_one_class() {
 fn many_shot_baseline_trains_a_classifier_and_fine_tunes_a_fresh_head() {
     let dir = tempfile::tempdir().unwrap();
     let dataset = procedural(dir.path(), 4);
-    let config =
-        tiny_config(&dataset, &["optim.objective=\"many-shot\"", "optim.tasks=4", "optim.validate_every=2"]);
+    let config = tiny_config(&dataset, &["optim.objective=\"many-shot\"", "optim.tasks=4", "optim.validate_every=2"]);
     let run_dir = dir.path().join("run");
     run::start(config.clone(), &run_dir, false).unwrap();
     let saved = candle_core::safetensors::load(run_dir.join("best.safetensors"), &candle_core::Device::Cpu).unwrap();
@@ -324,14 +325,19 @@ fn all_parameter_step_lowers_the_support_loss() {
     let mut rng = ChaCha8Rng::seed_from_u64(4);
     let values: Vec<f32> = (0..16).map(|_| rng.random_range(-1.0..1.0)).collect();
     head_var.set(&Tensor::from_vec(values, (2, 8), &candle_core::Device::Cpu).unwrap()).unwrap();
-    let support_loss = |net: &metaview_trainer::model::MetaViewNet, head: &metaview_trainer::head::LinearHead, task: &metaview_trainer::episode::Episode| {
+    let support_loss = |net: &metaview_trainer::model::MetaViewNet,
+                        head: &metaview_trainer::head::LinearHead,
+                        task: &metaview_trainer::episode::Episode| {
         let objects: Vec<usize> = task.support.iter().map(|i| i.object).collect();
         let starts: Vec<_> = task.support.iter().map(|i| i.start).collect();
         let mut rng = move_rng(0, 0);
         let r = net.rollout(d, &objects, &starts, 3, MovePolicy::Largest, true, false, &mut rng).unwrap();
         let labels: Vec<u32> = task.support.iter().map(|i| i.label as u32).collect();
         let targets = Tensor::new(labels.as_slice(), &candle_core::Device::Cpu).unwrap();
-        candle_nn::loss::cross_entropy(&head.logits(&r.embedding).unwrap(), &targets).unwrap().to_scalar::<f32>().unwrap()
+        candle_nn::loss::cross_entropy(&head.logits(&r.embedding).unwrap(), &targets)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
     };
     for task_index in 0..3 {
         let task = pool.sample(9, task_index);
