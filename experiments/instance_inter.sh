@@ -9,16 +9,14 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source experiments/common.sh
-tasks=${1:-3000}
+tasks=${1:-2000}
 export RAYON_NUM_THREADS=1
 inter=(--set data.task.mode='"inter-instance"')
-train inter5w1s-ent0.01 "$tasks" "${inter[@]}" --set loss.entropy=0.01 \
-  & train inter5w1s-ent0.005 "$tasks" "${inter[@]}" --set loss.entropy=0.005 \
-  & wait
-train inter5w1s-ent0.003 "$tasks" "${inter[@]}" --set loss.entropy=0.003 \
-  & train inter5w1s-ent0.001 "$tasks" "${inter[@]}" --set loss.entropy=0.001 \
-  & wait
-train inter5w1s-random "$tasks" "${inter[@]}" --set optim.policy=random
+for run in ent0.01:0.01 ent0.005:0.005 ent0.003:0.003 ent0.001:0.001; do
+  train "inter5w1s-${run%%:*}" "$tasks" "${inter[@]}" --set loss.entropy="${run##*:}" &
+done
+train inter5w1s-random "$tasks" "${inter[@]}" --set optim.policy=random &
+wait
 for name in ent0.01 ent0.005 ent0.003 ent0.001 random; do
   evaluate inter5w1s-$name
 done

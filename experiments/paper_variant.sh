@@ -8,7 +8,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source experiments/common.sh
-tasks=${1:-3000}
+tasks=${1:-2000}
 export RAYON_NUM_THREADS=1
 paper=(--set adaptation.variant='"all-parameters"')
 train cat5w1s-paper-lr0.001 "$tasks" "${paper[@]}" --set adaptation.inner_rate=0.001 \
