@@ -1,7 +1,8 @@
-//! Meta-learning MetaView (deployable variant): the network, its per-task head adaptation, the
+//! Meta-learning MetaView: the network, its per-task adaptation (the deployable variant's head
+//! steps, the paper's all-parameter step, or the many-shot baseline's fine-tuned layer), the
 //! per-task loss, evaluation, checkpoints and the optimizer.
 //!
-//! Per-task loss on the query set after adapting the head on the support set:
+//! Per-task loss on the query set after adapting on the support set:
 //! `CE + lambda1 * REINFORCE + lambda2 * (-entropy)`. REINFORCE rewards 1 for a correct final
 //! prediction; its baseline is the leave-one-out mean reward of the task's other queries, which
 //! removes the task's difficulty from the signal without a learned critic.
@@ -18,7 +19,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::episode::Episode;
+use crate::episode::{Episode, TaskItem};
 use crate::head::adapt;
 use crate::model::{MetaViewNet, ModelConfig, MovePolicy};
 
@@ -108,6 +109,23 @@ pub fn recognition_loss(
         accuracy: total as f64 / n as f64,
     };
     Ok((loss, stats))
+}
+
+/// `net`'s rollout of task items, each from its start pose (one batch per glimpse).
+#[allow(clippy::too_many_arguments)]
+fn look_at(
+    net: &MetaViewNet,
+    dataset: &ViewGridDataset,
+    items: &[&TaskItem],
+    glimpses: usize,
+    policy: MovePolicy,
+    no_revisit: bool,
+    train: bool,
+    rng: &mut ChaCha8Rng,
+) -> Result<crate::model::Rollout> {
+    let objects: Vec<usize> = items.iter().map(|i| i.object).collect();
+    let starts: Vec<Pose> = items.iter().map(|i| i.start).collect();
+    net.rollout(dataset, &objects, &starts, glimpses, policy, no_revisit, train, rng)
 }
 
 /// `values[i] - mean of the others`, the leave-one-out baseline (zeros for a single value).
@@ -320,8 +338,7 @@ impl Learner {
     }
 
     /// The paper's inner step on a task's support: the network and N-way head after one
-    /// first-order gradient step of the support's per-object loss on every weight, and the
-    /// support's rollout. Deployment mode (`train = false`) looks greedily and uses running
+    /// first-order gradient step of the support's per-object loss on every weight. Deployment mode (`train = false`) looks greedily and uses running
     /// BatchNorm statistics, as a device adapting on its own would.
     #[allow(clippy::too_many_arguments)]
     pub fn all_parameter_step(
@@ -335,9 +352,8 @@ impl Learner {
         train: bool,
         rng: &mut ChaCha8Rng,
     ) -> Result<(MetaViewNet, crate::head::LinearHead)> {
-        let objects: Vec<usize> = task.support.iter().map(|i| i.object).collect();
-        let starts: Vec<Pose> = task.support.iter().map(|i| i.start).collect();
-        let rollout = self.net.rollout(dataset, &objects, &starts, glimpses, policy, no_revisit, train, rng)?;
+        let support: Vec<&TaskItem> = task.support.iter().collect();
+        let rollout = look_at(&self.net, dataset, &support, glimpses, policy, no_revisit, train, rng)?;
         let labels: Vec<u32> = task.support.iter().map(|i| i.label as u32).collect();
         let logits = step.head.logits(&rollout.embedding)?;
         let (loss, _) = recognition_loss(&logits, &rollout, &labels, &step.head, step.weights)?;
@@ -375,10 +391,8 @@ impl Learner {
         train: bool,
         rng: &mut ChaCha8Rng,
     ) -> Result<crate::model::Rollout> {
-        let items: Vec<_> = task.support.iter().chain(&task.query).collect();
-        let objects: Vec<usize> = items.iter().map(|i| i.object).collect();
-        let starts: Vec<Pose> = items.iter().map(|i| i.start).collect();
-        self.net.rollout(dataset, &objects, &starts, glimpses, policy, no_revisit, train, rng)
+        let items: Vec<&TaskItem> = task.support.iter().chain(&task.query).collect();
+        look_at(&self.net, dataset, &items, glimpses, policy, no_revisit, train, rng)
     }
 
     /// Looks at a task's support and query objects (one batch per glimpse), makes the head from
@@ -398,9 +412,8 @@ impl Learner {
     ) -> Result<(Tensor, crate::model::Rollout, crate::head::LinearHead)> {
         if let Some(step) = &self.all_parameters {
             let (net, head) = self.all_parameter_step(step, dataset, task, glimpses, policy, no_revisit, train, rng)?;
-            let objects: Vec<usize> = task.query.iter().map(|i| i.object).collect();
-            let starts: Vec<Pose> = task.query.iter().map(|i| i.start).collect();
-            let rollout = net.rollout(dataset, &objects, &starts, glimpses, policy, no_revisit, train, rng)?;
+            let query: Vec<&TaskItem> = task.query.iter().collect();
+            let rollout = look_at(&net, dataset, &query, glimpses, policy, no_revisit, train, rng)?;
             return Ok((head.logits(&rollout.embedding)?, rollout, head));
         }
         let rollout = self.look_at_task(dataset, task, glimpses, policy, no_revisit, train, rng)?;
