@@ -10,7 +10,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use candle_core::{DType, Device, Result, Tensor, Var, D};
+use candle_core::{DType, Device, Module, Result, Tensor, Var, D};
 use candle_nn::{Init, VarBuilder, VarMap};
 use metaview_runtime::atomic::write_atomically;
 use metaview_runtime::dataset::ViewGridDataset;
@@ -51,6 +51,9 @@ pub struct LossWeights {
     /// glimpse would give the true class the highest probability under the task's adapted head.
     /// Training only: the deployed policy is the same head, greedy.
     pub lookahead: f64,
+    /// Whether the look-ahead imitation trains the whole network through the states (`true`) or
+    /// only the policy head, on detached states (`false`).
+    pub lookahead_shapes_state: bool,
     /// Query objects per task that the look-ahead teacher scores (evenly spaced over the query
     /// list; at most all of them): each costs one encoding of every view of the grid.
     pub lookahead_objects: usize,
@@ -58,7 +61,7 @@ pub struct LossWeights {
 
 impl Default for LossWeights {
     fn default() -> Self {
-        LossWeights { reinforce: 10.0, entropy: 0.003, reward: Reward::Correct, lookahead: 0.0, lookahead_objects: 5 }
+        LossWeights { reinforce: 10.0, entropy: 0.003, reward: Reward::Correct, lookahead: 0.0, lookahead_shapes_state: true, lookahead_objects: 5 }
     }
 }
 
@@ -460,9 +463,18 @@ impl Learner {
             let teacher = self.lookahead_moves(dataset, task, &scored, &rollout, &head, no_revisit)?;
             let rows = Tensor::new(scored.iter().map(|&i| i as u32).collect::<Vec<_>>().as_slice(), logits.device())?;
             let mut total = Tensor::zeros((), logits.dtype(), logits.device())?;
-            for (log_policy, best) in rollout.step_log_policies.iter().zip(&teacher) {
+            for (t, best) in teacher.iter().enumerate() {
+                let attached = rollout.step_log_policies[t].index_select(&rows, 0)?;
+                let log_policy = if weights.lookahead_shapes_state {
+                    attached
+                } else {
+                    // The same masked policy, with the state detached: masked moves sit at -1e9.
+                    let mask = (attached.detach().lt(-1e8)?.to_dtype(logits.dtype())? * -1e9)?;
+                    let scores = self.net.policy.forward(&rollout.states[t].index_select(&rows, 0)?.detach())?;
+                    candle_nn::ops::log_softmax(&(scores + mask)?, D::Minus1)?
+                };
                 let idx = Tensor::new(best.as_slice(), logits.device())?.unsqueeze(1)?;
-                total = (total + log_policy.index_select(&rows, 0)?.gather(&idx, 1)?.mean_all()?.neg()?)?;
+                total = (total + log_policy.gather(&idx, 1)?.mean_all()?.neg()?)?;
             }
             (total / teacher.len() as f64)?
         } else {
