@@ -234,6 +234,7 @@ mod tests {
                 entropy: 0.003,
                 reward: crate::learner::Reward::Correct,
                 lookahead: 0.0,
+                lookahead_shapes_state: true,
                 lookahead_objects: 5
             }
         );

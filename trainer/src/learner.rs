@@ -61,7 +61,14 @@ pub struct LossWeights {
 
 impl Default for LossWeights {
     fn default() -> Self {
-        LossWeights { reinforce: 10.0, entropy: 0.003, reward: Reward::Correct, lookahead: 0.0, lookahead_shapes_state: true, lookahead_objects: 5 }
+        LossWeights {
+            reinforce: 10.0,
+            entropy: 0.003,
+            reward: Reward::Correct,
+            lookahead: 0.0,
+            lookahead_shapes_state: true,
+            lookahead_objects: 5,
+        }
     }
 }
 
