@@ -350,3 +350,38 @@ fn all_parameter_step_lowers_the_support_loss() {
     }
     run::start(config, &dir.path().join("run"), false).unwrap();
 }
+
+/// `loss.lookahead_shapes_state = false` confines the imitation to the policy head: adding the
+/// term changes the gradient of the policy weights but not of the encoder or the GRU; with
+/// `true` it changes those too.
+#[test]
+fn detached_lookahead_trains_only_the_policy_head() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = tiny_config(&procedural(dir.path(), 4), &[]);
+    let data = TaskData::open(&config).unwrap();
+    let pool = data.pool(SplitPart::MetaTrain, config.data.task).unwrap();
+    let d = &data.dataset;
+    let moves = metaview_runtime::MoveSet::for_grid(d.grid());
+    let learner =
+        Learner::with_dtype(config.model, config.adaptation, *d.grid(), moves, d.image_size(), 5, DType::F64).unwrap();
+    let task = pool.sample(6, 0);
+    let running: Vec<_> = learner.named_vars().into_iter().filter(|(n, _)| n.contains("running_")).collect();
+    let saved: Vec<Tensor> = running.iter().map(|(_, v)| v.as_tensor().copy().unwrap()).collect();
+    let gradient_change = |lookahead: f64, shapes_state: bool, name: &str| -> f64 {
+        let grad = |weight: f64| {
+            for ((_, v), s) in running.iter().zip(&saved) {
+                v.set(s).unwrap();
+            }
+            let weights = LossWeights { lookahead: weight, lookahead_shapes_state: shapes_state, ..Default::default() };
+            let (loss, _) =
+                learner.task_loss(d, &task, MovePolicy::Sample, true, weights, &mut move_rng(3, 0)).unwrap();
+            let var = learner.named_vars().into_iter().find(|(n, _)| n == name).unwrap().1;
+            loss.backward().unwrap().get(var.as_tensor()).unwrap().copy().unwrap()
+        };
+        (grad(lookahead) - grad(0.0)).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap()
+    };
+    assert!(gradient_change(1.0, false, "policy.weight") > 1e-6);
+    assert_eq!(gradient_change(1.0, false, "gru.hidden.weight"), 0.0);
+    assert_eq!(gradient_change(1.0, false, "encoder.0.conv.weight"), 0.0);
+    assert!(gradient_change(1.0, true, "gru.hidden.weight") > 1e-9);
+}
