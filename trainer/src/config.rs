@@ -74,6 +74,9 @@ pub struct OptimConfig {
     pub policy: MovePolicy,
     /// Never move to a view already seen while an unseen one is reachable.
     pub no_revisit: bool,
+    /// Start from the best weights of this run folder instead of the seeded initialisation (for
+    /// example a many-shot run: its extra classifier is ignored); empty: none.
+    pub init_from: PathBuf,
     /// Validate (and checkpoint) every this many tasks.
     pub validate_every: u64,
     /// Meta-validation tasks per validation.
@@ -88,6 +91,7 @@ impl Default for OptimConfig {
             learning_rate: 1e-3,
             seed: 0,
             objective: Objective::Meta,
+            init_from: PathBuf::new(),
             policy: MovePolicy::Sample,
             no_revisit: true,
             validate_every: 1_000,

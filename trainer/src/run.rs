@@ -313,7 +313,13 @@ fn train(dir: &Path, config: &TrainConfig, progress: bool) -> Result<RunState> {
             load_checkpoint(&learner, Some(&mut adam), &dir.join("latest.safetensors"))?;
             state
         }
-        Err(_) => RunState::default(),
+        Err(_) => {
+            if !config.optim.init_from.as_os_str().is_empty() {
+                load_checkpoint(&learner, None, &config.optim.init_from.join("best.safetensors"))
+                    .context("optim.init_from")?;
+            }
+            RunState::default()
+        }
     };
     let mut rows = metrics_rows_until(dir, state.tasks_done);
     let o = &config.optim;

@@ -304,6 +304,17 @@ fn many_shot_baseline_trains_a_classifier_and_fine_tunes_a_fresh_head() {
     assert!(scores.iter().all(|s| (0.0..=1.0).contains(&s.accuracy)));
     // The meta-learned step sizes stay untouched by many-shot training (no task adaptation).
     assert_eq!(saved["adapt.step_sizes"].to_vec1::<f32>().unwrap(), vec![0.1]);
+    // A meta-learning run can start from it (its classifier is left out); at a negligible
+    // learning rate its weights stay the many-shot ones.
+    let init = format!("optim.init_from={}", run_dir.display());
+    let sets = [init.as_str(), "optim.tasks=2", "optim.validate_every=2", "optim.learning_rate=1e-12"];
+    let meta_dir = dir.path().join("meta");
+    run::start(tiny_config(&dataset, &sets), &meta_dir, false).unwrap();
+    let meta = candle_core::safetensors::load(meta_dir.join("best.safetensors"), &candle_core::Device::Cpu).unwrap();
+    assert!(!meta.contains_key("classifier.weight"));
+    let name = "encoder.0.conv.weight";
+    let diff = (&meta[name] - &saved[name]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+    assert!(diff < 1e-6, "{name} moved by {diff}");
 }
 
 /// The paper's all-parameter variant: one first-order step of every weight (and of the N-way
