@@ -202,6 +202,8 @@ impl TrainConfig {
         range(l.entropy.is_finite() && l.entropy >= 0.0, "loss.entropy", "finite, >= 0")?;
         range(l.lookahead.is_finite() && l.lookahead >= 0.0, "loss.lookahead", "finite, >= 0")?;
         range(l.lookahead_objects >= 1, "loss.lookahead_objects", "at least 1")?;
+        let temperature_ok = l.lookahead_temperature.is_finite() && l.lookahead_temperature >= 0.0;
+        range(temperature_ok, "loss.lookahead_temperature", "finite, >= 0 (0 = the best move only)")?;
         let o = &self.optim;
         range(o.tasks >= 1, "optim.tasks", "at least 1")?;
         range(o.tasks_per_batch >= 1, "optim.tasks_per_batch", "at least 1")?;
@@ -238,6 +240,7 @@ mod tests {
                 entropy: 0.003,
                 reward: crate::learner::Reward::Correct,
                 lookahead: 0.0,
+                lookahead_temperature: 0.0,
                 lookahead_shapes_state: true,
                 lookahead_objects: 5
             }

@@ -51,6 +51,10 @@ pub struct LossWeights {
     /// glimpse would give the true class the highest probability under the task's adapted head.
     /// Training only: the deployed policy is the same head, greedy.
     pub lookahead: f64,
+    /// The teacher's target: 0 = the best move only (one-hot), otherwise a softmax of the move
+    /// scores (log-probabilities of the true class, nats) at this temperature. Either way the
+    /// target is a constant of the loss: no gradient flows through the teacher.
+    pub lookahead_temperature: f64,
     /// Whether the look-ahead imitation trains the whole network through the states (`true`) or
     /// only the policy head, on detached states (`false`).
     pub lookahead_shapes_state: bool,
@@ -66,6 +70,7 @@ impl Default for LossWeights {
             entropy: 0.003,
             reward: Reward::Correct,
             lookahead: 0.0,
+            lookahead_temperature: 0.0,
             lookahead_shapes_state: true,
             lookahead_objects: 5,
         }
@@ -119,6 +124,31 @@ pub fn recognition_loss(
         accuracy: total as f64 / n as f64,
     };
     Ok((loss, stats))
+}
+
+/// The index of the highest score among the allowed moves (`Some`), 0 when none is.
+fn best_move(scores: &[Option<f32>]) -> u32 {
+    let allowed = scores.iter().enumerate().filter_map(|(k, s)| s.map(|s| (k, s)));
+    allowed.max_by(|a, b| a.1.total_cmp(&b.1)).map_or(0, |(k, _)| k as u32)
+}
+
+/// The imitation target over the moves from the teacher's scores: one-hot on the best allowed
+/// move at `temperature` 0, otherwise `softmax(score / temperature)` over the allowed moves.
+fn teacher_target(scores: &[Option<f32>], temperature: f64) -> Vec<f32> {
+    let mut target = vec![0f32; scores.len()];
+    if temperature <= 0.0 {
+        target[best_move(scores) as usize] = 1.0;
+        return target;
+    }
+    let top = scores.iter().flatten().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+    for (t, s) in target.iter_mut().zip(scores) {
+        if let Some(s) = s {
+            *t = ((s - top) as f64 / temperature).exp() as f32;
+        }
+    }
+    let total: f32 = target.iter().sum();
+    target.iter_mut().for_each(|t| *t /= total);
+    target
 }
 
 /// `net`'s rollout of task items, each from its start pose (one batch per glimpse).
@@ -467,10 +497,10 @@ impl Learner {
             let nq = task.query.len();
             let count = weights.lookahead_objects.clamp(1, nq);
             let scored: Vec<usize> = (0..count).map(|i| i * nq / count).collect();
-            let teacher = self.lookahead_moves(dataset, task, &scored, &rollout, &head, no_revisit)?;
+            let teacher = self.lookahead_scores(dataset, task, &scored, &rollout, &head, no_revisit)?;
             let rows = Tensor::new(scored.iter().map(|&i| i as u32).collect::<Vec<_>>().as_slice(), logits.device())?;
             let mut total = Tensor::zeros((), logits.dtype(), logits.device())?;
-            for (t, best) in teacher.iter().enumerate() {
+            for (t, step_scores) in teacher.iter().enumerate() {
                 let attached = rollout.step_log_policies[t].index_select(&rows, 0)?;
                 let log_policy = if weights.lookahead_shapes_state {
                     attached
@@ -480,8 +510,10 @@ impl Learner {
                     let scores = self.net.policy.forward(&rollout.states[t].index_select(&rows, 0)?.detach())?;
                     candle_nn::ops::log_softmax(&(scores + mask)?, D::Minus1)?
                 };
-                let idx = Tensor::new(best.as_slice(), logits.device())?.unsqueeze(1)?;
-                total = (total + log_policy.gather(&idx, 1)?.mean_all()?.neg()?)?;
+                let target: Vec<f32> =
+                    step_scores.iter().flat_map(|row| teacher_target(row, weights.lookahead_temperature)).collect();
+                let target = Tensor::from_vec(target, log_policy.dims(), logits.device())?.to_dtype(logits.dtype())?;
+                total = (total + (target * log_policy)?.sum(D::Minus1)?.mean_all()?.neg()?)?;
             }
             (total / teacher.len() as f64)?
         } else {
@@ -494,12 +526,12 @@ impl Learner {
         Ok((loss, stats))
     }
 
-    /// The one-step look-ahead teacher: per policy step of `rollout` (the walks of the task's
-    /// queries), per query of `scored`, the index of the allowed move whose next glimpse gives
-    /// the true class the highest log-probability under `head`. Every view of every scored object
-    /// is encoded once (deployment BatchNorm); states and head are detached, so the teacher passes
-    /// no gradient.
-    pub fn lookahead_moves(
+    /// The one-step look-ahead teacher's scores: per policy step of `rollout` (the walks of the
+    /// task's queries), per query of `scored`, per move, the log-probability of the true class
+    /// under `head` after that move's glimpse (`None` for a move that would revisit). Every view
+    /// of every scored object is encoded once (deployment BatchNorm); states and head are
+    /// detached, so the teacher passes no gradient.
+    pub fn lookahead_scores(
         &self,
         dataset: &ViewGridDataset,
         task: &Episode,
@@ -507,7 +539,7 @@ impl Learner {
         rollout: &crate::model::Rollout,
         head: &crate::head::LinearHead,
         no_revisit: bool,
-    ) -> Result<Vec<Vec<u32>>> {
+    ) -> Result<Vec<Vec<Vec<Option<f32>>>>> {
         let objects: Vec<usize> = scored.iter().map(|&i| task.query[i].object).collect();
         let labels: Vec<u32> = scored.iter().map(|&i| task.query[i].label as u32).collect();
         let net = &self.net;
@@ -545,17 +577,24 @@ impl Learner {
             let (next, _) = net.step_encoded(&glimpsed, &previous, &state)?;
             let log_p = candle_nn::ops::log_softmax(&head.logits(&next)?, D::Minus1)?;
             let score: Vec<f32> = log_p.gather(&true_class, 1)?.squeeze(1)?.to_dtype(DType::F32)?.to_vec1()?;
-            let best = (0..q)
-                .map(|i| {
-                    (0..m)
-                        .filter(|&k| allowed[i][k])
-                        .max_by(|&a, &b| score[i * m + a].total_cmp(&score[i * m + b]))
-                        .map_or(0, |k| k as u32)
-                })
-                .collect();
-            teacher.push(best);
+            teacher.push((0..q).map(|i| (0..m).map(|k| allowed[i][k].then_some(score[i * m + k])).collect()).collect());
         }
         Ok(teacher)
+    }
+
+    /// The teacher's choice: per policy step, per query of `scored`, the allowed move with the
+    /// highest [`Learner::lookahead_scores`] score.
+    pub fn lookahead_moves(
+        &self,
+        dataset: &ViewGridDataset,
+        task: &Episode,
+        scored: &[usize],
+        rollout: &crate::model::Rollout,
+        head: &crate::head::LinearHead,
+        no_revisit: bool,
+    ) -> Result<Vec<Vec<u32>>> {
+        let scores = self.lookahead_scores(dataset, task, scored, rollout, head, no_revisit)?;
+        Ok(scores.iter().map(|step| step.iter().map(|row| best_move(row)).collect()).collect())
     }
 
     /// Query accuracy of one task in deployment mode (running statistics), moves by `policy`,
@@ -690,4 +729,23 @@ pub fn load_checkpoint(learner: &Learner, adam: Option<&mut Adam>, path: &Path) 
         adam.restore(&tensors, step)?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn teacher_targets_skip_revisits_and_sharpen_with_temperature() {
+        let scores = [Some(-1.0), None, Some(-0.5), Some(-3.0)];
+        assert_eq!(best_move(&scores), 2);
+        assert_eq!(teacher_target(&scores, 0.0), vec![0.0, 0.0, 1.0, 0.0]);
+        let soft = teacher_target(&scores, 1.0);
+        assert_eq!(soft[1], 0.0, "a revisit gets no mass");
+        assert!((soft.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+        assert!(soft[2] > soft[0] && soft[0] > soft[3]);
+        assert!((soft[2] / soft[0] - 0.5f32.exp()).abs() < 1e-5, "ratio exp(score difference / T)");
+        let sharp = teacher_target(&scores, 0.05);
+        assert!(sharp[2] > 0.99);
+    }
 }

@@ -70,6 +70,7 @@ fn whole_loss_gradient_matches_finite_differences() {
         entropy: 0.5,
         reward: metaview_trainer::learner::Reward::Correct,
         lookahead: 0.7,
+        lookahead_temperature: 0.0,
         lookahead_shapes_state: true,
         lookahead_objects: 3,
     };
