@@ -126,6 +126,14 @@ pub fn recognition_loss(
     Ok((loss, stats))
 }
 
+/// The fraction of `task`'s queries whose logits (`[Q, N]`, in query order) rank the true label
+/// first.
+pub fn query_accuracy(logits: &Tensor, task: &Episode) -> Result<f64> {
+    let predicted: Vec<u32> = logits.argmax(D::Minus1)?.to_vec1()?;
+    let correct = predicted.iter().zip(&task.query).filter(|(&p, i)| p as usize == i.label).count();
+    Ok(correct as f64 / task.query.len() as f64)
+}
+
 /// The index of the highest score among the allowed moves (`Some`), 0 when none is.
 fn best_move(scores: &[Option<f32>]) -> u32 {
     let allowed = scores.iter().enumerate().filter_map(|(k, s)| s.map(|s| (k, s)));
@@ -609,9 +617,7 @@ impl Learner {
         rng: &mut ChaCha8Rng,
     ) -> Result<(f64, crate::model::Rollout)> {
         let (logits, rollout, _) = self.forward_task(dataset, task, glimpses, policy, no_revisit, false, rng)?;
-        let predicted: Vec<u32> = logits.argmax(D::Minus1)?.to_vec1()?;
-        let correct = predicted.iter().zip(&task.query).filter(|(&p, i)| p as usize == i.label).count();
-        Ok((correct as f64 / task.query.len() as f64, rollout))
+        Ok((query_accuracy(&logits, task)?, rollout))
     }
 
     /// Every variable by name (model, step sizes, BatchNorm running statistics).

@@ -465,9 +465,7 @@ pub fn tune_fine_tuning(
         let labels: Vec<usize> = task.support.iter().map(|i| i.label).collect();
         for (total, &(iterations, rate)) in totals.iter_mut().zip(&settings) {
             let head = crate::head::fine_tuned_head(&support, &labels, task.way, iterations, rate)?;
-            let predicted: Vec<u32> = head.logits(&query)?.argmax(candle_core::D::Minus1)?.to_vec1()?;
-            let correct = predicted.iter().zip(&task.query).filter(|(&p, q)| p as usize == q.label).count();
-            *total += correct as f64 / task.query.len() as f64;
+            *total += crate::learner::query_accuracy(&head.logits(&query)?, &task)?;
         }
     }
     let mut scores: Vec<FineTuningScore> = settings

@@ -52,19 +52,39 @@ fn tiny_config(dataset: &Path, extra: &[&str]) -> TrainConfig {
     TrainConfig::load(None, &sets).unwrap()
 }
 
-/// Autograd's directional derivative of the whole per-task loss (CE + REINFORCE surrogate +
-/// entropy + look-ahead imitation, through two adaptation steps, three glimpses of GRU and encoder with BatchNorm in
-/// training mode) equals central finite differences, in F64 along fixed random directions.
-#[test]
-fn whole_loss_gradient_matches_finite_differences() {
-    let dir = tempfile::tempdir().unwrap();
-    let config = tiny_config(&procedural(dir.path(), 4), &["adaptation.steps=2"]);
+/// The tiny configuration on the procedural set (4 instances per class), its data, its
+/// meta-training pool and an F64 learner (seed 5) for gradient-level checks.
+fn tiny_f64_learner(dir: &Path, extra: &[&str]) -> (TaskData, metaview_runtime::episode::TaskPool, Learner) {
+    let config = tiny_config(&procedural(dir, 4), extra);
     let data = TaskData::open(&config).unwrap();
     let pool = data.pool(SplitPart::MetaTrain, config.data.task).unwrap();
     let d = &data.dataset;
     let moves = metaview_runtime::MoveSet::for_grid(d.grid());
     let learner =
         Learner::with_dtype(config.model, config.adaptation, *d.grid(), moves, d.image_size(), 5, DType::F64).unwrap();
+    (data, pool, learner)
+}
+
+/// Saves `learner`'s BatchNorm running statistics; calling the result puts them back, so that
+/// every loss evaluation starts from the same ones (training updates them, the teacher reads them).
+fn running_statistics_restorer(learner: &Learner) -> impl Fn() {
+    let running: Vec<_> = learner.named_vars().into_iter().filter(|(n, _)| n.contains("running_")).collect();
+    let saved: Vec<Tensor> = running.iter().map(|(_, v)| v.as_tensor().copy().unwrap()).collect();
+    move || {
+        for ((_, v), s) in running.iter().zip(&saved) {
+            v.set(s).unwrap();
+        }
+    }
+}
+
+/// Autograd's directional derivative of the whole per-task loss (CE + REINFORCE surrogate +
+/// entropy + look-ahead imitation, through two adaptation steps, three glimpses of GRU and encoder with BatchNorm in
+/// training mode) equals central finite differences, in F64 along fixed random directions.
+#[test]
+fn whole_loss_gradient_matches_finite_differences() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, pool, learner) = tiny_f64_learner(dir.path(), &["adaptation.steps=2"]);
+    let d = &data.dataset;
     let weights = LossWeights {
         reinforce: 1.0,
         entropy: 0.5,
@@ -83,12 +103,9 @@ fn whole_loss_gradient_matches_finite_differences() {
     for task_index in 0..3 {
         let task = pool.sample(3, task_index);
         // Every call starts from the same BatchNorm running statistics (the teacher uses them).
-        let running: Vec<_> = learner.named_vars().into_iter().filter(|(n, _)| n.contains("running_")).collect();
-        let saved_running: Vec<Tensor> = running.iter().map(|(_, v)| v.as_tensor().copy().unwrap()).collect();
+        let restore_running = running_statistics_restorer(&learner);
         let loss_of = || {
-            for ((_, v), s) in running.iter().zip(&saved_running) {
-                v.set(s).unwrap();
-            }
+            restore_running();
             let (loss, _) =
                 learner.task_loss(d, &task, MovePolicy::Sample, true, weights, &mut move_rng(1, task_index)).unwrap();
             loss
@@ -139,14 +156,10 @@ fn whole_loss_gradient_matches_finite_differences() {
 #[test]
 fn lookahead_teacher_picks_the_best_next_glimpse() {
     let dir = tempfile::tempdir().unwrap();
-    let config = tiny_config(&procedural(dir.path(), 4), &[]);
-    let data = TaskData::open(&config).unwrap();
-    let pool = data.pool(SplitPart::MetaTrain, config.data.task).unwrap();
+    let (data, pool, learner) = tiny_f64_learner(dir.path(), &[]);
     let d = &data.dataset;
     let grid = *d.grid();
-    let moves = metaview_runtime::MoveSet::for_grid(&grid);
-    let learner =
-        Learner::with_dtype(config.model, config.adaptation, grid, moves, d.image_size(), 5, DType::F64).unwrap();
+    let moves = learner.net.moves;
     let net = &learner.net;
     let mut compared = 0;
     for task_index in 0..3 {
@@ -369,21 +382,13 @@ fn all_parameter_step_lowers_the_support_loss() {
 #[test]
 fn detached_lookahead_trains_only_the_policy_head() {
     let dir = tempfile::tempdir().unwrap();
-    let config = tiny_config(&procedural(dir.path(), 4), &[]);
-    let data = TaskData::open(&config).unwrap();
-    let pool = data.pool(SplitPart::MetaTrain, config.data.task).unwrap();
+    let (data, pool, learner) = tiny_f64_learner(dir.path(), &[]);
     let d = &data.dataset;
-    let moves = metaview_runtime::MoveSet::for_grid(d.grid());
-    let learner =
-        Learner::with_dtype(config.model, config.adaptation, *d.grid(), moves, d.image_size(), 5, DType::F64).unwrap();
     let task = pool.sample(6, 0);
-    let running: Vec<_> = learner.named_vars().into_iter().filter(|(n, _)| n.contains("running_")).collect();
-    let saved: Vec<Tensor> = running.iter().map(|(_, v)| v.as_tensor().copy().unwrap()).collect();
+    let restore_running = running_statistics_restorer(&learner);
     let gradient_change = |lookahead: f64, shapes_state: bool, name: &str| -> f64 {
         let grad = |weight: f64| {
-            for ((_, v), s) in running.iter().zip(&saved) {
-                v.set(s).unwrap();
-            }
+            restore_running();
             let weights = LossWeights { lookahead: weight, lookahead_shapes_state: shapes_state, ..Default::default() };
             let (loss, _) =
                 learner.task_loss(d, &task, MovePolicy::Sample, true, weights, &mut move_rng(3, 0)).unwrap();
