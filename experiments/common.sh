@@ -32,3 +32,14 @@ evaluate() {
   local name=$1; shift
   evaluate_as "$name" "$name" "$@"
 }
+
+# last_checkpoint RUN_NAME: runs/RUN_NAME-last, a run folder whose best.safetensors is the run's
+# last checkpoint, so that `evaluate RUN_NAME-last` scores the end of training, not the
+# validation's choice.
+last_checkpoint() {
+  local dir=runs/$1 last=runs/$1-last
+  mkdir -p "$last"
+  cp "$dir/config.toml" "$dir/split.json" "$last/"
+  [ -f "$dir/instances.json" ] && cp "$dir/instances.json" "$last/"
+  cp "$dir/latest.safetensors" "$last/best.safetensors"
+}

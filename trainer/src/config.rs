@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::episode::TaskShape;
-use crate::learner::{AdaptationConfig, LossWeights};
+use crate::learner::{AdaptationConfig, LookaheadFit, LossWeights};
 use crate::model::{ModelConfig, MovePolicy};
 
 /// Where tasks come from.
@@ -204,6 +204,12 @@ impl TrainConfig {
         range(l.lookahead_objects >= 1, "loss.lookahead_objects", "at least 1")?;
         let temperature_ok = l.lookahead_temperature.is_finite() && l.lookahead_temperature >= 0.0;
         range(temperature_ok, "loss.lookahead_temperature", "finite, >= 0 (0 = the best move only)")?;
+        let regress = l.lookahead_fit == LookaheadFit::Regress;
+        range(
+            !regress || l.lookahead_temperature > 0.0,
+            "loss.lookahead_temperature",
+            "> 0 with lookahead_fit = regress",
+        )?;
         let o = &self.optim;
         range(o.tasks >= 1, "optim.tasks", "at least 1")?;
         range(o.tasks_per_batch >= 1, "optim.tasks_per_batch", "at least 1")?;
@@ -241,6 +247,7 @@ mod tests {
                 reward: crate::learner::Reward::Correct,
                 lookahead: 0.0,
                 lookahead_temperature: 0.0,
+                lookahead_fit: LookaheadFit::Imitate,
                 lookahead_shapes_state: true,
                 lookahead_objects: 5
             }
@@ -265,8 +272,10 @@ mod tests {
         assert!(e.to_string().contains("model.glimpses"), "{e}");
         let e = TrainConfig::load(None, &[d.clone(), "data.task.mode=\"sideways\"".into()]).unwrap_err();
         assert!(e.to_string().contains("sideways"), "{e}");
-        let e = TrainConfig::load(None, &[d, "optim.policy=greedy".into()]).unwrap_err();
+        let e = TrainConfig::load(None, &[d.clone(), "optim.policy=greedy".into()]).unwrap_err();
         assert!(e.to_string().contains("optim.policy"), "{e}");
+        let e = TrainConfig::load(None, &[d, "loss.lookahead_fit=\"regress\"".into()]).unwrap_err();
+        assert!(e.to_string().contains("loss.lookahead_temperature"), "{e}");
         assert!(TrainConfig::load(None, &[]).is_err(), "a dataset is required");
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("c.toml");

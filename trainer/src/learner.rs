@@ -36,6 +36,16 @@ pub enum Reward {
     LogProbGain,
 }
 
+/// How the policy learns from the look-ahead teacher's move scores.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LookaheadFit {
+    /// Cross-entropy against the teacher's target distribution over the moves.
+    Imitate,
+    /// Squared error between the policy's and the teacher's centred scores.
+    Regress,
+}
+
 /// Weights of the loss terms.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -55,6 +65,14 @@ pub struct LossWeights {
     /// scores (log-probabilities of the true class, nats) at this temperature. Either way the
     /// target is a constant of the loss: no gradient flows through the teacher.
     pub lookahead_temperature: f64,
+    /// How the policy learns from the teacher's scores: `imitate` (cross-entropy against the
+    /// target above) or `regress` (the policy's log-probabilities, times the temperature, fit the
+    /// scores, both centred over the allowed moves, squared error in nats^2; the temperature must
+    /// be positive). Regression makes the policy logits a one-step value of each move, whose argmax is the
+    /// move with the best expected score given the state whatever the true class, and the
+    /// training policy Boltzmann exploration over those values at the temperature. The scores are
+    /// constants of the loss (a semi-gradient, as in temporal-difference learning).
+    pub lookahead_fit: LookaheadFit,
     /// Whether the look-ahead imitation trains the whole network through the states (`true`) or
     /// only the policy head, on detached states (`false`).
     pub lookahead_shapes_state: bool,
@@ -71,6 +89,7 @@ impl Default for LossWeights {
             reward: Reward::Correct,
             lookahead: 0.0,
             lookahead_temperature: 0.0,
+            lookahead_fit: LookaheadFit::Imitate,
             lookahead_shapes_state: true,
             lookahead_objects: 5,
         }
@@ -157,6 +176,33 @@ fn teacher_target(scores: &[Option<f32>], temperature: f64) -> Vec<f32> {
     let total: f32 = target.iter().sum();
     target.iter_mut().for_each(|t| *t /= total);
     target
+}
+
+/// The look-ahead term of one policy step, averaged over the scored objects: `log_policy` `[S, M]`
+/// (masked moves near -1e9) against the teacher's `scores` (`S` rows of `M`, `None` = not
+/// allowed), fitted as `weights.lookahead_fit` says.
+fn lookahead_fit_loss(log_policy: &Tensor, scores: &[Vec<Option<f32>>], weights: LossWeights) -> Result<Tensor> {
+    let constant = |values: Vec<f32>| {
+        Tensor::from_vec(values, log_policy.dims(), log_policy.device())?.to_dtype(log_policy.dtype())
+    };
+    match weights.lookahead_fit {
+        LookaheadFit::Imitate => {
+            let target =
+                constant(scores.iter().flat_map(|row| teacher_target(row, weights.lookahead_temperature)).collect())?;
+            (target * log_policy)?.sum(D::Minus1)?.mean_all()?.neg()
+        }
+        LookaheadFit::Regress => {
+            let allowed = constant(scores.iter().flatten().map(|s| f32::from(u8::from(s.is_some()))).collect())?;
+            let score = constant(scores.iter().flatten().map(|s| s.unwrap_or(0.0)).collect())?;
+            let count = allowed.sum_keepdim(D::Minus1)?;
+            let centred = |x: &Tensor| -> Result<Tensor> {
+                let masked = (x * &allowed)?;
+                masked.broadcast_sub(&(masked.sum_keepdim(D::Minus1)? / &count)?)? * &allowed
+            };
+            let error = ((centred(log_policy)? * weights.lookahead_temperature)? - centred(&score)?)?;
+            (error.sqr()?.sum_keepdim(D::Minus1)? / &count)?.mean_all()
+        }
+    }
 }
 
 /// `net`'s rollout of task items, each from its start pose (one batch per glimpse).
@@ -518,10 +564,7 @@ impl Learner {
                     let scores = self.net.policy.forward(&rollout.states[t].index_select(&rows, 0)?.detach())?;
                     candle_nn::ops::log_softmax(&(scores + mask)?, D::Minus1)?
                 };
-                let target: Vec<f32> =
-                    step_scores.iter().flat_map(|row| teacher_target(row, weights.lookahead_temperature)).collect();
-                let target = Tensor::from_vec(target, log_policy.dims(), logits.device())?.to_dtype(logits.dtype())?;
-                total = (total + (target * log_policy)?.sum(D::Minus1)?.mean_all()?.neg()?)?;
+                total = (total + lookahead_fit_loss(&log_policy, step_scores, weights)?)?;
             }
             (total / teacher.len() as f64)?
         } else {
@@ -753,5 +796,31 @@ mod tests {
         assert!((soft[2] / soft[0] - 0.5f32.exp()).abs() < 1e-5, "ratio exp(score difference / T)");
         let sharp = teacher_target(&scores, 0.05);
         assert!(sharp[2] > 0.99);
+    }
+
+    #[test]
+    fn regression_fits_the_scores_up_to_a_constant_over_allowed_moves() {
+        let scores = vec![vec![Some(-1.0), None, Some(-0.5), Some(-3.0)]];
+        let weights =
+            LossWeights { lookahead_fit: LookaheadFit::Regress, lookahead_temperature: 1.0, ..Default::default() };
+        let loss = |row: [f32; 4]| -> f32 {
+            let log_policy = Tensor::new(&[row], &Device::Cpu).unwrap();
+            lookahead_fit_loss(&log_policy, &scores, weights).unwrap().to_scalar::<f32>().unwrap()
+        };
+        assert!(loss([1.0, -1e9, 1.5, -1.0]).abs() < 1e-6, "the scores shifted by 2, the revisit ignored");
+        // Centred errors (-0.5, +0.5, 0) over the three allowed moves: mean square 1/6.
+        assert!((loss([-1.5, -1e9, 0.0, -3.0]) - 1.0 / 6.0).abs() < 1e-5);
+        // The gradient is 2 * centred error / 3 on the allowed moves (the centring's own
+        // derivative sums to zero against a centred error), nothing on the revisit.
+        let log_policy = Var::new(&[[-1.5f32, -1e9, 0.0, -3.0]], &Device::Cpu).unwrap();
+        let grads = lookahead_fit_loss(log_policy.as_tensor(), &scores, weights).unwrap().backward().unwrap();
+        let gradient = grads.get(log_policy.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        for (g, want) in gradient.iter().zip([-1.0 / 3.0, 0.0, 1.0 / 3.0, 0.0]) {
+            assert!((g - want).abs() < 1e-5, "{gradient:?}");
+        }
+        // At temperature 0.5 the log-probabilities fit twice the scores: a sharper policy.
+        let sharper = LossWeights { lookahead_temperature: 0.5, ..weights };
+        let log_policy = Tensor::new(&[[-2.0f32, -1e9, -1.0, -6.0]], &Device::Cpu).unwrap();
+        assert!(lookahead_fit_loss(&log_policy, &scores, sharper).unwrap().to_scalar::<f32>().unwrap().abs() < 1e-6);
     }
 }

@@ -9,7 +9,7 @@ use metaview_runtime::split::SplitPart;
 use metaview_trainer::config::TrainConfig;
 use metaview_trainer::episode::move_rng;
 use metaview_trainer::learner::Learner;
-use metaview_trainer::learner::LossWeights;
+use metaview_trainer::learner::{LookaheadFit, LossWeights};
 use metaview_trainer::model::MovePolicy;
 use metaview_trainer::run::{self, evaluate, TaskData};
 use rand::{Rng, SeedableRng};
@@ -91,6 +91,7 @@ fn whole_loss_gradient_matches_finite_differences() {
         reward: metaview_trainer::learner::Reward::Correct,
         lookahead: 0.7,
         lookahead_temperature: 0.0,
+        lookahead_fit: LookaheadFit::Imitate,
         lookahead_shapes_state: true,
         lookahead_objects: 3,
     };

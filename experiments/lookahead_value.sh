@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# As experiments/lookahead_soft.sh (look-ahead teacher + the paper's REINFORCE), but the policy
+# regresses the teacher's move scores instead of imitating a target distribution
+# (loss.lookahead_fit = "regress"): its logits become a one-step value of every move, greedy at
+# test, Boltzmann exploration at the temperature in training (1.0: broad; 0.1: near-greedy, so
+# that the recognizer trains on walks like the deployed ones). Each run is scored at its
+# validation-chosen and at its last checkpoint, greedy and with the largest move. Resumable.
+#
+#   bash experiments/lookahead_value.sh [TASKS]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+source experiments/common.sh
+tasks=${1:-8000}
+export RAYON_NUM_THREADS=1
+for temperature in 1.0 0.1; do
+  train "cat5w1s-value-t$temperature" "$tasks" --set optim.policy=sample --set loss.lookahead=1.0 \
+    --set loss.lookahead_fit='"regress"' --set loss.lookahead_temperature="$temperature" &
+done
+wait
+export RAYON_NUM_THREADS=2
+for temperature in 1.0 0.1; do
+  name=cat5w1s-value-t$temperature
+  last_checkpoint "$name"
+  for run in "$name" "$name-last"; do
+    evaluate "$run"
+    evaluate_as "$run-largest-moves" "$run" --policy largest
+  done
+done
