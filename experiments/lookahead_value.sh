@@ -26,3 +26,6 @@ for temperature in 1.0 0.1; do
     evaluate_as "$run-largest-moves" "$run" --policy largest
   done
 done
+# The temperature-1.0 network (trained at 1 shot) on Table I's 5-shot tasks, evaluation only.
+evaluate_as cat5w1s-value-t1.0-at-5shot cat5w1s-value-t1.0 --shot 5
+evaluate_as cat5w1s-value-t1.0-largest-moves-at-5shot cat5w1s-value-t1.0 --shot 5 --policy largest
