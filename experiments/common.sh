@@ -39,7 +39,9 @@ evaluate() {
 last_checkpoint() {
   local dir=runs/$1 last=runs/$1-last
   mkdir -p "$last"
-  cp "$dir/config.toml" "$dir/split.json" "$last/"
-  [ -f "$dir/instances.json" ] && cp "$dir/instances.json" "$last/"
+  local file
+  for file in config.toml split.json instances.json; do
+    if [ -f "$dir/$file" ]; then cp "$dir/$file" "$last/"; fi
+  done
   cp "$dir/latest.safetensors" "$last/best.safetensors"
 }
