@@ -68,10 +68,10 @@ pub struct LossWeights {
     /// How the policy learns from the teacher's scores: `imitate` (cross-entropy against the
     /// target above) or `regress` (the policy's log-probabilities, times the temperature, fit the
     /// scores, both centred over the allowed moves, squared error in nats^2; the temperature must
-    /// be positive). Regression makes the policy logits a one-step value of each move, whose argmax is the
-    /// move with the best expected score given the state whatever the true class, and the
-    /// training policy Boltzmann exploration over those values at the temperature. The scores are
-    /// constants of the loss (a semi-gradient, as in temporal-difference learning).
+    /// be positive). Regression makes the policy logits a one-step value of each move, whose
+    /// argmax is the move with the best expected score given the state whatever the true class,
+    /// and the training policy Boltzmann exploration over those values at the temperature. The
+    /// scores are constants of the loss (a semi-gradient, as in temporal-difference learning).
     pub lookahead_fit: LookaheadFit,
     /// Whether the look-ahead imitation trains the whole network through the states (`true`) or
     /// only the policy head, on detached states (`false`).
@@ -151,6 +151,12 @@ pub fn query_accuracy(logits: &Tensor, task: &Episode) -> Result<f64> {
     let predicted: Vec<u32> = logits.argmax(D::Minus1)?.to_vec1()?;
     let correct = predicted.iter().zip(&task.query).filter(|(&p, i)| p as usize == i.label).count();
     Ok(correct as f64 / task.query.len() as f64)
+}
+
+/// The look-ahead teacher's choice from [`Learner::lookahead_scores`]: per policy step, per
+/// scored query, the allowed move with the highest score.
+pub fn best_moves(scores: &[Vec<Vec<Option<f32>>>]) -> Vec<Vec<u32>> {
+    scores.iter().map(|step| step.iter().map(|row| best_move(row)).collect()).collect()
 }
 
 /// The index of the highest score among the allowed moves (`Some`), 0 when none is.
@@ -631,21 +637,6 @@ impl Learner {
             teacher.push((0..q).map(|i| (0..m).map(|k| allowed[i][k].then_some(score[i * m + k])).collect()).collect());
         }
         Ok(teacher)
-    }
-
-    /// The teacher's choice: per policy step, per query of `scored`, the allowed move with the
-    /// highest [`Learner::lookahead_scores`] score.
-    pub fn lookahead_moves(
-        &self,
-        dataset: &ViewGridDataset,
-        task: &Episode,
-        scored: &[usize],
-        rollout: &crate::model::Rollout,
-        head: &crate::head::LinearHead,
-        no_revisit: bool,
-    ) -> Result<Vec<Vec<u32>>> {
-        let scores = self.lookahead_scores(dataset, task, scored, rollout, head, no_revisit)?;
-        Ok(scores.iter().map(|step| step.iter().map(|row| best_move(row)).collect()).collect())
     }
 
     /// Query accuracy of one task in deployment mode (running statistics), moves by `policy`,

@@ -9,7 +9,7 @@ use metaview_runtime::split::SplitPart;
 use metaview_trainer::config::TrainConfig;
 use metaview_trainer::episode::move_rng;
 use metaview_trainer::learner::Learner;
-use metaview_trainer::learner::{LookaheadFit, LossWeights};
+use metaview_trainer::learner::{best_moves, LookaheadFit, LossWeights};
 use metaview_trainer::model::MovePolicy;
 use metaview_trainer::run::{self, evaluate, TaskData};
 use rand::{Rng, SeedableRng};
@@ -168,7 +168,7 @@ fn lookahead_teacher_picks_the_best_next_glimpse() {
         let mut rng = move_rng(2, task_index);
         let (_, rollout, head) = learner.forward_task(d, &task, 3, MovePolicy::Sample, true, true, &mut rng).unwrap();
         let scored: Vec<usize> = (0..task.query.len()).collect();
-        let teacher = learner.lookahead_moves(d, &task, &scored, &rollout, &head, true).unwrap();
+        let teacher = best_moves(&learner.lookahead_scores(d, &task, &scored, &rollout, &head, true).unwrap());
         assert_eq!(teacher.len(), 2, "one target per policy step");
         for (t, targets) in teacher.iter().enumerate() {
             for (&i, &chosen) in scored.iter().zip(targets) {
