@@ -234,6 +234,7 @@ impl TrainConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::learner::LookaheadHorizon;
 
     #[test]
     fn defaults_are_the_papers_and_overrides_apply() {
@@ -248,6 +249,7 @@ mod tests {
                 lookahead: 0.0,
                 lookahead_temperature: 0.0,
                 lookahead_fit: LookaheadFit::Imitate,
+                lookahead_horizon: LookaheadHorizon::NextGlimpse,
                 lookahead_shapes_state: true,
                 lookahead_objects: 5
             }

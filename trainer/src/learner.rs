@@ -46,6 +46,17 @@ pub enum LookaheadFit {
     Regress,
 }
 
+/// What the look-ahead teacher scores a move by.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LookaheadHorizon {
+    /// The true class's log-probability right after the move's glimpse (one step).
+    NextGlimpse,
+    /// The true class's log-probability at the last glimpse, the walk continued after the move
+    /// by the current policy, greedy (the move's value under the policy being learned).
+    EndOfWalk,
+}
+
 /// Weights of the loss terms.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -73,6 +84,10 @@ pub struct LossWeights {
     /// and the training policy Boltzmann exploration over those values at the temperature. The
     /// scores are constants of the loss (a semi-gradient, as in temporal-difference learning).
     pub lookahead_fit: LookaheadFit,
+    /// How far the teacher looks: `next-glimpse` (the move's next glimpse) or `end-of-walk` (the
+    /// final state after the move and the current greedy policy's remaining moves; on the last
+    /// policy step the two agree).
+    pub lookahead_horizon: LookaheadHorizon,
     /// Whether the look-ahead imitation trains the whole network through the states (`true`) or
     /// only the policy head, on detached states (`false`).
     pub lookahead_shapes_state: bool,
@@ -90,6 +105,7 @@ impl Default for LossWeights {
             lookahead: 0.0,
             lookahead_temperature: 0.0,
             lookahead_fit: LookaheadFit::Imitate,
+            lookahead_horizon: LookaheadHorizon::NextGlimpse,
             lookahead_shapes_state: true,
             lookahead_objects: 5,
         }
@@ -557,7 +573,8 @@ impl Learner {
             let nq = task.query.len();
             let count = weights.lookahead_objects.clamp(1, nq);
             let scored: Vec<usize> = (0..count).map(|i| i * nq / count).collect();
-            let teacher = self.lookahead_scores(dataset, task, &scored, &rollout, &head, no_revisit)?;
+            let teacher =
+                self.lookahead_scores(dataset, task, &scored, &rollout, &head, no_revisit, weights.lookahead_horizon)?;
             let rows = Tensor::new(scored.iter().map(|&i| i as u32).collect::<Vec<_>>().as_slice(), logits.device())?;
             let mut total = Tensor::zeros((), logits.dtype(), logits.device())?;
             for (t, step_scores) in teacher.iter().enumerate() {
@@ -583,11 +600,13 @@ impl Learner {
         Ok((loss, stats))
     }
 
-    /// The one-step look-ahead teacher's scores: per policy step of `rollout` (the walks of the
-    /// task's queries), per query of `scored`, per move, the log-probability of the true class
-    /// under `head` after that move's glimpse (`None` for a move that would revisit). Every view
-    /// of every scored object is encoded once (deployment BatchNorm); states and head are
-    /// detached, so the teacher passes no gradient.
+    /// The look-ahead teacher's scores: per policy step of `rollout` (the walks of the task's
+    /// queries), per query of `scored`, per move, the log-probability of the true class under
+    /// `head` after that move's glimpse (`horizon` = next glimpse) or at the last glimpse of the
+    /// walk continued by the greedy policy (end of walk), `None` for a move that would revisit.
+    /// Every view of every scored object is encoded once (deployment BatchNorm); states and head
+    /// are detached, so the teacher passes no gradient.
+    #[allow(clippy::too_many_arguments)]
     pub fn lookahead_scores(
         &self,
         dataset: &ViewGridDataset,
@@ -596,6 +615,7 @@ impl Learner {
         rollout: &crate::model::Rollout,
         head: &crate::head::LinearHead,
         no_revisit: bool,
+        horizon: LookaheadHorizon,
     ) -> Result<Vec<Vec<Vec<Option<f32>>>>> {
         let objects: Vec<usize> = scored.iter().map(|&i| task.query[i].object).collect();
         let labels: Vec<u32> = scored.iter().map(|&i| task.query[i].label as u32).collect();
@@ -604,22 +624,27 @@ impl Learner {
         let grid = net.grid;
         let (q, m, v) = (objects.len(), net.moves.len(), grid.view_count());
         let hidden = net.config.hidden;
+        let policy_steps = rollout.step_log_policies.len();
         let grid_poses: Vec<Pose> = grid.poses().collect();
         let every_object: Vec<usize> = objects.iter().flat_map(|&o| std::iter::repeat_n(o, v)).collect();
         let every_pose: Vec<Pose> = (0..q).flat_map(|_| grid_poses.iter().copied()).collect();
         let features = net.encode(&net.gather_views(dataset, &every_object, &every_pose, &device)?, false)?.detach();
+        let glimpse = |rows: &[u32]| features.index_select(&Tensor::new(rows, &device)?, 0);
         let head = crate::head::LinearHead { weight: head.weight.detach(), bias: head.bias.detach() };
         let all_moves: Vec<usize> = (0..m).collect();
         let previous = net.one_hot(&all_moves, &device)?.repeat((q, 1))?;
         let true_class: Vec<u32> = labels.iter().flat_map(|&l| std::iter::repeat_n(l, m)).collect();
         let true_class = Tensor::new(true_class.as_slice(), &device)?.unsqueeze(1)?;
         let scored_rows = Tensor::new(scored.iter().map(|&i| i as u32).collect::<Vec<_>>().as_slice(), &device)?;
-        let mut teacher = Vec::with_capacity(rollout.step_log_policies.len());
-        for t in 0..rollout.step_log_policies.len() {
+        let mut teacher = Vec::with_capacity(policy_steps);
+        for t in 0..policy_steps {
             let state = rollout.states[t].detach().index_select(&scored_rows, 0)?;
             let state = state.unsqueeze(1)?.broadcast_as((q, m, hidden))?.reshape((q * m, hidden))?;
             let mut rows = Vec::with_capacity(q * m);
             let mut allowed = Vec::with_capacity(q);
+            // Per (query, move) row: the pose after the move and the views seen by then.
+            let mut poses = Vec::with_capacity(q * m);
+            let mut seen_after = Vec::with_capacity(q * m);
             for (i, &query) in scored.iter().enumerate() {
                 let path = &rollout.paths[query];
                 let pose = path[t];
@@ -628,10 +653,33 @@ impl Learner {
                     seen.insert(grid.view_index(p));
                 }
                 allowed.push(if no_revisit { net.unvisited_moves(pose, &seen) } else { vec![true; m] });
-                rows.extend(net.moves.iter().map(|mv| (i * v + grid.view_index(grid.apply(pose, mv))) as u32));
+                for mv in net.moves.iter() {
+                    let next = grid.apply(pose, mv);
+                    rows.push((i * v + grid.view_index(next)) as u32);
+                    let mut seen = seen.clone();
+                    seen.insert(grid.view_index(next));
+                    poses.push(next);
+                    seen_after.push(seen);
+                }
             }
-            let glimpsed = features.index_select(&Tensor::new(rows.as_slice(), &device)?, 0)?;
-            let (next, _) = net.step_encoded(&glimpsed, &previous, &state)?;
+            let (mut next, mut logits) = net.step_encoded(&glimpse(&rows)?, &previous, &state)?;
+            if horizon == LookaheadHorizon::EndOfWalk {
+                for _ in t + 1..policy_steps {
+                    let scores: Vec<Vec<f32>> = logits.to_dtype(DType::F32)?.to_vec2()?;
+                    let mut chosen = Vec::with_capacity(q * m);
+                    for (row, scores) in scores.iter().enumerate() {
+                        let open =
+                            if no_revisit { net.unvisited_moves(poses[row], &seen_after[row]) } else { vec![true; m] };
+                        let best = (0..m).filter(|&k| open[k]).max_by(|&a, &b| scores[a].total_cmp(&scores[b]));
+                        let k = best.expect("unvisited_moves allows at least one move");
+                        poses[row] = grid.apply(poses[row], net.moves.get(k).expect("index from the move set"));
+                        seen_after[row].insert(grid.view_index(poses[row]));
+                        rows[row] = ((row / m) * v + grid.view_index(poses[row])) as u32;
+                        chosen.push(k);
+                    }
+                    (next, logits) = net.step_encoded(&glimpse(&rows)?, &net.one_hot(&chosen, &device)?, &next)?;
+                }
+            }
             let log_p = candle_nn::ops::log_softmax(&head.logits(&next)?, D::Minus1)?;
             let score: Vec<f32> = log_p.gather(&true_class, 1)?.squeeze(1)?.to_dtype(DType::F32)?.to_vec1()?;
             teacher.push((0..q).map(|i| (0..m).map(|k| allowed[i][k].then_some(score[i * m + k])).collect()).collect());

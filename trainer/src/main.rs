@@ -119,6 +119,10 @@ struct EvalArgs {
     /// Move policy (default: greedy for a learned policy, the training rule for baselines).
     #[arg(long, value_enum)]
     policy: Option<MovePolicy>,
+    /// Also evaluate this move policy on the same tasks and report the paired difference of the
+    /// accuracy (the first policy minus this one, with its 95% interval).
+    #[arg(long, value_enum)]
+    versus: Option<MovePolicy>,
     /// Glimpses (default: the run's).
     #[arg(long)]
     glimpses: Option<usize>,
@@ -241,29 +245,45 @@ fn eval(args: EvalArgs) -> Result<()> {
     } else {
         None
     };
-    let e =
-        evaluate(&learner, &data.dataset, &pool, args.tasks, args.seed, glimpses, policy, run_config.optim.no_revisit)?;
+    let no_revisit = run_config.optim.no_revisit;
+    let run_policy =
+        |policy| evaluate(&learner, &data.dataset, &pool, args.tasks, args.seed, glimpses, policy, no_revisit);
+    let e = run_policy(policy)?;
+    let versus = args.versus.map(|other| run_policy(other).map(|o| (other, o))).transpose()?;
+    let difference = versus.as_ref().and_then(|(_, o)| e.paired_difference(o));
     if args.json {
-        let out = serde_json::json!({
+        let mut out = serde_json::json!({
             "run": args.run.checkpoint, "dataset": config.data.dataset, "part": args.run.part.key(),
             "shape": shape, "policy": policy, "glimpses": glimpses, "seed": args.seed, "evaluation": e,
             "fine_tuning_on_meta_val": fine_tuning,
         });
+        if let (Some((other, o)), Some((mean, ci95))) = (&versus, difference) {
+            out["versus"] = serde_json::json!({
+                "policy": other, "evaluation": o, "paired_difference": { "mean": mean, "ci95": ci95 },
+            });
+        }
         println!("{out}");
     } else {
-        println!(
-            "{:<32} {:?} {}-way {}-shot T={} {:?}: {:.2} +- {:.2} % over {} tasks; distinct moves per step {:?}",
-            args.run.checkpoint.display(),
-            shape.mode,
-            shape.way,
-            shape.shot,
-            glimpses,
-            policy,
-            100.0 * e.accuracy,
-            100.0 * e.ci95,
-            e.tasks,
-            e.distinct_moves_per_step
-        );
+        let row = |policy: MovePolicy, e: &run::Evaluation| {
+            println!(
+                "{:<32} {:?} {}-way {}-shot T={} {:?}: {:.2} +- {:.2} % over {} tasks; distinct moves per step {:?}",
+                args.run.checkpoint.display(),
+                shape.mode,
+                shape.way,
+                shape.shot,
+                glimpses,
+                policy,
+                100.0 * e.accuracy,
+                100.0 * e.ci95,
+                e.tasks,
+                e.distinct_moves_per_step
+            )
+        };
+        row(policy, &e);
+        if let (Some((other, o)), Some((mean, ci95))) = (&versus, difference) {
+            row(*other, o);
+            println!("paired difference, {policy:?} - {other:?}: {:+.2} +- {:.2} points", 100.0 * mean, 100.0 * ci95);
+        }
     }
     Ok(())
 }

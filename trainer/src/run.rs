@@ -196,6 +196,23 @@ pub struct Evaluation {
     /// Per step: the most frequent move `(d_elevation, d_azimuth)` and the fraction of queries
     /// that made it.
     pub most_common_move_per_step: Vec<(i8, i8, f64)>,
+    /// Per task, in task order: the query accuracy.
+    #[serde(skip)]
+    pub task_accuracies: Vec<f64>,
+}
+
+impl Evaluation {
+    /// The paired difference `self - other` of the accuracy over the same tasks: mean and 95%
+    /// confidence half-width of the per-task differences (narrower than the two intervals
+    /// side by side, since a task's difficulty cancels); `None` unless both cover as many tasks.
+    pub fn paired_difference(&self, other: &Evaluation) -> Option<(f64, f64)> {
+        if self.task_accuracies.len() != other.task_accuracies.len() || self.task_accuracies.is_empty() {
+            return None;
+        }
+        let differences: Vec<f64> =
+            self.task_accuracies.iter().zip(&other.task_accuracies).map(|(a, b)| a - b).collect();
+        Some(mean_ci95(&differences))
+    }
 }
 
 /// Accuracy over tasks `0..tasks` of `pool`'s stream `seed`, deployment mode.
@@ -254,6 +271,7 @@ pub fn evaluate(
         distinct_moves_per_step,
         move_entropy_per_step,
         most_common_move_per_step,
+        task_accuracies: accuracies,
     })
 }
 
@@ -499,5 +517,37 @@ impl TrainedRun {
             learner.head_rule = fine_tuning_rule(&config);
         }
         Ok(TrainedRun { dir: dir.to_path_buf(), config, learner })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn evaluation(task_accuracies: Vec<f64>) -> Evaluation {
+        let (accuracy, ci95) = mean_ci95(&task_accuracies);
+        Evaluation {
+            tasks: task_accuracies.len(),
+            accuracy,
+            ci95,
+            distinct_moves_per_step: vec![],
+            move_entropy_per_step: vec![],
+            most_common_move_per_step: vec![],
+            task_accuracies,
+        }
+    }
+
+    #[test]
+    fn paired_difference_cancels_what_the_tasks_share() {
+        // Task difficulty varies widely, the first policy is always 0.1 better: the paired
+        // interval is zero while the two unpaired intervals overlap.
+        let a = evaluation(vec![0.9, 0.5, 0.3, 0.7]);
+        let b = evaluation(vec![0.8, 0.4, 0.2, 0.6]);
+        let (mean, ci95) = a.paired_difference(&b).unwrap();
+        assert!((mean - 0.1).abs() < 1e-12 && ci95 < 1e-12, "{mean} +- {ci95}");
+        assert!(a.accuracy - a.ci95 < b.accuracy + b.ci95, "unpaired, the intervals overlap");
+        let (mean, ci95) = b.paired_difference(&evaluation(vec![0.8, 0.6, 0.2, 0.4])).unwrap();
+        assert!(mean.abs() < 1e-12 && (ci95 - 1.96 * (0.08f64 / 3.0 / 4.0).sqrt()).abs() < 1e-12);
+        assert_eq!(a.paired_difference(&evaluation(vec![0.5])), None, "different task counts");
     }
 }

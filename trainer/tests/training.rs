@@ -9,7 +9,7 @@ use metaview_runtime::split::SplitPart;
 use metaview_trainer::config::TrainConfig;
 use metaview_trainer::episode::move_rng;
 use metaview_trainer::learner::Learner;
-use metaview_trainer::learner::{best_moves, LookaheadFit, LossWeights};
+use metaview_trainer::learner::{best_moves, LookaheadFit, LookaheadHorizon, LossWeights};
 use metaview_trainer::model::MovePolicy;
 use metaview_trainer::run::{self, evaluate, TaskData};
 use rand::{Rng, SeedableRng};
@@ -92,6 +92,7 @@ fn whole_loss_gradient_matches_finite_differences() {
         lookahead: 0.7,
         lookahead_temperature: 0.0,
         lookahead_fit: LookaheadFit::Imitate,
+        lookahead_horizon: LookaheadHorizon::NextGlimpse,
         lookahead_shapes_state: true,
         lookahead_objects: 3,
     };
@@ -168,7 +169,9 @@ fn lookahead_teacher_picks_the_best_next_glimpse() {
         let mut rng = move_rng(2, task_index);
         let (_, rollout, head) = learner.forward_task(d, &task, 3, MovePolicy::Sample, true, true, &mut rng).unwrap();
         let scored: Vec<usize> = (0..task.query.len()).collect();
-        let teacher = best_moves(&learner.lookahead_scores(d, &task, &scored, &rollout, &head, true).unwrap());
+        let teacher = best_moves(
+            &learner.lookahead_scores(d, &task, &scored, &rollout, &head, true, LookaheadHorizon::NextGlimpse).unwrap(),
+        );
         assert_eq!(teacher.len(), 2, "one target per policy step");
         for (t, targets) in teacher.iter().enumerate() {
             for (&i, &chosen) in scored.iter().zip(targets) {
@@ -196,6 +199,68 @@ fn lookahead_teacher_picks_the_best_next_glimpse() {
         }
     }
     assert_eq!(compared, 3 * 2 * 4);
+}
+
+/// The end-of-walk teacher scores a move by the true class's log-probability at the last glimpse
+/// of the walk continued by the greedy policy without revisits: checked against a direct
+/// glimpse-by-glimpse evaluation (views gathered afresh) at T = 4, so that the continuation has
+/// two moves on the first policy step; on the last policy step it equals the next-glimpse score.
+#[test]
+fn end_of_walk_teacher_follows_the_greedy_policy_to_the_last_glimpse() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, pool, learner) = tiny_f64_learner(dir.path(), &[]);
+    let d = &data.dataset;
+    let grid = *d.grid();
+    let moves = learner.net.moves;
+    let net = &learner.net;
+    let cpu = candle_core::Device::Cpu;
+    let task = pool.sample(4, 0);
+    let mut rng = move_rng(2, 0);
+    let glimpses = 4;
+    let (_, rollout, head) =
+        learner.forward_task(d, &task, glimpses, MovePolicy::Sample, true, true, &mut rng).unwrap();
+    let scored: Vec<usize> = (0..task.query.len()).collect();
+    let scores = |horizon| learner.lookahead_scores(d, &task, &scored, &rollout, &head, true, horizon).unwrap();
+    let (walk, next) = (scores(LookaheadHorizon::EndOfWalk), scores(LookaheadHorizon::NextGlimpse));
+    assert_eq!(walk.len(), glimpses - 1);
+    assert_eq!(walk[glimpses - 2], next[glimpses - 2], "the last policy step looks one glimpse ahead either way");
+    let mut differs = false;
+    for t in 0..glimpses - 1 {
+        for &i in &scored {
+            let object = task.query[i].object;
+            let mut seen = metaview_runtime::ViewSet::new();
+            rollout.paths[i][..=t].iter().for_each(|&p| {
+                seen.insert(grid.view_index(p));
+            });
+            for k in 0..moves.len() {
+                let Some(teacher) = walk[t][i][k] else {
+                    assert!(!net.unvisited_moves(rollout.paths[i][t], &seen)[k], "a None is a revisit");
+                    continue;
+                };
+                let (mut pose, mut seen, mut state, mut mv) =
+                    (rollout.paths[i][t], seen, rollout.states[t].narrow(0, i, 1).unwrap(), k);
+                for _ in t..glimpses - 1 {
+                    pose = grid.apply(pose, moves.get(mv).unwrap());
+                    seen.insert(grid.view_index(pose));
+                    let views = net.gather_views(d, &[object], &[pose], &cpu).unwrap();
+                    let (s, logits) = net.step(&views, &net.one_hot(&[mv], &cpu).unwrap(), &state, false).unwrap();
+                    state = s;
+                    let logits = logits.to_vec2::<f64>().unwrap().remove(0);
+                    let open = net.unvisited_moves(pose, &seen);
+                    mv =
+                        (0..moves.len()).filter(|&j| open[j]).max_by(|&a, &b| logits[a].total_cmp(&logits[b])).unwrap();
+                }
+                let log_p = candle_nn::ops::log_softmax(&head.logits(&state).unwrap(), 1).unwrap();
+                let direct = log_p.to_vec2::<f64>().unwrap()[0][task.query[i].label];
+                assert!(
+                    (f64::from(teacher) - direct).abs() < 1e-5,
+                    "step {t} query {i} move {k}: {teacher} vs {direct}"
+                );
+                differs |= next[t][i][k].is_some_and(|n| (n - teacher).abs() > 1e-4);
+            }
+        }
+    }
+    assert!(differs, "before the last policy step the horizon must change some score");
 }
 
 /// A run stopped after 2 tasks and resumed to 4 ends with exactly the weights of a run that went
