@@ -368,6 +368,10 @@ pub struct Learner {
     pub classifier: Option<crate::head::LinearHead>,
     /// The paper's all-parameter variant, when set: every task adapts all weights.
     pub all_parameters: Option<AllParameterStep>,
+    /// Deployment mode only: the support objects' move policy when it differs from the queries'
+    /// (a diagnostic: do walks that differ between support and query hurt?); `None` = the
+    /// queries' policy.
+    pub support_policy: Option<MovePolicy>,
 }
 
 impl Learner {
@@ -404,6 +408,7 @@ impl Learner {
             net,
             step_sizes,
             head_rule: HeadRule::MetaLearned,
+            support_policy: None,
             classifier: None,
             all_parameters: None,
         };
@@ -530,6 +535,15 @@ impl Learner {
             let (net, head) = self.all_parameter_step(step, dataset, task, glimpses, policy, no_revisit, train, rng)?;
             let query: Vec<&TaskItem> = task.query.iter().collect();
             let rollout = look_at(&net, dataset, &query, glimpses, policy, no_revisit, train, rng)?;
+            return Ok((head.logits(&rollout.embedding)?, rollout, head));
+        }
+        if let Some(support_policy) = self.support_policy.filter(|&p| p != policy && !train) {
+            let support: Vec<&TaskItem> = task.support.iter().collect();
+            let query: Vec<&TaskItem> = task.query.iter().collect();
+            let support = look_at(&self.net, dataset, &support, glimpses, support_policy, no_revisit, train, rng)?;
+            let rollout = look_at(&self.net, dataset, &query, glimpses, policy, no_revisit, train, rng)?;
+            let labels: Vec<usize> = task.support.iter().map(|i| i.label).collect();
+            let head = self.task_head(&support.embedding, &labels, task.way)?;
             return Ok((head.logits(&rollout.embedding)?, rollout, head));
         }
         let rollout = self.look_at_task(dataset, task, glimpses, policy, no_revisit, train, rng)?;

@@ -123,6 +123,13 @@ struct EvalArgs {
     /// accuracy (the first policy minus this one, with its 95% interval).
     #[arg(long, value_enum)]
     versus: Option<MovePolicy>,
+    /// Move policy of the support objects (default: the queries'); a diagnostic.
+    #[arg(long, value_enum)]
+    support_policy: Option<MovePolicy>,
+    /// Greedy policy: nats added to the largest move's log-probability before the argmax (0 = the
+    /// plain greedy policy; large = always the largest move).
+    #[arg(long, default_value_t = 0.0)]
+    largest_move_prior: f64,
     /// Glimpses (default: the run's).
     #[arg(long)]
     glimpses: Option<usize>,
@@ -225,6 +232,8 @@ fn eval(args: EvalArgs) -> Result<()> {
     let policy = args.policy.unwrap_or(deploy_policy(run_config.optim.policy));
     let glimpses = args.glimpses.unwrap_or(run_config.model.glimpses);
     let mut learner = trained.learner;
+    learner.support_policy = args.support_policy;
+    learner.net.largest_move_prior = args.largest_move_prior;
     // The many-shot baseline's fine-tuning is tuned on meta-validation tasks of the same shape.
     let fine_tuning = if run_config.optim.objective == Objective::ManyShot {
         let val_pool = data.pool(SplitPart::MetaVal, shape)?;
@@ -255,7 +264,8 @@ fn eval(args: EvalArgs) -> Result<()> {
         let mut out = serde_json::json!({
             "run": args.run.checkpoint, "dataset": config.data.dataset, "part": args.run.part.key(),
             "shape": shape, "policy": policy, "glimpses": glimpses, "seed": args.seed, "evaluation": e,
-            "fine_tuning_on_meta_val": fine_tuning,
+            "fine_tuning_on_meta_val": fine_tuning, "support_policy": args.support_policy,
+            "largest_move_prior": args.largest_move_prior,
         });
         if let (Some((other, o)), Some((mean, ci95))) = (&versus, difference) {
             out["versus"] = serde_json::json!({

@@ -190,6 +190,10 @@ pub struct MetaViewNet {
     pub fusion: Linear,
     pub gru: GruCell,
     pub policy: Linear,
+    /// Greedy choice only: nats added to the largest move's log-probability before the argmax, a
+    /// prior towards the best fixed move (the policy deviates from it only where it rates
+    /// another move this much higher); 0 = the plain greedy policy.
+    pub largest_move_prior: f64,
     /// Element type of the weights and activations (F32; F64 for gradient checks).
     pub dtype: DType,
 }
@@ -218,6 +222,7 @@ impl MetaViewNet {
             fusion: candle_nn::linear(features + config.move_embedding, config.fusion, vb.pp("fusion"))?,
             gru: GruCell::new(config.fusion, config.hidden, vb.pp("gru"))?,
             policy: candle_nn::linear(config.hidden, moves.len(), vb.pp("policy"))?,
+            largest_move_prior: 0.0,
             dtype: vb.dtype(),
         })
     }
@@ -386,14 +391,19 @@ impl MetaViewNet {
                     let p = log_p.exp()?;
                     // Entropy over allowed moves: masked ones have p = 0 and contribute nothing.
                     let h = (p.clone() * log_p.clamp(-1e4, 0.0)?)?.sum(D::Minus1)?.neg()?;
-                    let probs: Vec<Vec<f32>> = p.to_dtype(DType::F32)?.to_vec2()?;
-                    let chosen: Vec<usize> = probs
-                        .iter()
-                        .map(|row| match policy {
-                            MovePolicy::Greedy => argmax(row),
-                            _ => sample_index(row, rng),
-                        })
-                        .collect();
+                    let chosen: Vec<usize> = if policy == MovePolicy::Greedy {
+                        let largest = self.moves.index(self.moves.largest()).expect("largest move is in the set");
+                        let mut rows: Vec<Vec<f32>> = log_p.to_dtype(DType::F32)?.to_vec2()?;
+                        rows.iter_mut()
+                            .map(|row| {
+                                row[largest] += self.largest_move_prior as f32;
+                                argmax(row)
+                            })
+                            .collect()
+                    } else {
+                        let probs: Vec<Vec<f32>> = p.to_dtype(DType::F32)?.to_vec2()?;
+                        probs.iter().map(|row| sample_index(row, rng)).collect()
+                    };
                     let idx = Tensor::from_vec(chosen.iter().map(|&c| c as u32).collect::<Vec<_>>(), (b, 1), &device)?;
                     let chosen_log_p = log_p.gather(&idx, 1)?.squeeze(1)?;
                     log_prob = (log_prob + &chosen_log_p)?;

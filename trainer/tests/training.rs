@@ -468,3 +468,33 @@ fn detached_lookahead_trains_only_the_policy_head() {
     assert_eq!(gradient_change(1.0, false, "encoder.0.conv.weight"), 0.0);
     assert!(gradient_change(1.0, true, "gru.hidden.weight") > 1e-9);
 }
+
+/// A large enough largest-move prior turns the greedy policy into LargestMultiView, and support
+/// objects walked by another policy than the queries (their own batch) give the same logits as
+/// one batch when the walks agree; with no prior the greedy walks differ from the largest move.
+#[test]
+fn largest_move_prior_and_support_policy_agree_with_the_fixed_walk() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, pool, mut learner) = tiny_f64_learner(dir.path(), &[]);
+    let d = &data.dataset;
+    let task = pool.sample(4, 0);
+    let mut outputs = |learner: &Learner, policy| {
+        let (logits, rollout, _) = learner.forward_task(d, &task, 3, policy, true, false, &mut move_rng(4, 0)).unwrap();
+        (logits.to_vec2::<f64>().unwrap(), rollout.paths)
+    };
+    let (largest_logits, largest_paths) = outputs(&learner, MovePolicy::Largest);
+    let (_, greedy_paths) = outputs(&learner, MovePolicy::Greedy);
+    assert_ne!(greedy_paths, largest_paths, "the tiny policy must not already be the largest move");
+    learner.net.largest_move_prior = 1e6;
+    let (logits, paths) = outputs(&learner, MovePolicy::Greedy);
+    assert_eq!(paths, largest_paths);
+    learner.support_policy = Some(MovePolicy::Greedy);
+    let (split_logits, split_paths) = outputs(&learner, MovePolicy::Largest);
+    assert_eq!(split_paths, largest_paths, "the rollout is the queries'");
+    for (a, b) in largest_logits.iter().flatten().zip(logits.iter().flatten()) {
+        assert!((a - b).abs() < 1e-9, "greedy under the prior: {a} vs {b}");
+    }
+    for (a, b) in largest_logits.iter().flatten().zip(split_logits.iter().flatten()) {
+        assert!((a - b).abs() < 1e-9, "separate support batch: {a} vs {b}");
+    }
+}
