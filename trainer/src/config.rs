@@ -53,6 +53,11 @@ pub enum Objective {
     /// (`classifier.*`), with the same REINFORCE and entropy terms. At test time that layer is
     /// replaced by a fresh one fine-tuned on the support set (`adaptation.fine_tune_*`).
     ManyShot,
+    /// The policy head alone, fitted to the look-ahead teacher (`loss.lookahead*`) on a trained
+    /// network (`optim.init_from`) whose every other weight and BatchNorm statistic stays fixed:
+    /// deployment-mode rollouts with moves by `optim.policy`, the look-ahead term as the whole
+    /// loss. The recognizer, and so the teacher's scores, do not change while the head learns.
+    PolicyHead,
 }
 
 /// The optimisation schedule.
@@ -211,6 +216,10 @@ impl TrainConfig {
             "> 0 with lookahead_fit = regress",
         )?;
         let o = &self.optim;
+        let head_only = o.objective == Objective::PolicyHead;
+        range(!head_only || l.lookahead > 0.0, "loss.lookahead", "> 0 with optim.objective = policy-head")?;
+        let from = !o.init_from.as_os_str().is_empty();
+        range(!head_only || from, "optim.init_from", "a trained run to fit the policy head of (policy-head)")?;
         range(o.tasks >= 1, "optim.tasks", "at least 1")?;
         range(o.tasks_per_batch >= 1, "optim.tasks_per_batch", "at least 1")?;
         range(o.learning_rate.is_finite() && o.learning_rate > 0.0, "optim.learning_rate", "finite, > 0")?;
@@ -276,8 +285,13 @@ mod tests {
         assert!(e.to_string().contains("sideways"), "{e}");
         let e = TrainConfig::load(None, &[d.clone(), "optim.policy=greedy".into()]).unwrap_err();
         assert!(e.to_string().contains("optim.policy"), "{e}");
-        let e = TrainConfig::load(None, &[d, "loss.lookahead_fit=\"regress\"".into()]).unwrap_err();
+        let e = TrainConfig::load(None, &[d.clone(), "loss.lookahead_fit=\"regress\"".into()]).unwrap_err();
         assert!(e.to_string().contains("loss.lookahead_temperature"), "{e}");
+        let e = TrainConfig::load(None, &[d.clone(), "optim.objective=\"policy-head\"".into()]).unwrap_err();
+        assert!(e.to_string().contains("loss.lookahead"), "{e}");
+        let head_only = ["optim.objective=\"policy-head\"".into(), "loss.lookahead=1.0".into()];
+        let e = TrainConfig::load(None, &[[d.clone()].as_slice(), &head_only].concat()).unwrap_err();
+        assert!(e.to_string().contains("optim.init_from"), "{e}");
         assert!(TrainConfig::load(None, &[]).is_err(), "a dataset is required");
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("c.toml");

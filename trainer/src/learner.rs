@@ -156,6 +156,7 @@ pub fn recognition_loss(
         reinforce: scalar(&reinforce)?,
         entropy: scalar(&entropy)?,
         lookahead: 0.0,
+        lookahead_variance: 0.0,
         accuracy: total as f64 / n as f64,
     };
     Ok((loss, stats))
@@ -326,8 +327,13 @@ pub struct TaskStats {
     pub cross_entropy: f64,
     pub reinforce: f64,
     pub entropy: f64,
-    /// The look-ahead imitation cross-entropy (0 when off).
+    /// The look-ahead term (0 when off).
     pub lookahead: f64,
+    /// The mean square of the look-ahead teacher's move scores centred over the allowed moves
+    /// (nats^2; 0 when off): the regression error of a policy that rates every move alike, so
+    /// that with `lookahead_fit = regress`, `1 - lookahead / lookahead_variance` is the fraction
+    /// of the scores' spread that the policy explains.
+    pub lookahead_variance: f64,
     pub accuracy: f64,
 }
 
@@ -339,6 +345,7 @@ impl TaskStats {
         self.reinforce += other.reinforce;
         self.entropy += other.entropy;
         self.lookahead += other.lookahead;
+        self.lookahead_variance += other.lookahead_variance;
         self.accuracy += other.accuracy;
     }
 
@@ -350,6 +357,7 @@ impl TaskStats {
             reinforce: self.reinforce / n,
             entropy: self.entropy / n,
             lookahead: self.lookahead / n,
+            lookahead_variance: self.lookahead_variance / n,
             accuracy: self.accuracy / n,
         }
     }
@@ -583,35 +591,91 @@ impl Learner {
         let glimpses = self.net.config.glimpses;
         let (logits, rollout, head) = self.forward_task(dataset, task, glimpses, policy, no_revisit, true, rng)?;
         let labels: Vec<u32> = task.query.iter().map(|i| i.label as u32).collect();
-        let lookahead = if weights.lookahead > 0.0 && !rollout.step_log_policies.is_empty() {
-            let nq = task.query.len();
-            let count = weights.lookahead_objects.clamp(1, nq);
-            let scored: Vec<usize> = (0..count).map(|i| i * nq / count).collect();
-            let teacher =
-                self.lookahead_scores(dataset, task, &scored, &rollout, &head, no_revisit, weights.lookahead_horizon)?;
-            let rows = Tensor::new(scored.iter().map(|&i| i as u32).collect::<Vec<_>>().as_slice(), logits.device())?;
-            let mut total = Tensor::zeros((), logits.dtype(), logits.device())?;
-            for (t, step_scores) in teacher.iter().enumerate() {
-                let attached = rollout.step_log_policies[t].index_select(&rows, 0)?;
-                let log_policy = if weights.lookahead_shapes_state {
-                    attached
-                } else {
-                    // The same masked policy, with the state detached: masked moves sit at -1e9.
-                    let mask = (attached.detach().lt(-1e8)?.to_dtype(logits.dtype())? * -1e9)?;
-                    let scores = self.net.policy.forward(&rollout.states[t].index_select(&rows, 0)?.detach())?;
-                    candle_nn::ops::log_softmax(&(scores + mask)?, D::Minus1)?
-                };
-                total = (total + lookahead_fit_loss(&log_policy, step_scores, weights)?)?;
-            }
-            (total / teacher.len() as f64)?
+        let (lookahead, variance) = if weights.lookahead > 0.0 {
+            self.lookahead_term(dataset, task, &rollout, &head, no_revisit, weights)?
         } else {
-            Tensor::zeros((), logits.dtype(), logits.device())?
+            (Tensor::zeros((), logits.dtype(), logits.device())?, 0.0)
         };
         let (loss, mut stats) = recognition_loss(&logits, &rollout, &labels, &head, weights)?;
         let loss = (loss + (&lookahead * weights.lookahead)?)?;
         stats.lookahead = lookahead.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        stats.lookahead_variance = variance;
         stats.loss = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
         Ok((loss, stats))
+    }
+
+    /// The training loss of `optim.objective = "policy-head"`: the look-ahead term alone, on a
+    /// deployment-mode rollout (running statistics, nothing updated) with moves by `policy`, the
+    /// states detached, so that only the policy head learns. Its stats carry the query accuracy
+    /// of the rollout and the policy's entropy; the other terms are 0.
+    pub fn policy_head_loss(
+        &self,
+        dataset: &ViewGridDataset,
+        task: &Episode,
+        policy: MovePolicy,
+        no_revisit: bool,
+        weights: LossWeights,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(Tensor, TaskStats)> {
+        let glimpses = self.net.config.glimpses;
+        let (logits, rollout, head) = self.forward_task(dataset, task, glimpses, policy, no_revisit, false, rng)?;
+        let weights = LossWeights { lookahead_shapes_state: false, ..weights };
+        let (loss, variance) = self.lookahead_term(dataset, task, &rollout, &head, no_revisit, weights)?;
+        let lookahead = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        let stats = TaskStats {
+            loss: lookahead,
+            lookahead,
+            lookahead_variance: variance,
+            entropy: rollout.entropy.mean_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?,
+            accuracy: query_accuracy(&logits, task)?,
+            ..TaskStats::default()
+        };
+        Ok((loss, stats))
+    }
+
+    /// The look-ahead term of a task's queries (`rollout`, their walks; `head`, the task's) for
+    /// `weights.lookahead_objects` of them, averaged over the policy steps, and the mean square
+    /// of the teacher's centred scores (see [`TaskStats::lookahead_variance`]). Zero without a
+    /// policy step.
+    fn lookahead_term(
+        &self,
+        dataset: &ViewGridDataset,
+        task: &Episode,
+        rollout: &crate::model::Rollout,
+        head: &crate::head::LinearHead,
+        no_revisit: bool,
+        weights: LossWeights,
+    ) -> Result<(Tensor, f64)> {
+        let device = rollout.embedding.device();
+        let dtype = rollout.embedding.dtype();
+        let mut total = Tensor::zeros((), dtype, device)?;
+        if rollout.step_log_policies.is_empty() {
+            return Ok((total, 0.0));
+        }
+        let nq = task.query.len();
+        let count = weights.lookahead_objects.clamp(1, nq);
+        let scored: Vec<usize> = (0..count).map(|i| i * nq / count).collect();
+        let teacher =
+            self.lookahead_scores(dataset, task, &scored, rollout, head, no_revisit, weights.lookahead_horizon)?;
+        let rows = Tensor::new(scored.iter().map(|&i| i as u32).collect::<Vec<_>>().as_slice(), device)?;
+        let flat = LossWeights { lookahead_fit: LookaheadFit::Regress, lookahead_temperature: 1.0, ..weights };
+        let mut variance = 0.0;
+        for (t, step_scores) in teacher.iter().enumerate() {
+            let attached = rollout.step_log_policies[t].index_select(&rows, 0)?;
+            let log_policy = if weights.lookahead_shapes_state {
+                attached
+            } else {
+                // The same masked policy, with the state detached: masked moves sit at -1e9.
+                let mask = (attached.detach().lt(-1e8)?.to_dtype(dtype)? * -1e9)?;
+                let scores = self.net.policy.forward(&rollout.states[t].index_select(&rows, 0)?.detach())?;
+                candle_nn::ops::log_softmax(&(scores + mask)?, D::Minus1)?
+            };
+            total = (total + lookahead_fit_loss(&log_policy, step_scores, weights)?)?;
+            let uniform = log_policy.zeros_like()?;
+            variance += lookahead_fit_loss(&uniform, step_scores, flat)?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        }
+        let steps = teacher.len() as f64;
+        Ok(((total / steps)?, variance / steps))
     }
 
     /// The look-ahead teacher's scores: per policy step of `rollout` (the walks of the task's

@@ -47,13 +47,13 @@ pub struct MetricsRow {
     pub distinct_first_moves: usize,
 }
 
-const METRICS_HEADER: &str = "tasks,seconds,loss,cross_entropy,reinforce,entropy,train_accuracy,val_accuracy,val_ci95,val_policy_entropy,val_distinct_first_moves,lookahead";
+const METRICS_HEADER: &str = "tasks,seconds,loss,cross_entropy,reinforce,entropy,train_accuracy,val_accuracy,val_ci95,val_policy_entropy,val_distinct_first_moves,lookahead,lookahead_variance";
 
 impl MetricsRow {
     fn csv(&self) -> String {
         let t = &self.train;
         format!(
-            "{},{:.1},{:.5},{:.5},{:.5},{:.5},{:.4},{:.4},{:.4},{:.4},{},{:.5}",
+            "{},{:.1},{:.5},{:.5},{:.5},{:.5},{:.4},{:.4},{:.4},{:.4},{},{:.5},{:.5}",
             self.tasks,
             self.seconds,
             t.loss,
@@ -65,7 +65,8 @@ impl MetricsRow {
             self.validation_ci95,
             self.validation_entropy,
             self.distinct_first_moves,
-            t.lookahead
+            t.lookahead,
+            t.lookahead_variance
         )
     }
 }
@@ -313,7 +314,7 @@ fn train(dir: &Path, config: &TrainConfig, progress: bool) -> Result<RunState> {
     let val_pool = data.pool(SplitPart::MetaVal, shape)?;
     let mut learner = learner_for(config, &data.dataset)?;
     let many_shot = match config.optim.objective {
-        Objective::Meta => None,
+        Objective::Meta | Objective::PolicyHead => None,
         Objective::ManyShot => {
             let labels = data.many_shot_labels(config.data.task.mode)?;
             let count = labels.values().max().map_or(0, |&l| l + 1);
@@ -370,8 +371,11 @@ fn train(dir: &Path, config: &TrainConfig, progress: bool) -> Result<RunState> {
                 };
             }
             let mut rng = move_rng(o.seed, index);
-            let (loss, stats) =
-                learner.task_loss(&data.dataset, &task, o.policy, o.no_revisit, config.loss, &mut rng)?;
+            let (loss, stats) = if o.objective == Objective::PolicyHead {
+                learner.policy_head_loss(&data.dataset, &task, o.policy, o.no_revisit, config.loss, &mut rng)?
+            } else {
+                learner.task_loss(&data.dataset, &task, o.policy, o.no_revisit, config.loss, &mut rng)?
+            };
             losses.push(loss);
             interval.0.add(&stats);
             interval.1 += 1;

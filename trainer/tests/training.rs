@@ -498,3 +498,51 @@ fn largest_move_prior_and_support_policy_agree_with_the_fixed_walk() {
         assert!((a - b).abs() < 1e-9, "separate support batch: {a} vs {b}");
     }
 }
+
+/// `optim.objective = "policy-head"` fits the policy head of a trained run and leaves every other
+/// tensor of it, BatchNorm running statistics included, bit for bit as it was.
+#[test]
+fn policy_head_objective_trains_the_policy_head_alone() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = procedural(dir.path(), 4);
+    let base = dir.path().join("base");
+    run::start(tiny_config(&dataset, &["optim.tasks=2", "optim.validate_every=2"]), &base, false).unwrap();
+    let head = dir.path().join("head");
+    let init_from = format!("optim.init_from=\"{}\"", base.display());
+    let extra = [
+        "optim.tasks=4",
+        "optim.validate_every=2",
+        "optim.objective=\"policy-head\"",
+        "optim.policy=\"sample\"",
+        "loss.lookahead=1.0",
+        "loss.lookahead_fit=\"regress\"",
+        "loss.lookahead_temperature=1.0",
+        "loss.lookahead_horizon=\"end-of-walk\"",
+        init_from.as_str(),
+    ];
+    run::start(tiny_config(&dataset, &extra), &head, false).unwrap();
+    let cpu = candle_core::Device::Cpu;
+    let before = candle_core::safetensors::load(base.join("best.safetensors"), &cpu).unwrap();
+    let after = candle_core::safetensors::load(head.join("latest.safetensors"), &cpu).unwrap();
+    let mut changed = Vec::new();
+    for (name, t) in before.iter().filter(|(n, _)| !n.starts_with("adam.")) {
+        let diff = (t.to_dtype(DType::F64).unwrap() - after[name].to_dtype(DType::F64).unwrap())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap();
+        if diff > 0.0 {
+            changed.push(name.clone());
+        }
+    }
+    changed.sort();
+    assert_eq!(changed, ["policy.bias", "policy.weight"]);
+    let metrics = std::fs::read_to_string(head.join("metrics.csv")).unwrap();
+    let header: Vec<&str> = metrics.lines().next().unwrap().split(',').collect();
+    let last: Vec<f64> = metrics.lines().last().unwrap().split(',').map(|v| v.parse().unwrap()).collect();
+    let variance = last[header.iter().position(|&h| h == "lookahead_variance").unwrap()];
+    assert!(variance > 0.0, "the teacher's scores spread over the moves");
+}
