@@ -8,6 +8,9 @@
 #    log-probabilities plus NATS on the largest move, so that the policy leaves the fixed walk
 #    only where it rates another move that much higher. The prior is chosen on meta-validation
 #    (1,000 tasks, paired against the largest move), then scored once on meta-test.
+# 3. The greedy policy against the largest move on meta-training tasks (the classes and objects
+#    it was trained on, seed 2024's tasks) and on meta-validation (prior 0): does it pick better
+#    views where it learned, and does that carry over to unseen classes?
 #
 #   bash experiments/largest_prior.sh [PRIOR_FOR_TEST]
 set -euo pipefail
@@ -19,7 +22,8 @@ if [ $# -eq 0 ]; then
   for net in "${nets[@]}"; do
     evaluate_as "$net-support-largest-query-greedy" "$net" --support-policy largest
     evaluate_as "$net-support-greedy-query-largest" "$net" --policy largest --support-policy greedy
-    for prior in 0.25 0.5 1 2; do
+    evaluate_as "$net-train-vs-largest" "$net" --part meta-train --versus largest
+    for prior in 0 0.1 0.25 0.5 1 2; do
       evaluate_as "$net-prior$prior-val-vs-largest" "$net" --part meta-val --largest-move-prior "$prior" \
         --versus largest
     done

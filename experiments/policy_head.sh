@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# The value policy on a fixed recognizer: the policy head of the value-regression network
+# (lookahead_value.sh, temperature 1.0, its validation-chosen checkpoint) refitted alone
+# (optim.objective = "policy-head"; every other weight and the BatchNorm statistics frozen, so
+# the teacher's scores stay put while the head learns) to the end-of-walk look-ahead teacher,
+# at exploration temperatures 1.0 and 0.3. The recognizer is the same as the base network's, so
+# the largest move scores what it scores there; each run's greedy policy is compared with it on
+# the same tasks (paired). Resumable.
+#
+#   bash experiments/policy_head.sh [TASKS]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+source experiments/common.sh
+tasks=${1:-10000}
+base=runs/cat5w1s-value-t1.0
+export RAYON_NUM_THREADS=1
+for temperature in 1.0 0.3; do
+  train "cat5w1s-value-head-t$temperature" "$tasks" --set optim.objective='"policy-head"' \
+    --set optim.init_from="\"$base\"" --set optim.policy=sample --set loss.lookahead=1.0 \
+    --set loss.lookahead_fit='"regress"' --set loss.lookahead_temperature="$temperature" \
+    --set loss.lookahead_horizon='"end-of-walk"' &
+done
+wait
+export RAYON_NUM_THREADS=2
+for temperature in 1.0 0.3; do
+  name=cat5w1s-value-head-t$temperature
+  last_checkpoint "$name"
+  for run in "$name" "$name-last"; do
+    evaluate_as "$run-vs-largest" "$run" --versus largest
+  done
+done
