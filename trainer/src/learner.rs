@@ -734,7 +734,7 @@ impl Learner {
                 for mv in net.moves.iter() {
                     let next = grid.apply(pose, mv);
                     rows.push((i * v + grid.view_index(next)) as u32);
-                    let mut seen = seen.clone();
+                    let mut seen = seen;
                     seen.insert(grid.view_index(next));
                     poses.push(next);
                     seen_after.push(seen);
@@ -927,6 +927,9 @@ mod tests {
         assert!(loss([1.0, -1e9, 1.5, -1.0]).abs() < 1e-6, "the scores shifted by 2, the revisit ignored");
         // Centred errors (-0.5, +0.5, 0) over the three allowed moves: mean square 1/6.
         assert!((loss([-1.5, -1e9, 0.0, -3.0]) - 1.0 / 6.0).abs() < 1e-5);
+        // A policy rating every move alike (what `TaskStats::lookahead_variance` is measured
+        // with) errs by the centred scores (0.5, 1, -1.5): their mean square, 7/6.
+        assert!((loss([0.0; 4]) - 7.0 / 6.0).abs() < 1e-5);
         // The gradient is 2 * centred error / 3 on the allowed moves (the centring's own
         // derivative sums to zero against a centred error), nothing on the revisit.
         let log_policy = Var::new(&[[-1.5f32, -1e9, 0.0, -3.0]], &Device::Cpu).unwrap();

@@ -478,7 +478,7 @@ fn largest_move_prior_and_support_policy_agree_with_the_fixed_walk() {
     let (data, pool, mut learner) = tiny_f64_learner(dir.path(), &[]);
     let d = &data.dataset;
     let task = pool.sample(4, 0);
-    let mut outputs = |learner: &Learner, policy| {
+    let outputs = |learner: &Learner, policy| {
         let (logits, rollout, _) = learner.forward_task(d, &task, 3, policy, true, false, &mut move_rng(4, 0)).unwrap();
         (logits.to_vec2::<f64>().unwrap(), rollout.paths)
     };
