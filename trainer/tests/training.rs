@@ -65,6 +65,15 @@ fn tiny_f64_learner(dir: &Path, extra: &[&str]) -> (TaskData, metaview_runtime::
     (data, pool, learner)
 }
 
+/// The views of `grid` that a walk through `poses` has seen.
+fn views_seen(grid: &metaview_runtime::GridSpec, poses: &[metaview_runtime::Pose]) -> metaview_runtime::ViewSet {
+    let mut seen = metaview_runtime::ViewSet::new();
+    for &p in poses {
+        seen.insert(grid.view_index(p));
+    }
+    seen
+}
+
 /// Saves `learner`'s BatchNorm running statistics; calling the result puts them back, so that
 /// every loss evaluation starts from the same ones (training updates them, the teacher reads them).
 fn running_statistics_restorer(learner: &Learner) -> impl Fn() {
@@ -176,10 +185,7 @@ fn lookahead_teacher_picks_the_best_next_glimpse() {
         for (t, targets) in teacher.iter().enumerate() {
             for (&i, &chosen) in scored.iter().zip(targets) {
                 let path = &rollout.paths[i];
-                let mut seen = metaview_runtime::ViewSet::new();
-                path[..=t].iter().for_each(|&p| {
-                    seen.insert(grid.view_index(p));
-                });
+                let seen = views_seen(&grid, &path[..=t]);
                 let allowed = net.unvisited_moves(path[t], &seen);
                 let score = |k: usize| -> f64 {
                     let pose = grid.apply(path[t], moves.get(k).unwrap());
@@ -228,10 +234,7 @@ fn end_of_walk_teacher_follows_the_greedy_policy_to_the_last_glimpse() {
     for t in 0..glimpses - 1 {
         for &i in &scored {
             let object = task.query[i].object;
-            let mut seen = metaview_runtime::ViewSet::new();
-            rollout.paths[i][..=t].iter().for_each(|&p| {
-                seen.insert(grid.view_index(p));
-            });
+            let seen = views_seen(&grid, &rollout.paths[i][..=t]);
             for k in 0..moves.len() {
                 let Some(teacher) = walk[t][i][k] else {
                     assert!(!net.unvisited_moves(rollout.paths[i][t], &seen)[k], "a None is a revisit");
