@@ -3,7 +3,7 @@
 # (lookahead_value.sh, temperature 1.0, its validation-chosen checkpoint) refitted alone
 # (optim.objective = "policy-head"; every other weight and the BatchNorm statistics frozen, so
 # the teacher's scores stay put while the head learns) to the end-of-walk look-ahead teacher,
-# at exploration temperatures 1.0 and 0.3. The recognizer is the same as the base network's, so
+# at exploration temperatures 1.0 and 0.3, and to the next-glimpse teacher at 1.0. The recognizer is the same as the base network's, so
 # the largest move scores what it scores there; each run's greedy policy is compared with it on
 # the same tasks (paired). Resumable.
 #
@@ -13,19 +13,24 @@ cd "$(dirname "$0")/.."
 source experiments/common.sh
 tasks=${1:-10000}
 base=runs/cat5w1s-value-t1.0
+# NAME:TEMPERATURE:HORIZON; the next-glimpse run asks whether the one-step scores are any more
+# predictable than the end-of-walk ones.
+runs=(cat5w1s-value-head-t1.0:1.0:end-of-walk cat5w1s-value-head-t0.3:0.3:end-of-walk
+  cat5w1s-value-head-next:1.0:next-glimpse)
 export RAYON_NUM_THREADS=1
-for temperature in 1.0 0.3; do
-  train "cat5w1s-value-head-t$temperature" "$tasks" --set optim.objective='"policy-head"' \
+for spec in "${runs[@]}"; do
+  IFS=: read -r name temperature horizon <<< "$spec"
+  train "$name" "$tasks" --set optim.objective='"policy-head"' \
     --set optim.init_from="\"$base\"" --set optim.policy=sample --set loss.lookahead=1.0 \
     --set loss.lookahead_fit='"regress"' --set loss.lookahead_temperature="$temperature" \
-    --set loss.lookahead_horizon='"end-of-walk"' &
+    --set loss.lookahead_horizon="\"$horizon\"" &
 done
 wait
 export RAYON_NUM_THREADS=2
-for temperature in 1.0 0.3; do
-  name=cat5w1s-value-head-t$temperature
+for spec in "${runs[@]}"; do
+  name=${spec%%:*}
   last_checkpoint "$name"
   for run in "$name" "$name-last"; do
-    evaluate_as "$run-vs-largest" "$run" --versus largest
+    [ -f "experiments/results/$run-vs-largest.json" ] || evaluate_as "$run-vs-largest" "$run" --versus largest
   done
 done
