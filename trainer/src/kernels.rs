@@ -1,17 +1,22 @@
 //! CPU kernels that candle lacks or gets wrong, as custom ops (F32 and F64).
 //!
-//! - [`conv3x3`]: a 3x3 convolution with padding 1 as `unfold` (im2col) followed by one
-//!   batched matrix product; its backward is two matrix products and a `fold`. candle's own
-//!   convolution backward runs a direct transposed convolution that dominated training time.
-//! - [`max_pool2x2`]: 2x2 max pooling with a gradient that is right also at ties.
-//! - [`batch_norm_train`]: training-mode batch normalisation in one pass each way, with its
-//!   closed-form backward (candle-nn's is a chain of broadcasts and strided reductions).
+//! The encoder's training path runs on channel-major activations `[C, B, H, W]`, where a 3x3
+//! convolution is one matrix product with no transpose in between, in two graph nodes per
+//! block (candle's backward zero-fills and accumulates a gradient buffer per node, and its ReLU
+//! backward alone allocates five full-size tensors):
+//! - [`conv3x3`]: a 3x3 convolution with padding 1 as `unfold` (im2col) and one GEMM; its
+//!   backward is two GEMMs and a `fold`. candle's own convolution backward runs a direct
+//!   transposed convolution that dominated training time.
+//! - [`batch_norm_relu_pool`]: training-mode batch normalisation, ReLU and 2x2 max pooling fused,
+//!   with the closed-form batch-norm backward.
+//! - [`max_pool2x2`]: 2x2 max pooling with a gradient that is right also at ties (deployment
+//!   mode, where batch norm uses the running statistics).
 //!
 //! Max pooling: candle's `max_pool2d` backward scales the gradient by the fraction of tied maxima (a quarter of
 //! the right value for a unique maximum), and `max` over a dimension hands the full gradient to
-//! every tied element. Ties are common here: the black background makes whole windows equal. This
-//! op splits each window's gradient evenly among its maxima (a proper subgradient that sums to
-//! one per window), in one pass forward and one backward.
+//! every tied element. Ties are common here: the black background makes whole windows equal. These
+//! ops split each window's gradient evenly among its maxima (a proper subgradient that sums to
+//! one per window).
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
@@ -125,251 +130,490 @@ impl CustomOp2 for MaxPoolBackward {
     }
 }
 
-/// 3x3 convolution, stride 1, zero padding 1: `x [B, C, H, W]`, `weight [O, C, 3, 3]`,
-/// `bias [O]` to `[B, O, H, W]`, as `weight [O, C*9] x unfold(x) [C*9, B*H*W]`: one plain matrix
-/// product (no broadcast batch, whose backward would need a slow strided reduction).
-pub fn conv3x3(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
-    let (b, c, h, w) = x.dims4()?;
-    let o = weight.dim(0)?;
-    let columns = x.contiguous()?.apply_op1(Unfold)?;
-    let out = weight.reshape((o, c * 9))?.matmul(&columns)?; // [O, B*H*W]
-    let out = match bias {
-        Some(bias) => out.broadcast_add(&bias.reshape((o, 1))?)?,
-        None => out,
+/// `dst [m, n]` (row-major) `= lhs [m, k] x rhs [k, n]`, added to `dst` when `accumulate`; each
+/// operand given as a slice with its row and column strides, so transposes cost nothing. Runs on
+/// candle's thread count (`RAYON_NUM_THREADS`).
+#[allow(clippy::too_many_arguments)]
+fn matmul_into<T: Element>(
+    dst: &mut [T],
+    (m, n, k): (usize, usize, usize),
+    accumulate: bool,
+    lhs: &[T],
+    (lhs_rs, lhs_cs): (usize, usize),
+    rhs: &[T],
+    (rhs_rs, rhs_cs): (usize, usize),
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    let last = |rs: usize, cs: usize, rows: usize, cols: usize| (rows - 1) * rs + (cols - 1) * cs;
+    assert!(dst.len() >= m * n, "matmul destination too small");
+    if k == 0 {
+        if !accumulate {
+            dst[..m * n].fill(T::from(0.0));
+        }
+        return;
+    }
+    assert!(lhs.len() > last(lhs_rs, lhs_cs, m, k), "matmul left operand too small");
+    assert!(rhs.len() > last(rhs_rs, rhs_cs, k, n), "matmul right operand too small");
+    let threads = candle_core::utils::get_num_threads();
+    let parallelism = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+    // SAFETY: the asserts above keep every strided access of the three operands inside its slice,
+    // and `dst` is borrowed mutably, so it aliases neither operand.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            lhs.as_ptr(),
+            lhs_cs as isize,
+            lhs_rs as isize,
+            rhs.as_ptr(),
+            rhs_cs as isize,
+            rhs_rs as isize,
+            T::from(1.0),
+            T::from(1.0),
+            false,
+            false,
+            false,
+            parallelism,
+        )
+    }
+}
+
+/// 3x3 convolution, stride 1, zero padding 1, on channel-major activations: `x [C, B, H, W]`,
+/// `weight [O, C, 3, 3]`, `bias [O]` to `[O, B, H, W]`. One graph node each way: the forward is
+/// `weight [O, C*9] x unfold(x) [C*9, B*H*W]`, the backward two matrix products and a `fold`, and
+/// the unfolded columns never enter candle's graph (whose backward would zero-fill and accumulate
+/// a gradient nine times the size of `x`). Channel-major keeps the product's output in place:
+/// no transpose between layers.
+pub fn conv3x3(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    let (c, _, _, _) = x.dims4()?;
+    let (o, wc, kh, kw) = weight.dims4()?;
+    if (wc, kh, kw) != (c, 3, 3) || bias.dims1()? != o {
+        candle_core::bail!(
+            "conv3x3: weight {:?} and bias {:?} do not fit {c} input channels",
+            weight.dims(),
+            bias.dims()
+        );
+    }
+    x.contiguous()?.apply_op3(&weight.contiguous()?, &bias.contiguous()?, Conv3x3)
+}
+
+struct Conv3x3;
+/// `(x, weight, dy)` to `[dx (C*B*H*W) | dweight (O*C*9) | dbias (O)]`.
+struct Conv3x3Backward;
+
+fn contiguous<'a, T>(data: &'a [T], layout: &Layout, what: &str) -> Result<&'a [T]> {
+    let (start, end) = layout
+        .contiguous_offsets()
+        .ok_or_else(|| candle_core::Error::Msg(format!("{what}: input must be contiguous")))?;
+    Ok(&data[start..end])
+}
+
+/// The element types of the kernels, each with a per-thread scratch buffer for the unfolded
+/// columns (tens of MB for a batch of views, used once per call: a fresh allocation each time
+/// would pay for zeroing new pages).
+trait Element: Copy + 'static + From<f32> + Into<f64> + std::ops::AddAssign {
+    fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [Self]) -> R) -> R;
+}
+
+thread_local! {
+    static SCRATCH_F32: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    static SCRATCH_F64: std::cell::RefCell<Vec<f64>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+macro_rules! element {
+    ($t:ty, $scratch:ident) => {
+        impl Element for $t {
+            fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [Self]) -> R) -> R {
+                $scratch.with(|cell| {
+                    let mut buffer = cell.borrow_mut();
+                    if buffer.len() < len {
+                        buffer.resize(len, 0.0);
+                    }
+                    f(&mut buffer[..len])
+                })
+            }
+        }
     };
-    out.reshape((o, b, h, w))?.transpose(0, 1)
 }
+element!(f32, SCRATCH_F32);
+element!(f64, SCRATCH_F64);
 
-/// `[B, C, H, W]` to `[C*9, B*H*W]`: row `c*9 + 3*ky + kx`, column `(b*H + y)*W + x` holds
-/// `x[b, c, y + ky - 1, x + kx - 1]`, zero outside the image.
-struct Unfold;
-/// The adjoint of [`Unfold`]: sums each column entry back into the pixel it came from.
-struct Fold {
-    batch: usize,
-    channels: usize,
-    height: usize,
-    width: usize,
-}
-
-macro_rules! unfold {
-    ($data:expr, $layout:expr, $t:ty) => {{
-        let (batch, channels, h, w) = $layout.shape().dims4()?;
-        let (_, _, _, start, plane) = dims($layout)?;
-        let data = &$data[start..start + batch * channels * plane];
-        let columns = batch * plane;
-        let mut out: Vec<$t> = vec![0 as $t; channels * 9 * columns];
+/// Channel-major `x [C, B, H, W]` to `[C*9, B*H*W]`: row `c*9 + 3*ky + kx`, column
+/// `(b*H + y)*W + x` holds `x[c, b, y + ky - 1, x + kx - 1]`, zero outside the image.
+/// `out` holds `C*9*B*H*W` elements.
+fn unfold_into<T: Element>(x: &[T], (channels, batch, h, w): (usize, usize, usize, usize), out: &mut [T]) {
+    let plane = h * w;
+    let columns = batch * plane;
+    out.fill(T::from(0.0));
+    for c in 0..channels {
         for b in 0..batch {
-            for c in 0..channels {
-                let src = &data[(b * channels + c) * plane..(b * channels + c + 1) * plane];
-                for k in 0..9 {
-                    let (ky, kx) = (k / 3, k % 3);
-                    let row = (c * 9 + k) * columns + b * plane;
-                    let row = &mut out[row..row + plane];
-                    for y in 0..h {
-                        let sy = y as isize + ky as isize - 1;
-                        if sy < 0 || sy >= h as isize {
-                            continue;
-                        }
-                        let src_row = &src[sy as usize * w..(sy as usize + 1) * w];
-                        let dst = &mut row[y * w..(y + 1) * w];
-                        match kx {
-                            0 => dst[1..].copy_from_slice(&src_row[..w - 1]),
-                            1 => dst.copy_from_slice(src_row),
-                            _ => dst[..w - 1].copy_from_slice(&src_row[1..]),
-                        }
+            let src = &x[(c * batch + b) * plane..(c * batch + b + 1) * plane];
+            for k in 0..9 {
+                let (ky, kx) = (k / 3, k % 3);
+                let row = (c * 9 + k) * columns + b * plane;
+                let row = &mut out[row..row + plane];
+                for y in 0..h {
+                    let sy = y as isize + ky as isize - 1;
+                    if sy < 0 || sy >= h as isize {
+                        continue;
+                    }
+                    let src_row = &src[sy as usize * w..(sy as usize + 1) * w];
+                    let dst = &mut row[y * w..(y + 1) * w];
+                    match kx {
+                        0 => dst[1..].copy_from_slice(&src_row[..w - 1]),
+                        1 => dst.copy_from_slice(src_row),
+                        _ => dst[..w - 1].copy_from_slice(&src_row[1..]),
                     }
                 }
             }
         }
-        out
-    }};
+    }
 }
 
-macro_rules! fold {
-    ($data:expr, $layout:expr, $op:expr, $t:ty) => {{
-        let Fold { batch, channels, height: h, width: w } = *$op;
-        let plane = h * w;
-        let columns = batch * plane;
-        let (start, _) = $layout
-            .contiguous_offsets()
-            .ok_or_else(|| candle_core::Error::Msg("fold: input must be contiguous".into()))?;
-        let data = &$data[start..start + channels * 9 * columns];
-        let mut out: Vec<$t> = vec![0 as $t; batch * channels * plane];
+/// The adjoint of [`unfold_into`]: adds each column entry back into the pixel it came from, into the
+/// channel-major `dx [C, B, H, W]`.
+fn fold_into<T: Element>(columns: &[T], (channels, batch, h, w): (usize, usize, usize, usize), dx: &mut [T]) {
+    let plane = h * w;
+    let width = batch * plane;
+    for c in 0..channels {
         for b in 0..batch {
-            for c in 0..channels {
-                let dst = &mut out[(b * channels + c) * plane..(b * channels + c + 1) * plane];
-                for k in 0..9 {
-                    let (ky, kx) = (k / 3, k % 3);
-                    let row = (c * 9 + k) * columns + b * plane;
-                    let row = &data[row..row + plane];
-                    for y in 0..h {
-                        let sy = y as isize + ky as isize - 1;
-                        if sy < 0 || sy >= h as isize {
-                            continue;
-                        }
-                        let target = &mut dst[sy as usize * w..(sy as usize + 1) * w];
-                        let src = &row[y * w..(y + 1) * w];
-                        let (t, s) = match kx {
-                            0 => (&mut target[..w - 1], &src[1..]),
-                            1 => (&mut target[..], &src[..]),
-                            _ => (&mut target[1..], &src[..w - 1]),
-                        };
-                        for (a, b) in t.iter_mut().zip(s) {
-                            *a += *b;
-                        }
+            let dst = &mut dx[(c * batch + b) * plane..(c * batch + b + 1) * plane];
+            for k in 0..9 {
+                let (ky, kx) = (k / 3, k % 3);
+                let row = (c * 9 + k) * width + b * plane;
+                let row = &columns[row..row + plane];
+                for y in 0..h {
+                    let sy = y as isize + ky as isize - 1;
+                    if sy < 0 || sy >= h as isize {
+                        continue;
+                    }
+                    let target = &mut dst[sy as usize * w..(sy as usize + 1) * w];
+                    let src = &row[y * w..(y + 1) * w];
+                    let (t, s) = match kx {
+                        0 => (&mut target[..w - 1], &src[1..]),
+                        1 => (&mut target[..], src),
+                        _ => (&mut target[1..], &src[..w - 1]),
+                    };
+                    for (a, &b) in t.iter_mut().zip(s) {
+                        *a += b;
                     }
                 }
             }
         }
-        out
-    }};
+    }
 }
 
-impl CustomOp1 for Unfold {
+fn conv_forward<T: Element>(x: &[T], dims: (usize, usize, usize, usize), weight: &[T], bias: &[T]) -> Vec<T> {
+    let (c, b, h, w) = dims;
+    let (o, k, n) = (bias.len(), c * 9, b * h * w);
+    let mut out = Vec::with_capacity(o * n);
+    for &value in bias {
+        out.extend(std::iter::repeat_n(value, n));
+    }
+    T::with_scratch(k * n, |columns| {
+        unfold_into(x, dims, columns);
+        matmul_into(&mut out, (o, n, k), true, weight, (k, 1), columns, (n, 1));
+    });
+    out
+}
+
+fn conv_backward<T: Element>(x: &[T], dims: (usize, usize, usize, usize), weight: &[T], dy: &[T]) -> Vec<T> {
+    let (c, b, h, w) = dims;
+    let (k, n) = (c * 9, b * h * w);
+    let o = weight.len() / k;
+    let total = c * b * h * w;
+    let mut out = vec![T::from(0.0); total + o * k + o];
+    let (dx, rest) = out.split_at_mut(total);
+    let (dweight, dbias) = rest.split_at_mut(o * k);
+    T::with_scratch(k * n, |columns| {
+        unfold_into(x, dims, columns);
+        // dweight [O, K] = dy [O, N] x columns^T [N, K]
+        matmul_into(dweight, (o, k, n), false, dy, (n, 1), columns, (1, n));
+        // dcolumns [K, N] = weight^T [K, O] x dy [O, N], in the columns' buffer
+        matmul_into(columns, (k, n, o), false, weight, (1, k), dy, (n, 1));
+        fold_into(columns, dims, dx);
+    });
+    for (db, row) in dbias.iter_mut().zip(dy.chunks_exact(n)) {
+        for &v in row {
+            *db += v;
+        }
+    }
+    out
+}
+
+impl CustomOp3 for Conv3x3 {
     fn name(&self) -> &'static str {
-        "unfold-3x3"
+        "conv-3x3"
     }
 
-    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (b, c, h, w) = layout.shape().dims4()?;
-        let shape = Shape::from((c * 9, b * h * w));
-        match storage {
-            CpuStorage::F32(d) => Ok((CpuStorage::F32(unfold!(d, layout, f32)), shape)),
-            CpuStorage::F64(d) => Ok((CpuStorage::F64(unfold!(d, layout, f64)), shape)),
-            _ => candle_core::bail!("unfold supports F32 and F64"),
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (c, b, h, w) = l1.shape().dims4()?;
+        let o = l3.shape().elem_count();
+        let shape = Shape::from((o, b, h, w));
+        let what = "conv3x3";
+        match (s1, s2, s3) {
+            (CpuStorage::F32(x), CpuStorage::F32(wt), CpuStorage::F32(bias)) => Ok((
+                CpuStorage::F32(conv_forward(
+                    contiguous(x, l1, what)?,
+                    (c, b, h, w),
+                    contiguous(wt, l2, what)?,
+                    contiguous(bias, l3, what)?,
+                )),
+                shape,
+            )),
+            (CpuStorage::F64(x), CpuStorage::F64(wt), CpuStorage::F64(bias)) => Ok((
+                CpuStorage::F64(conv_forward(
+                    contiguous(x, l1, what)?,
+                    (c, b, h, w),
+                    contiguous(wt, l2, what)?,
+                    contiguous(bias, l3, what)?,
+                )),
+                shape,
+            )),
+            _ => candle_core::bail!("conv3x3 supports F32 and F64, all arguments alike"),
         }
     }
 
-    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
-        let (batch, channels, height, width) = arg.dims4()?;
-        let folded = grad_res.contiguous()?.apply_op1_no_bwd(&Fold { batch, channels, height, width })?;
-        Ok(Some(folded))
+    fn bwd(
+        &self,
+        x: &Tensor,
+        weight: &Tensor,
+        bias: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (total, wn, o) = (x.elem_count(), weight.elem_count(), bias.elem_count());
+        let all = x.apply_op3_no_bwd(weight, &grad.contiguous()?, &Conv3x3Backward)?;
+        let dx = all.narrow(0, 0, total)?.reshape(x.shape())?;
+        let dweight = all.narrow(0, total, wn)?.reshape(weight.shape())?;
+        let dbias = all.narrow(0, total + wn, o)?.reshape(bias.shape())?;
+        Ok((Some(dx), Some(dweight), Some(dbias)))
     }
 }
 
-impl CustomOp1 for Fold {
+impl CustomOp3 for Conv3x3Backward {
     fn name(&self) -> &'static str {
-        "fold-3x3"
+        "conv-3x3-backward"
     }
 
-    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let shape = Shape::from((self.batch, self.channels, self.height, self.width));
-        match storage {
-            CpuStorage::F32(d) => Ok((CpuStorage::F32(fold!(d, layout, self, f32)), shape)),
-            CpuStorage::F64(d) => Ok((CpuStorage::F64(fold!(d, layout, self, f64)), shape)),
-            _ => candle_core::bail!("fold supports F32 and F64"),
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let dims = l1.shape().dims4()?;
+        let n = l1.shape().elem_count() + l2.shape().elem_count() + l2.shape().dims()[0];
+        let what = "conv3x3 backward";
+        match (s1, s2, s3) {
+            (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(g)) => Ok((
+                CpuStorage::F32(conv_backward(
+                    contiguous(x, l1, what)?,
+                    dims,
+                    contiguous(w, l2, what)?,
+                    contiguous(g, l3, what)?,
+                )),
+                Shape::from(n),
+            )),
+            (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(g)) => Ok((
+                CpuStorage::F64(conv_backward(
+                    contiguous(x, l1, what)?,
+                    dims,
+                    contiguous(w, l2, what)?,
+                    contiguous(g, l3, what)?,
+                )),
+                Shape::from(n),
+            )),
+            _ => candle_core::bail!("conv3x3 backward supports F32 and F64, all arguments alike"),
         }
     }
 }
 
-/// Training-mode batch normalisation of `x [B, C, H, W]` over `(B, H, W)` per channel:
-/// `y = (x - mean) / sqrt(var + eps) * weight + bias` with the batch's biased variance.
-/// Returns `y` and the batch `[C]` mean and biased variance (detached), for the running
-/// statistics.
-pub fn batch_norm_train(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<(Tensor, Tensor, Tensor)> {
-    let x = x.contiguous()?;
-    let moments = x.apply_op1_no_bwd(&ChannelMoments)?; // [2, C]
-    let y = x.apply_op3(&weight.contiguous()?, &bias.contiguous()?, BatchNormTrain { eps })?;
+/// Training-mode batch normalisation, ReLU and 2x2 max pooling in one graph node, on
+/// channel-major `z [C, B, H, W]` (H, W even): per channel, the batch's mean and biased
+/// variance over `(B, H, W)` give `y = relu((z - mean) / sqrt(var + eps) * weight + bias)`, and
+/// each 2x2 window of `y` its maximum, `[C, B, H/2, W/2]`. The gradient is that of the three
+/// layers in a row: the window's gradient split evenly among its maxima (see [`max_pool2x2`]),
+/// ReLU's passed where `y >= 0` (as candle's), batch norm's in closed form. Returns the output and
+/// the batch `[C]` mean and biased variance (detached), for the running statistics.
+pub fn batch_norm_relu_pool(z: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<(Tensor, Tensor, Tensor)> {
+    let (c, _, h, w) = z.dims4()?;
+    if h % 2 != 0 || w % 2 != 0 {
+        candle_core::bail!("batch_norm_relu_pool needs even height and width, got {h}x{w}");
+    }
+    if weight.dims1()? != c || bias.dims1()? != c {
+        candle_core::bail!(
+            "batch_norm_relu_pool: {c} channels, but weight {:?} and bias {:?}",
+            weight.dims(),
+            bias.dims()
+        );
+    }
+    let z = z.contiguous()?;
+    let moments = z.apply_op1_no_bwd(&ChannelMoments)?; // [2, C]
+    let y = z.apply_op3(&weight.contiguous()?, &bias.contiguous()?, BatchNormReluPool { eps })?;
     Ok((y, moments.get(0)?, moments.get(1)?))
 }
 
 struct ChannelMoments;
-struct BatchNormTrain {
+struct BatchNormReluPool {
     eps: f64,
 }
-/// `(x, weight, dy)` to `[dx (B*C*H*W) | dweight (C) | dbias (C)]`.
-struct BatchNormBackward {
+/// `(z, [weight | bias], dout)` to `[dz (C*B*H*W) | dweight (C) | dbias (C)]`.
+struct BatchNormReluPoolBackward {
     eps: f64,
 }
 
-/// Per-channel mean and biased variance of a contiguous `[B, C, ...]` buffer, in f64.
-fn channel_moments<T: Copy + Into<f64>>(data: &[T], batch: usize, channels: usize, inner: usize) -> Vec<(f64, f64)> {
-    let n = (batch * inner) as f64;
-    (0..channels)
-        .map(|c| {
-            let mut sum = 0.0;
-            let mut sq = 0.0;
-            for b in 0..batch {
-                for &v in &data[(b * channels + c) * inner..(b * channels + c + 1) * inner] {
-                    let v: f64 = v.into();
-                    sum += v;
-                    sq += v * v;
+/// Mean and biased variance, in f64, of each of the equal-length `channels` of `data`.
+fn channel_moments<T: Copy + Into<f64>>(data: &[T], channels: usize) -> Vec<(f64, f64)> {
+    const LANES: usize = 8;
+    let inner = data.len() / channels.max(1);
+    data.chunks_exact(inner.max(1))
+        .take(channels)
+        .map(|channel| {
+            // Independent accumulators, so that the sums vectorise.
+            let (mut sum, mut sq) = ([0f64; LANES], [0f64; LANES]);
+            let mut lanes = channel.chunks_exact(LANES);
+            for chunk in &mut lanes {
+                for i in 0..LANES {
+                    let v: f64 = chunk[i].into();
+                    sum[i] += v;
+                    sq[i] += v * v;
                 }
             }
-            let mean = sum / n;
-            (mean, (sq / n - mean * mean).max(0.0))
+            for (i, &v) in lanes.remainder().iter().enumerate() {
+                let v: f64 = v.into();
+                sum[i] += v;
+                sq[i] += v * v;
+            }
+            let mean = sum.iter().sum::<f64>() / inner as f64;
+            (mean, (sq.iter().sum::<f64>() / inner as f64 - mean * mean).max(0.0))
         })
         .collect()
 }
 
-fn bn_dims(layout: &Layout) -> Result<(usize, usize, usize, usize)> {
-    let dims = layout.shape().dims();
-    if dims.len() < 2 {
-        candle_core::bail!("batch norm needs [B, C, ...], got {dims:?}");
+/// The flat offsets of the four pixels of window `(y, x)` of an `h x w` plane starting at `base`.
+fn window(base: usize, w: usize, y: usize, x: usize) -> [usize; 4] {
+    let top = base + 2 * y * w + 2 * x;
+    [top, top + 1, top + w, top + w + 1]
+}
+
+/// Per channel, the affine map `(scale, shift)` that batch norm applies with the batch's
+/// statistics, and `1 / sqrt(var + eps)`.
+fn batch_norm_affine<T: Copy + Into<f64>>(z: &[T], weight: &[T], bias: &[T], eps: f64) -> Vec<(f64, f64, f64, f64)> {
+    channel_moments(z, weight.len())
+        .into_iter()
+        .zip(weight.iter().zip(bias))
+        .map(|((mean, var), (&w, &b))| {
+            let inv_std = 1.0 / (var + eps).sqrt();
+            let scale = w.into() * inv_std;
+            (scale, b.into() - mean * scale, mean, inv_std)
+        })
+        .collect()
+}
+
+fn bn_relu_pool_forward<
+    T: Copy + Into<f64> + From<f32> + PartialOrd + std::ops::Mul<Output = T> + std::ops::Add<Output = T>,
+>(
+    z: &[T],
+    (channels, batch, h, w): (usize, usize, usize, usize),
+    weight: &[T],
+    bias: &[T],
+    eps: f64,
+    from_f64: fn(f64) -> T,
+) -> Vec<T> {
+    let affine = batch_norm_affine(z, weight, bias, eps);
+    let zero = T::from(0.0);
+    let max = |a: T, b: T| if b > a { b } else { a };
+    let (oh, ow) = (h / 2, w / 2);
+    let mut out = Vec::with_capacity(channels * batch * oh * ow);
+    for (c, &(scale, shift, _, _)) in affine.iter().enumerate() {
+        let (scale, shift) = (from_f64(scale), from_f64(shift));
+        for b in 0..batch {
+            let base = (c * batch + b) * h * w;
+            for y in 0..oh {
+                for x in 0..ow {
+                    let m = window(base, w, y, x).iter().fold(zero, |m, &i| max(m, z[i] * scale + shift));
+                    out.push(m);
+                }
+            }
+        }
     }
-    let (start, _) = layout
-        .contiguous_offsets()
-        .ok_or_else(|| candle_core::Error::Msg("batch norm: input must be contiguous".into()))?;
-    Ok((dims[0], dims[1], dims[2..].iter().product(), start))
+    out
 }
 
-macro_rules! bn_forward {
-    ($x:expr, $lx:expr, $w:expr, $lw:expr, $b:expr, $lb:expr, $eps:expr, $t:ty) => {{
-        let (batch, channels, inner, start) = bn_dims($lx)?;
-        let x = &$x[start..start + batch * channels * inner];
-        let w = &$w[$lw.start_offset()..$lw.start_offset() + channels];
-        let bias = &$b[$lb.start_offset()..$lb.start_offset() + channels];
-        let moments = channel_moments(x, batch, channels, inner);
-        let mut y: Vec<$t> = vec![0 as $t; x.len()];
-        for c in 0..channels {
-            let (mean, var) = moments[c];
-            let scale = (w[c] as f64 / (var + $eps).sqrt()) as $t;
-            let shift = (bias[c] as f64 - mean * scale as f64) as $t;
-            for b in 0..batch {
-                let range = (b * channels + c) * inner..(b * channels + c + 1) * inner;
-                for (o, &v) in y[range.clone()].iter_mut().zip(&x[range]) {
-                    *o = v * scale + shift;
+fn bn_relu_pool_backward<
+    T: Copy + Into<f64> + From<f32> + PartialOrd + std::ops::Mul<Output = T> + std::ops::Add<Output = T>,
+>(
+    z: &[T],
+    (channels, batch, h, w): (usize, usize, usize, usize),
+    params: &[T],
+    dout: &[T],
+    eps: f64,
+    from_f64: fn(f64) -> T,
+) -> Vec<T> {
+    let (weight, bias) = params.split_at(channels);
+    let affine = batch_norm_affine(z, weight, bias, eps);
+    let zero = T::from(0.0);
+    let (oh, ow) = (h / 2, w / 2);
+    let inner = batch * h * w;
+    let total = channels * inner;
+    let mut out = vec![zero; total + 2 * channels];
+    let mut dy = vec![0f64; inner];
+    for (c, &(scale, shift, mean, inv_std)) in affine.iter().enumerate() {
+        let (scale_t, shift_t) = (from_f64(scale), from_f64(shift));
+        dy.fill(0.0);
+        for b in 0..batch {
+            let plane = b * h * w;
+            for y in 0..oh {
+                for x in 0..ow {
+                    let at = window(plane, w, y, x);
+                    let pre = at.map(|i| z[c * inner + i] * scale_t + shift_t);
+                    let post = pre.map(|v| if v > zero { v } else { zero });
+                    let m = post.iter().fold(zero, |m, &v| if v > m { v } else { m });
+                    let ties = post.iter().filter(|&&v| v == m).count();
+                    let g: f64 = dout[((c * batch + b) * oh + y) * ow + x].into() / ties as f64;
+                    for k in 0..4 {
+                        if post[k] == m && pre[k] >= zero {
+                            dy[at[k]] = g;
+                        }
+                    }
                 }
             }
         }
-        y
-    }};
-}
-
-macro_rules! bn_backward {
-    ($x:expr, $lx:expr, $w:expr, $lw:expr, $dy:expr, $ldy:expr, $eps:expr, $t:ty) => {{
-        let (batch, channels, inner, start) = bn_dims($lx)?;
-        let total = batch * channels * inner;
-        let x = &$x[start..start + total];
-        let w = &$w[$lw.start_offset()..$lw.start_offset() + channels];
-        let dy = &$dy[$ldy.start_offset()..$ldy.start_offset() + total];
-        let moments = channel_moments(x, batch, channels, inner);
-        let n = (batch * inner) as f64;
-        let mut out: Vec<$t> = vec![0 as $t; total + 2 * channels];
-        for c in 0..channels {
-            let (mean, var) = moments[c];
-            let inv_std = 1.0 / (var + $eps).sqrt();
-            let (mut dbias, mut dweight) = (0.0f64, 0.0f64);
-            for b in 0..batch {
-                let range = (b * channels + c) * inner..(b * channels + c + 1) * inner;
-                for (&g, &v) in dy[range.clone()].iter().zip(&x[range]) {
-                    dbias += g as f64;
-                    dweight += g as f64 * (v as f64 - mean) * inv_std;
-                }
-            }
-            let k = w[c] as f64 * inv_std / n;
-            for b in 0..batch {
-                let range = (b * channels + c) * inner..(b * channels + c + 1) * inner;
-                for i in range {
-                    let xhat = (x[i] as f64 - mean) * inv_std;
-                    out[i] = (k * (n * dy[i] as f64 - dbias - xhat * dweight)) as $t;
-                }
-            }
-            out[total + c] = dweight as $t;
-            out[total + channels + c] = dbias as $t;
+        let zc = &z[c * inner..(c + 1) * inner];
+        let (mut dbias, mut dweight) = (0.0f64, 0.0f64);
+        for (&g, &v) in dy.iter().zip(zc) {
+            dbias += g;
+            dweight += g * (v.into() - mean) * inv_std;
         }
-        out
-    }};
+        let n = inner as f64;
+        let k = scale / n;
+        for (i, (&g, &v)) in dy.iter().zip(zc).enumerate() {
+            let xhat = (v.into() - mean) * inv_std;
+            out[c * inner + i] = from_f64(k * (n * g - dbias - xhat * dweight));
+        }
+        out[total + c] = from_f64(dweight);
+        out[total + channels + c] = from_f64(dbias);
+    }
+    out
 }
 
 impl CustomOp1 for ChannelMoments {
@@ -378,26 +622,25 @@ impl CustomOp1 for ChannelMoments {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (batch, channels, inner, start) = bn_dims(layout)?;
+        let channels = layout.shape().dims()[0];
         let shape = Shape::from((2, channels));
         let flat = |m: Vec<(f64, f64)>| m.iter().map(|p| p.0).chain(m.iter().map(|p| p.1)).collect::<Vec<f64>>();
-        let n = batch * channels * inner;
         match storage {
             CpuStorage::F32(d) => {
-                let m = flat(channel_moments(&d[start..start + n], batch, channels, inner));
+                let m = flat(channel_moments(contiguous(d, layout, "channel moments")?, channels));
                 Ok((CpuStorage::F32(m.into_iter().map(|v| v as f32).collect()), shape))
             }
             CpuStorage::F64(d) => {
-                Ok((CpuStorage::F64(flat(channel_moments(&d[start..start + n], batch, channels, inner))), shape))
+                Ok((CpuStorage::F64(flat(channel_moments(contiguous(d, layout, "channel moments")?, channels))), shape))
             }
             _ => candle_core::bail!("batch norm supports F32 and F64"),
         }
     }
 }
 
-impl CustomOp3 for BatchNormTrain {
+impl CustomOp3 for BatchNormReluPool {
     fn name(&self) -> &'static str {
-        "batch-norm-train"
+        "batch-norm-relu-pool"
     }
 
     fn cpu_fwd(
@@ -409,39 +652,58 @@ impl CustomOp3 for BatchNormTrain {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let shape = l1.shape().clone();
+        let (c, b, h, w) = l1.shape().dims4()?;
+        let shape = Shape::from((c, b, h / 2, w / 2));
+        let what = "batch_norm_relu_pool";
         match (s1, s2, s3) {
-            (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(b)) => {
-                Ok((CpuStorage::F32(bn_forward!(x, l1, w, l2, b, l3, self.eps, f32)), shape))
-            }
-            (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(b)) => {
-                Ok((CpuStorage::F64(bn_forward!(x, l1, w, l2, b, l3, self.eps, f64)), shape))
-            }
-            _ => candle_core::bail!("batch norm supports F32 and F64, all arguments alike"),
+            (CpuStorage::F32(z), CpuStorage::F32(wt), CpuStorage::F32(bias)) => Ok((
+                CpuStorage::F32(bn_relu_pool_forward(
+                    contiguous(z, l1, what)?,
+                    (c, b, h, w),
+                    contiguous(wt, l2, what)?,
+                    contiguous(bias, l3, what)?,
+                    self.eps,
+                    |v| v as f32,
+                )),
+                shape,
+            )),
+            (CpuStorage::F64(z), CpuStorage::F64(wt), CpuStorage::F64(bias)) => Ok((
+                CpuStorage::F64(bn_relu_pool_forward(
+                    contiguous(z, l1, what)?,
+                    (c, b, h, w),
+                    contiguous(wt, l2, what)?,
+                    contiguous(bias, l3, what)?,
+                    self.eps,
+                    |v| v,
+                )),
+                shape,
+            )),
+            _ => candle_core::bail!("batch_norm_relu_pool supports F32 and F64, all arguments alike"),
         }
     }
 
     fn bwd(
         &self,
-        x: &Tensor,
+        z: &Tensor,
         weight: &Tensor,
-        _bias: &Tensor,
+        bias: &Tensor,
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let total = x.elem_count();
+        let total = z.elem_count();
         let c = weight.elem_count();
-        let all = x.apply_op3_no_bwd(weight, &grad.contiguous()?, &BatchNormBackward { eps: self.eps })?;
-        let dx = all.narrow(0, 0, total)?.reshape(x.shape())?;
+        let params = Tensor::cat(&[weight.detach(), bias.detach()], 0)?;
+        let all = z.apply_op3_no_bwd(&params, &grad.contiguous()?, &BatchNormReluPoolBackward { eps: self.eps })?;
+        let dz = all.narrow(0, 0, total)?.reshape(z.shape())?;
         let dweight = all.narrow(0, total, c)?.reshape(weight.shape())?;
         let dbias = all.narrow(0, total + c, c)?.reshape(weight.shape())?;
-        Ok((Some(dx), Some(dweight), Some(dbias)))
+        Ok((Some(dz), Some(dweight), Some(dbias)))
     }
 }
 
-impl CustomOp3 for BatchNormBackward {
+impl CustomOp3 for BatchNormReluPoolBackward {
     fn name(&self) -> &'static str {
-        "batch-norm-train-backward"
+        "batch-norm-relu-pool-backward"
     }
 
     fn cpu_fwd(
@@ -453,15 +715,33 @@ impl CustomOp3 for BatchNormBackward {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let n = l1.shape().elem_count() + 2 * l2.shape().elem_count();
+        let dims = l1.shape().dims4()?;
+        let n = l1.shape().elem_count() + l2.shape().elem_count();
+        let what = "batch_norm_relu_pool backward";
         match (s1, s2, s3) {
-            (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(g)) => {
-                Ok((CpuStorage::F32(bn_backward!(x, l1, w, l2, g, l3, self.eps, f32)), Shape::from(n)))
-            }
-            (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(g)) => {
-                Ok((CpuStorage::F64(bn_backward!(x, l1, w, l2, g, l3, self.eps, f64)), Shape::from(n)))
-            }
-            _ => candle_core::bail!("batch norm supports F32 and F64, all arguments alike"),
+            (CpuStorage::F32(z), CpuStorage::F32(p), CpuStorage::F32(g)) => Ok((
+                CpuStorage::F32(bn_relu_pool_backward(
+                    contiguous(z, l1, what)?,
+                    dims,
+                    contiguous(p, l2, what)?,
+                    contiguous(g, l3, what)?,
+                    self.eps,
+                    |v| v as f32,
+                )),
+                Shape::from(n),
+            )),
+            (CpuStorage::F64(z), CpuStorage::F64(p), CpuStorage::F64(g)) => Ok((
+                CpuStorage::F64(bn_relu_pool_backward(
+                    contiguous(z, l1, what)?,
+                    dims,
+                    contiguous(p, l2, what)?,
+                    contiguous(g, l3, what)?,
+                    self.eps,
+                    |v| v,
+                )),
+                Shape::from(n),
+            )),
+            _ => candle_core::bail!("batch_norm_relu_pool backward supports F32 and F64, all arguments alike"),
         }
     }
 }
@@ -494,56 +774,86 @@ mod tests {
         ]);
     }
 
-    /// The unfold convolution equals candle's convolution, and so do its input, weight and bias
-    /// gradients.
+    fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
+        (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap()
+    }
+
+    /// Channel-major `[C, B, H, W]` to candle's `[B, C, H, W]` and back (the same transpose).
+    fn swap(x: &Tensor) -> Tensor {
+        x.transpose(0, 1).unwrap().contiguous().unwrap()
+    }
+
+    /// The unfold convolution on channel-major input equals candle's convolution on the same
+    /// batch, and so do its input, weight and bias gradients.
     #[test]
     fn conv3x3_matches_candle() {
         let d = Device::Cpu;
-        let x = Var::from_tensor(&Tensor::randn(0f64, 1.0, (3, 2, 6, 5), &d).unwrap()).unwrap();
+        let x = Var::from_tensor(&Tensor::randn(0f64, 1.0, (2, 3, 6, 5), &d).unwrap()).unwrap();
         let w = Var::from_tensor(&Tensor::randn(0f64, 1.0, (4, 2, 3, 3), &d).unwrap()).unwrap();
         let b = Var::from_tensor(&Tensor::randn(0f64, 1.0, 4, &d).unwrap()).unwrap();
-        let r = Tensor::randn(0f64, 1.0, (3, 4, 6, 5), &d).unwrap();
-        let ours = conv3x3(x.as_tensor(), w.as_tensor(), Some(b.as_tensor())).unwrap();
-        let theirs = x
-            .as_tensor()
-            .conv2d(w.as_tensor(), 1, 1, 1, 1)
-            .unwrap()
-            .broadcast_add(&b.as_tensor().reshape((1, 4, 1, 1)).unwrap())
-            .unwrap();
-        let diff =
-            |a: &Tensor, b: &Tensor| (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
-        assert!(diff(&ours, &theirs) < 1e-12);
+        let r = Tensor::randn(0f64, 1.0, (4, 3, 6, 5), &d).unwrap();
+        let ours = conv3x3(x.as_tensor(), w.as_tensor(), b.as_tensor()).unwrap();
+        let theirs = swap(
+            &swap(x.as_tensor())
+                .conv2d(w.as_tensor(), 1, 1, 1, 1)
+                .unwrap()
+                .broadcast_add(&b.as_tensor().reshape((1, 4, 1, 1)).unwrap())
+                .unwrap(),
+        );
+        assert!(max_diff(&ours, &theirs) < 1e-12);
         let g1 = (ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
         let g2 = (theirs * &r).unwrap().sum_all().unwrap().backward().unwrap();
         for v in [&x, &w, &b] {
-            assert!(diff(g1.get(v.as_tensor()).unwrap(), g2.get(v.as_tensor()).unwrap()) < 1e-10);
+            assert!(max_diff(g1.get(v.as_tensor()).unwrap(), g2.get(v.as_tensor()).unwrap()) < 1e-10);
         }
     }
 
-    /// The fused batch norm equals candle-nn's training-mode batch norm, and so do the gradients.
     #[test]
-    fn batch_norm_matches_candle_nn() {
+    fn conv3x3_runs_in_f32_and_names_a_misfit_weight() {
+        let d = Device::Cpu;
+        let x = Tensor::randn(0f32, 1.0, (2, 3, 4, 4), &d).unwrap();
+        let w = Tensor::randn(0f32, 1.0, (5, 2, 3, 3), &d).unwrap();
+        let b = Tensor::zeros(5, candle_core::DType::F32, &d).unwrap();
+        let ours = conv3x3(&x, &w, &b).unwrap();
+        let theirs = swap(&swap(&x).conv2d(&w, 1, 1, 1, 1).unwrap());
+        assert!(
+            max_diff(
+                &ours.to_dtype(candle_core::DType::F64).unwrap(),
+                &theirs.to_dtype(candle_core::DType::F64).unwrap()
+            ) < 1e-4
+        );
+        let wrong = Tensor::zeros((5, 3, 3, 3), candle_core::DType::F32, &d).unwrap();
+        let err = conv3x3(&x, &wrong, &b).unwrap_err().to_string();
+        assert!(err.contains("do not fit 2 input channels"), "{err}");
+    }
+
+    /// The fused op equals candle-nn's training-mode batch norm, candle's ReLU and the tie-correct
+    /// pooling in a row, and so do the gradients; the input is built with ties (a constant
+    /// background plane) and with negative and positive pre-activations.
+    #[test]
+    fn batch_norm_relu_pool_matches_the_three_layers() {
         use candle_core::{DType, ModuleT};
         let d = Device::Cpu;
-        let x = Var::from_tensor(&Tensor::randn(0.5f64, 2.0, (4, 3, 5, 2), &d).unwrap()).unwrap();
-        let varmap = candle_nn::VarMap::new();
-        let vb = candle_nn::VarBuilder::from_varmap(&varmap, DType::F64, &d);
-        let bn = candle_nn::batch_norm(3, candle_nn::BatchNormConfig::default(), vb).unwrap();
-        let (w, b) = bn.weight_and_bias().unwrap();
-        let (w, b) = (w.clone(), b.clone());
-        let r = Tensor::randn(0f64, 1.0, (4, 3, 5, 2), &d).unwrap();
-        let (ours, mean, var) = batch_norm_train(x.as_tensor(), &w, &b, 1e-5).unwrap();
-        let theirs = bn.forward_t(x.as_tensor(), true).unwrap();
-        let diff =
-            |a: &Tensor, b: &Tensor| (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
-        assert!(diff(&ours, &theirs) < 1e-10);
-        let flat = x.as_tensor().transpose(0, 1).unwrap().flatten_from(1).unwrap();
-        assert!(diff(&mean, &flat.mean(1).unwrap()) < 1e-12);
-        assert!(diff(&var, &flat.var(1).unwrap().affine(39.0 / 40.0, 0.0).unwrap()) < 1e-12);
+        let noise = Tensor::randn(0.5f64, 2.0, (3, 4, 4, 6), &d).unwrap();
+        let background = Tensor::zeros((3, 1, 4, 6), DType::F64, &d).unwrap();
+        let z = Tensor::cat(&[&noise.narrow(1, 0, 3).unwrap(), &background], 1).unwrap();
+        let z = Var::from_tensor(&z).unwrap();
+        let w = Var::from_tensor(&Tensor::new(&[1.5f64, 0.8, 1.1], &d).unwrap()).unwrap();
+        let b = Var::from_tensor(&Tensor::new(&[0.1f64, -0.3, 0.0], &d).unwrap()).unwrap();
+        let r = Tensor::randn(0f64, 1.0, (3, 4, 2, 3), &d).unwrap();
+        let (ours, mean, var) = batch_norm_relu_pool(z.as_tensor(), w.as_tensor(), b.as_tensor(), 1e-5).unwrap();
+        let stats = (Tensor::zeros(3, DType::F64, &d).unwrap(), Tensor::ones(3, DType::F64, &d).unwrap());
+        let bn =
+            candle_nn::BatchNorm::new(3, stats.0, stats.1, w.as_tensor().clone(), b.as_tensor().clone(), 1e-5).unwrap();
+        let theirs = swap(&max_pool2x2(&bn.forward_t(&swap(z.as_tensor()), true).unwrap().relu().unwrap()).unwrap());
+        assert!(max_diff(&ours, &theirs) < 1e-10);
+        let flat = z.as_tensor().flatten_from(1).unwrap();
+        assert!(max_diff(&mean, &flat.mean(1).unwrap()) < 1e-12);
+        assert!(max_diff(&var, &flat.var(1).unwrap().affine(95.0 / 96.0, 0.0).unwrap()) < 1e-12);
         let g1 = (ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
         let g2 = (theirs * &r).unwrap().sum_all().unwrap().backward().unwrap();
-        for t in [x.as_tensor(), &w, &b] {
-            assert!(diff(g1.get(t).unwrap(), g2.get(t).unwrap()) < 1e-9);
+        for v in [&z, &w, &b] {
+            assert!(max_diff(g1.get(v.as_tensor()).unwrap(), g2.get(v.as_tensor()).unwrap()) < 1e-9);
         }
     }
 

@@ -363,7 +363,8 @@ impl TaskStats {
     }
 }
 
-/// The network, the adaptation step sizes, and all their variables.
+/// The network, the adaptation step sizes, and all their variables. A clone shares them.
+#[derive(Clone)]
 pub struct Learner {
     pub varmap: VarMap,
     pub net: MetaViewNet,
@@ -816,13 +817,17 @@ impl Adam {
         Ok(Adam { vars, step: 0, learning_rate })
     }
 
-    pub fn step(&mut self, grads: &candle_core::backprop::GradStore) -> Result<()> {
+    /// One step on the mean of the gradients in `grads` (one store per task of a meta-batch; a
+    /// variable missing from a store has a zero gradient there).
+    pub fn step(&mut self, grads: &[candle_core::backprop::GradStore]) -> Result<()> {
         self.step += 1;
         let scale_m = 1.0 / (1.0 - BETA1.powi(self.step as i32));
         let scale_v = 1.0 / (1.0 - BETA2.powi(self.step as i32));
         for (_, var, m, v) in &mut self.vars {
-            let Some(g) = grads.get(var.as_tensor()) else { continue };
-            *m = ((&*m * BETA1)? + (g * (1.0 - BETA1))?)?;
+            let mut parts = grads.iter().filter_map(|store| store.get(var.as_tensor()));
+            let Some(first) = parts.next() else { continue };
+            let g = (parts.try_fold(first.clone(), |sum, g| sum + g)? / grads.len() as f64)?;
+            *m = ((&*m * BETA1)? + (&g * (1.0 - BETA1))?)?;
             *v = ((&*v * BETA2)? + (g.sqr()? * (1.0 - BETA2))?)?;
             let update = ((&*m * scale_m)? / ((&*v * scale_v)?.sqrt()? + EPSILON)?)?;
             var.set(&(var.as_tensor() - (update * self.learning_rate)?)?)?;

@@ -4,7 +4,9 @@
 //! - [`model`]: the network (Conv4 encoder, move embedding, fusion, GRU cell, policy head) and
 //!   its rollouts over the view grid.
 //! - [`head`]: the per-task Proto-MAML classifier head and its closed-form adaptation steps.
-//! - [`kernels`]: CPU ops candle lacks or gets wrong: tie-correct 2x2 max pooling, 3x3 unfold.
+//! - [`kernels`]: CPU ops candle lacks or gets wrong: the fused channel-major Conv-BatchNorm-ReLU-MaxPool
+//!   path, tie-correct 2x2 max pooling.
+//! - [`parallel`]: the tasks of a meta-batch or an evaluation on worker threads, in task order.
 //! - [`plot`]: the run folder's accuracy and entropy curves as PNG.
 //! - [`learner`]: the meta-training loss, evaluation, checkpoints, the optimizer.
 
@@ -13,6 +15,7 @@ pub mod head;
 pub mod kernels;
 pub mod learner;
 pub mod model;
+pub mod parallel;
 pub mod plot;
 pub mod run;
 

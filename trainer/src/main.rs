@@ -305,41 +305,46 @@ fn bench(args: BenchArgs) -> Result<()> {
     let pool = data.pool(SplitPart::MetaTrain, config.data.task)?;
     let learner = run::learner_for(&config, &data.dataset)?;
     let mut adam = metaview_trainer::learner::Adam::new(&learner, config.optim.learning_rate)?;
-    let (mut forward, mut backward, mut step) = (0.0, 0.0, 0.0);
-    for i in 0..args.tasks + 2 {
-        let task = pool.sample(config.optim.seed, i);
-        let mut rng = metaview_trainer::episode::move_rng(config.optim.seed, i);
+    let batch = config.optim.tasks_per_batch;
+    let (mut forward, mut backward, mut step, mut wall) = (0.0, 0.0, 0.0, 0.0);
+    let warm_up = 2u64.div_ceil(batch);
+    let batches = args.tasks.div_ceil(batch);
+    for b in 0..warm_up + batches {
         let t0 = Instant::now();
-        let (loss, _) = learner.task_loss(
-            &data.dataset,
-            &task,
-            config.optim.policy,
-            config.optim.no_revisit,
-            config.loss,
-            &mut rng,
-        )?;
+        let outcome = run::train_batch(&learner, &data.dataset, &pool, &config, None, b * batch, batch)?;
         let t1 = Instant::now();
-        let grads = loss.backward()?;
+        adam.step(&outcome.grads)?;
         let t2 = Instant::now();
-        adam.step(&grads)?;
-        let t3 = Instant::now();
-        if i >= 2 {
-            forward += (t1 - t0).as_secs_f64();
-            backward += (t2 - t1).as_secs_f64();
-            step += (t3 - t2).as_secs_f64();
+        if b >= warm_up {
+            forward += outcome.forward_seconds.iter().sum::<f64>();
+            backward += outcome.backward_seconds.iter().sum::<f64>();
+            step += (t2 - t1).as_secs_f64();
+            wall += (t2 - t0).as_secs_f64();
         }
     }
-    let n = args.tasks as f64;
+    let n = (batches * batch) as f64;
     let t = config.data.task;
     println!(
-        "{}-way {}-shot, {} queries per class, T={}, filters {}, hidden {}: forward {:.1} ms, backward {:.1} ms, optimizer {:.1} ms per task; {:.2} tasks/s",
-        t.way, t.shot, t.query, config.model.glimpses, config.model.filters, config.model.hidden,
-        1e3 * forward / n, 1e3 * backward / n, 1e3 * step / n, n / (forward + backward + step)
+        "{}-way {}-shot, {} queries per class, T={}, filters {}, hidden {}, {} tasks per batch on {} threads: \
+         forward {:.1} ms, backward {:.1} ms per task (on its thread), optimizer {:.1} ms per batch; {:.2} tasks/s",
+        t.way,
+        t.shot,
+        t.query,
+        config.model.glimpses,
+        config.model.filters,
+        config.model.hidden,
+        batch,
+        metaview_trainer::parallel::task_threads().min(batch as usize),
+        1e3 * forward / n,
+        1e3 * backward / n,
+        1e3 * step / batches as f64,
+        n / wall
     );
     Ok(())
 }
 
 fn main() -> ExitCode {
+    metaview_trainer::parallel::use_task_threads_from_env();
     let cli = Cli::parse();
     let result = match cli.command {
         Some(Command::Eval(args)) => eval(args),

@@ -19,8 +19,10 @@ use metaview_runtime::{GridSpec, Move, MoveSet, Pose, ViewSet};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
 
-use crate::kernels::{batch_norm_train, conv3x3, max_pool2x2};
+use crate::kernels::{batch_norm_relu_pool, conv3x3, max_pool2x2};
 
 /// Sizes of the network.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -44,8 +46,9 @@ impl Default for ModelConfig {
     }
 }
 
-/// Batch normalisation over `[B, C, H, W]` per channel, with running statistics (momentum 0.1,
-/// unbiased variance, as PyTorch and candle-nn keep them) for deployment.
+/// Batch normalisation per channel of channel-major `[C, B, H, W]` activations, with running
+/// statistics (momentum 0.1, unbiased variance, as PyTorch and candle-nn keep them) for
+/// deployment.
 #[derive(Debug, Clone)]
 pub struct BatchNorm2d {
     pub weight: Tensor,
@@ -54,6 +57,8 @@ pub struct BatchNorm2d {
     pub running_var: Var,
     pub eps: f64,
     pub momentum: f64,
+    /// Running-statistics updates made through this copy since [`BatchNorm2d::with_private_statistics`].
+    updates: Arc<AtomicUsize>,
 }
 
 impl BatchNorm2d {
@@ -65,25 +70,57 @@ impl BatchNorm2d {
             running_var: Var::from_tensor(&vb.get_with_hints(channels, "running_var", Init::Const(1.0))?)?,
             eps: 1e-5,
             momentum: 0.1,
+            updates: Arc::default(),
         })
     }
 
-    /// Training: batch statistics, and the running ones updated. Otherwise the running statistics.
-    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let c = self.weight.elem_count();
-        if train {
-            let (y, mean, var) = batch_norm_train(x, &self.weight, &self.bias, self.eps)?;
-            let n = (x.elem_count() / c) as f64;
-            let unbiased = (var * (n / (n - 1.0).max(1.0)))?;
-            let m = self.momentum;
-            self.running_mean.set(&((self.running_mean.as_detached_tensor() * (1.0 - m))? + (mean * m)?)?)?;
-            self.running_var.set(&((self.running_var.as_detached_tensor() * (1.0 - m))? + (unbiased * m)?)?)?;
-            return Ok(y);
+    /// A copy with the same weights whose running statistics are its own (starting from these),
+    /// for one task of a meta-batch; see [`BatchNorm2d::absorb_statistics`].
+    pub fn with_private_statistics(&self) -> Result<BatchNorm2d> {
+        Ok(BatchNorm2d {
+            running_mean: Var::from_tensor(&self.running_mean.as_detached_tensor().copy()?)?,
+            running_var: Var::from_tensor(&self.running_var.as_detached_tensor().copy()?)?,
+            updates: Arc::default(),
+            ..self.clone()
+        })
+    }
+
+    /// Replays, in order, the running-statistics updates that `copies` (made from these
+    /// statistics) recorded, as if all had been made here one after another: with `s0` these
+    /// statistics and `k` a copy's update count, each copy's `s` folds in as
+    /// `s + (1 - momentum)^k (current - s0)`.
+    pub fn absorb_statistics<'a>(&self, copies: impl IntoIterator<Item = &'a BatchNorm2d>) -> Result<()> {
+        let start = (self.running_mean.as_detached_tensor(), self.running_var.as_detached_tensor());
+        let (mut mean, mut var) = start.clone();
+        for copy in copies {
+            let decay = (1.0 - self.momentum).powi(copy.updates.load(Ordering::Relaxed) as i32);
+            mean = (copy.running_mean.as_detached_tensor() + ((mean - &start.0)? * decay)?)?;
+            var = (copy.running_var.as_detached_tensor() + ((var - &start.1)? * decay)?)?;
         }
-        let shape = (1, c, 1, 1);
+        self.running_mean.set(&mean)?;
+        self.running_var.set(&var)
+    }
+
+    /// Training mode on channel-major `z [C, B, H, W]`: batch norm with the batch's statistics,
+    /// ReLU and 2x2 max pooling (one fused op) to `[C, B, H/2, W/2]`; the running statistics are
+    /// updated.
+    pub fn train_relu_pool(&self, z: &Tensor) -> Result<Tensor> {
+        let (y, mean, var) = batch_norm_relu_pool(z, &self.weight, &self.bias, self.eps)?;
+        let n = (z.elem_count() / self.weight.elem_count()) as f64;
+        let unbiased = (var * (n / (n - 1.0).max(1.0)))?;
+        let m = self.momentum;
+        self.running_mean.set(&((self.running_mean.as_detached_tensor() * (1.0 - m))? + (mean * m)?)?)?;
+        self.running_var.set(&((self.running_var.as_detached_tensor() * (1.0 - m))? + (unbiased * m)?)?)?;
+        self.updates.fetch_add(1, Ordering::Relaxed);
+        Ok(y)
+    }
+
+    /// Deployment mode on channel-major `z [C, B, H, W]`: the running statistics' affine map.
+    pub fn forward_running(&self, z: &Tensor) -> Result<Tensor> {
+        let shape = (self.weight.elem_count(), 1, 1, 1);
         let scale = (self.running_var.as_detached_tensor() + self.eps)?.sqrt()?.recip()?.mul(&self.weight)?;
         let shift = (&self.bias - (self.running_mean.as_detached_tensor() * &scale)?)?;
-        x.broadcast_mul(&scale.reshape(shape)?)?.broadcast_add(&shift.reshape(shape)?)
+        z.broadcast_mul(&scale.reshape(shape)?)?.broadcast_add(&shift.reshape(shape)?)
     }
 }
 
@@ -102,11 +139,18 @@ impl ConvBlock {
         Ok(ConvBlock { conv, bn })
     }
 
-    /// `[B, C_in, S, S]` to `[B, C_out, S/2, S/2]`; `train` uses batch statistics and updates the
-    /// running ones, otherwise the running statistics are used (as the runtime does).
+    /// Channel-major `[C_in, B, S, S]` to `[C_out, B, S/2, S/2]`; `train` uses batch statistics
+    /// and updates the running ones, otherwise the running statistics are used (as the runtime
+    /// does).
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let z = conv3x3(x, self.conv.weight(), self.conv.bias())?;
-        max_pool2x2(&self.bn.forward_t(&z, train)?.relu()?)
+        let bias =
+            self.conv.bias().ok_or_else(|| candle_core::Error::Msg("encoder convolution without bias".into()))?;
+        let z = conv3x3(x, self.conv.weight(), bias)?;
+        if train {
+            self.bn.train_relu_pool(&z)
+        } else {
+            max_pool2x2(&self.bn.forward_running(&z)?.relu()?)
+        }
     }
 }
 
@@ -257,13 +301,37 @@ impl MetaViewNet {
         })
     }
 
+    /// A copy sharing every weight whose BatchNorm running statistics are its own, for one task
+    /// of a meta-batch run beside others; [`MetaViewNet::absorb_statistics`] folds them back.
+    pub fn with_private_statistics(&self) -> Result<MetaViewNet> {
+        let encoder = self
+            .encoder
+            .iter()
+            .map(|block| Ok(ConvBlock { conv: block.conv.clone(), bn: block.bn.with_private_statistics()? }))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(MetaViewNet { encoder, ..self.clone() })
+    }
+
+    /// Folds the running statistics of `copies` (from [`MetaViewNet::with_private_statistics`]
+    /// of this network, in task order) into this network's, with the result of running the
+    /// tasks one after another here. Running statistics are read only in deployment mode, so
+    /// training-mode outputs do not depend on the order; the look-ahead teacher (deployment
+    /// mode, within a task) sees the statistics as of the meta-batch's start.
+    pub fn absorb_statistics(&self, copies: &[MetaViewNet]) -> Result<()> {
+        for (i, block) in self.encoder.iter().enumerate() {
+            block.bn.absorb_statistics(copies.iter().map(|copy| &copy.encoder[i].bn))?;
+        }
+        Ok(())
+    }
+
     /// Encodes views `[B, 1, S, S]` (pixels / 255) into features `[B, F (S/16)^2]`.
     pub fn encode(&self, views: &Tensor, train: bool) -> Result<Tensor> {
-        let mut x = views.clone();
+        // The blocks run channel-major, [C, B, S, S] (see `crate::kernels`).
+        let mut x = views.transpose(0, 1)?;
         for block in &self.encoder {
             x = block.forward_t(&x, train)?;
         }
-        x.flatten_from(1)
+        x.transpose(0, 1)?.flatten_from(1)
     }
 
     /// One glimpse: views `[B, 1, S, S]`, previous moves one-hot `[B, M]`, state `[B, H]` to the

@@ -227,13 +227,15 @@ pub fn evaluate(
     policy: MovePolicy,
     no_revisit: bool,
 ) -> Result<Evaluation> {
-    let mut accuracies = Vec::with_capacity(tasks as usize);
     let steps = glimpses.saturating_sub(1);
     let mut counts = vec![vec![0usize; learner.net.moves.len()]; steps];
-    for i in 0..tasks {
-        let task = pool.sample(seed, i);
-        let mut rng = move_rng(seed, i);
-        let (accuracy, rollout) = learner.evaluate_task(dataset, &task, glimpses, policy, no_revisit, &mut rng)?;
+    let results = crate::parallel::map_tasks(tasks as usize, |i| {
+        let task = pool.sample(seed, i as u64);
+        let mut rng = move_rng(seed, i as u64);
+        learner.evaluate_task(dataset, &task, glimpses, policy, no_revisit, &mut rng)
+    })?;
+    let mut accuracies = Vec::with_capacity(tasks as usize);
+    for (accuracy, rollout) in results {
         accuracies.push(accuracy);
         for moves in &rollout.moves {
             for (t, &m) in moves.iter().enumerate() {
@@ -306,6 +308,78 @@ pub fn resume(dir: &Path, progress: bool) -> Result<RunState> {
     train(dir, &config, progress)
 }
 
+/// What one meta-batch produced: per task, in task order, its gradients and statistics, and the
+/// seconds its forward and backward passes took on its thread.
+pub struct BatchOutcome {
+    pub grads: Vec<candle_core::backprop::GradStore>,
+    pub stats: Vec<TaskStats>,
+    pub forward_seconds: Vec<f64>,
+    pub backward_seconds: Vec<f64>,
+}
+
+/// The many-shot objective's labels: object to label over all training classes, and the count.
+pub type ManyShotLabels = (HashMap<usize, usize>, usize);
+
+/// Training tasks `first .. first + batch` of `pool`'s stream: each task's loss and gradients, on
+/// up to [`crate::parallel::task_threads`] threads (each task on a private copy of the BatchNorm
+/// running statistics, folded back in task order afterwards, so the result does not depend on
+/// the thread count).
+pub fn train_batch(
+    learner: &Learner,
+    dataset: &ViewGridDataset,
+    pool: &TaskPool,
+    config: &TrainConfig,
+    many_shot: Option<&ManyShotLabels>,
+    first: u64,
+    batch: u64,
+) -> Result<BatchOutcome> {
+    let o = &config.optim;
+    let results = crate::parallel::map_tasks(batch as usize, |j| -> Result<_> {
+        let index = first + j as u64;
+        let mut task = pool.sample(o.seed, index);
+        if let Some((labels, count)) = many_shot {
+            task = Episode {
+                way: *count,
+                support: Vec::new(),
+                query: task
+                    .support
+                    .iter()
+                    .chain(&task.query)
+                    .map(|i| TaskItem { label: labels[&i.object], ..*i })
+                    .collect(),
+            };
+        }
+        let mut local = learner.clone();
+        local.net = learner.net.with_private_statistics()?;
+        let mut rng = move_rng(o.seed, index);
+        let started = Instant::now();
+        let (loss, stats) = if o.objective == Objective::PolicyHead {
+            local.policy_head_loss(dataset, &task, o.policy, o.no_revisit, config.loss, &mut rng)?
+        } else {
+            local.task_loss(dataset, &task, o.policy, o.no_revisit, config.loss, &mut rng)?
+        };
+        let forward = started.elapsed().as_secs_f64();
+        let grads = loss.backward()?;
+        Ok((grads, stats, local.net, forward, started.elapsed().as_secs_f64() - forward))
+    })?;
+    let mut outcome = BatchOutcome {
+        grads: Vec::new(),
+        stats: Vec::new(),
+        forward_seconds: Vec::new(),
+        backward_seconds: Vec::new(),
+    };
+    let mut nets = Vec::with_capacity(results.len());
+    for (grads, stats, net, forward, backward) in results {
+        outcome.grads.push(grads);
+        outcome.stats.push(stats);
+        nets.push(net);
+        outcome.forward_seconds.push(forward);
+        outcome.backward_seconds.push(backward);
+    }
+    learner.net.absorb_statistics(&nets)?;
+    Ok(outcome)
+}
+
 fn train(dir: &Path, config: &TrainConfig, progress: bool) -> Result<RunState> {
     let data = TaskData::open(config)?;
     data.partition.save(&data.dataset, dir)?;
@@ -354,35 +428,13 @@ fn train(dir: &Path, config: &TrainConfig, progress: bool) -> Result<RunState> {
     let mut interval = (TaskStats::default(), 0u64);
     while state.tasks_done < o.tasks {
         let batch = o.tasks_per_batch.min(o.tasks - state.tasks_done);
-        let mut losses = Vec::with_capacity(batch as usize);
-        for j in 0..batch {
-            let index = state.tasks_done + j;
-            let mut task = train_pool.sample(o.seed, index);
-            if let Some((labels, count)) = &many_shot {
-                task = Episode {
-                    way: *count,
-                    support: Vec::new(),
-                    query: task
-                        .support
-                        .iter()
-                        .chain(&task.query)
-                        .map(|i| TaskItem { label: labels[&i.object], ..*i })
-                        .collect(),
-                };
-            }
-            let mut rng = move_rng(o.seed, index);
-            let (loss, stats) = if o.objective == Objective::PolicyHead {
-                learner.policy_head_loss(&data.dataset, &task, o.policy, o.no_revisit, config.loss, &mut rng)?
-            } else {
-                learner.task_loss(&data.dataset, &task, o.policy, o.no_revisit, config.loss, &mut rng)?
-            };
-            losses.push(loss);
-            interval.0.add(&stats);
+        let outcome =
+            train_batch(&learner, &data.dataset, &train_pool, config, many_shot.as_ref(), state.tasks_done, batch)?;
+        for stats in &outcome.stats {
+            interval.0.add(stats);
             interval.1 += 1;
         }
-        let loss = (candle_core::Tensor::stack(&losses, 0)?.mean_all())?;
-        let grads = loss.backward()?;
-        adam.step(&grads)?;
+        adam.step(&outcome.grads)?;
         let before = state.tasks_done;
         state.tasks_done += batch;
         bar.set_position(state.tasks_done);

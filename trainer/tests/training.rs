@@ -65,6 +65,10 @@ fn tiny_f64_learner(dir: &Path, extra: &[&str]) -> (TaskData, metaview_runtime::
     (data, pool, learner)
 }
 
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
+    (a - b).unwrap().abs().unwrap().max_all().unwrap().to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap()
+}
+
 /// The views of `grid` that a walk through `poses` has seen.
 fn views_seen(grid: &metaview_runtime::GridSpec, poses: &[metaview_runtime::Pose]) -> metaview_runtime::ViewSet {
     let mut seen = metaview_runtime::ViewSet::new();
@@ -298,6 +302,48 @@ fn resume_repeats_an_uninterrupted_run() {
     assert_eq!(rows(&straight), rows(&resumed));
     // A run folder is never overwritten by a new start.
     assert!(run::start(tiny_config(&dataset, &["optim.tasks=2"]), &straight, false).is_err());
+}
+
+/// A meta-batch on two threads gives, task for task, the gradients of the tasks run one after
+/// another on the shared network, and the same BatchNorm running statistics afterwards.
+#[test]
+fn a_meta_batch_on_two_threads_equals_its_tasks_in_a_row() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, pool, learner) = tiny_f64_learner(dir.path(), &[]);
+    let config = tiny_config(&dir.path().join("procedural.safetensors"), &[]);
+    let o = &config.optim;
+    let running: Vec<_> = learner.named_vars().into_iter().filter(|(n, _)| n.contains("running_")).collect();
+    let snapshot = || running.iter().map(|(_, v)| v.as_tensor().copy().unwrap()).collect::<Vec<_>>();
+    let restore = running_statistics_restorer(&learner);
+    let in_a_row: Vec<_> = (0..3u64)
+        .map(|j| {
+            let task = pool.sample(o.seed, j);
+            let mut rng = move_rng(o.seed, j);
+            let (loss, _) =
+                learner.task_loss(&data.dataset, &task, o.policy, o.no_revisit, config.loss, &mut rng).unwrap();
+            loss.backward().unwrap()
+        })
+        .collect();
+    let statistics_in_a_row = snapshot();
+    restore();
+    assert!(statistics_in_a_row.iter().zip(snapshot()).any(|(a, b)| max_abs_diff(a, &b) > 1e-6));
+    metaview_trainer::parallel::set_task_threads(2);
+    let outcome = run::train_batch(&learner, &data.dataset, &pool, &config, None, 0, 3);
+    metaview_trainer::parallel::set_task_threads(1);
+    let outcome = outcome.unwrap();
+    for (a, b) in statistics_in_a_row.iter().zip(snapshot()) {
+        assert!(max_abs_diff(a, &b) < 1e-12);
+    }
+    assert_eq!(outcome.grads.len(), 3);
+    for (sequential, parallel) in in_a_row.iter().zip(&outcome.grads) {
+        for (name, var) in learner.named_vars() {
+            match (sequential.get(var.as_tensor()), parallel.get(var.as_tensor())) {
+                (Some(a), Some(b)) => assert!(max_abs_diff(a, b) < 1e-12, "gradient of {name} differs"),
+                (None, None) => {}
+                _ => panic!("gradient of {name} present in one run only"),
+            }
+        }
+    }
 }
 
 /// A short run on real INFOMR meshes (4 small classes per part) beats chance on unseen classes.
