@@ -218,8 +218,21 @@ fn contiguous<'a, T>(data: &'a [T], layout: &Layout, what: &str) -> Result<&'a [
 /// The element types of the kernels, each with a per-thread scratch buffer for the unfolded
 /// columns (tens of MB for a batch of views, used once per call: a fresh allocation each time
 /// would pay for zeroing new pages).
-trait Element: Copy + 'static + From<f32> + Into<f64> + std::ops::AddAssign {
+trait Element:
+    Copy
+    + 'static
+    + From<f32>
+    + Into<f64>
+    + PartialOrd
+    + std::ops::AddAssign
+    + std::ops::Add<Output = Self>
+    + std::ops::Mul<Output = Self>
+{
     fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [Self]) -> R) -> R;
+    fn from_f64(v: f64) -> Self;
+    /// The sum and the sum of squares of a block of at most a few thousand values (F32 sums in
+    /// eight lanes, so that they vectorise).
+    fn sum_and_squares(block: &[Self]) -> (f64, f64);
 }
 
 thread_local! {
@@ -230,6 +243,27 @@ thread_local! {
 macro_rules! element {
     ($t:ty, $scratch:ident) => {
         impl Element for $t {
+            fn from_f64(v: f64) -> Self {
+                v as $t
+            }
+
+            fn sum_and_squares(block: &[Self]) -> (f64, f64) {
+                const LANES: usize = 8;
+                let (mut sum, mut sq) = ([0 as $t; LANES], [0 as $t; LANES]);
+                let mut lanes = block.chunks_exact(LANES);
+                for chunk in &mut lanes {
+                    for i in 0..LANES {
+                        sum[i] += chunk[i];
+                        sq[i] += chunk[i] * chunk[i];
+                    }
+                }
+                for (i, &v) in lanes.remainder().iter().enumerate() {
+                    sum[i] += v;
+                    sq[i] += v * v;
+                }
+                (sum.iter().map(|&v| v as f64).sum(), sq.iter().map(|&v| v as f64).sum())
+            }
+
             fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [Self]) -> R) -> R {
                 $scratch.with(|cell| {
                     let mut buffer = cell.borrow_mut();
@@ -467,44 +501,38 @@ pub fn batch_norm_relu_pool(z: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64
         );
     }
     let z = z.contiguous()?;
-    let moments = z.apply_op1_no_bwd(&ChannelMoments)?; // [2, C]
-    let y = z.apply_op3(&weight.contiguous()?, &bias.contiguous()?, BatchNormReluPool { eps })?;
+    // Computed once, for the forward, the backward and the running statistics.
+    let moments = z.apply_op1_no_bwd(&ChannelMoments)?; // [2, C]: means, then biased variances
+    let params = Tensor::cat(&[weight, bias], 0)?; // [2C]: weights, then biases
+    let y = z.apply_op3(&params, &moments, BatchNormReluPool { eps })?;
     Ok((y, moments.get(0)?, moments.get(1)?))
 }
 
 struct ChannelMoments;
+/// `(z, [weight | bias], [mean | var])` to the pooled output.
 struct BatchNormReluPool {
     eps: f64,
 }
-/// `(z, [weight | bias], dout)` to `[dz (C*B*H*W) | dweight (C) | dbias (C)]`.
+/// `(z, [weight | bias | mean | var], dout)` to `[dz (C*B*H*W) | dweight (C) | dbias (C)]`.
 struct BatchNormReluPoolBackward {
     eps: f64,
 }
 
 /// Mean and biased variance, in f64, of each of the equal-length `channels` of `data`.
-fn channel_moments<T: Copy + Into<f64>>(data: &[T], channels: usize) -> Vec<(f64, f64)> {
-    const LANES: usize = 8;
+fn channel_moments<T: Element>(data: &[T], channels: usize) -> Vec<(f64, f64)> {
+    const BLOCK: usize = 1024;
     let inner = data.len() / channels.max(1);
     data.chunks_exact(inner.max(1))
         .take(channels)
         .map(|channel| {
-            // Independent accumulators, so that the sums vectorise.
-            let (mut sum, mut sq) = ([0f64; LANES], [0f64; LANES]);
-            let mut lanes = channel.chunks_exact(LANES);
-            for chunk in &mut lanes {
-                for i in 0..LANES {
-                    let v: f64 = chunk[i].into();
-                    sum[i] += v;
-                    sq[i] += v * v;
-                }
+            let (mut sum, mut sq) = (0.0, 0.0);
+            for block in channel.chunks(BLOCK) {
+                let (s, q) = T::sum_and_squares(block);
+                sum += s;
+                sq += q;
             }
-            for (i, &v) in lanes.remainder().iter().enumerate() {
-                let v: f64 = v.into();
-                sum[i] += v;
-                sq[i] += v * v;
-            }
-            let mean = sum.iter().sum::<f64>() / inner as f64;
-            (mean, (sq.iter().sum::<f64>() / inner as f64 - mean * mean).max(0.0))
+            let mean = sum / inner as f64;
+            (mean, (sq / inner as f64 - mean * mean).max(0.0))
         })
         .collect()
 }
@@ -515,37 +543,45 @@ fn window(base: usize, w: usize, y: usize, x: usize) -> [usize; 4] {
     [top, top + 1, top + w, top + w + 1]
 }
 
-/// Per channel, the affine map `(scale, shift)` that batch norm applies with the batch's
-/// statistics, and `1 / sqrt(var + eps)`.
-fn batch_norm_affine<T: Copy + Into<f64>>(z: &[T], weight: &[T], bias: &[T], eps: f64) -> Vec<(f64, f64, f64, f64)> {
-    channel_moments(z, weight.len())
-        .into_iter()
-        .zip(weight.iter().zip(bias))
-        .map(|((mean, var), (&w, &b))| {
-            let inv_std = 1.0 / (var + eps).sqrt();
-            let scale = w.into() * inv_std;
-            (scale, b.into() - mean * scale, mean, inv_std)
+/// One channel's batch norm with the batch's statistics: `y = z * scale + shift`.
+struct ChannelAffine {
+    mean: f64,
+    inv_std: f64,
+    scale: f64,
+    shift: f64,
+}
+
+impl ChannelAffine {
+    fn new(weight: f64, bias: f64, mean: f64, var: f64, eps: f64) -> ChannelAffine {
+        let inv_std = 1.0 / (var + eps).sqrt();
+        let scale = weight * inv_std;
+        ChannelAffine { mean, inv_std, scale, shift: bias - mean * scale }
+    }
+}
+
+/// Per channel, from `[weight | bias]` and `[mean | var]`.
+fn channel_affines<T: Element>(params: &[T], moments: &[T], channels: usize, eps: f64) -> Vec<ChannelAffine> {
+    (0..channels)
+        .map(|c| {
+            let at = |v: &[T], i: usize| -> f64 { v[i].into() };
+            ChannelAffine::new(at(params, c), at(params, channels + c), at(moments, c), at(moments, channels + c), eps)
         })
         .collect()
 }
 
-fn bn_relu_pool_forward<
-    T: Copy + Into<f64> + From<f32> + PartialOrd + std::ops::Mul<Output = T> + std::ops::Add<Output = T>,
->(
+fn bn_relu_pool_forward<T: Element>(
     z: &[T],
     (channels, batch, h, w): (usize, usize, usize, usize),
-    weight: &[T],
-    bias: &[T],
+    params: &[T],
+    moments: &[T],
     eps: f64,
-    from_f64: fn(f64) -> T,
 ) -> Vec<T> {
-    let affine = batch_norm_affine(z, weight, bias, eps);
     let zero = T::from(0.0);
     let max = |a: T, b: T| if b > a { b } else { a };
     let (oh, ow) = (h / 2, w / 2);
     let mut out = Vec::with_capacity(channels * batch * oh * ow);
-    for (c, &(scale, shift, _, _)) in affine.iter().enumerate() {
-        let (scale, shift) = (from_f64(scale), from_f64(shift));
+    for (c, affine) in channel_affines(params, moments, channels, eps).iter().enumerate() {
+        let (scale, shift) = (T::from_f64(affine.scale), T::from_f64(affine.shift));
         for b in 0..batch {
             let base = (c * batch + b) * h * w;
             for y in 0..oh {
@@ -559,59 +595,58 @@ fn bn_relu_pool_forward<
     out
 }
 
-fn bn_relu_pool_backward<
-    T: Copy + Into<f64> + From<f32> + PartialOrd + std::ops::Mul<Output = T> + std::ops::Add<Output = T>,
->(
+fn bn_relu_pool_backward<T: Element>(
     z: &[T],
     (channels, batch, h, w): (usize, usize, usize, usize),
-    params: &[T],
+    params_and_moments: &[T],
     dout: &[T],
     eps: f64,
-    from_f64: fn(f64) -> T,
 ) -> Vec<T> {
-    let (weight, bias) = params.split_at(channels);
-    let affine = batch_norm_affine(z, weight, bias, eps);
+    let (params, moments) = params_and_moments.split_at(2 * channels);
     let zero = T::from(0.0);
     let (oh, ow) = (h / 2, w / 2);
     let inner = batch * h * w;
     let total = channels * inner;
     let mut out = vec![zero; total + 2 * channels];
-    let mut dy = vec![0f64; inner];
-    for (c, &(scale, shift, mean, inv_std)) in affine.iter().enumerate() {
-        let (scale_t, shift_t) = (from_f64(scale), from_f64(shift));
-        dy.fill(0.0);
+    let mut dy = vec![zero; inner];
+    for (c, affine) in channel_affines(params, moments, channels, eps).iter().enumerate() {
+        let (scale, shift) = (T::from_f64(affine.scale), T::from_f64(affine.shift));
+        let zc = &z[c * inner..(c + 1) * inner];
+        dy.fill(zero);
+        // The pooling and ReLU gradient dy, and its sums for the batch-norm gradient.
+        let (mut sum_g, mut sum_gz) = (0.0f64, 0.0f64);
         for b in 0..batch {
-            let plane = b * h * w;
             for y in 0..oh {
                 for x in 0..ow {
-                    let at = window(plane, w, y, x);
-                    let pre = at.map(|i| z[c * inner + i] * scale_t + shift_t);
+                    let at = window(b * h * w, w, y, x);
+                    let pre = at.map(|i| zc[i] * scale + shift);
                     let post = pre.map(|v| if v > zero { v } else { zero });
                     let m = post.iter().fold(zero, |m, &v| if v > m { v } else { m });
                     let ties = post.iter().filter(|&&v| v == m).count();
                     let g: f64 = dout[((c * batch + b) * oh + y) * ow + x].into() / ties as f64;
                     for k in 0..4 {
                         if post[k] == m && pre[k] >= zero {
-                            dy[at[k]] = g;
+                            dy[at[k]] = T::from_f64(g);
+                            sum_g += g;
+                            sum_gz += g * zc[at[k]].into();
                         }
                     }
                 }
             }
         }
-        let zc = &z[c * inner..(c + 1) * inner];
-        let (mut dbias, mut dweight) = (0.0f64, 0.0f64);
-        for (&g, &v) in dy.iter().zip(zc) {
-            dbias += g;
-            dweight += g * (v.into() - mean) * inv_std;
-        }
+        // dz = scale * (dy - dbias / n - xhat * dweight / n), xhat = (z - mean) * inv_std,
+        // as one affine map of (dy, z).
         let n = inner as f64;
-        let k = scale / n;
-        for (i, (&g, &v)) in dy.iter().zip(zc).enumerate() {
-            let xhat = (v.into() - mean) * inv_std;
-            out[c * inner + i] = from_f64(k * (n * g - dbias - xhat * dweight));
+        let dbias = sum_g;
+        let dweight = affine.inv_std * (sum_gz - affine.mean * sum_g);
+        let along_z = -affine.scale * dweight * affine.inv_std / n;
+        let constant = -affine.scale * dbias / n - along_z * affine.mean;
+        let (a, bz, k) = (scale, T::from_f64(along_z), T::from_f64(constant));
+        for ((o, &g), &v) in out[c * inner..(c + 1) * inner].iter_mut().zip(&dy).zip(zc) {
+            *o = a * g + bz * v + k;
         }
-        out[total + c] = from_f64(dweight);
-        out[total + channels + c] = from_f64(dbias);
+        out[total + c] = T::from_f64(dweight);
+        out[total + channels + c] = T::from_f64(dbias);
     }
     out
 }
@@ -622,16 +657,18 @@ impl CustomOp1 for ChannelMoments {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        fn flat<T: Element>(data: &[T], channels: usize) -> Vec<T> {
+            let m = channel_moments(data, channels);
+            m.iter().map(|p| T::from_f64(p.0)).chain(m.iter().map(|p| T::from_f64(p.1))).collect()
+        }
         let channels = layout.shape().dims()[0];
         let shape = Shape::from((2, channels));
-        let flat = |m: Vec<(f64, f64)>| m.iter().map(|p| p.0).chain(m.iter().map(|p| p.1)).collect::<Vec<f64>>();
         match storage {
             CpuStorage::F32(d) => {
-                let m = flat(channel_moments(contiguous(d, layout, "channel moments")?, channels));
-                Ok((CpuStorage::F32(m.into_iter().map(|v| v as f32).collect()), shape))
+                Ok((CpuStorage::F32(flat(contiguous(d, layout, "channel moments")?, channels)), shape))
             }
             CpuStorage::F64(d) => {
-                Ok((CpuStorage::F64(flat(channel_moments(contiguous(d, layout, "channel moments")?, channels))), shape))
+                Ok((CpuStorage::F64(flat(contiguous(d, layout, "channel moments")?, channels)), shape))
             }
             _ => candle_core::bail!("batch norm supports F32 and F64"),
         }
@@ -656,25 +693,23 @@ impl CustomOp3 for BatchNormReluPool {
         let shape = Shape::from((c, b, h / 2, w / 2));
         let what = "batch_norm_relu_pool";
         match (s1, s2, s3) {
-            (CpuStorage::F32(z), CpuStorage::F32(wt), CpuStorage::F32(bias)) => Ok((
+            (CpuStorage::F32(z), CpuStorage::F32(p), CpuStorage::F32(m)) => Ok((
                 CpuStorage::F32(bn_relu_pool_forward(
                     contiguous(z, l1, what)?,
                     (c, b, h, w),
-                    contiguous(wt, l2, what)?,
-                    contiguous(bias, l3, what)?,
+                    contiguous(p, l2, what)?,
+                    contiguous(m, l3, what)?,
                     self.eps,
-                    |v| v as f32,
                 )),
                 shape,
             )),
-            (CpuStorage::F64(z), CpuStorage::F64(wt), CpuStorage::F64(bias)) => Ok((
+            (CpuStorage::F64(z), CpuStorage::F64(p), CpuStorage::F64(m)) => Ok((
                 CpuStorage::F64(bn_relu_pool_forward(
                     contiguous(z, l1, what)?,
                     (c, b, h, w),
-                    contiguous(wt, l2, what)?,
-                    contiguous(bias, l3, what)?,
+                    contiguous(p, l2, what)?,
+                    contiguous(m, l3, what)?,
                     self.eps,
-                    |v| v,
                 )),
                 shape,
             )),
@@ -685,19 +720,17 @@ impl CustomOp3 for BatchNormReluPool {
     fn bwd(
         &self,
         z: &Tensor,
-        weight: &Tensor,
-        bias: &Tensor,
+        params: &Tensor,
+        moments: &Tensor,
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let total = z.elem_count();
-        let c = weight.elem_count();
-        let params = Tensor::cat(&[weight.detach(), bias.detach()], 0)?;
-        let all = z.apply_op3_no_bwd(&params, &grad.contiguous()?, &BatchNormReluPoolBackward { eps: self.eps })?;
+        let both = Tensor::cat(&[params.detach(), moments.detach().flatten_all()?], 0)?;
+        let all = z.apply_op3_no_bwd(&both, &grad.contiguous()?, &BatchNormReluPoolBackward { eps: self.eps })?;
         let dz = all.narrow(0, 0, total)?.reshape(z.shape())?;
-        let dweight = all.narrow(0, total, c)?.reshape(weight.shape())?;
-        let dbias = all.narrow(0, total + c, c)?.reshape(weight.shape())?;
-        Ok((Some(dz), Some(dweight), Some(dbias)))
+        let dparams = all.narrow(0, total, params.elem_count())?;
+        Ok((Some(dz), Some(dparams), None))
     }
 }
 
@@ -716,7 +749,7 @@ impl CustomOp3 for BatchNormReluPoolBackward {
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let dims = l1.shape().dims4()?;
-        let n = l1.shape().elem_count() + l2.shape().elem_count();
+        let n = l1.shape().elem_count() + 2 * dims.0;
         let what = "batch_norm_relu_pool backward";
         match (s1, s2, s3) {
             (CpuStorage::F32(z), CpuStorage::F32(p), CpuStorage::F32(g)) => Ok((
@@ -726,7 +759,6 @@ impl CustomOp3 for BatchNormReluPoolBackward {
                     contiguous(p, l2, what)?,
                     contiguous(g, l3, what)?,
                     self.eps,
-                    |v| v as f32,
                 )),
                 Shape::from(n),
             )),
@@ -737,7 +769,6 @@ impl CustomOp3 for BatchNormReluPoolBackward {
                     contiguous(p, l2, what)?,
                     contiguous(g, l3, what)?,
                     self.eps,
-                    |v| v,
                 )),
                 Shape::from(n),
             )),
