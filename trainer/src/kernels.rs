@@ -382,6 +382,25 @@ fn conv_backward<T: Element>(x: &[T], dims: (usize, usize, usize, usize), weight
     out
 }
 
+/// The body of a three-argument kernel's `cpu_fwd` for F32 and F64 alike: binds the three
+/// contiguous argument slices to `$a`, `$b`, `$c` and wraps `$body` (a `Vec` of the same
+/// element type) with `$shape`.
+macro_rules! ternary_kernel {
+    ($what:expr, $shape:expr, ($s1:expr, $l1:expr), ($s2:expr, $l2:expr), ($s3:expr, $l3:expr), |$a:ident, $b:ident, $c:ident| $body:expr) => {
+        match ($s1, $s2, $s3) {
+            (CpuStorage::F32(x), CpuStorage::F32(y), CpuStorage::F32(z)) => {
+                let ($a, $b, $c) = (contiguous(x, $l1, $what)?, contiguous(y, $l2, $what)?, contiguous(z, $l3, $what)?);
+                Ok((CpuStorage::F32($body), $shape))
+            }
+            (CpuStorage::F64(x), CpuStorage::F64(y), CpuStorage::F64(z)) => {
+                let ($a, $b, $c) = (contiguous(x, $l1, $what)?, contiguous(y, $l2, $what)?, contiguous(z, $l3, $what)?);
+                Ok((CpuStorage::F64($body), $shape))
+            }
+            _ => candle_core::bail!("{} supports F32 and F64, all arguments alike", $what),
+        }
+    };
+}
+
 impl CustomOp3 for Conv3x3 {
     fn name(&self) -> &'static str {
         "conv-3x3"
@@ -396,31 +415,10 @@ impl CustomOp3 for Conv3x3 {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (c, b, h, w) = l1.shape().dims4()?;
-        let o = l3.shape().elem_count();
-        let shape = Shape::from((o, b, h, w));
+        let dims = l1.shape().dims4()?;
+        let shape = Shape::from((l3.shape().elem_count(), dims.1, dims.2, dims.3));
         let what = "conv3x3";
-        match (s1, s2, s3) {
-            (CpuStorage::F32(x), CpuStorage::F32(wt), CpuStorage::F32(bias)) => Ok((
-                CpuStorage::F32(conv_forward(
-                    contiguous(x, l1, what)?,
-                    (c, b, h, w),
-                    contiguous(wt, l2, what)?,
-                    contiguous(bias, l3, what)?,
-                )),
-                shape,
-            )),
-            (CpuStorage::F64(x), CpuStorage::F64(wt), CpuStorage::F64(bias)) => Ok((
-                CpuStorage::F64(conv_forward(
-                    contiguous(x, l1, what)?,
-                    (c, b, h, w),
-                    contiguous(wt, l2, what)?,
-                    contiguous(bias, l3, what)?,
-                )),
-                shape,
-            )),
-            _ => candle_core::bail!("conv3x3 supports F32 and F64, all arguments alike"),
-        }
+        ternary_kernel!(what, shape, (s1, l1), (s2, l2), (s3, l3), |x, w, bias| conv_forward(x, dims, w, bias))
     }
 
     fn bwd(
@@ -457,27 +455,7 @@ impl CustomOp3 for Conv3x3Backward {
         let dims = l1.shape().dims4()?;
         let n = l1.shape().elem_count() + l2.shape().elem_count() + l2.shape().dims()[0];
         let what = "conv3x3 backward";
-        match (s1, s2, s3) {
-            (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(g)) => Ok((
-                CpuStorage::F32(conv_backward(
-                    contiguous(x, l1, what)?,
-                    dims,
-                    contiguous(w, l2, what)?,
-                    contiguous(g, l3, what)?,
-                )),
-                Shape::from(n),
-            )),
-            (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(g)) => Ok((
-                CpuStorage::F64(conv_backward(
-                    contiguous(x, l1, what)?,
-                    dims,
-                    contiguous(w, l2, what)?,
-                    contiguous(g, l3, what)?,
-                )),
-                Shape::from(n),
-            )),
-            _ => candle_core::bail!("conv3x3 backward supports F32 and F64, all arguments alike"),
-        }
+        ternary_kernel!(what, Shape::from(n), (s1, l1), (s2, l2), (s3, l3), |x, w, g| conv_backward(x, dims, w, g))
     }
 }
 
@@ -692,29 +670,9 @@ impl CustomOp3 for BatchNormReluPool {
         let (c, b, h, w) = l1.shape().dims4()?;
         let shape = Shape::from((c, b, h / 2, w / 2));
         let what = "batch_norm_relu_pool";
-        match (s1, s2, s3) {
-            (CpuStorage::F32(z), CpuStorage::F32(p), CpuStorage::F32(m)) => Ok((
-                CpuStorage::F32(bn_relu_pool_forward(
-                    contiguous(z, l1, what)?,
-                    (c, b, h, w),
-                    contiguous(p, l2, what)?,
-                    contiguous(m, l3, what)?,
-                    self.eps,
-                )),
-                shape,
-            )),
-            (CpuStorage::F64(z), CpuStorage::F64(p), CpuStorage::F64(m)) => Ok((
-                CpuStorage::F64(bn_relu_pool_forward(
-                    contiguous(z, l1, what)?,
-                    (c, b, h, w),
-                    contiguous(p, l2, what)?,
-                    contiguous(m, l3, what)?,
-                    self.eps,
-                )),
-                shape,
-            )),
-            _ => candle_core::bail!("batch_norm_relu_pool supports F32 and F64, all arguments alike"),
-        }
+        ternary_kernel!(what, shape, (s1, l1), (s2, l2), (s3, l3), |z, p, m| {
+            bn_relu_pool_forward(z, (c, b, h, w), p, m, self.eps)
+        })
     }
 
     fn bwd(
@@ -751,29 +709,9 @@ impl CustomOp3 for BatchNormReluPoolBackward {
         let dims = l1.shape().dims4()?;
         let n = l1.shape().elem_count() + 2 * dims.0;
         let what = "batch_norm_relu_pool backward";
-        match (s1, s2, s3) {
-            (CpuStorage::F32(z), CpuStorage::F32(p), CpuStorage::F32(g)) => Ok((
-                CpuStorage::F32(bn_relu_pool_backward(
-                    contiguous(z, l1, what)?,
-                    dims,
-                    contiguous(p, l2, what)?,
-                    contiguous(g, l3, what)?,
-                    self.eps,
-                )),
-                Shape::from(n),
-            )),
-            (CpuStorage::F64(z), CpuStorage::F64(p), CpuStorage::F64(g)) => Ok((
-                CpuStorage::F64(bn_relu_pool_backward(
-                    contiguous(z, l1, what)?,
-                    dims,
-                    contiguous(p, l2, what)?,
-                    contiguous(g, l3, what)?,
-                    self.eps,
-                )),
-                Shape::from(n),
-            )),
-            _ => candle_core::bail!("batch_norm_relu_pool backward supports F32 and F64, all arguments alike"),
-        }
+        ternary_kernel!(what, Shape::from(n), (s1, l1), (s2, l2), (s3, l3), |z, p, g| {
+            bn_relu_pool_backward(z, dims, p, g, self.eps)
+        })
     }
 }
 
