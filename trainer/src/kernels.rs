@@ -1,14 +1,14 @@
 //! CPU kernels that candle lacks or gets wrong, as custom ops (F32 and F64).
 //!
-//! The encoder's training path runs on channel-major activations `[C, B, H, W]`, where a 3x3
-//! convolution is one matrix product with no transpose in between, in two graph nodes per
-//! block (candle's backward zero-fills and accumulates a gradient buffer per node, and its ReLU
-//! backward alone allocates five full-size tensors):
+//! The encoder runs on channel-major activations `[C, B, H, W]`, where a 3x3 convolution is one
+//! matrix product with no transpose in between. candle's backward zero-fills and accumulates a
+//! gradient buffer per graph node (its ReLU backward alone allocates five full-size tensors), so
+//! a training block is one node:
+//! - [`conv_block_train`]: Conv3x3 + training-mode BatchNorm + ReLU + 2x2 max pooling, with the
+//!   closed-form batch-norm backward; the pre-activation is kept by the op, out of the graph.
 //! - [`conv3x3`]: a 3x3 convolution with padding 1 as `unfold` (im2col) and one GEMM; its
-//!   backward is two GEMMs and a `fold`. candle's own convolution backward runs a direct
-//!   transposed convolution that dominated training time.
-//! - [`batch_norm_relu_pool`]: training-mode batch normalisation, ReLU and 2x2 max pooling fused,
-//!   with the closed-form batch-norm backward.
+//!   backward is two GEMMs and a `fold` (candle's own convolution backward runs a direct
+//!   transposed convolution that dominated training time). Deployment mode.
 //! - [`max_pool2x2`]: 2x2 max pooling with a gradient that is right also at ties (deployment
 //!   mode, where batch norm uses the running statistics).
 //!
@@ -17,6 +17,8 @@
 //! every tied element. Ties are common here: the black background makes whole windows equal. These
 //! ops split each window's gradient evenly among its maxima (a proper subgradient that sums to
 //! one per window).
+
+use std::sync::{Arc, Mutex};
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
@@ -459,41 +461,222 @@ impl CustomOp3 for Conv3x3Backward {
     }
 }
 
-/// Training-mode batch normalisation, ReLU and 2x2 max pooling in one graph node, on
-/// channel-major `z [C, B, H, W]` (H, W even): per channel, the batch's mean and biased
-/// variance over `(B, H, W)` give `y = relu((z - mean) / sqrt(var + eps) * weight + bias)`, and
-/// each 2x2 window of `y` its maximum, `[C, B, H/2, W/2]`. The gradient is that of the three
+/// One training-mode encoder block in one graph node, on channel-major activations: the 3x3
+/// convolution (as [`conv3x3`]) of `x [C, B, H, W]` to `z [O, B, H, W]`, then batch
+/// normalisation with the batch's statistics (per channel, mean and biased variance over
+/// `(B, H, W)`), ReLU and 2x2 max pooling to `[O, B, H/2, W/2]`. The gradient is that of the
 /// layers in a row: the window's gradient split evenly among its maxima (see [`max_pool2x2`]),
-/// ReLU's passed where `y >= 0` (as candle's), batch norm's in closed form. Returns the output and
-/// the batch `[C]` mean and biased variance (detached), for the running statistics.
-pub fn batch_norm_relu_pool(z: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<(Tensor, Tensor, Tensor)> {
-    let (c, _, h, w) = z.dims4()?;
-    if h % 2 != 0 || w % 2 != 0 {
-        candle_core::bail!("batch_norm_relu_pool needs even height and width, got {h}x{w}");
-    }
-    if weight.dims1()? != c || bias.dims1()? != c {
+/// ReLU's passed where its input is `>= 0` (as candle's), batch norm's in closed form, the
+/// convolution's as two GEMMs and a fold. The pre-activation `z` is kept by the op for its
+/// backward and never enters candle's graph (whose backward would zero-fill and accumulate a
+/// gradient buffer of its size). Returns the output and the batch `[O]` mean and biased
+/// variance of `z` (detached), for the running statistics.
+pub fn conv_block_train(
+    x: &Tensor,
+    conv_weight: &Tensor,
+    conv_bias: &Tensor,
+    bn_weight: &Tensor,
+    bn_bias: &Tensor,
+    eps: f64,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let (c, _, h, w) = x.dims4()?;
+    let (o, wc, kh, kw) = conv_weight.dims4()?;
+    if (wc, kh, kw) != (c, 3, 3) || conv_bias.dims1()? != o {
         candle_core::bail!(
-            "batch_norm_relu_pool: {c} channels, but weight {:?} and bias {:?}",
-            weight.dims(),
-            bias.dims()
+            "conv_block_train: weight {:?} and bias {:?} do not fit {c} input channels",
+            conv_weight.dims(),
+            conv_bias.dims()
         );
     }
-    let z = z.contiguous()?;
-    // Computed once, for the forward, the backward and the running statistics.
-    let moments = z.apply_op1_no_bwd(&ChannelMoments)?; // [2, C]: means, then biased variances
-    let params = Tensor::cat(&[weight, bias], 0)?; // [2C]: weights, then biases
-    let y = z.apply_op3(&params, &moments, BatchNormReluPool { eps })?;
+    if bn_weight.dims1()? != o || bn_bias.dims1()? != o {
+        candle_core::bail!(
+            "conv_block_train: {o} channels, but batch-norm weight {:?} and bias {:?}",
+            bn_weight.dims(),
+            bn_bias.dims()
+        );
+    }
+    if h % 2 != 0 || w % 2 != 0 {
+        candle_core::bail!("conv_block_train needs even height and width, got {h}x{w}");
+    }
+    let conv_params = Tensor::cat(&[&conv_weight.flatten_all()?, conv_bias], 0)?; // [O*C*9 | O]
+    let bn_params = Tensor::cat(&[bn_weight, bn_bias], 0)?; // [O | O]
+    let saved = Arc::new(Mutex::new(None));
+    let op = ConvBlockTrain { eps, saved: saved.clone() };
+    let y = x.contiguous()?.apply_op3(&conv_params, &bn_params, op)?;
+    let moments = match saved.lock().map_err(|_| candle_core::Error::Msg("conv_block_train: poisoned".into()))?.as_ref()
+    {
+        Some(Saved::F32 { moments, .. }) => Tensor::from_slice(moments, (2, o), x.device())?,
+        Some(Saved::F64 { moments, .. }) => Tensor::from_slice(moments, (2, o), x.device())?,
+        None => candle_core::bail!("conv_block_train: the forward kept nothing"),
+    };
     Ok((y, moments.get(0)?, moments.get(1)?))
 }
 
-struct ChannelMoments;
-/// `(z, [weight | bias], [mean | var])` to the pooled output.
-struct BatchNormReluPool {
-    eps: f64,
+/// What a block's forward keeps for its backward: the pre-activation `z`, the batch moments
+/// `[mean (O) | var (O)]` and the batch-norm parameters `[weight (O) | bias (O)]`.
+enum Saved {
+    F32 { z: Vec<f32>, moments: Vec<f32>, bn_params: Vec<f32> },
+    F64 { z: Vec<f64>, moments: Vec<f64>, bn_params: Vec<f64> },
 }
-/// `(z, [weight | bias | mean | var], dout)` to `[dz (C*B*H*W) | dweight (C) | dbias (C)]`.
-struct BatchNormReluPoolBackward {
+
+type SavedSlot = Arc<Mutex<Option<Saved>>>;
+
+/// `(x, [conv weight | conv bias], [bn weight | bn bias])` to the pooled output.
+struct ConvBlockTrain {
     eps: f64,
+    saved: SavedSlot,
+}
+/// `(x, [conv weight | conv bias], dout)` to `[dx | dconv weight | dconv bias | dbn weight | dbn bias]`.
+struct ConvBlockTrainBackward {
+    eps: f64,
+    saved: SavedSlot,
+}
+
+fn conv_block_forward<T: Element>(
+    x: &[T],
+    dims: (usize, usize, usize, usize),
+    conv_params: &[T],
+    bn_params: &[T],
+    eps: f64,
+) -> (Vec<T>, Vec<T>, Vec<T>) {
+    let (c, b, h, w) = dims;
+    let o = bn_params.len() / 2;
+    let (weight, bias) = conv_params.split_at(o * c * 9);
+    let z = conv_forward(x, dims, weight, bias);
+    let m = channel_moments(&z, o);
+    let moments: Vec<T> = m.iter().map(|p| T::from_f64(p.0)).chain(m.iter().map(|p| T::from_f64(p.1))).collect();
+    let y = bn_relu_pool_forward(&z, (o, b, h, w), bn_params, &moments, eps);
+    (y, z, moments)
+}
+
+fn conv_block_backward<T: Element>(
+    x: &[T],
+    dims: (usize, usize, usize, usize),
+    conv_params: &[T],
+    dout: &[T],
+    (z, moments, bn_params): (&[T], &[T], &[T]),
+    eps: f64,
+) -> Vec<T> {
+    let (c, b, h, w) = dims;
+    let o = bn_params.len() / 2;
+    let z_dims = (o, b, h, w);
+    let params_and_moments: Vec<T> = bn_params.iter().chain(moments).copied().collect();
+    let mut dz = bn_relu_pool_backward(z, z_dims, &params_and_moments, dout, eps);
+    let dbn = dz.split_off(z.len());
+    let mut out = conv_backward(x, dims, &conv_params[..o * c * 9], &dz);
+    out.extend(dbn);
+    out
+}
+
+impl CustomOp3 for ConvBlockTrain {
+    fn name(&self) -> &'static str {
+        "conv-block-train"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let dims = l1.shape().dims4()?;
+        let o = l3.shape().elem_count() / 2;
+        let shape = Shape::from((o, dims.1, dims.2 / 2, dims.3 / 2));
+        let what = "conv_block_train";
+        let mut slot = self.saved.lock().map_err(|_| candle_core::Error::Msg(format!("{what}: poisoned")))?;
+        match (s1, s2, s3) {
+            (CpuStorage::F32(x), CpuStorage::F32(cp), CpuStorage::F32(bp)) => {
+                let bn_params = contiguous(bp, l3, what)?.to_vec();
+                let (y, z, moments) =
+                    conv_block_forward(contiguous(x, l1, what)?, dims, contiguous(cp, l2, what)?, &bn_params, self.eps);
+                *slot = Some(Saved::F32 { z, moments, bn_params });
+                Ok((CpuStorage::F32(y), shape))
+            }
+            (CpuStorage::F64(x), CpuStorage::F64(cp), CpuStorage::F64(bp)) => {
+                let bn_params = contiguous(bp, l3, what)?.to_vec();
+                let (y, z, moments) =
+                    conv_block_forward(contiguous(x, l1, what)?, dims, contiguous(cp, l2, what)?, &bn_params, self.eps);
+                *slot = Some(Saved::F64 { z, moments, bn_params });
+                Ok((CpuStorage::F64(y), shape))
+            }
+            _ => candle_core::bail!("{what} supports F32 and F64, all arguments alike"),
+        }
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        conv_params: &Tensor,
+        bn_params: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (total, nc, nb) = (x.elem_count(), conv_params.elem_count(), bn_params.elem_count());
+        let backward = ConvBlockTrainBackward { eps: self.eps, saved: self.saved.clone() };
+        let all = x.apply_op3_no_bwd(&conv_params.detach(), &grad.contiguous()?, &backward)?;
+        let dx = all.narrow(0, 0, total)?.reshape(x.shape())?;
+        let dconv = all.narrow(0, total, nc)?;
+        let dbn = all.narrow(0, total + nc, nb)?;
+        Ok((Some(dx), Some(dconv), Some(dbn)))
+    }
+}
+
+impl CustomOp3 for ConvBlockTrainBackward {
+    fn name(&self) -> &'static str {
+        "conv-block-train-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let dims = l1.shape().dims4()?;
+        let what = "conv_block_train backward";
+        let slot = self.saved.lock().map_err(|_| candle_core::Error::Msg(format!("{what}: poisoned")))?;
+        let out = match (s1, s2, s3, slot.as_ref()) {
+            (
+                CpuStorage::F32(x),
+                CpuStorage::F32(cp),
+                CpuStorage::F32(g),
+                Some(Saved::F32 { z, moments, bn_params }),
+            ) => CpuStorage::F32(conv_block_backward(
+                contiguous(x, l1, what)?,
+                dims,
+                contiguous(cp, l2, what)?,
+                contiguous(g, l3, what)?,
+                (z, moments, bn_params),
+                self.eps,
+            )),
+            (
+                CpuStorage::F64(x),
+                CpuStorage::F64(cp),
+                CpuStorage::F64(g),
+                Some(Saved::F64 { z, moments, bn_params }),
+            ) => CpuStorage::F64(conv_block_backward(
+                contiguous(x, l1, what)?,
+                dims,
+                contiguous(cp, l2, what)?,
+                contiguous(g, l3, what)?,
+                (z, moments, bn_params),
+                self.eps,
+            )),
+            _ => candle_core::bail!("{what}: F32 or F64 arguments alike, after a forward of the same type"),
+        };
+        let n = match &out {
+            CpuStorage::F32(v) => v.len(),
+            CpuStorage::F64(v) => v.len(),
+            _ => 0,
+        };
+        Ok((out, Shape::from(n)))
+    }
 }
 
 /// Mean and biased variance, in f64, of each of the equal-length `channels` of `data`.
@@ -629,92 +812,6 @@ fn bn_relu_pool_backward<T: Element>(
     out
 }
 
-impl CustomOp1 for ChannelMoments {
-    fn name(&self) -> &'static str {
-        "channel-moments"
-    }
-
-    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        fn flat<T: Element>(data: &[T], channels: usize) -> Vec<T> {
-            let m = channel_moments(data, channels);
-            m.iter().map(|p| T::from_f64(p.0)).chain(m.iter().map(|p| T::from_f64(p.1))).collect()
-        }
-        let channels = layout.shape().dims()[0];
-        let shape = Shape::from((2, channels));
-        match storage {
-            CpuStorage::F32(d) => {
-                Ok((CpuStorage::F32(flat(contiguous(d, layout, "channel moments")?, channels)), shape))
-            }
-            CpuStorage::F64(d) => {
-                Ok((CpuStorage::F64(flat(contiguous(d, layout, "channel moments")?, channels)), shape))
-            }
-            _ => candle_core::bail!("batch norm supports F32 and F64"),
-        }
-    }
-}
-
-impl CustomOp3 for BatchNormReluPool {
-    fn name(&self) -> &'static str {
-        "batch-norm-relu-pool"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (c, b, h, w) = l1.shape().dims4()?;
-        let shape = Shape::from((c, b, h / 2, w / 2));
-        let what = "batch_norm_relu_pool";
-        ternary_kernel!(what, shape, (s1, l1), (s2, l2), (s3, l3), |z, p, m| {
-            bn_relu_pool_forward(z, (c, b, h, w), p, m, self.eps)
-        })
-    }
-
-    fn bwd(
-        &self,
-        z: &Tensor,
-        params: &Tensor,
-        moments: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let total = z.elem_count();
-        let both = Tensor::cat(&[params.detach(), moments.detach().flatten_all()?], 0)?;
-        let all = z.apply_op3_no_bwd(&both, &grad.contiguous()?, &BatchNormReluPoolBackward { eps: self.eps })?;
-        let dz = all.narrow(0, 0, total)?.reshape(z.shape())?;
-        let dparams = all.narrow(0, total, params.elem_count())?;
-        Ok((Some(dz), Some(dparams), None))
-    }
-}
-
-impl CustomOp3 for BatchNormReluPoolBackward {
-    fn name(&self) -> &'static str {
-        "batch-norm-relu-pool-backward"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let dims = l1.shape().dims4()?;
-        let n = l1.shape().elem_count() + 2 * dims.0;
-        let what = "batch_norm_relu_pool backward";
-        ternary_kernel!(what, Shape::from(n), (s1, l1), (s2, l2), (s3, l3), |z, p, g| {
-            bn_relu_pool_backward(z, dims, p, g, self.eps)
-        })
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -796,34 +893,59 @@ mod tests {
         assert!(err.contains("do not fit 2 input channels"), "{err}");
     }
 
-    /// The fused op equals candle-nn's training-mode batch norm, candle's ReLU and the tie-correct
-    /// pooling in a row, and so do the gradients; the input is built with ties (a constant
-    /// background plane) and with negative and positive pre-activations.
+    /// The fused block equals candle's convolution, candle-nn's training-mode batch norm, candle's
+    /// ReLU and the tie-correct pooling in a row, and so do its moments and all five gradients;
+    /// one image of the batch is blank, so that pooling windows tie, and the batch-norm
+    /// parameters make pre-activations of both signs.
     #[test]
-    fn batch_norm_relu_pool_matches_the_three_layers() {
+    fn conv_block_train_matches_the_four_layers() {
         use candle_core::{DType, ModuleT};
         let d = Device::Cpu;
-        let noise = Tensor::randn(0.5f64, 2.0, (3, 4, 4, 6), &d).unwrap();
-        let background = Tensor::zeros((3, 1, 4, 6), DType::F64, &d).unwrap();
-        let z = Tensor::cat(&[&noise.narrow(1, 0, 3).unwrap(), &background], 1).unwrap();
-        let z = Var::from_tensor(&z).unwrap();
+        let noise = Tensor::randn(0.5f64, 2.0, (2, 3, 4, 6), &d).unwrap();
+        let blank = Tensor::zeros((2, 1, 4, 6), DType::F64, &d).unwrap();
+        let x = Var::from_tensor(&Tensor::cat(&[&noise, &blank], 1).unwrap()).unwrap();
+        let cw = Var::from_tensor(&Tensor::randn(0f64, 0.5, (3, 2, 3, 3), &d).unwrap()).unwrap();
+        let cb = Var::from_tensor(&Tensor::new(&[0.2f64, -0.1, 0.05], &d).unwrap()).unwrap();
         let w = Var::from_tensor(&Tensor::new(&[1.5f64, 0.8, 1.1], &d).unwrap()).unwrap();
         let b = Var::from_tensor(&Tensor::new(&[0.1f64, -0.3, 0.0], &d).unwrap()).unwrap();
         let r = Tensor::randn(0f64, 1.0, (3, 4, 2, 3), &d).unwrap();
-        let (ours, mean, var) = batch_norm_relu_pool(z.as_tensor(), w.as_tensor(), b.as_tensor(), 1e-5).unwrap();
+        let (ours, mean, var) =
+            conv_block_train(x.as_tensor(), cw.as_tensor(), cb.as_tensor(), w.as_tensor(), b.as_tensor(), 1e-5)
+                .unwrap();
+        let z = swap(x.as_tensor())
+            .conv2d(cw.as_tensor(), 1, 1, 1, 1)
+            .unwrap()
+            .broadcast_add(&cb.as_tensor().reshape((1, 3, 1, 1)).unwrap())
+            .unwrap();
         let stats = (Tensor::zeros(3, DType::F64, &d).unwrap(), Tensor::ones(3, DType::F64, &d).unwrap());
         let bn =
             candle_nn::BatchNorm::new(3, stats.0, stats.1, w.as_tensor().clone(), b.as_tensor().clone(), 1e-5).unwrap();
-        let theirs = swap(&max_pool2x2(&bn.forward_t(&swap(z.as_tensor()), true).unwrap().relu().unwrap()).unwrap());
+        let theirs = swap(&max_pool2x2(&bn.forward_t(&z, true).unwrap().relu().unwrap()).unwrap());
         assert!(max_diff(&ours, &theirs) < 1e-10);
-        let flat = z.as_tensor().flatten_from(1).unwrap();
+        let flat = swap(&z).flatten_from(1).unwrap();
         assert!(max_diff(&mean, &flat.mean(1).unwrap()) < 1e-12);
         assert!(max_diff(&var, &flat.var(1).unwrap().affine(95.0 / 96.0, 0.0).unwrap()) < 1e-12);
         let g1 = (ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
         let g2 = (theirs * &r).unwrap().sum_all().unwrap().backward().unwrap();
-        for v in [&z, &w, &b] {
+        for v in [&x, &cw, &cb, &w, &b] {
             assert!(max_diff(g1.get(v.as_tensor()).unwrap(), g2.get(v.as_tensor()).unwrap()) < 1e-9);
         }
+    }
+
+    #[test]
+    fn conv_block_train_names_a_misfit_parameter() {
+        let d = Device::Cpu;
+        let zeros = |shape: &[usize]| Tensor::zeros(shape, candle_core::DType::F32, &d).unwrap();
+        let x = zeros(&[2, 1, 4, 4]);
+        let err = conv_block_train(&x, &zeros(&[3, 2, 3, 3]), &zeros(&[3]), &zeros(&[4]), &zeros(&[3]), 1e-5)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("3 channels"), "{err}");
+        let odd = zeros(&[2, 1, 5, 4]);
+        let err = conv_block_train(&odd, &zeros(&[3, 2, 3, 3]), &zeros(&[3]), &zeros(&[3]), &zeros(&[3]), 1e-5)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("even height and width"), "{err}");
     }
 
     #[test]

@@ -15,6 +15,20 @@ use metaview_trainer::run::{self, deploy_policy, evaluate, TaskData, TrainedRun}
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
+/// mimalloc.h's `mi_option_purge_delay` (between `mi_option_eager_commit_delay` = 14 and
+/// `mi_option_use_numa_nodes` = 16, which libmimalloc-sys names; it does not name this one).
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
+/// Keeps freed memory instead of handing it back to the system after mimalloc's default 10 ms:
+/// a training task frees and re-allocates the same buffers every few milliseconds, and memory
+/// handed back comes back as fresh pages the kernel must zero (5% of meta-training time,
+/// `docs/BENCHMARKS.md`). The process's footprint stays at its peak, about one task's graph per
+/// thread.
+fn keep_freed_memory() {
+    // SAFETY: sets one integer option; mimalloc reads it when it next considers purging.
+    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) }
+}
+
 /// MetaView's meta-trainer: learns a view-selection policy and a recognizer that adapt to unseen
 /// classes from a few examples. Without a subcommand, trains.
 #[derive(Debug, Parser)]
@@ -344,6 +358,7 @@ fn bench(args: BenchArgs) -> Result<()> {
 }
 
 fn main() -> ExitCode {
+    keep_freed_memory();
     metaview_trainer::parallel::use_task_threads_from_env();
     let cli = Cli::parse();
     let result = match cli.command {

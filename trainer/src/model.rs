@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 
-use crate::kernels::{batch_norm_relu_pool, conv3x3, max_pool2x2};
+use crate::kernels::{conv3x3, conv_block_train, max_pool2x2};
 
 /// Sizes of the network.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -101,18 +101,16 @@ impl BatchNorm2d {
         self.running_var.set(&var)
     }
 
-    /// Training mode on channel-major `z [C, B, H, W]`: batch norm with the batch's statistics,
-    /// ReLU and 2x2 max pooling (one fused op) to `[C, B, H/2, W/2]`; the running statistics are
-    /// updated.
-    pub fn train_relu_pool(&self, z: &Tensor) -> Result<Tensor> {
-        let (y, mean, var) = batch_norm_relu_pool(z, &self.weight, &self.bias, self.eps)?;
-        let n = (z.elem_count() / self.weight.elem_count()) as f64;
+    /// Folds one training batch's `[C]` mean and biased variance over `n` values per channel
+    /// into the running statistics.
+    pub fn record_batch_statistics(&self, mean: &Tensor, var: &Tensor, n: usize) -> Result<()> {
+        let n = n as f64;
         let unbiased = (var * (n / (n - 1.0).max(1.0)))?;
         let m = self.momentum;
         self.running_mean.set(&((self.running_mean.as_detached_tensor() * (1.0 - m))? + (mean * m)?)?)?;
         self.running_var.set(&((self.running_var.as_detached_tensor() * (1.0 - m))? + (unbiased * m)?)?)?;
         self.updates.fetch_add(1, Ordering::Relaxed);
-        Ok(y)
+        Ok(())
     }
 
     /// Deployment mode on channel-major `z [C, B, H, W]`: the running statistics' affine map.
@@ -145,11 +143,14 @@ impl ConvBlock {
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let bias =
             self.conv.bias().ok_or_else(|| candle_core::Error::Msg("encoder convolution without bias".into()))?;
-        let z = conv3x3(x, self.conv.weight(), bias)?;
         if train {
-            self.bn.train_relu_pool(&z)
+            let bn = &self.bn;
+            let (y, mean, var) = conv_block_train(x, self.conv.weight(), bias, &bn.weight, &bn.bias, bn.eps)?;
+            // Statistics over (B, H, W) of the pre-pooling activations: 4 per pooled value.
+            bn.record_batch_statistics(&mean, &var, 4 * y.elem_count() / y.dim(0)?)?;
+            Ok(y)
         } else {
-            max_pool2x2(&self.bn.forward_running(&z)?.relu()?)
+            max_pool2x2(&self.bn.forward_running(&conv3x3(x, self.conv.weight(), bias)?)?.relu()?)
         }
     }
 }
