@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::episode::{Episode, TaskItem};
 use crate::head::adapt;
-use crate::model::{MetaViewNet, ModelConfig, MovePolicy};
+use crate::model::{argmax, MetaViewNet, ModelConfig, MovePolicy};
 
 /// What the policy is rewarded for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -361,6 +361,22 @@ impl TaskStats {
             accuracy: self.accuracy / n,
         }
     }
+}
+
+/// How the queries of one task fare over every walk (see [`Learner::walk_outcomes`]).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct WalkOutcomes {
+    /// Per walk, the queries it classifies right.
+    pub correct_per_walk: Vec<usize>,
+    /// Queries classified right by the walk that gives their true class the highest
+    /// probability (an oracle: it knows the label).
+    pub best_walk_correct: usize,
+    /// Queries that some walk classifies right.
+    pub any_walk_correct: usize,
+    /// Queries classified right by the walk whose prediction is the most confident (highest
+    /// top probability): a label-free oracle that has seen every view.
+    pub confident_walk_correct: usize,
+    pub queries: usize,
 }
 
 /// The network, the adaptation step sizes, and all their variables. A clone shares them.
@@ -764,6 +780,72 @@ impl Learner {
             teacher.push((0..q).map(|i| (0..m).map(|k| allowed[i][k].then_some(score[i * m + k])).collect()).collect());
         }
         Ok(teacher)
+    }
+
+    /// Every walk's outcome for the queries of `task` (deployment mode): the task's head comes
+    /// from the support objects walked by `policy`; each query then takes every one of the
+    /// `M^(glimpses - 1)` move sequences (revisits included) from its start view. Walk `w` is the
+    /// sequence whose moves are `w`'s base-`M` digits, first move most significant.
+    pub fn walk_outcomes(
+        &self,
+        dataset: &ViewGridDataset,
+        task: &Episode,
+        glimpses: usize,
+        policy: MovePolicy,
+        no_revisit: bool,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<WalkOutcomes> {
+        let (_, _, head) = self.forward_task(dataset, task, glimpses, policy, no_revisit, false, rng)?;
+        let net = &self.net;
+        let device = Device::Cpu;
+        let grid = net.grid;
+        let (q, m, v) = (task.query.len(), net.moves.len(), grid.view_count());
+        let every_object: Vec<usize> = task.query.iter().flat_map(|i| std::iter::repeat_n(i.object, v)).collect();
+        let grid_poses: Vec<Pose> = grid.poses().collect();
+        let every_pose: Vec<Pose> = (0..q).flat_map(|_| grid_poses.iter().copied()).collect();
+        let features = net.encode(&net.gather_views(dataset, &every_object, &every_pose, &device)?, false)?;
+        // One row per (query, walk so far); row r expands into rows r*M .. r*M + M - 1.
+        let mut owner: Vec<usize> = (0..q).collect();
+        let mut poses: Vec<Pose> = task.query.iter().map(|i| i.start).collect();
+        let mut previous = vec![net.moves.null_index(); q];
+        let mut state = Tensor::zeros((q, net.config.hidden), net.dtype, &device)?;
+        for t in 0..glimpses {
+            let rows: Vec<u32> = owner.iter().zip(&poses).map(|(&i, &p)| (i * v + grid.view_index(p)) as u32).collect();
+            let glimpse = features.index_select(&Tensor::new(rows.as_slice(), &device)?, 0)?;
+            state = net.step_encoded(&glimpse, &net.one_hot(&previous, &device)?, &state)?.0;
+            if t + 1 == glimpses {
+                break;
+            }
+            let n = owner.len();
+            state = state.unsqueeze(1)?.broadcast_as((n, m, net.config.hidden))?.reshape((n * m, net.config.hidden))?;
+            owner = owner.iter().flat_map(|&i| std::iter::repeat_n(i, m)).collect();
+            poses = poses.iter().flat_map(|&p| net.moves.iter().map(move |mv| grid.apply(p, mv))).collect::<Vec<_>>();
+            previous = (0..n * m).map(|r| r % m).collect();
+        }
+        let walks = owner.len() / q.max(1);
+        let log_p =
+            candle_nn::ops::log_softmax(&head.logits(&state)?, D::Minus1)?.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+        let mut outcomes = WalkOutcomes {
+            correct_per_walk: vec![0; walks],
+            best_walk_correct: 0,
+            any_walk_correct: 0,
+            confident_walk_correct: 0,
+            queries: q,
+        };
+        for (i, item) in task.query.iter().enumerate() {
+            let rows = &log_p[i * walks..(i + 1) * walks];
+            let right: Vec<bool> = rows.iter().map(|row| argmax(row) == item.label).collect();
+            for (count, &r) in outcomes.correct_per_walk.iter_mut().zip(&right) {
+                *count += r as usize;
+            }
+            let best = (0..walks).max_by(|&a, &b| rows[a][item.label].total_cmp(&rows[b][item.label]));
+            outcomes.best_walk_correct += best.is_some_and(|w| right[w]) as usize;
+            outcomes.any_walk_correct += right.iter().any(|&r| r) as usize;
+            let top = |row: &Vec<f32>| row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let confident = (0..walks).max_by(|&a, &b| top(&rows[a]).total_cmp(&top(&rows[b])));
+            outcomes.confident_walk_correct += confident.is_some_and(|w| right[w]) as usize;
+        }
+        Ok(outcomes)
     }
 
     /// Query accuracy of one task in deployment mode (running statistics), moves by `policy`,

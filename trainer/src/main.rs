@@ -144,6 +144,12 @@ struct EvalArgs {
     /// plain greedy policy; large = always the largest move).
     #[arg(long, default_value_t = 0.0)]
     largest_move_prior: f64,
+    /// Also score every walk on the same tasks (support objects walked by the policy): the
+    /// largest-move walk, the best fixed walk in hindsight, two label-knowing oracles per query
+    /// (the walk that rates the true class highest; any walk that classifies it right), and per
+    /// query the walk with the most confident prediction (no label, but every view seen).
+    #[arg(long)]
+    walk_ceiling: bool,
     /// Glimpses (default: the run's).
     #[arg(long)]
     glimpses: Option<usize>,
@@ -274,6 +280,12 @@ fn eval(args: EvalArgs) -> Result<()> {
     let e = run_policy(policy)?;
     let versus = args.versus.map(|other| run_policy(other).map(|o| (other, o))).transpose()?;
     let difference = versus.as_ref().and_then(|(_, o)| e.paired_difference(o));
+    let ceiling = args
+        .walk_ceiling
+        .then(|| {
+            run::evaluate_walks(&learner, &data.dataset, &pool, args.tasks, args.seed, glimpses, policy, no_revisit)
+        })
+        .transpose()?;
     if args.json {
         let mut out = serde_json::json!({
             "run": args.run.checkpoint, "dataset": config.data.dataset, "part": args.run.part.key(),
@@ -285,6 +297,9 @@ fn eval(args: EvalArgs) -> Result<()> {
             out["versus"] = serde_json::json!({
                 "policy": other, "evaluation": o, "paired_difference": { "mean": mean, "ci95": ci95 },
             });
+        }
+        if let Some(ceiling) = &ceiling {
+            out["walk_ceiling"] = serde_json::to_value(ceiling)?;
         }
         println!("{out}");
     } else {
@@ -307,6 +322,14 @@ fn eval(args: EvalArgs) -> Result<()> {
         if let (Some((other, o)), Some((mean, ci95))) = (&versus, difference) {
             row(*other, o);
             println!("paired difference, {policy:?} - {other:?}: {:+.2} +- {:.2} points", 100.0 * mean, 100.0 * ci95);
+        }
+        if let Some(c) = &ceiling {
+            let pct = |(mean, ci95): (f64, f64)| format!("{:.2} +- {:.2} %", 100.0 * mean, 100.0 * ci95);
+            println!("walks, support by {policy:?}: largest-move walk {}", pct(c.largest_walk));
+            println!("  best fixed walk in hindsight {:?}: {}", c.best_fixed_walk_moves, pct(c.best_fixed_walk));
+            println!("  oracle, per query the walk rating the true class highest: {}", pct(c.oracle_best_walk));
+            println!("  oracle, per query right if any walk is: {}", pct(c.oracle_any_walk));
+            println!("  per query the most confident walk (no label, every view seen): {}", pct(c.most_confident_walk));
         }
     }
     Ok(())

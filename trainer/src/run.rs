@@ -278,6 +278,74 @@ pub fn evaluate(
     })
 }
 
+/// What walk choice could give the recognizer of a run, on the same tasks as [`evaluate`]
+/// (support objects walked by the evaluated policy): the accuracy of every fixed walk, and two
+/// oracles that know the label. Mean and 95% interval over tasks each.
+#[derive(Clone, Debug, Serialize)]
+pub struct WalkCeiling {
+    pub tasks: usize,
+    /// The fixed walk always taking the largest move.
+    pub largest_walk: (f64, f64),
+    /// The fixed walk with the best accuracy on these very tasks (chosen in hindsight), and its
+    /// moves `(d_elevation, d_azimuth)`.
+    pub best_fixed_walk: (f64, f64),
+    pub best_fixed_walk_moves: Vec<(i8, i8)>,
+    /// Per query, the walk that gives its true class the highest probability.
+    pub oracle_best_walk: (f64, f64),
+    /// Per query, right if any walk classifies it right.
+    pub oracle_any_walk: (f64, f64),
+    /// Per query, the walk with the most confident prediction: no label, but every view seen.
+    pub most_confident_walk: (f64, f64),
+}
+
+/// [`WalkCeiling`] over `tasks` tasks of `pool` from `seed`.
+#[allow(clippy::too_many_arguments)]
+pub fn evaluate_walks(
+    learner: &Learner,
+    dataset: &ViewGridDataset,
+    pool: &TaskPool,
+    tasks: u64,
+    seed: u64,
+    glimpses: usize,
+    policy: MovePolicy,
+    no_revisit: bool,
+) -> Result<WalkCeiling> {
+    let outcomes = crate::parallel::map_tasks(tasks as usize, |i| {
+        let task = pool.sample(seed, i as u64);
+        learner.walk_outcomes(dataset, &task, glimpses, policy, no_revisit, &mut move_rng(seed, i as u64))
+    })?;
+    let moves = learner.net.moves;
+    let m = moves.len();
+    let walks = outcomes.first().map_or(0, |o| o.correct_per_walk.len());
+    let per_task = |count: &dyn Fn(&crate::learner::WalkOutcomes) -> usize| {
+        mean_ci95(&outcomes.iter().map(|o| count(o) as f64 / o.queries.max(1) as f64).collect::<Vec<_>>())
+    };
+    let largest = moves.index(moves.largest()).expect("largest move is in the set");
+    let steps = glimpses.saturating_sub(1);
+    let largest_walk = (0..steps).fold(0, |w, _| w * m + largest);
+    let best = (0..walks)
+        .max_by_key(|&w| outcomes.iter().map(|o| o.correct_per_walk[w]).sum::<usize>())
+        .unwrap_or(largest_walk);
+    let digits = |w: usize| -> Vec<(i8, i8)> {
+        (0..steps)
+            .rev()
+            .map(|j| {
+                let mv = moves.get((w / m.pow(j as u32)) % m).expect("index from the move set");
+                (mv.d_elevation, mv.d_azimuth)
+            })
+            .collect()
+    };
+    Ok(WalkCeiling {
+        tasks: outcomes.len(),
+        largest_walk: per_task(&|o| o.correct_per_walk.get(largest_walk).copied().unwrap_or(0)),
+        best_fixed_walk: per_task(&|o| o.correct_per_walk.get(best).copied().unwrap_or(0)),
+        best_fixed_walk_moves: digits(best),
+        oracle_best_walk: per_task(&|o| o.best_walk_correct),
+        oracle_any_walk: per_task(&|o| o.any_walk_correct),
+        most_confident_walk: per_task(&|o| o.confident_walk_correct),
+    })
+}
+
 fn write_text(path: &Path, text: &str) -> Result<()> {
     write_atomically(path, text.as_bytes()).with_context(|| format!("{}: cannot write", path.display()))
 }

@@ -346,6 +346,29 @@ fn a_meta_batch_on_two_threads_equals_its_tasks_in_a_row() {
     }
 }
 
+/// Every walk is scored: the largest-move walk classifies exactly the queries that the largest
+/// policy does, and the oracles bound every fixed walk.
+#[test]
+fn walk_outcomes_cover_every_walk_and_bound_the_fixed_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, pool, learner) = tiny_f64_learner(dir.path(), &[]);
+    let m = learner.net.moves.len();
+    let largest = learner.net.moves.index(learner.net.moves.largest()).unwrap();
+    for i in 0..3u64 {
+        let task = pool.sample(7, i);
+        let o = learner.walk_outcomes(&data.dataset, &task, 3, MovePolicy::Largest, true, &mut move_rng(7, i)).unwrap();
+        assert_eq!(o.correct_per_walk.len(), m * m);
+        assert_eq!(o.queries, task.query.len());
+        let (logits, _, _) =
+            learner.forward_task(&data.dataset, &task, 3, MovePolicy::Largest, true, false, &mut move_rng(7, i)).unwrap();
+        let accuracy = metaview_trainer::learner::query_accuracy(&logits, &task).unwrap();
+        assert_eq!(o.correct_per_walk[largest * m + largest], (accuracy * o.queries as f64).round() as usize);
+        let best_fixed = *o.correct_per_walk.iter().max().unwrap();
+        assert!(o.any_walk_correct >= best_fixed && o.any_walk_correct <= o.queries);
+        assert!(o.best_walk_correct <= o.any_walk_correct && o.confident_walk_correct <= o.any_walk_correct);
+    }
+}
+
 /// A short run on real INFOMR meshes (4 small classes per part) beats chance on unseen classes.
 #[test]
 fn short_run_on_real_meshes_beats_chance() {
