@@ -785,7 +785,8 @@ impl Learner {
     /// Every walk's outcome for the queries of `task` (deployment mode): the task's head comes
     /// from the support objects walked by `policy`; each query then takes every one of the
     /// `M^(glimpses - 1)` move sequences (revisits included) from its start view. Walk `w` is the
-    /// sequence whose moves are `w`'s base-`M` digits, first move most significant.
+    /// sequence whose moves are `w`'s base-`M` digits, first move most significant. Deployable
+    /// variant only.
     pub fn walk_outcomes(
         &self,
         dataset: &ViewGridDataset,
@@ -795,6 +796,11 @@ impl Learner {
         no_revisit: bool,
         rng: &mut ChaCha8Rng,
     ) -> Result<WalkOutcomes> {
+        if self.all_parameters.is_some() {
+            candle_core::bail!(
+                "scoring every walk needs the deployable variant (an all-parameter run adapts the network per task)"
+            );
+        }
         let (_, _, head) = self.forward_task(dataset, task, glimpses, policy, no_revisit, false, rng)?;
         let net = &self.net;
         let device = Device::Cpu;

@@ -232,12 +232,14 @@ pub fn evaluate(
     let results = crate::parallel::map_tasks(tasks as usize, |i| {
         let task = pool.sample(seed, i as u64);
         let mut rng = move_rng(seed, i as u64);
-        learner.evaluate_task(dataset, &task, glimpses, policy, no_revisit, &mut rng)
+        // Only the moves leave the task: the rollout's tensors hold the task's whole graph.
+        let (accuracy, rollout) = learner.evaluate_task(dataset, &task, glimpses, policy, no_revisit, &mut rng)?;
+        Ok::<_, candle_core::Error>((accuracy, rollout.moves))
     })?;
     let mut accuracies = Vec::with_capacity(tasks as usize);
-    for (accuracy, rollout) in results {
+    for (accuracy, walks) in results {
         accuracies.push(accuracy);
-        for moves in &rollout.moves {
+        for moves in &walks {
             for (t, &m) in moves.iter().enumerate() {
                 counts[t][m] += 1;
             }
@@ -279,8 +281,8 @@ pub fn evaluate(
 }
 
 /// What walk choice could give the recognizer of a run, on the same tasks as [`evaluate`]
-/// (support objects walked by the evaluated policy): the accuracy of every fixed walk, and two
-/// oracles that know the label. Mean and 95% interval over tasks each.
+/// (support objects walked by the evaluated policy): fixed walks, two oracles that know the label,
+/// and one that has seen every view. Mean and 95% interval over tasks each.
 #[derive(Clone, Debug, Serialize)]
 pub struct WalkCeiling {
     pub tasks: usize,

@@ -359,8 +359,9 @@ fn walk_outcomes_cover_every_walk_and_bound_the_fixed_ones() {
         let o = learner.walk_outcomes(&data.dataset, &task, 3, MovePolicy::Largest, true, &mut move_rng(7, i)).unwrap();
         assert_eq!(o.correct_per_walk.len(), m * m);
         assert_eq!(o.queries, task.query.len());
-        let (logits, _, _) =
-            learner.forward_task(&data.dataset, &task, 3, MovePolicy::Largest, true, false, &mut move_rng(7, i)).unwrap();
+        let (logits, _, _) = learner
+            .forward_task(&data.dataset, &task, 3, MovePolicy::Largest, true, false, &mut move_rng(7, i))
+            .unwrap();
         let accuracy = metaview_trainer::learner::query_accuracy(&logits, &task).unwrap();
         assert_eq!(o.correct_per_walk[largest * m + largest], (accuracy * o.queries as f64).round() as usize);
         let best_fixed = *o.correct_per_walk.iter().max().unwrap();
