@@ -384,6 +384,19 @@ fn conv_backward<T: Element>(x: &[T], dims: (usize, usize, usize, usize), weight
     out
 }
 
+/// Splits a backward kernel's packed output `[d arg1 | d arg2 | d arg3]` into the three
+/// arguments' gradients, each shaped like its argument.
+fn unpack_gradients(all: &Tensor, args: [&Tensor; 3]) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    let mut start = 0;
+    let mut next = |arg: &Tensor| -> Result<Option<Tensor>> {
+        let n = arg.elem_count();
+        let grad = all.narrow(0, start, n)?.reshape(arg.shape())?;
+        start += n;
+        Ok(Some(grad))
+    };
+    Ok((next(args[0])?, next(args[1])?, next(args[2])?))
+}
+
 /// The body of a three-argument kernel's `cpu_fwd` for F32 and F64 alike: binds the three
 /// contiguous argument slices to `$a`, `$b`, `$c` and wraps `$body` (a `Vec` of the same
 /// element type) with `$shape`.
@@ -431,12 +444,8 @@ impl CustomOp3 for Conv3x3 {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (total, wn, o) = (x.elem_count(), weight.elem_count(), bias.elem_count());
         let all = x.apply_op3_no_bwd(weight, &grad.contiguous()?, &Conv3x3Backward)?;
-        let dx = all.narrow(0, 0, total)?.reshape(x.shape())?;
-        let dweight = all.narrow(0, total, wn)?.reshape(weight.shape())?;
-        let dbias = all.narrow(0, total + wn, o)?.reshape(bias.shape())?;
-        Ok((Some(dx), Some(dweight), Some(dbias)))
+        unpack_gradients(&all, [x, weight, bias])
     }
 }
 
@@ -614,13 +623,9 @@ impl CustomOp3 for ConvBlockTrain {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (total, nc, nb) = (x.elem_count(), conv_params.elem_count(), bn_params.elem_count());
         let backward = ConvBlockTrainBackward { eps: self.eps, saved: self.saved.clone() };
         let all = x.apply_op3_no_bwd(&conv_params.detach(), &grad.contiguous()?, &backward)?;
-        let dx = all.narrow(0, 0, total)?.reshape(x.shape())?;
-        let dconv = all.narrow(0, total, nc)?;
-        let dbn = all.narrow(0, total + nc, nb)?;
-        Ok((Some(dx), Some(dconv), Some(dbn)))
+        unpack_gradients(&all, [x, conv_params, bn_params])
     }
 }
 
