@@ -8,7 +8,7 @@ use metaview_trainer::config::{Objective, TrainConfig};
 use metaview_trainer::episode::{TaskMode, TaskShape};
 use metaview_trainer::learner::{HeadRule, Variant};
 use metaview_trainer::model::MovePolicy;
-use metaview_trainer::run::{self, deploy_policy, evaluate, TaskData, TrainedRun};
+use metaview_trainer::run::{self, deploy_policy, evaluate, EvalTasks, TaskData, TrainedRun};
 
 /// candle allocates a fresh buffer for every op: glibc's allocator returns the large ones to the
 /// system each time, paying page faults on every reuse; mimalloc keeps them.
@@ -257,11 +257,17 @@ fn eval(args: EvalArgs) -> Result<()> {
     // The many-shot baseline's fine-tuning is tuned on meta-validation tasks of the same shape.
     let fine_tuning = if run_config.optim.objective == Objective::ManyShot {
         let val_pool = data.pool(SplitPart::MetaVal, shape)?;
-        let seed = run::validation_seed(run_config.optim.seed);
         let tasks = run_config.optim.validation_tasks;
-        let no_revisit = run_config.optim.no_revisit;
-        let scores =
-            run::tune_fine_tuning(&learner, &data.dataset, &val_pool, tasks, seed, glimpses, policy, no_revisit)?;
+        let on_validation = EvalTasks {
+            dataset: &data.dataset,
+            pool: &val_pool,
+            tasks,
+            seed: run::validation_seed(run_config.optim.seed),
+            glimpses,
+            policy,
+            no_revisit: run_config.optim.no_revisit,
+        };
+        let scores = run::tune_fine_tuning(&learner, &on_validation)?;
         let best = scores[0];
         eprintln!(
             "fine-tuning: {} iterations at rate {} ({:.2} % on {tasks} meta-validation tasks)",
@@ -275,17 +281,19 @@ fn eval(args: EvalArgs) -> Result<()> {
         None
     };
     let no_revisit = run_config.optim.no_revisit;
-    let run_policy =
-        |policy| evaluate(&learner, &data.dataset, &pool, args.tasks, args.seed, glimpses, policy, no_revisit);
-    let e = run_policy(policy)?;
-    let versus = args.versus.map(|other| run_policy(other).map(|o| (other, o))).transpose()?;
+    let on = |policy| EvalTasks {
+        dataset: &data.dataset,
+        pool: &pool,
+        tasks: args.tasks,
+        seed: args.seed,
+        glimpses,
+        policy,
+        no_revisit,
+    };
+    let e = evaluate(&learner, &on(policy))?;
+    let versus = args.versus.map(|other| evaluate(&learner, &on(other)).map(|o| (other, o))).transpose()?;
     let difference = versus.as_ref().and_then(|(_, o)| e.paired_difference(o));
-    let ceiling = args
-        .walk_ceiling
-        .then(|| {
-            run::evaluate_walks(&learner, &data.dataset, &pool, args.tasks, args.seed, glimpses, policy, no_revisit)
-        })
-        .transpose()?;
+    let ceiling = args.walk_ceiling.then(|| run::evaluate_walks(&learner, &on(policy))).transpose()?;
     if args.json {
         let mut out = serde_json::json!({
             "run": args.run.checkpoint, "dataset": config.data.dataset, "part": args.run.part.key(),

@@ -16,6 +16,7 @@ use metaview_runtime::atomic::write_atomically;
 use metaview_runtime::dataset::ViewGridDataset;
 use metaview_runtime::split::{ClassSplit, InstanceSplit, SplitPart};
 use metaview_runtime::MoveSet;
+use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{Objective, TrainConfig};
@@ -216,27 +217,40 @@ impl Evaluation {
     }
 }
 
-/// Accuracy over tasks `0..tasks` of `pool`'s stream `seed`, deployment mode.
-pub fn evaluate(
-    learner: &Learner,
-    dataset: &ViewGridDataset,
-    pool: &TaskPool,
-    tasks: u64,
-    seed: u64,
-    glimpses: usize,
-    policy: MovePolicy,
-    no_revisit: bool,
-) -> Result<Evaluation> {
-    let steps = glimpses.saturating_sub(1);
+/// The tasks an evaluation runs: tasks `0 .. tasks` of `pool`'s stream from `seed` (the same
+/// seed gives every method the same tasks), each object looked at for `glimpses` glimpses with
+/// moves by `policy` (`no_revisit`: no move back to a seen view while an unseen one is reachable).
+#[derive(Clone, Copy)]
+pub struct EvalTasks<'a> {
+    pub dataset: &'a ViewGridDataset,
+    pub pool: &'a TaskPool,
+    pub tasks: u64,
+    pub seed: u64,
+    pub glimpses: usize,
+    pub policy: MovePolicy,
+    pub no_revisit: bool,
+}
+
+impl EvalTasks<'_> {
+    /// `f(i, task i, its move stream)` for every task, on the task threads, in task order.
+    fn map<T: Send>(&self, f: impl Fn(&Episode, &mut ChaCha8Rng) -> Result<T> + Sync) -> Result<Vec<T>> {
+        crate::parallel::map_tasks(self.tasks as usize, |i| {
+            f(&self.pool.sample(self.seed, i as u64), &mut move_rng(self.seed, i as u64))
+        })
+    }
+}
+
+/// Accuracy over the tasks of `on`, deployment mode.
+pub fn evaluate(learner: &Learner, on: &EvalTasks) -> Result<Evaluation> {
+    let steps = on.glimpses.saturating_sub(1);
     let mut counts = vec![vec![0usize; learner.net.moves.len()]; steps];
-    let results = crate::parallel::map_tasks(tasks as usize, |i| {
-        let task = pool.sample(seed, i as u64);
-        let mut rng = move_rng(seed, i as u64);
+    let results = on.map(|task, rng| {
         // Only the moves leave the task: the rollout's tensors hold the task's whole graph.
-        let (accuracy, rollout) = learner.evaluate_task(dataset, &task, glimpses, policy, no_revisit, &mut rng)?;
-        Ok::<_, candle_core::Error>((accuracy, rollout.moves))
+        let (accuracy, rollout) =
+            learner.evaluate_task(on.dataset, task, on.glimpses, on.policy, on.no_revisit, rng)?;
+        Ok((accuracy, rollout.moves))
     })?;
-    let mut accuracies = Vec::with_capacity(tasks as usize);
+    let mut accuracies = Vec::with_capacity(on.tasks as usize);
     for (accuracy, walks) in results {
         accuracies.push(accuracy);
         for moves in &walks {
@@ -270,7 +284,7 @@ pub fn evaluate(
         })
         .collect();
     Ok(Evaluation {
-        tasks: tasks as usize,
+        tasks: on.tasks as usize,
         accuracy,
         ci95,
         distinct_moves_per_step,
@@ -300,22 +314,10 @@ pub struct WalkCeiling {
     pub most_confident_walk: (f64, f64),
 }
 
-/// [`WalkCeiling`] over `tasks` tasks of `pool` from `seed`.
-#[allow(clippy::too_many_arguments)]
-pub fn evaluate_walks(
-    learner: &Learner,
-    dataset: &ViewGridDataset,
-    pool: &TaskPool,
-    tasks: u64,
-    seed: u64,
-    glimpses: usize,
-    policy: MovePolicy,
-    no_revisit: bool,
-) -> Result<WalkCeiling> {
-    let outcomes = crate::parallel::map_tasks(tasks as usize, |i| {
-        let task = pool.sample(seed, i as u64);
-        learner.walk_outcomes(dataset, &task, glimpses, policy, no_revisit, &mut move_rng(seed, i as u64))
-    })?;
+/// [`WalkCeiling`] over the tasks of `on`.
+pub fn evaluate_walks(learner: &Learner, on: &EvalTasks) -> Result<WalkCeiling> {
+    let outcomes =
+        on.map(|task, rng| Ok(learner.walk_outcomes(on.dataset, task, on.glimpses, on.policy, on.no_revisit, rng)?))?;
     let moves = learner.net.moves;
     let m = moves.len();
     let walks = outcomes.first().map_or(0, |o| o.correct_per_walk.len());
@@ -323,7 +325,7 @@ pub fn evaluate_walks(
         mean_ci95(&outcomes.iter().map(|o| count(o) as f64 / o.queries.max(1) as f64).collect::<Vec<_>>())
     };
     let largest = moves.index(moves.largest()).expect("largest move is in the set");
-    let steps = glimpses.saturating_sub(1);
+    let steps = on.glimpses.saturating_sub(1);
     let largest_walk = (0..steps).fold(0, |w, _| w * m + largest);
     let best = (0..walks)
         .max_by_key(|&w| outcomes.iter().map(|o| o.correct_per_walk[w]).sum::<usize>())
@@ -512,17 +514,16 @@ fn train(dir: &Path, config: &TrainConfig, progress: bool) -> Result<RunState> {
         bar.set_message(format!("loss {:.3} acc {:.3}", interval.0.loss / n, interval.0.accuracy / n));
         let crossed = state.tasks_done / o.validate_every > before / o.validate_every;
         if crossed || state.tasks_done == o.tasks {
-            let val_seed = validation_seed(o.seed);
-            let eval = evaluate(
-                &learner,
-                &data.dataset,
-                &val_pool,
-                o.validation_tasks,
-                val_seed,
-                config.model.glimpses,
-                deploy_policy(o.policy),
-                o.no_revisit,
-            )?;
+            let on = EvalTasks {
+                dataset: &data.dataset,
+                pool: &val_pool,
+                tasks: o.validation_tasks,
+                seed: validation_seed(o.seed),
+                glimpses: config.model.glimpses,
+                policy: deploy_policy(o.policy),
+                no_revisit: o.no_revisit,
+            };
+            let eval = evaluate(&learner, &on)?;
             let s = interval.0;
             let row = MetricsRow {
                 tasks: state.tasks_done,
@@ -581,37 +582,33 @@ pub struct FineTuningScore {
 }
 
 /// Tunes the many-shot baseline's fine-tuning (iterations and rate, [`FINE_TUNING_GRID`]) on
-/// tasks `0..tasks` of `pool` (meta-validation) with stream `seed`: every task is looked at
-/// once (deployment mode, moves by `policy`) and every setting fits its head to the same support
-/// embeddings. Returns the scores, best first.
-#[allow(clippy::too_many_arguments)]
-pub fn tune_fine_tuning(
-    learner: &Learner,
-    dataset: &ViewGridDataset,
-    pool: &TaskPool,
-    tasks: u64,
-    seed: u64,
-    glimpses: usize,
-    policy: MovePolicy,
-    no_revisit: bool,
-) -> Result<Vec<FineTuningScore>> {
+/// the tasks of `on` (meta-validation): every task is looked at once (deployment mode) and every
+/// setting fits its head to the same support embeddings. Returns the scores, best first.
+pub fn tune_fine_tuning(learner: &Learner, on: &EvalTasks) -> Result<Vec<FineTuningScore>> {
     let (iteration_grid, rate_grid) = FINE_TUNING_GRID;
     let settings: Vec<(usize, f64)> =
         iteration_grid.iter().flat_map(|&i| rate_grid.iter().map(move |&r| (i, r))).collect();
-    let mut totals = vec![0.0; settings.len()];
-    for i in 0..tasks {
-        let task = pool.sample(seed, i);
-        let rollout =
-            learner.look_at_task(dataset, &task, glimpses, policy, no_revisit, false, &mut move_rng(seed, i))?;
+    let per_task = on.map(|task, rng| {
+        let rollout = learner.look_at_task(on.dataset, task, on.glimpses, on.policy, on.no_revisit, false, rng)?;
         let ns = task.support.len();
         let support = rollout.embedding.narrow(0, 0, ns)?;
         let query = rollout.embedding.narrow(0, ns, task.query.len())?;
         let labels: Vec<usize> = task.support.iter().map(|i| i.label).collect();
-        for (total, &(iterations, rate)) in totals.iter_mut().zip(&settings) {
-            let head = crate::head::fine_tuned_head(&support, &labels, task.way, iterations, rate)?;
-            *total += crate::learner::query_accuracy(&head.logits(&query)?, &task)?;
+        settings
+            .iter()
+            .map(|&(iterations, rate)| {
+                let head = crate::head::fine_tuned_head(&support, &labels, task.way, iterations, rate)?;
+                Ok(crate::learner::query_accuracy(&head.logits(&query)?, task)?)
+            })
+            .collect::<Result<Vec<f64>>>()
+    })?;
+    let mut totals = vec![0.0; settings.len()];
+    for accuracies in &per_task {
+        for (total, accuracy) in totals.iter_mut().zip(accuracies) {
+            *total += accuracy;
         }
     }
+    let tasks = on.tasks;
     let mut scores: Vec<FineTuningScore> = settings
         .iter()
         .zip(totals)

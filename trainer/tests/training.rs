@@ -400,7 +400,16 @@ fn short_run_on_real_meshes_beats_chance() {
     let trained = run::TrainedRun::load(&run_dir, &opened).unwrap();
     let data = TaskData::open(&config).unwrap();
     let pool = data.pool(SplitPart::MetaTest, config.data.task).unwrap();
-    let e = evaluate(&trained.learner, &data.dataset, &pool, 100, 7, 3, MovePolicy::Greedy, true).unwrap();
+    let on = run::EvalTasks {
+        dataset: &data.dataset,
+        pool: &pool,
+        tasks: 100,
+        seed: 7,
+        glimpses: 3,
+        policy: MovePolicy::Greedy,
+        no_revisit: true,
+    };
+    let e = evaluate(&trained.learner, &on).unwrap();
     let chance = 1.0 / 3.0;
     assert!(e.accuracy - e.ci95 > chance, "3-way accuracy {} +- {} does not beat chance", e.accuracy, e.ci95);
 }
@@ -450,8 +459,16 @@ fn many_shot_baseline_trains_a_classifier_and_fine_tunes_a_fresh_head() {
     assert_eq!(trained.learner.head_rule, metaview_trainer::learner::HeadRule::FineTuned { iterations: 50, rate: 0.1 });
     let data = TaskData::open(&config).unwrap();
     let pool = data.pool(SplitPart::MetaVal, config.data.task).unwrap();
-    let scores =
-        run::tune_fine_tuning(&trained.learner, &data.dataset, &pool, 6, 1, 3, MovePolicy::Greedy, true).unwrap();
+    let on = run::EvalTasks {
+        dataset: &data.dataset,
+        pool: &pool,
+        tasks: 6,
+        seed: 1,
+        glimpses: 3,
+        policy: MovePolicy::Greedy,
+        no_revisit: true,
+    };
+    let scores = run::tune_fine_tuning(&trained.learner, &on).unwrap();
     assert_eq!(scores.len(), 16);
     assert!(scores.windows(2).all(|w| w[0].accuracy >= w[1].accuracy), "best first");
     assert!(scores.iter().all(|s| (0.0..=1.0).contains(&s.accuracy)));
