@@ -229,9 +229,16 @@ fn runtime_accuracy_equals_the_trainers_on_the_same_tasks() {
     let pool: TaskPool = data.pool(SplitPart::MetaTest, config.data.task).unwrap();
     let (tasks, seed) = (200, 11);
     let glimpses = config.model.glimpses;
-    let reference =
-        trainer_evaluate(&trained.learner, &data.dataset, &pool, tasks, seed, glimpses, MovePolicy::Greedy, true)
-            .unwrap();
+    let on = run::EvalTasks {
+        dataset: &data.dataset,
+        pool: &pool,
+        tasks,
+        seed,
+        glimpses,
+        policy: MovePolicy::Greedy,
+        no_revisit: true,
+    };
+    let reference = trainer_evaluate(&trained.learner, &on).unwrap();
     let bundle = ModelBundle::load(&f.model).unwrap();
     let mut engine = TractEngine::new(&bundle).unwrap();
     let dataset = Arc::new(ViewGridDataset::open(&f.dataset).unwrap());
