@@ -368,6 +368,12 @@ impl TaskStats {
 pub struct WalkOutcomes {
     /// Per walk, the queries it classifies right.
     pub correct_per_walk: Vec<usize>,
+    /// `[elevation][walk]`: [`Self::correct_per_walk`] split by the query's start elevation
+    /// (grid index), so a rule that knows the camera's elevation can be scored.
+    pub correct_per_start_elevation_walk: Vec<Vec<usize>>,
+    /// `[half][walk]`: [`Self::correct_per_walk`] split into the even (0) and odd (1) queries,
+    /// so a walk chosen on one half of a task's queries can be scored on the other.
+    pub correct_per_query_half_walk: [Vec<usize>; 2],
     /// Queries classified right by the walk that gives their true class the highest
     /// probability (an oracle: it knows the label).
     pub best_walk_correct: usize,
@@ -376,6 +382,9 @@ pub struct WalkOutcomes {
     /// Queries classified right by the walk whose prediction is the most confident (highest
     /// top probability): a label-free oracle that has seen every view.
     pub confident_walk_correct: usize,
+    /// Queries whose true class is the one most walks predict (a vote over every walk, ties to
+    /// the lower class): no label, every view seen, and not one walk but all of them.
+    pub majority_vote_correct: usize,
     pub queries: usize,
 }
 
@@ -833,9 +842,12 @@ impl Learner {
             candle_nn::ops::log_softmax(&head.logits(&state)?, D::Minus1)?.to_dtype(DType::F32)?.to_vec2::<f32>()?;
         let mut outcomes = WalkOutcomes {
             correct_per_walk: vec![0; walks],
+            correct_per_start_elevation_walk: vec![vec![0; walks]; grid.elevation_count()],
+            correct_per_query_half_walk: [vec![0; walks], vec![0; walks]],
             best_walk_correct: 0,
             any_walk_correct: 0,
             confident_walk_correct: 0,
+            majority_vote_correct: 0,
             queries: q,
         };
         for (i, item) in task.query.iter().enumerate() {
@@ -844,12 +856,25 @@ impl Learner {
             for (count, &r) in outcomes.correct_per_walk.iter_mut().zip(&right) {
                 *count += r as usize;
             }
+            let by_elevation = &mut outcomes.correct_per_start_elevation_walk[item.start.elevation as usize];
+            for (count, &r) in by_elevation.iter_mut().zip(&right) {
+                *count += r as usize;
+            }
+            for (count, &r) in outcomes.correct_per_query_half_walk[i % 2].iter_mut().zip(&right) {
+                *count += r as usize;
+            }
             let best = (0..walks).max_by(|&a, &b| rows[a][item.label].total_cmp(&rows[b][item.label]));
             outcomes.best_walk_correct += best.is_some_and(|w| right[w]) as usize;
             outcomes.any_walk_correct += right.iter().any(|&r| r) as usize;
             let top = |row: &Vec<f32>| row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
             let confident = (0..walks).max_by(|&a, &b| top(&rows[a]).total_cmp(&top(&rows[b])));
             outcomes.confident_walk_correct += confident.is_some_and(|w| right[w]) as usize;
+            let mut votes = vec![0usize; rows.first().map_or(0, Vec::len)];
+            for row in rows {
+                votes[argmax(row)] += 1;
+            }
+            let elected = votes.iter().enumerate().max_by(|a, b| a.1.cmp(b.1).then(b.0.cmp(&a.0))).map(|(c, _)| c);
+            outcomes.majority_vote_correct += (elected == Some(item.label)) as usize;
         }
         Ok(outcomes)
     }

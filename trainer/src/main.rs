@@ -338,6 +338,24 @@ fn eval(args: EvalArgs) -> Result<()> {
             println!("  oracle, per query the walk rating the true class highest: {}", pct(c.oracle_best_walk));
             println!("  oracle, per query right if any walk is: {}", pct(c.oracle_any_walk));
             println!("  per query the most confident walk (no label, every view seen): {}", pct(c.most_confident_walk));
+            println!("  per query the class most walks predict (no label, every view seen): {}", pct(c.majority_vote));
+            println!(
+                "  best fixed walk chosen on the other half of the tasks: {}",
+                pct(c.best_fixed_walk_cross_fitted)
+            );
+            println!(
+                "  best walk per start elevation in hindsight {:?}: {}",
+                c.best_walk_per_start_elevation_moves,
+                pct(c.best_walk_per_start_elevation)
+            );
+            println!(
+                "  best walk per start elevation chosen on the other half: {}",
+                pct(c.best_walk_per_start_elevation_cross_fitted)
+            );
+            println!(
+                "  per task the walk best on the other half of its queries: {}",
+                pct(c.best_walk_per_task_cross_fitted)
+            );
         }
     }
     Ok(())

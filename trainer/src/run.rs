@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::{Objective, TrainConfig};
 use crate::episode::{mean_ci95, move_rng};
 use crate::episode::{Episode, TaskItem, TaskMode, TaskPool, TaskShape};
-use crate::learner::{load_checkpoint, save_checkpoint, Adam, HeadRule, Learner, TaskStats, Variant};
+use crate::learner::{load_checkpoint, save_checkpoint, Adam, HeadRule, Learner, TaskStats, Variant, WalkOutcomes};
 use crate::model::MovePolicy;
 
 /// Seed offset of the validation task stream (disjoint from training's).
@@ -312,6 +312,22 @@ pub struct WalkCeiling {
     pub oracle_any_walk: (f64, f64),
     /// Per query, the walk with the most confident prediction: no label, but every view seen.
     pub most_confident_walk: (f64, f64),
+    /// Per query, the class most walks predict: no label, every view seen, all walks pooled.
+    pub majority_vote: (f64, f64),
+    /// The best fixed walk chosen on the other half of the tasks (even and odd tasks choose for
+    /// each other): the hindsight choice without its selection bias.
+    pub best_fixed_walk_cross_fitted: (f64, f64),
+    /// Per start elevation the walk with the best accuracy on these tasks (in hindsight), and
+    /// those walks, lowest elevation first: what a label-free rule that knows only the camera's
+    /// elevation could give.
+    pub best_walk_per_start_elevation: (f64, f64),
+    pub best_walk_per_start_elevation_moves: Vec<Vec<(i8, i8)>>,
+    /// The same, each half of the tasks scored with the walks chosen on the other half.
+    pub best_walk_per_start_elevation_cross_fitted: (f64, f64),
+    /// Per task, each half of its queries walked by the walk that is right most often on the
+    /// other half (ties to the walk right most often on the other half of the tasks): what
+    /// choosing a walk per task from labelled objects of its classes could give.
+    pub best_walk_per_task_cross_fitted: (f64, f64),
 }
 
 /// [`WalkCeiling`] over the tasks of `on`.
@@ -321,15 +337,45 @@ pub fn evaluate_walks(learner: &Learner, on: &EvalTasks) -> Result<WalkCeiling> 
     let moves = learner.net.moves;
     let m = moves.len();
     let walks = outcomes.first().map_or(0, |o| o.correct_per_walk.len());
-    let per_task = |count: &dyn Fn(&crate::learner::WalkOutcomes) -> usize| {
-        mean_ci95(&outcomes.iter().map(|o| count(o) as f64 / o.queries.max(1) as f64).collect::<Vec<_>>())
+    let per_task = |count: &dyn Fn(usize, &WalkOutcomes) -> usize| {
+        mean_ci95(
+            &outcomes.iter().enumerate().map(|(i, o)| count(i, o) as f64 / o.queries.max(1) as f64).collect::<Vec<_>>(),
+        )
     };
     let largest = moves.index(moves.largest()).expect("largest move is in the set");
     let steps = on.glimpses.saturating_sub(1);
     let largest_walk = (0..steps).fold(0, |w, _| w * m + largest);
-    let best = (0..walks)
-        .max_by_key(|&w| outcomes.iter().map(|o| o.correct_per_walk[w]).sum::<usize>())
-        .unwrap_or(largest_walk);
+    // The walk right most often over the tasks `choosing` admits, by the tally `correct` of each.
+    let best_walk = |correct: &dyn Fn(&WalkOutcomes) -> &[usize], choosing: &dyn Fn(usize) -> bool| {
+        (0..walks)
+            .max_by_key(|&w| {
+                outcomes.iter().enumerate().filter(|(i, _)| choosing(*i)).map(|(_, o)| correct(o)[w]).sum::<usize>()
+            })
+            .unwrap_or(largest_walk)
+    };
+    let every_task = |_: usize| true;
+    let half = |h: usize| move |i: usize| i % 2 == h;
+    let best = best_walk(&|o| &o.correct_per_walk, &every_task);
+    let best_by_half = [best_walk(&|o| &o.correct_per_walk, &half(0)), best_walk(&|o| &o.correct_per_walk, &half(1))];
+    let elevations = outcomes.first().map_or(0, |o| o.correct_per_start_elevation_walk.len());
+    let per_elevation = |choosing: &dyn Fn(usize) -> bool| -> Vec<usize> {
+        (0..elevations).map(|e| best_walk(&|o| &o.correct_per_start_elevation_walk[e], choosing)).collect()
+    };
+    let by_elevation = per_elevation(&every_task);
+    let by_elevation_by_half = [per_elevation(&half(0)), per_elevation(&half(1))];
+    // Task i scored with the per-elevation walks `chosen_for_half[i % 2]`.
+    let scored_by = |chosen_for_half: [&Vec<usize>; 2]| {
+        let accuracies: Vec<f64> = outcomes
+            .iter()
+            .enumerate()
+            .map(|(i, o)| {
+                let walk_of = chosen_for_half[i % 2];
+                let right: usize = o.correct_per_start_elevation_walk.iter().zip(walk_of).map(|(c, &w)| c[w]).sum();
+                right as f64 / o.queries.max(1) as f64
+            })
+            .collect();
+        mean_ci95(&accuracies)
+    };
     let digits = |w: usize| -> Vec<(i8, i8)> {
         (0..steps)
             .rev()
@@ -339,14 +385,35 @@ pub fn evaluate_walks(learner: &Learner, on: &EvalTasks) -> Result<WalkCeiling> 
             })
             .collect()
     };
+    let population_counts: [Vec<usize>; 2] = [0, 1].map(|h| {
+        (0..walks)
+            .map(|w| outcomes.iter().enumerate().filter(|(i, _)| i % 2 == h).map(|(_, o)| o.correct_per_walk[w]).sum())
+            .collect()
+    });
+    let per_task_choice = |i: usize, o: &WalkOutcomes| -> usize {
+        let prior = &population_counts[1 - i % 2];
+        (0..2)
+            .map(|h| {
+                let chooser = &o.correct_per_query_half_walk[1 - h];
+                let chosen = (0..walks).max_by_key(|&w| (chooser[w], prior[w])).unwrap_or(largest_walk);
+                o.correct_per_query_half_walk[h][chosen]
+            })
+            .sum()
+    };
     Ok(WalkCeiling {
         tasks: outcomes.len(),
-        largest_walk: per_task(&|o| o.correct_per_walk.get(largest_walk).copied().unwrap_or(0)),
-        best_fixed_walk: per_task(&|o| o.correct_per_walk.get(best).copied().unwrap_or(0)),
+        largest_walk: per_task(&|_, o| o.correct_per_walk.get(largest_walk).copied().unwrap_or(0)),
+        best_fixed_walk: per_task(&|_, o| o.correct_per_walk.get(best).copied().unwrap_or(0)),
         best_fixed_walk_moves: digits(best),
-        oracle_best_walk: per_task(&|o| o.best_walk_correct),
-        oracle_any_walk: per_task(&|o| o.any_walk_correct),
-        most_confident_walk: per_task(&|o| o.confident_walk_correct),
+        oracle_best_walk: per_task(&|_, o| o.best_walk_correct),
+        oracle_any_walk: per_task(&|_, o| o.any_walk_correct),
+        most_confident_walk: per_task(&|_, o| o.confident_walk_correct),
+        majority_vote: per_task(&|_, o| o.majority_vote_correct),
+        best_fixed_walk_cross_fitted: per_task(&|i, o| o.correct_per_walk[best_by_half[1 - i % 2]]),
+        best_walk_per_start_elevation: scored_by([&by_elevation, &by_elevation]),
+        best_walk_per_start_elevation_moves: by_elevation.iter().map(|&w| digits(w)).collect(),
+        best_walk_per_start_elevation_cross_fitted: scored_by([&by_elevation_by_half[1], &by_elevation_by_half[0]]),
+        best_walk_per_task_cross_fitted: per_task(&per_task_choice),
     })
 }
 

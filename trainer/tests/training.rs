@@ -11,7 +11,7 @@ use metaview_trainer::episode::move_rng;
 use metaview_trainer::learner::Learner;
 use metaview_trainer::learner::{best_moves, LookaheadFit, LookaheadHorizon, LossWeights};
 use metaview_trainer::model::MovePolicy;
-use metaview_trainer::run::{self, evaluate, TaskData};
+use metaview_trainer::run::{self, evaluate, EvalTasks, TaskData};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -367,7 +367,32 @@ fn walk_outcomes_cover_every_walk_and_bound_the_fixed_ones() {
         let best_fixed = *o.correct_per_walk.iter().max().unwrap();
         assert!(o.any_walk_correct >= best_fixed && o.any_walk_correct <= o.queries);
         assert!(o.best_walk_correct <= o.any_walk_correct && o.confident_walk_correct <= o.any_walk_correct);
+        assert!(o.majority_vote_correct <= o.any_walk_correct);
+        for (w, &correct) in o.correct_per_walk.iter().enumerate() {
+            let by_elevation: usize = o.correct_per_start_elevation_walk.iter().map(|c| c[w]).sum();
+            assert_eq!(by_elevation, correct, "walk {w}: the start-elevation tallies add up to the walk's");
+            let by_half = o.correct_per_query_half_walk[0][w] + o.correct_per_query_half_walk[1][w];
+            assert_eq!(by_half, correct, "walk {w}: the query halves add up to the walk's");
+        }
     }
+    let on = EvalTasks {
+        dataset: &data.dataset,
+        pool: &pool,
+        tasks: 6,
+        seed: 7,
+        glimpses: 3,
+        policy: MovePolicy::Largest,
+        no_revisit: true,
+    };
+    let c = run::evaluate_walks(&learner, &on).unwrap();
+    assert_eq!(c.tasks, 6);
+    assert_eq!(c.best_walk_per_start_elevation_moves.len(), learner.net.grid.elevation_count());
+    let hindsight = [c.largest_walk.0, c.best_fixed_walk.0, c.best_walk_per_start_elevation.0];
+    assert!(hindsight.windows(2).all(|w| w[0] <= w[1] + 1e-12), "each rule chooses among more walks: {hindsight:?}");
+    assert!(c.best_fixed_walk_cross_fitted.0 <= c.best_fixed_walk.0 + 1e-12);
+    assert!(c.best_walk_per_start_elevation_cross_fitted.0 <= c.best_walk_per_start_elevation.0 + 1e-12);
+    assert!(c.best_walk_per_start_elevation.0 <= c.oracle_any_walk.0 + 1e-12);
+    assert!(c.best_walk_per_task_cross_fitted.0 <= c.oracle_any_walk.0 + 1e-12);
 }
 
 /// A short run on real INFOMR meshes (4 small classes per part) beats chance on unseen classes.
