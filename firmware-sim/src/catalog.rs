@@ -9,6 +9,7 @@ use metaview_runtime::GridSpec;
 use rayon::prelude::*;
 
 use crate::mesh::{load_mesh, Alignment, Mesh, MeshError, MESH_EXTENSIONS};
+use crate::occluder::OccluderLayout;
 use crate::procedural::{procedural_object, PROCEDURAL_CLASSES};
 use crate::render::{render, Camera, RenderOptions};
 
@@ -152,13 +153,15 @@ pub fn render_grid(mesh: &Mesh, grid: &GridSpec, options: &RenderOptions) -> Vec
 }
 
 /// Settings of a bulk render.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Debug)]
 pub struct BulkRender {
     pub grid: GridSpec,
     pub options: RenderOptions,
     pub alignment: Alignment,
     /// Skip meshes that fail to load instead of stopping at the first.
     pub skip_invalid: bool,
+    /// A board beside each object (entry index = the layout's object index), or none.
+    pub occluder: Option<OccluderLayout>,
 }
 
 /// The result of [`render_catalog`]: the dataset and the meshes that were skipped.
@@ -179,7 +182,8 @@ pub fn render_catalog(
     let results: Vec<Option<Result<Vec<u8>, MeshError>>> = catalog
         .entries
         .par_iter()
-        .map(|entry| {
+        .enumerate()
+        .map(|(index, entry)| {
             if failed.load(Ordering::Relaxed) {
                 return None;
             }
@@ -190,7 +194,15 @@ pub fn render_catalog(
                     line: None,
                     problem: e.to_string(),
                 })?;
-                Ok(render_grid(&mesh, &settings.grid, &settings.options))
+                let scene = match &settings.occluder {
+                    Some(layout) => layout.place(&mesh, index).map_err(|e| MeshError {
+                        path: path(),
+                        line: None,
+                        problem: e.to_string(),
+                    })?,
+                    None => mesh,
+                };
+                Ok(render_grid(&scene, &settings.grid, &settings.options))
             });
             if result.is_err() && !settings.skip_invalid {
                 failed.store(true, Ordering::Relaxed);
@@ -245,5 +257,60 @@ pub fn render_catalog(
             o.size, o.supersample, o.camera_distance, o.margin, o.ambient, settings.alignment
         ),
     );
+    if let Some(layout) = &settings.occluder {
+        let b = layout.board;
+        dataset.provenance(
+            "occluder",
+            format!(
+                "a board per object facing it from a direction uniform on the sphere (seed {}, stream = catalog index): distance {} width {} height {} thickness {}",
+                layout.seed, b.distance, b.width, b.height, b.thickness
+            ),
+        );
+    }
     Ok(Rendered { dataset, skipped })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::occluder::{Occluder, OccluderLayout};
+    use metaview_runtime::dataset::ViewGridDataset;
+
+    fn render_to(dir: &Path, name: &str, occluder: Option<OccluderLayout>) -> ViewGridDataset {
+        let grid = GridSpec::PAPER;
+        let options = RenderOptions { size: 16, supersample: 1, ..Default::default() };
+        let settings = BulkRender { grid, options, alignment: Alignment::None, skip_invalid: false, occluder };
+        let path = dir.join(name);
+        render_catalog(&Catalog::procedural(2), &settings, &|| {}).unwrap().dataset.write(&path).unwrap();
+        ViewGridDataset::open(&path).unwrap()
+    }
+
+    #[test]
+    fn an_occluded_render_is_reproducible_recorded_and_hides_some_views_of_every_object() {
+        let dir = tempfile::tempdir().unwrap();
+        let options = RenderOptions { size: 16, supersample: 1, ..Default::default() };
+        let layout = || Some(OccluderLayout::for_grid(Occluder::default(), 3, &GridSpec::PAPER, &options).unwrap());
+        let plain = render_to(dir.path(), "plain.safetensors", None);
+        let occluded = render_to(dir.path(), "board.safetensors", layout());
+        let again = render_to(dir.path(), "again.safetensors", layout());
+        assert!(occluded.provenance().get("occluder").is_some_and(|p| p.contains("seed 3")));
+        assert!(plain.provenance().get("occluder").is_none());
+        let views = GridSpec::PAPER.view_count();
+        let side = 16 * 16;
+        for object in 0..plain.len() {
+            assert_eq!(occluded.object_views(object), again.object_views(object), "object {object} reproduces");
+            let (with, without) = (occluded.object_views(object), plain.object_views(object));
+            // The board shows behind the object in many views; a view is hidden when it covers
+            // nearly all of the object (under a tenth of the object's pixels kept).
+            let hidden = (0..views)
+                .filter(|&v| {
+                    let (w, p) = (&with[v * side..(v + 1) * side], &without[v * side..(v + 1) * side]);
+                    let object_pixels = p.iter().filter(|&&x| x > 0).count();
+                    let kept = w.iter().zip(p).filter(|(&a, &b)| b > 0 && a == b).count();
+                    kept * 10 < object_pixels
+                })
+                .count();
+            assert!((1..=views / 2).contains(&hidden), "object {object}: {hidden} of {views} views hidden");
+        }
+    }
 }

@@ -14,6 +14,7 @@ use metaview_runtime::GridSpec;
 
 use crate::catalog::{render_catalog, BulkRender, Catalog};
 use crate::mesh::Alignment;
+use crate::occluder::{Occluder, OccluderLayout};
 use crate::render::RenderOptions;
 use crate::sheet::contact_sheet;
 
@@ -127,6 +128,17 @@ pub struct RenderArgs {
     /// Skip meshes that fail to load (listed on stderr) instead of stopping at the first.
     #[arg(long)]
     pub skip_invalid: bool,
+    /// Stand a board beside every object, facing it from a direction drawn per object from this
+    /// seed: it hides the object from the views behind it (about a fifth of the view sphere by
+    /// default).
+    #[arg(long)]
+    pub occluder_seed: Option<u64>,
+    /// The board's distance from the object's centre (inner face), in object radii.
+    #[arg(long, default_value_t = Occluder::default().distance, requires = "occluder_seed")]
+    pub occluder_distance: f32,
+    /// The board's side (a square), in object radii.
+    #[arg(long, default_value_t = Occluder::default().width, requires = "occluder_seed")]
+    pub occluder_size: f32,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -262,12 +274,21 @@ fn render(args: RenderArgs) -> Result<()> {
         }
         catalog.retain_classes(&args.classes);
     }
-    let settings = BulkRender {
-        grid: args.grid,
-        options: RenderOptions { size: args.size, supersample: args.supersample, ..RenderOptions::default() },
-        alignment: args.align,
-        skip_invalid: args.skip_invalid,
+    let options = RenderOptions { size: args.size, supersample: args.supersample, ..RenderOptions::default() };
+    let occluder = match args.occluder_seed {
+        Some(seed) => {
+            let board = Occluder {
+                distance: args.occluder_distance,
+                width: args.occluder_size,
+                height: args.occluder_size,
+                ..Occluder::default()
+            };
+            Some(OccluderLayout::for_grid(board, seed, &args.grid, &options).context("--occluder-*")?)
+        }
+        None => None,
     };
+    let settings =
+        BulkRender { grid: args.grid, options, alignment: args.align, skip_invalid: args.skip_invalid, occluder };
     eprintln!(
         "rendering {} objects in {} classes on a {} grid at {}px, {} threads",
         catalog.entries.len(),

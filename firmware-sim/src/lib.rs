@@ -2,6 +2,7 @@
 //!
 //! - [`mesh`]: OBJ / OFF / STL loading, validation, unit-sphere and principal-axes normalisation.
 //! - [`procedural`]: built-in object meshes (no data needed).
+//! - [`occluder`]: a board beside the object that hides it from a sector of views.
 //! - [`render`]: the rasterizer, one grayscale view from any camera pose.
 //! - [`catalog`]: mesh trees and the procedural set, rendered into datasets in parallel.
 //! - [`coil`]: real turntable photographs (COIL-20 layout) into the same dataset format.
@@ -12,6 +13,7 @@ pub mod catalog;
 pub mod cli;
 pub mod coil;
 pub mod mesh;
+pub mod occluder;
 pub mod procedural;
 pub mod render;
 pub mod rig;

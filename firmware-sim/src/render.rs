@@ -6,8 +6,9 @@
 //! positive elevation looks from above. The perspective field of view is the one that just frames
 //! the unit sphere, times [`RenderOptions::margin`].
 //!
-//! Rasterisation: per-pixel z-buffer (interpolating 1/z), flat Lambert + ambient shading with a
-//! point light at the eye, and supersampling (each output pixel averages `supersample^2` samples).
+//! Rasterisation: per-pixel z-buffer (interpolating 1/z), triangles clipped at a near plane just
+//! in front of the eye, flat Lambert + ambient shading with a point light at the eye, and
+//! supersampling (each output pixel averages `supersample^2` samples).
 //! Faces are lit two-sided: real meshes (INFOMR, ModelNet) have inconsistent winding and holes, so
 //! a face seen from behind is shaded with its normal flipped instead of culled; the z-buffer alone
 //! decides visibility. The background is 0; lit surfaces are at least `ambient * 255`.
@@ -81,16 +82,13 @@ pub fn render(mesh: &Mesh, camera: &Camera, options: &RenderOptions) -> Vec<u8> 
     let ss = options.supersample.max(1) as usize;
     let side = options.size as usize * ss;
     let half = side as f32 / 2.0;
-    // Screen position (pixels, y down) and 1/z of every vertex.
-    let projected: Vec<[f32; 3]> = mesh
-        .positions
-        .iter()
-        .map(|&p| {
-            let c = camera.to_camera(Vector3::from(p));
-            let inv_z = 1.0 / c.z;
-            [half + c.x * inv_z * camera.focal * half, half - c.y * inv_z * camera.focal * half, inv_z]
-        })
-        .collect();
+    let in_camera: Vec<Vector3<f32>> = mesh.positions.iter().map(|&p| camera.to_camera(Vector3::from(p))).collect();
+    // Screen position (pixels, y down) and 1/z of a point in front of the eye.
+    let project = |c: Vector3<f32>| {
+        let inv_z = 1.0 / c.z;
+        [half + c.x * inv_z * camera.focal * half, half - c.y * inv_z * camera.focal * half, inv_z]
+    };
+    let projected: Vec<[f32; 3]> = in_camera.iter().map(|&c| project(c)).collect();
     let mut depth = vec![0.0f32; side * side]; // 1/z; 0 = nothing yet (infinitely far)
     let mut shade = vec![0.0f32; side * side];
     for t in &mesh.triangles {
@@ -103,13 +101,39 @@ pub fn render(mesh: &Mesh, camera: &Camera, options: &RenderOptions) -> Vec<u8> 
         let to_eye = (camera.eye - (a + b + c) / 3.0).normalize();
         let cosine = (normal.dot(&to_eye) / length).abs();
         let intensity = options.ambient + (1.0 - options.ambient) * cosine;
-        let [p0, p1, p2] = t.map(|i| projected[i as usize]);
-        if p0[2] <= 0.0 || p1[2] <= 0.0 || p2[2] <= 0.0 {
-            continue; // behind the eye; cannot happen for a unit-sphere mesh and distance > 1
+        let corners = t.map(|i| in_camera[i as usize]);
+        if corners.iter().all(|c| c.z > NEAR) {
+            rasterize(&mut depth, &mut shade, side, t.map(|i| projected[i as usize]), intensity);
+        } else {
+            // Scenery reaching behind the eye (an occluder beside the object): clip at the near plane.
+            let polygon = clip_to_near_plane(&corners);
+            for k in 1..polygon.len().saturating_sub(1) {
+                let fan = [polygon[0], polygon[k], polygon[k + 1]].map(project);
+                rasterize(&mut depth, &mut shade, side, fan, intensity);
+            }
         }
-        rasterize(&mut depth, &mut shade, side, [p0, p1, p2], intensity);
     }
     downsample(&shade, options.size as usize, ss)
+}
+
+/// The depth in front of the eye below which geometry is clipped, in object radii.
+const NEAR: f32 = 1e-3;
+
+/// The part of a triangle (camera coordinates) in front of the near plane, as a convex polygon
+/// of 0, 3 or 4 corners (one Sutherland-Hodgman pass).
+fn clip_to_near_plane(corners: &[Vector3<f32>; 3]) -> Vec<Vector3<f32>> {
+    let mut out = Vec::with_capacity(4);
+    for i in 0..3 {
+        let (p, q) = (corners[i], corners[(i + 1) % 3]);
+        let (p_in, q_in) = (p.z > NEAR, q.z > NEAR);
+        if p_in {
+            out.push(p);
+        }
+        if p_in != q_in {
+            out.push(p + (q - p) * ((NEAR - p.z) / (q.z - p.z)));
+        }
+    }
+    out
 }
 
 /// Fills one triangle into the buffers, keeping the nearest surface per sample (sample centres at
@@ -253,6 +277,19 @@ mod tests {
         let (front, next, back) = (&views[row], &views[row + 1], &views[row + 3]);
         assert!(distance(front, back) > 0.0);
         assert!(distance(front, next) < distance(front, back), "neighbouring views must overlap");
+    }
+
+    #[test]
+    fn scenery_reaching_behind_the_eye_is_clipped_not_dropped() {
+        // A floor under the object that extends far behind the camera: every floor triangle has
+        // a corner behind the eye, so without clipping the floor would vanish.
+        let options = RenderOptions { supersample: 1, ..Default::default() };
+        let floor = box_mesh([0.0, -1.15, 0.0], [20.0, 0.1, 20.0]);
+        let image = render(&floor, &Camera::orbit(0.0, 0.0, &options), &options);
+        let side = options.size as usize;
+        let row = |y: usize| &image[y * side..(y + 1) * side];
+        assert!(row(side - 1).iter().all(|&p| p > 0), "the floor fills the bottom row: {:?}", row(side - 1));
+        assert!(row(0).iter().all(|&p| p == 0), "nothing above the horizon");
     }
 
     #[test]

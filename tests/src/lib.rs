@@ -26,6 +26,7 @@ pub fn procedural_dataset(dir: &std::path::Path, instances: u32) -> PathBuf {
         options: metaview_firmware_sim::render::RenderOptions { size: 16, supersample: 2, ..Default::default() },
         alignment: metaview_firmware_sim::mesh::Alignment::None,
         skip_invalid: false,
+        occluder: None,
     };
     let rendered =
         render_catalog(&Catalog::procedural(instances), &settings, &|| {}).expect("procedural meshes render");
@@ -52,6 +53,7 @@ pub fn infomr_slice(data: &std::path::Path, dir: &std::path::Path) -> (PathBuf, 
         options: metaview_firmware_sim::render::RenderOptions { size: 16, supersample: 2, ..Default::default() },
         alignment: metaview_firmware_sim::mesh::Alignment::Pca,
         skip_invalid: false,
+        occluder: None,
     };
     let dataset = dir.join("slice.safetensors");
     render_catalog(&catalog, &settings, &|| {}).expect("the slice renders").dataset.write(&dataset).expect("writable");

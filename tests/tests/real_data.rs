@@ -43,6 +43,7 @@ fn every_modelnet_sample_parses_and_renders() {
         options: RenderOptions::default(),
         alignment: Alignment::None,
         skip_invalid: false,
+        occluder: None,
     };
     let rendered = render_catalog(&catalog, &settings, &|| {}).unwrap();
     assert_eq!(rendered.dataset.len(), 20);
@@ -90,6 +91,7 @@ fn infomr_slice_renders_and_fits_the_canonical_split() {
         options: RenderOptions::default(),
         alignment: Alignment::Pca,
         skip_invalid: false,
+        occluder: None,
     };
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("slice.safetensors");
