@@ -2,9 +2,11 @@
 # A world where views differ in what they reveal: Table I's setup (category level, 5-way 1-shot,
 # INFOMR, canonical split, T = 3) with a board beside every object (`metaview-sim render
 # --occluder-seed 1`: a 3.6 x 3.6 board 1.1 object radii from the centre, facing the object from a
-# direction uniform on the sphere, hiding it from about a fifth of the views). MetaView against
-# the fixed walks on the same network and tasks, and against LargestMultiView and RandomMultiView
-# trained on the same data. Resumable.
+# direction uniform on the sphere, hiding it from about a fifth of the views). MetaView
+# (REINFORCE) and the value-regression policy (the one-step look-ahead teacher's move scores
+# regressed, temperature 1.0, + REINFORCE, as experiments/lookahead_value.sh) against the fixed
+# walks on their own networks and the same tasks, and LargestMultiView trained on the same data.
+# Resumable.
 #
 #   bash experiments/board.sh [TASKS]
 set -euo pipefail
@@ -17,6 +19,12 @@ tasks=${1:-6000}
 export RAYON_NUM_THREADS=1  # two single-threaded runs at a time use both cores best
 train board-metaview "$tasks" --set optim.policy=sample & train board-largest "$tasks" --set optim.policy=largest & wait
 export RAYON_NUM_THREADS=2
-evaluate_as board-metaview-vs-largest board-metaview --versus largest
-evaluate_as board-metaview-walk-ceiling board-metaview --policy largest --walk-ceiling
+train board-value "$tasks" --set optim.policy=sample --set loss.lookahead=1.0 \
+  --set loss.lookahead_fit='"regress"' --set loss.lookahead_temperature=1.0
 evaluate board-largest
+for name in board-metaview board-value; do
+  evaluate_as "$name-vs-largest" "$name" --versus largest
+  evaluate_as "$name-walk-ceiling" "$name" --policy largest --walk-ceiling
+done
+target/release/metaview-train trajectories --checkpoint runs/board-value --objects 5 \
+  --out docs/images/trajectories-board-value.png
