@@ -54,10 +54,13 @@ const PLACEMENT_DRAWS: usize = 64;
 impl Occluder {
     /// Checks the board's size: it must clear the object.
     pub fn validate(&self) -> Result<(), OccluderError> {
-        if !(self.distance > 1.0) {
+        // Comparisons that a NaN fails.
+        let clears_object = self.distance > 1.0;
+        let has_extent = self.width > 0.0 && self.height > 0.0 && self.thickness > 0.0;
+        if !clears_object {
             return Err(OccluderError::TouchesObject(self.distance));
         }
-        if !(self.width > 0.0 && self.height > 0.0 && self.thickness > 0.0) {
+        if !has_extent {
             return Err(OccluderError::Degenerate {
                 width: self.width,
                 height: self.height,
