@@ -345,21 +345,28 @@ pub fn evaluate_walks(learner: &Learner, on: &EvalTasks) -> Result<WalkCeiling> 
     let largest = moves.index(moves.largest()).expect("largest move is in the set");
     let steps = on.glimpses.saturating_sub(1);
     let largest_walk = (0..steps).fold(0, |w, _| w * m + largest);
-    // The walk right most often over the tasks `choosing` admits, by the tally `correct` of each.
-    let best_walk = |correct: &dyn Fn(&WalkOutcomes) -> &[usize], choosing: &dyn Fn(usize) -> bool| {
-        (0..walks)
-            .max_by_key(|&w| {
-                outcomes.iter().enumerate().filter(|(i, _)| choosing(*i)).map(|(_, o)| correct(o)[w]).sum::<usize>()
-            })
-            .unwrap_or(largest_walk)
+    // Per walk, the queries right over the tasks `choosing` admits, by the tally `correct` of each.
+    let tally = |correct: &dyn Fn(&WalkOutcomes) -> &[usize], choosing: &dyn Fn(usize) -> bool| -> Vec<usize> {
+        let mut total = vec![0; walks];
+        for (_, o) in outcomes.iter().enumerate().filter(|(i, _)| choosing(*i)) {
+            for (t, c) in total.iter_mut().zip(correct(o)) {
+                *t += c;
+            }
+        }
+        total
     };
+    let most_right = |counts: &[usize]| (0..walks).max_by_key(|&w| counts[w]).unwrap_or(largest_walk);
     let every_task = |_: usize| true;
     let half = |h: usize| move |i: usize| i % 2 == h;
-    let best = best_walk(&|o| &o.correct_per_walk, &every_task);
-    let best_by_half = [best_walk(&|o| &o.correct_per_walk, &half(0)), best_walk(&|o| &o.correct_per_walk, &half(1))];
+    fn per_walk(o: &WalkOutcomes) -> &[usize] {
+        &o.correct_per_walk
+    }
+    let best = most_right(&tally(&per_walk, &every_task));
+    let half_tallies = [tally(&per_walk, &half(0)), tally(&per_walk, &half(1))];
+    let best_by_half = half_tallies.each_ref().map(|t| most_right(t));
     let elevations = outcomes.first().map_or(0, |o| o.correct_per_start_elevation_walk.len());
     let per_elevation = |choosing: &dyn Fn(usize) -> bool| -> Vec<usize> {
-        (0..elevations).map(|e| best_walk(&|o| &o.correct_per_start_elevation_walk[e], choosing)).collect()
+        (0..elevations).map(|e| most_right(&tally(&|o| &o.correct_per_start_elevation_walk[e], choosing))).collect()
     };
     let by_elevation = per_elevation(&every_task);
     let by_elevation_by_half = [per_elevation(&half(0)), per_elevation(&half(1))];
@@ -385,13 +392,8 @@ pub fn evaluate_walks(learner: &Learner, on: &EvalTasks) -> Result<WalkCeiling> 
             })
             .collect()
     };
-    let population_counts: [Vec<usize>; 2] = [0, 1].map(|h| {
-        (0..walks)
-            .map(|w| outcomes.iter().enumerate().filter(|(i, _)| i % 2 == h).map(|(_, o)| o.correct_per_walk[w]).sum())
-            .collect()
-    });
     let per_task_choice = |i: usize, o: &WalkOutcomes| -> usize {
-        let prior = &population_counts[1 - i % 2];
+        let prior = &half_tallies[1 - i % 2];
         (0..2)
             .map(|h| {
                 let chooser = &o.correct_per_query_half_walk[1 - h];
