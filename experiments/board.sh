@@ -5,7 +5,8 @@
 # direction uniform on the sphere, hiding it from about a fifth of the views). MetaView
 # (REINFORCE) and the value-regression policy (the one-step look-ahead teacher's move scores
 # regressed, temperature 1.0, + REINFORCE, as experiments/lookahead_value.sh) against the fixed
-# walks on their own networks and the same tasks, and LargestMultiView trained on the same data.
+# walks on their own networks and the same tasks, LargestMultiView trained on the same data, and
+# the value network at T = 1..5.
 # Resumable.
 #
 #   bash experiments/board.sh [TASKS]
@@ -28,3 +29,4 @@ for name in board-metaview board-value; do
 done
 target/release/metaview-train trajectories --checkpoint runs/board-value --objects 5 \
   --out docs/images/trajectories-board-value.png
+bash experiments/glimpses.sh board-value
