@@ -374,6 +374,12 @@ pub struct WalkOutcomes {
     /// `[half][walk]`: [`Self::correct_per_walk`] split into the even (0) and odd (1) queries,
     /// so a walk chosen on one half of a task's queries can be scored on the other.
     pub correct_per_query_half_walk: [Vec<usize>; 2],
+    /// Per walk, the queries (walked by the policy) classified right when every support object
+    /// takes that walk instead: what the walks of enrolment could change.
+    pub correct_per_support_walk: Vec<usize>,
+    /// Queries classified right when each support object is enrolled with its mean final state
+    /// over every walk (every view seen at enrolment).
+    pub pooled_support_correct: usize,
     /// Queries classified right by the walk that gives their true class the highest
     /// probability (an oracle: it knows the label).
     pub best_walk_correct: usize,
@@ -791,37 +797,22 @@ impl Learner {
         Ok(teacher)
     }
 
-    /// Every walk's outcome for the queries of `task` (deployment mode): the task's head comes
-    /// from the support objects walked by `policy`; each query then takes every one of the
-    /// `M^(glimpses - 1)` move sequences (revisits included) from its start view. Walk `w` is the
-    /// sequence whose moves are `w`'s base-`M` digits, first move most significant. Deployable
-    /// variant only.
-    pub fn walk_outcomes(
-        &self,
-        dataset: &ViewGridDataset,
-        task: &Episode,
-        glimpses: usize,
-        policy: MovePolicy,
-        no_revisit: bool,
-        rng: &mut ChaCha8Rng,
-    ) -> Result<WalkOutcomes> {
-        if self.all_parameters.is_some() {
-            candle_core::bail!(
-                "scoring every walk needs the deployable variant (an all-parameter run adapts the network per task)"
-            );
-        }
-        let (_, _, head) = self.forward_task(dataset, task, glimpses, policy, no_revisit, false, rng)?;
+    /// The final state `[n * W, hidden]` of each of `items` after every one of the
+    /// `W = M^(glimpses - 1)` move sequences from its start view (deployment mode, revisits
+    /// included): row `i * W + w` is item `i` after walk `w`, whose moves are `w`'s base-`M`
+    /// digits, first move most significant.
+    fn every_walk_state(&self, dataset: &ViewGridDataset, items: &[TaskItem], glimpses: usize) -> Result<Tensor> {
         let net = &self.net;
         let device = Device::Cpu;
         let grid = net.grid;
-        let (q, m, v) = (task.query.len(), net.moves.len(), grid.view_count());
-        let every_object: Vec<usize> = task.query.iter().flat_map(|i| std::iter::repeat_n(i.object, v)).collect();
+        let (q, m, v) = (items.len(), net.moves.len(), grid.view_count());
+        let every_object: Vec<usize> = items.iter().flat_map(|i| std::iter::repeat_n(i.object, v)).collect();
         let grid_poses: Vec<Pose> = grid.poses().collect();
         let every_pose: Vec<Pose> = (0..q).flat_map(|_| grid_poses.iter().copied()).collect();
         let features = net.encode(&net.gather_views(dataset, &every_object, &every_pose, &device)?, false)?;
         // One row per (query, walk so far); row r expands into rows r*M .. r*M + M - 1.
         let mut owner: Vec<usize> = (0..q).collect();
-        let mut poses: Vec<Pose> = task.query.iter().map(|i| i.start).collect();
+        let mut poses: Vec<Pose> = items.iter().map(|i| i.start).collect();
         let mut previous = vec![net.moves.null_index(); q];
         let mut state = Tensor::zeros((q, net.config.hidden), net.dtype, &device)?;
         for t in 0..glimpses {
@@ -837,13 +828,41 @@ impl Learner {
             poses = poses.iter().flat_map(|&p| net.moves.iter().map(move |mv| grid.apply(p, mv))).collect::<Vec<_>>();
             previous = (0..n * m).map(|r| r % m).collect();
         }
-        let walks = owner.len() / q.max(1);
+        Ok(state)
+    }
+
+    /// Every walk's outcome for the queries of `task` (deployment mode): the task's head comes
+    /// from the support objects walked by `policy`; each query then takes every one of the
+    /// `M^(glimpses - 1)` move sequences (revisits included) from its start view. Walk `w` is the
+    /// sequence whose moves are `w`'s base-`M` digits, first move most significant. The other
+    /// way round too: every support walk against the queries walked by `policy`. Deployable
+    /// variant only.
+    pub fn walk_outcomes(
+        &self,
+        dataset: &ViewGridDataset,
+        task: &Episode,
+        glimpses: usize,
+        policy: MovePolicy,
+        no_revisit: bool,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<WalkOutcomes> {
+        if self.all_parameters.is_some() {
+            candle_core::bail!(
+                "scoring every walk needs the deployable variant (an all-parameter run adapts the network per task)"
+            );
+        }
+        let (_, query_rollout, head) = self.forward_task(dataset, task, glimpses, policy, no_revisit, false, rng)?;
+        let q = task.query.len();
+        let state = self.every_walk_state(dataset, &task.query, glimpses)?;
+        let walks = state.dim(0)? / q.max(1);
         let log_p =
             candle_nn::ops::log_softmax(&head.logits(&state)?, D::Minus1)?.to_dtype(DType::F32)?.to_vec2::<f32>()?;
         let mut outcomes = WalkOutcomes {
             correct_per_walk: vec![0; walks],
-            correct_per_start_elevation_walk: vec![vec![0; walks]; grid.elevation_count()],
+            correct_per_start_elevation_walk: vec![vec![0; walks]; self.net.grid.elevation_count()],
             correct_per_query_half_walk: [vec![0; walks], vec![0; walks]],
+            correct_per_support_walk: vec![0; walks],
+            pooled_support_correct: 0,
             best_walk_correct: 0,
             any_walk_correct: 0,
             confident_walk_correct: 0,
@@ -876,6 +895,22 @@ impl Learner {
             let elected = votes.iter().enumerate().max_by(|a, b| a.1.cmp(b.1).then(b.0.cmp(&a.0))).map(|(c, _)| c);
             outcomes.majority_vote_correct += (elected == Some(item.label)) as usize;
         }
+        // The support side: every support object takes walk w (the head from those states), or
+        // is enrolled with the mean state over all its walks; the queries walk by `policy`.
+        let ns = task.support.len();
+        let support_state = self.every_walk_state(dataset, &task.support, glimpses)?;
+        let labels: Vec<usize> = task.support.iter().map(|i| i.label).collect();
+        let right_of = |head: crate::head::LinearHead| -> Result<usize> {
+            let predicted = head.logits(&query_rollout.embedding)?.argmax(D::Minus1)?.to_vec1::<u32>()?;
+            Ok(predicted.iter().zip(&task.query).filter(|(&p, item)| p as usize == item.label).count())
+        };
+        for w in 0..walks {
+            let rows: Vec<u32> = (0..ns).map(|i| (i * walks + w) as u32).collect();
+            let support = support_state.index_select(&Tensor::new(rows.as_slice(), &Device::Cpu)?, 0)?;
+            outcomes.correct_per_support_walk[w] = right_of(self.task_head(&support, &labels, task.way)?)?;
+        }
+        let pooled = support_state.reshape((ns, walks, self.net.config.hidden))?.mean(1)?;
+        outcomes.pooled_support_correct = right_of(self.task_head(&pooled, &labels, task.way)?)?;
         Ok(outcomes)
     }
 

@@ -356,6 +356,16 @@ fn eval(args: EvalArgs) -> Result<()> {
                 "  per task the walk best on the other half of its queries: {}",
                 pct(c.best_walk_per_task_cross_fitted)
             );
+            println!(
+                "support walks, queries by {policy:?}: best fixed in hindsight {:?}: {}; chosen on the other half: {}",
+                c.best_fixed_support_walk_moves,
+                pct(c.best_fixed_support_walk),
+                pct(c.best_fixed_support_walk_cross_fitted)
+            );
+            println!(
+                "  each support object enrolled with its mean state over every walk: {}",
+                pct(c.support_pooled_over_every_walk)
+            );
         }
     }
     Ok(())

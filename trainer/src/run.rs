@@ -328,6 +328,14 @@ pub struct WalkCeiling {
     /// other half (ties to the walk right most often on the other half of the tasks): what
     /// choosing a walk per task from labelled objects of its classes could give.
     pub best_walk_per_task_cross_fitted: (f64, f64),
+    /// The support side, the queries walked by the evaluated policy: every support object
+    /// taking the fixed walk best on these tasks (in hindsight, and its moves) and chosen on the
+    /// other half of the tasks, and every support object enrolled with its mean state over all
+    /// walks (every view seen at enrolment).
+    pub best_fixed_support_walk: (f64, f64),
+    pub best_fixed_support_walk_moves: Vec<(i8, i8)>,
+    pub best_fixed_support_walk_cross_fitted: (f64, f64),
+    pub support_pooled_over_every_walk: (f64, f64),
 }
 
 /// [`WalkCeiling`] over the tasks of `on`.
@@ -364,6 +372,11 @@ pub fn evaluate_walks(learner: &Learner, on: &EvalTasks) -> Result<WalkCeiling> 
     let best = most_right(&tally(&per_walk, &every_task));
     let half_tallies = [tally(&per_walk, &half(0)), tally(&per_walk, &half(1))];
     let best_by_half = half_tallies.each_ref().map(|t| most_right(t));
+    fn per_support_walk(o: &WalkOutcomes) -> &[usize] {
+        &o.correct_per_support_walk
+    }
+    let best_support = most_right(&tally(&per_support_walk, &every_task));
+    let best_support_by_half = [0, 1].map(|h| most_right(&tally(&per_support_walk, &half(h))));
     let elevations = outcomes.first().map_or(0, |o| o.correct_per_start_elevation_walk.len());
     let per_elevation = |choosing: &dyn Fn(usize) -> bool| -> Vec<usize> {
         (0..elevations).map(|e| most_right(&tally(&|o| &o.correct_per_start_elevation_walk[e], choosing))).collect()
@@ -416,6 +429,12 @@ pub fn evaluate_walks(learner: &Learner, on: &EvalTasks) -> Result<WalkCeiling> 
         best_walk_per_start_elevation_moves: by_elevation.iter().map(|&w| digits(w)).collect(),
         best_walk_per_start_elevation_cross_fitted: scored_by([&by_elevation_by_half[1], &by_elevation_by_half[0]]),
         best_walk_per_task_cross_fitted: per_task(&per_task_choice),
+        best_fixed_support_walk: per_task(&|_, o| o.correct_per_support_walk[best_support]),
+        best_fixed_support_walk_moves: digits(best_support),
+        best_fixed_support_walk_cross_fitted: per_task(&|i, o| {
+            o.correct_per_support_walk[best_support_by_half[1 - i % 2]]
+        }),
+        support_pooled_over_every_walk: per_task(&|_, o| o.pooled_support_correct),
     })
 }
 

@@ -364,6 +364,9 @@ fn walk_outcomes_cover_every_walk_and_bound_the_fixed_ones() {
             .unwrap();
         let accuracy = metaview_trainer::learner::query_accuracy(&logits, &task).unwrap();
         assert_eq!(o.correct_per_walk[largest * m + largest], (accuracy * o.queries as f64).round() as usize);
+        // The largest walk on both sides is the largest policy, whichever side is enumerated.
+        assert_eq!(o.correct_per_support_walk[largest * m + largest], o.correct_per_walk[largest * m + largest]);
+        assert!(o.pooled_support_correct <= o.queries);
         let best_fixed = *o.correct_per_walk.iter().max().unwrap();
         assert!(o.any_walk_correct >= best_fixed && o.any_walk_correct <= o.queries);
         assert!(o.best_walk_correct <= o.any_walk_correct && o.confident_walk_correct <= o.any_walk_correct);
@@ -373,6 +376,7 @@ fn walk_outcomes_cover_every_walk_and_bound_the_fixed_ones() {
             assert_eq!(by_elevation, correct, "walk {w}: the start-elevation tallies add up to the walk's");
             let by_half = o.correct_per_query_half_walk[0][w] + o.correct_per_query_half_walk[1][w];
             assert_eq!(by_half, correct, "walk {w}: the query halves add up to the walk's");
+            assert!(o.correct_per_support_walk[w] <= o.queries);
         }
     }
     let on = EvalTasks {
@@ -393,6 +397,8 @@ fn walk_outcomes_cover_every_walk_and_bound_the_fixed_ones() {
     assert!(c.best_walk_per_start_elevation_cross_fitted.0 <= c.best_walk_per_start_elevation.0 + 1e-12);
     assert!(c.best_walk_per_start_elevation.0 <= c.oracle_any_walk.0 + 1e-12);
     assert!(c.best_walk_per_task_cross_fitted.0 <= c.oracle_any_walk.0 + 1e-12);
+    assert!(c.largest_walk.0 <= c.best_fixed_support_walk.0 + 1e-12);
+    assert!(c.best_fixed_support_walk_cross_fitted.0 <= c.best_fixed_support_walk.0 + 1e-12);
 }
 
 /// A short run on real INFOMR meshes (4 small classes per part) beats chance on unseen classes.
