@@ -5,8 +5,8 @@
 # direction uniform on the sphere, hiding it from about a fifth of the views). MetaView
 # (REINFORCE) and the value-regression policy (the one-step look-ahead teacher's move scores
 # regressed, temperature 1.0, + REINFORCE, as experiments/lookahead_value.sh) against the fixed
-# walks on their own networks and the same tasks, LargestMultiView trained on the same data, and
-# the value network at T = 1..5.
+# walks on their own networks and the same tasks, LargestMultiView, RandomMultiView and
+# RandomOneView trained on the same data, and the value network at T = 1..5.
 # Resumable.
 #
 #   bash experiments/board.sh [TASKS]
@@ -19,10 +19,15 @@ dataset=runs/infomr-pca-board.safetensors
 tasks=${1:-6000}
 export RAYON_NUM_THREADS=1  # two single-threaded runs at a time use both cores best
 train board-metaview "$tasks" --set optim.policy=sample & train board-largest "$tasks" --set optim.policy=largest & wait
+# The random-move baselines at 5,000 tasks (run after the others, for time).
+train board-random 5000 --set optim.policy=random & train board-oneview 5000 --set optim.policy=random --set model.glimpses=1 & wait
 export RAYON_NUM_THREADS=2
 train board-value "$tasks" --set optim.policy=sample --set loss.lookahead=1.0 \
   --set loss.lookahead_fit='"regress"' --set loss.lookahead_temperature=1.0
-evaluate board-largest
+for name in board-largest board-random board-oneview; do
+  evaluate "$name"
+done
+evaluate_as board-random-largest-moves board-random --policy largest
 for name in board-metaview board-value; do
   evaluate_as "$name-vs-largest" "$name" --versus largest
   evaluate_as "$name-walk-ceiling" "$name" --policy largest --walk-ceiling
