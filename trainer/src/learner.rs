@@ -872,16 +872,11 @@ impl Learner {
         for (i, item) in task.query.iter().enumerate() {
             let rows = &log_p[i * walks..(i + 1) * walks];
             let right: Vec<bool> = rows.iter().map(|row| argmax(row) == item.label).collect();
-            for (count, &r) in outcomes.correct_per_walk.iter_mut().zip(&right) {
-                *count += r as usize;
-            }
-            let by_elevation = &mut outcomes.correct_per_start_elevation_walk[item.start.elevation as usize];
-            for (count, &r) in by_elevation.iter_mut().zip(&right) {
-                *count += r as usize;
-            }
-            for (count, &r) in outcomes.correct_per_query_half_walk[i % 2].iter_mut().zip(&right) {
-                *count += r as usize;
-            }
+            let count_right =
+                |counts: &mut Vec<usize>| counts.iter_mut().zip(&right).for_each(|(c, &r)| *c += r as usize);
+            count_right(&mut outcomes.correct_per_walk);
+            count_right(&mut outcomes.correct_per_start_elevation_walk[item.start.elevation as usize]);
+            count_right(&mut outcomes.correct_per_query_half_walk[i % 2]);
             let best = (0..walks).max_by(|&a, &b| rows[a][item.label].total_cmp(&rows[b][item.label]));
             outcomes.best_walk_correct += best.is_some_and(|w| right[w]) as usize;
             outcomes.any_walk_correct += right.iter().any(|&r| r) as usize;
