@@ -40,9 +40,9 @@ impl Default for Occluder {
 /// Why a board does not fit the scene.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum OccluderError {
-    #[error("occluder distance {0} must exceed the object's radius 1")]
+    #[error("occluder distance {0} must be finite and exceed the object's radius 1")]
     TouchesObject(f32),
-    #[error("occluder width, height and thickness must be positive (got {width} x {height} x {thickness})")]
+    #[error("occluder width, height and thickness must be positive and finite (got {width} x {height} x {thickness})")]
     Degenerate { width: f32, height: f32, thickness: f32 },
     #[error("no placement of the occluder within {0} draws leaves every camera outside it; make it smaller")]
     EnclosesCameras(usize),
@@ -54,9 +54,9 @@ const PLACEMENT_DRAWS: usize = 64;
 impl Occluder {
     /// Checks the board's size: it must clear the object.
     pub fn validate(&self) -> Result<(), OccluderError> {
-        // Comparisons that a NaN fails.
-        let clears_object = self.distance > 1.0;
-        let has_extent = self.width > 0.0 && self.height > 0.0 && self.thickness > 0.0;
+        // Comparisons that a NaN fails; an infinite size is no board either.
+        let clears_object = self.distance > 1.0 && self.distance.is_finite();
+        let has_extent = [self.width, self.height, self.thickness].iter().all(|&x| x > 0.0 && x.is_finite());
         if !clears_object {
             return Err(OccluderError::TouchesObject(self.distance));
         }
