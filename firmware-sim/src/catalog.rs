@@ -11,7 +11,7 @@ use rayon::prelude::*;
 use crate::mesh::{load_mesh, Alignment, Mesh, MeshError, MESH_EXTENSIONS};
 use crate::occluder::OccluderLayout;
 use crate::procedural::{procedural_object, PROCEDURAL_CLASSES};
-use crate::render::{render, Camera, RenderOptions};
+use crate::render::{render, visible_fraction, Camera, RenderOptions};
 
 /// Where one object's mesh comes from.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -152,6 +152,21 @@ pub fn render_grid(mesh: &Mesh, grid: &GridSpec, options: &RenderOptions) -> Vec
     out
 }
 
+/// How much of `object` (prepared) shows from every view of `grid` when it stands in `scene`
+/// (`object` first, then scenery), in 255ths of its own silhouette: `[elevations, azimuths]`.
+pub fn visibility_grid(object: &Mesh, scene: &Mesh, grid: &GridSpec, options: &RenderOptions) -> Vec<u8> {
+    grid.poses()
+        .map(|pose| {
+            let (e, a) = grid.angles_deg(pose);
+            let fraction = visible_fraction(object, scene, &Camera::orbit(e, a, options), options);
+            (fraction * 255.0).round() as u8
+        })
+        .collect()
+}
+
+/// One object's views and, with scenery, how much of it each view shows.
+type RenderedObject = (Vec<u8>, Option<Vec<u8>>);
+
 /// Settings of a bulk render.
 #[derive(Clone, Debug)]
 pub struct BulkRender {
@@ -179,7 +194,7 @@ pub fn render_catalog(
 ) -> Result<Rendered, MeshError> {
     let failed = AtomicBool::new(false);
     // `None`: not attempted because another mesh already failed (without `skip_invalid`).
-    let results: Vec<Option<Result<Vec<u8>, MeshError>>> = catalog
+    let results: Vec<Option<Result<RenderedObject, MeshError>>> = catalog
         .entries
         .par_iter()
         .enumerate()
@@ -194,15 +209,18 @@ pub fn render_catalog(
                     line: None,
                     problem: e.to_string(),
                 })?;
-                let scene = match &settings.occluder {
-                    Some(layout) => layout.place(&mesh, index).map_err(|e| MeshError {
-                        path: path(),
-                        line: None,
-                        problem: e.to_string(),
-                    })?,
-                    None => mesh,
-                };
-                Ok(render_grid(&scene, &settings.grid, &settings.options))
+                match &settings.occluder {
+                    Some(layout) => {
+                        let scene = layout.place(&mesh, index).map_err(|e| MeshError {
+                            path: path(),
+                            line: None,
+                            problem: e.to_string(),
+                        })?;
+                        let views = render_grid(&scene, &settings.grid, &settings.options);
+                        Ok((views, Some(visibility_grid(&mesh, &scene, &settings.grid, &settings.options))))
+                    }
+                    None => Ok((render_grid(&mesh, &settings.grid, &settings.options), None)),
+                }
             });
             if result.is_err() && !settings.skip_invalid {
                 failed.store(true, Ordering::Relaxed);
@@ -237,13 +255,17 @@ pub fn render_catalog(
         .collect();
     let classes = catalog.classes.iter().zip(&kept_classes).filter(|(_, &k)| k).map(|(c, _)| c.clone()).collect();
     let mut dataset = DatasetBuilder::new(settings.grid, settings.options.size as usize, classes);
-    for (entry, v) in views {
+    for (entry, (v, visibility)) in views {
         let record = ObjectRecord {
             name: entry.name.clone(),
             class: class_map[entry.class].expect("a rendered object's class is kept"),
             source: entry.source.describe(),
         };
-        dataset.push(record, &v).map_err(|e| MeshError {
+        let pushed = match visibility {
+            Some(visibility) => dataset.push_with_visibility(record, &v, &visibility),
+            None => dataset.push(record, &v),
+        };
+        pushed.map_err(|e| MeshError {
             path: PathBuf::from(entry.source.describe()),
             line: None,
             problem: e.to_string(),
@@ -262,8 +284,8 @@ pub fn render_catalog(
         dataset.provenance(
             "occluder",
             format!(
-                "a board per object facing it from a direction uniform on the sphere (seed {}, stream = catalog index): distance {} width {} height {} thickness {}",
-                layout.seed, b.distance, b.width, b.height, b.thickness
+                "{} board(s) per object, each facing it from a direction uniform on the sphere (seed {}, stream = catalog index + board << 32): distance {} width {} height {} thickness {}",
+                layout.boards, layout.seed, b.distance, b.width, b.height, b.thickness
             ),
         );
     }
@@ -289,7 +311,7 @@ mod tests {
     fn an_occluded_render_is_reproducible_recorded_and_hides_some_views_of_every_object() {
         let dir = tempfile::tempdir().unwrap();
         let options = RenderOptions { size: 16, supersample: 1, ..Default::default() };
-        let layout = || Some(OccluderLayout::for_grid(Occluder::default(), 3, &GridSpec::PAPER, &options).unwrap());
+        let layout = || Some(OccluderLayout::for_grid(Occluder::default(), 1, 3, &GridSpec::PAPER, &options).unwrap());
         let plain = render_to(dir.path(), "plain.safetensors", None);
         let occluded = render_to(dir.path(), "board.safetensors", layout());
         let again = render_to(dir.path(), "again.safetensors", layout());
@@ -302,15 +324,25 @@ mod tests {
             let (with, without) = (occluded.object_views(object), plain.object_views(object));
             // The board shows behind the object in many views; a view is hidden when it covers
             // nearly all of the object (under a tenth of the object's pixels kept).
-            let hidden = (0..views)
-                .filter(|&v| {
-                    let (w, p) = (&with[v * side..(v + 1) * side], &without[v * side..(v + 1) * side]);
-                    let object_pixels = p.iter().filter(|&&x| x > 0).count();
-                    let kept = w.iter().zip(p).filter(|(&a, &b)| b > 0 && a == b).count();
-                    kept * 10 < object_pixels
-                })
-                .count();
+            let kept_fraction = |v: usize| {
+                let (w, p) = (&with[v * side..(v + 1) * side], &without[v * side..(v + 1) * side]);
+                let object_pixels = p.iter().filter(|&&x| x > 0).count();
+                let kept = w.iter().zip(p).filter(|(&a, &b)| b > 0 && a == b).count();
+                kept as f32 / object_pixels.max(1) as f32
+            };
+            let hidden = (0..views).filter(|&v| kept_fraction(v) < 0.1).count();
             assert!((1..=views / 2).contains(&hidden), "object {object}: {hidden} of {views} views hidden");
+            // The recorded visibility is the share of the object's pixels the board leaves (one
+            // sample per pixel here), up to shades the board happens to share with the object.
+            for (v, pose) in GridSpec::PAPER.poses().enumerate() {
+                let recorded = occluded.visibility(object, pose).unwrap();
+                let kept = kept_fraction(v);
+                assert!(
+                    (recorded - kept).abs() < 0.1,
+                    "object {object} view {v}: visibility {recorded}, pixels kept {kept}"
+                );
+            }
         }
+        assert!(occluded.has_visibility() && !plain.has_visibility());
     }
 }

@@ -139,6 +139,9 @@ pub struct RenderArgs {
     /// The board's side (a square), in object radii.
     #[arg(long, default_value_t = Occluder::default().width, requires = "occluder_seed")]
     pub occluder_size: f32,
+    /// Boards beside every object, each placed as the first (they may cross).
+    #[arg(long, default_value_t = 1, requires = "occluder_seed")]
+    pub occluder_count: usize,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -283,7 +286,10 @@ fn render(args: RenderArgs) -> Result<()> {
                 height: args.occluder_size,
                 ..Occluder::default()
             };
-            Some(OccluderLayout::for_grid(board, seed, &args.grid, &options).context("--occluder-*")?)
+            Some(
+                OccluderLayout::for_grid(board, args.occluder_count, seed, &args.grid, &options)
+                    .context("--occluder-*")?,
+            )
         }
         None => None,
     };
@@ -382,6 +388,15 @@ fn info(path: &Path) -> Result<()> {
     }
     for (key, value) in dataset.provenance() {
         println!("{key:<9} {value}");
+    }
+    if dataset.has_visibility() {
+        let poses: Vec<_> = dataset.grid().poses().collect();
+        let views = dataset.len() * poses.len();
+        let hidden = (0..dataset.len())
+            .flat_map(|o| poses.iter().map(move |&p| (o, p)))
+            .filter(|&(o, p)| dataset.hidden(o, p) == Some(true))
+            .count();
+        println!("hidden    {hidden} of {views} views show less than half of their object");
     }
     eprintln!("opened and verified in {:.3} s", seconds);
     Ok(())

@@ -46,7 +46,12 @@ pub enum OccluderError {
     Degenerate { width: f32, height: f32, thickness: f32 },
     #[error("no placement of the occluder within {0} draws leaves every camera outside it; make it smaller")]
     EnclosesCameras(usize),
+    #[error("{0} boards per object: must be 1 to {MAX_BOARDS}")]
+    BoardCount(usize),
 }
+
+/// The most boards beside one object.
+pub const MAX_BOARDS: usize = 8;
 
 /// Draws per object before a board that encloses a camera in every one is an error.
 const PLACEMENT_DRAWS: usize = 64;
@@ -89,26 +94,33 @@ impl Occluder {
     }
 }
 
-/// Where each object's board stands: a direction uniform on the sphere and a turn about it,
-/// drawn from a seed with the object's index as the stream (so a render is reproducible and
-/// objects differ), and drawn again while the board would enclose one of `cameras`.
+/// Where each object's boards stand: each a direction uniform on the sphere and a turn about it,
+/// drawn from a seed with the object's index and the board's as the stream (so a render is
+/// reproducible, objects differ, and a second board leaves the first where it was), and drawn
+/// again while the board would enclose one of `cameras`. Boards may cross one another.
 #[derive(Clone, Debug, PartialEq)]
 pub struct OccluderLayout {
     pub board: Occluder,
+    /// Boards beside every object, 1 to [`MAX_BOARDS`].
+    pub boards: usize,
     pub seed: u64,
     /// Eye positions the board must leave free (the grid's views).
     pub cameras: Vec<Vector3<f32>>,
 }
 
 impl OccluderLayout {
-    /// The layout for the views at `elevations_deg` and `azimuths` evenly spaced azimuths.
+    /// The layout of `boards` boards per object that leaves every view of `grid` free.
     pub fn for_grid(
         board: Occluder,
+        boards: usize,
         seed: u64,
         grid: &metaview_runtime::GridSpec,
         options: &RenderOptions,
     ) -> Result<OccluderLayout, OccluderError> {
         board.validate()?;
+        if !(1..=MAX_BOARDS).contains(&boards) {
+            return Err(OccluderError::BoardCount(boards));
+        }
         let cameras = grid
             .poses()
             .map(|pose| {
@@ -116,13 +128,18 @@ impl OccluderLayout {
                 Camera::orbit(e, a, options).eye()
             })
             .collect();
-        Ok(OccluderLayout { board, seed, cameras })
+        Ok(OccluderLayout { board, boards, seed, cameras })
     }
 
-    /// Object `index`'s board placement.
+    /// The placement of object `index`'s first board.
     pub fn turn(&self, index: usize) -> Result<Rotation3<f32>, OccluderError> {
+        self.board_turn(index, 0)
+    }
+
+    /// The placement of object `index`'s board `board`.
+    pub fn board_turn(&self, index: usize, board: usize) -> Result<Rotation3<f32>, OccluderError> {
         let mut rng = ChaCha8Rng::seed_from_u64(self.seed);
-        rng.set_stream(index as u64);
+        rng.set_stream(index as u64 | (board as u64) << 32);
         for _ in 0..PLACEMENT_DRAWS {
             let (z, spin): (f32, f32) = (rng.random_range(-1.0..1.0), rng.random_range(0.0..std::f32::consts::TAU));
             let azimuth = rng.random_range(0.0..std::f32::consts::TAU);
@@ -138,10 +155,13 @@ impl OccluderLayout {
         Err(OccluderError::EnclosesCameras(PLACEMENT_DRAWS))
     }
 
-    /// `object` (prepared, in the unit sphere) with object `index`'s board beside it.
+    /// `object` (prepared, in the unit sphere) with object `index`'s boards beside it, the
+    /// object's triangles first.
     pub fn place(&self, object: &Mesh, index: usize) -> Result<Mesh, OccluderError> {
         let mut scene = object.clone();
-        scene.append(&self.board.mesh(&self.turn(index)?));
+        for board in 0..self.boards {
+            scene.append(&self.board.mesh(&self.board_turn(index, board)?));
+        }
         Ok(scene)
     }
 }
@@ -160,7 +180,7 @@ mod tests {
     }
 
     fn layout(seed: u64, board: Occluder) -> OccluderLayout {
-        OccluderLayout::for_grid(board, seed, &metaview_runtime::GridSpec::PAPER, &RenderOptions::default()).unwrap()
+        OccluderLayout::for_grid(board, 1, seed, &metaview_runtime::GridSpec::PAPER, &RenderOptions::default()).unwrap()
     }
 
     /// Elevation and azimuth (degrees) of a direction.
@@ -218,12 +238,47 @@ mod tests {
     fn boards_that_do_not_fit_are_named() {
         let grid = metaview_runtime::GridSpec::PAPER;
         let fits = |board: Occluder| {
-            OccluderLayout::for_grid(board, 1, &grid, &RenderOptions::default()).and_then(|l| l.turn(0)).map(|_| ())
+            OccluderLayout::for_grid(board, 1, 1, &grid, &RenderOptions::default()).and_then(|l| l.turn(0)).map(|_| ())
         };
         assert_eq!(fits(Occluder { distance: 0.9, ..Default::default() }), Err(OccluderError::TouchesObject(0.9)));
         assert!(matches!(fits(Occluder { width: 0.0, ..Default::default() }), Err(OccluderError::Degenerate { .. })));
         // A slab reaching through the camera sphere in every direction encloses some camera.
         let slab = Occluder { thickness: 3.0, width: 8.0, height: 8.0, ..Default::default() };
         assert_eq!(fits(slab), Err(OccluderError::EnclosesCameras(PLACEMENT_DRAWS)));
+        for boards in [0, MAX_BOARDS + 1] {
+            let layout = OccluderLayout::for_grid(Occluder::default(), boards, 1, &grid, &RenderOptions::default());
+            assert_eq!(layout, Err(OccluderError::BoardCount(boards)));
+        }
+    }
+
+    #[test]
+    fn more_boards_keep_the_first_where_it_was_and_hide_more() {
+        let options = RenderOptions { supersample: 1, size: 16, ..Default::default() };
+        let grid = metaview_runtime::GridSpec::PAPER;
+        let with = |boards| OccluderLayout::for_grid(Occluder::default(), boards, 5, &grid, &options).unwrap();
+        let (one, three) = (with(1), with(3));
+        let plain = object();
+        let mut hidden = [0usize; 2];
+        for index in 0..6 {
+            assert_eq!(one.turn(index).unwrap(), three.turn(index).unwrap());
+            let turns: Vec<_> = (0..3).map(|b| three.board_turn(index, b).unwrap()).collect();
+            assert!(turns[1] != turns[0] && turns[2] != turns[1], "object {index}: boards drawn apart");
+            for (count, layout) in hidden.iter_mut().zip([&one, &three]) {
+                let scene = layout.place(&plain, index).unwrap();
+                assert_eq!(
+                    scene.triangles[..plain.triangles.len()],
+                    plain.triangles[..],
+                    "the object's triangles first"
+                );
+                *count += grid
+                    .poses()
+                    .filter(|&pose| {
+                        let (e, a) = grid.angles_deg(pose);
+                        crate::render::visible_fraction(&plain, &scene, &Camera::orbit(e, a, &options), &options) < 0.5
+                    })
+                    .count();
+            }
+        }
+        assert!(hidden[1] > hidden[0], "three boards hide more views than one: {hidden:?}");
     }
 }

@@ -79,6 +79,40 @@ impl Camera {
 /// Renders `mesh` (already in the unit sphere) from `camera` as a `size x size` grayscale image,
 /// row-major, top row first.
 pub fn render(mesh: &Mesh, camera: &Camera, options: &RenderOptions) -> Vec<u8> {
+    let lambert = |_: usize, cosine: f32| options.ambient + (1.0 - options.ambient) * cosine;
+    downsample(
+        &shade_samples(mesh, camera, options, lambert),
+        options.size as usize,
+        options.supersample.max(1) as usize,
+    )
+}
+
+/// The fraction of the object's own silhouette that shows from `camera` when it stands in
+/// `scene`: the samples where the object alone is the nearest surface over those where it is
+/// the nearest surface in `scene`, whose first triangles must be `object`'s (as
+/// [`crate::occluder::OccluderLayout::place`] builds it). 1 when nothing hides it, 0 when
+/// something hides all of it, and 1 for an object outside the view.
+pub fn visible_fraction(object: &Mesh, scene: &Mesh, camera: &Camera, options: &RenderOptions) -> f32 {
+    let own = object.triangles.len();
+    let is_object = |triangle: usize, _: f32| if triangle < own { 1.0 } else { 0.0 };
+    let alone: f32 = shade_samples(object, camera, options, is_object).iter().sum();
+    let shown: f32 = shade_samples(scene, camera, options, is_object).iter().sum();
+    if alone > 0.0 {
+        (shown / alone).min(1.0)
+    } else {
+        1.0
+    }
+}
+
+/// The supersampled shade buffer (`(size * supersample)^2` samples, row-major, 0 = nothing):
+/// per sample the `intensity(triangle index, |cos|)` of the nearest triangle, `|cos|` the
+/// cosine between its normal and the direction to the eye.
+fn shade_samples(
+    mesh: &Mesh,
+    camera: &Camera,
+    options: &RenderOptions,
+    intensity: impl Fn(usize, f32) -> f32,
+) -> Vec<f32> {
     let ss = options.supersample.max(1) as usize;
     let side = options.size as usize * ss;
     let half = side as f32 / 2.0;
@@ -91,7 +125,7 @@ pub fn render(mesh: &Mesh, camera: &Camera, options: &RenderOptions) -> Vec<u8> 
     let projected: Vec<[f32; 3]> = in_camera.iter().map(|&c| project(c)).collect();
     let mut depth = vec![0.0f32; side * side]; // 1/z; 0 = nothing yet (infinitely far)
     let mut shade = vec![0.0f32; side * side];
-    for t in &mesh.triangles {
+    for (index, t) in mesh.triangles.iter().enumerate() {
         let [a, b, c] = t.map(|i| Vector3::from(mesh.positions[i as usize]));
         let normal = (b - a).cross(&(c - a));
         let length = normal.norm();
@@ -100,20 +134,20 @@ pub fn render(mesh: &Mesh, camera: &Camera, options: &RenderOptions) -> Vec<u8> 
         }
         let to_eye = (camera.eye - (a + b + c) / 3.0).normalize();
         let cosine = (normal.dot(&to_eye) / length).abs();
-        let intensity = options.ambient + (1.0 - options.ambient) * cosine;
+        let value = intensity(index, cosine);
         let corners = t.map(|i| in_camera[i as usize]);
         if corners.iter().all(|c| c.z > NEAR) {
-            rasterize(&mut depth, &mut shade, side, t.map(|i| projected[i as usize]), intensity);
+            rasterize(&mut depth, &mut shade, side, t.map(|i| projected[i as usize]), value);
         } else {
             // Scenery reaching behind the eye (an occluder beside the object): clip at the near plane.
             let polygon = clip_to_near_plane(&corners);
             for k in 1..polygon.len().saturating_sub(1) {
                 let fan = [polygon[0], polygon[k], polygon[k + 1]].map(project);
-                rasterize(&mut depth, &mut shade, side, fan, intensity);
+                rasterize(&mut depth, &mut shade, side, fan, value);
             }
         }
     }
-    downsample(&shade, options.size as usize, ss)
+    shade
 }
 
 /// The depth in front of the eye below which geometry is clipped, in object radii.

@@ -138,6 +138,19 @@ fn bad_inputs_exit_2_naming_the_file() {
     assert!(stderr(&o).contains("/nonexistent-photos"), "{}", stderr(&o));
     let o = sim(&["render", "--procedural", "--out", out.to_str().unwrap(), "--grid", "5by6"]);
     assert_eq!(o.status.code(), Some(2));
+    // No boards at all, asked for as a board count.
+    let o = sim(&[
+        "render",
+        "--procedural",
+        "--out",
+        out.to_str().unwrap(),
+        "--occluder-seed",
+        "1",
+        "--occluder-count",
+        "0",
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("--occluder-") && stderr(&o).contains("0 boards per object"), "{}", stderr(&o));
 }
 
 #[test]

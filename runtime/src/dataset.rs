@@ -1,19 +1,26 @@
 //! The packed view-grid dataset: every view of every object, one file, memory-mapped.
 //!
-//! # File format (version 1)
-//! A [safetensors](https://huggingface.co/docs/safetensors) file with two tensors:
+//! # File format (version 2)
+//! A [safetensors](https://huggingface.co/docs/safetensors) file with two tensors and an optional
+//! third:
 //! - `views`: `U8 [objects, elevations, azimuths, size, size]`, row-major; pixel `(y, x)` of the
 //!   view of object `o` at pose `(e, a)` is `views[o, e, a, y, x]`, 0 = black background.
 //! - `labels`: `U32 [objects]`, the class index of each object.
+//! - `visibility` (optional, version 2): `U8 [objects, elevations, azimuths]`, how much of the
+//!   object shows in each view, in 255ths of its own silhouette (255: nothing hides it), for
+//!   renders with scenery that can hide it (`metaview-sim render --occluder-seed`). Ground
+//!   truth for analysis only: nothing that recognizes objects reads it.
 //!
 //! and these metadata entries (all strings, JSON where structured):
-//! - `format` = `metaview.view-grid-dataset`, `format_version` = `1`
+//! - `format` = `metaview.view-grid-dataset`, `format_version` = `2` (version 1, the same without
+//!   `visibility`, is read too)
 //! - `grid_elevations_deg`: JSON array of the grid's elevations; `grid_azimuths`: the azimuth count
 //! - `image_size`: the side of every view in pixels
 //! - `classes`: JSON array of class names (label `i` is `classes[i]`)
 //! - `objects`: JSON array of `{"name", "class", "source"}`, one per object, in tensor order
 //! - `provenance`: JSON object of free-form strings (producing command, renderer settings)
-//! - `sha256`: hex SHA-256 of the `views` bytes followed by the `labels` bytes
+//! - `sha256`: hex SHA-256 of the `views` bytes followed by the `labels` bytes (and the
+//!   `visibility` bytes, when present)
 //!
 //! [`ViewGridDataset::open`] maps the file, checks all of the above and the checksum, and then
 //! hands out borrowed views without copying.
@@ -30,8 +37,13 @@ use crate::geometry::{GridSpec, Pose};
 
 /// Value of the `format` metadata entry.
 pub const DATASET_FORMAT: &str = "metaview.view-grid-dataset";
-/// The format version this build reads and writes.
-pub const DATASET_FORMAT_VERSION: u32 = 1;
+/// The format version this build writes (it reads this one and version 1).
+pub const DATASET_FORMAT_VERSION: u32 = 2;
+/// A view is hidden when less than this share of its object shows in it
+/// ([`ViewGridDataset::hidden`]).
+pub const HIDDEN_BELOW: f32 = 0.5;
+/// The oldest format version this build reads.
+pub const OLDEST_DATASET_FORMAT_VERSION: u32 = 1;
 
 /// One object of a dataset.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -62,7 +74,7 @@ pub enum DatasetErrorKind {
     Container(String),
     #[error("not a MetaView view-grid dataset: {0}")]
     NotADataset(String),
-    #[error("format version {found} is not supported (this build reads version {DATASET_FORMAT_VERSION})")]
+    #[error("format version {found} is not supported (this build reads versions {OLDEST_DATASET_FORMAT_VERSION} to {DATASET_FORMAT_VERSION})")]
     UnsupportedVersion { found: String },
     #[error("metadata entry `{key}` is invalid: {message}")]
     BadMetadata { key: &'static str, message: String },
@@ -81,6 +93,10 @@ pub enum BuildError {
     UnknownClass { name: String, class: u32, classes: usize },
     #[error("object name `{0}` appears twice")]
     DuplicateName(String),
+    #[error("object `{name}`: {got} visibility values, expected {expected} (elevations x azimuths)")]
+    WrongVisibilityCount { name: String, got: usize, expected: usize },
+    #[error("object `{name}`: every object of a dataset carries visibility, or none does")]
+    MixedVisibility { name: String },
 }
 
 /// Collects objects in memory and writes them as one dataset file.
@@ -92,6 +108,8 @@ pub struct DatasetBuilder {
     objects: Vec<ObjectRecord>,
     names: std::collections::HashSet<String>,
     views: Vec<u8>,
+    /// `Some` once the first object came with visibility.
+    visibility: Option<Vec<u8>>,
     provenance: BTreeMap<String, String>,
 }
 
@@ -105,6 +123,7 @@ impl DatasetBuilder {
             objects: Vec::new(),
             names: Default::default(),
             views: Vec::new(),
+            visibility: None,
             provenance: BTreeMap::new(),
         }
     }
@@ -116,6 +135,37 @@ impl DatasetBuilder {
 
     /// Adds an object; `views` is `[elevations, azimuths, size, size]` row-major.
     pub fn push(&mut self, object: ObjectRecord, views: &[u8]) -> Result<(), BuildError> {
+        if self.visibility.is_some() {
+            return Err(BuildError::MixedVisibility { name: object.name });
+        }
+        self.push_checked(object, views)
+    }
+
+    /// Adds an object with how much of it shows in each view: `visibility` is
+    /// `[elevations, azimuths]` row-major, in 255ths of its own silhouette. Every object of the
+    /// dataset must then come with it.
+    pub fn push_with_visibility(
+        &mut self,
+        object: ObjectRecord,
+        views: &[u8],
+        visibility: &[u8],
+    ) -> Result<(), BuildError> {
+        if visibility.len() != self.grid.view_count() {
+            return Err(BuildError::WrongVisibilityCount {
+                name: object.name,
+                got: visibility.len(),
+                expected: self.grid.view_count(),
+            });
+        }
+        if self.visibility.is_none() && !self.objects.is_empty() {
+            return Err(BuildError::MixedVisibility { name: object.name });
+        }
+        self.push_checked(object, views)?;
+        self.visibility.get_or_insert_with(Vec::new).extend_from_slice(visibility);
+        Ok(())
+    }
+
+    fn push_checked(&mut self, object: ObjectRecord, views: &[u8]) -> Result<(), BuildError> {
         if views.len() != self.object_bytes() {
             return Err(BuildError::WrongViewBytes {
                 name: object.name,
@@ -160,6 +210,12 @@ impl DatasetBuilder {
             .map_err(|x| err(DatasetErrorKind::Container(x.to_string())))?;
         let label_view = TensorView::new(Dtype::U32, vec![self.objects.len()], &labels)
             .map_err(|x| err(DatasetErrorKind::Container(x.to_string())))?;
+        let mut tensors = vec![("views", views), ("labels", label_view)];
+        if let Some(visibility) = &self.visibility {
+            let view = TensorView::new(Dtype::U8, vec![self.objects.len(), e, a], visibility)
+                .map_err(|x| err(DatasetErrorKind::Container(x.to_string())))?;
+            tensors.push(("visibility", view));
+        }
         let metadata: std::collections::HashMap<String, String> = [
             ("format", DATASET_FORMAT.to_string()),
             ("format_version", DATASET_FORMAT_VERSION.to_string()),
@@ -169,12 +225,12 @@ impl DatasetBuilder {
             ("classes", json(&self.classes)),
             ("objects", json(&self.objects)),
             ("provenance", json(&self.provenance)),
-            ("sha256", content_sha256(&self.views, &labels)),
+            ("sha256", content_sha256(&self.views, &labels, self.visibility.as_deref())),
         ]
         .into_iter()
         .map(|(k, v)| (k.to_string(), v))
         .collect();
-        let bytes = safetensors::serialize([("views", views), ("labels", label_view)], Some(metadata))
+        let bytes = safetensors::serialize(tensors, Some(metadata))
             .map_err(|x| err(DatasetErrorKind::Container(x.to_string())))?;
         write_atomically(path, &bytes).map_err(|x| err(DatasetErrorKind::Io(x)))
     }
@@ -185,10 +241,13 @@ fn json<T: Serialize + ?Sized>(value: &T) -> String {
     serde_json::to_string(value).expect("plain data always encodes as JSON")
 }
 
-fn content_sha256(views: &[u8], labels: &[u8]) -> String {
+fn content_sha256(views: &[u8], labels: &[u8], visibility: Option<&[u8]>) -> String {
     let mut hasher = Sha256::new();
     hasher.update(views);
     hasher.update(labels);
+    if let Some(visibility) = visibility {
+        hasher.update(visibility);
+    }
     hasher.finalize().iter().map(|b| format!("{b:02x}")).collect()
 }
 
@@ -203,6 +262,7 @@ pub struct ViewGridDataset {
     classes: Vec<String>,
     objects: Vec<ObjectRecord>,
     labels: Vec<u32>,
+    visibility: Option<Vec<u8>>,
     objects_by_class: Vec<Vec<usize>>,
     provenance: BTreeMap<String, String>,
 }
@@ -228,6 +288,7 @@ impl ViewGridDataset {
             classes: parsed.classes,
             objects: parsed.objects,
             labels: parsed.labels,
+            visibility: parsed.visibility,
             provenance: parsed.provenance,
             map,
         })
@@ -300,6 +361,30 @@ impl ViewGridDataset {
         &self.map[start..start + n]
     }
 
+    /// Whether the file records how much of each object shows in each view.
+    pub fn has_visibility(&self) -> bool {
+        self.visibility.is_some()
+    }
+
+    /// How much of object `object` shows in its view at `pose`, in [0, 1] (1: nothing hides
+    /// it), or `None` when the file does not record it.
+    ///
+    /// Panics if `object >= len()` or `pose` is not on the grid.
+    pub fn visibility(&self, object: usize, pose: Pose) -> Option<f32> {
+        assert!(self.grid.contains(pose), "{pose:?} is not on the grid {}", self.grid);
+        assert!(object < self.len(), "object {object} out of range ({} objects)", self.len());
+        let views = self.grid.view_count();
+        self.visibility.as_ref().map(|v| f32::from(v[object * views + self.grid.view_index(pose)]) / 255.0)
+    }
+
+    /// Whether object `object`'s view at `pose` is hidden: less than [`HIDDEN_BELOW`] of the
+    /// object shows in it; `None` when the file does not record visibility.
+    ///
+    /// Panics if `object >= len()` or `pose` is not on the grid.
+    pub fn hidden(&self, object: usize, pose: Pose) -> Option<bool> {
+        self.visibility(object, pose).map(|v| v < HIDDEN_BELOW)
+    }
+
     /// The `size x size` view of object `object` at `pose`.
     ///
     /// Panics if `object >= len()` or `pose` is not on the grid.
@@ -319,6 +404,7 @@ struct Parsed {
     classes: Vec<String>,
     objects: Vec<ObjectRecord>,
     labels: Vec<u32>,
+    visibility: Option<Vec<u8>>,
     provenance: BTreeMap<String, String>,
 }
 
@@ -335,7 +421,8 @@ impl Parsed {
             None => return Err(DatasetErrorKind::NotADataset("no `format` metadata".into())),
         }
         let version = entry("format_version")?;
-        if version.parse::<u32>().ok() != Some(DATASET_FORMAT_VERSION) {
+        let readable = OLDEST_DATASET_FORMAT_VERSION..=DATASET_FORMAT_VERSION;
+        if !version.parse::<u32>().is_ok_and(|v| readable.contains(&v)) {
             return Err(DatasetErrorKind::UnsupportedVersion { found: version.clone() });
         }
         fn parse_json<T: serde::de::DeserializeOwned>(key: &'static str, text: &str) -> Result<T, DatasetErrorKind> {
@@ -390,13 +477,27 @@ impl Parsed {
                 });
             }
         }
+        let visibility = match tensors.tensor("visibility") {
+            Ok(v) => {
+                let want = vec![n, grid.elevation_count(), grid.azimuth_count()];
+                if v.dtype() != Dtype::U8 || v.shape() != want.as_slice() || version == "1" {
+                    return Err(DatasetErrorKind::BadTensor {
+                        name: "visibility",
+                        expected: format!("U8 {want:?}, in format version 2"),
+                        found: format!("{:?} {:?} in format version {version}", v.dtype(), v.shape()),
+                    });
+                }
+                Some(v.data().to_vec())
+            }
+            Err(_) => None,
+        };
         let expected = entry("sha256")?;
-        let actual = content_sha256(views.data(), labels_view.data());
+        let actual = content_sha256(views.data(), labels_view.data(), visibility.as_deref());
         if *expected != actual {
             return Err(DatasetErrorKind::Checksum { expected: expected.clone(), actual });
         }
         let views_offset = views.data().as_ptr() as usize - bytes.as_ptr() as usize;
-        Ok(Parsed { views_offset, grid, image_size, classes, objects, labels, provenance })
+        Ok(Parsed { views_offset, grid, image_size, classes, objects, labels, visibility, provenance })
     }
 }
 
@@ -472,6 +573,82 @@ mod tests {
         std::fs::write(&path, &bytes).unwrap();
         let e = ViewGridDataset::open(&path).unwrap_err();
         assert!(matches!(e.kind, DatasetErrorKind::Checksum { .. }), "{e}");
+    }
+
+    /// Rewrites the file at `path` with its metadata changed by `edit` (tensors kept).
+    fn rewrite_metadata(path: &Path, edit: impl FnOnce(&mut std::collections::HashMap<String, String>)) {
+        let bytes = std::fs::read(path).unwrap();
+        let (_, header) = SafeTensors::read_metadata(&bytes).unwrap();
+        let mut meta = header.metadata().clone().unwrap();
+        edit(&mut meta);
+        let tensors = SafeTensors::deserialize(&bytes).unwrap();
+        let views: Vec<(String, TensorView)> = tensors.tensors();
+        std::fs::write(path, safetensors::serialize(views, Some(meta)).unwrap()).unwrap();
+    }
+
+    #[test]
+    fn visibility_round_trips_and_is_covered_by_the_checksum() {
+        let dir = tempfile::tempdir().unwrap();
+        let grid = GridSpec::uniform(2, 3).unwrap();
+        let mut b = DatasetBuilder::new(grid, 4, vec!["cup".into()]);
+        let views = vec![7u8; b.object_bytes()];
+        let rec = |name: &str| ObjectRecord { name: name.into(), class: 0, source: String::new() };
+        b.push_with_visibility(rec("a"), &views, &[255, 0, 128, 255, 255, 1]).unwrap();
+        b.push_with_visibility(rec("b"), &views, &[0; 6]).unwrap();
+        let path = dir.path().join("v.safetensors");
+        b.write(&path).unwrap();
+        let d = ViewGridDataset::open(&path).unwrap();
+        assert!(d.has_visibility());
+        assert_eq!(d.visibility(0, grid.pose(0, 0).unwrap()), Some(1.0));
+        assert_eq!(d.visibility(0, grid.pose(0, 1).unwrap()), Some(0.0));
+        assert_eq!(d.visibility(0, grid.pose(0, 2).unwrap()), Some(128.0 / 255.0));
+        assert_eq!(d.hidden(0, grid.pose(0, 2).unwrap()), Some(false));
+        assert_eq!(d.hidden(0, grid.pose(0, 1).unwrap()), Some(true));
+        assert_eq!(d.visibility(1, grid.pose(1, 2).unwrap()), Some(0.0));
+        // The visibility tensor is the last data in the file: flip one of its bytes.
+        let mut bytes = std::fs::read(&path).unwrap();
+        let last = bytes.len() - 1;
+        bytes[last] ^= 0x01;
+        std::fs::write(&path, &bytes).unwrap();
+        let e = ViewGridDataset::open(&path).unwrap_err();
+        assert!(matches!(e.kind, DatasetErrorKind::Checksum { .. }), "{e}");
+    }
+
+    #[test]
+    fn visibility_is_for_every_object_or_none() {
+        let grid = GridSpec::uniform(2, 3).unwrap();
+        let mut b = DatasetBuilder::new(grid, 4, vec!["cup".into()]);
+        let views = vec![0u8; b.object_bytes()];
+        let rec = |name: &str| ObjectRecord { name: name.into(), class: 0, source: String::new() };
+        assert!(matches!(
+            b.push_with_visibility(rec("a"), &views, &[255; 5]),
+            Err(BuildError::WrongVisibilityCount { got: 5, expected: 6, .. })
+        ));
+        b.push(rec("a"), &views).unwrap();
+        assert!(matches!(b.push_with_visibility(rec("b"), &views, &[255; 6]), Err(BuildError::MixedVisibility { .. })));
+        let mut c = DatasetBuilder::new(grid, 4, vec!["cup".into()]);
+        c.push_with_visibility(rec("a"), &views, &[255; 6]).unwrap();
+        assert!(matches!(c.push(rec("b"), &views), Err(BuildError::MixedVisibility { .. })));
+    }
+
+    #[test]
+    fn version_1_files_are_read_and_later_versions_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let (path, b) = sample(dir.path());
+        b.write(&path).unwrap();
+        // A version 1 file is the same without visibility, with the same checksum.
+        rewrite_metadata(&path, |m| {
+            m.insert("format_version".into(), "1".into());
+        });
+        let d = ViewGridDataset::open(&path).unwrap();
+        assert!(!d.has_visibility());
+        assert_eq!(d.visibility(0, d.grid().pose(0, 0).unwrap()), None);
+        rewrite_metadata(&path, |m| {
+            m.insert("format_version".into(), "3".into());
+        });
+        let e = ViewGridDataset::open(&path).unwrap_err();
+        assert!(matches!(e.kind, DatasetErrorKind::UnsupportedVersion { .. }), "{e}");
+        assert!(e.to_string().contains("versions 1 to 2"), "{e}");
     }
 
     #[test]

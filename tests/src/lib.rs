@@ -19,19 +19,39 @@ pub fn shared_data() -> Option<PathBuf> {
 /// Renders the procedural set (5 classes x `instances`) at 16 x 16 on the paper's grid into
 /// `dir/procedural.safetensors`: a small real dataset for tests that train.
 pub fn procedural_dataset(dir: &std::path::Path, instances: u32) -> PathBuf {
+    render_procedural(&dir.join("procedural.safetensors"), instances, None)
+}
+
+/// The same set with a default board beside every object (seed 1), into
+/// `dir/procedural-board.safetensors`: it records how much of each object every view shows.
+pub fn procedural_board_dataset(dir: &std::path::Path, instances: u32) -> PathBuf {
+    use metaview_firmware_sim::occluder::{Occluder, OccluderLayout};
+    let layout = OccluderLayout::for_grid(Occluder::default(), 1, 1, &metaview_runtime::GridSpec::PAPER, &options())
+        .expect("the default board fits the paper's grid");
+    render_procedural(&dir.join("procedural-board.safetensors"), instances, Some(layout))
+}
+
+fn options() -> metaview_firmware_sim::render::RenderOptions {
+    metaview_firmware_sim::render::RenderOptions { size: 16, supersample: 2, ..Default::default() }
+}
+
+fn render_procedural(
+    path: &std::path::Path,
+    instances: u32,
+    occluder: Option<metaview_firmware_sim::occluder::OccluderLayout>,
+) -> PathBuf {
     use metaview_firmware_sim::catalog::{render_catalog, BulkRender, Catalog};
-    let path = dir.join("procedural.safetensors");
     let settings = BulkRender {
         grid: metaview_runtime::GridSpec::PAPER,
-        options: metaview_firmware_sim::render::RenderOptions { size: 16, supersample: 2, ..Default::default() },
+        options: options(),
         alignment: metaview_firmware_sim::mesh::Alignment::None,
         skip_invalid: false,
-        occluder: None,
+        occluder,
     };
     let rendered =
         render_catalog(&Catalog::procedural(instances), &settings, &|| {}).expect("procedural meshes render");
-    rendered.dataset.write(&path).expect("the test folder is writable");
-    path
+    rendered.dataset.write(path).expect("the test folder is writable");
+    path.to_path_buf()
 }
 
 /// The meta-train, meta-validation and meta-test classes of [`infomr_slice`].

@@ -363,8 +363,40 @@ impl TaskStats {
     }
 }
 
+/// How many of the glimpses of `object` along `path` are hidden
+/// ([`ViewGridDataset::hidden`]), or `None` when `dataset` does not record visibility.
+pub fn hidden_glimpses(dataset: &ViewGridDataset, object: usize, path: &[Pose]) -> Option<usize> {
+    path.iter().map(|&pose| dataset.hidden(object, pose).map(usize::from)).sum()
+}
+
+/// Per walk of `glimpses` glimpses from `item`'s start view (every sequence of `moves`, revisits
+/// included, in the order of [`Learner::walk_outcomes`]), its hidden glimpses; `None` when
+/// `dataset` does not record visibility.
+fn hidden_glimpses_of_every_walk(
+    dataset: &ViewGridDataset,
+    grid: &GridSpec,
+    moves: &MoveSet,
+    item: &TaskItem,
+    glimpses: usize,
+) -> Option<Vec<usize>> {
+    let hidden = |pose: Pose| dataset.hidden(item.object, pose).map(usize::from);
+    let mut walks = vec![(item.start, hidden(item.start)?)];
+    for _ in 1..glimpses {
+        walks = walks
+            .iter()
+            .flat_map(|&(pose, count)| {
+                moves
+                    .iter()
+                    .map(move |mv| grid.apply(pose, mv))
+                    .map(move |next| (next, count + hidden(next).unwrap_or(0)))
+            })
+            .collect();
+    }
+    Some(walks.into_iter().map(|(_, count)| count).collect())
+}
+
 /// How the queries of one task fare over every walk (see [`Learner::walk_outcomes`]).
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct WalkOutcomes {
     /// Per walk, the queries it classifies right.
     pub correct_per_walk: Vec<usize>,
@@ -391,6 +423,14 @@ pub struct WalkOutcomes {
     /// Queries whose true class is the one most walks predict (a vote over every walk, ties to
     /// the lower class): no label, every view seen, and not one walk but all of them.
     pub majority_vote_correct: usize,
+    /// Where the dataset records visibility: per walk, its hidden glimpses summed over the
+    /// queries.
+    pub hidden_glimpses_by_walk: Option<Vec<usize>>,
+    /// Where it does: the queries' fewest hidden glimpses of any walk, summed, and the queries
+    /// a walk drawn uniformly among each query's walks with that fewest are expected to get
+    /// right (an oracle that knows where the board stands, not the label).
+    pub least_hidden_glimpses: Option<usize>,
+    pub least_hidden_walks_correct: Option<f64>,
     pub queries: usize,
 }
 
@@ -867,6 +907,9 @@ impl Learner {
             any_walk_correct: 0,
             confident_walk_correct: 0,
             majority_vote_correct: 0,
+            hidden_glimpses_by_walk: dataset.has_visibility().then(|| vec![0; walks]),
+            least_hidden_glimpses: dataset.has_visibility().then_some(0),
+            least_hidden_walks_correct: dataset.has_visibility().then_some(0.0),
             queries: q,
         };
         for (i, item) in task.query.iter().enumerate() {
@@ -889,6 +932,18 @@ impl Learner {
             }
             let elected = votes.iter().enumerate().max_by(|a, b| a.1.cmp(b.1).then(b.0.cmp(&a.0))).map(|(c, _)| c);
             outcomes.majority_vote_correct += (elected == Some(item.label)) as usize;
+            if let Some(hidden) =
+                hidden_glimpses_of_every_walk(dataset, &self.net.grid, &self.net.moves, item, glimpses)
+            {
+                let fewest = hidden.iter().copied().min().unwrap_or(0);
+                let least: Vec<usize> = (0..walks).filter(|&w| hidden[w] == fewest).collect();
+                let right_among = least.iter().filter(|&&w| right[w]).count() as f64 / least.len().max(1) as f64;
+                outcomes.hidden_glimpses_by_walk.iter_mut().for_each(|total| {
+                    total.iter_mut().zip(&hidden).for_each(|(t, h)| *t += h);
+                });
+                outcomes.least_hidden_glimpses = outcomes.least_hidden_glimpses.map(|t| t + fewest);
+                outcomes.least_hidden_walks_correct = outcomes.least_hidden_walks_correct.map(|t| t + right_among);
+            }
         }
         // The support side: every support object takes walk w (the head from those states), or
         // is enrolled with the mean state over all its walks; the queries walk by `policy`.

@@ -324,7 +324,10 @@ fn eval(args: EvalArgs) -> Result<()> {
                 100.0 * e.ci95,
                 e.tasks,
                 e.distinct_moves_per_step
-            )
+            );
+            if let Some(hidden) = e.hidden_glimpses_per_walk {
+                println!("  hidden glimpses per query walk: {hidden:.3}");
+            }
         };
         row(policy, &e);
         if let (Some((other, o)), Some((mean, ci95))) = (&versus, difference) {
@@ -366,6 +369,14 @@ fn eval(args: EvalArgs) -> Result<()> {
                 "  each support object enrolled with its mean state over every walk: {}",
                 pct(c.support_pooled_over_every_walk)
             );
+            println!("  per query a random walk: {}", pct(c.random_walk));
+            if let (Some(least), Some(h)) = (c.least_hidden_walk, &c.hidden_glimpses) {
+                println!("  per query a random walk among those with the fewest hidden glimpses: {}", pct(least));
+                println!(
+                    "  hidden glimpses per query walk: largest {:.3}, best fixed {:.3}, random {:.3}, fewest {:.3}",
+                    h.largest_walk, h.best_fixed_walk, h.random_walk, h.least_hidden_walk
+                );
+            }
         }
     }
     Ok(())

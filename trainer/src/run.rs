@@ -198,6 +198,9 @@ pub struct Evaluation {
     /// Per step: the most frequent move `(d_elevation, d_azimuth)` and the fraction of queries
     /// that made it.
     pub most_common_move_per_step: Vec<(i8, i8, f64)>,
+    /// Where the dataset records visibility: the queries' hidden glimpses per walk
+    /// ([`ViewGridDataset::hidden`]), on average.
+    pub hidden_glimpses_per_walk: Option<f64>,
     /// Per task, in task order: the query accuracy.
     #[serde(skip)]
     pub task_accuracies: Vec<f64>,
@@ -248,11 +251,21 @@ pub fn evaluate(learner: &Learner, on: &EvalTasks) -> Result<Evaluation> {
         // Only the moves leave the task: the rollout's tensors hold the task's whole graph.
         let (accuracy, rollout) =
             learner.evaluate_task(on.dataset, task, on.glimpses, on.policy, on.no_revisit, rng)?;
-        Ok((accuracy, rollout.moves))
+        let hidden: Option<usize> = task
+            .query
+            .iter()
+            .zip(&rollout.paths)
+            .map(|(item, path)| crate::learner::hidden_glimpses(on.dataset, item.object, path))
+            .sum();
+        Ok((accuracy, rollout.moves, hidden.map(|h| (h, task.query.len()))))
     })?;
     let mut accuracies = Vec::with_capacity(on.tasks as usize);
-    for (accuracy, walks) in results {
+    let mut hidden_total: Option<(usize, usize)> = on.dataset.has_visibility().then_some((0, 0));
+    for (accuracy, walks, hidden) in results {
         accuracies.push(accuracy);
+        if let (Some(total), Some((h, n))) = (hidden_total.as_mut(), hidden) {
+            *total = (total.0 + h, total.1 + n);
+        }
         for moves in &walks {
             for (t, &m) in moves.iter().enumerate() {
                 counts[t][m] += 1;
@@ -290,6 +303,7 @@ pub fn evaluate(learner: &Learner, on: &EvalTasks) -> Result<Evaluation> {
         distinct_moves_per_step,
         move_entropy_per_step,
         most_common_move_per_step,
+        hidden_glimpses_per_walk: hidden_total.map(|(h, n)| h as f64 / n.max(1) as f64),
         task_accuracies: accuracies,
     })
 }
@@ -336,6 +350,23 @@ pub struct WalkCeiling {
     pub best_fixed_support_walk_moves: Vec<(i8, i8)>,
     pub best_fixed_support_walk_cross_fitted: (f64, f64),
     pub support_pooled_over_every_walk: (f64, f64),
+    /// A walk drawn uniformly among all of them (revisits included), per query.
+    pub random_walk: (f64, f64),
+    /// Where the dataset records visibility: per query a walk drawn uniformly among its walks
+    /// with the fewest hidden glimpses (an oracle that knows where the board stands, not the
+    /// label), and the hidden glimpses per query walk of the rules.
+    pub least_hidden_walk: Option<(f64, f64)>,
+    pub hidden_glimpses: Option<HiddenGlimpses>,
+}
+
+/// Hidden glimpses per query walk ([`ViewGridDataset::hidden`]) under the rules of
+/// [`WalkCeiling`], on average.
+#[derive(Clone, Debug, Serialize)]
+pub struct HiddenGlimpses {
+    pub largest_walk: f64,
+    pub best_fixed_walk: f64,
+    pub random_walk: f64,
+    pub least_hidden_walk: f64,
 }
 
 /// [`WalkCeiling`] over the tasks of `on`.
@@ -435,6 +466,35 @@ pub fn evaluate_walks(learner: &Learner, on: &EvalTasks) -> Result<WalkCeiling> 
             o.correct_per_support_walk[best_support_by_half[1 - i % 2]]
         }),
         support_pooled_over_every_walk: per_task(&|_, o| o.pooled_support_correct),
+        random_walk: mean_ci95(
+            &outcomes
+                .iter()
+                .map(|o| o.correct_per_walk.iter().sum::<usize>() as f64 / (walks.max(1) * o.queries.max(1)) as f64)
+                .collect::<Vec<_>>(),
+        ),
+        least_hidden_walk: on.dataset.has_visibility().then(|| {
+            mean_ci95(
+                &outcomes
+                    .iter()
+                    .map(|o| o.least_hidden_walks_correct.unwrap_or(0.0) / o.queries.max(1) as f64)
+                    .collect::<Vec<_>>(),
+            )
+        }),
+        hidden_glimpses: on.dataset.has_visibility().then(|| {
+            let queries = outcomes.iter().map(|o| o.queries).sum::<usize>().max(1) as f64;
+            let of_walk = |w: usize| {
+                outcomes.iter().map(|o| o.hidden_glimpses_by_walk.as_ref().map_or(0, |h| h[w])).sum::<usize>() as f64
+                    / queries
+            };
+            let every: f64 = (0..walks).map(of_walk).sum::<f64>() / walks.max(1) as f64;
+            HiddenGlimpses {
+                largest_walk: of_walk(largest_walk),
+                best_fixed_walk: of_walk(best),
+                random_walk: every,
+                least_hidden_walk: outcomes.iter().map(|o| o.least_hidden_glimpses.unwrap_or(0)).sum::<usize>() as f64
+                    / queries,
+            }
+        }),
     })
 }
 
@@ -744,6 +804,7 @@ mod tests {
             distinct_moves_per_step: vec![],
             move_entropy_per_step: vec![],
             most_common_move_per_step: vec![],
+            hidden_glimpses_per_walk: None,
             task_accuracies,
         }
     }

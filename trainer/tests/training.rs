@@ -401,6 +401,47 @@ fn walk_outcomes_cover_every_walk_and_bound_the_fixed_ones() {
     assert!(c.best_fixed_support_walk_cross_fitted.0 <= c.best_fixed_support_walk.0 + 1e-12);
 }
 
+/// Where the dataset records visibility, the hidden glimpses that `evaluate` counts along the
+/// largest policy's walks are those the walk enumeration counts for the largest-move walk, and
+/// the walks with the fewest hidden glimpses have no more than any rule's.
+#[test]
+fn hidden_glimpses_agree_between_the_policy_and_the_walk_enumeration() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = tiny_config(&metaview_tests::procedural_board_dataset(dir.path(), 4), &[]);
+    let data = TaskData::open(&config).unwrap();
+    assert!(data.dataset.has_visibility());
+    let pool = data.pool(SplitPart::MetaTrain, config.data.task).unwrap();
+    let d = &data.dataset;
+    let moves = metaview_runtime::MoveSet::for_grid(d.grid());
+    let learner =
+        Learner::with_dtype(config.model, config.adaptation, *d.grid(), moves, d.image_size(), 5, DType::F64).unwrap();
+    let on = EvalTasks {
+        dataset: d,
+        pool: &pool,
+        tasks: 6,
+        seed: 7,
+        glimpses: 3,
+        policy: MovePolicy::Largest,
+        no_revisit: true,
+    };
+    let largest = run::evaluate(&learner, &on).unwrap();
+    let c = run::evaluate_walks(&learner, &on).unwrap();
+    let h = c.hidden_glimpses.as_ref().unwrap();
+    let counted = largest.hidden_glimpses_per_walk.unwrap();
+    assert!((counted - h.largest_walk).abs() < 1e-12, "evaluate {counted} vs enumeration {}", h.largest_walk);
+    assert!(h.random_walk > 0.0, "a board beside every object hides some walk's glimpses");
+    for rule in [h.largest_walk, h.best_fixed_walk, h.random_walk] {
+        assert!(h.least_hidden_walk <= rule + 1e-12, "{h:?}");
+    }
+    let least = c.least_hidden_walk.unwrap().0;
+    assert!((0.0..=1.0).contains(&least) && least <= c.oracle_any_walk.0 + 1e-12);
+    assert!(c.random_walk.0 <= c.best_fixed_walk.0 + 1e-12, "no walk beats the best one on average");
+    // Without visibility there is nothing to count.
+    let (plain, plain_pool, plain_learner) = tiny_f64_learner(dir.path(), &[]);
+    let on = EvalTasks { dataset: &plain.dataset, pool: &plain_pool, ..on };
+    assert_eq!(run::evaluate(&plain_learner, &on).unwrap().hidden_glimpses_per_walk, None);
+}
+
 /// A short run on real INFOMR meshes (4 small classes per part) beats chance on unseen classes.
 #[test]
 fn short_run_on_real_meshes_beats_chance() {

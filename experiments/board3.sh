@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# A world where most views are worthless: Table I's setup with three boards beside every object
+# (`metaview-sim render --occluder-seed 1 --occluder-count 3`, each as in board.sh; 59 % of
+# the views show less than half of their object). RandomMultiView (a recognizer that knows
+# every walk) and MetaView (REINFORCE), then the RandomMultiView network's policy head refitted
+# alone to the end-of-walk look-ahead teacher, by regression (temperature 1.0) and by imitation
+# of its best move; every walk scored on the RandomMultiView network, with the hidden glimpses
+# of each rule and a walk that avoids the boards as well as any can. Resumable.
+#
+#   bash experiments/board3.sh [TASKS]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+source experiments/common.sh
+dataset=runs/infomr-pca-board3.safetensors
+[ -f "$dataset" ] || target/release/metaview-sim render --meshes "$data/infomr" --align pca \
+  --occluder-seed 1 --occluder-count 3 --out "$dataset"
+tasks=${1:-5000}
+export RAYON_NUM_THREADS=1  # two single-threaded runs at a time use both cores best
+train board3-random "$tasks" --set optim.policy=random & train board3-metaview "$tasks" --set optim.policy=sample & wait
+refit_head() {
+  train "$1" 4000 --set optim.objective='"policy-head"' --set optim.init_from='"runs/board3-random"' \
+    --set optim.policy=sample --set loss.lookahead=1.0 --set loss.lookahead_horizon='"end-of-walk"' "${@:2}"
+}
+refit_head board3-random-head-regress --set loss.lookahead_fit='"regress"' --set loss.lookahead_temperature=1.0 &
+refit_head board3-random-head-imitate --set loss.lookahead_fit='"imitate"' --set loss.lookahead_temperature=0.0 &
+wait
+export RAYON_NUM_THREADS=2
+[ -f experiments/results/board3-random-walk-ceiling.json ] ||
+  evaluate_as board3-random-walk-ceiling board3-random --policy largest --walk-ceiling
+[ -f experiments/results/board3-random.json ] || evaluate board3-random
+for name in board3-random-head-regress board3-random-head-imitate board3-metaview; do
+  last_checkpoint "$name"
+  for run in "$name" "$name-last"; do
+    [ -f "experiments/results/$run-vs-largest.json" ] || evaluate_as "$run-vs-largest" "$run" --versus largest
+  done
+done

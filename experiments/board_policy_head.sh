@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# The value policy on a fixed recognizer in the board world: the best board-world recognizer
+# (board.sh's RandomMultiView network, trained on random walks, so any walk is one it knows)
+# with its policy head refitted alone (optim.objective = "policy-head"; every other weight and
+# the BatchNorm statistics frozen) to the look-ahead teacher's move scores (regression,
+# temperature 1.0), at the end-of-walk and the next-glimpse horizon. If a fifth of the views are
+# worthless and the recognizer stays put, can a head on the recurrent state tell which moves
+# lead to them? Each run's greedy policy against the largest move on the same network and tasks
+# (paired), and every walk scored. Resumable; run after board.sh.
+#
+#   bash experiments/board_policy_head.sh [TASKS]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+source experiments/common.sh
+dataset=runs/infomr-pca-board.safetensors
+tasks=${1:-4000}
+base=runs/board-random
+runs=(board-random-head-end:end-of-walk board-random-head-next:next-glimpse)
+export RAYON_NUM_THREADS=1  # two single-threaded runs at a time use both cores best
+for spec in "${runs[@]}"; do
+  IFS=: read -r name horizon <<< "$spec"
+  train "$name" "$tasks" --set optim.objective='"policy-head"' \
+    --set optim.init_from="\"$base\"" --set optim.policy=sample --set loss.lookahead=1.0 \
+    --set loss.lookahead_fit='"regress"' --set loss.lookahead_temperature=1.0 \
+    --set loss.lookahead_horizon="\"$horizon\"" &
+done
+wait
+export RAYON_NUM_THREADS=2
+for spec in "${runs[@]}"; do
+  name=${spec%%:*}
+  last_checkpoint "$name"
+  for run in "$name" "$name-last"; do
+    [ -f "experiments/results/$run-vs-largest.json" ] || evaluate_as "$run-vs-largest" "$run" --versus largest
+  done
+done
