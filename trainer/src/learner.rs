@@ -55,6 +55,10 @@ pub enum LookaheadHorizon {
     /// The true class's log-probability at the last glimpse, the walk continued after the move
     /// by the current policy, greedy (the move's value under the policy being learned).
     EndOfWalk,
+    /// How much of the object the move's next view shows, as the dataset records it (renders
+    /// with boards): a simulator's privileged teacher that knows where every board stands and
+    /// nothing of the label. Scores in [0, 1].
+    NextVisibility,
 }
 
 /// Weights of the loss terms.
@@ -86,7 +90,8 @@ pub struct LossWeights {
     pub lookahead_fit: LookaheadFit,
     /// How far the teacher looks: `next-glimpse` (the move's next glimpse) or `end-of-walk` (the
     /// final state after the move and the current greedy policy's remaining moves; on the last
-    /// policy step the two agree).
+    /// policy step the two agree); or `next-visibility`, a teacher that scores a move by how much
+    /// of the object its next view shows (datasets that record visibility).
     pub lookahead_horizon: LookaheadHorizon,
     /// Whether the look-ahead imitation trains the whole network through the states (`true`) or
     /// only the policy head, on detached states (`false`).
@@ -767,6 +772,9 @@ impl Learner {
         no_revisit: bool,
         horizon: LookaheadHorizon,
     ) -> Result<Vec<Vec<Vec<Option<f32>>>>> {
+        if horizon == LookaheadHorizon::NextVisibility {
+            return self.visibility_scores(dataset, task, scored, rollout, no_revisit);
+        }
         let objects: Vec<usize> = scored.iter().map(|&i| task.query[i].object).collect();
         let labels: Vec<u32> = scored.iter().map(|&i| task.query[i].label as u32).collect();
         let net = &self.net;
@@ -835,6 +843,48 @@ impl Learner {
             teacher.push((0..q).map(|i| (0..m).map(|k| allowed[i][k].then_some(score[i * m + k])).collect()).collect());
         }
         Ok(teacher)
+    }
+
+    /// [`LookaheadHorizon::NextVisibility`]'s scores, shaped as [`Self::lookahead_scores`]'.
+    fn visibility_scores(
+        &self,
+        dataset: &ViewGridDataset,
+        task: &Episode,
+        scored: &[usize],
+        rollout: &crate::model::Rollout,
+        no_revisit: bool,
+    ) -> Result<Vec<Vec<Vec<Option<f32>>>>> {
+        if !dataset.has_visibility() {
+            candle_core::bail!(
+                "{}: loss.lookahead_horizon = \"next-visibility\" needs a dataset that records visibility (render with --occluder-seed)",
+                dataset.path().display()
+            );
+        }
+        let (net, grid) = (&self.net, self.net.grid);
+        let steps = rollout.step_log_policies.len();
+        let step_scores = |t: usize| -> Vec<Vec<Option<f32>>> {
+            scored
+                .iter()
+                .map(|&query| {
+                    let path = &rollout.paths[query];
+                    let mut seen = ViewSet::new();
+                    for &p in &path[..=t] {
+                        seen.insert(grid.view_index(p));
+                    }
+                    let allowed =
+                        if no_revisit { net.unvisited_moves(path[t], &seen) } else { vec![true; net.moves.len()] };
+                    net.moves
+                        .iter()
+                        .zip(allowed)
+                        .map(|(mv, open)| {
+                            open.then(|| dataset.visibility(task.query[query].object, grid.apply(path[t], mv)))
+                                .flatten()
+                        })
+                        .collect()
+                })
+                .collect()
+        };
+        Ok((0..steps).map(step_scores).collect())
     }
 
     /// The final state `[n * W, hidden]` of each of `items` after every one of the
