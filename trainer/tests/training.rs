@@ -402,8 +402,9 @@ fn walk_outcomes_cover_every_walk_and_bound_the_fixed_ones() {
 }
 
 /// Where the dataset records visibility, the hidden glimpses that `evaluate` counts along the
-/// largest policy's walks are those the walk enumeration counts for the largest-move walk, and
-/// the walks with the fewest hidden glimpses have no more than any rule's.
+/// largest policy's walks are those the walk enumeration counts for the largest-move walk, the
+/// walks with the fewest hidden glimpses have no more than any rule's, and the visibility
+/// teacher scores each open move by its next view's visibility.
 #[test]
 fn hidden_glimpses_agree_between_the_policy_and_the_walk_enumeration() {
     let dir = tempfile::tempdir().unwrap();
@@ -436,10 +437,36 @@ fn hidden_glimpses_agree_between_the_policy_and_the_walk_enumeration() {
     let least = c.least_hidden_walk.unwrap().0;
     assert!((0.0..=1.0).contains(&least) && least <= c.oracle_any_walk.0 + 1e-12);
     assert!(c.random_walk.0 <= c.best_fixed_walk.0 + 1e-12, "no walk beats the best one on average");
-    // Without visibility there is nothing to count.
+    // The visibility teacher scores each open move by its next view's recorded visibility.
+    let task = pool.sample(7, 0);
+    let (_, rollout, head) =
+        learner.forward_task(d, &task, 3, MovePolicy::Sample, true, true, &mut move_rng(7, 0)).unwrap();
+    let scored: Vec<usize> = (0..task.query.len()).collect();
+    let teacher = learner.lookahead_scores(d, &task, &scored, &rollout, &head, true, LookaheadHorizon::NextVisibility);
+    let teacher = teacher.unwrap();
+    assert_eq!(teacher.len(), 2);
+    for (t, step) in teacher.iter().enumerate() {
+        for &i in &scored {
+            let (pose, seen) = (rollout.paths[i][t], views_seen(d.grid(), &rollout.paths[i][..=t]));
+            let open = learner.net.unvisited_moves(pose, &seen);
+            for (k, mv) in learner.net.moves.iter().enumerate() {
+                let want = open[k].then(|| d.visibility(task.query[i].object, d.grid().apply(pose, mv)).unwrap());
+                assert_eq!(step[i][k], want, "step {t}, query {i}, move {k}");
+            }
+        }
+    }
+    // Without visibility there is nothing to count, and the visibility teacher is an error.
     let (plain, plain_pool, plain_learner) = tiny_f64_learner(dir.path(), &[]);
     let on = EvalTasks { dataset: &plain.dataset, pool: &plain_pool, ..on };
     assert_eq!(run::evaluate(&plain_learner, &on).unwrap().hidden_glimpses_per_walk, None);
+    let task = plain_pool.sample(7, 0);
+    let (_, rollout, head) = plain_learner
+        .forward_task(&plain.dataset, &task, 3, MovePolicy::Sample, true, true, &mut move_rng(7, 0))
+        .unwrap();
+    let e = plain_learner
+        .lookahead_scores(&plain.dataset, &task, &[0], &rollout, &head, true, LookaheadHorizon::NextVisibility)
+        .unwrap_err();
+    assert!(e.to_string().contains("records visibility") && e.to_string().contains("procedural.safetensors"), "{e}");
 }
 
 /// A short run on real INFOMR meshes (4 small classes per part) beats chance on unseen classes.
