@@ -19,3 +19,8 @@ last_checkpoint board3-visible
 for run in board3-visible board3-visible-last; do
   [ -f "experiments/results/$run-vs-largest.json" ] || evaluate_as "$run-vs-largest" "$run" --versus largest
 done
+# Every walk scored on the same network, and LargestMultiView trained in the same world.
+[ -f experiments/results/board3-visible-walk-ceiling.json ] ||
+  evaluate_as board3-visible-walk-ceiling board3-visible --policy largest --walk-ceiling
+train board3-largest "$tasks" --set optim.policy=largest
+[ -f experiments/results/board3-largest.json ] || evaluate board3-largest
