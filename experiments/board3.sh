@@ -5,7 +5,8 @@
 # every walk) and MetaView (REINFORCE), then the RandomMultiView network's policy head refitted
 # alone to the end-of-walk look-ahead teacher, by regression (temperature 1.0) and by imitation
 # of its best move; every walk scored on the RandomMultiView network, with the hidden glimpses
-# of each rule and a walk that avoids the boards as well as any can. Resumable.
+# of each rule and a walk that avoids the boards as well as any can. Resumable. (In the recorded
+# run MetaView was stopped at 3,000 tasks: at chance, its policy collapsed from 2,000 on.)
 #
 #   bash experiments/board3.sh [TASKS]
 set -euo pipefail
@@ -29,8 +30,5 @@ export RAYON_NUM_THREADS=2
   evaluate_as board3-random-walk-ceiling board3-random --policy largest --walk-ceiling
 [ -f experiments/results/board3-random.json ] || evaluate board3-random
 for name in board3-random-head-regress board3-random-head-imitate board3-metaview; do
-  last_checkpoint "$name"
-  for run in "$name" "$name-last"; do
-    [ -f "experiments/results/$run-vs-largest.json" ] || evaluate_as "$run-vs-largest" "$run" --versus largest
-  done
+  versus_largest_at_best_and_last "$name"
 done

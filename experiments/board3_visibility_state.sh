@@ -15,10 +15,7 @@ tasks=${1:-5000}
 train board3-visible "$tasks" --set optim.policy=sample --set loss.reinforce=0.0 --set loss.lookahead=1.0 \
   --set loss.lookahead_horizon='"next-visibility"' --set loss.lookahead_fit='"regress"' \
   --set loss.lookahead_temperature=1.0
-last_checkpoint board3-visible
-for run in board3-visible board3-visible-last; do
-  [ -f "experiments/results/$run-vs-largest.json" ] || evaluate_as "$run-vs-largest" "$run" --versus largest
-done
+versus_largest_at_best_and_last board3-visible
 # Every walk scored on the same network, and LargestMultiView trained in the same world.
 [ -f experiments/results/board3-visible-walk-ceiling.json ] ||
   evaluate_as board3-visible-walk-ceiling board3-visible --policy largest --walk-ceiling

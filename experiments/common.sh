@@ -45,3 +45,14 @@ last_checkpoint() {
   done
   cp "$dir/latest.safetensors" "$last/best.safetensors"
 }
+
+# versus_largest_at_best_and_last RUN_NAME: the run's validation-chosen and last checkpoints, each
+# against the largest move on the same network and tasks (paired), into
+# experiments/results/RUN_NAME[-last]-vs-largest.json; results already there are kept.
+versus_largest_at_best_and_last() {
+  local name=$1 run
+  last_checkpoint "$name"
+  for run in "$name" "$name-last"; do
+    [ -f "experiments/results/$run-vs-largest.json" ] || evaluate_as "$run-vs-largest" "$run" --versus largest
+  done
+}

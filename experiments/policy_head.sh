@@ -28,9 +28,5 @@ done
 wait
 export RAYON_NUM_THREADS=2
 for spec in "${runs[@]}"; do
-  name=${spec%%:*}
-  last_checkpoint "$name"
-  for run in "$name" "$name-last"; do
-    [ -f "experiments/results/$run-vs-largest.json" ] || evaluate_as "$run-vs-largest" "$run" --versus largest
-  done
+  versus_largest_at_best_and_last "${spec%%:*}"
 done

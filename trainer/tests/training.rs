@@ -55,7 +55,12 @@ fn tiny_config(dataset: &Path, extra: &[&str]) -> TrainConfig {
 /// The tiny configuration on the procedural set (4 instances per class), its data, its
 /// meta-training pool and an F64 learner (seed 5) for gradient-level checks.
 fn tiny_f64_learner(dir: &Path, extra: &[&str]) -> (TaskData, metaview_runtime::episode::TaskPool, Learner) {
-    let config = tiny_config(&procedural(dir, 4), extra);
+    tiny_f64_learner_on(&procedural(dir, 4), extra)
+}
+
+/// [`tiny_f64_learner`] on the dataset at `dataset`.
+fn tiny_f64_learner_on(dataset: &Path, extra: &[&str]) -> (TaskData, metaview_runtime::episode::TaskPool, Learner) {
+    let config = tiny_config(dataset, extra);
     let data = TaskData::open(&config).unwrap();
     let pool = data.pool(SplitPart::MetaTrain, config.data.task).unwrap();
     let d = &data.dataset;
@@ -408,14 +413,9 @@ fn walk_outcomes_cover_every_walk_and_bound_the_fixed_ones() {
 #[test]
 fn hidden_glimpses_agree_between_the_policy_and_the_walk_enumeration() {
     let dir = tempfile::tempdir().unwrap();
-    let config = tiny_config(&metaview_tests::procedural_board_dataset(dir.path(), 4), &[]);
-    let data = TaskData::open(&config).unwrap();
-    assert!(data.dataset.has_visibility());
-    let pool = data.pool(SplitPart::MetaTrain, config.data.task).unwrap();
+    let (data, pool, learner) = tiny_f64_learner_on(&metaview_tests::procedural_board_dataset(dir.path(), 4), &[]);
     let d = &data.dataset;
-    let moves = metaview_runtime::MoveSet::for_grid(d.grid());
-    let learner =
-        Learner::with_dtype(config.model, config.adaptation, *d.grid(), moves, d.image_size(), 5, DType::F64).unwrap();
+    assert!(d.has_visibility());
     let on = EvalTasks {
         dataset: d,
         pool: &pool,
