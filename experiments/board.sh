@@ -13,9 +13,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source experiments/common.sh
-dataset=runs/infomr-pca-board.safetensors
-[ -f "$dataset" ] || target/release/metaview-sim render --meshes "$data/infomr" --align pca \
-  --occluder-seed 1 --out "$dataset"
+board_world 1
 tasks=${1:-6000}
 export RAYON_NUM_THREADS=1  # two single-threaded runs at a time use both cores best
 train board-metaview "$tasks" --set optim.policy=sample & train board-largest "$tasks" --set optim.policy=largest & wait

@@ -8,9 +8,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source experiments/common.sh
-dataset=runs/infomr-pca-board2.safetensors
-[ -f "$dataset" ] || target/release/metaview-sim render --meshes "$data/infomr" --align pca \
-  --occluder-seed 1 --occluder-count 2 --out "$dataset"
+board_world 2
 tasks=${1:-5000}
 RAYON_NUM_THREADS=1 train board2-random "$tasks" --set optim.policy=random
 [ -f experiments/results/board2-random-walk-ceiling.json ] ||

@@ -12,9 +12,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source experiments/common.sh
-dataset=runs/infomr-pca-board3.safetensors
-[ -f "$dataset" ] || target/release/metaview-sim render --meshes "$data/infomr" --align pca \
-  --occluder-seed 1 --occluder-count 3 --out "$dataset"
+board_world 3
 tasks=${1:-5000}
 export RAYON_NUM_THREADS=1  # two single-threaded runs at a time use both cores best
 train board3-random "$tasks" --set optim.policy=random & train board3-metaview "$tasks" --set optim.policy=sample & wait

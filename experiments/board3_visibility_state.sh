@@ -10,7 +10,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source experiments/common.sh
-dataset=runs/infomr-pca-board3.safetensors
+board_world 3
 tasks=${1:-5000}
 train board3-visible "$tasks" --set optim.policy=sample --set loss.reinforce=0.0 --set loss.lookahead=1.0 \
   --set loss.lookahead_horizon='"next-visibility"' --set loss.lookahead_fit='"regress"' \

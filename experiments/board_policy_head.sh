@@ -12,7 +12,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source experiments/common.sh
-dataset=runs/infomr-pca-board.safetensors
+board_world 1
 tasks=${1:-4000}
 base=runs/board-random
 runs=(board-random-head-end:end-of-walk board-random-head-next:next-glimpse)

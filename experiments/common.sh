@@ -6,6 +6,15 @@ mkdir -p runs experiments/results
 cargo build --release --bin metaview-sim --bin metaview-train
 [ -f "$dataset" ] || target/release/metaview-sim render --meshes "$data/infomr" --align pca --out "$dataset"
 
+# board_world BOARDS: sets `dataset` to the INFOMR meshes with BOARDS boards beside every object
+# (seed 1; board.sh), rendered once.
+board_world() {
+  local boards=$1
+  dataset=runs/infomr-pca-board$([ "$boards" = 1 ] || echo "$boards").safetensors
+  [ -f "$dataset" ] || target/release/metaview-sim render --meshes "$data/infomr" --align pca \
+    --occluder-seed 1 --occluder-count "$boards" --out "$dataset"
+}
+
 # train RUN_NAME TASKS [--set FIELD=VALUE ...]: trains runs/RUN_NAME, or resumes it.
 train() {
   local dir=runs/$1 tasks=$2; shift 2
