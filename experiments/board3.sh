@@ -16,12 +16,11 @@ board_world 3
 tasks=${1:-5000}
 export RAYON_NUM_THREADS=1  # two single-threaded runs at a time use both cores best
 train board3-random "$tasks" --set optim.policy=random & train board3-metaview "$tasks" --set optim.policy=sample & wait
-refit_head() {
-  train "$1" 4000 --set optim.objective='"policy-head"' --set optim.init_from='"runs/board3-random"' \
-    --set optim.policy=sample --set loss.lookahead=1.0 --set loss.lookahead_horizon='"end-of-walk"' "${@:2}"
-}
-refit_head board3-random-head-regress --set loss.lookahead_fit='"regress"' --set loss.lookahead_temperature=1.0 &
-refit_head board3-random-head-imitate --set loss.lookahead_fit='"imitate"' --set loss.lookahead_temperature=0.0 &
+end_of_walk=(--set loss.lookahead_horizon='"end-of-walk"')
+refit_policy_head board3-random-head-regress 4000 runs/board3-random "${end_of_walk[@]}" \
+  --set loss.lookahead_fit='"regress"' --set loss.lookahead_temperature=1.0 &
+refit_policy_head board3-random-head-imitate 4000 runs/board3-random "${end_of_walk[@]}" \
+  --set loss.lookahead_fit='"imitate"' --set loss.lookahead_temperature=0.0 &
 wait
 export RAYON_NUM_THREADS=2
 [ -f experiments/results/board3-random-walk-ceiling.json ] ||

@@ -19,10 +19,8 @@ runs=(board-random-head-end:end-of-walk board-random-head-next:next-glimpse)
 export RAYON_NUM_THREADS=1  # two single-threaded runs at a time use both cores best
 for spec in "${runs[@]}"; do
   IFS=: read -r name horizon <<< "$spec"
-  train "$name" "$tasks" --set optim.objective='"policy-head"' \
-    --set optim.init_from="\"$base\"" --set optim.policy=sample --set loss.lookahead=1.0 \
-    --set loss.lookahead_fit='"regress"' --set loss.lookahead_temperature=1.0 \
-    --set loss.lookahead_horizon="\"$horizon\"" &
+  refit_policy_head "$name" "$tasks" "$base" --set loss.lookahead_fit='"regress"' \
+    --set loss.lookahead_temperature=1.0 --set loss.lookahead_horizon="\"$horizon\"" &
 done
 wait
 export RAYON_NUM_THREADS=2

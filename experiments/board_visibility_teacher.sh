@@ -18,8 +18,7 @@ runs=(board-random-head-visible:board-random:runs/infomr-pca-board.safetensors
 export RAYON_NUM_THREADS=1  # two single-threaded runs at a time use both cores best
 for spec in "${runs[@]}"; do
   IFS=: read -r name base dataset <<< "$spec"
-  train "$name" "$tasks" --set optim.objective='"policy-head"' --set optim.init_from="\"runs/$base\"" \
-    --set optim.policy=sample --set loss.lookahead=1.0 --set loss.lookahead_horizon='"next-visibility"' \
+  refit_policy_head "$name" "$tasks" "runs/$base" --set loss.lookahead_horizon='"next-visibility"' \
     --set loss.lookahead_fit='"regress"' --set loss.lookahead_temperature=1.0 &
 done
 wait

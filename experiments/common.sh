@@ -27,6 +27,16 @@ train() {
   fi
 }
 
+# refit_policy_head RUN_NAME TASKS BASE_DIR [--set FIELD=VALUE ...]: trains runs/RUN_NAME, or resumes
+# it: the network of run folder BASE_DIR with its policy head refitted alone (optim.objective =
+# "policy-head": every other weight and BatchNorm statistic frozen) to the look-ahead teacher,
+# moves sampled from the head; the teacher's fit, temperature and horizon from the --set flags.
+refit_policy_head() {
+  local name=$1 tasks=$2 base=$3; shift 3
+  train "$name" "$tasks" --set optim.objective='"policy-head"' --set optim.init_from="\"$base\"" \
+    --set optim.policy=sample --set loss.lookahead=1.0 "$@"
+}
+
 # evaluate_as LABEL RUN_NAME [eval flags ...]: 1,000 meta-test tasks (seed 2024, the same tasks for
 # every run), JSON into experiments/results/LABEL.json.
 evaluate_as() {

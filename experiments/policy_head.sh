@@ -20,10 +20,8 @@ runs=(cat5w1s-value-head-t1.0:1.0:end-of-walk cat5w1s-value-head-t0.3:0.3:end-of
 export RAYON_NUM_THREADS=1
 for spec in "${runs[@]}"; do
   IFS=: read -r name temperature horizon <<< "$spec"
-  train "$name" "$tasks" --set optim.objective='"policy-head"' \
-    --set optim.init_from="\"$base\"" --set optim.policy=sample --set loss.lookahead=1.0 \
-    --set loss.lookahead_fit='"regress"' --set loss.lookahead_temperature="$temperature" \
-    --set loss.lookahead_horizon="\"$horizon\"" &
+  refit_policy_head "$name" "$tasks" "$base" --set loss.lookahead_fit='"regress"' \
+    --set loss.lookahead_temperature="$temperature" --set loss.lookahead_horizon="\"$horizon\"" &
 done
 wait
 export RAYON_NUM_THREADS=2

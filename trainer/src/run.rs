@@ -134,6 +134,14 @@ impl TaskData {
     /// `data.intra_class`; otherwise the class split file, or a seeded 60 / 15 / 25 % split.
     pub fn open(config: &TrainConfig) -> Result<TaskData> {
         let dataset = ViewGridDataset::open(&config.data.dataset)?;
+        let visibility_teacher = config.loss.lookahead > 0.0
+            && config.loss.lookahead_horizon == crate::learner::LookaheadHorizon::NextVisibility;
+        if visibility_teacher && !dataset.has_visibility() {
+            bail!(
+                "loss.lookahead_horizon = \"next-visibility\": {} does not record visibility (render it with --occluder-seed)",
+                config.data.dataset.display()
+            );
+        }
         let partition = if config.data.task.mode == TaskMode::IntraInstance {
             let name = &config.data.intra_class;
             let class = dataset

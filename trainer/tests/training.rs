@@ -70,6 +70,14 @@ fn tiny_f64_learner_on(dataset: &Path, extra: &[&str]) -> (TaskData, metaview_ru
     (data, pool, learner)
 }
 
+/// Six tasks of `pool` (seed 7), three glimpses walked by the largest move.
+fn six_largest_move_tasks<'a>(
+    dataset: &'a ViewGridDataset,
+    pool: &'a metaview_runtime::episode::TaskPool,
+) -> EvalTasks<'a> {
+    EvalTasks { dataset, pool, tasks: 6, seed: 7, glimpses: 3, policy: MovePolicy::Largest, no_revisit: true }
+}
+
 fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
     (a - b).unwrap().abs().unwrap().max_all().unwrap().to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap()
 }
@@ -384,15 +392,7 @@ fn walk_outcomes_cover_every_walk_and_bound_the_fixed_ones() {
             assert!(o.correct_per_support_walk[w] <= o.queries);
         }
     }
-    let on = EvalTasks {
-        dataset: &data.dataset,
-        pool: &pool,
-        tasks: 6,
-        seed: 7,
-        glimpses: 3,
-        policy: MovePolicy::Largest,
-        no_revisit: true,
-    };
+    let on = six_largest_move_tasks(&data.dataset, &pool);
     let c = run::evaluate_walks(&learner, &on).unwrap();
     assert_eq!(c.tasks, 6);
     assert_eq!(c.best_walk_per_start_elevation_moves.len(), learner.net.grid.elevation_count());
@@ -416,15 +416,7 @@ fn hidden_glimpses_agree_between_the_policy_and_the_walk_enumeration() {
     let (data, pool, learner) = tiny_f64_learner_on(&metaview_tests::procedural_board_dataset(dir.path(), 4), &[]);
     let d = &data.dataset;
     assert!(d.has_visibility());
-    let on = EvalTasks {
-        dataset: d,
-        pool: &pool,
-        tasks: 6,
-        seed: 7,
-        glimpses: 3,
-        policy: MovePolicy::Largest,
-        no_revisit: true,
-    };
+    let on = six_largest_move_tasks(d, &pool);
     let largest = run::evaluate(&learner, &on).unwrap();
     let c = run::evaluate_walks(&learner, &on).unwrap();
     let h = c.hidden_glimpses.as_ref().unwrap();
@@ -467,6 +459,13 @@ fn hidden_glimpses_agree_between_the_policy_and_the_walk_enumeration() {
         .lookahead_scores(&plain.dataset, &task, &[0], &rollout, &head, true, LookaheadHorizon::NextVisibility)
         .unwrap_err();
     assert!(e.to_string().contains("records visibility") && e.to_string().contains("procedural.safetensors"), "{e}");
+    // A run asking for the visibility teacher on such a dataset stops before it starts.
+    let teacher = ["loss.lookahead=1.0", "loss.lookahead_horizon=\"next-visibility\""];
+    let e = TaskData::open(&tiny_config(plain.dataset.path(), &teacher)).err().unwrap();
+    assert!(
+        format!("{e:#}").contains("next-visibility") && format!("{e:#}").contains("procedural.safetensors"),
+        "{e:#}"
+    );
 }
 
 /// A short run on real INFOMR meshes (4 small classes per part) beats chance on unseen classes.
