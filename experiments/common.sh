@@ -15,11 +15,12 @@ board_world() {
     --occluder-seed 1 --occluder-count "$boards" --out "$dataset"
 }
 
-# train RUN_NAME TASKS [--set FIELD=VALUE ...]: trains runs/RUN_NAME, or resumes it.
+# train RUN_NAME TASKS [--set FIELD=VALUE ...]: trains runs/RUN_NAME, or resumes it, up to TASKS
+# (a finished run asked for more tasks trains on).
 train() {
   local dir=runs/$1 tasks=$2; shift 2
   if [ -f "$dir/state.json" ]; then
-    target/release/metaview-train --resume "$dir" --quiet
+    target/release/metaview-train --resume "$dir" --tasks "$tasks" --quiet
   else
     target/release/metaview-train --quiet --out "$dir" \
       --set data.dataset="$dataset" --set data.split="$data/infomr-split.json" \

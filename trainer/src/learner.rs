@@ -414,6 +414,9 @@ pub struct WalkOutcomes {
     /// Per walk, the queries (walked by the policy) classified right when every support object
     /// takes that walk instead: what the walks of enrolment could change.
     pub correct_per_support_walk: Vec<usize>,
+    /// Per walk, the queries classified right when the support objects and the queries all take
+    /// that walk: the fixed-walk policy itself, enrolment included.
+    pub correct_per_matched_walk: Vec<usize>,
     /// Queries classified right when each support object is enrolled with its mean final state
     /// over every walk (every view seen at enrolment).
     pub pooled_support_correct: usize,
@@ -952,6 +955,7 @@ impl Learner {
             correct_per_start_elevation_walk: vec![vec![0; walks]; self.net.grid.elevation_count()],
             correct_per_query_half_walk: [vec![0; walks], vec![0; walks]],
             correct_per_support_walk: vec![0; walks],
+            correct_per_matched_walk: vec![0; walks],
             pooled_support_correct: 0,
             best_walk_correct: 0,
             any_walk_correct: 0,
@@ -996,21 +1000,27 @@ impl Learner {
             }
         }
         // The support side: every support object takes walk w (the head from those states), or
-        // is enrolled with the mean state over all its walks; the queries walk by `policy`.
+        // is enrolled with the mean state over all its walks; the queries walk by `policy`, or
+        // take walk w too.
         let ns = task.support.len();
         let support_state = self.every_walk_state(dataset, &task.support, glimpses)?;
         let labels: Vec<usize> = task.support.iter().map(|i| i.label).collect();
-        let right_of = |head: crate::head::LinearHead| -> Result<usize> {
-            let predicted = head.logits(&query_rollout.embedding)?.argmax(D::Minus1)?.to_vec1::<u32>()?;
+        let right_of = |head: &crate::head::LinearHead, query_state: &Tensor| -> Result<usize> {
+            let predicted = head.logits(query_state)?.argmax(D::Minus1)?.to_vec1::<u32>()?;
             Ok(predicted.iter().zip(&task.query).filter(|(&p, item)| p as usize == item.label).count())
         };
+        let walk_rows = |state: &Tensor, objects: usize, w: usize| -> Result<Tensor> {
+            let rows: Vec<u32> = (0..objects).map(|i| (i * walks + w) as u32).collect();
+            state.index_select(&Tensor::new(rows.as_slice(), &Device::Cpu)?, 0)
+        };
         for w in 0..walks {
-            let rows: Vec<u32> = (0..ns).map(|i| (i * walks + w) as u32).collect();
-            let support = support_state.index_select(&Tensor::new(rows.as_slice(), &Device::Cpu)?, 0)?;
-            outcomes.correct_per_support_walk[w] = right_of(self.task_head(&support, &labels, task.way)?)?;
+            let head = self.task_head(&walk_rows(&support_state, ns, w)?, &labels, task.way)?;
+            outcomes.correct_per_support_walk[w] = right_of(&head, &query_rollout.embedding)?;
+            outcomes.correct_per_matched_walk[w] = right_of(&head, &walk_rows(&state, q, w)?)?;
         }
         let pooled = support_state.reshape((ns, walks, self.net.config.hidden))?.mean(1)?;
-        outcomes.pooled_support_correct = right_of(self.task_head(&pooled, &labels, task.way)?)?;
+        outcomes.pooled_support_correct =
+            right_of(&self.task_head(&pooled, &labels, task.way)?, &query_rollout.embedding)?;
         Ok(outcomes)
     }
 

@@ -48,6 +48,10 @@ struct Cli {
     /// Continue the run in this folder from its last checkpoint.
     #[arg(long, conflicts_with_all = ["config", "overrides", "out"])]
     resume: Option<PathBuf>,
+    /// With --resume: train on until the run has seen this many tasks in all (its config's
+    /// `optim.tasks` is raised to it), the same as a run configured with this count from the start.
+    #[arg(long, requires = "resume", value_name = "N")]
+    tasks: Option<u64>,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -369,6 +373,12 @@ fn eval(args: EvalArgs) -> Result<()> {
                 "  each support object enrolled with its mean state over every walk: {}",
                 pct(c.support_pooled_over_every_walk)
             );
+            println!(
+                "support and queries on one fixed walk: best in hindsight {:?}: {}; chosen on the other half: {}",
+                c.best_fixed_matched_walk_moves,
+                pct(c.best_fixed_matched_walk),
+                pct(c.best_fixed_matched_walk_cross_fitted)
+            );
             println!("  per query a random walk: {}", pct(c.random_walk));
             if let (Some(least), Some(h)) = (c.least_hidden_walk, &c.hidden_glimpses) {
                 println!("  per query a random walk among those with the fewest hidden glimpses: {}", pct(least));
@@ -437,7 +447,7 @@ fn main() -> ExitCode {
         Some(Command::Trajectories(args)) => trajectories(args),
         Some(Command::Plot { run }) => metaview_trainer::plot::draw_run_plots(&run),
         None => match (&cli.resume, &cli.out) {
-            (Some(dir), _) => run::resume(dir, !cli.quiet).map(|s| eprintln!("done: {} tasks", s.tasks_done)),
+            (Some(dir), _) => run::resume(dir, cli.tasks, !cli.quiet).map(|s| eprintln!("done: {} tasks", s.tasks_done)),
             (None, Some(dir)) => TrainConfig::load(cli.config.as_deref(), &cli.overrides)
                 .map_err(anyhow::Error::from)
                 .and_then(|config| run::start(config, dir, !cli.quiet))

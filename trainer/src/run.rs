@@ -358,6 +358,13 @@ pub struct WalkCeiling {
     pub best_fixed_support_walk_moves: Vec<(i8, i8)>,
     pub best_fixed_support_walk_cross_fitted: (f64, f64),
     pub support_pooled_over_every_walk: (f64, f64),
+    /// A fixed-walk policy on both sides: support objects and queries all taking the walk best
+    /// on these tasks (in hindsight, and its moves), and the walk chosen on the other half of
+    /// the tasks. The evaluated policy plays no part: this is the comparator for a learned
+    /// policy evaluated as deployed, enrolment walked by the policy too.
+    pub best_fixed_matched_walk: (f64, f64),
+    pub best_fixed_matched_walk_moves: Vec<(i8, i8)>,
+    pub best_fixed_matched_walk_cross_fitted: (f64, f64),
     /// A walk drawn uniformly among all of them (revisits included), per query.
     pub random_walk: (f64, f64),
     /// Where the dataset records visibility: per query a walk drawn uniformly among its walks
@@ -416,6 +423,11 @@ pub fn evaluate_walks(learner: &Learner, on: &EvalTasks) -> Result<WalkCeiling> 
     }
     let best_support = most_right(&tally(&per_support_walk, &every_task));
     let best_support_by_half = [0, 1].map(|h| most_right(&tally(&per_support_walk, &half(h))));
+    fn per_matched_walk(o: &WalkOutcomes) -> &[usize] {
+        &o.correct_per_matched_walk
+    }
+    let best_matched = most_right(&tally(&per_matched_walk, &every_task));
+    let best_matched_by_half = [0, 1].map(|h| most_right(&tally(&per_matched_walk, &half(h))));
     let elevations = outcomes.first().map_or(0, |o| o.correct_per_start_elevation_walk.len());
     let per_elevation = |choosing: &dyn Fn(usize) -> bool| -> Vec<usize> {
         (0..elevations).map(|e| most_right(&tally(&|o| &o.correct_per_start_elevation_walk[e], choosing))).collect()
@@ -474,6 +486,11 @@ pub fn evaluate_walks(learner: &Learner, on: &EvalTasks) -> Result<WalkCeiling> 
             o.correct_per_support_walk[best_support_by_half[1 - i % 2]]
         }),
         support_pooled_over_every_walk: per_task(&|_, o| o.pooled_support_correct),
+        best_fixed_matched_walk: per_task(&|_, o| o.correct_per_matched_walk[best_matched]),
+        best_fixed_matched_walk_moves: digits(best_matched),
+        best_fixed_matched_walk_cross_fitted: per_task(&|i, o| {
+            o.correct_per_matched_walk[best_matched_by_half[1 - i % 2]]
+        }),
         random_walk: mean_ci95(
             &outcomes
                 .iter()
@@ -530,9 +547,28 @@ pub fn start(config: TrainConfig, dir: &Path, progress: bool) -> Result<RunState
     train(dir, &config, progress)
 }
 
-/// Continues the run in `dir` from its last checkpoint.
-pub fn resume(dir: &Path, progress: bool) -> Result<RunState> {
-    let config = TrainConfig::load(Some(&dir.join("config.toml")), &[])?;
+/// Continues the run in `dir` from its last checkpoint, up to its configured task count, or,
+/// with `extend_to`, up to that many tasks in all: the new count is written into the run's
+/// `config.toml` first. Since the task stream, the moves and the optimizer depend on a task's
+/// index and not on the total, an extended run equals a run configured with the larger count
+/// from the start (when the first count was a multiple of `optim.tasks_per_batch`).
+pub fn resume(dir: &Path, extend_to: Option<u64>, progress: bool) -> Result<RunState> {
+    let config_path = dir.join("config.toml");
+    let mut config = TrainConfig::load(Some(&config_path), &[])?;
+    if let Some(tasks) = extend_to {
+        let done = match std::fs::read_to_string(dir.join("state.json")) {
+            Ok(text) => serde_json::from_str::<RunState>(&text)
+                .with_context(|| format!("{}: corrupt run state", dir.join("state.json").display()))?
+                .tasks_done,
+            Err(_) => 0,
+        };
+        if tasks < done {
+            bail!("{}: --tasks {tasks} is fewer than the {done} tasks the run has trained", dir.display());
+        }
+        config.optim.tasks = tasks;
+        config.validate().with_context(|| format!("{}: --tasks", dir.display()))?;
+        write_text(&config_path, &config.to_toml())?;
+    }
     train(dir, &config, progress)
 }
 

@@ -283,8 +283,8 @@ fn end_of_walk_teacher_follows_the_greedy_policy_to_the_last_glimpse() {
     assert!(differs, "before the last policy step the horizon must change some score");
 }
 
-/// A run stopped after 2 tasks and resumed to 4 ends with exactly the weights of a run that went
-/// to 4 without stopping.
+/// A run of 2 tasks extended by resume to 4 ends with exactly the weights of a run that went to 4
+/// without stopping; an extension below the tasks already trained is refused.
 #[test]
 fn resume_repeats_an_uninterrupted_run() {
     let dir = tempfile::tempdir().unwrap();
@@ -293,10 +293,11 @@ fn resume_repeats_an_uninterrupted_run() {
     run::start(tiny_config(&dataset, &["optim.tasks=4", "optim.validate_every=2"]), &straight, false).unwrap();
     let resumed = dir.path().join("resumed");
     run::start(tiny_config(&dataset, &["optim.tasks=2", "optim.validate_every=2"]), &resumed, false).unwrap();
-    let config = std::fs::read_to_string(resumed.join("config.toml")).unwrap().replace("tasks = 2\n", "tasks = 4\n");
-    std::fs::write(resumed.join("config.toml"), config).unwrap();
-    let state = run::resume(&resumed, false).unwrap();
+    let refused = run::resume(&resumed, Some(1), false).unwrap_err();
+    assert!(format!("{refused:#}").contains("fewer than the 2 tasks"), "{refused:#}");
+    let state = run::resume(&resumed, Some(4), false).unwrap();
     assert_eq!(state.tasks_done, 4);
+    assert!(std::fs::read_to_string(resumed.join("config.toml")).unwrap().contains("tasks = 4\n"));
     let a = candle_core::safetensors::load(straight.join("latest.safetensors"), &candle_core::Device::Cpu).unwrap();
     let b = candle_core::safetensors::load(resumed.join("latest.safetensors"), &candle_core::Device::Cpu).unwrap();
     assert_eq!(a.len(), b.len());
@@ -360,7 +361,8 @@ fn a_meta_batch_on_two_threads_equals_its_tasks_in_a_row() {
 }
 
 /// Every walk is scored: the largest-move walk classifies exactly the queries that the largest
-/// policy does, and the oracles bound every fixed walk.
+/// policy does, the walks taken by support and queries alike do not depend on the evaluated
+/// policy, and the oracles bound every fixed walk.
 #[test]
 fn walk_outcomes_cover_every_walk_and_bound_the_fixed_ones() {
     let dir = tempfile::tempdir().unwrap();
@@ -379,6 +381,10 @@ fn walk_outcomes_cover_every_walk_and_bound_the_fixed_ones() {
         assert_eq!(o.correct_per_walk[largest * m + largest], (accuracy * o.queries as f64).round() as usize);
         // The largest walk on both sides is the largest policy, whichever side is enumerated.
         assert_eq!(o.correct_per_support_walk[largest * m + largest], o.correct_per_walk[largest * m + largest]);
+        assert_eq!(o.correct_per_matched_walk[largest * m + largest], o.correct_per_walk[largest * m + largest]);
+        let random =
+            learner.walk_outcomes(&data.dataset, &task, 3, MovePolicy::Random, true, &mut move_rng(7, i)).unwrap();
+        assert_eq!(random.correct_per_matched_walk, o.correct_per_matched_walk);
         assert!(o.pooled_support_correct <= o.queries);
         let best_fixed = *o.correct_per_walk.iter().max().unwrap();
         assert!(o.any_walk_correct >= best_fixed && o.any_walk_correct <= o.queries);
@@ -404,6 +410,9 @@ fn walk_outcomes_cover_every_walk_and_bound_the_fixed_ones() {
     assert!(c.best_walk_per_task_cross_fitted.0 <= c.oracle_any_walk.0 + 1e-12);
     assert!(c.largest_walk.0 <= c.best_fixed_support_walk.0 + 1e-12);
     assert!(c.best_fixed_support_walk_cross_fitted.0 <= c.best_fixed_support_walk.0 + 1e-12);
+    assert!(c.largest_walk.0 <= c.best_fixed_matched_walk.0 + 1e-12);
+    assert!(c.best_fixed_matched_walk_cross_fitted.0 <= c.best_fixed_matched_walk.0 + 1e-12);
+    assert_eq!(c.best_fixed_matched_walk_moves.len(), 2);
 }
 
 /// Where the dataset records visibility, the hidden glimpses that `evaluate` counts along the
