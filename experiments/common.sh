@@ -66,6 +66,18 @@ last_checkpoint() {
   cp "$dir/latest.safetensors" "$last/best.safetensors"
 }
 
+# snapshot_run RUN_NAME TAG: runs/TAG, a frozen copy of the run as it stands (its validation-chosen
+# and latest checkpoints, no state to resume), so that results labelled TAG stay reproducible
+# while the run trains on (`train` with more tasks).
+snapshot_run() {
+  local dir=runs/$1 copy=runs/$2
+  mkdir -p "$copy"
+  local file
+  for file in config.toml split.json instances.json best.safetensors latest.safetensors; do
+    if [ -f "$dir/$file" ]; then cp "$dir/$file" "$copy/"; fi
+  done
+}
+
 # versus_largest_at_best_and_last RUN_NAME: the run's validation-chosen and last checkpoints, each
 # against the largest move on the same network and tasks (paired), into
 # experiments/results/RUN_NAME[-last]-vs-largest.json; results already there are kept.

@@ -403,6 +403,9 @@ fn hidden_glimpses_of_every_walk(
 /// How the queries of one task fare over every walk (see [`Learner::walk_outcomes`]).
 #[derive(Clone, Debug, PartialEq)]
 pub struct WalkOutcomes {
+    /// The queries the evaluated policy classifies right, support and queries walked by it (as
+    /// [`Learner::evaluate_task`] scores them).
+    pub policy_correct: usize,
     /// Per walk, the queries it classifies right.
     pub correct_per_walk: Vec<usize>,
     /// `[elevation][walk]`: [`Self::correct_per_walk`] split by the query's start elevation
@@ -944,13 +947,15 @@ impl Learner {
                 "scoring every walk needs the deployable variant (an all-parameter run adapts the network per task)"
             );
         }
-        let (_, query_rollout, head) = self.forward_task(dataset, task, glimpses, policy, no_revisit, false, rng)?;
+        let (logits, query_rollout, head) =
+            self.forward_task(dataset, task, glimpses, policy, no_revisit, false, rng)?;
         let q = task.query.len();
         let state = self.every_walk_state(dataset, &task.query, glimpses)?;
         let walks = state.dim(0)? / q.max(1);
         let log_p =
             candle_nn::ops::log_softmax(&head.logits(&state)?, D::Minus1)?.to_dtype(DType::F32)?.to_vec2::<f32>()?;
         let mut outcomes = WalkOutcomes {
+            policy_correct: (query_accuracy(&logits, task)? * q as f64).round() as usize,
             correct_per_walk: vec![0; walks],
             correct_per_start_elevation_walk: vec![vec![0; walks]; self.net.grid.elevation_count()],
             correct_per_query_half_walk: [vec![0; walks], vec![0; walks]],

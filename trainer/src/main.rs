@@ -379,6 +379,13 @@ fn eval(args: EvalArgs) -> Result<()> {
                 pct(c.best_fixed_matched_walk),
                 pct(c.best_fixed_matched_walk_cross_fitted)
             );
+            let (mean, ci95) = c.policy_minus_best_fixed_matched_walk;
+            println!(
+                "  {policy:?} (support and queries): {}; paired difference to the cross-fitted walk: {:+.2} +- {:.2} points",
+                pct(c.policy),
+                100.0 * mean,
+                100.0 * ci95
+            );
             println!("  per query a random walk: {}", pct(c.random_walk));
             if let (Some(least), Some(h)) = (c.least_hidden_walk, &c.hidden_glimpses) {
                 println!("  per query a random walk among those with the fewest hidden glimpses: {}", pct(least));
@@ -447,7 +454,9 @@ fn main() -> ExitCode {
         Some(Command::Trajectories(args)) => trajectories(args),
         Some(Command::Plot { run }) => metaview_trainer::plot::draw_run_plots(&run),
         None => match (&cli.resume, &cli.out) {
-            (Some(dir), _) => run::resume(dir, cli.tasks, !cli.quiet).map(|s| eprintln!("done: {} tasks", s.tasks_done)),
+            (Some(dir), _) => {
+                run::resume(dir, cli.tasks, !cli.quiet).map(|s| eprintln!("done: {} tasks", s.tasks_done))
+            }
             (None, Some(dir)) => TrainConfig::load(cli.config.as_deref(), &cli.overrides)
                 .map_err(anyhow::Error::from)
                 .and_then(|config| run::start(config, dir, !cli.quiet))

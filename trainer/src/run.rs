@@ -322,6 +322,8 @@ pub fn evaluate(learner: &Learner, on: &EvalTasks) -> Result<Evaluation> {
 #[derive(Clone, Debug, Serialize)]
 pub struct WalkCeiling {
     pub tasks: usize,
+    /// The evaluated policy, support and queries walked by it (as [`evaluate`] scores it).
+    pub policy: (f64, f64),
     /// The fixed walk always taking the largest move.
     pub largest_walk: (f64, f64),
     /// The fixed walk with the best accuracy on these very tasks (chosen in hindsight), and its
@@ -365,6 +367,9 @@ pub struct WalkCeiling {
     pub best_fixed_matched_walk: (f64, f64),
     pub best_fixed_matched_walk_moves: Vec<(i8, i8)>,
     pub best_fixed_matched_walk_cross_fitted: (f64, f64),
+    /// Paired over tasks: the evaluated policy's accuracy minus the cross-fitted best fixed
+    /// matched walk's, mean and 95% interval.
+    pub policy_minus_best_fixed_matched_walk: (f64, f64),
     /// A walk drawn uniformly among all of them (revisits included), per query.
     pub random_walk: (f64, f64),
     /// Where the dataset records visibility: per query a walk drawn uniformly among its walks
@@ -466,8 +471,10 @@ pub fn evaluate_walks(learner: &Learner, on: &EvalTasks) -> Result<WalkCeiling> 
             })
             .sum()
     };
+    let matched_cross_fitted = |i: usize, o: &WalkOutcomes| o.correct_per_matched_walk[best_matched_by_half[1 - i % 2]];
     Ok(WalkCeiling {
         tasks: outcomes.len(),
+        policy: per_task(&|_, o| o.policy_correct),
         largest_walk: per_task(&|_, o| o.correct_per_walk.get(largest_walk).copied().unwrap_or(0)),
         best_fixed_walk: per_task(&|_, o| o.correct_per_walk.get(best).copied().unwrap_or(0)),
         best_fixed_walk_moves: digits(best),
@@ -488,9 +495,14 @@ pub fn evaluate_walks(learner: &Learner, on: &EvalTasks) -> Result<WalkCeiling> 
         support_pooled_over_every_walk: per_task(&|_, o| o.pooled_support_correct),
         best_fixed_matched_walk: per_task(&|_, o| o.correct_per_matched_walk[best_matched]),
         best_fixed_matched_walk_moves: digits(best_matched),
-        best_fixed_matched_walk_cross_fitted: per_task(&|i, o| {
-            o.correct_per_matched_walk[best_matched_by_half[1 - i % 2]]
-        }),
+        best_fixed_matched_walk_cross_fitted: per_task(&matched_cross_fitted),
+        policy_minus_best_fixed_matched_walk: mean_ci95(
+            &outcomes
+                .iter()
+                .enumerate()
+                .map(|(i, o)| (o.policy_correct as f64 - matched_cross_fitted(i, o) as f64) / o.queries.max(1) as f64)
+                .collect::<Vec<_>>(),
+        ),
         random_walk: mean_ci95(
             &outcomes
                 .iter()
@@ -557,9 +569,11 @@ pub fn resume(dir: &Path, extend_to: Option<u64>, progress: bool) -> Result<RunS
     let mut config = TrainConfig::load(Some(&config_path), &[])?;
     if let Some(tasks) = extend_to {
         let done = match std::fs::read_to_string(dir.join("state.json")) {
-            Ok(text) => serde_json::from_str::<RunState>(&text)
-                .with_context(|| format!("{}: corrupt run state", dir.join("state.json").display()))?
-                .tasks_done,
+            Ok(text) => {
+                serde_json::from_str::<RunState>(&text)
+                    .with_context(|| format!("{}: corrupt run state", dir.join("state.json").display()))?
+                    .tasks_done
+            }
             Err(_) => 0,
         };
         if tasks < done {

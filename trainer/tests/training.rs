@@ -378,6 +378,7 @@ fn walk_outcomes_cover_every_walk_and_bound_the_fixed_ones() {
             .forward_task(&data.dataset, &task, 3, MovePolicy::Largest, true, false, &mut move_rng(7, i))
             .unwrap();
         let accuracy = metaview_trainer::learner::query_accuracy(&logits, &task).unwrap();
+        assert_eq!(o.policy_correct, (accuracy * o.queries as f64).round() as usize);
         assert_eq!(o.correct_per_walk[largest * m + largest], (accuracy * o.queries as f64).round() as usize);
         // The largest walk on both sides is the largest policy, whichever side is enumerated.
         assert_eq!(o.correct_per_support_walk[largest * m + largest], o.correct_per_walk[largest * m + largest]);
@@ -413,6 +414,9 @@ fn walk_outcomes_cover_every_walk_and_bound_the_fixed_ones() {
     assert!(c.largest_walk.0 <= c.best_fixed_matched_walk.0 + 1e-12);
     assert!(c.best_fixed_matched_walk_cross_fitted.0 <= c.best_fixed_matched_walk.0 + 1e-12);
     assert_eq!(c.best_fixed_matched_walk_moves.len(), 2);
+    assert_eq!(c.policy, c.largest_walk, "the largest policy is the largest walk, both sides");
+    let paired = c.policy.0 - c.best_fixed_matched_walk_cross_fitted.0;
+    assert!((c.policy_minus_best_fixed_matched_walk.0 - paired).abs() < 1e-12);
 }
 
 /// Where the dataset records visibility, the hidden glimpses that `evaluate` counts along the
