@@ -4,30 +4,34 @@
 # policy's whole training signal (no REINFORCE), its gradient reaching the encoder and the
 # recurrent cell (`loss.lookahead_shapes_state`, the default), so the state may learn where the
 # boards stand. Its greedy policy against the largest move on the same network (paired), and
-# every fixed walk on the same network, support and queries walked alike. Resumable; a run
+# every fixed walk on the same network, support and queries walked alike (the walk ceiling, the
+# greedy policy paired against the best of those walks chosen on the other half of the tasks).
+# Resumable; a run
 # asked for more tasks than it has trains on, and each TASKS gets its own frozen copy
-# (runs/board3-visible[-seedS]-<TASKS/1000>k) and results, so the figures in RESULTS.md came from
+# (runs/board3-visible[-seedS][-wW]-<TASKS/1000>k) and results, so the figures in RESULTS.md came from
 #
 #   bash experiments/board3_visibility_state.sh 5000      # then
 #   bash experiments/board3_visibility_state.sh 15000     # the same run trained on
 #   bash experiments/board3_visibility_state.sh 15000 1   # a second seed
+#   bash experiments/board3_visibility_state.sh 15000 0 5 # the teacher's loss weighted 5 (default 1)
 #
-#   bash experiments/board3_visibility_state.sh [TASKS] [SEED]
+#   bash experiments/board3_visibility_state.sh [TASKS] [SEED] [TEACHER_WEIGHT]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source experiments/common.sh
 board_world 3
 tasks=${1:-5000}
 seed=${2:-0}
-name=board3-visible$([ "$seed" = 0 ] || echo "-seed$seed")
+weight=${3:-1}
+name=board3-visible$([ "$seed" = 0 ] || echo "-seed$seed")$([ "$weight" = 1 ] || echo "-w$weight")
 train "$name" "$tasks" --set optim.seed="$seed" --set optim.policy=sample --set loss.reinforce=0.0 \
-  --set loss.lookahead=1.0 --set loss.lookahead_horizon='"next-visibility"' --set loss.lookahead_fit='"regress"' \
+  --set loss.lookahead="$weight" --set loss.lookahead_horizon='"next-visibility"' --set loss.lookahead_fit='"regress"' \
   --set loss.lookahead_temperature=1.0
 tag=$name-$((tasks / 1000))k
 [ -d "runs/$tag" ] || snapshot_run "$name" "$tag"
 versus_largest_at_best_and_last "$tag"
 [ -f "experiments/results/$tag-walk-ceiling.json" ] ||
-  evaluate_as "$tag-walk-ceiling" "$tag" --policy largest --walk-ceiling
+  evaluate_as "$tag-walk-ceiling" "$tag" --walk-ceiling
 # LargestMultiView trained in the same world, 5,000 tasks.
 train board3-largest 5000 --set optim.policy=largest
 [ -f experiments/results/board3-largest.json ] || evaluate board3-largest
