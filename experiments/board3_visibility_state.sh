@@ -30,8 +30,12 @@ train "$name" "$tasks" --set optim.seed="$seed" --set optim.policy=sample --set 
 tag=$name-$((tasks / 1000))k
 [ -d "runs/$tag" ] || snapshot_run "$name" "$tag"
 versus_largest_at_best_and_last "$tag"
-[ -f "experiments/results/$tag-walk-ceiling.json" ] ||
-  evaluate_as "$tag-walk-ceiling" "$tag" --walk-ceiling
-# LargestMultiView trained in the same world, 5,000 tasks.
-train board3-largest 5000 --set optim.policy=largest
-[ -f experiments/results/board3-largest.json ] || evaluate board3-largest
+for run in "$tag" "$tag-last"; do
+  [ -f "experiments/results/$run-walk-ceiling.json" ] || evaluate_as "$run-walk-ceiling" "$run" --walk-ceiling
+done
+# LargestMultiView trained in the same world for as many tasks (seed 0).
+[ "$seed" = 0 ] || exit 0
+train board3-largest "$tasks" --set optim.policy=largest
+largest_tag=board3-largest-$((tasks / 1000))k
+[ -d "runs/$largest_tag" ] || snapshot_run board3-largest "$largest_tag"
+[ -f "experiments/results/$largest_tag.json" ] || evaluate "$largest_tag"

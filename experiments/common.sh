@@ -20,6 +20,12 @@ board_world() {
 train() {
   local dir=runs/$1 tasks=$2; shift 2
   if [ -f "$dir/state.json" ]; then
+    local done
+    done=$(sed -n 's/.*"tasks_done": *\([0-9]*\).*/\1/p' "$dir/state.json")
+    if [ "${done:-0}" -gt "$tasks" ]; then
+      echo "$dir: has trained $done tasks, more than $tasks; left as it is" >&2
+      return 0
+    fi
     target/release/metaview-train --resume "$dir" --tasks "$tasks" --quiet
   else
     target/release/metaview-train --quiet --out "$dir" \

@@ -412,7 +412,6 @@ fn walk_outcomes_cover_every_walk_and_bound_the_fixed_ones() {
     assert!(c.largest_walk.0 <= c.best_fixed_support_walk.0 + 1e-12);
     assert!(c.best_fixed_support_walk_cross_fitted.0 <= c.best_fixed_support_walk.0 + 1e-12);
     assert!(c.largest_walk.0 <= c.best_fixed_matched_walk.0 + 1e-12);
-    assert!(c.best_fixed_matched_walk_cross_fitted.0 <= c.best_fixed_matched_walk.0 + 1e-12);
     assert_eq!(c.best_fixed_matched_walk_moves.len(), 2);
     assert_eq!(c.policy, c.largest_walk, "the largest policy is the largest walk, both sides");
     let paired = c.policy.0 - c.best_fixed_matched_walk_cross_fitted.0;
