@@ -84,6 +84,17 @@ snapshot_run() {
   done
 }
 
+# versus_largest_after_refits SPEC ...: waits for the refits running in the background, then, on
+# two threads, versus_largest_at_best_and_last for each run named first in a SPEC (NAME:...).
+versus_largest_after_refits() {
+  wait
+  export RAYON_NUM_THREADS=2
+  local spec
+  for spec in "$@"; do
+    versus_largest_at_best_and_last "${spec%%:*}"
+  done
+}
+
 # versus_largest_at_best_and_last RUN_NAME: the run's validation-chosen and last checkpoints, each
 # against the largest move on the same network and tasks (paired), into
 # experiments/results/RUN_NAME[-last]-vs-largest.json; results already there are kept.

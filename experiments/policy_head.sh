@@ -23,8 +23,4 @@ for spec in "${runs[@]}"; do
   refit_policy_head "$name" "$tasks" "$base" --set loss.lookahead_fit='"regress"' \
     --set loss.lookahead_temperature="$temperature" --set loss.lookahead_horizon="\"$horizon\"" &
 done
-wait
-export RAYON_NUM_THREADS=2
-for spec in "${runs[@]}"; do
-  versus_largest_at_best_and_last "${spec%%:*}"
-done
+versus_largest_after_refits "${runs[@]}"

@@ -568,14 +568,7 @@ pub fn resume(dir: &Path, extend_to: Option<u64>, progress: bool) -> Result<RunS
     let config_path = dir.join("config.toml");
     let mut config = TrainConfig::load(Some(&config_path), &[])?;
     if let Some(tasks) = extend_to {
-        let done = match std::fs::read_to_string(dir.join("state.json")) {
-            Ok(text) => {
-                serde_json::from_str::<RunState>(&text)
-                    .with_context(|| format!("{}: corrupt run state", dir.join("state.json").display()))?
-                    .tasks_done
-            }
-            Err(_) => 0,
-        };
+        let done = saved_run_state(dir)?.map_or(0, |state| state.tasks_done);
         if tasks < done {
             bail!("{}: --tasks {tasks} is fewer than the {done} tasks the run has trained", dir.display());
         }
@@ -584,6 +577,17 @@ pub fn resume(dir: &Path, extend_to: Option<u64>, progress: bool) -> Result<RunS
         write_text(&config_path, &config.to_toml())?;
     }
     train(dir, &config, progress)
+}
+
+/// The run state saved in `dir`, or `None` when the run has not saved one yet.
+fn saved_run_state(dir: &Path) -> Result<Option<RunState>> {
+    let path = dir.join("state.json");
+    match std::fs::read_to_string(&path) {
+        Ok(text) => {
+            Ok(Some(serde_json::from_str(&text).with_context(|| format!("{}: corrupt run state", path.display()))?))
+        }
+        Err(_) => Ok(None),
+    }
 }
 
 /// What one meta-batch produced: per task, in task order, its gradients and statistics, and the
@@ -677,14 +681,12 @@ fn train(dir: &Path, config: &TrainConfig, progress: bool) -> Result<RunState> {
     };
     let mut adam = Adam::new(&learner, config.optim.learning_rate)?;
     let state_path = dir.join("state.json");
-    let mut state: RunState = match std::fs::read_to_string(&state_path) {
-        Ok(text) => {
-            let state: RunState =
-                serde_json::from_str(&text).with_context(|| format!("{}: corrupt run state", state_path.display()))?;
+    let mut state: RunState = match saved_run_state(dir)? {
+        Some(state) => {
             load_checkpoint(&learner, Some(&mut adam), &dir.join("latest.safetensors"))?;
             state
         }
-        Err(_) => {
+        None => {
             if !config.optim.init_from.as_os_str().is_empty() {
                 load_checkpoint(&learner, None, &config.optim.init_from.join("best.safetensors"))
                     .context("optim.init_from")?;
