@@ -119,7 +119,7 @@ pub struct TrainConfig {
 /// A configuration that cannot be used.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("{}: {source}", path.display())]
+    #[error("{}: cannot read", path.display())]
     Io { path: PathBuf, source: std::io::Error },
     #[error("{where_}: {message}")]
     Parse { where_: String, message: String },
