@@ -5,8 +5,9 @@
 # recurrent cell (`loss.lookahead_shapes_state`, the default), so the state may learn where the
 # boards stand. Its greedy policy against the largest move on the same network (paired), and
 # every fixed walk on the same network, support and queries walked alike (the walk ceiling, the
-# greedy policy paired against the best of those walks chosen on the other half of the tasks).
-# Resumable; a run
+# greedy policy paired against the best of those walks chosen on the other half of the tasks),
+# and, at the validation-chosen checkpoint, the fixed walk one would deploy instead: the best on
+# 500 meta-validation tasks, scored and paired on the meta-test tasks. Resumable; a run
 # asked for more tasks than it has trains on, and each TASKS gets its own frozen copy
 # (runs/board3-visible[-seedS][-wW]-<TASKS/1000>k) and results, so the figures in RESULTS.md came from
 #
@@ -33,9 +34,12 @@ versus_largest_at_best_and_last "$tag"
 for run in "$tag" "$tag-last"; do
   [ -f "experiments/results/$run-walk-ceiling.json" ] || evaluate_as "$run-walk-ceiling" "$run" --walk-ceiling
 done
+[ -s "experiments/results/$tag-walk-chosen-on-validation.json" ] ||
+  evaluate_as "$tag-walk-chosen-on-validation" "$tag" --walk-ceiling --walk-chosen-on meta-val --choice-tasks 500
 # LargestMultiView trained in the same world for as many tasks (seed 0).
 [ "$seed" = 0 ] || exit 0
-train board3-largest "$tasks" --set optim.policy=largest
 largest_tag=board3-largest-$((tasks / 1000))k
+[ -f "experiments/results/$largest_tag.json" ] && exit 0
+train board3-largest "$tasks" --set optim.policy=largest
 [ -d "runs/$largest_tag" ] || snapshot_run board3-largest "$largest_tag"
-[ -f "experiments/results/$largest_tag.json" ] || evaluate "$largest_tag"
+evaluate "$largest_tag"

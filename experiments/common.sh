@@ -15,6 +15,13 @@ board_world() {
     --occluder-seed 1 --occluder-count "$boards" --out "$dataset"
 }
 
+# unaligned_world: sets `dataset` to the INFOMR meshes rendered in the poses they come in (no
+# principal-axes alignment; the data's README: "models lie in arbitrary poses"), rendered once.
+unaligned_world() {
+  dataset=runs/infomr-unaligned.safetensors
+  [ -f "$dataset" ] || target/release/metaview-sim render --meshes "$data/infomr" --out "$dataset"
+}
+
 # train RUN_NAME TASKS [--set FIELD=VALUE ...]: trains runs/RUN_NAME, or resumes it, up to TASKS
 # (a finished run asked for more tasks trains on).
 train() {
@@ -45,12 +52,12 @@ refit_policy_head() {
 }
 
 # evaluate_as LABEL RUN_NAME [eval flags ...]: 1,000 meta-test tasks (seed 2024, the same tasks for
-# every run), JSON into experiments/results/LABEL.json.
+# every run), JSON into experiments/results/LABEL.json (written only if the evaluation succeeds).
 evaluate_as() {
   local label=$1 name=$2; shift 2
+  local out=experiments/results/$label.json
   target/release/metaview-train eval --checkpoint "runs/$name" --tasks 1000 --seed 2024 --json "$@" \
-    > "experiments/results/$label.json"
-  cat "experiments/results/$label.json"
+    > "$out.partial" && mv "$out.partial" "$out" && cat "$out"
 }
 
 # evaluate RUN_NAME [eval flags ...]: as evaluate_as, labelled by the run's name.

@@ -154,6 +154,13 @@ struct EvalArgs {
     /// query the walk with the most confident prediction (no label, but every view seen).
     #[arg(long)]
     walk_ceiling: bool,
+    /// With --walk-ceiling: also choose the best fixed walk (support objects and queries alike) on
+    /// this split part's tasks, e.g. meta-validation, and score that walk on the evaluated tasks.
+    #[arg(long, requires = "walk_ceiling", value_parser = parse_part, value_name = "PART")]
+    walk_chosen_on: Option<SplitPart>,
+    /// With --walk-chosen-on: the number of tasks the walk is chosen on (seed as --seed).
+    #[arg(long, requires = "walk_chosen_on", default_value_t = 1000)]
+    choice_tasks: u64,
     /// Glimpses (default: the run's).
     #[arg(long)]
     glimpses: Option<usize>,
@@ -297,7 +304,17 @@ fn eval(args: EvalArgs) -> Result<()> {
     let e = evaluate(&learner, &on(policy))?;
     let versus = args.versus.map(|other| evaluate(&learner, &on(other)).map(|o| (other, o))).transpose()?;
     let difference = versus.as_ref().and_then(|(_, o)| e.paired_difference(o));
-    let ceiling = args.walk_ceiling.then(|| run::evaluate_walks(&learner, &on(policy))).transpose()?;
+    let choice = args
+        .walk_chosen_on
+        .map(|part| {
+            let choice_pool = data.pool(part, shape)?;
+            let on_choice = EvalTasks { pool: &choice_pool, tasks: args.choice_tasks, ..on(policy) };
+            let choice = run::choose_matched_walk(&learner, &on_choice)?;
+            eprintln!("fixed walk chosen on {} tasks of {}: {:?}", choice.choice_tasks, part.key(), choice.moves);
+            anyhow::Ok(choice)
+        })
+        .transpose()?;
+    let ceiling = args.walk_ceiling.then(|| run::evaluate_walks(&learner, &on(policy), choice.as_ref())).transpose()?;
     if args.json {
         let mut out = serde_json::json!({
             "run": args.run.checkpoint, "dataset": config.data.dataset, "part": args.run.part.key(),
@@ -312,6 +329,9 @@ fn eval(args: EvalArgs) -> Result<()> {
         }
         if let Some(ceiling) = &ceiling {
             out["walk_ceiling"] = serde_json::to_value(ceiling)?;
+        }
+        if let Some(part) = args.walk_chosen_on {
+            out["walk_chosen_on"] = serde_json::json!(part.key());
         }
         println!("{out}");
     } else {
@@ -386,6 +406,19 @@ fn eval(args: EvalArgs) -> Result<()> {
                 100.0 * mean,
                 100.0 * ci95
             );
+            if let (Some(part), Some(w)) = (args.walk_chosen_on, &c.chosen_matched_walk) {
+                let (mean, ci95) = w.policy_minus_walk;
+                println!(
+                    "  the fixed walk chosen on {} tasks of {} {:?} ({} there): {}; paired difference to it: {:+.2} +- {:.2} points",
+                    w.choice.choice_tasks,
+                    part.key(),
+                    w.choice.moves,
+                    pct(w.choice.accuracy_where_chosen),
+                    pct(w.accuracy),
+                    100.0 * mean,
+                    100.0 * ci95
+                );
+            }
             println!("  per query a random walk: {}", pct(c.random_walk));
             if let (Some(least), Some(h)) = (c.least_hidden_walk, &c.hidden_glimpses) {
                 println!("  per query a random walk among those with the fewest hidden glimpses: {}", pct(least));

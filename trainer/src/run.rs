@@ -370,6 +370,9 @@ pub struct WalkCeiling {
     /// Paired over tasks: the evaluated policy's accuracy minus the cross-fitted best fixed
     /// matched walk's, mean and 95% interval.
     pub policy_minus_best_fixed_matched_walk: (f64, f64),
+    /// Where a fixed walk was chosen beforehand on other tasks ([`choose_matched_walk`]): that
+    /// walk taken by the support objects and the queries alike, on these tasks.
+    pub chosen_matched_walk: Option<ChosenMatchedWalk>,
     /// A walk drawn uniformly among all of them (revisits included), per query.
     pub random_walk: (f64, f64),
     /// Where the dataset records visibility: per query a walk drawn uniformly among its walks
@@ -377,6 +380,31 @@ pub struct WalkCeiling {
     /// label), and the hidden glimpses per query walk of the rules.
     pub least_hidden_walk: Option<(f64, f64)>,
     pub hidden_glimpses: Option<HiddenGlimpses>,
+}
+
+/// A fixed walk for the support objects and the queries alike, chosen on the tasks of another
+/// split part (meta-validation, say): the fixed-walk policy one would deploy, its choice free of
+/// the tasks it is scored on.
+#[derive(Clone, Debug, Serialize)]
+pub struct MatchedWalkChoice {
+    /// The walk's index among all walks (move indices, the first move most significant).
+    #[serde(skip)]
+    pub walk: usize,
+    /// Its moves `(d_elevation, d_azimuth)`.
+    pub moves: Vec<(i8, i8)>,
+    /// The tasks it was chosen on, and its accuracy there (in hindsight on those tasks).
+    pub choice_tasks: usize,
+    pub accuracy_where_chosen: (f64, f64),
+}
+
+/// A [`MatchedWalkChoice`] scored on the tasks of a [`WalkCeiling`].
+#[derive(Clone, Debug, Serialize)]
+pub struct ChosenMatchedWalk {
+    pub choice: MatchedWalkChoice,
+    /// Its accuracy on these tasks, support and queries walked by it.
+    pub accuracy: (f64, f64),
+    /// Paired over tasks: the evaluated policy's accuracy minus the walk's.
+    pub policy_minus_walk: (f64, f64),
 }
 
 /// Hidden glimpses per query walk ([`ViewGridDataset::hidden`]) under the rules of
@@ -389,32 +417,83 @@ pub struct HiddenGlimpses {
     pub least_hidden_walk: f64,
 }
 
-/// [`WalkCeiling`] over the tasks of `on`.
-pub fn evaluate_walks(learner: &Learner, on: &EvalTasks) -> Result<WalkCeiling> {
-    let outcomes =
-        on.map(|task, rng| Ok(learner.walk_outcomes(on.dataset, task, on.glimpses, on.policy, on.no_revisit, rng)?))?;
-    let moves = learner.net.moves;
-    let m = moves.len();
-    let walks = outcomes.first().map_or(0, |o| o.correct_per_walk.len());
-    let per_task = |count: &dyn Fn(usize, &WalkOutcomes) -> usize| {
-        mean_ci95(
-            &outcomes.iter().enumerate().map(|(i, o)| count(i, o) as f64 / o.queries.max(1) as f64).collect::<Vec<_>>(),
-        )
-    };
+/// Every walk of every task of `on` scored ([`Learner::walk_outcomes`]), in task order.
+fn walk_outcomes_over(learner: &Learner, on: &EvalTasks) -> Result<Vec<WalkOutcomes>> {
+    on.map(|task, rng| Ok(learner.walk_outcomes(on.dataset, task, on.glimpses, on.policy, on.no_revisit, rng)?))
+}
+
+/// The index of the walk that always takes the largest move, among the walks of `glimpses`.
+fn largest_walk_index(moves: &MoveSet, glimpses: usize) -> usize {
     let largest = moves.index(moves.largest()).expect("largest move is in the set");
-    let steps = on.glimpses.saturating_sub(1);
-    let largest_walk = (0..steps).fold(0, |w, _| w * m + largest);
-    // Per walk, the queries right over the tasks `choosing` admits, by the tally `correct` of each.
-    let tally = |correct: &dyn Fn(&WalkOutcomes) -> &[usize], choosing: &dyn Fn(usize) -> bool| -> Vec<usize> {
-        let mut total = vec![0; walks];
-        for (_, o) in outcomes.iter().enumerate().filter(|(i, _)| choosing(*i)) {
-            for (t, c) in total.iter_mut().zip(correct(o)) {
-                *t += c;
-            }
+    (0..glimpses.saturating_sub(1)).fold(0, |w, _| w * moves.len() + largest)
+}
+
+/// The moves `(d_elevation, d_azimuth)` of walk `walk` among the walks of `glimpses`.
+fn walk_moves(moves: &MoveSet, glimpses: usize, walk: usize) -> Vec<(i8, i8)> {
+    let m = moves.len();
+    (0..glimpses.saturating_sub(1))
+        .rev()
+        .map(|j| {
+            let mv = moves.get((walk / m.pow(j as u32)) % m).expect("index from the move set");
+            (mv.d_elevation, mv.d_azimuth)
+        })
+        .collect()
+}
+
+/// Per task, the fraction of its queries that `count` says are right.
+fn per_task_accuracy(outcomes: &[WalkOutcomes], count: impl Fn(usize, &WalkOutcomes) -> usize) -> (f64, f64) {
+    mean_ci95(
+        &outcomes.iter().enumerate().map(|(i, o)| count(i, o) as f64 / o.queries.max(1) as f64).collect::<Vec<_>>(),
+    )
+}
+
+/// Per walk, the queries right over the tasks (by index) that `choosing` admits, by the tally
+/// `correct` of each task's outcomes.
+fn tally_walks(
+    outcomes: &[WalkOutcomes],
+    correct: &dyn Fn(&WalkOutcomes) -> &[usize],
+    choosing: &dyn Fn(usize) -> bool,
+) -> Vec<usize> {
+    let mut total = vec![0; outcomes.first().map_or(0, |o| correct(o).len())];
+    for (_, o) in outcomes.iter().enumerate().filter(|(i, _)| choosing(*i)) {
+        for (t, c) in total.iter_mut().zip(correct(o)) {
+            *t += c;
         }
-        total
+    }
+    total
+}
+
+/// The walk with the most queries right in `counts` (the last of equals), `fallback` if none.
+fn most_right_walk(counts: &[usize], fallback: usize) -> usize {
+    (0..counts.len()).max_by_key(|&w| counts[w]).unwrap_or(fallback)
+}
+
+/// The fixed walk, support objects and queries alike, right most often over the tasks of `on`:
+/// the choice to score on other tasks with [`evaluate_walks`].
+pub fn choose_matched_walk(learner: &Learner, on: &EvalTasks) -> Result<MatchedWalkChoice> {
+    let outcomes = walk_outcomes_over(learner, on)?;
+    let moves = &learner.net.moves;
+    let right = tally_walks(&outcomes, &|o| &o.correct_per_matched_walk, &|_| true);
+    let walk = most_right_walk(&right, largest_walk_index(moves, on.glimpses));
+    Ok(MatchedWalkChoice {
+        walk,
+        moves: walk_moves(moves, on.glimpses, walk),
+        choice_tasks: outcomes.len(),
+        accuracy_where_chosen: per_task_accuracy(&outcomes, |_, o| o.correct_per_matched_walk[walk]),
+    })
+}
+
+/// [`WalkCeiling`] over the tasks of `on`; `chosen`, a walk chosen on other tasks, is scored too.
+pub fn evaluate_walks(learner: &Learner, on: &EvalTasks, chosen: Option<&MatchedWalkChoice>) -> Result<WalkCeiling> {
+    let outcomes = walk_outcomes_over(learner, on)?;
+    let moves = learner.net.moves;
+    let walks = outcomes.first().map_or(0, |o| o.correct_per_walk.len());
+    let per_task = |count: &dyn Fn(usize, &WalkOutcomes) -> usize| per_task_accuracy(&outcomes, count);
+    let largest_walk = largest_walk_index(&moves, on.glimpses);
+    let tally = |correct: &dyn Fn(&WalkOutcomes) -> &[usize], choosing: &dyn Fn(usize) -> bool| {
+        tally_walks(&outcomes, correct, choosing)
     };
-    let most_right = |counts: &[usize]| (0..walks).max_by_key(|&w| counts[w]).unwrap_or(largest_walk);
+    let most_right = |counts: &[usize]| most_right_walk(counts, largest_walk);
     let every_task = |_: usize| true;
     let half = |h: usize| move |i: usize| i % 2 == h;
     fn per_walk(o: &WalkOutcomes) -> &[usize] {
@@ -452,15 +531,7 @@ pub fn evaluate_walks(learner: &Learner, on: &EvalTasks) -> Result<WalkCeiling> 
             .collect();
         mean_ci95(&accuracies)
     };
-    let digits = |w: usize| -> Vec<(i8, i8)> {
-        (0..steps)
-            .rev()
-            .map(|j| {
-                let mv = moves.get((w / m.pow(j as u32)) % m).expect("index from the move set");
-                (mv.d_elevation, mv.d_azimuth)
-            })
-            .collect()
-    };
+    let digits = |w: usize| walk_moves(&moves, on.glimpses, w);
     let per_task_choice = |i: usize, o: &WalkOutcomes| -> usize {
         let prior = &half_tallies[1 - i % 2];
         (0..2)
@@ -472,6 +543,23 @@ pub fn evaluate_walks(learner: &Learner, on: &EvalTasks) -> Result<WalkCeiling> 
             .sum()
     };
     let matched_cross_fitted = |i: usize, o: &WalkOutcomes| o.correct_per_matched_walk[best_matched_by_half[1 - i % 2]];
+    let policy_minus = |walk_correct: &dyn Fn(usize, &WalkOutcomes) -> usize| {
+        mean_ci95(
+            &outcomes
+                .iter()
+                .enumerate()
+                .map(|(i, o)| (o.policy_correct as f64 - walk_correct(i, o) as f64) / o.queries.max(1) as f64)
+                .collect::<Vec<_>>(),
+        )
+    };
+    let chosen_matched_walk = chosen.map(|choice| {
+        let walk_correct = |_: usize, o: &WalkOutcomes| o.correct_per_matched_walk[choice.walk];
+        ChosenMatchedWalk {
+            choice: choice.clone(),
+            accuracy: per_task(&walk_correct),
+            policy_minus_walk: policy_minus(&walk_correct),
+        }
+    });
     Ok(WalkCeiling {
         tasks: outcomes.len(),
         policy: per_task(&|_, o| o.policy_correct),
@@ -496,13 +584,8 @@ pub fn evaluate_walks(learner: &Learner, on: &EvalTasks) -> Result<WalkCeiling> 
         best_fixed_matched_walk: per_task(&|_, o| o.correct_per_matched_walk[best_matched]),
         best_fixed_matched_walk_moves: digits(best_matched),
         best_fixed_matched_walk_cross_fitted: per_task(&matched_cross_fitted),
-        policy_minus_best_fixed_matched_walk: mean_ci95(
-            &outcomes
-                .iter()
-                .enumerate()
-                .map(|(i, o)| (o.policy_correct as f64 - matched_cross_fitted(i, o) as f64) / o.queries.max(1) as f64)
-                .collect::<Vec<_>>(),
-        ),
+        policy_minus_best_fixed_matched_walk: policy_minus(&matched_cross_fitted),
+        chosen_matched_walk,
         random_walk: mean_ci95(
             &outcomes
                 .iter()

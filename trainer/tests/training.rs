@@ -362,7 +362,8 @@ fn a_meta_batch_on_two_threads_equals_its_tasks_in_a_row() {
 
 /// Every walk is scored: the largest-move walk classifies exactly the queries that the largest
 /// policy does, the walks taken by support and queries alike do not depend on the evaluated
-/// policy, and the oracles bound every fixed walk.
+/// policy, the oracles bound every fixed walk, and a walk chosen on other tasks is scored as the
+/// hindsight walk's rival.
 #[test]
 fn walk_outcomes_cover_every_walk_and_bound_the_fixed_ones() {
     let dir = tempfile::tempdir().unwrap();
@@ -400,7 +401,7 @@ fn walk_outcomes_cover_every_walk_and_bound_the_fixed_ones() {
         }
     }
     let on = six_largest_move_tasks(&data.dataset, &pool);
-    let c = run::evaluate_walks(&learner, &on).unwrap();
+    let c = run::evaluate_walks(&learner, &on, None).unwrap();
     assert_eq!(c.tasks, 6);
     assert_eq!(c.best_walk_per_start_elevation_moves.len(), learner.net.grid.elevation_count());
     let hindsight = [c.largest_walk.0, c.best_fixed_walk.0, c.best_walk_per_start_elevation.0];
@@ -416,6 +417,23 @@ fn walk_outcomes_cover_every_walk_and_bound_the_fixed_ones() {
     assert_eq!(c.policy, c.largest_walk, "the largest policy is the largest walk, both sides");
     let paired = c.policy.0 - c.best_fixed_matched_walk_cross_fitted.0;
     assert!((c.policy_minus_best_fixed_matched_walk.0 - paired).abs() < 1e-12);
+    assert!(c.chosen_matched_walk.is_none());
+    // A walk chosen on these very tasks is the hindsight walk; chosen on other tasks, it does no
+    // better here than the hindsight walk, and its paired difference is the difference of means.
+    let here = run::choose_matched_walk(&learner, &on).unwrap();
+    assert_eq!(
+        (here.moves.clone(), here.accuracy_where_chosen),
+        (c.best_fixed_matched_walk_moves.clone(), c.best_fixed_matched_walk)
+    );
+    let elsewhere = run::choose_matched_walk(&learner, &EvalTasks { seed: 8, tasks: 4, ..on }).unwrap();
+    assert_eq!(elsewhere.choice_tasks, 4);
+    for choice in [&here, &elsewhere] {
+        let scored = run::evaluate_walks(&learner, &on, Some(choice)).unwrap().chosen_matched_walk.unwrap();
+        assert!(scored.accuracy.0 <= c.best_fixed_matched_walk.0 + 1e-12);
+        assert!((scored.policy_minus_walk.0 - (c.policy.0 - scored.accuracy.0)).abs() < 1e-12);
+    }
+    let scored = run::evaluate_walks(&learner, &on, Some(&here)).unwrap().chosen_matched_walk.unwrap();
+    assert_eq!(scored.accuracy, c.best_fixed_matched_walk);
 }
 
 /// Where the dataset records visibility, the hidden glimpses that `evaluate` counts along the
@@ -430,7 +448,7 @@ fn hidden_glimpses_agree_between_the_policy_and_the_walk_enumeration() {
     assert!(d.has_visibility());
     let on = six_largest_move_tasks(d, &pool);
     let largest = run::evaluate(&learner, &on).unwrap();
-    let c = run::evaluate_walks(&learner, &on).unwrap();
+    let c = run::evaluate_walks(&learner, &on, None).unwrap();
     let h = c.hidden_glimpses.as_ref().unwrap();
     let counted = largest.hidden_glimpses_per_walk.unwrap();
     assert!((counted - h.largest_walk).abs() < 1e-12, "evaluate {counted} vs enumeration {}", h.largest_walk);
