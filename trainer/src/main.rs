@@ -159,7 +159,7 @@ struct EvalArgs {
     #[arg(long, requires = "walk_ceiling", value_parser = parse_part, value_name = "PART")]
     walk_chosen_on: Option<SplitPart>,
     /// With --walk-chosen-on: the number of tasks the walk is chosen on (seed as --seed).
-    #[arg(long, requires = "walk_chosen_on", default_value_t = 1000)]
+    #[arg(long, requires = "walk_chosen_on", default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..))]
     choice_tasks: u64,
     /// Glimpses (default: the run's).
     #[arg(long)]

@@ -427,13 +427,13 @@ fn walk_outcomes_cover_every_walk_and_bound_the_fixed_ones() {
     );
     let elsewhere = run::choose_matched_walk(&learner, &EvalTasks { seed: 8, tasks: 4, ..on }).unwrap();
     assert_eq!(elsewhere.choice_tasks, 4);
-    for choice in [&here, &elsewhere] {
-        let scored = run::evaluate_walks(&learner, &on, Some(choice)).unwrap().chosen_matched_walk.unwrap();
+    let [scored_here, scored_elsewhere] = [&here, &elsewhere]
+        .map(|choice| run::evaluate_walks(&learner, &on, Some(choice)).unwrap().chosen_matched_walk.unwrap());
+    for scored in [&scored_here, &scored_elsewhere] {
         assert!(scored.accuracy.0 <= c.best_fixed_matched_walk.0 + 1e-12);
         assert!((scored.policy_minus_walk.0 - (c.policy.0 - scored.accuracy.0)).abs() < 1e-12);
     }
-    let scored = run::evaluate_walks(&learner, &on, Some(&here)).unwrap().chosen_matched_walk.unwrap();
-    assert_eq!(scored.accuracy, c.best_fixed_matched_walk);
+    assert_eq!(scored_here.accuracy, c.best_fixed_matched_walk);
 }
 
 /// Where the dataset records visibility, the hidden glimpses that `evaluate` counts along the
