@@ -1,13 +1,17 @@
 //! MetaView model export: a trained run's meta-learned initialization and adaptation step as a
 //! model folder the runtime loads (see `metaview_runtime::model` for the format).
 //!
-//! [`export_run`] writes `perception.onnx` ([`onnx::perception_graph`]), `adaptation.safetensors`
-//! and `manifest.json`, and verifies the graph as part of every export: on real views with random
-//! states and previous moves, tract (through the runtime's own engine) and candle-onnx must both
-//! agree with the trainer's candle network within the tolerance, or the export fails and writes
-//! no manifest.
+//! [`export_run`] writes `perception.onnx` ([`onnx::perception_graph`]), `perception.weights`
+//! (the native engine's weights, [`weights::weights_file`], made from the graph's initializers),
+//! `adaptation.safetensors` and `manifest.json`, and verifies the model three ways as part of
+//! every export: on real views with random states and previous moves, tract (through the
+//! runtime's own engine) and candle-onnx must both agree with the trainer's candle network, and
+//! the native engine with tract, within the tolerance, or the export fails and writes no
+//! manifest. [`add_weights`] gives a folder exported before the weights file existed its weights
+//! file, verified against tract the same way.
 
 pub mod onnx;
+pub mod weights;
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
@@ -16,11 +20,11 @@ use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor};
 use metaview_runtime::atomic::write_atomically;
 use metaview_runtime::dataset::ViewGridDataset;
-use metaview_runtime::engine::{PerceptionEngine, TractEngine};
+use metaview_runtime::engine::{native_engine, PerceptionEngine, TractEngine};
 use metaview_runtime::model::{
-    adaptation_file, sha256_hex, AdaptationSpec, ImageSpec, Manifest, ModelBundle, Producer, Verification,
-    ADAPTATION_FILE, INPUT_PREVIOUS_MOVE, INPUT_STATE, INPUT_VIEW, MANIFEST_FILE, MODEL_FORMAT, MODEL_FORMAT_VERSION,
-    OUTPUT_POLICY, OUTPUT_STATE, PERCEPTION_FILE,
+    adaptation_file, check_weights, sha256_hex, AdaptationSpec, ImageSpec, Manifest, ModelBundle, NativeSpec, Producer,
+    Verification, ADAPTATION_FILE, INPUT_PREVIOUS_MOVE, INPUT_STATE, INPUT_VIEW, MANIFEST_FILE, MODEL_FORMAT,
+    MODEL_FORMAT_VERSION, OUTPUT_POLICY, OUTPUT_STATE, PERCEPTION_FILE, WEIGHTS_FILE,
 };
 use metaview_trainer::run::TrainedRun;
 use prost::Message;
@@ -36,8 +40,10 @@ pub struct ExportOptions {
     pub out: PathBuf,
     /// Dataset of real views for the verification (default: the run's).
     pub dataset: Option<PathBuf>,
-    /// Glimpse steps compared.
+    /// Glimpse steps compared (candle, tract, candle-onnx).
     pub samples: usize,
+    /// Glimpse steps compared between the native engine and tract.
+    pub native_samples: usize,
     /// Largest allowed absolute difference of any output.
     pub tolerance: f32,
     /// Softmax confidence below which the runtime answers "unknown".
@@ -100,6 +106,8 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
     let graph = onnx::perception_graph(net, &revision)?;
     let perception = graph.encode_to_vec();
     let adaptation = adaptation_file(&step_sizes);
+    let arch = weights::architecture(&graph, net.image_size)?;
+    let weights_bytes = weights::weights_file(&graph, &arch)?;
 
     let mut manifest = Manifest {
         format: MODEL_FORMAT.into(),
@@ -134,6 +142,7 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
             max_abs_diff_candle_onnx: f32::NAN,
             tolerance: options.tolerance,
         },
+        native: None,
         files: BTreeMap::from([
             (PERCEPTION_FILE.to_string(), sha256_hex(&perception)),
             (ADAPTATION_FILE.to_string(), sha256_hex(&adaptation)),
@@ -147,8 +156,24 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
         id: String::new(),
         manifest: manifest.clone(),
         perception: perception.clone(),
+        weights: None,
     };
     let differences = verify(&trained, &dataset, &bundle, options.samples, 0)?;
+    let (bundle, native) = with_weights(bundle, weights_bytes.clone())?;
+    let native_diff = verify_native(&dataset, &bundle, options.native_samples, 1)?;
+    if !(native_diff <= options.tolerance) {
+        bail!(
+            "verification failed: native engine against tract {native_diff:.3e}, tolerance {:.1e}",
+            options.tolerance
+        );
+    }
+    manifest.native = Some(NativeSpec {
+        samples: options.native_samples,
+        max_abs_diff_tract: native_diff,
+        tolerance: options.tolerance,
+        ..native
+    });
+    manifest.files.insert(WEIGHTS_FILE.to_string(), sha256_hex(&weights_bytes));
     manifest.verification.max_abs_diff_tract = differences.tract;
     manifest.verification.max_abs_diff_candle_onnx = differences.candle_onnx;
     if !(differences.tract <= options.tolerance && differences.candle_onnx <= options.tolerance) {
@@ -165,10 +190,98 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
         write_atomically(&path, bytes).with_context(|| format!("{}: cannot write", path.display()))
     };
     write(PERCEPTION_FILE, &perception)?;
+    write(WEIGHTS_FILE, &weights_bytes)?;
     write(ADAPTATION_FILE, &adaptation)?;
     write(MANIFEST_FILE, (serde_json::to_string_pretty(&manifest)? + "\n").as_bytes())?;
     ModelBundle::load(&options.out)?;
     Ok((manifest, differences))
+}
+
+/// `bundle` with the weights file `bytes` loaded as the runtime would load it, and the
+/// manifest's `native` section for it (verification fields unset).
+fn with_weights(mut bundle: ModelBundle, bytes: Vec<u8>) -> Result<(ModelBundle, NativeSpec)> {
+    let words = check_weights(&bytes, &bundle.manifest, bundle.moves.len()).map_err(anyhow::Error::msg)?;
+    let engine = {
+        bundle.weights = Some(words);
+        native_engine(&bundle, None)?
+    };
+    let arch = *engine.model().architecture();
+    let spec = NativeSpec {
+        file: WEIGHTS_FILE.to_string(),
+        weights_bytes: bytes.len(),
+        arena_bytes: arch.arena_len() * 4,
+        samples: 0,
+        max_abs_diff_tract: f32::NAN,
+        tolerance: f32::NAN,
+    };
+    Ok((bundle, spec))
+}
+
+/// One verification sample: a real view of `dataset` (normalized as the bundle says), a random
+/// previous move and a random state in [-1, 1).
+fn sample(dataset: &ViewGridDataset, bundle: &ModelBundle, rng: &mut ChaCha8Rng) -> (Vec<f32>, usize, Vec<f32>) {
+    let object = rng.random_range(0..dataset.len());
+    let pose = dataset.grid().pose_at(rng.random_range(0..dataset.grid().view_count())).expect("index below count");
+    let view = bundle.normalize(dataset.view(object, pose));
+    let previous = rng.random_range(0..bundle.moves.len());
+    let state: Vec<f32> = (0..bundle.manifest.hidden).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+    (view, previous, state)
+}
+
+/// Runs `samples` glimpse steps (real views of `dataset`, random states and previous moves,
+/// stream `seed`) through the native engine and tract, and returns the largest absolute
+/// difference of any output.
+pub fn verify_native(dataset: &ViewGridDataset, bundle: &ModelBundle, samples: usize, seed: u64) -> Result<f32> {
+    if dataset.grid() != &bundle.grid || dataset.image_size() != bundle.manifest.image.size {
+        bail!("{}: its views are not the model's grid and size", dataset.path().display());
+    }
+    let mut native = native_engine(bundle, None)?;
+    let mut tract = TractEngine::new(bundle)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let m = bundle.moves.len();
+    let mut worst = 0f32;
+    for _ in 0..samples {
+        let (view, previous, state) = sample(dataset, bundle, &mut rng);
+        let (mut a_state, mut a_logits) = (state.clone(), vec![0f32; m]);
+        let (mut b_state, mut b_logits) = (state, vec![0f32; m]);
+        native.step(&view, previous, &mut a_state, &mut a_logits)?;
+        tract.step(&view, previous, &mut b_state, &mut b_logits)?;
+        worst = worst.max(max_abs_diff(&[a_state, a_logits].concat(), &[b_state, b_logits].concat()));
+    }
+    Ok(worst)
+}
+
+/// Gives the model folder `dir` (of any readable format version) the native weights file made
+/// from its own `perception.onnx`, verified against tract on `samples` glimpse steps of
+/// `dataset`'s views; rewrites the manifest as format version 2. Returns the new manifest.
+pub fn add_weights(
+    dir: &std::path::Path,
+    dataset: &ViewGridDataset,
+    samples: usize,
+    tolerance: f32,
+) -> Result<Manifest> {
+    let bundle = ModelBundle::load(dir)?;
+    let graph = tract_onnx::pb::ModelProto::decode(bundle.perception.as_slice())
+        .with_context(|| format!("{}: perception.onnx is not a readable ONNX model", dir.display()))?;
+    let arch = weights::architecture(&graph, bundle.manifest.image.size)?;
+    let bytes = weights::weights_file(&graph, &arch)?;
+    let mut manifest = bundle.manifest.clone();
+    let (bundle, native) = with_weights(bundle, bytes.clone())?;
+    let diff = verify_native(dataset, &bundle, samples, 1)?;
+    if !(diff <= tolerance) {
+        bail!("verification failed: native engine against tract {diff:.3e}, tolerance {tolerance:.1e}");
+    }
+    manifest.format_version = MODEL_FORMAT_VERSION;
+    manifest.native = Some(NativeSpec { samples, max_abs_diff_tract: diff, tolerance, ..native });
+    manifest.files.insert(WEIGHTS_FILE.to_string(), sha256_hex(&bytes));
+    let write = |name: &str, bytes: &[u8]| {
+        let path = dir.join(name);
+        write_atomically(&path, bytes).with_context(|| format!("{}: cannot write", path.display()))
+    };
+    write(WEIGHTS_FILE, &bytes)?;
+    write(MANIFEST_FILE, (serde_json::to_string_pretty(&manifest)? + "\n").as_bytes())?;
+    ModelBundle::load(dir)?;
+    Ok(manifest)
 }
 
 /// Runs `samples` glimpse steps (real views of `dataset`, random states and previous moves,
@@ -192,11 +305,7 @@ pub fn verify(
     let micros = |clock: std::time::Instant| clock.elapsed().as_secs_f64() * 1e6 / samples as f64;
     let device = Device::Cpu;
     for _ in 0..samples {
-        let object = rng.random_range(0..dataset.len());
-        let pose = dataset.grid().pose_at(rng.random_range(0..dataset.grid().view_count())).expect("index below count");
-        let view = bundle.normalize(dataset.view(object, pose));
-        let previous = rng.random_range(0..m);
-        let state: Vec<f32> = (0..h).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+        let (view, previous, state) = sample(dataset, bundle, &mut rng);
         let mut one_hot = vec![0f32; m];
         one_hot[previous] = 1.0;
         let view_t = Tensor::from_vec(view.clone(), (1, 1, s, s), &device)?;

@@ -51,6 +51,63 @@ pub enum Command {
     /// Be a camera rig for `metaview-runtime`'s `rig:` source: a simulated turntable around a
     /// mesh, a procedural object or a dataset object, speaking the rig protocol on stdin/stdout.
     Rig(RigArgs),
+    /// Run enrolment and recognition as the firmware would, on a dataset's tasks: capture and
+    /// preprocessing on one core, inference (native engine) on the other, a simulated camera
+    /// latency, the heap counted (and capped with --heap-limit). Prints accuracy, latency per
+    /// recognition, heap use per glimpse, the arena and the weights.
+    Device(DeviceArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct DeviceArgs {
+    /// Model folder (with its native weights file).
+    #[arg(long, default_value = "models/default")]
+    pub model: PathBuf,
+    /// View-grid dataset whose objects the camera sees.
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// Class split (JSON); tasks use the classes of `--part`. Default: every class.
+    #[arg(long)]
+    pub split: Option<PathBuf>,
+    #[arg(long, default_value = "meta-test", value_parser = parse_part)]
+    pub part: metaview_runtime::split::SplitPart,
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..=64))]
+    pub way: u32,
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=64))]
+    pub shot: u32,
+    /// Queries per label.
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..=64))]
+    pub query: u32,
+    /// Tasks (enrol, then recognise every query).
+    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+    pub episodes: u64,
+    /// Simulated camera latency per frame, milliseconds (0 to 10,000).
+    #[arg(long, default_value_t = 0.0, value_parser = parse_capture_ms)]
+    pub capture_ms: f64,
+    /// Cap the heap's growth once the loop runs, in bytes (0: the loop may not allocate at all).
+    #[arg(long)]
+    pub heap_limit: Option<usize>,
+    /// Seed of the task stream (as `metaview-runtime eval --seed`).
+    #[arg(long, default_value_t = 2024)]
+    pub seed: u64,
+    /// One JSON object on stdout instead of a summary.
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn parse_part(text: &str) -> Result<metaview_runtime::split::SplitPart, String> {
+    metaview_runtime::split::SplitPart::ALL
+        .into_iter()
+        .find(|p| p.key().replace('_', "-") == text)
+        .ok_or_else(|| "expected meta-train, meta-val or meta-test".into())
+}
+
+fn parse_capture_ms(text: &str) -> Result<f64, String> {
+    let v: f64 = text.parse().map_err(|_| format!("`{text}` is not a number"))?;
+    if !(0.0..=10_000.0).contains(&v) {
+        return Err(format!("{v} is not in 0..=10000 milliseconds"));
+    }
+    Ok(v)
 }
 
 #[derive(Debug, clap::Args)]
@@ -215,8 +272,10 @@ fn parse_grid(text: &str) -> Result<GridSpec, String> {
 }
 
 /// Runs one command.
-pub fn run(cli: Cli) -> Result<()> {
+/// Runs a parsed command line; `heap` is the binary's global allocator (for `device`).
+pub fn run(cli: Cli, heap: &metaview_runtime::heap::CountingAllocator) -> Result<()> {
     match cli.command {
+        Command::Device(args) => device(args, heap),
         Command::Render(args) => render(args),
         Command::ImportImages(args) => import(args),
         Command::Sheet(args) => sheet(args),
@@ -225,6 +284,54 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Bench(args) => bench(args),
         Command::Rig(args) => rig(args),
     }
+}
+
+fn device(args: DeviceArgs, heap: &metaview_runtime::heap::CountingAllocator) -> Result<()> {
+    use crate::device::{run_device, DeviceOptions};
+    use metaview_runtime::episode::{TaskMode, TaskPool, TaskShape};
+    let bundle = metaview_runtime::model::ModelBundle::load(&args.model)?;
+    let dataset = open_dataset(&args.dataset)?;
+    let classes: Vec<usize> = match &args.split {
+        Some(path) => ClassSplit::load(path)?.class_indices(&dataset, args.part)?,
+        None => (0..dataset.classes().len()).collect(),
+    };
+    let shape = TaskShape {
+        mode: TaskMode::Category,
+        way: args.way as usize,
+        shot: args.shot as usize,
+        query: args.query as usize,
+    };
+    let pool = TaskPool::new(&dataset, &classes, shape).with_context(|| args.dataset.display().to_string())?;
+    let options = DeviceOptions {
+        capture: std::time::Duration::from_secs_f64(args.capture_ms / 1e3),
+        heap_limit: args.heap_limit,
+        episodes: args.episodes,
+        seed: args.seed,
+    };
+    let report = run_device(&bundle, &dataset, &pool, &options, heap)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!(
+            "{} tasks, {} recognitions: {:.2} +- {:.2} % | latency p50 {:.3} ms, p95 {:.3} ms (capture {} ms a frame) | \
+             compute p50 {:.3} ms | heap {} allocations ({:.2} per glimpse), peak {} bytes | arena {} bytes, weights {} bytes ({})",
+            report.episodes,
+            report.recognitions,
+            100.0 * report.accuracy,
+            100.0 * report.ci95,
+            report.latency_ms_p50,
+            report.latency_ms_p95,
+            report.capture_ms,
+            report.compute_ms_p50,
+            report.heap_allocations,
+            report.heap_allocations_per_glimpse,
+            report.peak_heap_bytes,
+            report.arena_bytes,
+            report.weights_bytes,
+            report.kernels
+        );
+    }
+    Ok(())
 }
 
 fn rig(args: RigArgs) -> Result<()> {

@@ -7,11 +7,13 @@
 //! - [`catalog`]: mesh trees and the procedural set, rendered into datasets in parallel.
 //! - [`coil`]: real turntable photographs (COIL-20 layout) into the same dataset format.
 //! - [`sheet`]: contact sheets of view grids for people to look at.
+//! - [`device`]: the firmware loop, simulated on two cores (camera and inference).
 //! - [`cli`]: the `metaview-sim` command line.
 
 pub mod catalog;
 pub mod cli;
 pub mod coil;
+pub mod device;
 pub mod mesh;
 pub mod occluder;
 pub mod procedural;

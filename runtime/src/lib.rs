@@ -1,6 +1,9 @@
 //! MetaView runtime: the foundation every MetaView crate builds on.
 //!
-//! - [`geometry`]: the view grid, camera poses and moves. `no_std`, allocation-free.
+//! - [`device`]: the device core, `no_std` and heap-free: [`geometry`] (the view grid, camera
+//!   poses and moves), [`gallery`] (enrolled objects, the adaptation step, the decision),
+//!   [`selection`] (the one move-selection module), the perception-engine trait, the native
+//!   engine and the glimpse loop. Re-exported here under their own names.
 //! - [`dataset`] (feature `std`): the packed view-grid dataset format that the simulator writes and
 //!   the trainer and runtime read.
 //! - [`split`] (feature `std`): class-level and instance-level splits for meta-learning.
@@ -8,19 +11,18 @@
 //! - [`atomic`] (feature `std`): atomic file writes, used by every file this project writes.
 //! - [`episode`] (feature `std`): N-way K-shot tasks, sampled as a pure function of a seed (the
 //!   trainer and the runtime's `eval` draw the same ones).
-//! - [`gallery`] and [`selection`]: the on-device core, `no_std` and heap-free: enrolled objects,
-//!   the adaptation step, the decision, greedy view selection.
 //! - [`model`] (feature `std`): an exported model folder (manifest, ONNX graph, adaptation).
-//! - [`engine`] (feature `std`; tract with feature `tract`): what runs one glimpse.
+//! - [`engine`] (feature `std`; tract with feature `tract`): the host's engines: the native one
+//!   over an owned weights file and arena, and tract-onnx as the reference.
 //! - [`source`], [`gallery_file`], [`recognizer`] (feature `std`): cameras and rigs, the gallery
 //!   file, looking at objects and whole enroll/recognize episodes.
 //!
 //! Without the default `std` feature the crate is `no_std` and needs no allocator.
 #![cfg_attr(not(any(test, feature = "std")), no_std)]
 
-pub mod gallery;
-pub mod geometry;
-pub mod selection;
+pub mod device;
+
+pub use device::{gallery, geometry, selection};
 
 #[cfg(feature = "std")]
 pub mod atomic;
@@ -32,6 +34,8 @@ pub mod engine;
 pub mod episode;
 #[cfg(feature = "std")]
 pub mod gallery_file;
+#[cfg(feature = "std")]
+pub mod heap;
 #[cfg(feature = "std")]
 pub mod model;
 #[cfg(feature = "std")]

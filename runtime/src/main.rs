@@ -7,9 +7,10 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use metaview_runtime::dataset::ViewGridDataset;
-use metaview_runtime::engine::{PerceptionEngine, TractEngine};
+use metaview_runtime::engine::{load_engine, EngineKind, PerceptionEngine};
 use metaview_runtime::episode::{TaskMode, TaskPool, TaskShape};
 use metaview_runtime::gallery_file::{load_gallery, save_gallery, HostGallery};
+use metaview_runtime::heap::CountingAllocator;
 use metaview_runtime::model::ModelBundle;
 use metaview_runtime::recognizer::{evaluate, observe, Glimpse, Observation, RuntimePolicy};
 use metaview_runtime::source::open_source;
@@ -19,6 +20,13 @@ use metaview_runtime::{GridSpec, Pose};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
+
+#[path = "cli/bench.rs"]
+mod bench;
+
+/// Counts the heap, for the benchmark's allocations per glimpse.
+#[global_allocator]
+static HEAP: CountingAllocator = CountingAllocator::new();
 
 /// MetaView's on-device runtime: enroll a few objects from a camera, then recognize objects by
 /// choosing where to look next. Data goes to stdout, progress and diagnostics to stderr.
@@ -41,6 +49,25 @@ struct Common {
     /// Seconds to wait for a rig driver's answer.
     #[arg(long, default_value_t = 10.0)]
     rig_timeout: f64,
+    #[command(flatten)]
+    engine: EngineArg,
+}
+
+#[derive(Debug, Clone, Copy, clap::Args)]
+struct EngineArg {
+    /// Which engine runs the network: the native engine of the device core, or tract on
+    /// perception.onnx. Default: native where the model has a weights file, else tract.
+    #[arg(long, value_enum)]
+    engine: Option<EngineKind>,
+}
+
+impl EngineArg {
+    /// Says on stderr when the default falls back to tract.
+    fn note_fallback(&self, bundle: &ModelBundle) {
+        if self.engine.is_none() && bundle.weights.is_none() {
+            eprintln!("note: {} has no native weights file; the tract engine runs it", bundle.dir.display());
+        }
+    }
 }
 
 #[derive(Debug, Subcommand)]
@@ -95,8 +122,15 @@ enum Command {
         #[arg(long, default_value = "models/default")]
         model: PathBuf,
         /// Repetitions per measurement.
-        #[arg(long, default_value_t = 200)]
-        repeat: usize,
+        #[arg(long, default_value_t = 200, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
+        repeat: u32,
+        /// The engine of the enrolment, recognition and throughput measurements (the glimpse is
+        /// measured on every engine).
+        #[command(flatten)]
+        engine: EngineArg,
+        /// One JSON object on stdout instead of a table.
+        #[arg(long)]
+        json: bool,
     },
     /// Enroll procedural objects through the simulated rig (`metaview-sim rig`) and recognize
     /// new objects of their classes, printing what happens.
@@ -164,6 +198,8 @@ struct EvalArgs {
     seed: u64,
     #[arg(long)]
     json: bool,
+    #[command(flatten)]
+    engine: EngineArg,
 }
 
 fn parse_part(text: &str) -> Result<SplitPart, String> {
@@ -195,14 +231,16 @@ fn glimpse_line(object: Option<&str>, step: usize, g: &Glimpse) -> serde_json::V
 
 struct Runtime {
     bundle: ModelBundle,
-    engine: TractEngine,
+    engine: Box<dyn PerceptionEngine>,
+    kind: EngineKind,
 }
 
 impl Runtime {
-    fn load(model: &Path) -> Result<Runtime> {
+    fn load(model: &Path, requested: EngineArg) -> Result<Runtime> {
         let bundle = ModelBundle::load(model)?;
-        let engine = TractEngine::new(&bundle).with_context(|| format!("{}", model.display()))?;
-        Ok(Runtime { bundle, engine })
+        let (engine, kind) = load_engine(&bundle, requested.engine)?;
+        requested.note_fallback(&bundle);
+        Ok(Runtime { bundle, engine, kind })
     }
 
     fn look(
@@ -216,7 +254,7 @@ impl Runtime {
     ) -> Result<Observation> {
         let mut source = open_source(spec, self.bundle.grid, common_start, timeout)?;
         let mut step = 0;
-        let seen = observe(&self.bundle, &mut self.engine, source.as_mut(), policy, rng, |g| {
+        let seen = observe(&self.bundle, self.engine.as_mut(), source.as_mut(), policy, rng, |g| {
             report(step, g);
             step += 1;
         })?;
@@ -225,7 +263,7 @@ impl Runtime {
 }
 
 fn enroll(common: Common, objects: Vec<String>, gallery_path: PathBuf, add: bool) -> Result<()> {
-    let mut rt = Runtime::load(&common.model)?;
+    let mut rt = Runtime::load(&common.model, common.engine)?;
     let start = start_pose(&rt.bundle.grid, common.start)?;
     let timeout = Duration::from_secs_f64(common.rig_timeout);
     let mut gallery = if add {
@@ -259,7 +297,7 @@ fn recognize(
     pretty: bool,
     trace: Option<PathBuf>,
 ) -> Result<()> {
-    let mut rt = Runtime::load(&common.model)?;
+    let mut rt = Runtime::load(&common.model, common.engine)?;
     let start = start_pose(&rt.bundle.grid, common.start)?;
     let gallery = load_gallery(&gallery_path, &rt.bundle.id, rt.bundle.manifest.hidden, &rt.bundle.step_sizes)?;
     if gallery.is_empty() {
@@ -338,7 +376,7 @@ fn gallery_action(action: GalleryAction) -> Result<()> {
 }
 
 fn eval(args: EvalArgs) -> Result<()> {
-    let mut rt = Runtime::load(&args.model)?;
+    let mut rt = Runtime::load(&args.model, args.engine)?;
     let dataset = Arc::new(ViewGridDataset::open(&args.dataset)?);
     if *dataset.grid() != rt.bundle.grid {
         bail!("{}: grid {} is not the model's {}", args.dataset.display(), dataset.grid(), rt.bundle.grid);
@@ -350,16 +388,19 @@ fn eval(args: EvalArgs) -> Result<()> {
     let shape = TaskShape { mode: args.mode, way: args.way, shot: args.shot, query: args.query };
     let pool = TaskPool::new(&dataset, &classes, shape).with_context(|| args.dataset.display().to_string())?;
     let clock = Instant::now();
-    let result = evaluate(&rt.bundle, &mut rt.engine, dataset, &pool, args.tasks, args.seed, args.policy)?;
+    let result = evaluate(&rt.bundle, rt.engine.as_mut(), dataset, &pool, args.tasks, args.seed, args.policy)?;
     if args.json {
-        println!("{}", serde_json::to_string(&result)?);
+        let mut value = serde_json::to_value(&result)?;
+        value["engine"] = json!(rt.kind);
+        println!("{}", serde_json::to_string(&value)?);
     } else {
         println!(
-            "{:?} {}-way {}-shot, policy {:?}: {:.2} +- {:.2} % over {} tasks ({:.2} ms per glimpse, {:.1} s)",
+            "{:?} {}-way {}-shot, policy {:?}, {:?} engine: {:.2} +- {:.2} % over {} tasks ({:.3} ms per glimpse, {:.1} s)",
             args.mode,
             args.way,
             args.shot,
             args.policy,
+            rt.kind,
             100.0 * result.accuracy,
             100.0 * result.ci95,
             result.tasks,
@@ -378,16 +419,17 @@ fn demo(model: PathBuf, sim: Option<PathBuf>, queries: u32, seed: u64) -> Result
     if !sim.exists() {
         bail!("{}: the simulator is not built (run `cargo build --release` first, or pass --sim)", sim.display());
     }
-    let mut rt = Runtime::load(&model)?;
+    let mut rt = Runtime::load(&model, EngineArg { engine: None })?;
     let grid = rt.bundle.grid;
     let m = &rt.bundle.manifest;
     println!(
-        "model {}: {} glimpses on a {} grid, {} moves, trained by `{}`",
+        "model {}: {} glimpses on a {} grid, {} moves, trained by `{}`, run by the {:?} engine",
         model.display(),
         m.glimpses,
         grid,
         rt.bundle.moves.len(),
-        m.producer.run
+        m.producer.run,
+        rt.kind
     );
     let classes = ["bottle", "chair", "lamp", "mug", "table"];
     let timeout = Duration::from_secs(30);
@@ -451,71 +493,23 @@ fn demo(model: PathBuf, sim: Option<PathBuf>, queries: u32, seed: u64) -> Result
     Ok(())
 }
 
-/// Median wall time of `f` over `repeat` runs, microseconds.
-fn median_us(repeat: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
-    let mut times = Vec::with_capacity(repeat);
-    for _ in 0..repeat.max(1) {
-        let clock = Instant::now();
-        f()?;
-        times.push(clock.elapsed().as_secs_f64() * 1e6);
+fn bench(model: PathBuf, repeat: usize, engine: EngineArg, as_json: bool) -> Result<()> {
+    let bundle = ModelBundle::load(&model)?;
+    engine.note_fallback(&bundle);
+    let report = bench::run(&bundle, repeat, engine.engine, &HEAP)?;
+    if as_json {
+        println!("{}", serde_json::to_string(&report)?);
+        return Ok(());
     }
-    times.sort_by(f64::total_cmp);
-    Ok(times[times.len() / 2])
-}
-
-fn bench(model: PathBuf, repeat: usize) -> Result<()> {
-    use rand::Rng;
-    let mut rt = Runtime::load(&model)?;
-    let (h, m, s) = (rt.bundle.manifest.hidden, rt.bundle.moves.len(), rt.bundle.manifest.image.size);
-    let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let frame = image::RgbImage::from_fn(640, 480, |x, y| {
-        image::Rgb([(x % 256) as u8, (y % 256) as u8, ((x + y) % 256) as u8])
-    });
-    let mut png = std::io::Cursor::new(Vec::new());
-    image::DynamicImage::ImageRgb8(frame.clone()).write_to(&mut png, image::ImageFormat::Png)?;
-    let mut jpeg = std::io::Cursor::new(Vec::new());
-    image::DynamicImage::ImageRgb8(frame).write_to(&mut jpeg, image::ImageFormat::Jpeg)?;
-    let size = s as u32;
-    let decode_png = median_us(repeat, || {
-        std::hint::black_box(metaview_runtime::view::to_view(&image::load_from_memory(png.get_ref())?, size));
-        Ok(())
-    })?;
-    let decode_jpeg = median_us(repeat, || {
-        std::hint::black_box(metaview_runtime::view::to_view(&image::load_from_memory(jpeg.get_ref())?, size));
-        Ok(())
-    })?;
-    let view: Vec<f32> = (0..s * s).map(|_| rng.random_range(0.0..1.0)).collect();
-    let mut state = vec![0f32; h];
-    let mut logits = vec![0f32; m];
-    let glimpse = median_us(repeat, || {
-        state.fill(0.1);
-        Ok(rt.engine.step(&view, 3, &mut state, &mut logits)?)
-    })?;
-    let mut rows = vec![
-        ("frame 640x480 PNG -> view (decode, gray, crop, resize)".to_string(), decode_png),
-        ("frame 640x480 JPEG -> view".to_string(), decode_jpeg),
-        ("one glimpse of the network (tract, batch 1)".to_string(), glimpse),
-    ];
-    for (way, shot) in [(5, 1), (5, 5), (20, 5)] {
-        let embeddings: Vec<Vec<f32>> =
-            (0..way * shot).map(|_| (0..h).map(|_| rng.random_range(-1.0..1.0)).collect()).collect();
-        let mut gallery = Box::new(HostGallery::new(h));
-        for (i, e) in embeddings.iter().enumerate() {
-            gallery.enroll(&format!("class {}", i % way), e)?;
+    println!("| measurement | median | p10 | p90 |");
+    println!("|---|---:|---:|---:|");
+    let fields = report.as_object().expect("the report is an object");
+    for (key, value) in fields {
+        if key.ends_with("_p10") || key.ends_with("_p90") {
+            continue;
         }
-        let adapt = median_us(repeat, || Ok(gallery.adapt(&rt.bundle.step_sizes)?))?;
-        let mut scores = vec![0f32; way];
-        let decide = median_us(repeat, || {
-            gallery.classify(&embeddings[0], 0.0, &mut scores)?;
-            Ok(())
-        })?;
-        rows.push((format!("adaptation step, {way}-way {shot}-shot ({} steps)", rt.bundle.step_sizes.len()), adapt));
-        rows.push((format!("decision, {way} labels"), decide));
-    }
-    println!("| measurement | median (us) |");
-    println!("|---|---:|");
-    for (name, us) in rows {
-        println!("| {name} | {us:.1} |");
+        let spread = |q: &str| fields.get(&format!("{key}_{q}")).map(|v| v.to_string()).unwrap_or_default();
+        println!("| {key} | {value} | {} | {} |", spread("p10"), spread("p90"));
     }
     Ok(())
 }
@@ -530,12 +524,12 @@ fn main() -> ExitCode {
         Command::Gallery { action } => gallery_action(action),
         Command::Eval(args) => eval(args),
         Command::Demo { model, sim, queries, seed } => demo(model, sim, queries, seed),
-        Command::Bench { model, repeat } => bench(model, repeat),
+        Command::Bench { model, repeat, engine, json } => bench(model, repeat as usize, engine, json),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("metaview-runtime: {e:#}");
+            eprintln!("error: {e:#}");
             ExitCode::from(2)
         }
     }

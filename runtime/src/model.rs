@@ -1,4 +1,6 @@
-//! An exported model folder: `manifest.json`, `perception.onnx` and `adaptation.safetensors`.
+//! An exported model folder: `manifest.json`, `perception.onnx`, `adaptation.safetensors` and,
+//! from format version 2, `perception.weights` (the native engine's weights, see
+//! [`crate::device::native::format`]).
 //!
 //! The manifest (format `metaview-model`, version [`MODEL_FORMAT_VERSION`]) records everything the
 //! runtime needs besides the network: the view grid and move set, T, how a camera frame becomes a
@@ -8,6 +10,9 @@
 //! `perception.onnx` is one glimpse: inputs `view [1, 1, S, S]` (pixels scaled by
 //! `image.scale`), `previous_move [1, M]` (one-hot), `state [1, H]`; outputs `next_state [1, H]`,
 //! `policy_logits [1, M]`. `adaptation.safetensors` holds `adapt.step_sizes [k]`.
+//!
+//! Version 1 folders (no `native` section, no weights file) still load; the runtime serves them
+//! with tract.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -15,15 +20,20 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use crate::device::native::NativeModel;
+use crate::device::walk::MAX_GLIMPSES;
 use crate::geometry::{GridSpec, MoveSet};
 
-/// The model format version this build reads and writes.
-pub const MODEL_FORMAT_VERSION: u32 = 1;
+/// The model format version this build writes.
+pub const MODEL_FORMAT_VERSION: u32 = 2;
+/// The oldest model format version this build reads.
+pub const MODEL_FORMAT_OLDEST: u32 = 1;
 /// The manifest's `format` value.
 pub const MODEL_FORMAT: &str = "metaview-model";
 pub const MANIFEST_FILE: &str = "manifest.json";
 pub const PERCEPTION_FILE: &str = "perception.onnx";
 pub const ADAPTATION_FILE: &str = "adaptation.safetensors";
+pub const WEIGHTS_FILE: &str = "perception.weights";
 /// Names of the perception graph's inputs and outputs.
 pub const INPUT_VIEW: &str = "view";
 pub const INPUT_PREVIOUS_MOVE: &str = "previous_move";
@@ -87,6 +97,22 @@ pub struct Verification {
     pub tolerance: f32,
 }
 
+/// The native engine's weights file and what the export measured of it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NativeSpec {
+    /// The weights file (listed in `files` with its SHA-256; it carries its own CRC-32 too).
+    pub file: String,
+    /// Its size, and the activation arena the engine needs for it, in bytes.
+    pub weights_bytes: usize,
+    pub arena_bytes: usize,
+    /// Glimpse steps compared against tract on real views with random states and moves, the
+    /// largest absolute difference of any output, and the tolerance the export enforced.
+    pub samples: usize,
+    pub max_abs_diff_tract: f32,
+    pub tolerance: f32,
+}
+
 /// `manifest.json`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -113,6 +139,9 @@ pub struct Manifest {
     pub onnx_ir_version: i64,
     pub producer: Producer,
     pub verification: Verification,
+    /// The native engine's weights (format version 2; absent in version 1 folders).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub native: Option<NativeSpec>,
     /// SHA-256 (hex) of every other file of the folder.
     pub files: BTreeMap<String, String>,
 }
@@ -146,7 +175,7 @@ pub enum ModelErrorKind {
     Io(#[from] std::io::Error),
     #[error("not a MetaView model manifest: {0}")]
     NotAManifest(String),
-    #[error("format version {found} is not supported (this build reads version {MODEL_FORMAT_VERSION})")]
+    #[error("format version {found} is not supported (this build reads versions {MODEL_FORMAT_OLDEST} to {MODEL_FORMAT_VERSION})")]
     UnsupportedVersion { found: u32 },
     #[error("invalid manifest: {0}")]
     Invalid(String),
@@ -154,6 +183,8 @@ pub enum ModelErrorKind {
     Checksum { expected: String, actual: String },
     #[error("not a readable adaptation file: {0}")]
     Adaptation(String),
+    #[error("not a usable weights file: {0}")]
+    Weights(String),
 }
 
 /// Hex SHA-256 of a byte string.
@@ -172,6 +203,9 @@ pub struct ModelBundle {
     pub step_sizes: Vec<f32>,
     /// The ONNX graph's bytes.
     pub perception: Vec<u8>,
+    /// The native weights file as words (checked: header, length, CRC-32, and that it is the
+    /// manifest's architecture), when the folder has one.
+    pub weights: Option<Vec<f32>>,
     /// SHA-256 of the manifest: identifies the model (galleries record it).
     pub id: String,
 }
@@ -187,8 +221,8 @@ impl ModelBundle {
         if value.get("format").and_then(|f| f.as_str()) != Some(MODEL_FORMAT) {
             return Err(err(&manifest_path, ModelErrorKind::NotAManifest(format!("`format` is not `{MODEL_FORMAT}`"))));
         }
-        let found = value.get("format_version").and_then(|v| v.as_u64()).unwrap_or(0) as u32;
-        if found != MODEL_FORMAT_VERSION {
+        let found = value.get("format_version").and_then(|v| v.as_u64()).unwrap_or(0).min(u32::MAX as u64) as u32;
+        if !(MODEL_FORMAT_OLDEST..=MODEL_FORMAT_VERSION).contains(&found) {
             return Err(err(&manifest_path, ModelErrorKind::UnsupportedVersion { found }));
         }
         let manifest: Manifest =
@@ -198,6 +232,17 @@ impl ModelBundle {
         let moves = manifest.move_set().map_err(invalid)?;
         if manifest.glimpses == 0 || manifest.hidden == 0 || manifest.image.size == 0 {
             return Err(invalid("glimpses, hidden and image.size must be positive".into()));
+        }
+        if manifest.glimpses > MAX_GLIMPSES {
+            return Err(invalid(format!("glimpses {} is above the limit of {MAX_GLIMPSES}", manifest.glimpses)));
+        }
+        if found < 2 && manifest.native.is_some() {
+            return Err(invalid("a version 1 manifest has no `native` section".into()));
+        }
+        if let Some(native) = &manifest.native {
+            if !manifest.files.contains_key(&native.file) {
+                return Err(invalid(format!("`files` lacks the weights file {}", native.file)));
+            }
         }
         if manifest.adaptation.head_init != "prototype" {
             return Err(invalid(format!("unknown head_init `{}`", manifest.adaptation.head_init)));
@@ -230,15 +275,66 @@ impl ModelBundle {
                 )),
             ));
         }
+        let weights = match &manifest.native {
+            None => None,
+            Some(native) => {
+                let path = dir.join(&native.file);
+                let words = check_weights(&contents[&native.file], &manifest, moves.len())
+                    .map_err(|m| err(&path, ModelErrorKind::Weights(m)))?;
+                Some(words)
+            }
+        };
         let perception = contents.remove(PERCEPTION_FILE).expect("checked above");
-        Ok(ModelBundle { dir: dir.to_path_buf(), id: sha256_hex(&text), manifest, grid, moves, step_sizes, perception })
+        Ok(ModelBundle {
+            dir: dir.to_path_buf(),
+            id: sha256_hex(&text),
+            manifest,
+            grid,
+            moves,
+            step_sizes,
+            perception,
+            weights,
+        })
     }
 
     /// A frame's pixels (`size x size` bytes) as network input values.
     pub fn normalize(&self, pixels: &[u8]) -> Vec<f32> {
-        let ImageSpec { scale, offset, .. } = self.manifest.image;
-        pixels.iter().map(|&p| p as f32 * scale + offset).collect()
+        let mut values = vec![0f32; pixels.len()];
+        self.normalize_into(pixels, &mut values);
+        values
     }
+
+    /// [`ModelBundle::normalize`] into a caller's buffer (of the same length as `pixels`).
+    pub fn normalize_into(&self, pixels: &[u8], values: &mut [f32]) {
+        let ImageSpec { scale, offset, .. } = self.manifest.image;
+        for (v, &p) in values.iter_mut().zip(pixels) {
+            *v = p as f32 * scale + offset;
+        }
+    }
+}
+
+/// A weights file's bytes as words, checked, and checked against the manifest's shapes.
+pub fn check_weights(bytes: &[u8], manifest: &Manifest, moves: usize) -> Result<Vec<f32>, String> {
+    if bytes.len() % 4 != 0 {
+        return Err(format!("{} bytes is not a whole number of 32-bit words", bytes.len()));
+    }
+    let words: Vec<f32> = bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    let model = NativeModel::new(words.as_slice()).map_err(|e| e.to_string())?;
+    let arch = model.architecture();
+    if arch.image != manifest.image.size || arch.hidden != manifest.hidden || arch.moves != moves {
+        return Err(format!(
+            "its architecture ({}x{} views, state {}, {} moves) is not the manifest's ({}x{}, {}, {})",
+            arch.image,
+            arch.image,
+            arch.hidden,
+            arch.moves,
+            manifest.image.size,
+            manifest.image.size,
+            manifest.hidden,
+            moves
+        ));
+    }
+    Ok(words)
 }
 
 fn read_step_sizes(bytes: &[u8]) -> Result<Vec<f32>, String> {

@@ -1,6 +1,7 @@
 //! Looking at an object: T glimpses through a source, steered by a move policy, into an
 //! embedding; and whole enroll/recognize episodes over a dataset's tasks ([`evaluate`]).
 
+use std::cell::Cell;
 use std::time::{Duration, Instant};
 
 use rand::Rng;
@@ -8,15 +9,16 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use crate::dataset::ViewGridDataset;
+use crate::device::selection::MoveRule;
+use crate::device::walk::{walk, Camera, WalkError};
 use crate::engine::{EngineError, PerceptionEngine};
 use crate::episode::{mean_ci95, move_rng, TaskPool};
 use crate::gallery::GalleryError;
 use crate::gallery_file::HostGallery;
-use crate::geometry::{Move, Pose, ViewSet};
+use crate::geometry::{Move, Pose};
 use crate::model::ModelBundle;
-use crate::selection::greedy_move;
 use crate::source::{DatasetSource, SourceError, ViewSource};
-use crate::view::to_view;
+use crate::view::{frame_to_view, Frame};
 
 /// How the next view is chosen.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, clap::ValueEnum)]
@@ -65,11 +67,89 @@ pub enum ObserveError {
     Engine(#[from] EngineError),
     #[error(transparent)]
     Gallery(#[from] GalleryError),
+    #[error("{0}")]
+    Walk(String),
+}
+
+impl RuntimePolicy {
+    /// The device core's move rule for this policy.
+    pub const fn rule(self) -> MoveRule {
+        match self {
+            RuntimePolicy::Metaview => MoveRule::Greedy,
+            RuntimePolicy::Random => MoveRule::RandomUnseen,
+            RuntimePolicy::Largest => MoveRule::Largest,
+            RuntimePolicy::OneView => MoveRule::OneView,
+        }
+    }
+}
+
+/// A host [`ViewSource`] as the device core's [`Camera`]: each frame converted as the manifest
+/// says, the time it took kept in `capture`.
+struct SourceCamera<'a> {
+    source: &'a mut dyn ViewSource,
+    bundle: &'a ModelBundle,
+    views: Vec<Vec<u8>>,
+    capture: &'a Cell<Duration>,
+}
+
+impl SourceCamera<'_> {
+    fn take(&mut self, clock: Instant, pose: Pose, frame: Frame, view: &mut [f32]) -> Result<Pose, SourceError> {
+        let pixels = frame_to_view(&frame, self.bundle.manifest.image.size as u32)
+            .map_err(|e| SourceError { source_name: self.source.frame_name(), message: e.to_string() })?;
+        self.bundle.normalize_into(&pixels, view);
+        self.views.push(pixels);
+        self.capture.set(clock.elapsed());
+        Ok(pose)
+    }
+}
+
+impl Camera for SourceCamera<'_> {
+    type Error = SourceError;
+
+    fn start(&mut self, view: &mut [f32]) -> Result<Pose, SourceError> {
+        let clock = Instant::now();
+        let (pose, frame) = self.source.start()?;
+        self.take(clock, pose, frame, view)
+    }
+
+    fn step(&mut self, mv: Move, view: &mut [f32]) -> Result<Pose, SourceError> {
+        let clock = Instant::now();
+        let (pose, frame) = self.source.step(mv)?;
+        self.take(clock, pose, frame, view)
+    }
+}
+
+/// An engine whose every step is timed into `network`.
+struct Timed<'a, E: ?Sized> {
+    engine: &'a mut E,
+    network: &'a Cell<Duration>,
+}
+
+impl<E: PerceptionEngine + ?Sized> PerceptionEngine for Timed<'_, E> {
+    fn hidden(&self) -> usize {
+        self.engine.hidden()
+    }
+    fn move_count(&self) -> usize {
+        self.engine.move_count()
+    }
+    fn step(
+        &mut self,
+        view: &[f32],
+        previous: usize,
+        state: &mut [f32],
+        logits: &mut [f32],
+    ) -> Result<(), EngineError> {
+        let clock = Instant::now();
+        let result = self.engine.step(view, previous, state, logits);
+        self.network.set(clock.elapsed());
+        result
+    }
 }
 
 /// Looks at the object in front of `source` for the model's T glimpses (one for
-/// [`RuntimePolicy::OneView`]), choosing moves by `policy` (`rng` for the random one). `on_glimpse`
-/// is called after each glimpse, before the next move.
+/// [`RuntimePolicy::OneView`]) through the device core's loop ([`walk`]), choosing moves by
+/// `policy` (`rng` for the random one). `on_glimpse` is called after each glimpse, before the
+/// next move.
 pub fn observe(
     bundle: &ModelBundle,
     engine: &mut dyn PerceptionEngine,
@@ -79,73 +159,50 @@ pub fn observe(
     mut on_glimpse: impl FnMut(&Glimpse),
 ) -> Result<Observation, ObserveError> {
     let (grid, moves) = (&bundle.grid, &bundle.moves);
-    let glimpses = if policy == RuntimePolicy::OneView { 1 } else { bundle.manifest.glimpses };
-    let size = bundle.manifest.image.size as u32;
-    let mut state = vec![0f32; engine.hidden()];
-    let mut logits = vec![0f32; engine.move_count()];
-    let mut previous = moves.null_index();
-    let mut seen = ViewSet::new();
-    let mut record = Vec::with_capacity(glimpses);
-    let mut moved: Option<Move> = None;
-    let mut views = Vec::with_capacity(glimpses);
-    for t in 0..glimpses {
-        let clock = Instant::now();
-        let (pose, frame) = match moved {
-            None => source.start()?,
-            Some(mv) => source.step(mv)?,
-        };
-        let view = to_view(&frame, size);
-        let input = bundle.normalize(&view);
-        views.push(view);
-        let capture = clock.elapsed();
-        let clock = Instant::now();
-        engine.step(&input, previous, &mut state, &mut logits)?;
-        let network = clock.elapsed();
-        seen.insert(grid.view_index(pose));
-        let (elevation_deg, azimuth_deg) = grid.angles_deg(pose);
-        let glimpse = Glimpse {
-            pose: (pose.elevation, pose.azimuth),
-            elevation_deg,
-            azimuth_deg,
-            moved: moved.map(|m| (m.d_elevation, m.d_azimuth)),
-            capture_ms: ms(capture),
-            network_ms: ms(network),
-        };
-        on_glimpse(&glimpse);
-        record.push(glimpse);
-        if t + 1 < glimpses {
-            let k = next_move(bundle, policy, pose, &seen, &logits, rng);
-            moved = Some(moves.get(k).expect("index from the move set"));
-            previous = k;
-        }
+    let size = bundle.manifest.image.size;
+    let (capture, network) = (Cell::new(Duration::ZERO), Cell::new(Duration::ZERO));
+    let mut camera = SourceCamera { source, bundle, views: Vec::new(), capture: &capture };
+    let mut timed = Timed { engine, network: &network };
+    let mut state = vec![0f32; timed.hidden()];
+    let mut logits = vec![0f32; timed.move_count()];
+    let mut view = vec![0f32; size * size];
+    let mut record = Vec::with_capacity(bundle.manifest.glimpses);
+    let walked = walk(
+        grid,
+        moves,
+        bundle.manifest.glimpses,
+        policy.rule(),
+        &mut timed,
+        &mut camera,
+        &mut view,
+        &mut state,
+        &mut logits,
+        |n| rng.random_range(0..n),
+        |event| {
+            let pose = event.pose;
+            let (elevation_deg, azimuth_deg) = grid.angles_deg(pose);
+            let glimpse = Glimpse {
+                pose: (pose.elevation, pose.azimuth),
+                elevation_deg,
+                azimuth_deg,
+                moved: event.moved.and_then(|k| moves.get(k)).map(|m| (m.d_elevation, m.d_azimuth)),
+                capture_ms: ms(capture.get()),
+                network_ms: ms(network.get()),
+            };
+            on_glimpse(&glimpse);
+            record.push(glimpse);
+        },
+    );
+    match walked {
+        Ok(_) => Ok(Observation { embedding: state, glimpses: record, views: camera.views }),
+        Err(WalkError::Camera(e)) => Err(e.into()),
+        Err(WalkError::Engine(e)) => Err(e.into()),
+        Err(e @ (WalkError::Glimpses(_) | WalkError::OffGrid)) => Err(ObserveError::Walk(e.to_string())),
     }
-    Ok(Observation { embedding: state, glimpses: record, views })
 }
 
 fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
-}
-
-fn next_move(
-    bundle: &ModelBundle,
-    policy: RuntimePolicy,
-    pose: Pose,
-    seen: &ViewSet,
-    logits: &[f32],
-    rng: &mut ChaCha8Rng,
-) -> usize {
-    let (grid, moves) = (&bundle.grid, &bundle.moves);
-    match policy {
-        RuntimePolicy::Metaview | RuntimePolicy::OneView => greedy_move(grid, moves, pose, seen, logits),
-        RuntimePolicy::Largest => moves.index(moves.largest()).expect("the largest move is in the set"),
-        RuntimePolicy::Random => {
-            let unseen: Vec<usize> = (0..moves.len())
-                .filter(|&k| !seen.contains(grid.view_index(grid.apply(pose, moves.get(k).expect("k < len")))))
-                .collect();
-            let pool: Vec<usize> = if unseen.is_empty() { (0..moves.len()).collect() } else { unseen };
-            pool[rng.random_range(0..pool.len())]
-        }
-    }
 }
 
 /// Accuracy of whole enroll/recognize episodes.

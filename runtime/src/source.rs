@@ -10,6 +10,11 @@
 //! - `-`: a camera feed on stdin, a stream of encoded frames (PNG, JPEG or PNM back to back, as
 //!   `ffmpeg -f image2pipe` writes them); the first frame is taken at `start`, and before each
 //!   next frame the move to make is printed on stderr for the operator or robot.
+//! - `raw:WxH`: a camera feed on stdin of raw 8-bit gray frames, `W * H` bytes each, back to
+//!   back with no header (`ffmpeg -f rawvideo -pix_fmt gray`); moves are printed as for `-`.
+//!
+//! Sources deliver [`Frame`]s as they come (encoded bytes, raw pixels); the recognizer converts
+//! them to views ([`crate::view::frame_to_view`]).
 
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
@@ -18,7 +23,7 @@ use std::sync::mpsc::{Receiver, RecvTimeoutError};
 use std::sync::Arc;
 use std::time::Duration;
 
-use image::DynamicImage;
+use crate::view::{check_dimensions, Frame};
 
 use crate::dataset::ViewGridDataset;
 use crate::geometry::{GridSpec, Move, Pose};
@@ -36,9 +41,11 @@ pub trait ViewSource {
     /// A name for messages.
     fn name(&self) -> String;
     /// The first frame and the pose it was taken at.
-    fn start(&mut self) -> Result<(Pose, DynamicImage), SourceError>;
+    fn start(&mut self) -> Result<(Pose, Frame), SourceError>;
     /// Moves by `mv` (azimuth wraps, elevation clamps), then the frame and the new pose.
-    fn step(&mut self, mv: Move) -> Result<(Pose, DynamicImage), SourceError>;
+    fn step(&mut self, mv: Move) -> Result<(Pose, Frame), SourceError>;
+    /// What to call the frame delivered last, in messages about it (a file, a frame number).
+    fn frame_name(&self) -> String;
 }
 
 /// Opens the source written as `spec` (see the module documentation).
@@ -51,6 +58,14 @@ pub fn open_source(
     let bad = |message: String| SourceError { source_name: spec.to_string(), message };
     if spec == "-" {
         return Ok(Box::new(FrameStreamSource::new("stdin", Box::new(std::io::stdin().lock()), grid, start)));
+    }
+    if let Some(size) = spec.strip_prefix("raw:") {
+        let (w, h) = size
+            .split_once('x')
+            .and_then(|(w, h)| Some((w.parse::<u32>().ok()?, h.parse::<u32>().ok()?)))
+            .ok_or_else(|| bad("expected raw:WxH, e.g. raw:640x480".into()))?;
+        check_dimensions(w, h).map_err(|e| bad(e.to_string()))?;
+        return Ok(Box::new(RawStreamSource::new("stdin", Box::new(std::io::stdin().lock()), grid, start, w, h)));
     }
     if let Some(dir) = spec.strip_prefix("grid:") {
         let dir = PathBuf::from(dir);
@@ -74,7 +89,7 @@ pub fn open_source(
     if let Some(command) = spec.strip_prefix("rig:") {
         return Ok(Box::new(RigSource::spawn(command, grid, rig_timeout)?));
     }
-    Err(bad("unknown source: expected grid:DIR, dataset:FILE#OBJECT, rig:COMMAND or -".into()))
+    Err(bad("unknown source: expected grid:DIR, dataset:FILE#OBJECT, rig:COMMAND, raw:WxH or -".into()))
 }
 
 /// An object of a view-grid dataset.
@@ -89,10 +104,9 @@ impl DatasetSource {
         DatasetSource { dataset, object, pose: start }
     }
 
-    fn frame(&self) -> DynamicImage {
+    fn frame(&self) -> Frame {
         let s = self.dataset.image_size() as u32;
-        let pixels = self.dataset.view(self.object, self.pose).to_vec();
-        DynamicImage::ImageLuma8(image::GrayImage::from_raw(s, s, pixels).expect("a dataset view is size x size"))
+        Frame::Gray { width: s, height: s, pixels: self.dataset.view(self.object, self.pose).to_vec() }
     }
 }
 
@@ -101,11 +115,15 @@ impl ViewSource for DatasetSource {
         format!("{}#{}", self.dataset.path().display(), self.dataset.objects()[self.object].name)
     }
 
-    fn start(&mut self) -> Result<(Pose, DynamicImage), SourceError> {
+    fn frame_name(&self) -> String {
+        format!("{} view ({}, {})", self.name(), self.pose.elevation, self.pose.azimuth)
+    }
+
+    fn start(&mut self) -> Result<(Pose, Frame), SourceError> {
         Ok((self.pose, self.frame()))
     }
 
-    fn step(&mut self, mv: Move) -> Result<(Pose, DynamicImage), SourceError> {
+    fn step(&mut self, mv: Move) -> Result<(Pose, Frame), SourceError> {
         self.pose = self.dataset.grid().apply(self.pose, mv);
         Ok((self.pose, self.frame()))
     }
@@ -124,16 +142,14 @@ pub fn grid_file_stem(pose: Pose) -> String {
 }
 
 impl GridFolderSource {
-    fn frame(&self) -> Result<(Pose, DynamicImage), SourceError> {
+    fn frame(&self) -> Result<(Pose, Frame), SourceError> {
         let stem = grid_file_stem(self.pose);
         for ext in ["png", "jpg", "jpeg", "ppm", "pgm", "pnm"] {
             let path = self.dir.join(format!("{stem}.{ext}"));
             if path.exists() {
-                let image = image::open(&path).map_err(|e| SourceError {
-                    source_name: path.display().to_string(),
-                    message: format!("cannot decode: {e}"),
-                })?;
-                return Ok((self.pose, image));
+                let bytes = read_limited(&path, MAX_ENCODED_FRAME_BYTES)
+                    .map_err(|message| SourceError { source_name: path.display().to_string(), message })?;
+                return Ok((self.pose, Frame::Encoded(bytes)));
             }
         }
         Err(SourceError { source_name: self.name(), message: format!("no image {stem}.png (or .jpg, .ppm, .pgm)") })
@@ -145,11 +161,22 @@ impl ViewSource for GridFolderSource {
         self.dir.display().to_string()
     }
 
-    fn start(&mut self) -> Result<(Pose, DynamicImage), SourceError> {
+    fn frame_name(&self) -> String {
+        let stem = grid_file_stem(self.pose);
+        ["png", "jpg", "jpeg", "ppm", "pgm", "pnm"]
+            .iter()
+            .map(|ext| self.dir.join(format!("{stem}.{ext}")))
+            .find(|p| p.exists())
+            .unwrap_or_else(|| self.dir.join(stem))
+            .display()
+            .to_string()
+    }
+
+    fn start(&mut self) -> Result<(Pose, Frame), SourceError> {
         self.frame()
     }
 
-    fn step(&mut self, mv: Move) -> Result<(Pose, DynamicImage), SourceError> {
+    fn step(&mut self, mv: Move) -> Result<(Pose, Frame), SourceError> {
         self.pose = self.grid.apply(self.pose, mv);
         self.frame()
     }
@@ -334,15 +361,14 @@ impl FrameStreamSource {
         FrameStreamSource { name: name.to_string(), reader, grid, pose: start, frames: 0 }
     }
 
-    fn next_frame(&mut self) -> Result<(Pose, DynamicImage), SourceError> {
+    fn next_frame(&mut self) -> Result<(Pose, Frame), SourceError> {
         let number = self.frames;
         let fail = |message: String| SourceError { source_name: format!("{} frame {number}", self.name), message };
         let bytes = read_encoded_frame(&mut self.reader)
             .map_err(|e| fail(e.to_string()))?
             .ok_or_else(|| fail("the stream ended before this frame".into()))?;
-        let image = image::load_from_memory(&bytes).map_err(|e| fail(format!("cannot decode: {e}")))?;
         self.frames += 1;
-        Ok((self.pose, image))
+        Ok((self.pose, Frame::Encoded(bytes)))
     }
 }
 
@@ -351,19 +377,101 @@ impl ViewSource for FrameStreamSource {
         self.name.clone()
     }
 
-    fn start(&mut self) -> Result<(Pose, DynamicImage), SourceError> {
+    fn frame_name(&self) -> String {
+        format!("{} frame {}", self.name, self.frames.saturating_sub(1))
+    }
+
+    fn start(&mut self) -> Result<(Pose, Frame), SourceError> {
         self.next_frame()
     }
 
-    fn step(&mut self, mv: Move) -> Result<(Pose, DynamicImage), SourceError> {
+    fn step(&mut self, mv: Move) -> Result<(Pose, Frame), SourceError> {
         self.pose = self.grid.apply(self.pose, mv);
-        let (e, a) = self.grid.angles_deg(self.pose);
-        eprintln!(
-            "move the camera by ({:+}, {:+}) grid steps to elevation {e} deg, azimuth {a} deg, then send frame {}",
-            mv.d_elevation, mv.d_azimuth, self.frames
-        );
+        announce_move(&self.grid, self.pose, mv, self.frames);
         self.next_frame()
     }
+}
+
+/// Largest encoded frame read from a file, in bytes.
+pub const MAX_ENCODED_FRAME_BYTES: u64 = 256 << 20;
+
+/// Reads a regular file of at most `limit` bytes (a FIFO or device is refused rather than read
+/// without end).
+fn read_limited(path: &Path, limit: u64) -> Result<Vec<u8>, String> {
+    let meta = std::fs::metadata(path).map_err(|e| format!("cannot read: {e}"))?;
+    if !meta.is_file() {
+        return Err("not a regular file".into());
+    }
+    if meta.len() > limit {
+        return Err(format!("{} bytes is above the limit of {limit}", meta.len()));
+    }
+    std::fs::read(path).map_err(|e| format!("cannot read: {e}"))
+}
+
+/// A stream of raw 8-bit gray frames of a fixed size (`raw:WxH`), back to back.
+pub struct RawStreamSource {
+    name: String,
+    reader: Box<dyn BufRead>,
+    grid: GridSpec,
+    pose: Pose,
+    width: u32,
+    height: u32,
+    frames: usize,
+}
+
+impl RawStreamSource {
+    /// `width x height` must have passed [`check_dimensions`].
+    pub fn new(name: &str, reader: Box<dyn BufRead>, grid: GridSpec, start: Pose, width: u32, height: u32) -> Self {
+        RawStreamSource { name: name.to_string(), reader, grid, pose: start, width, height, frames: 0 }
+    }
+
+    fn next_frame(&mut self) -> Result<(Pose, Frame), SourceError> {
+        let number = self.frames;
+        let (w, h) = (self.width, self.height);
+        let fail = |message: String| SourceError { source_name: format!("{} frame {number}", self.name), message };
+        let mut pixels = vec![0u8; w as usize * h as usize];
+        let mut filled = 0;
+        while filled < pixels.len() {
+            match self.reader.read(&mut pixels[filled..]) {
+                Ok(0) if filled == 0 => return Err(fail("the stream ended before this frame".into())),
+                Ok(0) => return Err(fail(format!("the stream ended after {filled} of {} bytes", pixels.len()))),
+                Ok(n) => filled += n,
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(e) => return Err(fail(format!("cannot read: {e}"))),
+            }
+        }
+        self.frames += 1;
+        Ok((self.pose, Frame::Gray { width: w, height: h, pixels }))
+    }
+}
+
+impl ViewSource for RawStreamSource {
+    fn name(&self) -> String {
+        format!("{} (raw {}x{})", self.name, self.width, self.height)
+    }
+
+    fn frame_name(&self) -> String {
+        format!("{} frame {}", self.name, self.frames.saturating_sub(1))
+    }
+
+    fn start(&mut self) -> Result<(Pose, Frame), SourceError> {
+        self.next_frame()
+    }
+
+    fn step(&mut self, mv: Move) -> Result<(Pose, Frame), SourceError> {
+        self.pose = self.grid.apply(self.pose, mv);
+        announce_move(&self.grid, self.pose, mv, self.frames);
+        self.next_frame()
+    }
+}
+
+/// Tells the operator (stderr) where to move the camera before frame `next`.
+fn announce_move(grid: &GridSpec, pose: Pose, mv: Move, next: usize) {
+    let (e, a) = grid.angles_deg(pose);
+    eprintln!(
+        "move the camera by ({:+}, {:+}) grid steps to elevation {e} deg, azimuth {a} deg, then send frame {next}",
+        mv.d_elevation, mv.d_azimuth
+    );
 }
 
 /// A camera rig driver as a child process, speaking the rig protocol (version 1) on its stdin
@@ -434,7 +542,7 @@ impl RigSource {
         Ok(rig)
     }
 
-    fn request(&mut self, line: &str) -> Result<(Pose, DynamicImage), SourceError> {
+    fn request(&mut self, line: &str) -> Result<(Pose, Frame), SourceError> {
         let number = self.frames;
         let command = self.command.clone();
         let fail = |message: String| SourceError { source_name: format!("rig `{command}` frame {number}"), message };
@@ -447,9 +555,8 @@ impl RigSource {
             Err(RecvTimeoutError::Disconnected) => return Err(fail("the driver exited".into())),
         };
         let pose = self.grid.pose(e, a).map_err(|err| fail(format!("reported pose ({e}, {a}): {err}")))?;
-        let image = image::load_from_memory(&bytes).map_err(|err| fail(format!("cannot decode the frame: {err}")))?;
         self.frames += 1;
-        Ok((pose, image))
+        Ok((pose, Frame::Encoded(bytes)))
     }
 }
 
@@ -489,11 +596,15 @@ impl ViewSource for RigSource {
         format!("rig `{}`", self.command)
     }
 
-    fn start(&mut self) -> Result<(Pose, DynamicImage), SourceError> {
+    fn frame_name(&self) -> String {
+        format!("rig `{}` frame {}", self.command, self.frames.saturating_sub(1))
+    }
+
+    fn start(&mut self) -> Result<(Pose, Frame), SourceError> {
         self.request("CAPTURE\n")
     }
 
-    fn step(&mut self, mv: Move) -> Result<(Pose, DynamicImage), SourceError> {
+    fn step(&mut self, mv: Move) -> Result<(Pose, Frame), SourceError> {
         self.request(&format!("MOVE {} {}\n", mv.d_elevation, mv.d_azimuth))
     }
 }
@@ -518,6 +629,22 @@ impl Drop for RigSource {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use image::DynamicImage;
+
+    #[test]
+    fn a_raw_stream_splits_fixed_size_frames_and_names_a_short_one() {
+        let grid = GridSpec::PAPER;
+        let stream: Vec<u8> = (0..(6 * 4 * 2 + 5)).map(|i| i as u8).collect();
+        let mut source =
+            RawStreamSource::new("test", Box::new(std::io::Cursor::new(stream)), grid, grid.pose(2, 0).unwrap(), 6, 4);
+        let (_, first) = source.start().unwrap();
+        assert!(matches!(&first, Frame::Gray { width: 6, height: 4, pixels } if pixels[..3] == [0, 1, 2]));
+        let (pose, second) = source.step(Move::new(0, 1)).unwrap();
+        assert_eq!(pose, grid.pose(2, 1).unwrap());
+        assert!(matches!(&second, Frame::Gray { pixels, .. } if pixels[0] == 24));
+        let e = source.step(Move::new(0, 1)).unwrap_err().to_string();
+        assert!(e.contains("frame 2") && e.contains("after 5 of 24 bytes"), "{e}");
+    }
 
     fn encode(image: &DynamicImage, format: image::ImageFormat) -> Vec<u8> {
         let mut bytes = std::io::Cursor::new(Vec::new());

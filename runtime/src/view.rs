@@ -1,25 +1,291 @@
-//! Turning a photograph of any size and colour into a model view: grayscale, centre crop to a
-//! square, resize to `size x size` with a triangle (bilinear, anti-aliased when shrinking) filter.
+//! Turning a camera frame of any size and colour into a model view: the one image conversion of
+//! the project (runtime sources, the simulator's photo import, the benchmark).
+//!
+//! The conversion, as the manifest's `image` section says: grayscale (sRGB luma, `(2126 R +
+//! 7152 G + 722 B) / 10000`), the largest centred square, resized to `size x size` with a
+//! triangle filter (bilinear, anti-aliased when shrinking: the filter widens with the ratio, as
+//! the image crate's `Triangle`), one byte per pixel, row-major.
+//!
+//! It is done in that order of cost: the square is cut before anything is converted, only its
+//! pixels become gray, and the resampler reads the frame in place. A JPEG is decoded with
+//! DCT-domain downscaling (1/2, 1/4 or 1/8, by [`jpeg_decoder`]) to the smallest size whose
+//! square still covers the view; the square's (then fractional) window is resampled from there.
+//! Against the full-resolution conversion the result differs by the box pre-filter the DCT
+//! scaling adds: on real photographs at most [`JPEG_SCALED_TOLERANCE`] grey levels (see the
+//! tests), nothing on frames that need no scaling.
+//!
+//! Every frame's dimensions are checked before it is decoded: zero-sized frames and frames above
+//! [`MAX_FRAME_SIDE`] or [`MAX_FRAME_PIXELS`] are refused.
 
-use image::imageops::FilterType;
 use image::DynamicImage;
+
+/// Largest frame side accepted, in pixels.
+pub const MAX_FRAME_SIDE: u32 = 16_384;
+/// Largest frame accepted, in pixels (a 64-megapixel sensor).
+pub const MAX_FRAME_PIXELS: u64 = 64 << 20;
+/// Largest difference, in grey levels, of a DCT-scaled JPEG's view from its full-resolution
+/// conversion on the real photographs of the tests.
+pub const JPEG_SCALED_TOLERANCE: u8 = 12;
+
+/// A frame as a camera or rig delivers it.
+#[derive(Clone, Debug)]
+pub enum Frame {
+    /// Encoded bytes: PNG, JPEG or PNM.
+    Encoded(Vec<u8>),
+    /// A decoded image.
+    Image(DynamicImage),
+    /// Raw 8-bit gray pixels, row-major (`width * height` bytes).
+    Gray { width: u32, height: u32, pixels: Vec<u8> },
+}
+
+/// A frame that cannot become a view.
+#[derive(Debug, thiserror::Error)]
+pub enum FrameError {
+    #[error("a {0}x{1} frame has no pixels")]
+    Empty(u32, u32),
+    #[error("a {width}x{height} frame is above the limit ({MAX_FRAME_SIDE} px a side, {MAX_FRAME_PIXELS} pixels)")]
+    TooLarge { width: u32, height: u32 },
+    #[error("{found} bytes for a {width}x{height} gray frame, expected {}", *width as u64 * *height as u64)]
+    RawSize { width: u32, height: u32, found: usize },
+    #[error("cannot decode: {0}")]
+    Decode(String),
+}
+
+/// Checks a frame's claimed dimensions against the limits.
+pub fn check_dimensions(width: u32, height: u32) -> Result<(), FrameError> {
+    if width == 0 || height == 0 {
+        return Err(FrameError::Empty(width, height));
+    }
+    if width > MAX_FRAME_SIDE || height > MAX_FRAME_SIDE || width as u64 * height as u64 > MAX_FRAME_PIXELS {
+        return Err(FrameError::TooLarge { width, height });
+    }
+    Ok(())
+}
+
+/// Converts any frame to a `size x size` view.
+pub fn frame_to_view(frame: &Frame, size: u32) -> Result<Vec<u8>, FrameError> {
+    match frame {
+        Frame::Encoded(bytes) => decode_to_view(bytes, size),
+        Frame::Image(image) => {
+            check_dimensions(image.width(), image.height())?;
+            Ok(to_view(image, size))
+        }
+        Frame::Gray { width, height, pixels } => {
+            check_dimensions(*width, *height)?;
+            if pixels.len() as u64 != *width as u64 * *height as u64 {
+                return Err(FrameError::RawSize { width: *width, height: *height, found: pixels.len() });
+            }
+            Ok(gray_to_view(pixels, *width, *height, size))
+        }
+    }
+}
+
+/// Decodes an encoded frame (PNG, JPEG, PNM) straight to a view; JPEG with DCT scaling.
+pub fn decode_to_view(bytes: &[u8], size: u32) -> Result<Vec<u8>, FrameError> {
+    if bytes.starts_with(&[0xFF, 0xD8]) {
+        return jpeg_to_view(bytes, size);
+    }
+    let reader = image::ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| FrameError::Decode(e.to_string()))?;
+    let (width, height) = reader.into_dimensions().map_err(|e| FrameError::Decode(e.to_string()))?;
+    check_dimensions(width, height)?;
+    let mut reader = image::ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| FrameError::Decode(e.to_string()))?;
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_FRAME_SIDE);
+    limits.max_image_height = Some(MAX_FRAME_SIDE);
+    limits.max_alloc = Some(MAX_FRAME_PIXELS * 8);
+    reader.limits(limits);
+    let image = reader.decode().map_err(|e| FrameError::Decode(e.to_string()))?;
+    Ok(to_view(&image, size))
+}
+
+fn jpeg_to_view(bytes: &[u8], size: u32) -> Result<Vec<u8>, FrameError> {
+    let decode = |e: jpeg_decoder::Error| FrameError::Decode(e.to_string());
+    let mut decoder = jpeg_decoder::Decoder::new(bytes);
+    decoder.read_info().map_err(decode)?;
+    let info = decoder.info().ok_or_else(|| FrameError::Decode("no JPEG frame header".into()))?;
+    let (width, height) = (info.width as u32, info.height as u32);
+    check_dimensions(width, height)?;
+    decoder.set_max_decoding_buffer_size((MAX_FRAME_PIXELS * 4) as usize);
+    // The smallest DCT scale whose centre square still has `size` pixels a side.
+    let side = width.min(height);
+    let want = |full: u32| ((full as u64 * size as u64).div_ceil(side as u64)).min(u16::MAX as u64) as u16;
+    let (sw, sh) = decoder.scale(want(width), want(height)).map_err(decode)?;
+    let pixels = decoder.decode().map_err(decode)?;
+    let info = decoder.info().ok_or_else(|| FrameError::Decode("no JPEG frame header".into()))?;
+    let (sw, sh) = (sw as u32, sh as u32);
+    let gray: Vec<u8> = match info.pixel_format {
+        jpeg_decoder::PixelFormat::L8 => pixels,
+        jpeg_decoder::PixelFormat::L16 => pixels.chunks_exact(2).map(|p| p[0]).collect(),
+        jpeg_decoder::PixelFormat::RGB24 => pixels.chunks_exact(3).map(|p| luma(p[0], p[1], p[2])).collect(),
+        jpeg_decoder::PixelFormat::CMYK32 => {
+            return Err(FrameError::Decode("CMYK JPEG frames are not supported".into()));
+        }
+    };
+    if gray.len() as u64 != sw as u64 * sh as u64 {
+        return Err(FrameError::Decode("the decoder returned a frame of another size".into()));
+    }
+    // The full-resolution square's window, in the scaled frame's pixels.
+    let scale = sw as f32 / width as f32;
+    let window = Window {
+        x0: ((width - side) / 2) as f32 * scale,
+        y0: ((height - side) / 2) as f32 * scale,
+        side: side as f32 * scale,
+    };
+    Ok(resample(&gray, sw as usize, sh as usize, window, size as usize))
+}
+
+/// sRGB luma of one pixel, as the image crate's `to_luma8`.
+#[inline]
+fn luma(r: u8, g: u8, b: u8) -> u8 {
+    ((2126 * r as u32 + 7152 * g as u32 + 722 * b as u32) / 10000) as u8
+}
+
+/// A square window of a frame, in (possibly fractional) pixels.
+#[derive(Clone, Copy, Debug)]
+struct Window {
+    x0: f32,
+    y0: f32,
+    side: f32,
+}
+
+/// The centre square of a `width x height` frame.
+fn centre_square(width: u32, height: u32) -> (u32, u32, u32) {
+    let side = width.min(height);
+    ((width - side) / 2, (height - side) / 2, side)
+}
 
 /// Converts `image` to a `size x size` grayscale view, row-major, one byte per pixel.
 pub fn to_view(image: &DynamicImage, size: u32) -> Vec<u8> {
-    let gray = image.to_luma8();
-    let (w, h) = gray.dimensions();
-    let side = w.min(h);
-    let square = image::imageops::crop_imm(&gray, (w - side) / 2, (h - side) / 2, side, side).to_image();
-    if side == size {
-        return square.into_raw();
+    let (w, h) = (image.width(), image.height());
+    if w == 0 || h == 0 {
+        return vec![0; (size * size) as usize];
     }
-    image::imageops::resize(&square, size, size, FilterType::Triangle).into_raw()
+    let (x0, y0, side) = centre_square(w, h);
+    // Only the square's pixels become gray.
+    let gray: Vec<u8> = match image {
+        DynamicImage::ImageLuma8(g) => return gray_to_view(g.as_raw(), w, h, size),
+        DynamicImage::ImageRgb8(rgb) => square_luma(rgb.as_raw(), w, 3, (x0, y0, side)),
+        DynamicImage::ImageRgba8(rgba) => square_luma(rgba.as_raw(), w, 4, (x0, y0, side)),
+        other => other.crop_imm(x0, y0, side, side).to_luma8().into_raw(),
+    };
+    let window = Window { x0: 0.0, y0: 0.0, side: side as f32 };
+    resample(&gray, side as usize, side as usize, window, size as usize)
+}
+
+/// The luma of the `(x0, y0, side)` square of interleaved 8-bit pixels with `channels` values
+/// each (RGB or RGBA; alpha ignored).
+fn square_luma(pixels: &[u8], width: u32, channels: usize, (x0, y0, side): (u32, u32, u32)) -> Vec<u8> {
+    let (w, side) = (width as usize, side as usize);
+    let mut out = Vec::with_capacity(side * side);
+    for y in y0 as usize..y0 as usize + side {
+        let row = &pixels[(y * w + x0 as usize) * channels..][..side * channels];
+        out.extend(row.chunks_exact(channels).map(|p| luma(p[0], p[1], p[2])));
+    }
+    out
+}
+
+/// Converts raw 8-bit gray pixels (`width * height`, row-major) to a view, reading the centre
+/// square in place.
+pub fn gray_to_view(pixels: &[u8], width: u32, height: u32, size: u32) -> Vec<u8> {
+    let (x0, y0, side) = centre_square(width, height);
+    let window = Window { x0: x0 as f32, y0: y0 as f32, side: side as f32 };
+    resample(pixels, width as usize, height as usize, window, size as usize)
+}
+
+/// The image crate's triangle weights for one output sample: the input range `[left, right)`
+/// within `[lo, hi)` and the normalized weights, for output `o` of `n` over `[start, start +
+/// len)`.
+fn taps(o: usize, n: usize, start: f32, len: f32, lo: usize, hi: usize, weights: &mut Vec<f32>) -> usize {
+    let ratio = len / n as f32;
+    let sratio = ratio.max(1.0);
+    let support = sratio;
+    let centre = start + (o as f32 + 0.5) * ratio;
+    let left = ((centre - support).floor() as i64).clamp(lo as i64, hi as i64 - 1) as usize;
+    let right = ((centre + support).ceil() as i64).clamp(left as i64 + 1, hi as i64) as usize;
+    let centre = centre - 0.5;
+    weights.clear();
+    let mut sum = 0.0;
+    for i in left..right {
+        let x = ((i as f32 - centre) / sratio).abs();
+        let w = if x < 1.0 { 1.0 - x } else { 0.0 };
+        weights.push(w);
+        sum += w;
+    }
+    for w in weights.iter_mut() {
+        *w /= sum;
+    }
+    left
+}
+
+/// Resamples the `window` of a gray frame (`stride` pixels a row, `rows` rows) to `size x size`
+/// with the triangle filter: vertical pass into floats over the window's columns, then the
+/// horizontal pass, rounded to the nearest level. Samples never leave the window's pixels (as
+/// when the square is cut out first).
+fn resample(pixels: &[u8], stride: usize, rows: usize, window: Window, size: usize) -> Vec<u8> {
+    let x_lo = (window.x0.floor() as usize).min(stride - 1);
+    let x_hi = ((window.x0 + window.side).ceil() as usize).clamp(x_lo + 1, stride);
+    let y_lo = (window.y0.floor() as usize).min(rows - 1);
+    let y_hi = ((window.y0 + window.side).ceil() as usize).clamp(y_lo + 1, rows);
+    let cols = x_hi - x_lo;
+    if window.side == size as f32 && window.x0.fract() == 0.0 && window.y0.fract() == 0.0 {
+        // Nothing to resample: the square itself.
+        let mut out = Vec::with_capacity(size * size);
+        for y in y_lo..y_lo + size {
+            out.extend_from_slice(&pixels[y * stride + x_lo..][..size]);
+        }
+        return out;
+    }
+    let mut weights = Vec::new();
+    let mut column = vec![0f32; cols * size];
+    for oy in 0..size {
+        let top = taps(oy, size, window.y0, window.side, y_lo, y_hi, &mut weights);
+        let acc = &mut column[oy * cols..(oy + 1) * cols];
+        for (k, &w) in weights.iter().enumerate() {
+            let row = &pixels[(top + k) * stride + x_lo..][..cols];
+            for (a, &p) in acc.iter_mut().zip(row) {
+                *a += w * p as f32;
+            }
+        }
+    }
+    let mut out = vec![0u8; size * size];
+    for ox in 0..size {
+        let left = taps(ox, size, window.x0, window.side, x_lo, x_hi, &mut weights) - x_lo;
+        for oy in 0..size {
+            let row = &column[oy * cols + left..][..weights.len()];
+            let v: f32 = row.iter().zip(&weights).map(|(p, w)| p * w).sum();
+            out[oy * size + ox] = v.clamp(0.0, 255.0).round() as u8;
+        }
+    }
+    out
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use image::imageops::FilterType;
     use image::{Rgb, RgbImage};
+
+    /// The conversion as it was done before this module cut the square first: the image crate's
+    /// whole-frame gray, crop, triangle resize.
+    fn reference(image: &DynamicImage, size: u32) -> Vec<u8> {
+        let gray = image.to_luma8();
+        let (w, h) = gray.dimensions();
+        let side = w.min(h);
+        let square = image::imageops::crop_imm(&gray, (w - side) / 2, (h - side) / 2, side, side).to_image();
+        if side == size {
+            return square.into_raw();
+        }
+        image::imageops::resize(&square, size, size, FilterType::Triangle).into_raw()
+    }
+
+    fn max_diff(a: &[u8], b: &[u8]) -> u8 {
+        assert_eq!(a.len(), b.len());
+        a.iter().zip(b).map(|(x, y)| x.abs_diff(*y)).max().unwrap_or(0)
+    }
 
     #[test]
     fn crops_the_centre_and_resizes() {
@@ -39,5 +305,50 @@ mod tests {
     fn keeps_an_already_sized_image() {
         let img = image::GrayImage::from_fn(8, 8, |x, y| image::Luma([(x * 8 + y) as u8]));
         assert_eq!(to_view(&DynamicImage::ImageLuma8(img.clone()), 8), img.into_raw());
+    }
+
+    #[test]
+    fn equals_the_image_crate_conversion_within_one_level() {
+        // Colour, gray, odd sizes, up- and down-scaling.
+        for (w, h, size) in [(640u32, 480u32, 32u32), (101, 77, 32), (20, 31, 32), (333, 333, 17), (64, 48, 48)] {
+            let rgb = RgbImage::from_fn(w, h, |x, y| {
+                Rgb([((x * 7 + y * 3) % 256) as u8, ((x * x + y) % 251) as u8, ((x ^ y) % 256) as u8])
+            });
+            for image in [
+                DynamicImage::ImageRgb8(rgb.clone()),
+                DynamicImage::ImageLuma8(DynamicImage::ImageRgb8(rgb).to_luma8()),
+            ] {
+                let d = max_diff(&to_view(&image, size), &reference(&image, size));
+                assert!(d <= 1, "{w}x{h} -> {size}: {d} levels");
+            }
+        }
+    }
+
+    #[test]
+    fn raw_gray_frames_convert_as_images_do() {
+        let g = image::GrayImage::from_fn(640, 480, |x, y| image::Luma([((x * 5 + y * 11) % 256) as u8]));
+        let frame = Frame::Gray { width: 640, height: 480, pixels: g.as_raw().clone() };
+        let view = frame_to_view(&frame, 32).unwrap();
+        assert!(max_diff(&view, &reference(&DynamicImage::ImageLuma8(g), 32)) <= 1);
+        let short = Frame::Gray { width: 640, height: 480, pixels: vec![0; 10] };
+        assert!(matches!(frame_to_view(&short, 32), Err(FrameError::RawSize { .. })));
+        let empty = Frame::Gray { width: 0, height: 0, pixels: vec![] };
+        assert!(matches!(frame_to_view(&empty, 32), Err(FrameError::Empty(0, 0))));
+    }
+
+    #[test]
+    fn declared_huge_frames_are_refused_before_decoding() {
+        assert!(matches!(check_dimensions(20_000, 20_000), Err(FrameError::TooLarge { .. })));
+        assert!(check_dimensions(8_000, 8_000).is_ok());
+        assert!(matches!(check_dimensions(9_000, 9_000), Err(FrameError::TooLarge { .. })));
+        // A PNG header claiming 20000 x 20000.
+        let mut png = Vec::new();
+        DynamicImage::ImageLuma8(image::GrayImage::new(4, 4))
+            .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+            .unwrap();
+        png[16..20].copy_from_slice(&20_000u32.to_be_bytes());
+        png[20..24].copy_from_slice(&20_000u32.to_be_bytes());
+        let e = decode_to_view(&png, 32).unwrap_err();
+        assert!(matches!(e, FrameError::TooLarge { .. } | FrameError::Decode(_)), "{e}");
     }
 }

@@ -47,10 +47,117 @@ fn damaged_models_are_refused_by_name() {
     let model = model_copy();
     let manifest = model.path().join("manifest.json");
     let text = std::fs::read_to_string(&manifest).unwrap();
-    std::fs::write(&manifest, text.replacen("\"format_version\": 1", "\"format_version\": 9", 1)).unwrap();
+    std::fs::write(&manifest, text.replacen("\"format_version\": 2", "\"format_version\": 9", 1)).unwrap();
     fails_with(&mut recognize(model.path()), "format version 9");
     std::fs::write(&manifest, text.replacen("\"hidden\": ", "\"hidden\": 1", 1)).unwrap();
-    fails_with(runtime().arg("demo").arg("--model").arg(model.path()), "does not fit the manifest's shapes");
+    fails_with(runtime().arg("demo").arg("--model").arg(model.path()), "perception.weights: not a usable weights file");
+
+    // A corrupt weights file (its checksum patched to match) is named by its own CRC-32.
+    let model = model_copy();
+    let weights = model.path().join("perception.weights");
+    let mut bytes = std::fs::read(&weights).unwrap();
+    bytes[5000] ^= 1;
+    std::fs::write(&weights, &bytes).unwrap();
+    let manifest = model.path().join("manifest.json");
+    let text = std::fs::read_to_string(&manifest).unwrap();
+    let old = metaview_runtime::model::sha256_hex(&std::fs::read(shipped_model().join("perception.weights")).unwrap());
+    std::fs::write(&manifest, text.replace(&old, &metaview_runtime::model::sha256_hex(&bytes))).unwrap();
+    fails_with(&mut recognize(model.path()), "perception.weights: not a usable weights file: checksum mismatch");
+}
+
+/// The shipped model as a version 1 folder: no weights file, no `native` section.
+fn version_1_copy() -> tempfile::TempDir {
+    let model = model_copy();
+    let manifest = model.path().join("manifest.json");
+    let mut value: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&manifest).unwrap()).unwrap();
+    value["format_version"] = 1.into();
+    value.as_object_mut().unwrap().remove("native");
+    value["files"].as_object_mut().unwrap().remove("perception.weights");
+    std::fs::write(&manifest, serde_json::to_string_pretty(&value).unwrap()).unwrap();
+    std::fs::remove_file(model.path().join("perception.weights")).unwrap();
+    model
+}
+
+#[test]
+fn version_1_folders_are_served_by_tract_and_native_needs_weights() {
+    let model = version_1_copy();
+    let dataset_free = |engine: Option<&str>| {
+        let mut c = runtime();
+        c.args(["bench", "--repeat", "2", "--json", "--model"]).arg(model.path());
+        if let Some(e) = engine {
+            c.args(["--engine", e]);
+        }
+        c.output().unwrap()
+    };
+    let out = dataset_free(None);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("the tract engine runs it"));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report["engine"], "tract");
+    assert!(report.get("native_glimpse_us").is_none());
+    let out = dataset_free(Some("native"));
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no native weights file"));
+}
+
+#[test]
+fn raw_gray_frames_on_stdin_are_recognized_like_encoded_ones() {
+    let model = shipped_model();
+    let dir = tempfile::tempdir().unwrap();
+    let gallery = dir.path().join("g.safetensors");
+    let shape = |disc: bool| {
+        image::GrayImage::from_fn(64, 48, move |x, y| {
+            let (dx, dy) = (x as i32 - 32, y as i32 - 24);
+            let inside = if disc { dx * dx + dy * dy < 150 } else { dx.abs() < 10 && dy.abs() < 10 };
+            image::Luma([if inside { 220 } else { 15 }])
+        })
+    };
+    let frame = shape(true);
+    let run = |args: &[&str], stdin: Vec<u8>| {
+        use std::io::Write;
+        let mut child = runtime()
+            .args(args)
+            .arg("--model")
+            .arg(&model)
+            .arg("--gallery")
+            .arg(&gallery)
+            .stdin(std::process::Stdio::piped())
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        child.stdin.take().unwrap().write_all(&stdin).unwrap();
+        child.wait_with_output().unwrap()
+    };
+    let raw: Vec<u8> = std::iter::repeat_n(frame.as_raw().clone(), 3).flatten().collect();
+    let square: Vec<u8> = std::iter::repeat_n(shape(false).into_raw(), 3).flatten().collect();
+    let out =
+        run(&["enroll", "--object", "disc=raw:64x48", "--object", "square=raw:64x48"], [raw.clone(), square].concat());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let mut pgm = Vec::new();
+    for _ in 0..3 {
+        let mut one = std::io::Cursor::new(Vec::new());
+        image::DynamicImage::ImageLuma8(frame.clone()).write_to(&mut one, image::ImageFormat::Pnm).unwrap();
+        pgm.extend(one.into_inner());
+    }
+    let scores = |out: std::process::Output| -> serde_json::Value {
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let text = String::from_utf8_lossy(&out.stdout).to_string();
+        let last: serde_json::Value = serde_json::from_str(text.lines().last().unwrap()).unwrap();
+        assert_eq!(last["closest"], "disc");
+        last["scores"].clone()
+    };
+    // Both feeds give the same views, so the same scores to the last bit.
+    let a = run(&["recognize", "--source", "raw:64x48"], raw.clone());
+    let b = run(&["recognize", "--source", "-"], pgm);
+    assert_eq!(scores(a), scores(b));
+    // A short raw stream names the frame and how much of it came.
+    let out = run(&["recognize", "--source", "raw:64x48"], raw[..64 * 48 + 10].to_vec());
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("stdin frame 1: the stream ended after 10 of 3072 bytes"));
+    let out = run(&["recognize", "--source", "raw:0x48"], vec![]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("has no pixels"));
 }
 
 #[test]

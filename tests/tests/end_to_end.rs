@@ -63,6 +63,7 @@ fn fixture() -> Option<&'static Fixture> {
                 out: model.clone(),
                 dataset: None,
                 samples: 64,
+                native_samples: 256,
                 tolerance: 1e-4,
                 unknown_below: 0.0,
                 command: "end-to-end test".into(),

@@ -14,6 +14,7 @@ use candle_core::{DType, Device, Module, Result, Tensor, Var, D};
 use candle_nn::{Init, VarBuilder, VarMap};
 use metaview_runtime::atomic::write_atomically;
 use metaview_runtime::dataset::ViewGridDataset;
+use metaview_runtime::selection::argmax_allowed;
 use metaview_runtime::{GridSpec, MoveSet, Pose, ViewSet};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -181,10 +182,11 @@ pub fn best_moves(scores: &[Vec<Vec<Option<f32>>>]) -> Vec<Vec<u32>> {
     scores.iter().map(|step| step.iter().map(|row| best_move(row)).collect()).collect()
 }
 
-/// The index of the highest score among the allowed moves (`Some`), 0 when none is.
+/// The index of the highest score among the allowed moves (`Some`), by the runtime's one tie
+/// rule ([`metaview_runtime::selection::argmax_allowed`]); 0 when none is allowed.
 fn best_move(scores: &[Option<f32>]) -> u32 {
-    let allowed = scores.iter().enumerate().filter_map(|(k, s)| s.map(|s| (k, s)));
-    allowed.max_by(|a, b| a.1.total_cmp(&b.1)).map_or(0, |(k, _)| k as u32)
+    let values: Vec<f32> = scores.iter().map(|s| s.unwrap_or(f32::NEG_INFINITY)).collect();
+    argmax_allowed(&values, |k| scores[k].is_some()).map_or(0, |k| k as u32)
 }
 
 /// The imitation target over the moves from the teacher's scores: one-hot on the best allowed
@@ -834,8 +836,7 @@ impl Learner {
                     for (row, scores) in scores.iter().enumerate() {
                         let open =
                             if no_revisit { net.unvisited_moves(poses[row], &seen_after[row]) } else { vec![true; m] };
-                        let best = (0..m).filter(|&k| open[k]).max_by(|&a, &b| scores[a].total_cmp(&scores[b]));
-                        let k = best.expect("unvisited_moves allows at least one move");
+                        let k = argmax_allowed(scores, |k| open[k]).expect("unvisited_moves allows at least one move");
                         poses[row] = grid.apply(poses[row], net.moves.get(k).expect("index from the move set"));
                         seen_after[row].insert(grid.view_index(poses[row]));
                         rows[row] = ((row / m) * v + grid.view_index(poses[row])) as u32;

@@ -15,6 +15,7 @@
 use candle_core::{DType, Device, Module, Result, Tensor, Var, D};
 use candle_nn::{Conv2d, Init, Linear, VarBuilder};
 use metaview_runtime::dataset::ViewGridDataset;
+use metaview_runtime::selection::{argmax_allowed, random_unseen_move, unseen_rule};
 use metaview_runtime::{GridSpec, Move, MoveSet, Pose, ViewSet};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -377,15 +378,11 @@ impl MetaViewNet {
     }
 
     /// Per move of the set, whether it may be taken from `pose` without revisiting a view of
-    /// `seen`; every move when all reachable views have been seen.
+    /// `seen`; every move when all reachable views have been seen (the runtime's no-revisit
+    /// rule, [`metaview_runtime::selection::unseen_rule`]).
     pub fn unvisited_moves(&self, pose: Pose, seen: &ViewSet) -> Vec<bool> {
-        let allowed: Vec<bool> =
-            self.moves.iter().map(|mv| !seen.contains(self.grid.view_index(self.grid.apply(pose, mv)))).collect();
-        if allowed.iter().any(|&a| a) {
-            allowed
-        } else {
-            vec![true; allowed.len()]
-        }
+        let allowed = unseen_rule(&self.grid, &self.moves, pose, seen);
+        (0..self.moves.len()).map(allowed).collect()
     }
 
     /// Looks at `objects` from `starts` for `glimpses` glimpses, choosing moves by `policy`.
@@ -449,13 +446,16 @@ impl MetaViewNet {
                 }
                 MovePolicy::Random => (0..b)
                     .map(|i| {
-                        let allowed: Vec<usize> = (0..m).filter(|&k| mask[i * m + k] == 0.0).collect();
-                        allowed[rng.random_range(0..allowed.len())]
+                        if no_revisit {
+                            random_unseen_move(&self.grid, &self.moves, poses[i], &seen[i], |n| rng.random_range(0..n))
+                        } else {
+                            rng.random_range(0..m)
+                        }
                     })
                     .collect(),
                 MovePolicy::Sample | MovePolicy::Greedy => {
-                    let masked =
-                        logits.broadcast_add(&Tensor::from_vec(mask, (b, m), &device)?.to_dtype(self.dtype)?)?;
+                    let masked = logits
+                        .broadcast_add(&Tensor::from_vec(mask.clone(), (b, m), &device)?.to_dtype(self.dtype)?)?;
                     let log_p = candle_nn::ops::log_softmax(&masked, D::Minus1)?;
                     let p = log_p.exp()?;
                     // Entropy over allowed moves: masked ones have p = 0 and contribute nothing.
@@ -464,9 +464,11 @@ impl MetaViewNet {
                         let largest = self.moves.index(self.moves.largest()).expect("largest move is in the set");
                         let mut rows: Vec<Vec<f32>> = log_p.to_dtype(DType::F32)?.to_vec2()?;
                         rows.iter_mut()
-                            .map(|row| {
+                            .enumerate()
+                            .map(|(i, row)| {
                                 row[largest] += self.largest_move_prior as f32;
-                                argmax(row)
+                                let open = |k: usize| mask[i * m + k] == 0.0;
+                                argmax_allowed(row, open).unwrap_or(self.moves.null_index())
                             })
                             .collect()
                     } else {
@@ -499,8 +501,10 @@ impl MetaViewNet {
     }
 }
 
+/// The index of the highest value, by the runtime's one tie rule (lowest index among equals,
+/// NaN never wins; [`metaview_runtime::selection::argmax_allowed`]); 0 for an empty row.
 pub(crate) fn argmax(row: &[f32]) -> usize {
-    row.iter().enumerate().fold(0, |best, (i, &v)| if v > row[best] { i } else { best })
+    argmax_allowed(row, |_| true).unwrap_or(0)
 }
 
 fn sample_index(row: &[f32], rng: &mut ChaCha8Rng) -> usize {

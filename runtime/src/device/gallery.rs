@@ -87,6 +87,13 @@ impl<const OBJECTS: usize, const DIM: usize, const CLASSES: usize> Gallery<OBJEC
         }
     }
 
+    /// Forgets every object and label (the capacities stay), for the next episode.
+    pub fn clear(&mut self) {
+        self.labels.clear();
+        self.objects.clear();
+        self.adapted = false;
+    }
+
     /// Embedding size.
     pub fn dim(&self) -> usize {
         self.dim

@@ -1,0 +1,137 @@
+//! The native engine's weights file, made from the perception graph's initializers (so the ONNX
+//! graph and the weights file hold the same numbers by construction), rearranged into the
+//! layouts of `metaview_runtime::device::native::format`.
+
+use std::collections::HashMap;
+
+use anyhow::{bail, Context, Result};
+use metaview_runtime::device::native::format::{crc32_words, header_words, Architecture};
+use tract_onnx::pb::{tensor_proto::DataType, ModelProto, TensorProto};
+
+/// The graph's float initializers by name: `(dims, values)`.
+fn initializers(graph: &ModelProto) -> Result<HashMap<&str, (Vec<usize>, Vec<f32>)>> {
+    let g = graph.graph.as_ref().context("the ONNX model has no graph")?;
+    let mut out = HashMap::new();
+    for t in &g.initializer {
+        if t.data_type != DataType::Float as i32 {
+            continue;
+        }
+        let dims: Vec<usize> = t.dims.iter().map(|&d| usize::try_from(d)).collect::<Result<_, _>>()?;
+        out.insert(t.name.as_str(), (dims, float_values(t)?));
+    }
+    Ok(out)
+}
+
+fn float_values(t: &TensorProto) -> Result<Vec<f32>> {
+    if !t.float_data.is_empty() {
+        return Ok(t.float_data.clone());
+    }
+    if t.raw_data.len() % 4 != 0 {
+        bail!("initializer `{}`: raw data is not a whole number of floats", t.name);
+    }
+    Ok(t.raw_data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+}
+
+/// Reads the architecture off the initializers' shapes (`image`: the manifest's view side) and
+/// checks that they agree with each other.
+pub fn architecture(graph: &ModelProto, image: usize) -> Result<Architecture> {
+    let init = initializers(graph)?;
+    let dims = |name: &str| -> Result<&Vec<usize>> {
+        Ok(&init.get(name).with_context(|| format!("perception.onnx has no initializer `{name}`"))?.0)
+    };
+    let blocks = (0..).take_while(|i| init.contains_key(format!("encoder.{i}.conv.weight").as_str())).count();
+    let filters = *dims("encoder.0.conv.weight")?.first().context("encoder.0.conv.weight has no dims")?;
+    let embedding = dims("move_embedding.weight")?;
+    let (fusion, hidden) = (dims("fusion.weight")?, dims("gru.hidden.weight")?);
+    if embedding.len() != 2 || fusion.len() != 2 || hidden.len() != 2 {
+        bail!("perception.onnx: move_embedding, fusion and gru.hidden weights must be matrices");
+    }
+    let arch = Architecture {
+        image,
+        blocks,
+        filters,
+        moves: embedding[1],
+        move_embedding: embedding[0],
+        fusion: fusion[0],
+        hidden: hidden[1],
+    };
+    arch.validate().map_err(|e| anyhow::anyhow!("perception.onnx: {e}"))?;
+    let (f, h, u) = (arch.filters, arch.hidden, arch.fusion);
+    let mut expected: Vec<(String, Vec<usize>)> = Vec::new();
+    for i in 0..blocks {
+        expected.push((format!("encoder.{i}.conv.weight"), vec![f, arch.channels_in(i), 3, 3]));
+        expected.push((format!("encoder.{i}.conv.bias"), vec![f]));
+    }
+    expected.extend([
+        ("move_embedding.bias".to_string(), vec![arch.move_embedding]),
+        ("fusion.weight".to_string(), vec![u, arch.fusion_input()]),
+        ("fusion.bias".to_string(), vec![u]),
+        ("gru.input.weight".to_string(), vec![3 * h, u]),
+        ("gru.input.bias".to_string(), vec![3 * h]),
+        ("gru.hidden.weight".to_string(), vec![3 * h, h]),
+        ("gru.hidden.bias".to_string(), vec![3 * h]),
+        ("policy.weight".to_string(), vec![arch.moves, h]),
+        ("policy.bias".to_string(), vec![arch.moves]),
+    ]);
+    for (name, shape) in expected {
+        let found = dims(&name)?;
+        if *found != shape {
+            bail!("perception.onnx: `{name}` has shape {found:?}, the architecture implies {shape:?}");
+        }
+    }
+    Ok(arch)
+}
+
+/// The weights file (bytes) of `graph` for `arch` (from [`architecture`]).
+pub fn weights_file(graph: &ModelProto, arch: &Architecture) -> Result<Vec<u8>> {
+    let init = initializers(graph)?;
+    let get = |name: &str| -> &[f32] { &init[name].1 };
+    let mut words: Vec<f32> = header_words(arch)?.iter().map(|&w| f32::from_bits(w)).collect();
+    let f = arch.filters;
+    for i in 0..arch.blocks {
+        // [out][in][ky][kx] -> [ky][kx][in][out]
+        let cin = arch.channels_in(i);
+        let w = get(&format!("encoder.{i}.conv.weight"));
+        for ky in 0..3 {
+            for kx in 0..3 {
+                for c in 0..cin {
+                    words.extend((0..f).map(|o| w[((o * cin + c) * 3 + ky) * 3 + kx]));
+                }
+            }
+        }
+        words.extend_from_slice(get(&format!("encoder.{i}.conv.bias")));
+    }
+    // [E][M] -> [M][E]: the one-hot previous move picks a row.
+    let (e, m) = (arch.move_embedding, arch.moves);
+    let w = get("move_embedding.weight");
+    for mv in 0..m {
+        words.extend((0..e).map(|j| w[j * m + mv]));
+    }
+    words.extend_from_slice(get("move_embedding.bias"));
+    // Fusion columns: ONNX flattens the features NCHW (c, y, x); the engine keeps them
+    // channels-last (y, x, c). The move embedding's columns follow unchanged.
+    let side = arch.side(arch.blocks);
+    let (d, features) = (arch.fusion_input(), arch.features());
+    let w = get("fusion.weight");
+    for u in 0..arch.fusion {
+        let row = &w[u * d..(u + 1) * d];
+        for y in 0..side {
+            for x in 0..side {
+                words.extend((0..f).map(|c| row[(c * side + y) * side + x]));
+            }
+        }
+        words.extend_from_slice(&row[features..]);
+    }
+    for name in ["fusion.bias", "gru.input.weight", "gru.input.bias", "gru.hidden.weight", "gru.hidden.bias"] {
+        words.extend_from_slice(get(name));
+    }
+    words.extend_from_slice(get("policy.weight"));
+    words.extend_from_slice(get("policy.bias"));
+    let expected = arch.file_words()? - 1;
+    if words.len() != expected {
+        bail!("weights file: {} words written, the layout has {expected}", words.len());
+    }
+    let crc = crc32_words(&words);
+    words.push(f32::from_bits(crc));
+    Ok(words.iter().flat_map(|w| w.to_bits().to_le_bytes()).collect())
+}

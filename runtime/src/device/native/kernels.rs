@@ -1,0 +1,497 @@
+//! The native engine's kernels. None allocates; each works in the buffers it is given.
+//!
+//! Two implementations of each, chosen once at run time ([`Kernels::detect`]):
+//! - [`Kernels::Portable`]: plain Rust that runs anywhere (a device's NEON included, through the
+//!   compiler's vectorizer);
+//! - [`Kernels::Avx2Fma`] (x86-64 only): AVX2 and FMA intrinsics, used when the CPU and the OS
+//!   support them. Detection uses `cpuid` and `xgetbv` directly, so it works under `no_std`.
+//!
+//! Layouts: activations are channels-last (`[y][x][c]`), convolution inputs zero-padded by one
+//! pixel; convolution weights `[ky][kx][c_in][c_out]`; dense weights row-major `[out][in]`.
+
+/// Which kernel implementation runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kernels {
+    /// Plain Rust.
+    Portable,
+    /// x86-64 AVX2 + FMA.
+    Avx2Fma,
+}
+
+impl Kernels {
+    /// The fastest implementation this CPU supports.
+    pub fn detect() -> Kernels {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if x86::avx2_fma_supported() {
+                return Kernels::Avx2Fma;
+            }
+        }
+        Kernels::Portable
+    }
+
+    /// Name for reports.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Kernels::Portable => "portable",
+            Kernels::Avx2Fma => "avx2-fma",
+        }
+    }
+}
+
+/// The pooled side of a block whose input side is `side`.
+const fn pooled(side: usize) -> usize {
+    side / 2
+}
+
+/// Fused conv3x3 (stride 1, pad 1) + bias + ReLU + max-pool 2x2 (stride 2).
+///
+/// - `input`: `[side + 2][side + 2][cin]`, zero border;
+/// - `weight`: `[3][3][cin][filters]`, `bias`: `[filters]`;
+/// - `out`: `[side/2 + 2*pad][side/2 + 2*pad][filters]`; the pooled values go to the interior
+///   (the border is left as it is, so a zeroed buffer stays a padded input for the next block).
+///
+/// ReLU and max commute and the bias is per channel, so each pooled value is
+/// `max(0, max(conv over its 2x2 window) + bias)`: the unpooled activations never exist.
+#[allow(clippy::too_many_arguments)]
+pub fn conv_relu_pool(
+    kernels: Kernels,
+    input: &[f32],
+    side: usize,
+    cin: usize,
+    weight: &[f32],
+    bias: &[f32],
+    filters: usize,
+    out: &mut [f32],
+    pad: usize,
+) {
+    let os = pooled(side);
+    let ow = os + 2 * pad;
+    assert!(input.len() >= (side + 2) * (side + 2) * cin, "conv input buffer");
+    assert!(weight.len() >= 9 * cin * filters && bias.len() >= filters, "conv weights");
+    assert!(out.len() >= ow * ow * filters, "conv output buffer");
+    #[cfg(target_arch = "x86_64")]
+    if kernels == Kernels::Avx2Fma && filters % 16 == 0 {
+        // SAFETY: AVX2 and FMA were detected; every access is within the lengths asserted above.
+        unsafe { x86::conv_relu_pool(input, side, cin, weight, bias, filters, out, pad) };
+        return;
+    }
+    let _ = kernels;
+    conv_relu_pool_portable(input, side, cin, weight, bias, filters, out, pad);
+}
+
+#[allow(clippy::too_many_arguments)]
+fn conv_relu_pool_portable(
+    input: &[f32],
+    side: usize,
+    cin: usize,
+    weight: &[f32],
+    bias: &[f32],
+    filters: usize,
+    out: &mut [f32],
+    pad: usize,
+) {
+    const LANES: usize = 8;
+    let (os, iw) = (pooled(side), side + 2);
+    let ow = os + 2 * pad;
+    for py in 0..os {
+        for px in 0..os {
+            let mut cb = 0;
+            while cb < filters {
+                let width = LANES.min(filters - cb);
+                let mut acc = [[0f32; LANES]; 4];
+                for ky in 0..3 {
+                    for kx in 0..3 {
+                        let taps = &weight[(ky * 3 + kx) * cin * filters..];
+                        for (d, a) in acc.iter_mut().enumerate() {
+                            let (y, x) = (2 * py + d / 2 + ky, 2 * px + d % 2 + kx);
+                            let pixel = &input[(y * iw + x) * cin..][..cin];
+                            for (ci, &v) in pixel.iter().enumerate() {
+                                let w = &taps[ci * filters + cb..][..width];
+                                for j in 0..width {
+                                    a[j] += v * w[j];
+                                }
+                            }
+                        }
+                    }
+                }
+                let o = &mut out[((py + pad) * ow + px + pad) * filters + cb..][..width];
+                for j in 0..width {
+                    let m = acc[0][j].max(acc[1][j]).max(acc[2][j]).max(acc[3][j]);
+                    o[j] = (m + bias[cb + j]).max(0.0);
+                }
+                cb += width;
+            }
+        }
+    }
+}
+
+/// `y = W x + b` (then `max(0, y)` with `relu`), `W` row-major `[y.len()][x.len()]`.
+pub fn dense(kernels: Kernels, weight: &[f32], bias: &[f32], x: &[f32], y: &mut [f32], relu: bool) {
+    let (rows, cols) = (y.len(), x.len());
+    assert!(weight.len() >= rows * cols && bias.len() >= rows, "dense weights");
+    #[cfg(target_arch = "x86_64")]
+    if kernels == Kernels::Avx2Fma && cols % 16 == 0 {
+        // SAFETY: AVX2 and FMA were detected; the lengths are asserted above.
+        unsafe { x86::dense(weight, bias, x, y, relu) };
+        return;
+    }
+    let _ = kernels;
+    for (r, out) in y.iter_mut().enumerate() {
+        let row = &weight[r * cols..][..cols];
+        let mut acc = [0f32; 8];
+        let mut chunks = row.chunks_exact(8).zip(x.chunks_exact(8));
+        for (w, v) in &mut chunks {
+            for j in 0..8 {
+                acc[j] += w[j] * v[j];
+            }
+        }
+        let tail = cols - cols % 8;
+        let mut sum: f32 = acc.iter().sum();
+        for c in tail..cols {
+            sum += row[c] * x[c];
+        }
+        let v = sum + bias[r];
+        *out = if relu { v.max(0.0) } else { v };
+    }
+}
+
+/// `e^x` to about 2 ulp over the f32 range (Cephes' polynomial), branch-free so that it
+/// vectorizes; inputs are clamped to `[-87.3, 88.3]`.
+#[inline(always)]
+pub fn exp(x: f32) -> f32 {
+    const LOG2E: f32 = core::f32::consts::LOG2_E;
+    const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: adding and subtracting it rounds to an integer.
+    let x = x.clamp(-87.3, 88.3);
+    let n = (x * LOG2E + ROUND) - ROUND;
+    let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
+    let p = 1.987_569_1e-4;
+    let p = p * r + 1.398_2e-3;
+    let p = p * r + 8.333_452e-3;
+    let p = p * r + 4.166_579_6e-2;
+    let p = p * r + 1.666_666_5e-1;
+    let p = p * r + 5.000_000_1e-1;
+    let y = p * r * r + r + 1.0;
+    y * f32::from_bits(((n as i32 + 127) as u32) << 23)
+}
+
+#[inline(always)]
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + exp(-x))
+}
+
+#[inline(always)]
+fn tanh(x: f32) -> f32 {
+    2.0 * sigmoid(2.0 * x) - 1.0
+}
+
+#[inline(always)]
+fn gru_body(gi: &[f32], gh: &[f32], state: &mut [f32]) {
+    let h = state.len();
+    let (ir, rest) = gi.split_at(h);
+    let (iz, inn) = rest.split_at(h);
+    let (hr, rest) = gh.split_at(h);
+    let (hz, hn) = rest.split_at(h);
+    for k in 0..h {
+        let r = sigmoid(ir[k] + hr[k]);
+        let z = sigmoid(iz[k] + hz[k]);
+        let n = tanh(inn[k] + r * hn[k]);
+        state[k] = n + z * (state[k] - n);
+    }
+}
+
+/// The GRU cell's update from both projections `gi = W_i x + b_i`, `gh = W_h h + b_h`
+/// (`[3H]` each, gates r, z, n): `r = σ(gi_r + gh_r)`, `z = σ(gi_z + gh_z)`,
+/// `n = tanh(gi_n + r * gh_n)`, `h' = n + z (h - n)`, written over `state` `[H]`.
+pub fn gru_update(kernels: Kernels, gi: &[f32], gh: &[f32], state: &mut [f32]) {
+    let h = state.len();
+    assert!(gi.len() >= 3 * h && gh.len() >= 3 * h, "GRU gate buffers");
+    let (gi, gh) = (&gi[..3 * h], &gh[..3 * h]);
+    #[cfg(target_arch = "x86_64")]
+    if kernels == Kernels::Avx2Fma {
+        // SAFETY: AVX2 and FMA were detected; the body is safe code.
+        unsafe { x86::gru(gi, gh, state) };
+        return;
+    }
+    let _ = kernels;
+    gru_body(gi, gh, state);
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use core::arch::x86_64::*;
+
+    /// AVX2 and FMA in the CPU, and the AVX state enabled by the OS (`XCR0` bits 1 and 2).
+    pub fn avx2_fma_supported() -> bool {
+        // SAFETY: `cpuid` exists on every x86-64 CPU; `xgetbv` is only run when OSXSAVE says the
+        // OS enabled it.
+        unsafe {
+            let leaf1 = __cpuid(1);
+            let (fma, osxsave, avx) =
+                (leaf1.ecx & (1 << 12) != 0, leaf1.ecx & (1 << 27) != 0, leaf1.ecx & (1 << 28) != 0);
+            if !(fma && osxsave && avx) {
+                return false;
+            }
+            if xcr0() & 0b110 != 0b110 {
+                return false;
+            }
+            if __cpuid(0).eax < 7 {
+                return false;
+            }
+            __cpuid_count(7, 0).ebx & (1 << 5) != 0
+        }
+    }
+
+    #[target_feature(enable = "xsave")]
+    unsafe fn xcr0() -> u64 {
+        _xgetbv(0)
+    }
+
+    #[inline(always)]
+    unsafe fn hsum(v: __m256) -> f32 {
+        let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+        let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+        let s = _mm_add_ss(s, _mm_shuffle_ps(s, s, 1));
+        _mm_cvtss_f32(s)
+    }
+
+    /// See [`super::conv_relu_pool`]; `filters % 16 == 0`. Per pooled pixel and 16 output
+    /// channels: the four window positions times two vectors of 8 channels, 8 accumulators.
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub unsafe fn conv_relu_pool(
+        input: &[f32],
+        side: usize,
+        cin: usize,
+        weight: &[f32],
+        bias: &[f32],
+        filters: usize,
+        out: &mut [f32],
+        pad: usize,
+    ) {
+        let (os, iw) = (side / 2, side + 2);
+        let ow = os + 2 * pad;
+        let (inp, wp, bp, op) = (input.as_ptr(), weight.as_ptr(), bias.as_ptr(), out.as_mut_ptr());
+        let zero = _mm256_setzero_ps();
+        for py in 0..os {
+            for px in 0..os {
+                let mut cb = 0;
+                while cb < filters {
+                    let (mut a0, mut a1, mut a2, mut a3) = (zero, zero, zero, zero);
+                    let (mut b0, mut b1, mut b2, mut b3) = (zero, zero, zero, zero);
+                    for ky in 0..3 {
+                        let row0 = inp.add(((2 * py + ky) * iw + 2 * px) * cin);
+                        let row1 = row0.add(iw * cin);
+                        for kx in 0..3 {
+                            let (p0, p1) = (row0.add(kx * cin), row0.add((kx + 1) * cin));
+                            let (p2, p3) = (row1.add(kx * cin), row1.add((kx + 1) * cin));
+                            let taps = wp.add((ky * 3 + kx) * cin * filters + cb);
+                            for ci in 0..cin {
+                                let w0 = _mm256_loadu_ps(taps.add(ci * filters));
+                                let w1 = _mm256_loadu_ps(taps.add(ci * filters + 8));
+                                let x0 = _mm256_broadcast_ss(&*p0.add(ci));
+                                let x1 = _mm256_broadcast_ss(&*p1.add(ci));
+                                let x2 = _mm256_broadcast_ss(&*p2.add(ci));
+                                let x3 = _mm256_broadcast_ss(&*p3.add(ci));
+                                a0 = _mm256_fmadd_ps(x0, w0, a0);
+                                b0 = _mm256_fmadd_ps(x0, w1, b0);
+                                a1 = _mm256_fmadd_ps(x1, w0, a1);
+                                b1 = _mm256_fmadd_ps(x1, w1, b1);
+                                a2 = _mm256_fmadd_ps(x2, w0, a2);
+                                b2 = _mm256_fmadd_ps(x2, w1, b2);
+                                a3 = _mm256_fmadd_ps(x3, w0, a3);
+                                b3 = _mm256_fmadd_ps(x3, w1, b3);
+                            }
+                        }
+                    }
+                    let a = _mm256_max_ps(_mm256_max_ps(a0, a1), _mm256_max_ps(a2, a3));
+                    let b = _mm256_max_ps(_mm256_max_ps(b0, b1), _mm256_max_ps(b2, b3));
+                    let a = _mm256_max_ps(_mm256_add_ps(a, _mm256_loadu_ps(bp.add(cb))), zero);
+                    let b = _mm256_max_ps(_mm256_add_ps(b, _mm256_loadu_ps(bp.add(cb + 8))), zero);
+                    let o = op.add(((py + pad) * ow + px + pad) * filters + cb);
+                    _mm256_storeu_ps(o, a);
+                    _mm256_storeu_ps(o.add(8), b);
+                    cb += 16;
+                }
+            }
+        }
+    }
+
+    /// See [`super::dense`]; `x.len() % 16 == 0`. Four rows at a time, two accumulators each.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn dense(weight: &[f32], bias: &[f32], x: &[f32], y: &mut [f32], relu: bool) {
+        let (rows, cols) = (y.len(), x.len());
+        let (wp, xp) = (weight.as_ptr(), x.as_ptr());
+        let finish = |v: f32, r: usize| {
+            let v = v + bias[r];
+            if relu {
+                v.max(0.0)
+            } else {
+                v
+            }
+        };
+        let mut r = 0;
+        while r + 4 <= rows {
+            let zero = _mm256_setzero_ps();
+            let mut acc = [zero; 8];
+            let w = [wp.add(r * cols), wp.add((r + 1) * cols), wp.add((r + 2) * cols), wp.add((r + 3) * cols)];
+            let mut c = 0;
+            while c < cols {
+                let x0 = _mm256_loadu_ps(xp.add(c));
+                let x1 = _mm256_loadu_ps(xp.add(c + 8));
+                acc[0] = _mm256_fmadd_ps(_mm256_loadu_ps(w[0].add(c)), x0, acc[0]);
+                acc[1] = _mm256_fmadd_ps(_mm256_loadu_ps(w[0].add(c + 8)), x1, acc[1]);
+                acc[2] = _mm256_fmadd_ps(_mm256_loadu_ps(w[1].add(c)), x0, acc[2]);
+                acc[3] = _mm256_fmadd_ps(_mm256_loadu_ps(w[1].add(c + 8)), x1, acc[3]);
+                acc[4] = _mm256_fmadd_ps(_mm256_loadu_ps(w[2].add(c)), x0, acc[4]);
+                acc[5] = _mm256_fmadd_ps(_mm256_loadu_ps(w[2].add(c + 8)), x1, acc[5]);
+                acc[6] = _mm256_fmadd_ps(_mm256_loadu_ps(w[3].add(c)), x0, acc[6]);
+                acc[7] = _mm256_fmadd_ps(_mm256_loadu_ps(w[3].add(c + 8)), x1, acc[7]);
+                c += 16;
+            }
+            for k in 0..4 {
+                y[r + k] = finish(hsum(_mm256_add_ps(acc[2 * k], acc[2 * k + 1])), r + k);
+            }
+            r += 4;
+        }
+        while r < rows {
+            let w = wp.add(r * cols);
+            let (mut a0, mut a1) = (_mm256_setzero_ps(), _mm256_setzero_ps());
+            let mut c = 0;
+            while c < cols {
+                a0 = _mm256_fmadd_ps(_mm256_loadu_ps(w.add(c)), _mm256_loadu_ps(xp.add(c)), a0);
+                a1 = _mm256_fmadd_ps(_mm256_loadu_ps(w.add(c + 8)), _mm256_loadu_ps(xp.add(c + 8)), a1);
+                c += 16;
+            }
+            y[r] = finish(hsum(_mm256_add_ps(a0, a1)), r);
+            r += 1;
+        }
+    }
+
+    /// [`super::gru_update`]'s body compiled for AVX2 + FMA (the compiler vectorizes it).
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn gru(gi: &[f32], gh: &[f32], state: &mut [f32]) {
+        super::gru_body(gi, gh, state)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_is_accurate() {
+        let mut x = -80.0f32;
+        while x < 80.0 {
+            let (got, want) = (exp(x), libm::expf(x));
+            assert!(((got - want) / want).abs() < 1e-6, "exp({x}) = {got}, libm {want}");
+            x += 0.173;
+        }
+        assert!(sigmoid(-200.0) >= 0.0 && sigmoid(200.0) == 1.0);
+        assert!((tanh(0.3) - libm::tanhf(0.3)).abs() < 1e-6);
+        assert!((tanh(-9.0) + 1.0).abs() < 1e-6);
+    }
+
+    fn lcg(seed: &mut u32) -> f32 {
+        *seed = seed.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+        (*seed >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+    }
+
+    /// A direct conv + ReLU + pool, written from the definitions.
+    fn reference_conv(
+        input: &[f32],
+        side: usize,
+        cin: usize,
+        weight: &[f32],
+        bias: &[f32],
+        f: usize,
+    ) -> std::vec::Vec<f32> {
+        let iw = side + 2;
+        let conv = |y: usize, x: usize, o: usize| {
+            let mut s = bias[o];
+            for ky in 0..3 {
+                for kx in 0..3 {
+                    for c in 0..cin {
+                        s += input[((y + ky) * iw + x + kx) * cin + c] * weight[((ky * 3 + kx) * cin + c) * f + o];
+                    }
+                }
+            }
+            s.max(0.0)
+        };
+        let os = side / 2;
+        let mut out = std::vec![0f32; os * os * f];
+        for py in 0..os {
+            for px in 0..os {
+                for o in 0..f {
+                    let m = conv(2 * py, 2 * px, o)
+                        .max(conv(2 * py, 2 * px + 1, o))
+                        .max(conv(2 * py + 1, 2 * px, o))
+                        .max(conv(2 * py + 1, 2 * px + 1, o));
+                    out[(py * os + px) * f + o] = m;
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn both_conv_kernels_match_the_definition() {
+        let mut seed = 7;
+        for (side, cin, f) in [(8, 1, 16), (8, 3, 32), (4, 32, 32), (6, 2, 10)] {
+            let iw = side + 2;
+            let mut input = std::vec![0f32; iw * iw * cin];
+            for y in 1..=side {
+                for x in 1..=side {
+                    for c in 0..cin {
+                        input[(y * iw + x) * cin + c] = lcg(&mut seed);
+                    }
+                }
+            }
+            let weight: std::vec::Vec<f32> = (0..9 * cin * f).map(|_| lcg(&mut seed)).collect();
+            let bias: std::vec::Vec<f32> = (0..f).map(|_| lcg(&mut seed)).collect();
+            let want = reference_conv(&input, side, cin, &weight, &bias, f);
+            for k in [Kernels::Portable, Kernels::detect()] {
+                for pad in [0, 1] {
+                    let (os, ow) = (side / 2, side / 2 + 2 * pad);
+                    let mut out = std::vec![0f32; ow * ow * f];
+                    conv_relu_pool(k, &input, side, cin, &weight, &bias, f, &mut out, pad);
+                    for py in 0..os {
+                        for px in 0..os {
+                            for o in 0..f {
+                                let got = out[((py + pad) * ow + px + pad) * f + o];
+                                let w = want[(py * os + px) * f + o];
+                                assert!((got - w).abs() < 1e-5, "{k:?} side {side} cin {cin} f {f}: {got} vs {w}");
+                            }
+                        }
+                    }
+                    if pad == 1 {
+                        assert!(out[..ow * f].iter().all(|&v| v == 0.0), "the border stays zero");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn both_dense_kernels_match_the_definition() {
+        let mut seed = 3;
+        for (rows, cols) in [(25, 256), (7, 48), (5, 13)] {
+            let w: std::vec::Vec<f32> = (0..rows * cols).map(|_| lcg(&mut seed)).collect();
+            let b: std::vec::Vec<f32> = (0..rows).map(|_| lcg(&mut seed)).collect();
+            let x: std::vec::Vec<f32> = (0..cols).map(|_| lcg(&mut seed)).collect();
+            for k in [Kernels::Portable, Kernels::detect()] {
+                for relu in [false, true] {
+                    let mut y = std::vec![0f32; rows];
+                    dense(k, &w, &b, &x, &mut y, relu);
+                    for r in 0..rows {
+                        let mut want = b[r] + (0..cols).map(|c| w[r * cols + c] * x[c]).sum::<f32>();
+                        if relu {
+                            want = want.max(0.0);
+                        }
+                        assert!((y[r] - want).abs() < 1e-4, "{k:?} {rows}x{cols} row {r}: {} vs {want}", y[r]);
+                    }
+                }
+            }
+        }
+    }
+}
