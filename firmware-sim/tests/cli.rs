@@ -197,3 +197,36 @@ fn split_is_written_down_and_reproducible() {
     ]);
     assert_eq!(o.status.code(), Some(2));
 }
+
+#[test]
+fn the_firmware_loop_runs_the_shipped_model_without_a_heap() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = dir.path().join("procedural.safetensors");
+    let out = sim(&["render", "--procedural", "--instances", "4", "--out", dataset.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/default");
+    let device = |extra: &[&str]| {
+        let mut args = vec!["device", "--model", model.to_str().unwrap(), "--dataset", dataset.to_str().unwrap()];
+        args.extend_from_slice(&["--episodes", "6", "--query", "2", "--json"]);
+        args.extend_from_slice(extra);
+        sim(&args)
+    };
+    // No heap at all once the loop runs: any allocation would abort the process.
+    let out = device(&["--heap-limit", "0", "--capture-ms", "1"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report["heap_allocations"], 0);
+    assert_eq!(report["peak_heap_bytes"], 0);
+    assert_eq!((report["episodes"].as_u64(), report["recognitions"].as_u64()), (Some(6), Some(60)));
+    assert_eq!(report["glimpses"].as_u64(), Some(6 * 15 * 3));
+    assert_eq!(report["arena_bytes"], 54272);
+    let latency = report["latency_ms_p50"].as_f64().unwrap();
+    assert!(latency >= 3.0, "three frames of 1 ms capture each: {latency} ms");
+    assert!(report["compute_ms_p50"].as_f64().unwrap() < latency);
+    let accuracy = report["accuracy"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&accuracy));
+    // Bad numbers are refused by name.
+    let out = device(&["--capture-ms=-1"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("--capture-ms"), "{}", stderr(&out));
+}

@@ -19,7 +19,19 @@ pub fn shared_data() -> Option<PathBuf> {
 /// Renders the procedural set (5 classes x `instances`) at 16 x 16 on the paper's grid into
 /// `dir/procedural.safetensors`: a small real dataset for tests that train.
 pub fn procedural_dataset(dir: &std::path::Path, instances: u32) -> PathBuf {
-    render_procedural(&dir.join("procedural.safetensors"), instances, None)
+    render_procedural(&dir.join("procedural.safetensors"), instances, None, options())
+}
+
+/// The procedural set rendered at `size` pixels (supersampled 2x) on the paper's grid into
+/// `dir/procedural-<size>.safetensors`: views the shipped model (32 px) can look at, on any clone.
+pub fn procedural_dataset_at(dir: &std::path::Path, instances: u32, size: u32) -> PathBuf {
+    let options = metaview_firmware_sim::render::RenderOptions { size, supersample: 2, ..Default::default() };
+    render_procedural(&dir.join(format!("procedural-{size}.safetensors")), instances, None, options)
+}
+
+/// The shipped model folder.
+pub fn shipped_model() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/default")
 }
 
 /// The same set with a default board beside every object (seed 1), into
@@ -28,7 +40,7 @@ pub fn procedural_board_dataset(dir: &std::path::Path, instances: u32) -> PathBu
     use metaview_firmware_sim::occluder::{Occluder, OccluderLayout};
     let layout = OccluderLayout::for_grid(Occluder::default(), 1, 1, &metaview_runtime::GridSpec::PAPER, &options())
         .expect("the default board fits the paper's grid");
-    render_procedural(&dir.join("procedural-board.safetensors"), instances, Some(layout))
+    render_procedural(&dir.join("procedural-board.safetensors"), instances, Some(layout), options())
 }
 
 fn options() -> metaview_firmware_sim::render::RenderOptions {
@@ -39,11 +51,12 @@ fn render_procedural(
     path: &std::path::Path,
     instances: u32,
     occluder: Option<metaview_firmware_sim::occluder::OccluderLayout>,
+    options: metaview_firmware_sim::render::RenderOptions,
 ) -> PathBuf {
     use metaview_firmware_sim::catalog::{render_catalog, BulkRender, Catalog};
     let settings = BulkRender {
         grid: metaview_runtime::GridSpec::PAPER,
-        options: options(),
+        options,
         alignment: metaview_firmware_sim::mesh::Alignment::None,
         skip_invalid: false,
         occluder,

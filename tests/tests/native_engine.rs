@@ -1,0 +1,77 @@
+//! The native engine of the device core against tract, the reference, on the shipped model:
+//! every output of every glimpse, and whole evaluations through the runtime, on procedural renders
+//! (so every clone runs them; the export checked the shipped model's INFOMR views the same way,
+//! `native.max_abs_diff_tract` in its manifest).
+
+use std::sync::Arc;
+
+use metaview_export::verify_native;
+use metaview_runtime::dataset::ViewGridDataset;
+use metaview_runtime::device::native::Kernels;
+use metaview_runtime::engine::{native_engine, PerceptionEngine, TractEngine};
+use metaview_runtime::episode::{TaskMode, TaskPool, TaskShape};
+use metaview_runtime::model::ModelBundle;
+use metaview_runtime::recognizer::{evaluate, RuntimePolicy};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// The tolerance the export enforces (max abs difference of any output value).
+const TOLERANCE: f32 = 1e-4;
+
+#[test]
+fn native_matches_tract_on_1024_real_glimpses_with_random_states_and_moves() {
+    let bundle = ModelBundle::load(&metaview_tests::shipped_model()).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let procedural = ViewGridDataset::open(&metaview_tests::procedural_dataset_at(dir.path(), 4, 32)).unwrap();
+    // The export's own check (the detected kernels), on views it never saw.
+    let worst = verify_native(&procedural, &bundle, 1024, 7).unwrap();
+    assert!(worst <= TOLERANCE, "native vs tract: {worst:e}");
+
+    // Both kernel sets, step by step, with states carried over as in a walk.
+    let mut tract = TractEngine::new(&bundle).unwrap();
+    let mut engines = [Kernels::Portable, Kernels::detect()].map(|k| native_engine(&bundle, Some(k)).unwrap());
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let (h, m) = (bundle.manifest.hidden, bundle.moves.len());
+    let mut worst = 0f32;
+    for walk in 0..64 {
+        let object = rng.random_range(0..procedural.len());
+        let mut states: Vec<Vec<f32>> =
+            vec![(0..h).map(|_| rng.random_range(-1.0f32..1.0)).collect(); engines.len() + 1];
+        for _ in 0..4 {
+            let pose = procedural.grid().pose_at(rng.random_range(0..procedural.grid().view_count())).unwrap();
+            let view = bundle.normalize(procedural.view(object, pose));
+            let previous = rng.random_range(0..m);
+            let mut logits = vec![vec![0f32; m]; engines.len() + 1];
+            tract.step(&view, previous, &mut states[0], &mut logits[0]).unwrap();
+            for (i, engine) in engines.iter_mut().enumerate() {
+                engine.step(&view, previous, &mut states[i + 1], &mut logits[i + 1]).unwrap();
+            }
+            for i in 1..states.len() {
+                for (a, b) in states[i].iter().zip(&states[0]).chain(logits[i].iter().zip(&logits[0])) {
+                    worst = worst.max((a - b).abs());
+                }
+                // Each engine goes on from the reference state, so errors do not compound.
+                let reference = states[0].clone();
+                states[i].copy_from_slice(&reference);
+            }
+        }
+        assert!(worst <= TOLERANCE, "walk {walk}: native vs tract {worst:e}");
+    }
+}
+
+#[test]
+fn eval_gives_the_same_accuracy_on_both_engines_over_1000_tasks() {
+    let bundle = ModelBundle::load(&metaview_tests::shipped_model()).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = Arc::new(ViewGridDataset::open(&metaview_tests::procedural_dataset_at(dir.path(), 8, 32)).unwrap());
+    let classes: Vec<usize> = (0..dataset.classes().len()).collect();
+    let shape = TaskShape { mode: TaskMode::Category, way: 5, shot: 1, query: 2 };
+    let pool = TaskPool::new(&dataset, &classes, shape).unwrap();
+    let mut native = native_engine(&bundle, None).unwrap();
+    let mut tract = TractEngine::new(&bundle).unwrap();
+    let a = evaluate(&bundle, &mut native, dataset.clone(), &pool, 1000, 2024, RuntimePolicy::Metaview).unwrap();
+    let b = evaluate(&bundle, &mut tract, dataset, &pool, 1000, 2024, RuntimePolicy::Metaview).unwrap();
+    assert_eq!((a.tasks, b.tasks), (1000, 1000));
+    assert!(a.accuracy > 0.3, "well above chance on the procedural classes: {}", a.accuracy);
+    assert!((a.accuracy - b.accuracy).abs() <= 0.001, "native {} vs tract {}", a.accuracy, b.accuracy);
+}
