@@ -1,11 +1,12 @@
 //! The native engine's weights file, made from the perception graph's initializers (so the ONNX
 //! graph and the weights file hold the same numbers by construction), rearranged into the
-//! layouts of `metaview_runtime::device::native::format`.
+//! layouts of `metaview_runtime::device::native::format` (the convolutions after the first
+//! transformed into the Winograd domain).
 
 use std::collections::HashMap;
 
 use anyhow::{bail, Context, Result};
-use metaview_runtime::device::native::format::{crc32_words, header_words, Architecture};
+use metaview_runtime::device::native::format::{crc32_words, header_words, winograd_filter, Architecture};
 use tract_onnx::pb::{tensor_proto::DataType, ModelProto, TensorProto};
 
 /// The graph's float initializers by name: `(dims, values)`.
@@ -89,13 +90,24 @@ pub fn weights_file(graph: &ModelProto, arch: &Architecture) -> Result<Vec<u8>> 
     let mut words: Vec<f32> = header_words(arch)?.iter().map(|&w| f32::from_bits(w)).collect();
     let f = arch.filters;
     for i in 0..arch.blocks {
-        // [out][in][ky][kx] -> [ky][kx][in][out]
         let cin = arch.channels_in(i);
         let w = get(&format!("encoder.{i}.conv.weight"));
-        for ky in 0..3 {
-            for kx in 0..3 {
+        // ONNX [out][in][ky][kx].
+        let filter = |o: usize, c: usize| -> [f32; 9] { std::array::from_fn(|k| w[(o * cin + c) * 9 + k]) };
+        if i == 0 {
+            // Direct: [ky][kx][in][out].
+            for k in 0..9 {
                 for c in 0..cin {
-                    words.extend((0..f).map(|o| w[((o * cin + c) * 3 + ky) * 3 + kx]));
+                    words.extend((0..f).map(|o| filter(o, c)[k]));
+                }
+            }
+        } else {
+            // Winograd domain: [16][in][out].
+            let u: Vec<Vec<[f32; 16]>> =
+                (0..cin).map(|c| (0..f).map(|o| winograd_filter(&filter(o, c))).collect()).collect();
+            for xi in 0..16 {
+                for row in &u {
+                    words.extend(row.iter().map(|t| t[xi]));
                 }
             }
         }

@@ -224,8 +224,24 @@ fn taps(o: usize, n: usize, start: f32, len: f32, lo: usize, hi: usize, weights:
 /// Resamples the `window` of a gray frame (`stride` pixels a row, `rows` rows) to `size x size`
 /// with the triangle filter: vertical pass into floats over the window's columns, then the
 /// horizontal pass, rounded to the nearest level. Samples never leave the window's pixels (as
-/// when the square is cut out first).
+/// when the square is cut out first). Compiled for AVX2 as well, used where the CPU has it.
 fn resample(pixels: &[u8], stride: usize, rows: usize, window: Window, size: usize) -> Vec<u8> {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has AVX2 and FMA; the body is safe code.
+        return unsafe { resample_avx2(pixels, stride, rows, window, size) };
+    }
+    resample_body(pixels, stride, rows, window, size)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn resample_avx2(pixels: &[u8], stride: usize, rows: usize, window: Window, size: usize) -> Vec<u8> {
+    resample_body(pixels, stride, rows, window, size)
+}
+
+#[inline(always)]
+fn resample_body(pixels: &[u8], stride: usize, rows: usize, window: Window, size: usize) -> Vec<u8> {
     let x_lo = (window.x0.floor() as usize).min(stride - 1);
     let x_hi = ((window.x0 + window.side).ceil() as usize).clamp(x_lo + 1, stride);
     let y_lo = (window.y0.floor() as usize).min(rows - 1);

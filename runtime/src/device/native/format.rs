@@ -14,8 +14,10 @@
 //!
 //! The payload's tensors (dotted names as in the checkpoint and the ONNX initializers;
 //! BatchNorm folded into the convolutions exactly as in `perception.onnx`):
-//! - `encoder.{i}.conv.weight` `[3][3][C_in][F]` (ky, kx, input channel, output channel), then
-//!   `encoder.{i}.conv.bias` `[F]`, for each block i (C_in = 1 for block 0, F after);
+//! - `encoder.{i}.conv.weight`, then `encoder.{i}.conv.bias` `[F]`, for each block i: block 0
+//!   (C_in = 1) as `[3][3][1][F]` (ky, kx, input channel, output channel) for the direct kernel;
+//!   every later block (C_in = F) in the Winograd F(2x2, 3x3) domain, `[16][C_in][F]`, the
+//!   transformed filter `U = G g Gᵀ` ([`winograd_filter`]) position by position;
 //! - `move_embedding.weight` `[M][E]` (one row per move: the one-hot input picks a row), then
 //!   `move_embedding.bias` `[E]`;
 //! - `fusion.weight` `[U][D]` with `D = F * (S / 2^B)^2 + E`: the columns take the pooled features
@@ -32,6 +34,9 @@ pub const WEIGHTS_VERSION: u32 = 1;
 pub const DTYPE_F32: u32 = 0;
 /// Words before the payload.
 pub const HEADER_WORDS: usize = 11;
+/// Winograd F(2x2, 3x3) tiles transformed and multiplied together (the scratch is sized for
+/// this many).
+pub const WINOGRAD_TILES: usize = 4;
 /// Most convolution blocks an architecture may have.
 pub const MAX_BLOCKS: usize = 8;
 /// Largest image side, filter count, width of a dense layer, or move count a file may claim.
@@ -158,6 +163,13 @@ impl Architecture {
         }
     }
 
+    /// Values of block `i`'s stored filter: `9 C_in F` (direct, block 0) or `16 C_in F`
+    /// (Winograd domain, later blocks).
+    pub fn conv_weight_len(&self, block: usize) -> Result<usize, WeightsError> {
+        let taps = if block == 0 { 9 } else { 16 };
+        mul(mul(taps, self.channels_in(block))?, self.filters)
+    }
+
     /// Pooled feature values after the last block (`F * (S / 2^B)^2`).
     pub const fn features(&self) -> usize {
         self.filters * self.side(self.blocks) * self.side(self.blocks)
@@ -181,7 +193,7 @@ impl Architecture {
         let mut conv_weight = [0; MAX_BLOCKS];
         let mut conv_bias = [0; MAX_BLOCKS];
         for i in 0..self.blocks {
-            conv_weight[i] = take(mul(mul(9, self.channels_in(i))?, f)?)?;
+            conv_weight[i] = take(self.conv_weight_len(i)?)?;
             conv_bias[i] = take(f)?;
         }
         let embedding_weight = take(mul(self.moves, self.move_embedding)?)?;
@@ -218,23 +230,21 @@ impl Architecture {
         add(add(HEADER_WORDS, self.layout()?.payload)?, 1)
     }
 
-    /// The two ping-pong activation buffers' sizes (f32 values): block `i` reads buffer `i % 2`
-    /// (zero-padded by one pixel, channels-last) and writes its pooled output into the other,
-    /// padded for the next block; the last block writes the features, followed by the move
-    /// embedding; the dense layers (fusion, both GRU projections, the new state) then use the
-    /// other buffer.
-    pub const fn buffers(&self) -> [usize; 2] {
-        let mut len = [0usize; 2];
-        let input = (self.image + 2) * (self.image + 2);
-        len[0] = input;
+    /// The activation arena's three regions (f32 values): two ping-pong buffers and the
+    /// Winograd scratch. Block `i` reads buffer `i % 2` and writes its pooled output into the
+    /// other, channels-last (block 0's input, the view, zero-padded by one pixel for the direct
+    /// kernel; the Winograd blocks treat the border as zero themselves); the last block writes
+    /// the features, followed by the move embedding; the dense layers (fusion, both GRU
+    /// projections, the new state) then use the other buffer. The scratch holds the transformed
+    /// inputs and products of [`WINOGRAD_TILES`] tiles.
+    pub const fn buffers(&self) -> [usize; 3] {
+        let mut len = [0usize; 3];
+        len[0] = (self.image + 2) * (self.image + 2);
         let mut i = 0;
         while i < self.blocks {
             let out = self.side(i + 1);
-            let size = if i + 1 == self.blocks {
-                self.features() + self.move_embedding
-            } else {
-                (out + 2) * (out + 2) * self.filters
-            };
+            let size =
+                if i + 1 == self.blocks { self.features() + self.move_embedding } else { out * out * self.filters };
             let b = (i + 1) % 2;
             if size > len[b] {
                 len[b] = size;
@@ -246,6 +256,7 @@ impl Architecture {
         if dense > len[b] {
             len[b] = dense;
         }
+        len[2] = if self.blocks > 1 { 16 * WINOGRAD_TILES * 2 * self.filters } else { 0 };
         len
     }
 
@@ -253,10 +264,11 @@ impl Architecture {
     /// Call [`Architecture::validate`] first: on unchecked, absurd dimensions this overflows.
     pub const fn arena_len(&self) -> usize {
         let b = self.buffers();
-        b[0] + b[1]
+        b[0] + b[1] + b[2]
     }
 
-    /// Multiply-adds of one glimpse.
+    /// Multiply-adds of one glimpse as direct convolution and matrix-vector products: the
+    /// count the benchmark's arithmetic floor is taken for.
     pub const fn macs(&self) -> usize {
         let mut total = 0;
         let mut i = 0;
@@ -270,6 +282,39 @@ impl Architecture {
             + 3 * self.hidden * (self.fusion + self.hidden)
             + self.moves * self.hidden
     }
+
+    /// Multiply-adds the engine executes: the Winograd blocks multiply 16 values per 2x2 outputs
+    /// where direct convolution multiplies 36 (the transforms' additions not counted).
+    pub const fn executed_macs(&self) -> usize {
+        let mut saved = 0;
+        let mut i = 1;
+        while i < self.blocks {
+            let s = self.side(i);
+            saved += s * s * self.channels_in(i) * self.filters * (36 - 16) / 4;
+            i += 1;
+        }
+        self.macs() - saved
+    }
+}
+
+/// The Winograd F(2x2, 3x3) transform of a 3x3 filter `g` (row-major): `U = G g Gᵀ`, 4x4
+/// row-major, with `G = [[1, 0, 0], [1/2, 1/2, 1/2], [1/2, -1/2, 1/2], [0, 0, 1]]`; computed
+/// in f64 and rounded once.
+pub fn winograd_filter(g: &[f32; 9]) -> [f32; 16] {
+    const G: [[f64; 3]; 4] = [[1.0, 0.0, 0.0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0.0, 0.0, 1.0]];
+    let mut gg = [[0f64; 3]; 4];
+    for (r, row) in G.iter().enumerate() {
+        for c in 0..3 {
+            gg[r][c] = (0..3).map(|k| row[k] * g[k * 3 + c] as f64).sum();
+        }
+    }
+    let mut u = [0f32; 16];
+    for r in 0..4 {
+        for c in 0..4 {
+            u[r * 4 + c] = (0..3).map(|k| gg[r][k] * G[c][k]).sum::<f64>() as f32;
+        }
+    }
+    u
 }
 
 /// The CRC-32 (IEEE 802.3, reflected, as zlib's) table.
@@ -401,7 +446,7 @@ mod tests {
     fn the_paper_arena_fits_in_64_kib() {
         let arch = Architecture::PAPER;
         arch.validate().unwrap();
-        assert_eq!(arch.buffers(), [3200, 10368]);
+        assert_eq!(arch.buffers(), [2048, 8192, 4096]);
         assert!(arch.arena_len() * 4 <= 64 * 1024);
         assert_eq!(arch.features(), 128);
         // 7.7 MFLOP per glimpse, as the issue counts it.

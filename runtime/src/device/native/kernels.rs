@@ -126,6 +126,149 @@ fn conv_relu_pool_portable(
     }
 }
 
+/// Fused conv3x3 (stride 1, pad 1) + bias + ReLU + max-pool 2x2 by Winograd F(2x2, 3x3): each
+/// 2x2 output tile is one pooling window, so each tile's four outputs become one pooled value.
+///
+/// - `input`: `[side][side][cin]`, no border (the zero padding is implied);
+/// - `u`: the filters in the Winograd domain, `[16][cin][filters]` (`format::winograd_filter`);
+///   `bias`: `[filters]`;
+/// - `out`: `[side/2][side/2][filters]`;
+/// - `scratch`: at least `16 * WINOGRAD_TILES * (cin + filters)` values.
+///
+/// Per tile: `V = Bᵀ d B` of its 4x4 input patch per channel, `M = Σ_c U_c ⊙ V_c` (16 small
+/// matrix products over the channels), `Y = Aᵀ M A`, then the pooled value
+/// `max(0, max(Y) + bias)`.
+#[allow(clippy::too_many_arguments)]
+pub fn winograd_relu_pool(
+    kernels: Kernels,
+    input: &[f32],
+    side: usize,
+    cin: usize,
+    u: &[f32],
+    bias: &[f32],
+    filters: usize,
+    out: &mut [f32],
+    scratch: &mut [f32],
+) {
+    let os = pooled(side);
+    assert!(input.len() >= side * side * cin, "winograd input buffer");
+    assert!(u.len() >= 16 * cin * filters && bias.len() >= filters, "winograd weights");
+    assert!(out.len() >= os * os * filters, "winograd output buffer");
+    assert!(scratch.len() >= 16 * TILES * (cin + filters), "winograd scratch");
+    #[cfg(target_arch = "x86_64")]
+    if kernels == Kernels::Avx2Fma && filters % 16 == 0 && cin % 8 == 0 {
+        // SAFETY: AVX2 and FMA were detected; every access is within the lengths asserted above.
+        unsafe { x86::winograd_relu_pool(input, side, cin, u, bias, filters, out, scratch) };
+        return;
+    }
+    let _ = kernels;
+    winograd_portable(input, side, cin, u, bias, filters, out, scratch);
+}
+
+const TILES: usize = super::format::WINOGRAD_TILES;
+
+/// `Bᵀ d B` of a 4x4 patch (row-major), `Bᵀ = [[1,0,-1,0],[0,1,1,0],[0,-1,1,0],[0,1,0,-1]]`.
+#[inline(always)]
+fn input_transform(d: &[f32; 16]) -> [f32; 16] {
+    let mut t = [0f32; 16];
+    for c in 0..4 {
+        t[c] = d[c] - d[8 + c];
+        t[4 + c] = d[4 + c] + d[8 + c];
+        t[8 + c] = d[8 + c] - d[4 + c];
+        t[12 + c] = d[4 + c] - d[12 + c];
+    }
+    let mut v = [0f32; 16];
+    for r in 0..4 {
+        let row = &t[4 * r..4 * r + 4];
+        v[4 * r] = row[0] - row[2];
+        v[4 * r + 1] = row[1] + row[2];
+        v[4 * r + 2] = row[2] - row[1];
+        v[4 * r + 3] = row[1] - row[3];
+    }
+    v
+}
+
+/// The largest of `Aᵀ m A`'s four values, `Aᵀ = [[1,1,1,0],[0,1,-1,-1]]`.
+#[inline(always)]
+fn output_max(m: &[f32; 16]) -> f32 {
+    let mut s0 = [0f32; 4];
+    let mut s1 = [0f32; 4];
+    for j in 0..4 {
+        s0[j] = m[j] + m[4 + j] + m[8 + j];
+        s1[j] = m[4 + j] - m[8 + j] - m[12 + j];
+    }
+    let y00 = s0[0] + s0[1] + s0[2];
+    let y01 = s0[1] - s0[2] - s0[3];
+    let y10 = s1[0] + s1[1] + s1[2];
+    let y11 = s1[1] - s1[2] - s1[3];
+    y00.max(y01).max(y10).max(y11)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn winograd_portable(
+    input: &[f32],
+    side: usize,
+    cin: usize,
+    u: &[f32],
+    bias: &[f32],
+    filters: usize,
+    out: &mut [f32],
+    scratch: &mut [f32],
+) {
+    let os = pooled(side);
+    let tiles = os * os;
+    let (v, rest) = scratch.split_at_mut(16 * TILES * cin);
+    let m = &mut rest[..16 * TILES * filters];
+    let mut t0 = 0;
+    while t0 < tiles {
+        let nt = TILES.min(tiles - t0);
+        for t in 0..TILES {
+            let (py, px) = ((t0 + t) / os, (t0 + t) % os);
+            for c in 0..cin {
+                let mut d = [0f32; 16];
+                if t < nt {
+                    for r in 0..4 {
+                        let y = (2 * py + r).wrapping_sub(1);
+                        for col in 0..4 {
+                            let x = (2 * px + col).wrapping_sub(1);
+                            if y < side && x < side {
+                                d[4 * r + col] = input[(y * side + x) * cin + c];
+                            }
+                        }
+                    }
+                }
+                let vt = input_transform(&d);
+                for (xi, value) in vt.iter().enumerate() {
+                    v[(xi * TILES + t) * cin + c] = *value;
+                }
+            }
+        }
+        for xi in 0..16 {
+            for t in 0..TILES {
+                let acc = &mut m[(xi * TILES + t) * filters..][..filters];
+                acc.fill(0.0);
+                for c in 0..cin {
+                    let x = v[(xi * TILES + t) * cin + c];
+                    let w = &u[(xi * cin + c) * filters..][..filters];
+                    for (a, &w) in acc.iter_mut().zip(w) {
+                        *a += x * w;
+                    }
+                }
+            }
+        }
+        for t in 0..nt {
+            for co in 0..filters {
+                let mut mt = [0f32; 16];
+                for (xi, value) in mt.iter_mut().enumerate() {
+                    *value = m[(xi * TILES + t) * filters + co];
+                }
+                out[(t0 + t) * filters + co] = (output_max(&mt) + bias[co]).max(0.0);
+            }
+        }
+        t0 += TILES;
+    }
+}
+
 /// `y = W x + b` (then `max(0, y)` with `relu`), `W` row-major `[y.len()][x.len()]`.
 pub fn dense(kernels: Kernels, weight: &[f32], bias: &[f32], x: &[f32], y: &mut [f32], relu: bool) {
     let (rows, cols) = (y.len(), x.len());
@@ -317,6 +460,131 @@ mod x86 {
         }
     }
 
+    /// See [`super::winograd_relu_pool`]; `cin % 8 == 0`, `filters % 16 == 0`. Transforms run
+    /// on 8 channels at a time; the products on 4 tiles times 16 output channels (8
+    /// accumulators).
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub unsafe fn winograd_relu_pool(
+        input: &[f32],
+        side: usize,
+        cin: usize,
+        u: &[f32],
+        bias: &[f32],
+        filters: usize,
+        out: &mut [f32],
+        scratch: &mut [f32],
+    ) {
+        const T: usize = super::TILES;
+        let os = side / 2;
+        let tiles = os * os;
+        let (inp, up, bp, op) = (input.as_ptr(), u.as_ptr(), bias.as_ptr(), out.as_mut_ptr());
+        let v = scratch.as_mut_ptr();
+        let m = v.add(16 * T * cin);
+        let zero = _mm256_setzero_ps();
+        let mut t0 = 0;
+        while t0 < tiles {
+            let nt = T.min(tiles - t0);
+            // V = Bᵀ d B, 8 channels at a time.
+            for t in 0..T {
+                let (py, px) = ((t0 + t) / os, (t0 + t) % os);
+                let mut c = 0;
+                while c < cin {
+                    let mut d = [zero; 16];
+                    if t < nt {
+                        for r in 0..4 {
+                            let y = (2 * py + r).wrapping_sub(1);
+                            if y >= side {
+                                continue;
+                            }
+                            for col in 0..4 {
+                                let x = (2 * px + col).wrapping_sub(1);
+                                if x < side {
+                                    d[4 * r + col] = _mm256_loadu_ps(inp.add((y * side + x) * cin + c));
+                                }
+                            }
+                        }
+                    }
+                    let mut tt = [zero; 16];
+                    for k in 0..4 {
+                        tt[k] = _mm256_sub_ps(d[k], d[8 + k]);
+                        tt[4 + k] = _mm256_add_ps(d[4 + k], d[8 + k]);
+                        tt[8 + k] = _mm256_sub_ps(d[8 + k], d[4 + k]);
+                        tt[12 + k] = _mm256_sub_ps(d[4 + k], d[12 + k]);
+                    }
+                    for r in 0..4 {
+                        let row = [tt[4 * r], tt[4 * r + 1], tt[4 * r + 2], tt[4 * r + 3]];
+                        let vals = [
+                            _mm256_sub_ps(row[0], row[2]),
+                            _mm256_add_ps(row[1], row[2]),
+                            _mm256_sub_ps(row[2], row[1]),
+                            _mm256_sub_ps(row[1], row[3]),
+                        ];
+                        for (k, value) in vals.iter().enumerate() {
+                            _mm256_storeu_ps(v.add(((4 * r + k) * T + t) * cin + c), *value);
+                        }
+                    }
+                    c += 8;
+                }
+            }
+            // M = Σ_c U ⊙ V: per position, 4 tiles x 16 output channels.
+            for xi in 0..16 {
+                let vx = v.add(xi * T * cin);
+                let ux = up.add(xi * cin * filters);
+                let mut cb = 0;
+                while cb < filters {
+                    let (mut a0, mut a1, mut a2, mut a3) = (zero, zero, zero, zero);
+                    let (mut b0, mut b1, mut b2, mut b3) = (zero, zero, zero, zero);
+                    for c in 0..cin {
+                        let w0 = _mm256_loadu_ps(ux.add(c * filters + cb));
+                        let w1 = _mm256_loadu_ps(ux.add(c * filters + cb + 8));
+                        let x0 = _mm256_broadcast_ss(&*vx.add(c));
+                        let x1 = _mm256_broadcast_ss(&*vx.add(cin + c));
+                        let x2 = _mm256_broadcast_ss(&*vx.add(2 * cin + c));
+                        let x3 = _mm256_broadcast_ss(&*vx.add(3 * cin + c));
+                        a0 = _mm256_fmadd_ps(x0, w0, a0);
+                        b0 = _mm256_fmadd_ps(x0, w1, b0);
+                        a1 = _mm256_fmadd_ps(x1, w0, a1);
+                        b1 = _mm256_fmadd_ps(x1, w1, b1);
+                        a2 = _mm256_fmadd_ps(x2, w0, a2);
+                        b2 = _mm256_fmadd_ps(x2, w1, b2);
+                        a3 = _mm256_fmadd_ps(x3, w0, a3);
+                        b3 = _mm256_fmadd_ps(x3, w1, b3);
+                    }
+                    let mx = m.add(xi * T * filters + cb);
+                    for (t, (a, b)) in [(a0, b0), (a1, b1), (a2, b2), (a3, b3)].iter().enumerate() {
+                        _mm256_storeu_ps(mx.add(t * filters), *a);
+                        _mm256_storeu_ps(mx.add(t * filters + 8), *b);
+                    }
+                    cb += 16;
+                }
+            }
+            // Y = Aᵀ M A, pooled, biased, rectified; 8 output channels at a time.
+            for t in 0..nt {
+                let mut c = 0;
+                while c < filters {
+                    let at = |xi: usize| _mm256_loadu_ps(m.add((xi * T + t) * filters + c));
+                    let mut s0 = [zero; 4];
+                    let mut s1 = [zero; 4];
+                    for j in 0..4 {
+                        let (r0, r1, r2, r3) = (at(j), at(4 + j), at(8 + j), at(12 + j));
+                        s0[j] = _mm256_add_ps(_mm256_add_ps(r0, r1), r2);
+                        s1[j] = _mm256_sub_ps(_mm256_sub_ps(r1, r2), r3);
+                    }
+                    let y00 = _mm256_add_ps(_mm256_add_ps(s0[0], s0[1]), s0[2]);
+                    let y01 = _mm256_sub_ps(_mm256_sub_ps(s0[1], s0[2]), s0[3]);
+                    let y10 = _mm256_add_ps(_mm256_add_ps(s1[0], s1[1]), s1[2]);
+                    let y11 = _mm256_sub_ps(_mm256_sub_ps(s1[1], s1[2]), s1[3]);
+                    let y = _mm256_max_ps(_mm256_max_ps(y00, y01), _mm256_max_ps(y10, y11));
+                    let y = _mm256_max_ps(_mm256_add_ps(y, _mm256_loadu_ps(bp.add(c))), zero);
+                    _mm256_storeu_ps(op.add((t0 + t) * filters + c), y);
+                    c += 8;
+                }
+            }
+            t0 += T;
+        }
+    }
+
     /// See [`super::dense`]; `x.len() % 16 == 0`. Four rows at a time, two accumulators each.
     #[target_feature(enable = "avx2,fma")]
     pub unsafe fn dense(weight: &[f32], bias: &[f32], x: &[f32], y: &mut [f32], relu: bool) {
@@ -467,6 +735,44 @@ mod tests {
                     if pad == 1 {
                         assert!(out[..ow * f].iter().all(|&v| v == 0.0), "the border stays zero");
                     }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn both_winograd_kernels_match_the_definition() {
+        let mut seed = 11;
+        for (side, cin, f) in [(16, 32, 32), (8, 8, 16), (4, 32, 32), (2, 16, 16), (6, 3, 10)] {
+            let mut padded = std::vec![0f32; (side + 2) * (side + 2) * cin];
+            let mut plain = std::vec![0f32; side * side * cin];
+            for y in 0..side {
+                for x in 0..side {
+                    for c in 0..cin {
+                        let v = lcg(&mut seed);
+                        padded[((y + 1) * (side + 2) + x + 1) * cin + c] = v;
+                        plain[(y * side + x) * cin + c] = v;
+                    }
+                }
+            }
+            let weight: std::vec::Vec<f32> = (0..9 * cin * f).map(|_| lcg(&mut seed)).collect();
+            let bias: std::vec::Vec<f32> = (0..f).map(|_| lcg(&mut seed)).collect();
+            let mut u = std::vec![0f32; 16 * cin * f];
+            for c in 0..cin {
+                for o in 0..f {
+                    let g: [f32; 9] = core::array::from_fn(|k| weight[(k * cin + c) * f + o]);
+                    for (xi, value) in super::super::format::winograd_filter(&g).iter().enumerate() {
+                        u[(xi * cin + c) * f + o] = *value;
+                    }
+                }
+            }
+            let want = reference_conv(&padded, side, cin, &weight, &bias, f);
+            for k in [Kernels::Portable, Kernels::detect()] {
+                let mut out = std::vec![0f32; (side / 2) * (side / 2) * f];
+                let mut scratch = std::vec![0f32; 16 * TILES * (cin + f)];
+                winograd_relu_pool(k, &plain, side, cin, &u, &bias, f, &mut out, &mut scratch);
+                for (i, (g, w)) in out.iter().zip(&want).enumerate() {
+                    assert!((g - w).abs() < 1e-4, "{k:?} side {side} cin {cin} f {f} at {i}: {g} vs {w}");
                 }
             }
         }

@@ -5,10 +5,12 @@
 //!   a `&'static [f32]` in flash or a host `Vec<f32>`.
 //! - [`NativeEngine`] runs one glimpse in an activation arena of
 //!   [`Architecture::arena_len`] values (any `AsMut<[f32]>`: a `static` [`Arena`], a stack array,
-//!   a host `Vec`). The shipped architecture needs [`PAPER_ARENA`] values (53 KiB).
+//!   a host `Vec`). The shipped architecture needs [`PAPER_ARENA`] values (56 KiB).
 //!
 //! The step, exactly as `perception.onnx`: per block, conv3x3 + folded BatchNorm + ReLU +
-//! max-pool 2x2, fused so that the largest activation is a pooled one; the pooled features
+//! max-pool 2x2, fused so that the largest activation is a pooled one (block 0 by direct
+//! convolution, later blocks by Winograd F(2x2, 3x3), whose 2x2 output tiles are the pooling
+//! windows); the pooled features
 //! (channels-last) and the previous move's embedding row; `fusion = relu(W_f [features, move] +
 //! b_f)`; the GRU cell; `logits = W_p h' + b_p`.
 
@@ -141,9 +143,10 @@ impl<W: AsRef<[f32]>, A: AsMut<[f32]>> PerceptionEngine for NativeEngine<W, A> {
         let (s, f, h, e, u) = (arch.image, arch.filters, arch.hidden, arch.move_embedding, arch.fusion);
         check_step_buffers(s * s, h, arch.moves, view, previous, state, logits)?;
         let (model, layout, k) = (&self.model, &self.model.layout, self.kernels);
-        let [len0, _] = arch.buffers();
+        let [len0, len1, _] = arch.buffers();
         let arena = &mut self.arena.as_mut()[..arch.arena_len()];
-        let (first, second) = arena.split_at_mut(len0);
+        let (first, rest) = arena.split_at_mut(len0);
+        let (second, scratch) = rest.split_at_mut(len1);
         let mut buffers = [first, second];
 
         // The view, zero-padded, one channel.
@@ -153,18 +156,18 @@ impl<W: AsRef<[f32]>, A: AsMut<[f32]>> PerceptionEngine for NativeEngine<W, A> {
             input[(y + 1) * (s + 2) + 1..][..s].copy_from_slice(row);
         }
         for i in 0..arch.blocks {
-            let (side, cin, last) = (arch.side(i), arch.channels_in(i), i + 1 == arch.blocks);
-            let weight = model.tensor(layout.conv_weight[i], 9 * cin * f);
+            let (side, cin) = (arch.side(i), arch.channels_in(i));
+            let weight = model.tensor(layout.conv_weight[i], arch.conv_weight_len(i).unwrap_or(0));
             let bias = model.tensor(layout.conv_bias[i], f);
             let [a, b] = &mut buffers;
             let (src, dst) = if i % 2 == 0 { (&**a, &mut **b) } else { (&**b, &mut **a) };
             let out_side = arch.side(i + 1);
-            let pad = usize::from(!last);
-            let dst = &mut dst[..(out_side + 2 * pad) * (out_side + 2 * pad) * f];
-            if pad == 1 {
-                dst.fill(0.0);
+            let dst = &mut dst[..out_side * out_side * f];
+            if i == 0 {
+                kernels::conv_relu_pool(k, src, side, cin, weight, bias, f, dst, 0);
+            } else {
+                kernels::winograd_relu_pool(k, src, side, cin, weight, bias, f, dst, scratch);
             }
-            kernels::conv_relu_pool(k, src, side, cin, weight, bias, f, dst, pad);
         }
 
         // Features (channels-last), then the previous move's embedding row.
