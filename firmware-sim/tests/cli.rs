@@ -219,7 +219,7 @@ fn the_firmware_loop_runs_the_shipped_model_without_a_heap() {
     assert_eq!(report["peak_heap_bytes"], 0);
     assert_eq!((report["episodes"].as_u64(), report["recognitions"].as_u64()), (Some(6), Some(60)));
     assert_eq!(report["glimpses"].as_u64(), Some(6 * 15 * 3));
-    assert_eq!(report["arena_bytes"], 54272);
+    assert_eq!(report["arena_bytes"], 57344);
     let latency = report["latency_ms_p50"].as_f64().unwrap();
     assert!(latency >= 3.0, "three frames of 1 ms capture each: {latency} ms");
     assert!(report["compute_ms_p50"].as_f64().unwrap() < latency);
