@@ -18,19 +18,31 @@ int main(void) {
     const long iterations = 20000000L;
     double best = 0.0;
     for (int run = 0; run < 7; run++) {
-        __m256 a[12];
-        for (int i = 0; i < 12; i++) a[i] = _mm256_set1_ps(1.0f + i * 1e-3f);
+        __m256 a0 = _mm256_set1_ps(1.00f), a1 = _mm256_set1_ps(1.01f), a2 = _mm256_set1_ps(1.02f);
+        __m256 a3 = _mm256_set1_ps(1.03f), a4 = _mm256_set1_ps(1.04f), a5 = _mm256_set1_ps(1.05f);
+        __m256 a6 = _mm256_set1_ps(1.06f), a7 = _mm256_set1_ps(1.07f), a8 = _mm256_set1_ps(1.08f);
+        __m256 a9 = _mm256_set1_ps(1.09f), a10 = _mm256_set1_ps(1.10f), a11 = _mm256_set1_ps(1.11f);
         const __m256 m = _mm256_set1_ps(0.999999f), c = _mm256_set1_ps(1e-7f);
         double start = now();
         for (long k = 0; k < iterations; k++) {
-            for (int i = 0; i < 12; i++) a[i] = _mm256_fmadd_ps(a[i], m, c);
-            __asm__ volatile("" : "+x"(a[0]), "+x"(a[1]), "+x"(a[2]), "+x"(a[3]), "+x"(a[4]), "+x"(a[5]),
-                             "+x"(a[6]), "+x"(a[7]), "+x"(a[8]), "+x"(a[9]), "+x"(a[10]), "+x"(a[11]));
+            a0 = _mm256_fmadd_ps(a0, m, c);
+            a1 = _mm256_fmadd_ps(a1, m, c);
+            a2 = _mm256_fmadd_ps(a2, m, c);
+            a3 = _mm256_fmadd_ps(a3, m, c);
+            a4 = _mm256_fmadd_ps(a4, m, c);
+            a5 = _mm256_fmadd_ps(a5, m, c);
+            a6 = _mm256_fmadd_ps(a6, m, c);
+            a7 = _mm256_fmadd_ps(a7, m, c);
+            a8 = _mm256_fmadd_ps(a8, m, c);
+            a9 = _mm256_fmadd_ps(a9, m, c);
+            a10 = _mm256_fmadd_ps(a10, m, c);
+            a11 = _mm256_fmadd_ps(a11, m, c);
         }
         double seconds = now() - start;
+        __m256 s = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(a0, a1), _mm256_add_ps(a2, a3)),
+                                 _mm256_add_ps(_mm256_add_ps(a4, a5), _mm256_add_ps(a6, a7)));
+        s = _mm256_add_ps(s, _mm256_add_ps(_mm256_add_ps(a8, a9), _mm256_add_ps(a10, a11)));
         float sink[8];
-        __m256 s = a[0];
-        for (int i = 1; i < 12; i++) s = _mm256_add_ps(s, a[i]);
         _mm256_storeu_ps(sink, s);
         double gflops = iterations * 12.0 * 8 * 2 / seconds / 1e9;
         if (gflops > best) best = gflops;

@@ -131,6 +131,10 @@ enum Command {
         /// One JSON object on stdout instead of a table.
         #[arg(long)]
         json: bool,
+        /// Only run this many glimpses of --engine and exit (for instruction counts under
+        /// `valgrind --tool=callgrind`, see bench/device.sh).
+        #[arg(long, hide = true, value_name = "N")]
+        glimpses_only: Option<u32>,
     },
     /// Enroll procedural objects through the simulated rig (`metaview-sim rig`) and recognize
     /// new objects of their classes, printing what happens.
@@ -493,6 +497,24 @@ fn demo(model: PathBuf, sim: Option<PathBuf>, queries: u32, seed: u64) -> Result
     Ok(())
 }
 
+fn bench_glimpses(model: PathBuf, engine: EngineArg, n: u32) -> Result<()> {
+    let mut rt = Runtime::load(&model, engine)?;
+    let (h, m, s) = (rt.bundle.manifest.hidden, rt.bundle.moves.len(), rt.bundle.manifest.image.size);
+    let view: Vec<f32> = (0..s * s).map(|i| (i % 13) as f32 / 13.0).collect();
+    let (mut state, mut logits) = (vec![0.1f32; h], vec![0f32; m]);
+    let clock = Instant::now();
+    for i in 0..n as usize {
+        rt.engine.step(&view, i % m, &mut state, &mut logits)?;
+    }
+    println!(
+        "{} glimpses ({:?} engine): {:.1} us each",
+        n,
+        rt.kind,
+        clock.elapsed().as_secs_f64() * 1e6 / n.max(1) as f64
+    );
+    Ok(())
+}
+
 fn bench(model: PathBuf, repeat: usize, engine: EngineArg, as_json: bool) -> Result<()> {
     let bundle = ModelBundle::load(&model)?;
     engine.note_fallback(&bundle);
@@ -524,7 +546,10 @@ fn main() -> ExitCode {
         Command::Gallery { action } => gallery_action(action),
         Command::Eval(args) => eval(args),
         Command::Demo { model, sim, queries, seed } => demo(model, sim, queries, seed),
-        Command::Bench { model, repeat, engine, json } => bench(model, repeat as usize, engine, json),
+        Command::Bench { model, repeat, engine, json, glimpses_only } => match glimpses_only {
+            Some(n) => bench_glimpses(model, engine, n),
+            None => bench(model, repeat as usize, engine, json),
+        },
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
