@@ -65,7 +65,7 @@ pub fn open_source(
             .and_then(|(w, h)| Some((w.parse::<u32>().ok()?, h.parse::<u32>().ok()?)))
             .ok_or_else(|| bad("expected raw:WxH, e.g. raw:640x480".into()))?;
         check_dimensions(w, h).map_err(|e| bad(e.to_string()))?;
-        return Ok(Box::new(RawStreamSource::new("stdin", Box::new(std::io::stdin().lock()), grid, start, w, h)));
+        return Ok(Box::new(FrameStreamSource::raw("stdin", Box::new(std::io::stdin().lock()), grid, start, w, h)));
     }
     if let Some(dir) = spec.strip_prefix("grid:") {
         let dir = PathBuf::from(dir);
@@ -347,34 +347,66 @@ fn next_marker(reader: &mut dyn BufRead, frame: &mut Vec<u8>) -> std::io::Result
     }
 }
 
-/// A stream of encoded frames (stdin); poses are tracked from the start pose.
+/// A stream of frames (stdin), encoded (`-`) or raw gray of a fixed size (`raw:WxH`); poses are
+/// tracked from the start pose.
 pub struct FrameStreamSource {
     name: String,
     reader: Box<dyn BufRead>,
     grid: GridSpec,
     pose: Pose,
     frames: usize,
+    /// `Some((width, height))` for raw gray frames.
+    raw: Option<(u32, u32)>,
 }
 
 impl FrameStreamSource {
+    /// Encoded frames (PNG, JPEG, PNM) back to back.
     pub fn new(name: &str, reader: Box<dyn BufRead>, grid: GridSpec, start: Pose) -> FrameStreamSource {
-        FrameStreamSource { name: name.to_string(), reader, grid, pose: start, frames: 0 }
+        FrameStreamSource { name: name.to_string(), reader, grid, pose: start, frames: 0, raw: None }
+    }
+
+    /// Raw 8-bit gray frames of `width x height` (which must have passed [`check_dimensions`]).
+    pub fn raw(name: &str, reader: Box<dyn BufRead>, grid: GridSpec, start: Pose, width: u32, height: u32) -> Self {
+        FrameStreamSource { raw: Some((width, height)), ..FrameStreamSource::new(name, reader, grid, start) }
     }
 
     fn next_frame(&mut self) -> Result<(Pose, Frame), SourceError> {
         let number = self.frames;
         let fail = |message: String| SourceError { source_name: format!("{} frame {number}", self.name), message };
-        let bytes = read_encoded_frame(&mut self.reader)
-            .map_err(|e| fail(e.to_string()))?
-            .ok_or_else(|| fail("the stream ended before this frame".into()))?;
+        let frame = match self.raw {
+            None => Frame::Encoded(
+                read_encoded_frame(&mut self.reader)
+                    .map_err(|e| fail(e.to_string()))?
+                    .ok_or_else(|| fail("the stream ended before this frame".into()))?,
+            ),
+            Some((width, height)) => {
+                let mut pixels = vec![0u8; width as usize * height as usize];
+                let mut filled = 0;
+                while filled < pixels.len() {
+                    match self.reader.read(&mut pixels[filled..]) {
+                        Ok(0) if filled == 0 => return Err(fail("the stream ended before this frame".into())),
+                        Ok(0) => {
+                            return Err(fail(format!("the stream ended after {filled} of {} bytes", pixels.len())))
+                        }
+                        Ok(n) => filled += n,
+                        Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                        Err(e) => return Err(fail(format!("cannot read: {e}"))),
+                    }
+                }
+                Frame::Gray { width, height, pixels }
+            }
+        };
         self.frames += 1;
-        Ok((self.pose, Frame::Encoded(bytes)))
+        Ok((self.pose, frame))
     }
 }
 
 impl ViewSource for FrameStreamSource {
     fn name(&self) -> String {
-        self.name.clone()
+        match self.raw {
+            None => self.name.clone(),
+            Some((w, h)) => format!("{} (raw {w}x{h})", self.name),
+        }
     }
 
     fn frame_name(&self) -> String {
@@ -406,63 +438,6 @@ fn read_limited(path: &Path, limit: u64) -> Result<Vec<u8>, String> {
         return Err(format!("{} bytes is above the limit of {limit}", meta.len()));
     }
     std::fs::read(path).map_err(|e| format!("cannot read: {e}"))
-}
-
-/// A stream of raw 8-bit gray frames of a fixed size (`raw:WxH`), back to back.
-pub struct RawStreamSource {
-    name: String,
-    reader: Box<dyn BufRead>,
-    grid: GridSpec,
-    pose: Pose,
-    width: u32,
-    height: u32,
-    frames: usize,
-}
-
-impl RawStreamSource {
-    /// `width x height` must have passed [`check_dimensions`].
-    pub fn new(name: &str, reader: Box<dyn BufRead>, grid: GridSpec, start: Pose, width: u32, height: u32) -> Self {
-        RawStreamSource { name: name.to_string(), reader, grid, pose: start, width, height, frames: 0 }
-    }
-
-    fn next_frame(&mut self) -> Result<(Pose, Frame), SourceError> {
-        let number = self.frames;
-        let (w, h) = (self.width, self.height);
-        let fail = |message: String| SourceError { source_name: format!("{} frame {number}", self.name), message };
-        let mut pixels = vec![0u8; w as usize * h as usize];
-        let mut filled = 0;
-        while filled < pixels.len() {
-            match self.reader.read(&mut pixels[filled..]) {
-                Ok(0) if filled == 0 => return Err(fail("the stream ended before this frame".into())),
-                Ok(0) => return Err(fail(format!("the stream ended after {filled} of {} bytes", pixels.len()))),
-                Ok(n) => filled += n,
-                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
-                Err(e) => return Err(fail(format!("cannot read: {e}"))),
-            }
-        }
-        self.frames += 1;
-        Ok((self.pose, Frame::Gray { width: w, height: h, pixels }))
-    }
-}
-
-impl ViewSource for RawStreamSource {
-    fn name(&self) -> String {
-        format!("{} (raw {}x{})", self.name, self.width, self.height)
-    }
-
-    fn frame_name(&self) -> String {
-        format!("{} frame {}", self.name, self.frames.saturating_sub(1))
-    }
-
-    fn start(&mut self) -> Result<(Pose, Frame), SourceError> {
-        self.next_frame()
-    }
-
-    fn step(&mut self, mv: Move) -> Result<(Pose, Frame), SourceError> {
-        self.pose = self.grid.apply(self.pose, mv);
-        announce_move(&self.grid, self.pose, mv, self.frames);
-        self.next_frame()
-    }
 }
 
 /// Tells the operator (stderr) where to move the camera before frame `next`.
@@ -635,8 +610,14 @@ mod tests {
     fn a_raw_stream_splits_fixed_size_frames_and_names_a_short_one() {
         let grid = GridSpec::PAPER;
         let stream: Vec<u8> = (0..(6 * 4 * 2 + 5)).map(|i| i as u8).collect();
-        let mut source =
-            RawStreamSource::new("test", Box::new(std::io::Cursor::new(stream)), grid, grid.pose(2, 0).unwrap(), 6, 4);
+        let mut source = FrameStreamSource::raw(
+            "test",
+            Box::new(std::io::Cursor::new(stream)),
+            grid,
+            grid.pose(2, 0).unwrap(),
+            6,
+            4,
+        );
         let (_, first) = source.start().unwrap();
         assert!(matches!(&first, Frame::Gray { width: 6, height: 4, pixels } if pixels[..3] == [0, 1, 2]));
         let (pose, second) = source.step(Move::new(0, 1)).unwrap();
