@@ -256,36 +256,48 @@ pub fn run(bundle: &ModelBundle, repeat: usize, kind: Option<EngineKind>, heap: 
     }
 
     // Recognitions per second on one and on two threads, each with its own engine.
-    let recognitions = (repeat * 2).max(400);
+    let recognitions = (repeat * 2 / 3).max(200);
     let gallery = &*gallery;
     let make = &make;
     let throughput = |threads: usize| -> Result<f64> {
-        let clock = Instant::now();
-        std::thread::scope(|scope| -> Result<()> {
+        // Each thread builds its engine first; the clock runs from a common start to the last
+        // thread's end.
+        let barrier = std::sync::Barrier::new(threads);
+        let elapsed = std::thread::scope(|scope| -> Result<f64> {
             let workers: Vec<_> = (0..threads)
                 .map(|w| {
-                    let objects = &objects;
-                    scope.spawn(move || -> Result<()> {
+                    let (objects, barrier) = (&objects, &barrier);
+                    scope.spawn(move || -> Result<f64> {
                         let mut engine = make(kind)?;
                         let mut scratch = Scratch::new(bundle);
                         let mut scores = vec![0f32; 5];
+                        barrier.wait();
+                        let clock = Instant::now();
                         for i in 0..recognitions {
                             look(bundle, engine.as_mut(), &objects[(i + w) % 64], start, &mut scratch)?;
                             gallery.classify(&scratch.state, 0.0, &mut scores)?;
                         }
-                        Ok(())
+                        Ok(clock.elapsed().as_secs_f64())
                     })
                 })
                 .collect();
+            let mut longest = 0f64;
             for w in workers {
-                w.join().map_err(|_| anyhow::anyhow!("a benchmark thread panicked"))??;
+                longest = longest.max(w.join().map_err(|_| anyhow::anyhow!("a benchmark thread panicked"))??);
             }
-            Ok(())
+            Ok(longest)
         })?;
-        Ok((threads * recognitions) as f64 / clock.elapsed().as_secs_f64())
+        Ok((threads * recognitions) as f64 / elapsed)
     };
-    let one = throughput(1)?;
-    let two = throughput(2)?;
+    // Alternated three times (the machine drifts); the medians.
+    let (mut ones, mut twos) = (Vec::new(), Vec::new());
+    for _ in 0..3 {
+        ones.push(throughput(1)?);
+        twos.push(throughput(2)?);
+    }
+    ones.sort_by(f64::total_cmp);
+    twos.sort_by(f64::total_cmp);
+    let (one, two) = (ones[1], twos[1]);
     put("one_core_recognitions_per_s", json!(round(one)));
     put("two_core_recognitions_per_s", json!(round(two)));
     put("two_over_one_core", json!(round(two / one)));
