@@ -24,8 +24,9 @@ pub const MAX_FRAME_SIDE: u32 = 16_384;
 /// Largest frame accepted, in pixels (a 64-megapixel sensor).
 pub const MAX_FRAME_PIXELS: u64 = 64 << 20;
 /// Largest difference, in grey levels, of a DCT-scaled JPEG's view from its full-resolution
-/// conversion on the real photographs of the tests.
-pub const JPEG_SCALED_TOLERANCE: u8 = 12;
+/// conversion on the real photographs of the tests (COIL-20 photographs as 640 x 480 JPEG
+/// frames: 9 at most, 0.8 on average).
+pub const JPEG_SCALED_TOLERANCE: u8 = 10;
 
 /// A frame as a camera or rig delivers it.
 #[derive(Clone, Debug)]

@@ -121,3 +121,52 @@ fn infomr_slice_renders_and_fits_the_canonical_split() {
         );
     }
 }
+
+/// The conversion as it was before frames were cropped first and JPEG was DCT-scaled: the image
+/// crate's full decode, whole-frame gray, crop, triangle resize.
+fn old_conversion(bytes: &[u8], size: u32) -> Vec<u8> {
+    let gray = image::load_from_memory(bytes).unwrap().to_luma8();
+    let (w, h) = gray.dimensions();
+    let side = w.min(h);
+    let square = image::imageops::crop_imm(&gray, (w - side) / 2, (h - side) / 2, side, side).to_image();
+    image::imageops::resize(&square, size, size, image::imageops::FilterType::Triangle).into_raw()
+}
+
+#[test]
+fn coil_photographs_as_camera_frames_convert_as_before_within_the_stated_tolerance() {
+    use metaview_runtime::view::{decode_to_view, JPEG_SCALED_TOLERANCE};
+    let Some(data) = shared_data() else { return };
+    let mut worst = 0u8;
+    let mut total = 0f64;
+    let mut count = 0usize;
+    for object in [1, 4, 5, 9, 13, 17, 20] {
+        for pose in [0, 18, 40] {
+            let path = data.join(format!("coil-20/obj{object}__{pose}.png"));
+            let photo = image::open(&path).unwrap().to_rgb8();
+            // The photograph filling the middle of a 640 x 480 camera frame, as JPEG and PNG.
+            let big = image::imageops::resize(&photo, 480, 480, image::imageops::FilterType::Triangle);
+            let mut frame = image::RgbImage::from_pixel(640, 480, image::Rgb([40, 40, 40]));
+            image::imageops::overlay(&mut frame, &big, 80, 0);
+            for format in [image::ImageFormat::Jpeg, image::ImageFormat::Png] {
+                let mut bytes = std::io::Cursor::new(Vec::new());
+                image::DynamicImage::ImageRgb8(frame.clone()).write_to(&mut bytes, format).unwrap();
+                let bytes = bytes.into_inner();
+                let new = decode_to_view(&bytes, 32).unwrap();
+                let old = old_conversion(&bytes, 32);
+                let diffs: Vec<u8> = new.iter().zip(&old).map(|(a, b)| a.abs_diff(*b)).collect();
+                let max = *diffs.iter().max().unwrap();
+                if format == image::ImageFormat::Png {
+                    assert!(max <= 1, "{}: PNG frames convert as before to one level, got {max}", path.display());
+                } else {
+                    worst = worst.max(max);
+                    total += diffs.iter().map(|&d| d as f64).sum::<f64>();
+                    count += diffs.len();
+                }
+            }
+        }
+    }
+    let mean = total / count as f64;
+    eprintln!("DCT-scaled JPEG against the full decode: max {worst} levels, mean {mean:.2}");
+    assert!(worst <= JPEG_SCALED_TOLERANCE, "max {worst} levels above the stated {JPEG_SCALED_TOLERANCE}");
+    assert!(mean <= 1.5, "mean {mean:.2} levels");
+}
