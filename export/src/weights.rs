@@ -9,8 +9,11 @@ use anyhow::{bail, Context, Result};
 use metaview_runtime::device::native::format::{crc32_words, header_words, winograd_filter, Architecture};
 use tract_onnx::pb::{tensor_proto::DataType, ModelProto, TensorProto};
 
-/// The graph's float initializers by name: `(dims, values)`.
-fn initializers(graph: &ModelProto) -> Result<HashMap<&str, (Vec<usize>, Vec<f32>)>> {
+/// A float initializer: its dims and values.
+type Initializer = (Vec<usize>, Vec<f32>);
+
+/// The graph's float initializers by name.
+fn initializers(graph: &ModelProto) -> Result<HashMap<&str, Initializer>> {
     let g = graph.graph.as_ref().context("the ONNX model has no graph")?;
     let mut out = HashMap::new();
     for t in &g.initializer {

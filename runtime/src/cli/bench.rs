@@ -153,16 +153,26 @@ pub fn run(bundle: &ModelBundle, repeat: usize, kind: Option<EngineKind>, heap: 
         Frame::Gray { width: 640, height: 480, pixels: image::DynamicImage::ImageRgb8(frame).to_luma8().into_raw() };
     let size = s as u32;
     let (png, jpeg) = (png.into_inner(), jpeg.into_inner());
-    let t = time_us(repeat, || Ok(drop(std::hint::black_box(decode_to_view(&jpeg, size)?))))?;
+    let t = time_us(repeat, || {
+        std::hint::black_box(decode_to_view(&jpeg, size)?);
+        Ok(())
+    })?;
     timed("jpeg_640x480_to_view_us", t, &mut put);
     let t = time_us(repeat, || {
         let image = image::load_from_memory(&jpeg)?;
-        Ok(drop(std::hint::black_box(metaview_runtime::view::to_view(&image, size))))
+        std::hint::black_box(metaview_runtime::view::to_view(&image, size));
+        Ok(())
     })?;
     timed("jpeg_640x480_full_decode_to_view_us", t, &mut put);
-    let t = time_us(repeat, || Ok(drop(std::hint::black_box(decode_to_view(&png, size)?))))?;
+    let t = time_us(repeat, || {
+        std::hint::black_box(decode_to_view(&png, size)?);
+        Ok(())
+    })?;
     timed("png_640x480_to_view_us", t, &mut put);
-    let t = time_us(repeat, || Ok(drop(std::hint::black_box(frame_to_view(&raw, size)?))))?;
+    let t = time_us(repeat, || {
+        std::hint::black_box(frame_to_view(&raw, size)?);
+        Ok(())
+    })?;
     timed("raw_640x480_to_view_us", t, &mut put);
 
     // One glimpse, every engine, the same inputs.
@@ -234,8 +244,8 @@ pub fn run(bundle: &ModelBundle, repeat: usize, kind: Option<EngineKind>, heap: 
         timed(key, t, &mut put);
     }
     *gallery = HostGallery::new(h);
-    for i in 0..5 {
-        look(bundle, engine.as_mut(), &objects[i], start, &mut scratch)?;
+    for (i, object) in objects.iter().take(5).enumerate() {
+        look(bundle, engine.as_mut(), object, start, &mut scratch)?;
         gallery.enroll(&format!("class {i}"), &scratch.state)?;
     }
     gallery.adapt(&bundle.step_sizes)?;

@@ -302,6 +302,8 @@ pub fn dense(kernels: Kernels, weight: &[f32], bias: &[f32], x: &[f32], y: &mut 
 /// `e^x` to about 2 ulp over the f32 range (Cephes' polynomial), branch-free so that it
 /// vectorizes; inputs are clamped to `[-87.3, 88.3]`.
 #[inline(always)]
+// Cephes' coefficients, as published.
+#[allow(clippy::excessive_precision)]
 pub fn exp(x: f32) -> f32 {
     const LOG2E: f32 = core::f32::consts::LOG2_E;
     const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: adding and subtracting it rounds to an integer.
