@@ -46,8 +46,8 @@ struct Common {
     /// pose (grid:, dataset:, -).
     #[arg(long, default_value = "2,0", value_parser = parse_pose_indices)]
     start: (usize, usize),
-    /// Seconds to wait for a rig driver's answer.
-    #[arg(long, default_value_t = 10.0)]
+    /// Seconds to wait for a rig driver's answer (finite, above 0, at most a day).
+    #[arg(long, default_value_t = 10.0, value_parser = parse_timeout)]
     rig_timeout: f64,
     #[command(flatten)]
     engine: EngineArg,
@@ -186,14 +186,17 @@ struct EvalArgs {
     part: SplitPart,
     #[arg(long, value_enum, default_value = "category")]
     mode: TaskMode,
-    #[arg(long, default_value_t = 5)]
-    way: usize,
-    #[arg(long, default_value_t = 1)]
-    shot: usize,
-    /// Queries per label.
-    #[arg(long, default_value_t = 5)]
-    query: usize,
-    #[arg(long, default_value_t = 1000)]
+    /// Labels per task (2 to 64).
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(2..=64))]
+    way: u32,
+    /// Support objects per label (1 to 256).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=256))]
+    shot: u32,
+    /// Queries per label (1 to 256).
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..=256))]
+    query: u32,
+    /// Tasks (1 to 1,000,000).
+    #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
     tasks: u64,
     #[arg(long, value_enum, default_value = "metaview")]
     policy: RuntimePolicy,
@@ -211,6 +214,14 @@ fn parse_part(text: &str) -> Result<SplitPart, String> {
         .into_iter()
         .find(|p| p.key().replace('_', "-") == text)
         .ok_or_else(|| "expected meta-train, meta-val or meta-test".into())
+}
+
+fn parse_timeout(text: &str) -> Result<f64, String> {
+    let v: f64 = text.parse().map_err(|_| format!("`{text}` is not a number of seconds"))?;
+    if !(v.is_finite() && v > 0.0 && v <= 86_400.0) {
+        return Err(format!("{v} seconds: a rig timeout must be finite, above 0 and at most 86400"));
+    }
+    Ok(v)
 }
 
 fn parse_pose_indices(text: &str) -> Result<(usize, usize), String> {
@@ -389,7 +400,8 @@ fn eval(args: EvalArgs) -> Result<()> {
         Some(path) => ClassSplit::load(path)?.class_indices(&dataset, args.part)?,
         None => (0..dataset.classes().len()).collect(),
     };
-    let shape = TaskShape { mode: args.mode, way: args.way, shot: args.shot, query: args.query };
+    let shape =
+        TaskShape { mode: args.mode, way: args.way as usize, shot: args.shot as usize, query: args.query as usize };
     let pool = TaskPool::new(&dataset, &classes, shape).with_context(|| args.dataset.display().to_string())?;
     let clock = Instant::now();
     let result = evaluate(&rt.bundle, rt.engine.as_mut(), dataset, &pool, args.tasks, args.seed, args.policy)?;

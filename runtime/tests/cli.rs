@@ -299,3 +299,28 @@ fn enrolls_from_a_grid_folder_and_a_frame_stream() {
         runtime().args(["gallery", "list", "--model"]).arg(&model).arg("--gallery").arg(&gallery).output().unwrap();
     assert_eq!(String::from_utf8_lossy(&out.stdout), "disc\t1\n");
 }
+
+#[test]
+fn numbers_out_of_range_are_refused_by_name_not_panics() {
+    let model = shipped_model();
+    let dir = tempfile::tempdir().unwrap();
+    let gallery = dir.path().join("g.safetensors");
+    for timeout in ["NaN", "inf", "-1", "0", "1e9"] {
+        let mut c = runtime();
+        c.args(["enroll", "--object", "mug=rig:true", "--model"]).arg(&model).arg("--gallery").arg(&gallery);
+        c.arg(format!("--rig-timeout={timeout}"));
+        fails_with(&mut c, "--rig-timeout");
+    }
+    for (flag, value) in [
+        ("--tasks", "0"),
+        ("--tasks", "18446744073709551615"),
+        ("--shot", "18446744073709551615"),
+        ("--query", "0"),
+        ("--way", "1"),
+    ] {
+        let mut c = runtime();
+        c.args(["eval", "--dataset", "/nonexistent", "--model"]).arg(&model).arg(format!("{flag}={value}"));
+        fails_with(&mut c, flag);
+    }
+    assert!(!gallery.exists());
+}
