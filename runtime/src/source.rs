@@ -475,14 +475,12 @@ impl RigSource {
     /// Starts `command` with `sh -c` and checks its greeting.
     pub fn spawn(command: &str, grid: GridSpec, timeout: Duration) -> Result<RigSource, SourceError> {
         let fail = |message: String| SourceError { source_name: format!("rig `{command}`"), message };
-        let mut child = Command::new("sh")
-            .arg("-c")
-            .arg(command)
-            .stdin(Stdio::piped())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .map_err(|e| fail(format!("cannot start: {e}")))?;
+        let mut driver = Command::new("sh");
+        driver.arg("-c").arg(command).stdin(Stdio::piped()).stdout(Stdio::piped()).stderr(Stdio::inherit());
+        // The driver and everything it starts get a process group of their own, ended as one.
+        #[cfg(unix)]
+        std::os::unix::process::CommandExt::process_group(&mut driver, 0);
+        let mut child = driver.spawn().map_err(|e| fail(format!("cannot start: {e}")))?;
         let stdout = child.stdout.take().expect("piped");
         let stdin = child.stdin.take();
         let (greeting_tx, greeting_rx) = std::sync::mpsc::channel();
@@ -502,7 +500,7 @@ impl RigSource {
                 }
             }
         });
-        let mut rig = RigSource { command: command.to_string(), child, stdin, answers, grid, timeout, frames: 0 };
+        let rig = RigSource { command: command.to_string(), child, stdin, answers, grid, timeout, frames: 0 };
         let greeting = match greeting_rx.recv_timeout(timeout) {
             Ok(line) if line.is_empty() => return Err(fail("exited before its greeting".into())),
             Ok(line) => line,
@@ -511,7 +509,6 @@ impl RigSource {
         };
         let expected = format!("METAVIEW-RIG 1 {}x{}", grid.elevation_count(), grid.azimuth_count());
         if greeting.trim_end() != expected {
-            let _ = rig.child.kill();
             return Err(fail(format!("greeted `{}`, expected `{expected}`", greeting.trim_end())));
         }
         Ok(rig)
@@ -585,16 +582,23 @@ impl ViewSource for RigSource {
 }
 
 impl Drop for RigSource {
+    /// Asks the driver to quit, gives it 200 ms, then ends its whole process group (the `sh -c`
+    /// wrapper and whatever it started), on every exit path.
     fn drop(&mut self) {
         if let Some(mut stdin) = self.stdin.take() {
             let _ = stdin.write_all(b"QUIT\n");
         }
-        // A driver that does not leave promptly is stopped.
         for _ in 0..20 {
             if matches!(self.child.try_wait(), Ok(Some(_))) {
-                return;
+                break;
             }
             std::thread::sleep(Duration::from_millis(10));
+        }
+        #[cfg(unix)]
+        if let Ok(pgid) = i32::try_from(self.child.id()) {
+            // SAFETY: kill(2) with a negative pid signals the process group the driver leads
+            // (made for it at spawn); it touches no memory.
+            unsafe { libc::kill(-pgid, libc::SIGKILL) };
         }
         let _ = self.child.kill();
         let _ = self.child.wait();
@@ -669,6 +673,29 @@ mod tests {
         assert_eq!(source.start().unwrap().0, grid.pose(2, 0).unwrap());
         let e = source.step(Move::new(1, -1)).unwrap_err();
         assert!(e.to_string().contains("frame 1"), "{e}");
+    }
+
+    /// Whether a process whose command line contains `marker` is alive.
+    fn alive(marker: &str) -> bool {
+        std::process::Command::new("pgrep").args(["-f", marker]).output().is_ok_and(|o| o.status.success())
+    }
+
+    #[test]
+    fn a_rig_driver_and_its_children_end_with_the_source() {
+        let grid = GridSpec::PAPER;
+        let t = Duration::from_millis(500);
+        // A driver that greets wrongly and leaves a child behind.
+        let e = RigSource::spawn("sleep 301.25 & echo nonsense; wait", grid, t).err().unwrap();
+        assert!(e.to_string().contains("greeted `nonsense`"), "{e}");
+        std::thread::sleep(Duration::from_millis(100));
+        assert!(!alive("sleep 301.25"), "the driver's child outlived the failed source");
+        // A driver that greets, then hangs in a child on the first request.
+        let mut rig = RigSource::spawn("echo 'METAVIEW-RIG 1 5x6'; read line; sleep 302.5", grid, t).unwrap();
+        assert!(rig.start().unwrap_err().to_string().contains("no answer"));
+        assert!(alive("sleep 302.5"));
+        drop(rig);
+        std::thread::sleep(Duration::from_millis(100));
+        assert!(!alive("sleep 302.5"), "a hung driver outlived the source");
     }
 
     #[test]
