@@ -106,7 +106,10 @@ pub fn load_gallery(
         return Err(fail(format!("checksum mismatch: metadata says {expected}, contents hash to {actual} (corrupt?)")));
     }
     let n = classes.shape().first().copied().unwrap_or(0);
-    if embeddings.dtype() != Dtype::F32 || embeddings.shape() != [n, dim] || classes.dtype() != Dtype::U32 {
+    if classes.dtype() != Dtype::U32 || classes.shape() != [n] {
+        return Err(fail(format!("`classes` should be U32 [n], found {:?} {:?}", classes.dtype(), classes.shape())));
+    }
+    if embeddings.dtype() != Dtype::F32 || embeddings.shape() != [n, dim] {
         return Err(fail(format!(
             "`embeddings` should be F32 [{n}, {dim}], found {:?} {:?}",
             embeddings.dtype(),
@@ -131,4 +134,46 @@ pub fn load_gallery(
         gallery.adapt(step_sizes).map_err(|e: GalleryError| fail(e.to_string()))?;
     }
     Ok(gallery)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A gallery file with the given tensors and a valid checksum.
+    fn crafted(path: &Path, embeddings: &[f32], dims: Vec<usize>, classes: &[u32], class_dims: Vec<usize>) {
+        let e: Vec<u8> = embeddings.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let c: Vec<u8> = classes.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let metadata = HashMap::from([
+            ("format".to_string(), GALLERY_FORMAT.to_string()),
+            ("format_version".to_string(), GALLERY_FORMAT_VERSION.to_string()),
+            ("model".to_string(), "m".to_string()),
+            ("labels".to_string(), "[\"a\",\"b\"]".to_string()),
+            ("sha256".to_string(), checksum(&e, &c)),
+        ]);
+        let views = [
+            ("classes", TensorView::new(Dtype::U32, class_dims, &c).unwrap()),
+            ("embeddings", TensorView::new(Dtype::F32, dims, &e).unwrap()),
+        ];
+        std::fs::write(path, safetensors::serialize(views, Some(metadata)).unwrap()).unwrap();
+    }
+
+    #[test]
+    fn checksummed_but_malformed_galleries_are_errors_not_panics() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("g.gallery");
+        crafted(&path, &[0.5, 0.25, 1.0, 0.0], vec![2, 2], &[0, 1], vec![2]);
+        assert_eq!(load_gallery(&path, "m", 2, &[0.1]).unwrap().len(), 2);
+        // `classes` not 1-D: [1, 2] holds two classes for one embedding row, and used to index
+        // past the embeddings.
+        crafted(&path, &[0.5, 0.25], vec![1, 2], &[0, 1], vec![1, 2]);
+        let e = load_gallery(&path, "m", 2, &[0.1]).unwrap_err().to_string();
+        assert!(e.contains("`classes` should be U32 [n]"), "{e}");
+        // NaN or infinite embeddings, checksummed.
+        for bad in [f32::NAN, f32::INFINITY] {
+            crafted(&path, &[0.5, bad, 1.0, 0.0], vec![2, 2], &[0, 1], vec![2]);
+            let e = load_gallery(&path, "m", 2, &[0.1]).unwrap_err().to_string();
+            assert!(e.contains("NaN or infinite"), "{e}");
+        }
+    }
 }

@@ -33,6 +33,10 @@ pub enum GalleryError {
     NameTooLong(usize),
     #[error("an empty label")]
     EmptyName,
+    #[error("labels must be printable: no control characters (such as a newline)")]
+    UnprintableName,
+    #[error("the embedding has a NaN or infinite value")]
+    NotFinite,
     #[error("no object is enrolled")]
     Empty,
     #[error("the gallery changed since the last adaptation")]
@@ -134,6 +138,12 @@ impl<const OBJECTS: usize, const DIM: usize, const CLASSES: usize> Gallery<OBJEC
         }
         if label.is_empty() {
             return Err(GalleryError::EmptyName);
+        }
+        if label.chars().any(char::is_control) {
+            return Err(GalleryError::UnprintableName);
+        }
+        if !embedding.iter().all(|v| v.is_finite()) {
+            return Err(GalleryError::NotFinite);
         }
         if self.objects.is_full() {
             return Err(GalleryError::ObjectsFull(OBJECTS));
@@ -338,6 +348,11 @@ mod tests {
         let mut empty: Gallery<2, 3, 2> = Gallery::new(3);
         assert_eq!(empty.adapt(&[0.1]), Err(GalleryError::Empty));
         assert_eq!(empty.enroll(&"x".repeat(49), &[0.0; 3]), Err(GalleryError::NameTooLong(49)));
+        assert_eq!(empty.enroll("mug\nchair\t1", &[0.0; 3]), Err(GalleryError::UnprintableName));
+        assert_eq!(empty.enroll("mug", &[0.0, f32::NAN, 0.0]), Err(GalleryError::NotFinite));
+        assert_eq!(empty.enroll("mug", &[f32::INFINITY, 0.0, 0.0]), Err(GalleryError::NotFinite));
+        assert!(empty.is_empty(), "refused enrollments change nothing");
+        empty.enroll("mug 2 (blue)", &[0.0; 3]).unwrap();
     }
 
     #[test]
