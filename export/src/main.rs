@@ -54,19 +54,21 @@ fn main() -> ExitCode {
             Err(e) => return fail(e.into()),
         };
         return match add_weights(dir, &dataset, cli.native_samples, cli.tolerance) {
-            Ok(manifest) => {
-                let native = manifest.native.as_ref().expect("add_weights writes the native section");
-                println!(
-                    "{}: {} ({} bytes, arena {} bytes) verified against tract on {} glimpse steps: max abs diff {:.2e}",
-                    dir.display(),
-                    native.file,
-                    native.weights_bytes,
-                    native.arena_bytes,
-                    native.samples,
-                    native.max_abs_diff_tract
-                );
-                ExitCode::SUCCESS
-            }
+            Ok(manifest) => match &manifest.native {
+                Some(native) => {
+                    println!(
+                        "{}: {} ({} bytes, arena {} bytes) verified against tract on {} glimpse steps: max abs diff {:.2e}",
+                        dir.display(),
+                        native.file,
+                        native.weights_bytes,
+                        native.arena_bytes,
+                        native.samples,
+                        native.max_abs_diff_tract
+                    );
+                    ExitCode::SUCCESS
+                }
+                None => fail(anyhow::anyhow!("{}: the new manifest has no `native` section", dir.display())),
+            },
             Err(e) => fail(e),
         };
     }
@@ -75,9 +77,14 @@ fn main() -> ExitCode {
         .map(|(i, a)| if i == 0 { "metaview-export".to_string() } else { a })
         .collect::<Vec<_>>()
         .join(" ");
+    let (Some(run), Some(out)) = (cli.checkpoint, cli.out) else {
+        return fail(anyhow::anyhow!(
+            "--checkpoint RUN and --out DIR are both needed (or --add-weights DIR --dataset FILE)"
+        ));
+    };
     let options = ExportOptions {
-        run: cli.checkpoint.expect("clap requires --checkpoint without --add-weights"),
-        out: cli.out.expect("clap requires --out with --checkpoint"),
+        run,
+        out,
         dataset: cli.dataset,
         samples: cli.samples,
         native_samples: cli.native_samples,

@@ -125,7 +125,9 @@ fn camera_core(
     requests: Receiver<Request>,
     frames: SyncSender<(Pose, Vec<f32>)>,
 ) {
-    let (mut object, mut pose) = (0, bundle.grid.pose_at(0).expect("a grid has views"));
+    // Every request names or follows a pose; this one is only where the camera starts.
+    let Some(first) = bundle.grid.pose_at(0) else { return };
+    let (mut object, mut pose) = (0, first);
     while let Ok(request) = requests.recv() {
         let mut buffer = match request {
             Request::Start { object: o, pose: p, buffer } => {

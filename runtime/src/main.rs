@@ -537,7 +537,7 @@ fn bench(model: PathBuf, repeat: usize, engine: EngineArg, as_json: bool) -> Res
     }
     println!("| measurement | median | p10 | p90 |");
     println!("|---|---:|---:|---:|");
-    let fields = report.as_object().expect("the report is an object");
+    let fields = report.as_object().context("the benchmark report is not a JSON object")?;
     for (key, value) in fields {
         if key.ends_with("_p10") || key.ends_with("_p90") {
             continue;

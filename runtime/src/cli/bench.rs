@@ -181,7 +181,9 @@ pub fn run(bundle: &ModelBundle, repeat: usize, kind: Option<EngineKind>, heap: 
     let init: Vec<f32> = (0..h).map(|_| rng.random_range(-1.0..1.0)).collect();
     let mut engines: Vec<(&str, Box<dyn PerceptionEngine>)> = Vec::new();
     if bundle.weights.is_some() {
-        engines.push(("native", Box::new(native_engine(bundle, None)?)));
+        let native = native_engine(bundle, None)?;
+        put("flops_per_glimpse", json!(2 * native.model().architecture().macs()));
+        engines.push(("native", Box::new(native)));
         engines.push(("native_portable", Box::new(native_engine(bundle, Some(Kernels::Portable))?)));
     }
     engines.push(("tract", Box::new(TractEngine::new(bundle)?)));
@@ -205,13 +207,6 @@ pub fn run(bundle: &ModelBundle, repeat: usize, kind: Option<EngineKind>, heap: 
     if let Some(native) = &bundle.manifest.native {
         put("arena_bytes", json!(native.arena_bytes));
         put("weights_bytes", json!(native.weights_bytes));
-    }
-    let macs = bundle.weights.as_ref().map(|_| {
-        let e = native_engine(bundle, None).expect("loaded above");
-        e.model().architecture().macs()
-    });
-    if let Some(macs) = macs {
-        put("flops_per_glimpse", json!(2 * macs));
     }
 
     // Enrolment and recognition compute (views in memory), with the chosen engine.
