@@ -396,6 +396,10 @@ fn eval(args: EvalArgs) -> Result<()> {
     if *dataset.grid() != rt.bundle.grid {
         bail!("{}: grid {} is not the model's {}", args.dataset.display(), dataset.grid(), rt.bundle.grid);
     }
+    if dataset.image_size() != rt.bundle.manifest.image.size {
+        let (found, size) = (dataset.image_size(), rt.bundle.manifest.image.size);
+        bail!("{}: its views are {found} x {found} pixels, the model's are {size} x {size}", args.dataset.display());
+    }
     let classes: Vec<usize> = match &args.split {
         Some(path) => ClassSplit::load(path)?.class_indices(&dataset, args.part)?,
         None => (0..dataset.classes().len()).collect(),

@@ -323,4 +323,15 @@ fn numbers_out_of_range_are_refused_by_name_not_panics() {
         fails_with(&mut c, flag);
     }
     assert!(!gallery.exists());
+
+    // A dataset of views of another size than the model's is refused, not resampled.
+    let dataset = dir.path().join("small.safetensors");
+    let mut builder =
+        metaview_runtime::dataset::DatasetBuilder::new(metaview_runtime::GridSpec::PAPER, 16, vec!["a".into()]);
+    let record = metaview_runtime::dataset::ObjectRecord { name: "a/0".into(), class: 0, source: "test".into() };
+    builder.push(record, &vec![0u8; 30 * 16 * 16]).unwrap();
+    builder.write(&dataset).unwrap();
+    let mut c = runtime();
+    c.args(["eval", "--tasks", "1", "--model"]).arg(&model).arg("--dataset").arg(&dataset);
+    fails_with(&mut c, "its views are 16 x 16 pixels, the model's are 32 x 32");
 }
