@@ -20,12 +20,15 @@ use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor};
 use metaview_runtime::atomic::write_atomically;
 use metaview_runtime::dataset::ViewGridDataset;
-use metaview_runtime::engine::{native_engine, PerceptionEngine, TractEngine};
+use metaview_runtime::engine::{load_engine, native_engine, PerceptionEngine, TractEngine};
+use metaview_runtime::episode::{TaskPool, TaskShape};
 use metaview_runtime::model::{
     adaptation_file, check_weights, sha256_hex, AdaptationSpec, ImageSpec, Manifest, ModelBundle, NativeSpec, Producer,
-    Verification, ADAPTATION_FILE, INPUT_PREVIOUS_MOVE, INPUT_STATE, INPUT_VIEW, MANIFEST_FILE, MODEL_FORMAT,
-    MODEL_FORMAT_VERSION, OUTPUT_POLICY, OUTPUT_STATE, PERCEPTION_FILE, WEIGHTS_FILE,
+    UnknownCalibration, Verification, ADAPTATION_FILE, INPUT_PREVIOUS_MOVE, INPUT_STATE, INPUT_VIEW, MANIFEST_FILE,
+    MODEL_FORMAT, MODEL_FORMAT_VERSION, OUTPUT_POLICY, OUTPUT_STATE, PERCEPTION_FILE, WEIGHTS_FILE,
 };
+use metaview_runtime::recognizer::{evaluate_open_set, RuntimePolicy};
+use metaview_runtime::split::{ClassSplit, SplitPart};
 use metaview_trainer::run::TrainedRun;
 use prost::Message;
 use rand::{Rng, SeedableRng};
@@ -128,6 +131,7 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
         hidden: net.config.hidden,
         adaptation: AdaptationSpec { head_init: "prototype".into(), steps: step_sizes.len() },
         unknown_below: options.unknown_below,
+        unknown_calibration: None,
         onnx_opset: onnx::OPSET,
         onnx_ir_version: onnx::IR_VERSION,
         producer: Producer {
@@ -226,6 +230,75 @@ fn sample(dataset: &ViewGridDataset, bundle: &ModelBundle, rng: &mut ChaCha8Rng)
     let previous = rng.random_range(0..bundle.moves.len());
     let state: Vec<f32> = (0..bundle.manifest.hidden).map(|_| rng.random_range(-1.0f32..1.0)).collect();
     (view, previous, state)
+}
+
+/// The open-set tasks a threshold is calibrated on.
+#[derive(Clone, Debug)]
+pub struct CalibrationOptions {
+    /// The false-accept rate to hold, in (0, 1).
+    pub false_accept_rate: f64,
+    /// Tasks, their stream's seed, their shape, unknown classes per task, and the split part.
+    pub tasks: u64,
+    pub seed: u64,
+    pub shape: TaskShape,
+    pub unknown_classes: usize,
+    pub part: SplitPart,
+}
+
+/// Sets the `unknown_below` of the model folder `dir` to the lowest threshold at which at most
+/// `options.false_accept_rate` of unknown queries are accepted, on open-set tasks of the split
+/// part (meta-validation, normally: never the tasks a result is reported on), run through the
+/// runtime with the folder's default engine; records how in `unknown_calibration` and rewrites
+/// the manifest (format version 3), atomically. Returns the new manifest.
+pub fn calibrate_unknown(
+    dir: &std::path::Path,
+    dataset: std::sync::Arc<ViewGridDataset>,
+    split: &ClassSplit,
+    options: &CalibrationOptions,
+) -> Result<Manifest> {
+    let rate = options.false_accept_rate;
+    if !(rate > 0.0 && rate < 1.0) {
+        bail!("--calibrate-unknown {rate}: the false-accept rate must be above 0 and below 1");
+    }
+    let bundle = ModelBundle::load(dir)?;
+    let (mut engine, _) = load_engine(&bundle, None)?;
+    let classes = split.class_indices(&dataset, options.part)?;
+    let pool = TaskPool::new(&dataset, &classes, options.shape).context("the calibration tasks")?;
+    let (_, scores) = evaluate_open_set(
+        &bundle,
+        engine.as_mut(),
+        dataset.clone(),
+        &pool,
+        options.tasks,
+        options.seed,
+        RuntimePolicy::Metaview,
+        options.unknown_classes,
+    )?;
+    let threshold = scores.threshold_for(rate);
+    let report = scores.report(options.unknown_classes, threshold);
+    let mut manifest = bundle.manifest.clone();
+    manifest.format_version = MODEL_FORMAT_VERSION;
+    manifest.unknown_below = threshold;
+    manifest.unknown_calibration = Some(UnknownCalibration {
+        target_false_accept_rate: rate,
+        dataset: dataset.path().file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+        part: options.part.key().to_string(),
+        tasks: options.tasks,
+        seed: options.seed,
+        way: options.shape.way,
+        shot: options.shape.shot,
+        query: options.shape.query,
+        unknown_classes: options.unknown_classes,
+        false_accept_rate: report.false_accept_rate,
+        known_accuracy: report.known_accuracy,
+        closed_accuracy: report.closed_accuracy,
+        auroc: report.auroc,
+    });
+    let path = dir.join(MANIFEST_FILE);
+    write_atomically(&path, (serde_json::to_string_pretty(&manifest)? + "\n").as_bytes())
+        .with_context(|| format!("{}: cannot write", path.display()))?;
+    ModelBundle::load(dir)?;
+    Ok(manifest)
 }
 
 /// Runs `samples` glimpse steps (real views of `dataset`, random states and previous moves,

@@ -1,9 +1,12 @@
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::Parser;
-use metaview_export::{add_weights, export_run, ExportOptions};
+use metaview_export::{add_weights, calibrate_unknown, export_run, CalibrationOptions, ExportOptions};
 use metaview_runtime::dataset::ViewGridDataset;
+use metaview_runtime::episode::TaskShape;
+use metaview_runtime::split::{ClassSplit, SplitPart};
+use metaview_trainer::config::TrainConfig;
 
 /// Export a trained MetaView run as a model folder for the runtime: `perception.onnx` (one
 /// glimpse, BatchNorm folded), `perception.weights` (the native engine's), `adaptation.safetensors`
@@ -14,7 +17,7 @@ use metaview_runtime::dataset::ViewGridDataset;
 #[command(name = "metaview-export", version)]
 struct Cli {
     /// The trainer's run folder (its config.toml and best.safetensors).
-    #[arg(long, required_unless_present = "add_weights", requires = "out")]
+    #[arg(long, required_unless_present_any = ["add_weights", "model"], requires = "out")]
     checkpoint: Option<PathBuf>,
     /// The model folder to write.
     #[arg(long)]
@@ -37,8 +40,68 @@ struct Cli {
     #[arg(long, default_value_t = 1e-4)]
     tolerance: f32,
     /// Softmax confidence below which the runtime answers "unknown" (0 = never).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, conflicts_with = "calibrate_unknown")]
     unknown_below: f32,
+    /// Calibrate the "unknown" threshold instead: the lowest confidence at which at most RATE
+    /// (say 0.1) of objects in no gallery are accepted, measured on open-set tasks of
+    /// --calibration-part of the dataset (the run's, or --dataset) split by the run's split (or
+    /// --split). With --model DIR, calibrates an existing model folder.
+    #[arg(long, value_name = "RATE")]
+    calibrate_unknown: Option<f64>,
+    /// With --calibrate-unknown: the model folder to calibrate (then --dataset and --split are
+    /// needed).
+    #[arg(long, value_name = "DIR", requires_all = ["calibrate_unknown", "dataset", "split"], conflicts_with_all = ["checkpoint", "out", "add_weights"])]
+    model: Option<PathBuf>,
+    /// Class split of the calibration (default: the run's split.json).
+    #[arg(long)]
+    split: Option<PathBuf>,
+    #[arg(long, default_value = "meta-val", value_parser = parse_part)]
+    calibration_part: SplitPart,
+    /// Calibration tasks (5-way 1-shot, 5 queries per label).
+    #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+    calibration_tasks: u64,
+    /// Unknown classes per calibration task (the part needs 5 more classes than this).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=64))]
+    unknown_classes: u32,
+}
+
+fn parse_part(text: &str) -> Result<SplitPart, String> {
+    [SplitPart::MetaTrain, SplitPart::MetaVal, SplitPart::MetaTest]
+        .into_iter()
+        .find(|p| p.key().replace('_', "-") == text)
+        .ok_or_else(|| "expected meta-train, meta-val or meta-test".into())
+}
+
+/// Calibrates `dir`'s threshold on `dataset` split by `split` and says what it measured.
+fn calibrate(cli: &Cli, rate: f64, dir: &Path, dataset: &Path, split: &Path) -> anyhow::Result<()> {
+    let dataset = std::sync::Arc::new(ViewGridDataset::open(dataset)?);
+    let split = ClassSplit::load(split)?;
+    let options = CalibrationOptions {
+        false_accept_rate: rate,
+        tasks: cli.calibration_tasks,
+        seed: 7,
+        shape: TaskShape::default(),
+        unknown_classes: cli.unknown_classes as usize,
+        part: cli.calibration_part,
+    };
+    let manifest = calibrate_unknown(dir, dataset, &split, &options)?;
+    if let Some(c) = &manifest.unknown_calibration {
+        println!(
+            "{}: unknown_below {:.4} on {} {} tasks ({} unknown classes each): false accepts {:.2} % (target {:.2} %), \
+             known accuracy {:.2} % (closed set {:.2} %), AUROC {:.3}",
+            dir.display(),
+            manifest.unknown_below,
+            c.tasks,
+            c.part,
+            c.unknown_classes,
+            100.0 * c.false_accept_rate,
+            100.0 * c.target_false_accept_rate,
+            100.0 * c.known_accuracy,
+            100.0 * c.closed_accuracy,
+            c.auroc
+        );
+    }
+    Ok(())
 }
 
 fn fail(e: anyhow::Error) -> ExitCode {
@@ -48,6 +111,14 @@ fn fail(e: anyhow::Error) -> ExitCode {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    if let (Some(rate), Some(dir), Some(dataset), Some(split)) =
+        (cli.calibrate_unknown, &cli.model, &cli.dataset, &cli.split)
+    {
+        return match calibrate(&cli, rate, dir, dataset, split) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => fail(e),
+        };
+    }
     if let (Some(dir), Some(dataset)) = (&cli.add_weights, &cli.dataset) {
         let dataset = match ViewGridDataset::open(dataset) {
             Ok(d) => d,
@@ -77,7 +148,7 @@ fn main() -> ExitCode {
         .map(|(i, a)| if i == 0 { "metaview-export".to_string() } else { a })
         .collect::<Vec<_>>()
         .join(" ");
-    let (Some(run), Some(out)) = (cli.checkpoint, cli.out) else {
+    let (Some(run), Some(out)) = (cli.checkpoint.clone(), cli.out.clone()) else {
         return fail(anyhow::anyhow!(
             "--checkpoint RUN and --out DIR are both needed (or --add-weights DIR --dataset FILE)"
         ));
@@ -85,7 +156,7 @@ fn main() -> ExitCode {
     let options = ExportOptions {
         run,
         out,
-        dataset: cli.dataset,
+        dataset: cli.dataset.clone(),
         samples: cli.samples,
         native_samples: cli.native_samples,
         tolerance: cli.tolerance,
@@ -116,7 +187,20 @@ fn main() -> ExitCode {
                 d.candle_us / d.tract_us,
                 d.candle_onnx_us
             );
-            ExitCode::SUCCESS
+            let Some(rate) = cli.calibrate_unknown else { return ExitCode::SUCCESS };
+            let run_dataset = || -> anyhow::Result<PathBuf> {
+                let config = TrainConfig::load(Some(&options.run.join("config.toml")), &[])?;
+                Ok(config.data.dataset)
+            };
+            let dataset = match cli.dataset.clone().map_or_else(run_dataset, Ok) {
+                Ok(d) => d,
+                Err(e) => return fail(e),
+            };
+            let split = cli.split.clone().unwrap_or_else(|| options.run.join("split.json"));
+            match calibrate(&cli, rate, &options.out, &dataset, &split) {
+                Ok(()) => ExitCode::SUCCESS,
+                Err(e) => fail(e),
+            }
         }
         Err(e) => fail(e),
     }

@@ -102,6 +102,26 @@ fn parse_part(text: &str) -> Result<metaview_runtime::split::SplitPart, String> 
         .ok_or_else(|| "expected meta-train, meta-val or meta-test".into())
 }
 
+/// Largest rendered or imported view or frame side, pixels.
+pub const MAX_RENDER_SIDE: u32 = 1024;
+/// Most supersamples per pixel along each axis; the side times this is at most
+/// [`MAX_SUPERSAMPLED_SIDE`] as well.
+pub const MAX_SUPERSAMPLE: u32 = 16;
+/// Largest side of the supersampled image a render draws, pixels.
+pub const MAX_SUPERSAMPLED_SIDE: u32 = 4096;
+/// Largest total of view bytes a rendered dataset may hold (views x side x side).
+pub const MAX_DATASET_VIEW_BYTES: u64 = 8 << 30;
+/// Most classes a split part may ask for.
+pub const MAX_SPLIT_CLASSES: u32 = 100_000;
+
+fn parse_radii(text: &str) -> Result<f32, String> {
+    let v: f32 = text.parse().map_err(|_| format!("`{text}` is not a number"))?;
+    if !(v.is_finite() && v > 0.0 && v <= 100.0) {
+        return Err(format!("{v} is not in (0, 100] object radii"));
+    }
+    Ok(v)
+}
+
 fn parse_capture_ms(text: &str) -> Result<f64, String> {
     let v: f64 = text.parse().map_err(|_| format!("`{text}` is not a number"))?;
     if !(0.0..=10_000.0).contains(&v) {
@@ -129,10 +149,10 @@ pub struct RigArgs {
     #[arg(long, default_value = "2,0")]
     pub start: String,
     /// Side of the rendered frames, pixels (the runtime converts frames to its view size).
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..=MAX_RENDER_SIDE as i64))]
     pub frame_size: u32,
-    /// Supersampling of the renders.
-    #[arg(long, default_value_t = 4)]
+    /// Supersampling of the renders (the frame side times this is at most 4096).
+    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u32).range(1..=MAX_SUPERSAMPLE as i64))]
     pub supersample: u32,
     /// Pose normalisation of meshes.
     #[arg(long, value_enum, default_value_t = Alignment::None)]
@@ -148,8 +168,8 @@ pub struct BenchArgs {
     #[arg(long)]
     pub dataset: Option<PathBuf>,
     /// Repetitions per measurement (the median is reported).
-    #[arg(long, default_value_t = 15)]
-    pub repeat: usize,
+    #[arg(long, default_value_t = 15, value_parser = clap::value_parser!(u32).range(1..=10_000))]
+    pub repeat: u32,
 }
 
 #[derive(Debug, clap::Args)]
@@ -162,7 +182,7 @@ pub struct RenderArgs {
     #[arg(long)]
     pub procedural: bool,
     /// Instances per class of the procedural set.
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u32).range(1..=10_000))]
     pub instances: u32,
     /// Only these classes (comma-separated); default all.
     #[arg(long, value_delimiter = ',')]
@@ -174,10 +194,10 @@ pub struct RenderArgs {
     #[arg(long, default_value = "5x6", value_parser = parse_grid)]
     pub grid: GridSpec,
     /// Side of each view in pixels.
-    #[arg(long, default_value_t = 32)]
+    #[arg(long, default_value_t = 32, value_parser = clap::value_parser!(u32).range(1..=MAX_RENDER_SIDE as i64))]
     pub size: u32,
-    /// Anti-aliasing samples per pixel along each axis.
-    #[arg(long, default_value_t = 4)]
+    /// Anti-aliasing samples per pixel along each axis (the side times this is at most 4096).
+    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u32).range(1..=MAX_SUPERSAMPLE as i64))]
     pub supersample: u32,
     /// Orientation normalisation before rendering.
     #[arg(long, value_enum, default_value_t = Alignment::None)]
@@ -191,14 +211,14 @@ pub struct RenderArgs {
     #[arg(long)]
     pub occluder_seed: Option<u64>,
     /// The board's distance from the object's centre (inner face), in object radii.
-    #[arg(long, default_value_t = Occluder::default().distance, requires = "occluder_seed")]
+    #[arg(long, default_value_t = Occluder::default().distance, requires = "occluder_seed", value_parser = parse_radii)]
     pub occluder_distance: f32,
     /// The board's side (a square), in object radii.
-    #[arg(long, default_value_t = Occluder::default().width, requires = "occluder_seed")]
+    #[arg(long, default_value_t = Occluder::default().width, requires = "occluder_seed", value_parser = parse_radii)]
     pub occluder_size: f32,
     /// Boards beside every object, each placed as the first (they may cross).
-    #[arg(long, default_value_t = 1, requires = "occluder_seed")]
-    pub occluder_count: usize,
+    #[arg(long, default_value_t = 1, requires = "occluder_seed", value_parser = clap::value_parser!(u32).range(1..=16))]
+    pub occluder_count: u32,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -222,7 +242,7 @@ pub struct ImportArgs {
     #[arg(long, default_value = "1x12", value_parser = parse_grid)]
     pub grid: GridSpec,
     /// Side of each view in pixels (photos are centre-cropped and resized).
-    #[arg(long, default_value_t = 32)]
+    #[arg(long, default_value_t = 32, value_parser = clap::value_parser!(u32).range(1..=MAX_RENDER_SIDE as i64))]
     pub size: u32,
     /// Put every object into this one class (for intra-instance tasks) instead of a class each.
     #[arg(long)]
@@ -241,7 +261,7 @@ pub struct SheetArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Upscaling factor of each view.
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u32).range(1..=64))]
     pub scale: u32,
 }
 
@@ -251,14 +271,14 @@ pub struct SplitArgs {
     #[arg(long)]
     pub dataset: PathBuf,
     /// Meta-training classes.
-    #[arg(long)]
-    pub train: usize,
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=MAX_SPLIT_CLASSES as i64))]
+    pub train: u32,
     /// Meta-validation classes.
-    #[arg(long)]
-    pub val: usize,
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=MAX_SPLIT_CLASSES as i64))]
+    pub val: u32,
     /// Meta-test classes.
-    #[arg(long)]
-    pub test: usize,
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=MAX_SPLIT_CLASSES as i64))]
+    pub test: u32,
     /// Seed of the class permutation.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -334,8 +354,17 @@ fn device(args: DeviceArgs, heap: &metaview_runtime::heap::CountingAllocator) ->
     Ok(())
 }
 
+/// Refuses a render whose supersampled image would be above [`MAX_SUPERSAMPLED_SIDE`] a side.
+fn check_supersampled_side(size: u32, supersample: u32) -> Result<()> {
+    if size.saturating_mul(supersample) > MAX_SUPERSAMPLED_SIDE {
+        bail!("a side of {size} px supersampled {supersample}x is above the limit of {MAX_SUPERSAMPLED_SIDE} px");
+    }
+    Ok(())
+}
+
 fn rig(args: RigArgs) -> Result<()> {
     use crate::rig::{parse_start, serve, World};
+    check_supersampled_side(args.frame_size, args.supersample)?;
     let options = RenderOptions { size: args.frame_size, supersample: args.supersample, ..Default::default() };
     let prepare = |mut mesh: crate::mesh::Mesh, name: &str| -> Result<World> {
         mesh.prepare(args.align).map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
@@ -371,9 +400,7 @@ fn open_dataset(path: &Path) -> Result<ViewGridDataset> {
 }
 
 fn render(args: RenderArgs) -> Result<()> {
-    if args.size == 0 || args.supersample == 0 {
-        bail!("--size and --supersample must be positive");
-    }
+    check_supersampled_side(args.size, args.supersample)?;
     let mut catalog = match &args.meshes {
         Some(root) => Catalog::scan(root)?,
         None => Catalog::procedural(args.instances),
@@ -383,6 +410,19 @@ fn render(args: RenderArgs) -> Result<()> {
             bail!("--classes: no class `{missing}` (have: {})", catalog.classes.join(", "));
         }
         catalog.retain_classes(&args.classes);
+    }
+    let views = (catalog.entries.len() as u64)
+        .checked_mul(args.grid.view_count() as u64)
+        .and_then(|v| v.checked_mul(args.size as u64 * args.size as u64))
+        .filter(|&bytes| bytes <= MAX_DATASET_VIEW_BYTES);
+    if views.is_none() {
+        bail!(
+            "{} objects x {} views of {}x{} px is above the dataset limit of {MAX_DATASET_VIEW_BYTES} bytes",
+            catalog.entries.len(),
+            args.grid.view_count(),
+            args.size,
+            args.size
+        );
     }
     let options = RenderOptions { size: args.size, supersample: args.supersample, ..RenderOptions::default() };
     let occluder = match args.occluder_seed {
@@ -394,7 +434,7 @@ fn render(args: RenderArgs) -> Result<()> {
                 ..Occluder::default()
             };
             Some(
-                OccluderLayout::for_grid(board, args.occluder_count, seed, &args.grid, &options)
+                OccluderLayout::for_grid(board, args.occluder_count as usize, seed, &args.grid, &options)
                     .context("--occluder-*")?,
             )
         }
@@ -511,15 +551,16 @@ fn info(path: &Path) -> Result<()> {
 
 fn split(args: SplitArgs) -> Result<()> {
     let dataset = open_dataset(&args.dataset)?;
-    let split = ClassSplit::seeded(dataset.classes(), args.train, args.val, args.test, args.seed)
-        .with_context(|| format!("{}", args.dataset.display()))?;
+    let split =
+        ClassSplit::seeded(dataset.classes(), args.train as usize, args.val as usize, args.test as usize, args.seed)
+            .with_context(|| format!("{}", args.dataset.display()))?;
     split.save(&args.out)?;
     println!("{}", args.out.display());
     Ok(())
 }
 
 /// Median wall time of `repeat` runs of `f`, in seconds.
-fn median_seconds(repeat: usize, mut f: impl FnMut()) -> f64 {
+fn median_seconds(repeat: u32, mut f: impl FnMut()) -> f64 {
     let mut times: Vec<f64> = (0..repeat.max(1))
         .map(|_| {
             let t = Instant::now();

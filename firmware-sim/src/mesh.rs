@@ -99,26 +99,27 @@ impl Mesh {
     /// distance 1. Vertices not used by any face are dropped first so they cannot skew the frame.
     pub fn normalize_into_unit_sphere(&mut self) -> Result<(), InvalidMesh> {
         self.drop_unused_vertices();
-        let mut lo = [f32::INFINITY; 3];
-        let mut hi = [f32::NEG_INFINITY; 3];
+        // In f64: coordinates near f32::MAX would overflow f32 in `lo + hi` and in the squares.
+        let mut lo = [f64::INFINITY; 3];
+        let mut hi = [f64::NEG_INFINITY; 3];
         for p in &self.positions {
             for k in 0..3 {
-                lo[k] = lo[k].min(p[k]);
-                hi[k] = hi[k].max(p[k]);
+                lo[k] = lo[k].min(p[k] as f64);
+                hi[k] = hi[k].max(p[k] as f64);
             }
         }
-        let centre: [f32; 3] = std::array::from_fn(|k| (lo[k] + hi[k]) / 2.0);
+        let centre: [f64; 3] = std::array::from_fn(|k| (lo[k] + hi[k]) / 2.0);
         let radius = self
             .positions
             .iter()
-            .map(|p| (0..3).map(|k| (p[k] - centre[k]).powi(2)).sum::<f32>().sqrt())
-            .fold(0.0f32, f32::max);
-        if !(radius > 0.0) {
+            .map(|p| (0..3).map(|k| (p[k] as f64 - centre[k]).powi(2)).sum::<f64>().sqrt())
+            .fold(0.0f64, f64::max);
+        if !(radius > 0.0 && radius.is_finite()) {
             return Err(InvalidMesh::Degenerate);
         }
         for p in &mut self.positions {
             for k in 0..3 {
-                p[k] = (p[k] - centre[k]) / radius;
+                p[k] = ((p[k] as f64 - centre[k]) / radius) as f32;
             }
         }
         Ok(())
@@ -207,8 +208,24 @@ impl Mesh {
 /// Mesh file extensions [`load_mesh`] reads (lower case).
 pub const MESH_EXTENSIONS: [&str; 3] = ["obj", "off", "stl"];
 
-/// Loads an OBJ, OFF or STL file (by extension, case-insensitive) and validates it.
+/// Largest mesh file read, in bytes (a line, a vertex list, a face list: nothing read from a
+/// file is larger than the file).
+pub const MAX_MESH_FILE_BYTES: u64 = 1 << 30;
+/// Most vertices, and most faces, an OFF header may claim (checked before anything is reserved).
+pub const MAX_MESH_VERTICES: usize = 1 << 24;
+pub const MAX_MESH_FACES: usize = 1 << 24;
+
+/// Loads an OBJ, OFF or STL file (by extension, case-insensitive) and validates it. Anything
+/// but a regular file of at most [`MAX_MESH_FILE_BYTES`] is refused before it is opened.
 pub fn load_mesh(path: &Path) -> Result<Mesh, MeshError> {
+    let refuse = |problem: String| MeshError { path: path.into(), line: None, problem };
+    let meta = std::fs::metadata(path).map_err(|e| io_error(path, e))?;
+    if !meta.is_file() {
+        return Err(refuse("not a regular file".into()));
+    }
+    if meta.len() > MAX_MESH_FILE_BYTES {
+        return Err(refuse(format!("{} bytes is above the limit of {MAX_MESH_FILE_BYTES}", meta.len())));
+    }
     let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
     let mesh = match ext.as_deref() {
         Some("obj") => load_obj(path)?,
@@ -304,7 +321,16 @@ pub fn parse_off(reader: impl BufRead) -> Result<Mesh, (Option<usize>, String)> 
     if numbers.len() > 3 {
         return Err((Some(counts_line), format!("bad counts line `{counts}`: expected `vertices faces edges`")));
     }
-    let mut positions = Vec::with_capacity(vertex_count.min(1 << 24));
+    if vertex_count > MAX_MESH_VERTICES || face_count > MAX_MESH_FACES {
+        return Err((
+            Some(counts_line),
+            format!(
+                "{vertex_count} vertices and {face_count} faces: the limits are {MAX_MESH_VERTICES} and {MAX_MESH_FACES}"
+            ),
+        ));
+    }
+    // The counts are claims: reserve a little and let the vectors grow with what the file holds.
+    let mut positions = Vec::with_capacity(vertex_count.min(1 << 16));
     for v in 0..vertex_count {
         let (line, text) = next(&format!("vertex {v} of {vertex_count}"))?;
         let coords: Vec<f32> = text
@@ -321,7 +347,7 @@ pub fn parse_off(reader: impl BufRead) -> Result<Mesh, (Option<usize>, String)> 
         }
         positions.push([coords[0], coords[1], coords[2]]);
     }
-    let mut triangles = Vec::with_capacity(face_count.min(1 << 24));
+    let mut triangles = Vec::with_capacity(face_count.min(1 << 16));
     for f in 0..face_count {
         let (line, text) = next(&format!("face {f} of {face_count}"))?;
         let bad = || (Some(line), format!("face {f}: expected `n i1 .. in`, got `{text}`"));
@@ -401,6 +427,9 @@ mod tests {
 
     #[test]
     fn an_absurd_face_size_is_an_error_not_an_allocation() {
+        // Counts above the limits are refused before anything is reserved.
+        let e = parse_off("OFF\n99999999999 1 0\n".as_bytes()).unwrap_err();
+        assert!(e.1.contains("the limits are"), "{e:?}");
         let (line, message) = off("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n999999999999999 0 1 2\n").unwrap_err();
         assert_eq!(line, Some(6));
         assert!(message.contains("expected `n i1 .. in`"), "{message}");
@@ -435,6 +464,25 @@ mod tests {
         assert_eq!(m.positions.len(), 4);
         let r: Vec<f32> = m.positions.iter().map(|p| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt()).collect();
         assert!(r.iter().all(|&r| (r - 1.0).abs() < 1e-5), "{r:?}");
+    }
+
+    /// Fuzz regressions (fuzz/regressions/mesh-*.bin): coordinates near f32::MAX used to
+    /// overflow the centre (NaN vertices) or the squared distances (every vertex at the origin).
+    #[test]
+    fn normalisation_survives_coordinates_near_the_f32_limit() {
+        for text in [
+            "OFF\n3 1 0\n3e38 0 0\n3.4e38 1 0\n3e38 0 1\n3 0 1 2\n",
+            "OFF\n3 1 0\n-1e20 0 0\n1e20 0 0\n0 1e20 0\n3 0 1 2\n",
+            "OFF\n4 2 0\n0 0 0\n1 0 3.4e38\n0 1 0\n0 0 1\n3 0 1 2\n3 2 0 3\n",
+        ] {
+            let mut m = off(text).unwrap();
+            m.validate().unwrap();
+            m.normalize_into_unit_sphere().unwrap();
+            let r: Vec<f32> = m.positions.iter().map(|p| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt()).collect();
+            assert!(r.iter().all(|r| r.is_finite()), "{text}: {r:?}");
+            let farthest = r.iter().copied().fold(0.0f32, f32::max);
+            assert!((farthest - 1.0).abs() < 1e-5, "{text}: farthest vertex at {farthest}");
+        }
     }
 
     /// An L-shaped, asymmetric box union: long along x, medium along y, thin along z.

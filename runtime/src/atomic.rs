@@ -1,16 +1,29 @@
 //! Atomic file writes: a temporary file in the destination's folder, synced, then renamed over the
 //! destination, so a reader sees either the old file or the whole new one, never a torn write.
+//!
+//! The temporary file of `DIR/NAME` is `DIR/.NAME.<random>.tmp`. A process killed mid-write
+//! leaves it behind; a writer that holds the destination's lock (the gallery's, say) removes
+//! such leftovers with [`remove_stale_temporaries`].
 
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
+
+fn folder_of(path: &Path) -> &Path {
+    match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    }
+}
+
+/// The prefix of `path`'s temporary files: `.NAME.`.
+fn temporary_prefix(path: &Path) -> String {
+    format!(".{}.", path.file_name().map(|n| n.to_string_lossy()).unwrap_or_default())
+}
 
 /// Writes `bytes` to `path` atomically. On error the destination is left as it was.
 pub fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let dir = match path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p,
-        _ => Path::new("."),
-    };
-    let mut tmp = tempfile::Builder::new().prefix(".metaview-").suffix(".tmp").tempfile_in(dir)?;
+    let dir = folder_of(path);
+    let mut tmp = tempfile::Builder::new().prefix(&temporary_prefix(path)).suffix(".tmp").tempfile_in(dir)?;
     tmp.write_all(bytes)?;
     // Temporary files are private (0600); the result is an ordinary file, readable by all.
     #[cfg(unix)]
@@ -23,9 +36,45 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     Ok(())
 }
 
+/// Removes the temporary files that writes of `path` left behind when their process died, and
+/// returns them. Only for a caller that excludes every other writer of `path` (holds its lock):
+/// otherwise it could remove a write in progress.
+pub fn remove_stale_temporaries(path: &Path) -> std::io::Result<Vec<PathBuf>> {
+    let prefix = temporary_prefix(path);
+    let mut removed = Vec::new();
+    for entry in std::fs::read_dir(folder_of(path))? {
+        let entry = entry?;
+        let name = entry.file_name();
+        let name = name.to_string_lossy();
+        if name.starts_with(&prefix) && name.ends_with(".tmp") && entry.file_type()?.is_file() {
+            std::fs::remove_file(entry.path())?;
+            removed.push(entry.path());
+        }
+    }
+    Ok(removed)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn stale_temporaries_of_one_file_are_removed_and_no_others() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("g.gallery");
+        write_atomically(&path, b"kept").unwrap();
+        for stale in [".g.gallery.abc123.tmp", ".g.gallery.x.tmp"] {
+            std::fs::write(dir.path().join(stale), b"torn").unwrap();
+        }
+        for other in [".other.gallery.abc.tmp", "g.gallery.lock", ".g.gallery.abc"] {
+            std::fs::write(dir.path().join(other), b"").unwrap();
+        }
+        assert_eq!(remove_stale_temporaries(&path).unwrap().len(), 2);
+        let mut left: Vec<String> =
+            std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
+        left.sort();
+        assert_eq!(left, [".g.gallery.abc", ".other.gallery.abc.tmp", "g.gallery", "g.gallery.lock"]);
+    }
 
     #[test]
     fn replaces_the_whole_file_and_leaves_no_temporaries() {

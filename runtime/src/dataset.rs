@@ -272,6 +272,11 @@ impl ViewGridDataset {
     /// labels and checksum. Any problem is an error naming the file.
     pub fn open(path: &Path) -> Result<ViewGridDataset, DatasetError> {
         let err = |kind| DatasetError { path: path.to_path_buf(), kind };
+        // A FIFO or a device would block or never end: only regular files are mapped.
+        let meta = std::fs::metadata(path).map_err(|e| err(DatasetErrorKind::Io(e)))?;
+        if !meta.is_file() {
+            return Err(err(DatasetErrorKind::Io(std::io::Error::other("not a regular file"))));
+        }
         let file = std::fs::File::open(path).map_err(|e| err(DatasetErrorKind::Io(e)))?;
         // SAFETY: the map is read-only; a file truncated or rewritten under us by another process
         // is outside this crate's contract (datasets are replaced by rename, never in place).
@@ -355,9 +360,9 @@ impl ViewGridDataset {
     ///
     /// Panics if `object >= len()`.
     pub fn object_views(&self, object: usize) -> &[u8] {
+        assert!(object < self.len(), "object {object} out of range ({} objects)", self.len());
         let n = self.grid.view_count() * self.view_bytes();
         let start = self.views_offset + object * n;
-        assert!(object < self.len(), "object {object} out of range ({} objects)", self.len());
         &self.map[start..start + n]
     }
 

@@ -78,7 +78,14 @@ pub enum PoolError {
     TooSmall { mode: TaskMode, way: usize, shot: usize, query: usize, need: String, have: String },
     #[error("way, shot and query must all be at least 1")]
     EmptyShape,
+    #[error(
+        "{way}-way {shot}-shot with {query} queries per label is above the limit of {MAX_TASK_OBJECTS} looks per task"
+    )]
+    TooLarge { way: usize, shot: usize, query: usize },
 }
+
+/// Most looks (support and query objects together, `way * (shot + query)`) a task may have.
+pub const MAX_TASK_OBJECTS: usize = 1 << 16;
 
 /// The classes (each a list of dataset object indices) tasks are drawn from.
 #[derive(Clone, Debug)]
@@ -103,6 +110,10 @@ impl TaskPool {
         let TaskShape { mode, way, shot, query } = shape;
         if way == 0 || shot == 0 || query == 0 {
             return Err(PoolError::EmptyShape);
+        }
+        // Checked first, so that `shot + query` and `way * shot` below cannot overflow.
+        if shot.checked_add(query).and_then(|n| n.checked_mul(way)).is_none_or(|n| n > MAX_TASK_OBJECTS) {
+            return Err(PoolError::TooLarge { way, shot, query });
         }
         let too_small = |need: String, have: String| PoolError::TooSmall { mode, way, shot, query, need, have };
         let usable: Vec<Vec<usize>> = match mode {
@@ -186,6 +197,59 @@ impl TaskPool {
     }
 }
 
+impl TaskPool {
+    /// The unknown queries of task `index` of stream `seed` in an open-set evaluation: `query`
+    /// objects (from random start views) of each of `classes` further classes of the pool, none
+    /// of which has an object in `task` (category mode), so none is in the task's gallery. Drawn
+    /// from a stream of their own, so that the task itself is the closed-set one, item for item.
+    /// Their `label` is `task.way` (no label of the task).
+    pub fn sample_unknown(
+        &self,
+        seed: u64,
+        index: u64,
+        task: &Episode,
+        classes: usize,
+    ) -> Result<Vec<TaskItem>, PoolError> {
+        let TaskShape { mode, way, shot, query } = self.shape;
+        if mode != TaskMode::Category {
+            return Err(PoolError::TooSmall {
+                mode,
+                way,
+                shot,
+                query,
+                need: "category mode for unknown classes".into(),
+                have: format!("{mode:?}"),
+            });
+        }
+        let used = |c: &&Vec<usize>| task.support.iter().chain(&task.query).any(|item| c.contains(&item.object));
+        let others: Vec<&Vec<usize>> = self.classes.iter().filter(|c| !used(c)).collect();
+        if others.len() < classes {
+            return Err(PoolError::TooSmall {
+                mode,
+                way,
+                shot,
+                query,
+                need: format!("{classes} classes beyond the task's {way} for unknown queries"),
+                have: format!("{} classes in all", self.classes.len()),
+            });
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ UNKNOWN_STREAM);
+        rng.set_stream(index);
+        let views = self.grid.view_count();
+        let mut items = Vec::with_capacity(classes * query);
+        for objects in others.choose_multiple(&mut rng, classes) {
+            for &object in objects.choose_multiple(&mut rng, query) {
+                let start = self.grid.pose_at(rng.random_range(0..views)).expect("index below view_count");
+                items.push(TaskItem { object, label: way, start });
+            }
+        }
+        Ok(items)
+    }
+}
+
+/// Seed offset of the unknown queries' stream.
+const UNKNOWN_STREAM: u64 = 0x756e_6b6e_6f77_6e21;
+
 /// The random stream for the moves of task `index` of a run seeded `seed`, independent of tasks'
 /// contents.
 pub fn move_rng(seed: u64, index: u64) -> ChaCha8Rng {
@@ -212,6 +276,19 @@ pub fn mean_ci95(values: &[f64]) -> (f64, f64) {
 mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    /// Fuzz regressions (fuzz/regressions/split_json-task-shape-*-overflow.bin): a shape whose
+    /// `shot + query` or `way * (shot + query)` overflows, or is merely huge, is refused by size.
+    #[test]
+    fn huge_task_shapes_are_refused_before_any_arithmetic_overflows() {
+        for mode in [TaskMode::Category, TaskMode::IntraInstance, TaskMode::InterInstance] {
+            for (way, shot, query) in [(1, usize::MAX, 1), (usize::MAX, 1, 1), (2, 1 << 16, 1)] {
+                let shape = TaskShape { mode, way, shot, query };
+                let e = TaskPool::from_objects(GridSpec::PAPER, classes(), shape).unwrap_err();
+                assert!(matches!(e, PoolError::TooLarge { .. }), "{mode:?} {way} {shot} {query}: {e}");
+            }
+        }
+    }
 
     /// 8 classes; class c has 3 + c objects, numbered consecutively.
     fn classes() -> Vec<Vec<usize>> {

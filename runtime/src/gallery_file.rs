@@ -6,22 +6,26 @@
 //! `labels` (JSON list), `sha256` (of the embeddings bytes, then the classes bytes). The adapted
 //! head is rebuilt on load with the model's adaptation step.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
 use safetensors::tensor::TensorView;
 use safetensors::{Dtype, SafeTensors};
 use sha2::{Digest, Sha256};
 
-use crate::atomic::write_atomically;
+use crate::atomic::{remove_stale_temporaries, write_atomically};
 use crate::gallery::{Gallery, GalleryError};
+use crate::limits::{read_limited, MAX_GALLERY_BYTES};
 
 pub const GALLERY_FORMAT_VERSION: u32 = 1;
 const GALLERY_FORMAT: &str = "metaview-gallery";
 
-/// The host runtime's gallery capacities: 256 support objects, embeddings up to 512 values,
-/// 64 labels.
-pub type HostGallery = Gallery<256, 512, 64>;
+/// Longest embedding the host gallery holds (and so the largest `hidden` a manifest may have).
+pub const MAX_EMBEDDING: usize = 512;
+
+/// The host runtime's gallery capacities: 256 support objects, embeddings up to
+/// [`MAX_EMBEDDING`] values, 64 labels.
+pub type HostGallery = Gallery<256, MAX_EMBEDDING, 64>;
 
 /// A gallery file that cannot be read or written.
 #[derive(Debug, thiserror::Error)]
@@ -38,7 +42,87 @@ fn checksum(embeddings: &[u8], classes: &[u8]) -> String {
     h.finalize().iter().map(|b| format!("{b:02x}")).collect()
 }
 
-/// Writes `gallery` (made with model `model_id`) to `path`, atomically.
+/// The advisory lock of a gallery's writers: an exclusive `flock` on `<gallery>.lock` beside it
+/// (the gallery itself is replaced by each write, so it cannot carry the lock). A writer takes
+/// it before it reads the gallery and holds it until the new one is in place, so overlapping
+/// `enroll --add` and `gallery remove` runs are serialised and none of their changes is lost.
+/// Readers need no lock: they see the old file or the new one. Taking the lock also removes the
+/// temporary files that writers killed mid-write left beside the gallery. The lock file stays.
+#[derive(Debug)]
+pub struct GalleryLock {
+    _file: std::fs::File,
+}
+
+impl GalleryLock {
+    /// Takes the lock of the gallery at `path`, waiting up to `wait` for another writer to finish
+    /// (saying so on stderr once); after that, an error that names the lock file.
+    pub fn acquire(path: &Path, wait: std::time::Duration) -> Result<GalleryLock, GalleryFileError> {
+        let mut name = path.file_name().unwrap_or_default().to_os_string();
+        name.push(".lock");
+        let lock_path = path.with_file_name(name);
+        let fail = |message: String| GalleryFileError { path: lock_path.clone(), message };
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&lock_path)
+            .map_err(|e| fail(format!("cannot open the gallery's lock: {e}")))?;
+        let started = std::time::Instant::now();
+        let mut said = false;
+        while !try_lock(&file).map_err(|e| fail(format!("cannot lock: {e}")))? {
+            if started.elapsed() >= wait {
+                return Err(fail(format!(
+                    "another process has been writing the gallery for over {wait:?}; try again when it is done"
+                )));
+            }
+            if !said {
+                eprintln!("waiting for another process writing {}", path.display());
+                said = true;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(10));
+        }
+        remove_stale_temporaries(path).map_err(|e| GalleryFileError {
+            path: path.to_path_buf(),
+            message: format!("cannot remove the temporary files of an interrupted write: {e}"),
+        })?;
+        Ok(GalleryLock { _file: file })
+    }
+}
+
+/// An exclusive, non-blocking lock (`flock` on Linux): whether it was taken. Released when the
+/// file is closed, also when the process dies.
+fn try_lock(file: &std::fs::File) -> std::io::Result<bool> {
+    match file.try_lock() {
+        Ok(()) => Ok(true),
+        Err(std::fs::TryLockError::WouldBlock) => Ok(false),
+        Err(std::fs::TryLockError::Error(e)) => Err(e),
+    }
+}
+
+/// Rewrites a safetensors header that `safetensors::serialize` just wrote with its keys in sorted
+/// order (the metadata map comes out in hash order, which differs from run to run), so the same
+/// gallery is always the same bytes. The same keys and values take the same bytes in any order,
+/// so the header's length and every offset stay as they are.
+fn sort_header(bytes: &mut [u8]) -> Result<(), String> {
+    type Header = BTreeMap<String, serde_json::Value>;
+    let n = bytes.get(..8).and_then(|b| b.try_into().ok()).map(u64::from_le_bytes).ok_or("no header")? as usize;
+    let header = bytes.get(8..8usize.saturating_add(n)).ok_or("a short header")?;
+    let end = header.iter().rposition(|&b| b != b' ').map_or(0, |i| i + 1);
+    let mut value: Header = serde_json::from_slice(&header[..end]).map_err(|e| e.to_string())?;
+    if let Some(meta) = value.remove("__metadata__") {
+        let meta: BTreeMap<String, String> = serde_json::from_value(meta).map_err(|e| e.to_string())?;
+        value.insert("__metadata__".into(), serde_json::to_value(meta).map_err(|e| e.to_string())?);
+    }
+    let sorted = serde_json::to_vec(&value).map_err(|e| e.to_string())?;
+    if sorted.len() != end {
+        return Err(format!("the sorted header takes {} bytes, not {end}", sorted.len()));
+    }
+    bytes[8..8 + end].copy_from_slice(&sorted);
+    Ok(())
+}
+
+/// Writes `gallery` (made with model `model_id`) to `path`, atomically: the same gallery gives
+/// the same bytes.
 pub fn save_gallery(gallery: &HostGallery, model_id: &str, path: &Path) -> Result<(), GalleryFileError> {
     let d = gallery.dim();
     let embeddings: Vec<u8> =
@@ -57,8 +141,9 @@ pub fn save_gallery(gallery: &HostGallery, model_id: &str, path: &Path) -> Resul
         ("classes", TensorView::new(Dtype::U32, vec![n], &classes).expect("shape matches")),
         ("embeddings", TensorView::new(Dtype::F32, vec![n, d], &embeddings).expect("shape matches")),
     ];
-    let bytes = safetensors::serialize(views, Some(metadata))
+    let mut bytes = safetensors::serialize(views, Some(metadata))
         .map_err(|e| GalleryFileError { path: path.into(), message: e.to_string() })?;
+    sort_header(&mut bytes).map_err(|m| GalleryFileError { path: path.into(), message: m })?;
     write_atomically(path, &bytes)
         .map_err(|e| GalleryFileError { path: path.into(), message: format!("cannot write: {e}") })
 }
@@ -72,7 +157,7 @@ pub fn load_gallery(
     step_sizes: &[f32],
 ) -> Result<Box<HostGallery>, GalleryFileError> {
     let fail = |message: String| GalleryFileError { path: path.to_path_buf(), message };
-    let bytes = std::fs::read(path).map_err(|e| fail(format!("cannot read: {e}")))?;
+    let bytes = read_limited(path, MAX_GALLERY_BYTES).map_err(fail)?;
     let (_, header) = SafeTensors::read_metadata(&bytes)
         .map_err(|e| fail(format!("not a readable gallery (truncated or corrupt?): {e}")))?;
     let meta = header.metadata().clone().unwrap_or_default();
@@ -156,6 +241,37 @@ mod tests {
             ("embeddings", TensorView::new(Dtype::F32, dims, &e).unwrap()),
         ];
         std::fs::write(path, safetensors::serialize(views, Some(metadata)).unwrap()).unwrap();
+    }
+
+    #[test]
+    fn the_same_gallery_is_always_the_same_bytes() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut gallery = HostGallery::new(2);
+        gallery.enroll("a", &[0.5, 0.25]).unwrap();
+        gallery.enroll("b", &[1.0, 0.0]).unwrap();
+        gallery.adapt(&[0.1]).unwrap();
+        let first = dir.path().join("first.gallery");
+        save_gallery(&gallery, "m", &first).unwrap();
+        for _ in 0..5 {
+            let again = dir.path().join("again.gallery");
+            save_gallery(&gallery, "m", &again).unwrap();
+            assert_eq!(std::fs::read(&first).unwrap(), std::fs::read(&again).unwrap());
+        }
+        assert_eq!(load_gallery(&first, "m", 2, &[0.1]).unwrap().labels(), gallery.labels());
+    }
+
+    #[test]
+    fn writers_of_one_gallery_take_turns_and_clear_what_killed_writers_left() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("g.gallery");
+        let stale = dir.path().join(".g.gallery.abc.tmp");
+        std::fs::write(&stale, b"torn").unwrap();
+        let held = GalleryLock::acquire(&path, std::time::Duration::ZERO).unwrap();
+        assert!(!stale.exists(), "the lock clears temporaries left by a killed writer");
+        let e = GalleryLock::acquire(&path, std::time::Duration::from_millis(50)).unwrap_err().to_string();
+        assert!(e.contains("g.gallery.lock") && e.contains("another process"), "{e}");
+        drop(held);
+        assert!(GalleryLock::acquire(&path, std::time::Duration::ZERO).is_ok());
     }
 
     #[test]

@@ -8,6 +8,8 @@
 //!   the trainer and runtime read.
 //! - [`split`] (feature `std`): class-level and instance-level splits for meta-learning.
 //! - [`view`] (feature `std`): turning a photograph of any size and colour into a model view.
+//! - [`limits`] (feature `std`): the size limits every input is checked against before
+//!   anything is allocated, and the bounded file read.
 //! - [`atomic`] (feature `std`): atomic file writes, used by every file this project writes.
 //! - [`episode`] (feature `std`): N-way K-shot tasks, sampled as a pure function of a seed (the
 //!   trainer and the runtime's `eval` draw the same ones).
@@ -16,6 +18,8 @@
 //!   over an owned weights file and arena, and tract-onnx as the reference.
 //! - [`source`], [`gallery_file`], [`recognizer`] (feature `std`): cameras and rigs, the gallery
 //!   file, looking at objects and whole enroll/recognize episodes.
+//! - [`open_set`] (feature `std`): telling enrolled objects from unknown ones by confidence
+//!   (AUROC, false-accept rate, the calibrated threshold).
 //!
 //! Without the default `std` feature the crate is `no_std` and needs no allocator.
 #![cfg_attr(not(any(test, feature = "std")), no_std)]
@@ -37,7 +41,11 @@ pub mod gallery_file;
 #[cfg(feature = "std")]
 pub mod heap;
 #[cfg(feature = "std")]
+pub mod limits;
+#[cfg(feature = "std")]
 pub mod model;
+#[cfg(feature = "std")]
+pub mod open_set;
 #[cfg(feature = "std")]
 pub mod recognizer;
 #[cfg(feature = "std")]

@@ -6,13 +6,14 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
+use metaview_runtime::atomic::write_atomically;
 use metaview_runtime::dataset::ViewGridDataset;
 use metaview_runtime::engine::{load_engine, EngineKind, PerceptionEngine};
 use metaview_runtime::episode::{TaskMode, TaskPool, TaskShape};
-use metaview_runtime::gallery_file::{load_gallery, save_gallery, HostGallery};
+use metaview_runtime::gallery_file::{load_gallery, save_gallery, GalleryLock, HostGallery};
 use metaview_runtime::heap::CountingAllocator;
 use metaview_runtime::model::ModelBundle;
-use metaview_runtime::recognizer::{evaluate, observe, Glimpse, Observation, RuntimePolicy};
+use metaview_runtime::recognizer::{evaluate_open_set, observe, Glimpse, Observation, RuntimePolicy};
 use metaview_runtime::source::open_source;
 use metaview_runtime::split::{ClassSplit, SplitPart};
 use metaview_runtime::trace::draw_trace;
@@ -205,6 +206,15 @@ struct EvalArgs {
     seed: u64,
     #[arg(long)]
     json: bool,
+    /// Open set: after each task's queries, recognise `query` objects of each of K further
+    /// classes of the part, which are in no gallery, and report how well the confidence tells
+    /// them apart (AUROC), and the known accuracy and false-accept rate at the model's
+    /// `unknown_below` and at a 10 % false-accept rate. The closed-set accuracy is unchanged.
+    #[arg(long, value_name = "K", value_parser = clap::value_parser!(u32).range(1..=64))]
+    open_set: Option<u32>,
+    /// With --open-set: write the ROC curve (false-accept rate, known queries accepted) as CSV.
+    #[arg(long, requires = "open_set")]
+    roc: Option<PathBuf>,
     #[command(flatten)]
     engine: EngineArg,
 }
@@ -277,10 +287,16 @@ impl Runtime {
     }
 }
 
+/// How long a gallery writer waits for another one to finish.
+const LOCK_WAIT: Duration = Duration::from_secs(60);
+
 fn enroll(common: Common, objects: Vec<String>, gallery_path: PathBuf, add: bool) -> Result<()> {
     let mut rt = Runtime::load(&common.model, common.engine)?;
     let start = start_pose(&rt.bundle.grid, common.start)?;
     let timeout = Duration::from_secs_f64(common.rig_timeout);
+    // Held from before the gallery is read until the new one is in place: overlapping writers
+    // wait their turn instead of losing each other's objects.
+    let _lock = GalleryLock::acquire(&gallery_path, LOCK_WAIT)?;
     let mut gallery = if add {
         load_gallery(&gallery_path, &rt.bundle.id, rt.bundle.manifest.hidden, &rt.bundle.step_sizes)?
     } else {
@@ -375,6 +391,7 @@ fn gallery_action(action: GalleryAction) -> Result<()> {
         }
         GalleryAction::Remove { model, gallery, name } => {
             let bundle = ModelBundle::load(&model)?;
+            let _lock = GalleryLock::acquire(&gallery, LOCK_WAIT)?;
             let mut g = load_gallery(&gallery, &bundle.id, bundle.manifest.hidden, &bundle.step_sizes)?;
             let removed = g.remove(&name);
             if removed == 0 {
@@ -408,10 +425,31 @@ fn eval(args: EvalArgs) -> Result<()> {
         TaskShape { mode: args.mode, way: args.way as usize, shot: args.shot as usize, query: args.query as usize };
     let pool = TaskPool::new(&dataset, &classes, shape).with_context(|| args.dataset.display().to_string())?;
     let clock = Instant::now();
-    let result = evaluate(&rt.bundle, rt.engine.as_mut(), dataset, &pool, args.tasks, args.seed, args.policy)?;
+    let unknown_classes = args.open_set.unwrap_or(0) as usize;
+    let (result, scores) = evaluate_open_set(
+        &rt.bundle,
+        rt.engine.as_mut(),
+        dataset,
+        &pool,
+        args.tasks,
+        args.seed,
+        args.policy,
+        unknown_classes,
+    )?;
+    let open_set = args.open_set.map(|_| scores.report(unknown_classes, rt.bundle.manifest.unknown_below));
+    if let Some(path) = &args.roc {
+        let mut csv = String::from("false_accept_rate,known_accepted\n");
+        for (far, accepted) in scores.roc() {
+            csv.push_str(&format!("{far:.6},{accepted:.6}\n"));
+        }
+        write_atomically(path, csv.as_bytes()).with_context(|| format!("{}: cannot write", path.display()))?;
+    }
     if args.json {
         let mut value = serde_json::to_value(&result)?;
         value["engine"] = json!(rt.kind);
+        if let Some(report) = &open_set {
+            value["open_set"] = serde_json::to_value(report)?;
+        }
         println!("{}", serde_json::to_string(&value)?);
     } else {
         println!(
@@ -427,6 +465,23 @@ fn eval(args: EvalArgs) -> Result<()> {
             result.network_ms_per_glimpse,
             clock.elapsed().as_secs_f64()
         );
+        if let Some(r) = &open_set {
+            println!(
+                "open set, {} unknown classes per task ({} known, {} unknown queries): AUROC {:.3}; \
+                 at unknown_below {}: known accuracy {:.2} %, false accepts {:.2} %; \
+                 at 10 % false accepts (threshold {:.4}): known accuracy {:.2} % (closed set {:.2} %)",
+                r.unknown_classes,
+                r.known_queries,
+                r.unknown_queries,
+                r.auroc,
+                r.threshold,
+                100.0 * r.known_accuracy,
+                100.0 * r.false_accept_rate,
+                r.threshold_at_10pct,
+                100.0 * r.known_accuracy_at_10pct,
+                100.0 * r.closed_accuracy
+            );
+        }
     }
     Ok(())
 }

@@ -22,10 +22,14 @@ use sha2::{Digest, Sha256};
 
 use crate::device::native::NativeModel;
 use crate::device::walk::MAX_GLIMPSES;
+use crate::gallery_file::MAX_EMBEDDING;
 use crate::geometry::{GridSpec, MoveSet};
+use crate::limits::{
+    read_limited, MAX_ADAPTATION_STEPS, MAX_MANIFEST_BYTES, MAX_MODEL_FILES, MAX_MODEL_FILE_BYTES, MAX_VIEW_SIDE,
+};
 
-/// The model format version this build writes.
-pub const MODEL_FORMAT_VERSION: u32 = 2;
+/// The model format version this build writes (3: the `unknown_calibration` section).
+pub const MODEL_FORMAT_VERSION: u32 = 3;
 /// The oldest model format version this build reads.
 pub const MODEL_FORMAT_OLDEST: u32 = 1;
 /// The manifest's `format` value.
@@ -113,6 +117,30 @@ pub struct NativeSpec {
     pub tolerance: f32,
 }
 
+/// How `unknown_below` was calibrated (`metaview-export --calibrate-unknown RATE`): open-set tasks
+/// of a split part ([`crate::open_set`]), and what the threshold gave on them.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UnknownCalibration {
+    /// The false-accept rate asked for.
+    pub target_false_accept_rate: f64,
+    /// The tasks: dataset file name, split part, count, seed, shape, unknown classes per task.
+    pub dataset: String,
+    pub part: String,
+    pub tasks: u64,
+    pub seed: u64,
+    pub way: usize,
+    pub shot: usize,
+    pub query: usize,
+    pub unknown_classes: usize,
+    /// Measured on those tasks at the threshold: the false-accept rate and the known accuracy;
+    /// and with no threshold: the known accuracy; and the AUROC.
+    pub false_accept_rate: f64,
+    pub known_accuracy: f64,
+    pub closed_accuracy: f64,
+    pub auroc: f64,
+}
+
 /// `manifest.json`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -134,6 +162,9 @@ pub struct Manifest {
     pub adaptation: AdaptationSpec,
     /// A decision with softmax confidence below this is reported as unknown.
     pub unknown_below: f32,
+    /// How `unknown_below` was chosen (format version 3; absent when it was set by hand).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub unknown_calibration: Option<UnknownCalibration>,
     /// ONNX opset and IR version of `perception.onnx`.
     pub onnx_opset: i64,
     pub onnx_ir_version: i64,
@@ -147,6 +178,53 @@ pub struct Manifest {
 }
 
 impl Manifest {
+    /// Checks every number and name of the manifest against its range: glimpses, view size,
+    /// hidden size, adaptation steps, the image conversion (only the one this build implements),
+    /// a finite threshold in [0, 1], and the listed files (at most [`MAX_MODEL_FILES`], each a
+    /// plain name inside the folder).
+    pub fn check_ranges(&self) -> Result<(), String> {
+        if self.glimpses > MAX_GLIMPSES {
+            return Err(format!("glimpses {} is above the limit of {MAX_GLIMPSES}", self.glimpses));
+        }
+        if self.image.size > MAX_VIEW_SIDE {
+            return Err(format!("image.size {} is above the limit of {MAX_VIEW_SIDE}", self.image.size));
+        }
+        if self.hidden > MAX_EMBEDDING {
+            return Err(format!("hidden {} is above the limit of {MAX_EMBEDDING}", self.hidden));
+        }
+        if self.adaptation.steps > MAX_ADAPTATION_STEPS {
+            return Err(format!(
+                "adaptation.steps {} is above the limit of {MAX_ADAPTATION_STEPS}",
+                self.adaptation.steps
+            ));
+        }
+        for (field, value, only) in [
+            ("image.color", &self.image.color, "grayscale"),
+            ("image.crop", &self.image.crop, "centre-square"),
+            ("image.resize", &self.image.resize, "triangle"),
+        ] {
+            if value != only {
+                return Err(format!("{field} `{value}` is not supported (this build converts frames with `{only}`)"));
+            }
+        }
+        if !(self.image.scale.is_finite() && self.image.scale != 0.0 && self.image.offset.is_finite()) {
+            return Err("image.scale must be finite and non-zero, image.offset finite".into());
+        }
+        if !(0.0..=1.0).contains(&self.unknown_below) {
+            return Err(format!("unknown_below {} is not in [0, 1]", self.unknown_below));
+        }
+        if self.files.len() > MAX_MODEL_FILES {
+            return Err(format!("`files` lists {} files, above the limit of {MAX_MODEL_FILES}", self.files.len()));
+        }
+        for name in self.files.keys() {
+            let plain = Path::new(name).file_name().is_some_and(|f| f == name.as_str()) && name != MANIFEST_FILE;
+            if !plain {
+                return Err(format!("`files` entry `{}` is not a plain file name of the folder", name.escape_debug()));
+            }
+        }
+        Ok(())
+    }
+
     pub fn grid(&self) -> Result<GridSpec, String> {
         GridSpec::new(&self.elevations_deg, self.azimuths).map_err(|e| e.to_string())
     }
@@ -171,8 +249,9 @@ pub struct ModelError {
 
 #[derive(Debug, thiserror::Error)]
 pub enum ModelErrorKind {
-    #[error("cannot read: {0}")]
-    Io(#[from] std::io::Error),
+    /// Missing, not a regular file, too large, or unreadable.
+    #[error("{0}")]
+    Unreadable(String),
     #[error("not a MetaView model manifest: {0}")]
     NotAManifest(String),
     #[error("format version {found} is not supported (this build reads versions {MODEL_FORMAT_OLDEST} to {MODEL_FORMAT_VERSION})")]
@@ -215,7 +294,8 @@ impl ModelBundle {
     pub fn load(dir: &Path) -> Result<ModelBundle, ModelError> {
         let manifest_path = dir.join(MANIFEST_FILE);
         let err = |path: &Path, kind: ModelErrorKind| ModelError { path: path.to_path_buf(), kind };
-        let text = std::fs::read(&manifest_path).map_err(|e| err(&manifest_path, e.into()))?;
+        let text = read_limited(&manifest_path, MAX_MANIFEST_BYTES)
+            .map_err(|m| err(&manifest_path, ModelErrorKind::Unreadable(m)))?;
         let value: serde_json::Value = serde_json::from_slice(&text)
             .map_err(|e| err(&manifest_path, ModelErrorKind::NotAManifest(e.to_string())))?;
         if value.get("format").and_then(|f| f.as_str()) != Some(MODEL_FORMAT) {
@@ -233,11 +313,12 @@ impl ModelBundle {
         if manifest.glimpses == 0 || manifest.hidden == 0 || manifest.image.size == 0 {
             return Err(invalid("glimpses, hidden and image.size must be positive".into()));
         }
-        if manifest.glimpses > MAX_GLIMPSES {
-            return Err(invalid(format!("glimpses {} is above the limit of {MAX_GLIMPSES}", manifest.glimpses)));
-        }
+        manifest.check_ranges().map_err(invalid)?;
         if found < 2 && manifest.native.is_some() {
             return Err(invalid("a version 1 manifest has no `native` section".into()));
+        }
+        if found < 3 && manifest.unknown_calibration.is_some() {
+            return Err(invalid(format!("a version {found} manifest has no `unknown_calibration` section")));
         }
         if let Some(native) = &manifest.native {
             if !manifest.files.contains_key(&native.file) {
@@ -255,7 +336,8 @@ impl ModelBundle {
         let mut contents = BTreeMap::new();
         for (name, expected) in &manifest.files {
             let path = dir.join(name);
-            let bytes = std::fs::read(&path).map_err(|e| err(&path, e.into()))?;
+            let bytes =
+                read_limited(&path, MAX_MODEL_FILE_BYTES).map_err(|m| err(&path, ModelErrorKind::Unreadable(m)))?;
             let actual = sha256_hex(&bytes);
             if &actual != expected {
                 return Err(err(&path, ModelErrorKind::Checksum { expected: expected.clone(), actual }));
@@ -343,7 +425,11 @@ fn read_step_sizes(bytes: &[u8]) -> Result<Vec<f32>, String> {
     if t.dtype() != safetensors::Dtype::F32 || t.shape().len() != 1 {
         return Err(format!("`{STEP_SIZES_TENSOR}` must be F32 [k], found {:?} {:?}", t.dtype(), t.shape()));
     }
-    Ok(t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+    let steps: Vec<f32> = t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    if let Some(i) = steps.iter().position(|s| !s.is_finite()) {
+        return Err(format!("step size {i} is {}: every step size must be finite", steps[i]));
+    }
+    Ok(steps)
 }
 
 /// Serialises step sizes as the adaptation file.
@@ -353,4 +439,45 @@ pub fn adaptation_file(step_sizes: &[f32]) -> Vec<u8> {
         .expect("shape matches the data");
     let metadata = Some(std::collections::HashMap::from([("format".to_string(), "metaview-adaptation".to_string())]));
     safetensors::serialize([(STEP_SIZES_TENSOR, view)], metadata).expect("serialising in memory cannot fail")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn shipped_manifest() -> Manifest {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/default").join(MANIFEST_FILE);
+        serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap()
+    }
+
+    #[test]
+    fn non_finite_step_sizes_are_refused() {
+        assert_eq!(read_step_sizes(&adaptation_file(&[0.1, 0.2])).unwrap(), [0.1, 0.2]);
+        for bad in [f32::NAN, f32::INFINITY] {
+            let e = read_step_sizes(&adaptation_file(&[0.1, bad])).unwrap_err();
+            assert!(e.contains("step size 1"), "{e}");
+        }
+    }
+
+    #[test]
+    fn every_manifest_number_and_name_has_a_range() {
+        shipped_manifest().check_ranges().unwrap();
+        let cases: [(fn(&mut Manifest), &str); 9] = [
+            (|m| m.glimpses = 1_000_000, "glimpses"),
+            (|m| m.image.size = 1 << 20, "image.size"),
+            (|m| m.hidden = 4096, "hidden"),
+            (|m| m.adaptation.steps = 1000, "adaptation.steps"),
+            (|m| m.image.color = "rgb".into(), "image.color"),
+            (|m| m.image.scale = f32::NAN, "image.scale"),
+            (|m| m.unknown_below = f32::NAN, "unknown_below"),
+            (|m| _ = m.files.insert("../../etc/passwd".into(), String::new()), "not a plain file name"),
+            (|m| _ = m.files.insert("/dev/zero".into(), String::new()), "not a plain file name"),
+        ];
+        for (damage, needle) in cases {
+            let mut m = shipped_manifest();
+            damage(&mut m);
+            let e = m.check_ranges().unwrap_err();
+            assert!(e.contains(needle), "expected `{needle}` in: {e}");
+        }
+    }
 }

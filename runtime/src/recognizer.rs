@@ -12,11 +12,12 @@ use crate::dataset::ViewGridDataset;
 use crate::device::selection::MoveRule;
 use crate::device::walk::{walk, Camera, WalkError};
 use crate::engine::{EngineError, PerceptionEngine};
-use crate::episode::{mean_ci95, move_rng, TaskPool};
+use crate::episode::{mean_ci95, move_rng, PoolError, TaskPool};
 use crate::gallery::GalleryError;
 use crate::gallery_file::HostGallery;
 use crate::geometry::{Move, Pose};
 use crate::model::ModelBundle;
+use crate::open_set::OpenSetScores;
 use crate::source::{DatasetSource, SourceError, ViewSource};
 use crate::view::{frame_to_view, Frame};
 
@@ -69,6 +70,8 @@ pub enum ObserveError {
     Gallery(#[from] GalleryError),
     #[error("{0}")]
     Walk(String),
+    #[error("the task pool: {0}")]
+    Pool(#[from] PoolError),
 }
 
 impl RuntimePolicy {
@@ -229,12 +232,35 @@ pub fn evaluate(
     seed: u64,
     policy: RuntimePolicy,
 ) -> Result<RuntimeEvaluation, ObserveError> {
+    evaluate_open_set(bundle, engine, dataset, pool, tasks, seed, policy, 0).map(|(e, _)| e)
+}
+
+/// [`evaluate`], and after each task's known queries, the unknown queries of
+/// `unknown_classes` further classes ([`TaskPool::sample_unknown`]), whose confidences are
+/// collected beside the known queries'. The closed-set accuracy is that of [`evaluate`] on the
+/// same tasks, exactly: the unknown queries come after, from streams of their own.
+#[allow(clippy::too_many_arguments)]
+pub fn evaluate_open_set(
+    bundle: &ModelBundle,
+    engine: &mut dyn PerceptionEngine,
+    dataset: std::sync::Arc<ViewGridDataset>,
+    pool: &TaskPool,
+    tasks: u64,
+    seed: u64,
+    policy: RuntimePolicy,
+    unknown_classes: usize,
+) -> Result<(RuntimeEvaluation, OpenSetScores), ObserveError> {
     let mut accuracies = Vec::with_capacity(tasks as usize);
+    let mut open_set = OpenSetScores::default();
     let mut network = Duration::ZERO;
     let mut glimpses = 0usize;
     let mut gallery = Box::new(HostGallery::new(engine.hidden()));
     for i in 0..tasks {
         let task = pool.sample(seed, i);
+        let unknown = match unknown_classes {
+            0 => Vec::new(),
+            k => pool.sample_unknown(seed, i, &task, k)?,
+        };
         let mut rng = move_rng(seed, i);
         *gallery = HostGallery::new(engine.hidden());
         let mut look = |object: usize, start: Pose, rng: &mut ChaCha8Rng| {
@@ -254,18 +280,23 @@ pub fn evaluate(
         for item in &task.query {
             let seen = look(item.object, item.start, &mut rng)?;
             let decision = gallery.classify(&seen.embedding, 0.0, &mut scores)?;
-            if gallery.labels()[decision.class].as_str() == format!("label {}", item.label) {
-                correct += 1;
-            }
+            let right = gallery.labels()[decision.class].as_str() == format!("label {}", item.label);
+            correct += right as usize;
+            open_set.known.push((decision.confidence, right));
+        }
+        for item in &unknown {
+            let seen = look(item.object, item.start, &mut rng)?;
+            open_set.unknown.push(gallery.classify(&seen.embedding, 0.0, &mut scores)?.confidence);
         }
         accuracies.push(correct as f64 / task.query.len() as f64);
     }
     let (accuracy, ci95) = mean_ci95(&accuracies);
-    Ok(RuntimeEvaluation {
+    let evaluation = RuntimeEvaluation {
         tasks: tasks as usize,
         accuracy,
         ci95,
         policy,
         network_ms_per_glimpse: ms(network) / glimpses.max(1) as f64,
-    })
+    };
+    Ok((evaluation, open_set))
 }

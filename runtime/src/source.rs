@@ -16,13 +16,16 @@
 //! Sources deliver [`Frame`]s as they come (encoded bytes, raw pixels); the recognizer converts
 //! them to views ([`crate::view::frame_to_view`]).
 
-use std::io::{BufRead, BufReader, Write};
+use std::io::{BufRead, BufReader, Read, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdin, Command, Stdio};
 use std::sync::mpsc::{Receiver, RecvTimeoutError};
 use std::sync::Arc;
 use std::time::Duration;
 
+use crate::limits::{
+    read_limited, MAX_ENCODED_FRAME_BYTES, MAX_RIG_FRAME_BYTES, MAX_RIG_LINE_BYTES, MAX_STREAM_FRAME_BYTES,
+};
 use crate::view::{check_dimensions, Frame};
 
 use crate::dataset::ViewGridDataset;
@@ -182,19 +185,32 @@ impl ViewSource for GridFolderSource {
     }
 }
 
-/// Reads one encoded frame (PNG, JPEG or binary/ASCII PNM) from a stream of frames written back
-/// to back. `Ok(None)` at a clean end of stream.
+/// Reads one encoded frame (PNG, JPEG or binary PNM/PAM) from a stream of frames written back
+/// to back. `Ok(None)` at a clean end of stream. A frame may take at most
+/// [`MAX_STREAM_FRAME_BYTES`]: sizes claimed by headers and chunks are checked, with checked
+/// arithmetic, before they are read, and bytes are stored as they arrive, never reserved ahead
+/// for a claim.
 pub fn read_encoded_frame(reader: &mut dyn BufRead) -> std::io::Result<Option<Vec<u8>>> {
     let invalid = |m: &str| std::io::Error::new(std::io::ErrorKind::InvalidData, m.to_string());
-    if reader.fill_buf()?.is_empty() {
-        return Ok(None);
+    loop {
+        match reader.fill_buf() {
+            Ok(b) if b.is_empty() => return Ok(None),
+            Ok(_) => break,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+            Err(e) => return Err(e),
+        }
     }
     let mut frame = Vec::new();
     let mut byte = [0u8; 1];
     let take = |reader: &mut dyn BufRead, frame: &mut Vec<u8>, n: usize| -> std::io::Result<()> {
-        let start = frame.len();
-        frame.resize(start + n, 0);
-        reader.read_exact(&mut frame[start..]).map_err(|_| invalid("the stream ends inside a frame"))
+        if frame.len().checked_add(n).is_none_or(|end| end as u64 > MAX_STREAM_FRAME_BYTES) {
+            return Err(invalid(&format!("a frame of more than {MAX_STREAM_FRAME_BYTES} bytes")));
+        }
+        let got = std::io::Read::take(&mut *reader, n as u64).read_to_end(frame)?;
+        if got < n {
+            return Err(invalid("the stream ends inside a frame"));
+        }
+        Ok(())
     };
     take(reader, &mut frame, 2)?;
     match [frame[0], frame[1]] {
@@ -203,12 +219,10 @@ pub fn read_encoded_frame(reader: &mut dyn BufRead) -> std::io::Result<Option<Ve
             loop {
                 let at = frame.len();
                 take(reader, &mut frame, 8)?;
-                let length = u32::from_be_bytes(frame[at..at + 4].try_into().expect("4 bytes")) as usize;
+                let length = u32::from_be_bytes([frame[at], frame[at + 1], frame[at + 2], frame[at + 3]]) as usize;
                 let kind = [frame[at + 4], frame[at + 5], frame[at + 6], frame[at + 7]];
-                if length > 1 << 28 {
-                    return Err(invalid("corrupt PNG: a chunk of more than 256 MiB"));
-                }
-                take(reader, &mut frame, length + 4)?;
+                // The chunk's data and its CRC.
+                take(reader, &mut frame, length.saturating_add(4))?;
                 if &kind == b"IEND" {
                     return Ok(Some(frame));
                 }
@@ -283,14 +297,12 @@ pub fn read_encoded_frame(reader: &mut dyn BufRead) -> std::io::Result<Option<Ve
             let (w, h) = (values[0], values[1]);
             let depth = if fields == 3 && values[2] > 255 { 2 } else { 1 };
             let body = match kind {
-                b'4' => w.div_ceil(8) * h,
-                b'5' => w * h * depth,
-                b'6' => 3 * w * h * depth,
+                b'4' => product(&[w.div_ceil(8), h]),
+                b'5' => product(&[w, h, depth]),
+                b'6' => product(&[3, w, h, depth]),
                 _ => return Err(invalid("ASCII PNM frames cannot be delimited in a stream; use P5 or P6")),
             };
-            if body > 1 << 28 {
-                return Err(invalid("PNM frame too large"));
-            }
+            let body = body.ok_or_else(|| invalid(&format!("a {w}x{h} PNM frame is too large")))?;
             take(reader, &mut frame, body)?;
             Ok(Some(frame))
         }
@@ -317,8 +329,9 @@ pub fn read_encoded_frame(reader: &mut dyn BufRead) -> std::io::Result<Option<Ve
                     _ => {}
                 }
             }
-            let body = width * height * depth * if maxval > 255 { 2 } else { 1 };
-            if body == 0 || body > 1 << 28 {
+            let body = product(&[width, height, depth, if maxval > 255 { 2 } else { 1 }])
+                .ok_or_else(|| invalid(&format!("a {width}x{height}x{depth} PAM frame is too large")))?;
+            if body == 0 {
                 return Err(invalid("corrupt PAM header"));
             }
             take(reader, &mut frame, body)?;
@@ -328,7 +341,18 @@ pub fn read_encoded_frame(reader: &mut dyn BufRead) -> std::io::Result<Option<Ve
     }
 }
 
+/// The product of a header's sizes, or `None` when it overflows.
+fn product(factors: &[usize]) -> Option<usize> {
+    factors.iter().try_fold(1usize, |p, &f| p.checked_mul(f))
+}
+
 fn read_byte(reader: &mut dyn BufRead, frame: &mut Vec<u8>) -> std::io::Result<u8> {
+    if frame.len() as u64 >= MAX_STREAM_FRAME_BYTES {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!("a frame of more than {MAX_STREAM_FRAME_BYTES} bytes"),
+        ));
+    }
     let mut byte = [0u8; 1];
     reader
         .read_exact(&mut byte)
@@ -424,22 +448,6 @@ impl ViewSource for FrameStreamSource {
     }
 }
 
-/// Largest encoded frame read from a file, in bytes.
-pub const MAX_ENCODED_FRAME_BYTES: u64 = 256 << 20;
-
-/// Reads a regular file of at most `limit` bytes (a FIFO or device is refused rather than read
-/// without end).
-fn read_limited(path: &Path, limit: u64) -> Result<Vec<u8>, String> {
-    let meta = std::fs::metadata(path).map_err(|e| format!("cannot read: {e}"))?;
-    if !meta.is_file() {
-        return Err("not a regular file".into());
-    }
-    if meta.len() > limit {
-        return Err(format!("{} bytes is above the limit of {limit}", meta.len()));
-    }
-    std::fs::read(path).map_err(|e| format!("cannot read: {e}"))
-}
-
 /// Tells the operator (stderr) where to move the camera before frame `next`.
 fn announce_move(grid: &GridSpec, pose: Pose, mv: Move, next: usize) {
     let (e, a) = grid.angles_deg(pose);
@@ -469,6 +477,8 @@ pub struct RigSource {
     grid: GridSpec,
     timeout: Duration,
     frames: usize,
+    /// The pose the driver reported last.
+    pose: Option<Pose>,
 }
 
 impl RigSource {
@@ -487,9 +497,8 @@ impl RigSource {
         let (tx, answers) = std::sync::mpsc::channel();
         std::thread::spawn(move || {
             let mut reader = BufReader::new(stdout);
-            let mut line = String::new();
-            let ok = reader.read_line(&mut line).is_ok();
-            if greeting_tx.send(if ok { line.clone() } else { String::new() }).is_err() {
+            let greeting = read_rig_line(&mut reader);
+            if greeting_tx.send(greeting).is_err() {
                 return;
             }
             loop {
@@ -500,21 +509,27 @@ impl RigSource {
                 }
             }
         });
-        let rig = RigSource { command: command.to_string(), child, stdin, answers, grid, timeout, frames: 0 };
+        let rig =
+            RigSource { command: command.to_string(), child, stdin, answers, grid, timeout, frames: 0, pose: None };
         let greeting = match greeting_rx.recv_timeout(timeout) {
-            Ok(line) if line.is_empty() => return Err(fail("exited before its greeting".into())),
-            Ok(line) => line,
+            Ok(Ok(Some(line))) => line,
+            Ok(Ok(None)) | Err(RecvTimeoutError::Disconnected) => {
+                return Err(fail("exited before its greeting".into()))
+            }
+            Ok(Err(message)) => return Err(fail(format!("bad greeting: {message}"))),
             Err(RecvTimeoutError::Timeout) => return Err(fail(format!("no greeting within {timeout:?}"))),
-            Err(RecvTimeoutError::Disconnected) => return Err(fail("exited before its greeting".into())),
         };
         let expected = format!("METAVIEW-RIG 1 {}x{}", grid.elevation_count(), grid.azimuth_count());
-        if greeting.trim_end() != expected {
-            return Err(fail(format!("greeted `{}`, expected `{expected}`", greeting.trim_end())));
+        if greeting != expected {
+            return Err(fail(format!("greeted `{}`, expected `{expected}`", printable(&greeting))));
         }
         Ok(rig)
     }
 
-    fn request(&mut self, line: &str) -> Result<(Pose, Frame), SourceError> {
+    /// Sends one request and waits for its frame. After a `MOVE` the driver must report the pose
+    /// the move leads to from the last one it reported (azimuth wrapped, elevation clamped): a
+    /// rig that did not move is an error, not a second look at the same view.
+    fn request(&mut self, line: &str, mv: Option<Move>) -> Result<(Pose, Frame), SourceError> {
         let number = self.frames;
         let command = self.command.clone();
         let fail = |message: String| SourceError { source_name: format!("rig `{command}` frame {number}"), message };
@@ -527,38 +542,86 @@ impl RigSource {
             Err(RecvTimeoutError::Disconnected) => return Err(fail("the driver exited".into())),
         };
         let pose = self.grid.pose(e, a).map_err(|err| fail(format!("reported pose ({e}, {a}): {err}")))?;
+        if let (Some(mv), Some(from)) = (mv, self.pose) {
+            let expected = self.grid.apply(from, mv);
+            if pose != expected {
+                return Err(fail(format!(
+                    "reported pose ({e}, {a}) after MOVE {} {} from ({}, {}); the move leads to ({}, {})",
+                    mv.d_elevation, mv.d_azimuth, from.elevation, from.azimuth, expected.elevation, expected.azimuth
+                )));
+            }
+        }
+        self.pose = Some(pose);
         self.frames += 1;
         Ok((pose, Frame::Encoded(bytes)))
     }
 }
 
 /// A rig driver's frame: elevation index, azimuth index, encoded image bytes.
-type RigFrame = (usize, usize, Vec<u8>);
+pub type RigFrame = (usize, usize, Vec<u8>);
 
-/// One answer of a rig driver, or why it is not one.
-fn read_rig_answer(reader: &mut impl BufRead) -> Result<RigFrame, String> {
-    let mut line = String::new();
-    match reader.read_line(&mut line) {
-        Ok(0) => return Err("the driver closed its output".into()),
-        Ok(_) => {}
-        Err(e) => return Err(format!("unreadable answer: {e}")),
+/// One protocol line of a rig driver without its `\n` (and a `\r` before it), read at most
+/// [`MAX_RIG_LINE_BYTES`] bytes at a time: `Ok(None)` at the end of the driver's output, an
+/// error for a longer line, one that is not UTF-8, or a failed read. A driver that writes bytes
+/// and never a newline costs this bound, not memory without end.
+pub fn read_rig_line(reader: &mut impl BufRead) -> Result<Option<String>, String> {
+    let mut line = Vec::new();
+    loop {
+        let buffer = match reader.fill_buf() {
+            Ok(b) => b,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+            Err(e) => return Err(format!("unreadable answer: {e}")),
+        };
+        if buffer.is_empty() {
+            if line.is_empty() {
+                return Ok(None);
+            }
+            return Err("the driver's output ends inside a line".into());
+        }
+        let (used, done) = match buffer.iter().position(|&b| b == b'\n') {
+            Some(i) => (i + 1, true),
+            None => (buffer.len(), false),
+        };
+        if line.len() + used > MAX_RIG_LINE_BYTES {
+            return Err(format!("a line longer than {MAX_RIG_LINE_BYTES} bytes"));
+        }
+        line.extend_from_slice(&buffer[..used]);
+        reader.consume(used);
+        if done {
+            line.pop();
+            if line.last() == Some(&b'\r') {
+                line.pop();
+            }
+            return String::from_utf8(line).map(Some).map_err(|_| "a line that is not UTF-8".into());
+        }
     }
-    let line = line.trim_end();
+}
+
+/// Up to 80 characters of a driver's line, control characters escaped, for messages.
+fn printable(line: &str) -> String {
+    line.chars().take(80).flat_map(char::escape_debug).collect()
+}
+
+/// One answer of a rig driver (a `FRAME` line and its bytes, or an `ERROR` line), or why it is
+/// not one. The byte count is checked against [`MAX_RIG_FRAME_BYTES`] before anything is
+/// allocated.
+pub fn read_rig_answer(reader: &mut impl BufRead) -> Result<RigFrame, String> {
+    let line = read_rig_line(reader)?.ok_or("the driver closed its output")?;
     if let Some(message) = line.strip_prefix("ERROR ") {
-        return Err(format!("the driver reports: {message}"));
+        return Err(format!("the driver reports: {}", printable(message)));
     }
     let fields: Vec<&str> = line.split(' ').collect();
     let parsed = match fields.as_slice() {
-        ["FRAME", e, a, n] => e.parse::<usize>().ok().zip(a.parse::<usize>().ok()).zip(n.parse::<usize>().ok()),
+        ["FRAME", e, a, n] => e.parse::<usize>().ok().zip(a.parse::<usize>().ok()).zip(n.parse::<u64>().ok()),
         _ => None,
     };
     let Some(((e, a), n)) = parsed else {
-        return Err(format!("garbage from the driver: `{}`", line.chars().take(80).collect::<String>()));
+        return Err(format!("garbage from the driver: `{}`", printable(&line)));
     };
-    if n > 64 << 20 {
-        return Err(format!("a frame of {n} bytes"));
+    if n == 0 || n > MAX_RIG_FRAME_BYTES {
+        return Err(format!("a frame of {n} bytes (the limit is 1 to {MAX_RIG_FRAME_BYTES})"));
     }
-    let mut bytes = vec![0; n];
+    let mut bytes = vec![0; n as usize];
     reader.read_exact(&mut bytes).map_err(|_| "the driver stopped inside a frame".to_string())?;
     Ok((e, a, bytes))
 }
@@ -573,11 +636,11 @@ impl ViewSource for RigSource {
     }
 
     fn start(&mut self) -> Result<(Pose, Frame), SourceError> {
-        self.request("CAPTURE\n")
+        self.request("CAPTURE\n", None)
     }
 
     fn step(&mut self, mv: Move) -> Result<(Pose, Frame), SourceError> {
-        self.request(&format!("MOVE {} {}\n", mv.d_elevation, mv.d_azimuth))
+        self.request(&format!("MOVE {} {}\n", mv.d_elevation, mv.d_azimuth), Some(mv))
     }
 }
 
@@ -609,6 +672,49 @@ impl Drop for RigSource {
 mod tests {
     use super::*;
     use image::DynamicImage;
+
+    /// Fuzz regressions (fuzz/regressions/frames-*-size-overflow.bin): PNM and PAM headers whose
+    /// sizes overflow when multiplied, and PNG chunks claiming gigabytes, are errors; nothing is
+    /// reserved for a claim.
+    #[test]
+    fn frame_headers_claiming_impossible_sizes_are_errors() {
+        let headers: [&[u8]; 6] = [
+            b"P4 9999999999999999 99999999999 ",
+            b"P5 99999999999 99999999999 255 ",
+            b"P6 4294967296 4294967296 255 ",
+            b"P7\nWIDTH 9999999999999\nHEIGHT 99999999999\nDEPTH 1\nENDHDR\n",
+            b"P5 60000 60000 255 ",
+            b"\x89PNG\r\n\x1a\n\xff\xff\xff\xf0IDAT",
+        ];
+        for header in headers {
+            let e = read_encoded_frame(&mut std::io::Cursor::new(header.to_vec())).unwrap_err().to_string();
+            assert!(e.contains("too large") || e.contains("more than"), "{}: {e}", String::from_utf8_lossy(header));
+        }
+        // A PNG that never ends is cut at the limit, not read without end.
+        let mut endless = b"\x89PNG\r\n\x1a\n".to_vec();
+        let chunk = [&[0u8, 0x10, 0, 0][..], b"IDAT", &vec![0u8; 0x10_0000 + 4]].concat();
+        while endless.len() as u64 <= MAX_STREAM_FRAME_BYTES {
+            endless.extend_from_slice(&chunk);
+        }
+        let e = read_encoded_frame(&mut std::io::Cursor::new(endless)).unwrap_err().to_string();
+        assert!(e.contains("more than"), "{e}");
+    }
+
+    #[test]
+    fn rig_lines_are_bounded_and_frames_checked_before_allocating() {
+        let mut long = std::io::Cursor::new(vec![b'x'; MAX_RIG_LINE_BYTES * 3]);
+        assert!(read_rig_line(&mut long).unwrap_err().contains("longer than"));
+        let mut crlf = std::io::Cursor::new(b"METAVIEW-RIG 1 5x6\r\nFRAME".to_vec());
+        assert_eq!(read_rig_line(&mut crlf).unwrap().as_deref(), Some("METAVIEW-RIG 1 5x6"));
+        assert!(read_rig_line(&mut crlf).unwrap_err().contains("ends inside a line"));
+        assert_eq!(read_rig_line(&mut std::io::Cursor::new(Vec::new())).unwrap(), None);
+        for claim in ["FRAME 2 0 1099511627776\n", "FRAME 2 0 0\n", "FRAME 2 0 99999999999999999999999\n"] {
+            let e = read_rig_answer(&mut std::io::Cursor::new(claim.as_bytes().to_vec())).unwrap_err();
+            assert!(e.contains("a frame of") || e.contains("garbage"), "{claim}: {e}");
+        }
+        let e = read_rig_answer(&mut std::io::Cursor::new(b"ERROR lens\x1b[2Jcap\n".to_vec())).unwrap_err();
+        assert!(e.contains("lens\\u{1b}[2Jcap"), "control characters are escaped: {e}");
+    }
 
     #[test]
     fn a_raw_stream_splits_fixed_size_frames_and_names_a_short_one() {

@@ -14,6 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::atomic::write_atomically;
 use crate::dataset::ViewGridDataset;
+use crate::limits::{read_limited, MAX_SPLIT_BYTES};
 
 /// Which part of a [`ClassSplit`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -77,7 +78,8 @@ impl ClassSplit {
         test: usize,
         seed: u64,
     ) -> Result<ClassSplit, SplitError> {
-        if train + val + test > classes.len() || train == 0 || val == 0 || test == 0 {
+        let wanted = train.checked_add(val).and_then(|n| n.checked_add(test));
+        if wanted.is_none_or(|n| n > classes.len()) || train == 0 || val == 0 || test == 0 {
             return Err(SplitError::NotEnoughClasses { classes: classes.len(), train, val, test });
         }
         let mut order: Vec<String> = classes.to_vec();
@@ -99,9 +101,10 @@ impl ClassSplit {
 
     /// Reads and validates a split file.
     pub fn load(path: &Path) -> Result<ClassSplit, SplitError> {
-        let text = std::fs::read_to_string(path).map_err(|source| SplitError::Io { path: path.into(), source })?;
+        let text = read_limited(path, MAX_SPLIT_BYTES)
+            .map_err(|m| SplitError::Io { path: path.into(), source: std::io::Error::other(m) })?;
         let split: ClassSplit =
-            serde_json::from_str(&text).map_err(|source| SplitError::Json { path: path.into(), source })?;
+            serde_json::from_slice(&text).map_err(|source| SplitError::Json { path: path.into(), source })?;
         split.validate()?;
         Ok(split)
     }
@@ -190,6 +193,14 @@ mod tests {
 
     fn names(n: usize) -> Vec<String> {
         (0..n).map(|i| format!("class{i:02}")).collect()
+    }
+
+    /// Fuzz regression (fuzz/regressions/split_json-seeded-count-overflow.bin): counts whose sum
+    /// overflows are refused, not added.
+    #[test]
+    fn counts_that_overflow_are_refused() {
+        let e = ClassSplit::seeded(&names(5), usize::MAX, usize::MAX, 2, 0).unwrap_err();
+        assert!(matches!(e, SplitError::NotEnoughClasses { .. }), "{e}");
     }
 
     #[test]

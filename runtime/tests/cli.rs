@@ -49,7 +49,7 @@ fn damaged_models_are_refused_by_name() {
     let text = std::fs::read_to_string(&manifest).unwrap();
     std::fs::write(&manifest, text.replacen("\"format_version\": 2", "\"format_version\": 9", 1)).unwrap();
     fails_with(&mut recognize(model.path()), "format version 9");
-    std::fs::write(&manifest, text.replacen("\"hidden\": ", "\"hidden\": 1", 1)).unwrap();
+    std::fs::write(&manifest, text.replacen("\"hidden\": 256", "\"hidden\": 128", 1)).unwrap();
     fails_with(runtime().arg("demo").arg("--model").arg(model.path()), "perception.weights: not a usable weights file");
 
     // A corrupt weights file (its checksum patched to match) is named by its own CRC-32.
@@ -204,6 +204,14 @@ fn bad_sources_and_galleries_are_clear_errors() {
     let mut c = runtime();
     c.args(["gallery", "list", "--model"]).arg(&model).arg("--gallery").arg(&gallery);
     fails_with(&mut c, "g.safetensors: not a readable gallery");
+
+    // A FIFO (or any file that is not a regular one) given as a gallery is refused at once
+    // instead of blocking on open.
+    let fifo = dir.path().join("fifo.gallery");
+    assert!(Command::new("mkfifo").arg(&fifo).status().unwrap().success());
+    let mut c = runtime();
+    c.args(["gallery", "list", "--model"]).arg(&model).arg("--gallery").arg(&fifo);
+    fails_with(&mut c, "fifo.gallery: not a regular file");
 }
 
 #[test]

@@ -2,18 +2,29 @@
 
 use std::path::PathBuf;
 
+/// The environment variable that lets a clone without `../shared/data` skip the tests that need
+/// it (set it to `1`). Without it, such a test fails and says where the data should be.
+pub const SKIP_REAL_DATA: &str = "METAVIEW_SKIP_REAL_DATA";
+
 /// `../shared/data` beside the workspace, where the real data sets live.
 ///
-/// `None` when it is absent (a user's fresh clone): tests that need it then say so and pass
-/// vacuously, except under CI (`CI` set), where missing data is a failure.
+/// When it is absent, a test that needs it fails with a message saying what to do, unless
+/// [`SKIP_REAL_DATA`] is `1`: then this returns `None`, says on stderr that the test is
+/// skipped, and the test returns. CI never sets it.
 pub fn shared_data() -> Option<PathBuf> {
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data");
     if path.join("README.md").is_file() {
         return Some(path);
     }
-    assert!(std::env::var_os("CI").is_none(), "CI must have the real data at {}", path.display());
-    eprintln!("skipping: no real data at {}", path.display());
-    None
+    if std::env::var(SKIP_REAL_DATA).is_ok_and(|v| v == "1") {
+        eprintln!("skipping ({SKIP_REAL_DATA}=1): no real data at {}", path.display());
+        return None;
+    }
+    panic!(
+        "this test needs the real data at {}: put the data set there (see its README), or set \
+         {SKIP_REAL_DATA}=1 to skip the tests that need it",
+        path.display()
+    );
 }
 
 /// Renders the procedural set (5 classes x `instances`) at 16 x 16 on the paper's grid into
@@ -27,6 +38,40 @@ pub fn procedural_dataset(dir: &std::path::Path, instances: u32) -> PathBuf {
 pub fn procedural_dataset_at(dir: &std::path::Path, instances: u32, size: u32) -> PathBuf {
     let options = metaview_firmware_sim::render::RenderOptions { size, supersample: 2, ..Default::default() };
     render_procedural(&dir.join(format!("procedural-{size}.safetensors")), instances, None, options)
+}
+
+/// A split of the five procedural classes that serves 2-way tasks in training and validation
+/// (meta-train bottle and chair, meta-validation lamp and mug, meta-test table), written as
+/// `procedural-split.json` beside `dataset` once.
+pub fn procedural_split(dataset: &std::path::Path) -> PathBuf {
+    let path = dataset.with_file_name("procedural-split.json");
+    if !path.exists() {
+        let names = |n: &[&str]| n.iter().map(|s| s.to_string()).collect();
+        let split = metaview_runtime::split::ClassSplit {
+            meta_train: names(&["bottle", "chair"]),
+            meta_val: names(&["lamp", "mug"]),
+            meta_test: names(&["table"]),
+            seed: None,
+        };
+        split.save(&path).expect("the test folder is writable");
+    }
+    path
+}
+
+/// A binary of this workspace, built beside the test binary (`target/<profile>/`).
+pub fn workspace_binary(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().unwrap();
+    let dir = exe.parent().and_then(std::path::Path::parent).unwrap();
+    let path = dir.join(name);
+    if !path.exists() {
+        let package = if name == "metaview-sim" { "metaview-firmware-sim" } else { "metaview-runtime" };
+        let status = std::process::Command::new(env!("CARGO"))
+            .args(["build", "-p", package, "--bin", name])
+            .status()
+            .expect("cargo runs");
+        assert!(status.success(), "building {name}");
+    }
+    path
 }
 
 /// The shipped model folder.

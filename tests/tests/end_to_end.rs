@@ -2,7 +2,7 @@
 //! simulated rig (`metaview-sim rig`, a child process), recognize; and the runtime's accuracy on
 //! the same tasks as the trainer's evaluation.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::Command;
 use std::sync::{Arc, OnceLock};
 use std::time::Duration;
@@ -31,7 +31,7 @@ struct Fixture {
 }
 
 /// Renders the INFOMR slice, trains a tiny model on it (seconds) and exports it; once per test
-/// binary. `None` without the real data.
+/// binary. `None` without the real data (only under the opt-out, see `shared_data`).
 fn fixture() -> Option<&'static Fixture> {
     static FIXTURE: OnceLock<Option<Fixture>> = OnceLock::new();
     FIXTURE
@@ -39,55 +39,59 @@ fn fixture() -> Option<&'static Fixture> {
             let data = metaview_tests::shared_data()?;
             let dir = tempfile::tempdir().unwrap();
             let (dataset, split) = metaview_tests::infomr_slice(&data, dir.path());
-            let sets: Vec<String> = [
-                format!("data.dataset={}", dataset.display()),
-                format!("data.split={}", split.display()),
-                "data.task.way=3".into(),
-                "data.task.query=3".into(),
-                "model.filters=8".into(),
-                "model.hidden=32".into(),
-                "model.move_embedding=4".into(),
-                "model.fusion=16".into(),
-                "optim.tasks=120".into(),
-                "optim.validate_every=60".into(),
-                "optim.validation_tasks=8".into(),
-                "optim.learning_rate=0.003".into(),
-            ]
-            .into();
-            let config = TrainConfig::load(None, &sets).unwrap();
-            let run = dir.path().join("run");
-            run::start(config, &run, false).unwrap();
-            let model = dir.path().join("model");
-            let options = ExportOptions {
-                run: run.clone(),
-                out: model.clone(),
-                dataset: None,
-                samples: 64,
-                native_samples: 256,
-                tolerance: 1e-4,
-                unknown_below: 0.0,
-                command: "end-to-end test".into(),
-            };
-            let (manifest, _) = export_run(&options).unwrap();
-            assert!(manifest.verification.max_abs_diff_tract <= 1e-4);
-            assert!(manifest.verification.max_abs_diff_candle_onnx <= 1e-4);
-            Some(Fixture { _dir: dir, dataset, split, run, model })
+            Some(train_and_export(dir, dataset, split, 3))
         })
         .as_ref()
 }
 
-/// A binary of this workspace, built beside the test binary (`target/<profile>/`).
-fn workspace_binary(name: &str) -> PathBuf {
-    let exe = std::env::current_exe().unwrap();
-    let dir = exe.parent().and_then(Path::parent).unwrap();
-    let path = dir.join(name);
-    if !path.exists() {
-        let package = if name == "metaview-sim" { "metaview-firmware-sim" } else { "metaview-runtime" };
-        let status =
-            Command::new(env!("CARGO")).args(["build", "-p", package, "--bin", name]).status().expect("cargo runs");
-        assert!(status.success(), "building {name}");
-    }
-    path
+/// The same on the procedural objects, which every clone renders: 2 meta-train, 2
+/// meta-validation and 1 meta-test class, 6 instances each, 2-way tasks.
+fn procedural_fixture() -> &'static Fixture {
+    static FIXTURE: OnceLock<Fixture> = OnceLock::new();
+    FIXTURE.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let dataset = metaview_tests::procedural_dataset(dir.path(), 6);
+        let split_path = metaview_tests::procedural_split(&dataset);
+        train_and_export(dir, dataset, split_path, 2)
+    })
+}
+
+/// Trains a tiny `way`-way model on `dataset` (seconds) into `dir/run` and exports it, verified,
+/// into `dir/model`.
+fn train_and_export(dir: tempfile::TempDir, dataset: PathBuf, split: PathBuf, way: usize) -> Fixture {
+    let sets: Vec<String> = [
+        format!("data.dataset={}", dataset.display()),
+        format!("data.split={}", split.display()),
+        format!("data.task.way={way}"),
+        "data.task.query=3".into(),
+        "model.filters=8".into(),
+        "model.hidden=32".into(),
+        "model.move_embedding=4".into(),
+        "model.fusion=16".into(),
+        "optim.tasks=120".into(),
+        "optim.validate_every=60".into(),
+        "optim.validation_tasks=8".into(),
+        "optim.learning_rate=0.003".into(),
+    ]
+    .into();
+    let config = TrainConfig::load(None, &sets).unwrap();
+    let run = dir.path().join("run");
+    run::start(config, &run, false).unwrap();
+    let model = dir.path().join("model");
+    let options = ExportOptions {
+        run: run.clone(),
+        out: model.clone(),
+        dataset: None,
+        samples: 64,
+        native_samples: 256,
+        tolerance: 1e-4,
+        unknown_below: 0.0,
+        command: "end-to-end test".into(),
+    };
+    let (manifest, _) = export_run(&options).unwrap();
+    assert!(manifest.verification.max_abs_diff_tract <= 1e-4);
+    assert!(manifest.verification.max_abs_diff_candle_onnx <= 1e-4);
+    Fixture { _dir: dir, dataset, split, run, model }
 }
 
 #[test]
@@ -96,7 +100,7 @@ fn enroll_and_recognize_through_the_simulated_rig() {
     let bundle = ModelBundle::load(&f.model).unwrap();
     let mut engine = TractEngine::new(&bundle).unwrap();
     let dataset = Arc::new(ViewGridDataset::open(&f.dataset).unwrap());
-    let sim = workspace_binary("metaview-sim");
+    let sim = metaview_tests::workspace_binary("metaview-sim");
     let split = ClassSplit::load(&f.split).unwrap();
     let test_classes = split.class_indices(&dataset, SplitPart::MetaTest).unwrap();
     let grid = bundle.grid;
@@ -153,8 +157,8 @@ fn enroll_and_recognize_through_the_simulated_rig() {
 #[test]
 fn the_runtime_binary_enrolls_and_recognizes_through_the_rig() {
     let Some(f) = fixture() else { return };
-    let runtime = workspace_binary("metaview-runtime");
-    let sim = workspace_binary("metaview-sim");
+    let runtime = metaview_tests::workspace_binary("metaview-runtime");
+    let sim = metaview_tests::workspace_binary("metaview-sim");
     let dataset = ViewGridDataset::open(&f.dataset).unwrap();
     let object = |class: &str, k: usize| {
         let c = dataset.class_index(class).unwrap();
@@ -221,13 +225,12 @@ fn the_runtime_binary_enrolls_and_recognizes_through_the_rig() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("gallery.safetensors"));
 }
 
-#[test]
-fn runtime_accuracy_equals_the_trainers_on_the_same_tasks() {
-    let Some(f) = fixture() else { return };
+/// The runtime (exported ONNX, tract) and the trainer (candle) score the same `part` tasks alike.
+fn runtime_agrees_with_the_trainer(f: &Fixture, part: SplitPart) {
     let config = TrainConfig::load(Some(&f.run.join("config.toml")), &[]).unwrap();
     let data = TaskData::open(&config).unwrap();
     let trained = TrainedRun::load(&f.run, &data.dataset).unwrap();
-    let pool: TaskPool = data.pool(SplitPart::MetaTest, config.data.task).unwrap();
+    let pool: TaskPool = data.pool(part, config.data.task).unwrap();
     let (tasks, seed) = (200, 11);
     let glimpses = config.model.glimpses;
     let on = run::EvalTasks {
@@ -244,7 +247,7 @@ fn runtime_accuracy_equals_the_trainers_on_the_same_tasks() {
     let mut engine = TractEngine::new(&bundle).unwrap();
     let dataset = Arc::new(ViewGridDataset::open(&f.dataset).unwrap());
     let runtime = runtime_evaluate(&bundle, &mut engine, dataset, &pool, tasks, seed, RuntimePolicy::Metaview).unwrap();
-    assert_eq!(runtime.tasks, 200);
+    assert_eq!(runtime.tasks as u64, tasks);
     eprintln!("runtime {:.4} vs trainer {:.4} over {tasks} tasks", runtime.accuracy, reference.accuracy);
     assert!(
         (runtime.accuracy - reference.accuracy).abs() <= 0.01,
@@ -252,4 +255,16 @@ fn runtime_accuracy_equals_the_trainers_on_the_same_tasks() {
         runtime.accuracy,
         reference.accuracy
     );
+}
+
+#[test]
+fn runtime_accuracy_equals_the_trainers_on_the_same_tasks() {
+    let Some(f) = fixture() else { return };
+    runtime_agrees_with_the_trainer(f, SplitPart::MetaTest);
+}
+
+/// The same agreement on procedural objects, so that a clone without the real data checks it too.
+#[test]
+fn runtime_accuracy_equals_the_trainers_on_procedural_objects() {
+    runtime_agrees_with_the_trainer(procedural_fixture(), SplitPart::MetaVal);
 }

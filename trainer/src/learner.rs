@@ -1129,6 +1129,17 @@ impl Adam {
 /// Writes the learner's variables (and optimizer state, when given) to a safetensors file,
 /// atomically.
 pub fn save_checkpoint(learner: &Learner, adam: Option<&Adam>, path: &Path) -> Result<()> {
+    save_checkpoint_with(learner, adam, None, path)
+}
+
+/// [`save_checkpoint`] with `metadata` in the file's header: what must change in the same atomic
+/// write as the weights (a run's progress, say) goes there.
+pub fn save_checkpoint_with(
+    learner: &Learner,
+    adam: Option<&Adam>,
+    metadata: Option<HashMap<String, String>>,
+    path: &Path,
+) -> Result<()> {
     let mut tensors: HashMap<String, Tensor> =
         learner.named_vars().into_iter().map(|(k, v)| (k, v.as_tensor().clone())).collect();
     if let Some(adam) = adam {
@@ -1136,10 +1147,22 @@ pub fn save_checkpoint(learner: &Learner, adam: Option<&Adam>, path: &Path) -> R
         tensors.extend(state);
         tensors.insert("adam.step".into(), Tensor::new(&[step as u32], &Device::Cpu)?);
     }
-    let bytes = safetensors::serialize(tensors.iter(), None)
+    let bytes = safetensors::serialize(tensors.iter(), metadata)
         .map_err(|e| candle_core::Error::Msg(format!("{}: cannot encode the checkpoint: {e}", path.display())))?;
     write_atomically(path, &bytes).map_err(|e| candle_core::Error::Msg(format!("{}: {e}", path.display())))?;
     Ok(())
+}
+
+/// The header metadata of the checkpoint at `path`, or `None` when there is no such file.
+pub fn checkpoint_metadata(path: &Path) -> Result<Option<HashMap<String, String>>> {
+    let bytes = match std::fs::read(path) {
+        Ok(bytes) => bytes,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => candle_core::bail!("{}: cannot read: {e}", path.display()),
+    };
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes)
+        .map_err(|e| candle_core::Error::Msg(format!("{}: not a readable checkpoint: {e}", path.display())))?;
+    Ok(Some(header.metadata().clone().unwrap_or_default()))
 }
 
 /// Loads a checkpoint into `learner` (and `adam`, when given). Every variable must be present

@@ -123,16 +123,16 @@ struct EvalArgs {
     #[arg(long, value_enum)]
     mode: Option<TaskMode>,
     /// N (default: the run's).
-    #[arg(long)]
-    way: Option<usize>,
+    #[arg(long, value_parser = clap::value_parser!(u32).range(2..=64))]
+    way: Option<u32>,
     /// K (default: the run's).
-    #[arg(long)]
-    shot: Option<usize>,
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=256))]
+    shot: Option<u32>,
     /// Queries per label (default: the run's).
-    #[arg(long)]
-    query: Option<usize>,
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=256))]
+    query: Option<u32>,
     /// Number of test tasks.
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
     tasks: u64,
     /// Move policy (default: greedy for a learned policy, the training rule for baselines).
     #[arg(long, value_enum)]
@@ -247,9 +247,9 @@ fn eval(args: EvalArgs) -> Result<()> {
     let t = run_config.data.task;
     let shape = TaskShape {
         mode: args.mode.unwrap_or(t.mode),
-        way: args.way.unwrap_or(t.way),
-        shot: args.shot.unwrap_or(t.shot),
-        query: args.query.unwrap_or(t.query),
+        way: args.way.map_or(t.way, |v| v as usize),
+        shot: args.shot.map_or(t.shot, |v| v as usize),
+        query: args.query.map_or(t.query, |v| v as usize),
     };
     if run_config.adaptation.variant == Variant::AllParameters && shape.way != t.way {
         anyhow::bail!(

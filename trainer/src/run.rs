@@ -2,10 +2,12 @@
 //!
 //! A run folder holds `config.toml` (the resolved configuration), `split.json` (the class split
 //! used; `instances.json` for intra-instance runs), `metrics.csv` (one row per validation), `accuracy.png` and `entropy.png` (its curves),
-//! `latest.safetensors` (weights + optimizer state at the last validation), `best.safetensors`
-//! (weights with the best validation accuracy) and
-//! `state.json` (tasks done, best accuracy). Every file is replaced atomically. Task `i` and its
-//! sampled moves depend only on the seed and `i`, so a resumed run repeats an uninterrupted one.
+//! `latest.safetensors` (weights, optimizer state and the run's progress at the last validation,
+//! in one file), `best.safetensors` (weights with the best validation accuracy) and
+//! `state.json` (a readable copy of the progress: tasks done, best accuracy). Every file is
+//! replaced atomically, and `latest.safetensors` is the commit point: a run killed at any moment
+//! resumes from it. Task `i` and its sampled moves depend only on the seed and `i`, so a resumed
+//! run repeats an uninterrupted one, bit for bit.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -22,7 +24,10 @@ use serde::{Deserialize, Serialize};
 use crate::config::{Objective, TrainConfig};
 use crate::episode::{mean_ci95, move_rng};
 use crate::episode::{Episode, TaskItem, TaskMode, TaskPool, TaskShape};
-use crate::learner::{load_checkpoint, save_checkpoint, Adam, HeadRule, Learner, TaskStats, Variant, WalkOutcomes};
+use crate::learner::{
+    checkpoint_metadata, load_checkpoint, save_checkpoint, save_checkpoint_with, Adam, HeadRule, Learner, TaskStats,
+    Variant, WalkOutcomes,
+};
 use crate::model::MovePolicy;
 
 /// Seed offset of the validation task stream (disjoint from training's).
@@ -634,7 +639,7 @@ fn metrics_rows_until(dir: &Path, tasks: u64) -> Vec<String> {
 
 /// Starts a run in `dir` (which must not hold a run yet).
 pub fn start(config: TrainConfig, dir: &Path, progress: bool) -> Result<RunState> {
-    if dir.join("state.json").exists() {
+    if saved_run_state(dir)?.is_some() {
         bail!("{}: already holds a run; use --resume to continue it", dir.display());
     }
     std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
@@ -662,8 +667,19 @@ pub fn resume(dir: &Path, extend_to: Option<u64>, progress: bool) -> Result<RunS
     train(dir, &config, progress)
 }
 
-/// The run state saved in `dir`, or `None` when the run has not saved one yet.
+/// The header entry of `latest.safetensors` that holds the run state: the weights, the optimizer
+/// and the progress they belong to change in one atomic write, so a run killed at any moment
+/// resumes from a consistent checkpoint. `state.json` is a readable copy, written after it.
+const RUN_STATE_ENTRY: &str = "run_state";
+
+/// The run state saved in `dir`, or `None` when the run has not saved one yet: from the latest
+/// checkpoint, or from `state.json` for runs saved before the checkpoint carried it.
 fn saved_run_state(dir: &Path) -> Result<Option<RunState>> {
+    let latest = dir.join("latest.safetensors");
+    if let Some(text) = checkpoint_metadata(&latest)?.and_then(|mut m| m.remove(RUN_STATE_ENTRY)) {
+        let state = serde_json::from_str(&text).with_context(|| format!("{}: corrupt run state", latest.display()))?;
+        return Ok(Some(state));
+    }
     let path = dir.join("state.json");
     match std::fs::read_to_string(&path) {
         Ok(text) => {
@@ -836,7 +852,8 @@ fn train(dir: &Path, config: &TrainConfig, progress: bool) -> Result<RunState> {
                 state.best_at_tasks = state.tasks_done;
                 save_checkpoint(&learner, None, &dir.join("best.safetensors"))?;
             }
-            save_checkpoint(&learner, Some(&adam), &dir.join("latest.safetensors"))?;
+            let progress = HashMap::from([(RUN_STATE_ENTRY.to_string(), serde_json::to_string(&state)?)]);
+            save_checkpoint_with(&learner, Some(&adam), Some(progress), &dir.join("latest.safetensors"))?;
             write_text(&dir.join("metrics.csv"), &format!("{METRICS_HEADER}\n{}\n", rows.join("\n")))?;
             crate::plot::draw_run_plots(dir)?;
             write_text(&state_path, &serde_json::to_string_pretty(&state)?)?;

@@ -20,20 +20,8 @@ fn procedural(dir: &Path, instances: u32) -> PathBuf {
     metaview_tests::procedural_dataset(dir, instances)
 }
 
-/// A split of the five procedural classes that serves 2-way tasks in training and validation.
 fn procedural_split(dataset: &Path) -> PathBuf {
-    let path = dataset.with_file_name("procedural-split.json");
-    if !path.exists() {
-        let names = |n: &[&str]| n.iter().map(|s| s.to_string()).collect();
-        let split = metaview_runtime::split::ClassSplit {
-            meta_train: names(&["bottle", "chair"]),
-            meta_val: names(&["lamp", "mug"]),
-            meta_test: names(&["table"]),
-            seed: None,
-        };
-        split.save(&path).unwrap();
-    }
-    path
+    metaview_tests::procedural_split(dataset)
 }
 
 fn tiny_config(dataset: &Path, extra: &[&str]) -> TrainConfig {
