@@ -467,13 +467,14 @@ fn eval(args: EvalArgs) -> Result<()> {
         );
         if let Some(r) = &open_set {
             println!(
-                "open set, {} unknown classes per task ({} known, {} unknown queries): AUROC {:.3}; \
-                 at unknown_below {}: known accuracy {:.2} %, false accepts {:.2} %; \
+                "open set, {} unknown classes per task ({} known, {} unknown queries): AUROC {:.3} \
+                 (by nearest-support cosine instead: {:.3}); at unknown_below {}: known accuracy {:.2} %, false accepts {:.2} %; \
                  at 10 % false accepts (threshold {:.4}): known accuracy {:.2} % (closed set {:.2} %)",
                 r.unknown_classes,
                 r.known_queries,
                 r.unknown_queries,
                 r.auroc,
+                r.auroc_nearest_support_cosine,
                 r.threshold,
                 100.0 * r.known_accuracy,
                 100.0 * r.false_accept_rate,

@@ -9,11 +9,26 @@
 use serde::Serialize;
 
 /// Confidences of known queries (with whether their closest label is theirs) and of unknown
-/// queries.
+/// queries; and, for comparison, each query's [`nearest_support_cosine`] (`known_cosine`,
+/// `unknown_cosine`, in the same order).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct OpenSetScores {
     pub known: Vec<(f32, bool)>,
     pub unknown: Vec<f32>,
+    pub known_cosine: Vec<f32>,
+    pub unknown_cosine: Vec<f32>,
+}
+
+/// The largest cosine similarity between `embedding` and any of `supports` (the enrolled
+/// embeddings): an open-set score that looks at the embedding itself, where the confidence
+/// looks only at how the labels compare with one another.
+pub fn nearest_support_cosine<'a>(embedding: &[f32], supports: impl IntoIterator<Item = &'a [f32]>) -> f32 {
+    let norm = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt();
+    let n = norm(embedding);
+    supports
+        .into_iter()
+        .map(|s| s.iter().zip(embedding).map(|(a, b)| a * b).sum::<f32>() / (norm(s) * n).max(f32::MIN_POSITIVE))
+        .fold(f32::NEG_INFINITY, f32::max)
 }
 
 /// What an open-set evaluation reports; rates and accuracies as fractions.
@@ -25,6 +40,9 @@ pub struct OpenSetReport {
     pub unknown_queries: usize,
     /// Area under the ROC curve of known (positive) against unknown, by confidence.
     pub auroc: f64,
+    /// The same by the nearest support's cosine similarity instead (for comparison: the model
+    /// decides by confidence).
+    pub auroc_nearest_support_cosine: f64,
     /// Accuracy on known queries with no threshold (the closed-set accuracy, per query).
     pub closed_accuracy: f64,
     /// At the model's threshold: the threshold, known accuracy and false-accept rate.
@@ -41,18 +59,13 @@ impl OpenSetScores {
     /// The probability that a random known query is more confident than a random unknown one
     /// (ties count half): the area under the ROC curve. NaN when either side is empty.
     pub fn auroc(&self) -> f64 {
-        if self.known.is_empty() || self.unknown.is_empty() {
-            return f64::NAN;
-        }
-        let mut unknown = self.unknown.clone();
-        unknown.sort_by(f32::total_cmp);
-        let mut wins = 0.0;
-        for &(c, _) in &self.known {
-            let below = unknown.partition_point(|&u| u < c);
-            let equal = unknown.partition_point(|&u| u <= c) - below;
-            wins += below as f64 + 0.5 * equal as f64;
-        }
-        wins / (self.known.len() as f64 * self.unknown.len() as f64)
+        let known: Vec<f32> = self.known.iter().map(|k| k.0).collect();
+        auroc(&known, &self.unknown)
+    }
+
+    /// [`OpenSetScores::auroc`] by the nearest support's cosine similarity.
+    pub fn auroc_nearest_support_cosine(&self) -> f64 {
+        auroc(&self.known_cosine, &self.unknown_cosine)
     }
 
     /// The fraction of unknown queries accepted at `threshold`.
@@ -98,6 +111,7 @@ impl OpenSetScores {
             known_queries: self.known.len(),
             unknown_queries: self.unknown.len(),
             auroc: self.auroc(),
+            auroc_nearest_support_cosine: self.auroc_nearest_support_cosine(),
             closed_accuracy: self.known_accuracy(0.0),
             threshold,
             known_accuracy: self.known_accuracy(threshold),
@@ -108,6 +122,23 @@ impl OpenSetScores {
     }
 }
 
+/// The probability that a random `known` score is above a random `unknown` one, ties counting
+/// half; NaN when either is empty.
+fn auroc(known: &[f32], unknown: &[f32]) -> f64 {
+    if known.is_empty() || unknown.is_empty() {
+        return f64::NAN;
+    }
+    let mut unknown = unknown.to_vec();
+    unknown.sort_by(f32::total_cmp);
+    let mut wins = 0.0;
+    for &c in known {
+        let below = unknown.partition_point(|&u| u < c);
+        let equal = unknown.partition_point(|&u| u <= c) - below;
+        wins += below as f64 + 0.5 * equal as f64;
+    }
+    wins / (known.len() as f64 * unknown.len() as f64)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -116,7 +147,8 @@ mod tests {
     fn constructed() -> OpenSetScores {
         OpenSetScores {
             known: vec![(0.9, true), (0.8, true), (0.6, false), (0.4, true)],
-            unknown: vec![(0.7), (0.5), (0.4), (0.2)],
+            unknown: vec![0.7, 0.5, 0.4, 0.2],
+            ..Default::default()
         }
     }
 
@@ -144,10 +176,18 @@ mod tests {
 
     #[test]
     fn perfect_and_useless_scores() {
-        let perfect = OpenSetScores { known: vec![(0.9, true), (0.8, true)], unknown: vec![0.3, 0.1] };
+        let perfect =
+            OpenSetScores { known: vec![(0.9, true), (0.8, true)], unknown: vec![0.3, 0.1], ..Default::default() };
         assert_eq!(perfect.auroc(), 1.0);
-        let useless = OpenSetScores { known: vec![(0.5, true); 3], unknown: vec![0.5; 2] };
+        let useless = OpenSetScores { known: vec![(0.5, true); 3], unknown: vec![0.5; 2], ..Default::default() };
         assert_eq!(useless.auroc(), 0.5);
         assert!(OpenSetScores::default().auroc().is_nan());
+    }
+
+    #[test]
+    fn nearest_support_cosine_takes_the_closest_direction() {
+        let supports: [&[f32]; 2] = [&[1.0, 0.0], &[0.0, 2.0]];
+        assert!((nearest_support_cosine(&[3.0, 0.1], supports) - 0.99944).abs() < 1e-4);
+        assert!((nearest_support_cosine(&[-1.0, -1.0], supports) + std::f32::consts::FRAC_1_SQRT_2).abs() < 1e-4);
     }
 }

@@ -17,7 +17,7 @@ use crate::gallery::GalleryError;
 use crate::gallery_file::HostGallery;
 use crate::geometry::{Move, Pose};
 use crate::model::ModelBundle;
-use crate::open_set::OpenSetScores;
+use crate::open_set::{nearest_support_cosine, OpenSetScores};
 use crate::source::{DatasetSource, SourceError, ViewSource};
 use crate::view::{frame_to_view, Frame};
 
@@ -204,6 +204,12 @@ pub fn observe(
     }
 }
 
+/// The enrolled embeddings of `gallery`.
+fn supports(gallery: &HostGallery) -> impl Iterator<Item = &[f32]> {
+    let dim = gallery.dim();
+    gallery.objects().iter().map(move |o| &o.embedding[..dim])
+}
+
 fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
@@ -283,10 +289,14 @@ pub fn evaluate_open_set(
             let right = gallery.labels()[decision.class].as_str() == format!("label {}", item.label);
             correct += right as usize;
             open_set.known.push((decision.confidence, right));
+            if unknown_classes > 0 {
+                open_set.known_cosine.push(nearest_support_cosine(&seen.embedding, supports(&gallery)));
+            }
         }
         for item in &unknown {
             let seen = look(item.object, item.start, &mut rng)?;
             open_set.unknown.push(gallery.classify(&seen.embedding, 0.0, &mut scores)?.confidence);
+            open_set.unknown_cosine.push(nearest_support_cosine(&seen.embedding, supports(&gallery)));
         }
         accuracies.push(correct as f64 / task.query.len() as f64);
     }

@@ -194,7 +194,7 @@ pub fn read_encoded_frame(reader: &mut dyn BufRead) -> std::io::Result<Option<Ve
     let invalid = |m: &str| std::io::Error::new(std::io::ErrorKind::InvalidData, m.to_string());
     loop {
         match reader.fill_buf() {
-            Ok(b) if b.is_empty() => return Ok(None),
+            Ok([]) => return Ok(None),
             Ok(_) => break,
             Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
             Err(e) => return Err(e),
