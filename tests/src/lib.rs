@@ -74,6 +74,22 @@ pub fn workspace_binary(name: &str) -> PathBuf {
     path
 }
 
+/// The tiny training configuration of the trainer's tests, as `--set` overrides, on the
+/// procedural `dataset` and its [`procedural_split`]: 2-way tasks, 4 filters, hidden size 8.
+pub fn tiny_training_sets(dataset: &std::path::Path) -> Vec<String> {
+    vec![
+        format!("data.dataset={}", dataset.display()),
+        format!("data.split={}", procedural_split(dataset).display()),
+        "data.task.way=2".into(),
+        "data.task.query=2".into(),
+        "model.filters=4".into(),
+        "model.hidden=8".into(),
+        "model.move_embedding=4".into(),
+        "model.fusion=8".into(),
+        "optim.validation_tasks=4".into(),
+    ]
+}
+
 /// The shipped model folder.
 pub fn shipped_model() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/default")

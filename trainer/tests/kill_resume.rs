@@ -36,20 +36,8 @@ fn assert_same_tensors(a: &Path, b: &Path) {
 fn a_run_killed_at_random_moments_resumes_to_the_same_weights() {
     let dir = tempfile::tempdir().unwrap();
     let dataset = metaview_tests::procedural_dataset(dir.path(), 4);
-    let split = metaview_tests::procedural_split(&dataset);
-    let sets = [
-        format!("data.dataset={}", dataset.display()),
-        format!("data.split={}", split.display()),
-        "data.task.way=2".into(),
-        "data.task.query=2".into(),
-        "model.filters=4".into(),
-        "model.hidden=8".into(),
-        "model.move_embedding=4".into(),
-        "model.fusion=8".into(),
-        "optim.validation_tasks=4".into(),
-        "optim.tasks=160".into(),
-        "optim.validate_every=4".into(),
-    ];
+    let mut sets = metaview_tests::tiny_training_sets(&dataset);
+    sets.extend(["optim.tasks=160".to_string(), "optim.validate_every=4".to_string()]);
     let start = |out: &Path| {
         let mut c = train();
         c.arg("--out").arg(out);
@@ -66,43 +54,50 @@ fn a_run_killed_at_random_moments_resumes_to_the_same_weights() {
     let full_run = began.elapsed();
 
     // Kill, then resume (or start again, if the kill came before the run folder had its config),
-    // until one attempt finishes by itself.
-    let killed = dir.path().join("killed");
+    // until one attempt finishes by itself; in fresh folders until 8 kills have landed in all
+    // (how many land in one folder depends on the machine's speed).
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
-    let (mut kills, mut finished) = (0, false);
-    for _ in 0..40 {
-        let mut c = if killed.join("config.toml").exists() {
-            let mut c = train();
-            c.arg("--resume").arg(&killed);
-            c
-        } else {
-            start(&killed)
-        };
-        let mut child = c.spawn().unwrap();
-        // Within the first 30 % of a whole run's time, so that most attempts are cut short.
-        let delay = full_run.mul_f64(rng.random_range(0.0..0.3));
-        let deadline = Instant::now() + delay;
-        while Instant::now() < deadline && child.try_wait().unwrap().is_none() {
-            std::thread::sleep(Duration::from_millis(5));
+    let mut kills = 0;
+    for round in 0..4 {
+        let killed = dir.path().join(format!("killed-{round}"));
+        let mut finished = false;
+        for _ in 0..40 {
+            let mut c = if killed.join("config.toml").exists() {
+                let mut c = train();
+                c.arg("--resume").arg(&killed);
+                c
+            } else {
+                start(&killed)
+            };
+            let mut child = c.spawn().unwrap();
+            // Within the first 30 % of a whole run's time, so that most attempts are cut short.
+            let delay = full_run.mul_f64(rng.random_range(0.0..0.3));
+            let deadline = Instant::now() + delay;
+            while Instant::now() < deadline && child.try_wait().unwrap().is_none() {
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            if let Some(status) = child.try_wait().unwrap() {
+                let out = child.wait_with_output().unwrap();
+                assert!(status.success(), "an attempt failed: {}", String::from_utf8_lossy(&out.stderr));
+                finished = true;
+                break;
+            }
+            child.kill().unwrap();
+            child.wait().unwrap();
+            kills += 1;
         }
-        if let Some(status) = child.try_wait().unwrap() {
-            let out = child.wait_with_output().unwrap();
-            assert!(status.success(), "an attempt failed: {}", String::from_utf8_lossy(&out.stderr));
-            finished = true;
+        if !finished {
+            // The kills kept landing too early; let the last resume run to its end.
+            let out = train().arg("--resume").arg(&killed).output().unwrap();
+            assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        }
+        for file in ["latest.safetensors", "best.safetensors"] {
+            assert_same_tensors(&straight.join(file), &killed.join(file));
+        }
+        if kills >= 8 {
             break;
         }
-        child.kill().unwrap();
-        child.wait().unwrap();
-        kills += 1;
-    }
-    if !finished {
-        // The kills kept landing too early; let the last resume run to its end.
-        let out = train().arg("--resume").arg(&killed).output().unwrap();
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     }
     eprintln!("{kills} kills over a {full_run:?} run");
-    assert!(kills >= 5, "only {kills} kills landed");
-    for file in ["latest.safetensors", "best.safetensors"] {
-        assert_same_tensors(&straight.join(file), &killed.join(file));
-    }
+    assert!(kills >= 8, "only {kills} kills landed in 4 runs");
 }

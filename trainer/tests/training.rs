@@ -20,22 +20,8 @@ fn procedural(dir: &Path, instances: u32) -> PathBuf {
     metaview_tests::procedural_dataset(dir, instances)
 }
 
-fn procedural_split(dataset: &Path) -> PathBuf {
-    metaview_tests::procedural_split(dataset)
-}
-
 fn tiny_config(dataset: &Path, extra: &[&str]) -> TrainConfig {
-    let mut sets: Vec<String> = vec![
-        format!("data.dataset={}", dataset.display()),
-        format!("data.split={}", procedural_split(dataset).display()),
-        "data.task.way=2".into(),
-        "data.task.query=2".into(),
-        "model.filters=4".into(),
-        "model.hidden=8".into(),
-        "model.move_embedding=4".into(),
-        "model.fusion=8".into(),
-        "optim.validation_tasks=4".into(),
-    ];
+    let mut sets = metaview_tests::tiny_training_sets(dataset);
     sets.extend(extra.iter().map(|s| s.to_string()));
     TrainConfig::load(None, &sets).unwrap()
 }
