@@ -249,7 +249,8 @@ pub struct CalibrationOptions {
 /// `options.false_accept_rate` of unknown queries are accepted, on open-set tasks of the split
 /// part (meta-validation, normally: never the tasks a result is reported on), run through the
 /// runtime with the folder's default engine; records how in `unknown_calibration` and rewrites
-/// the manifest (format version 3), atomically. Returns the new manifest.
+/// the manifest (format version 3), atomically. Returns the new manifest. The model's id (the
+/// manifest's SHA-256) changes with it, so galleries enrolled before must be enrolled again.
 pub fn calibrate_unknown(
     dir: &std::path::Path,
     dataset: std::sync::Arc<ViewGridDataset>,
@@ -294,6 +295,7 @@ pub fn calibrate_unknown(
         closed_accuracy: report.closed_accuracy,
         auroc: report.auroc,
     });
+    manifest.check_ranges().map_err(|m| anyhow::anyhow!("{}: the calibrated manifest: {m}", dir.display()))?;
     let path = dir.join(MANIFEST_FILE);
     write_atomically(&path, (serde_json::to_string_pretty(&manifest)? + "\n").as_bytes())
         .with_context(|| format!("{}: cannot write", path.display()))?;
@@ -326,7 +328,7 @@ pub fn verify_native(dataset: &ViewGridDataset, bundle: &ModelBundle, samples: u
 
 /// Gives the model folder `dir` (of any readable format version) the native weights file made
 /// from its own `perception.onnx`, verified against tract on `samples` glimpse steps of
-/// `dataset`'s views; rewrites the manifest as format version 2. Returns the new manifest.
+/// `dataset`'s views; rewrites the manifest in the current format version. Returns the new manifest.
 pub fn add_weights(
     dir: &std::path::Path,
     dataset: &ViewGridDataset,

@@ -45,7 +45,8 @@ struct Cli {
     /// Calibrate the "unknown" threshold instead: the lowest confidence at which at most RATE
     /// (say 0.1) of objects in no gallery are accepted, measured on open-set tasks of
     /// --calibration-part of the dataset (the run's, or --dataset) split by the run's split (or
-    /// --split). With --model DIR, calibrates an existing model folder.
+    /// --split). With --model DIR, calibrates an existing model folder: its id changes with its
+    /// manifest, so galleries enrolled with it must be enrolled again.
     #[arg(long, value_name = "RATE")]
     calibrate_unknown: Option<f64>,
     /// With --calibrate-unknown: the model folder to calibrate (then --dataset and --split are

@@ -14,7 +14,7 @@ use metaview_runtime::GridSpec;
 
 use crate::catalog::{render_catalog, BulkRender, Catalog};
 use crate::mesh::Alignment;
-use crate::occluder::{Occluder, OccluderLayout};
+use crate::occluder::{Occluder, OccluderLayout, MAX_BOARDS};
 use crate::render::RenderOptions;
 use crate::sheet::contact_sheet;
 
@@ -217,7 +217,7 @@ pub struct RenderArgs {
     #[arg(long, default_value_t = Occluder::default().width, requires = "occluder_seed", value_parser = parse_radii)]
     pub occluder_size: f32,
     /// Boards beside every object, each placed as the first (they may cross).
-    #[arg(long, default_value_t = 1, requires = "occluder_seed", value_parser = clap::value_parser!(u32).range(1..=16))]
+    #[arg(long, default_value_t = 1, requires = "occluder_seed", value_parser = clap::value_parser!(u32).range(1..=MAX_BOARDS as i64))]
     pub occluder_count: u32,
 }
 

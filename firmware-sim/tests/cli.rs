@@ -150,7 +150,7 @@ fn bad_inputs_exit_2_naming_the_file() {
         "0",
     ]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(stderr(&o).contains("--occluder-count") && stderr(&o).contains("0 is not in 1..=16"), "{}", stderr(&o));
+    assert!(stderr(&o).contains("--occluder-count") && stderr(&o).contains("0 is not in 1..=8"), "{}", stderr(&o));
 }
 
 #[test]

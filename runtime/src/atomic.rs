@@ -23,7 +23,11 @@ fn temporary_prefix(path: &Path) -> String {
 /// Writes `bytes` to `path` atomically. On error the destination is left as it was.
 pub fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let dir = folder_of(path);
-    let mut tmp = tempfile::Builder::new().prefix(&temporary_prefix(path)).suffix(".tmp").tempfile_in(dir)?;
+    let mut tmp = tempfile::Builder::new()
+        .prefix(&temporary_prefix(path))
+        .rand_bytes(RANDOM_LETTERS)
+        .suffix(".tmp")
+        .tempfile_in(dir)?;
     tmp.write_all(bytes)?;
     // Temporary files are private (0600); the result is an ordinary file, readable by all.
     #[cfg(unix)]
@@ -36,17 +40,27 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     Ok(())
 }
 
+/// Letters of the random part of a temporary file's name (tempfile's default).
+const RANDOM_LETTERS: usize = 6;
+
 /// Removes the temporary files that writes of `path` left behind when their process died, and
-/// returns them. Only for a caller that excludes every other writer of `path` (holds its lock):
-/// otherwise it could remove a write in progress.
+/// returns them: `.NAME.` then exactly the random letters then `.tmp`, so the temporaries of
+/// another file whose name starts like this one's (`NAME.old`) are never touched. Only for a
+/// caller that excludes every other writer of `path` (holds its lock): otherwise it could
+/// remove a write in progress.
 pub fn remove_stale_temporaries(path: &Path) -> std::io::Result<Vec<PathBuf>> {
     let prefix = temporary_prefix(path);
+    let ours = |name: &str| {
+        name.strip_prefix(&prefix)
+            .and_then(|rest| rest.strip_suffix(".tmp"))
+            .is_some_and(|random| random.len() == RANDOM_LETTERS && random.bytes().all(|b| b.is_ascii_alphanumeric()))
+    };
     let mut removed = Vec::new();
     for entry in std::fs::read_dir(folder_of(path))? {
         let entry = entry?;
         let name = entry.file_name();
         let name = name.to_string_lossy();
-        if name.starts_with(&prefix) && name.ends_with(".tmp") && entry.file_type()?.is_file() {
+        if ours(&name) && entry.file_type()?.is_file() {
             std::fs::remove_file(entry.path())?;
             removed.push(entry.path());
         }
@@ -63,17 +77,21 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("g.gallery");
         write_atomically(&path, b"kept").unwrap();
-        for stale in [".g.gallery.abc123.tmp", ".g.gallery.x.tmp"] {
+        for stale in [".g.gallery.abc123.tmp", ".g.gallery.XyZ789.tmp"] {
             std::fs::write(dir.path().join(stale), b"torn").unwrap();
         }
-        for other in [".other.gallery.abc.tmp", "g.gallery.lock", ".g.gallery.abc"] {
+        // Another file's temporaries (`g.gallery.old`'s too), the lock, and look-alikes stay.
+        for other in [".other.gallery.abc123.tmp", ".g.gallery.old.abc123.tmp", "g.gallery.lock", ".g.gallery.abc"] {
             std::fs::write(dir.path().join(other), b"").unwrap();
         }
         assert_eq!(remove_stale_temporaries(&path).unwrap().len(), 2);
         let mut left: Vec<String> =
             std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
         left.sort();
-        assert_eq!(left, [".g.gallery.abc", ".other.gallery.abc.tmp", "g.gallery", "g.gallery.lock"]);
+        assert_eq!(
+            left,
+            [".g.gallery.abc", ".g.gallery.old.abc123.tmp", ".other.gallery.abc123.tmp", "g.gallery", "g.gallery.lock"]
+        );
     }
 
     #[test]

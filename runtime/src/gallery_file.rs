@@ -264,7 +264,7 @@ mod tests {
     fn writers_of_one_gallery_take_turns_and_clear_what_killed_writers_left() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("g.gallery");
-        let stale = dir.path().join(".g.gallery.abc.tmp");
+        let stale = dir.path().join(".g.gallery.abc123.tmp");
         std::fs::write(&stale, b"torn").unwrap();
         let held = GalleryLock::acquire(&path, std::time::Duration::ZERO).unwrap();
         assert!(!stale.exists(), "the lock clears temporaries left by a killed writer");

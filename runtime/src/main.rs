@@ -294,24 +294,31 @@ fn enroll(common: Common, objects: Vec<String>, gallery_path: PathBuf, add: bool
     let mut rt = Runtime::load(&common.model, common.engine)?;
     let start = start_pose(&rt.bundle.grid, common.start)?;
     let timeout = Duration::from_secs_f64(common.rig_timeout);
-    // Held from before the gallery is read until the new one is in place: overlapping writers
-    // wait their turn instead of losing each other's objects.
-    let _lock = GalleryLock::acquire(&gallery_path, LOCK_WAIT)?;
-    let mut gallery = if add {
-        load_gallery(&gallery_path, &rt.bundle.id, rt.bundle.manifest.hidden, &rt.bundle.step_sizes)?
-    } else {
-        Box::new(HostGallery::new(rt.bundle.manifest.hidden))
-    };
+    let (id, hidden, step_sizes) = (rt.bundle.id.clone(), rt.bundle.manifest.hidden, rt.bundle.step_sizes.clone());
+    let load = || load_gallery(&gallery_path, &id, hidden, &step_sizes);
+    if add {
+        // Fail before the camera moves if the gallery cannot be extended at all.
+        load()?;
+    }
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut out = std::io::stdout().lock();
+    let mut seen = Vec::with_capacity(objects.len());
     for spec in &objects {
         let (name, source) =
             spec.split_once('=').with_context(|| format!("--object `{spec}`: expected NAME=SOURCE"))?;
-        let seen = rt.look(source, start, timeout, RuntimePolicy::Metaview, &mut rng, |step, g| {
+        let observation = rt.look(source, start, timeout, RuntimePolicy::Metaview, &mut rng, |step, g| {
             let _ = writeln!(out, "{}", glimpse_line(Some(name), step, g));
         })?;
-        gallery.enroll(name, &seen.embedding).with_context(|| format!("enrolling `{name}`"))?;
-        eprintln!("enrolled `{name}` from {source}");
+        eprintln!("looked at `{name}` through {source}");
+        seen.push((name, observation.embedding));
+    }
+    // Held from before the gallery is read until the new one is in place, and only then (the
+    // looks above may take an operator minutes): overlapping writers wait their turn instead of
+    // losing each other's objects.
+    let _lock = GalleryLock::acquire(&gallery_path, LOCK_WAIT)?;
+    let mut gallery = if add { load()? } else { Box::new(HostGallery::new(hidden)) };
+    for (name, embedding) in &seen {
+        gallery.enroll(name, embedding).with_context(|| format!("enrolling `{name}`"))?;
     }
     gallery.adapt(&rt.bundle.step_sizes)?;
     save_gallery(&gallery, &rt.bundle.id, &gallery_path)?;

@@ -79,14 +79,15 @@ impl OpenSetScores {
     }
 
     /// The lowest threshold at which at most `rate` of the unknown queries are accepted (0 when
-    /// every one may be).
+    /// every one may be), at most 1 (a confidence of 1 is accepted at any threshold: when unknown
+    /// queries reach it, more than `rate` of them may be accepted, as the report then says).
     pub fn threshold_for(&self, rate: f64) -> f32 {
         let mut unknown = self.unknown.clone();
         unknown.sort_by(|a, b| b.total_cmp(a));
         let allowed = (rate * unknown.len() as f64).floor() as usize;
         match unknown.get(allowed) {
             // Reject this one and every one below it: accepted are those strictly above.
-            Some(&u) => u.next_up(),
+            Some(&u) => u.next_up().min(1.0),
             None => 0.0,
         }
     }

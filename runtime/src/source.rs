@@ -270,17 +270,18 @@ pub fn read_encoded_frame(reader: &mut dyn BufRead) -> std::io::Result<Option<Ve
             let fields = if matches!(kind, b'1' | b'4') { 2 } else { 3 };
             let mut values = Vec::new();
             let mut current = String::new();
-            while values.len() < fields {
+            // Comments may be long, but a header is bounded too.
+            let mut next = |reader: &mut dyn BufRead, frame: &mut Vec<u8>| -> std::io::Result<u8> {
+                if frame.len() >= MAX_PNM_HEADER_BYTES {
+                    return Err(invalid(&format!("corrupt PNM header: longer than {MAX_PNM_HEADER_BYTES} bytes")));
+                }
                 reader.read_exact(&mut byte).map_err(|_| invalid("the stream ends inside a PNM header"))?;
                 frame.push(byte[0]);
-                match byte[0] {
-                    b'#' => loop {
-                        reader.read_exact(&mut byte).map_err(|_| invalid("the stream ends inside a PNM header"))?;
-                        frame.push(byte[0]);
-                        if byte[0] == b'\n' {
-                            break;
-                        }
-                    },
+                Ok(byte[0])
+            };
+            while values.len() < fields {
+                match next(reader, &mut frame)? {
+                    b'#' => while next(reader, &mut frame)? != b'\n' {},
                     c if c.is_ascii_whitespace() => {
                         if !current.is_empty() {
                             values.push(current.parse::<usize>().map_err(|_| invalid("corrupt PNM header"))?);
@@ -340,6 +341,9 @@ pub fn read_encoded_frame(reader: &mut dyn BufRead) -> std::io::Result<Option<Ve
         _ => Err(invalid("not a PNG, JPEG or PNM frame")),
     }
 }
+
+/// Longest PNM header (magic, sizes, comments) of a stream frame, in bytes.
+const MAX_PNM_HEADER_BYTES: usize = 4096;
 
 /// The product of a header's sizes, or `None` when it overflows.
 fn product(factors: &[usize]) -> Option<usize> {
@@ -713,6 +717,11 @@ mod tests {
             assert!(e.contains("a frame of") || e.contains("garbage"), "{claim}: {e}");
         }
         let e = read_rig_answer(&mut std::io::Cursor::new(b"ERROR lens\x1b[2Jcap\n".to_vec())).unwrap_err();
+        // A PNM header whose comment never ends is bounded too.
+        let mut comment = b"P5 #".to_vec();
+        comment.extend(std::iter::repeat_n(b'x', 10_000));
+        let e2 = read_encoded_frame(&mut std::io::Cursor::new(comment)).unwrap_err().to_string();
+        assert!(e2.contains("longer than"), "{e2}");
         assert!(e.contains("lens\\u{1b}[2Jcap"), "control characters are escaped: {e}");
     }
 

@@ -106,9 +106,10 @@ fn killed_writers_leave_the_old_gallery_or_the_new_one() {
         let before = std::fs::read(&gallery).unwrap();
         let adding = before == old;
         let command = if adding { enroll(&gallery, true, &[("cup", &c)]) } else { remove(&gallery, "cup") };
-        // Uniform over the whole run and a little past it, so every phase (start, model load,
-        // walk, write, rename) gets hit.
-        let delay = full_run.mul_f64(rng.random_range(0.0..1.2));
+        // Uniform over twice the measured run, so every phase (start, model load, walk, write,
+        // rename) gets hit, and kills land after the commit even when a loaded machine makes
+        // the runs slower than the one timed.
+        let delay = full_run.mul_f64(rng.random_range(0.0..2.0));
         kill_after(command, delay);
         kills += 1;
         let after = std::fs::read(&gallery).unwrap();

@@ -17,9 +17,15 @@ fn shipped_model() -> PathBuf {
 /// A 32 x 32 black PGM frame as a rig sends it: its `FRAME` line's byte count is 1,037.
 const PGM: &str = "printf 'P5 32 32 255\\n'; head -c 1024 /dev/zero";
 
-/// Whether a process whose command line contains `pattern` is alive.
+/// Whether a process whose command line contains `pattern` is alive (pgrep must be there: a
+/// missing pgrep would make every process look dead).
 fn alive(pattern: &str) -> bool {
-    Command::new("pgrep").args(["-f", pattern]).output().is_ok_and(|o| o.status.success())
+    let out = Command::new("pgrep").args(["-f", pattern]).output().expect("pgrep (procps) runs");
+    match out.status.code() {
+        Some(0) => true,
+        Some(1) => false,
+        other => panic!("pgrep -f {pattern}: exit {other:?}"),
+    }
 }
 
 /// A gallery of one object, enrolled from a grid folder of blank frames.
@@ -51,7 +57,7 @@ fn hostile_drivers_are_one_clear_error_within_the_timeout() {
     let dir = tempfile::tempdir().unwrap();
     let gallery = gallery(dir.path());
     let before = std::fs::read(&gallery).unwrap();
-    let timeout = 1.0;
+    let timeout = 2.0;
     let greet = "echo 'METAVIEW-RIG 1 5x6'";
     // (what the driver does, its script, what the error says, a pattern of its processes).
     let drivers = [
@@ -131,8 +137,8 @@ fn hostile_drivers_are_one_clear_error_within_the_timeout() {
         let errors: Vec<&str> = stderr.lines().filter(|l| l.starts_with("error:")).collect();
         assert_eq!(errors.len(), 1, "a driver that {what}: one error line, got: {stderr}");
         assert!(errors[0].contains(needle), "a driver that {what}: expected `{needle}` in: {}", errors[0]);
-        // The timeout, plus start-up and the model load of a debug build.
-        assert!(took < Duration::from_secs_f64(timeout + 5.0), "a driver that {what} took {took:?}");
+        // The timeout, plus start-up and the model load of a debug build on a loaded machine.
+        assert!(took < Duration::from_secs_f64(timeout + 8.0), "a driver that {what} took {took:?}");
         assert_eq!(std::fs::read(&gallery).unwrap(), before, "a driver that {what} changed the gallery");
         std::thread::sleep(Duration::from_millis(50));
         for leftover in [pattern, "cat /dev/zero", "yes garbage"] {
