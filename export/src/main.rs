@@ -56,7 +56,7 @@ struct Cli {
     /// Class split of the calibration (default: the run's split.json).
     #[arg(long)]
     split: Option<PathBuf>,
-    #[arg(long, default_value = "meta-val", value_parser = parse_part)]
+    #[arg(long, default_value = "meta-val", value_parser = SplitPart::parse)]
     calibration_part: SplitPart,
     /// Calibration tasks (5-way 1-shot, 5 queries per label).
     #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
@@ -64,13 +64,6 @@ struct Cli {
     /// Unknown classes per calibration task (the part needs 5 more classes than this).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=64))]
     unknown_classes: u32,
-}
-
-fn parse_part(text: &str) -> Result<SplitPart, String> {
-    [SplitPart::MetaTrain, SplitPart::MetaVal, SplitPart::MetaTest]
-        .into_iter()
-        .find(|p| p.key().replace('_', "-") == text)
-        .ok_or_else(|| "expected meta-train, meta-val or meta-test".into())
 }
 
 /// Calibrates `dir`'s threshold on `dataset` split by `split` and says what it measured.

@@ -31,11 +31,9 @@ pub const MAX_RIG_LINE_BYTES: usize = 4096;
 /// Largest frame a rig driver may announce, in bytes.
 pub const MAX_RIG_FRAME_BYTES: u64 = 64 << 20;
 
-/// Reads the regular file at `path`, of at most `limit` bytes. A FIFO, a device or a folder is
-/// refused before it is opened (so a FIFO cannot block the reader), and a file that grows past
-/// the limit while being read is refused too. Errors are messages about `path` (the caller
-/// names it).
-pub fn read_limited(path: &Path, limit: u64) -> Result<Vec<u8>, String> {
+/// The length of the regular file at `path` if it is at most `limit` bytes, checked without
+/// opening it (so a FIFO cannot block the caller); errors are messages about `path`.
+pub fn check_regular_file(path: &Path, limit: u64) -> Result<u64, String> {
     let meta = std::fs::metadata(path).map_err(|e| format!("cannot read: {e}"))?;
     if !meta.is_file() {
         return Err("not a regular file".into());
@@ -43,8 +41,17 @@ pub fn read_limited(path: &Path, limit: u64) -> Result<Vec<u8>, String> {
     if meta.len() > limit {
         return Err(format!("{} bytes is above the limit of {limit}", meta.len()));
     }
+    Ok(meta.len())
+}
+
+/// Reads the regular file at `path`, of at most `limit` bytes. A FIFO, a device or a folder is
+/// refused before it is opened (so a FIFO cannot block the reader), and a file that grows past
+/// the limit while being read is refused too. Errors are messages about `path` (the caller
+/// names it).
+pub fn read_limited(path: &Path, limit: u64) -> Result<Vec<u8>, String> {
+    let len = check_regular_file(path, limit)?;
     let file = std::fs::File::open(path).map_err(|e| format!("cannot read: {e}"))?;
-    let mut bytes = Vec::with_capacity(meta.len() as usize);
+    let mut bytes = Vec::with_capacity(len as usize);
     file.take(limit + 1).read_to_end(&mut bytes).map_err(|e| format!("cannot read: {e}"))?;
     if bytes.len() as u64 > limit {
         return Err(format!("grew past the limit of {limit} bytes while being read"));

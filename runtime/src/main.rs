@@ -183,7 +183,7 @@ struct EvalArgs {
     /// Class split (JSON); tasks use the classes of `--part`. Default: every class.
     #[arg(long)]
     split: Option<PathBuf>,
-    #[arg(long, default_value = "meta-test", value_parser = parse_part)]
+    #[arg(long, default_value = "meta-test", value_parser = SplitPart::parse)]
     part: SplitPart,
     #[arg(long, value_enum, default_value = "category")]
     mode: TaskMode,
@@ -217,13 +217,6 @@ struct EvalArgs {
     roc: Option<PathBuf>,
     #[command(flatten)]
     engine: EngineArg,
-}
-
-fn parse_part(text: &str) -> Result<SplitPart, String> {
-    SplitPart::ALL
-        .into_iter()
-        .find(|p| p.key().replace('_', "-") == text)
-        .ok_or_else(|| "expected meta-train, meta-val or meta-test".into())
 }
 
 fn parse_timeout(text: &str) -> Result<f64, String> {

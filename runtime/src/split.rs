@@ -27,6 +27,14 @@ pub enum SplitPart {
 impl SplitPart {
     pub const ALL: [SplitPart; 3] = [SplitPart::MetaTrain, SplitPart::MetaVal, SplitPart::MetaTest];
 
+    /// The part written as on the command line: `meta-train`, `meta-val` or `meta-test`.
+    pub fn parse(text: &str) -> Result<SplitPart, String> {
+        SplitPart::ALL
+            .into_iter()
+            .find(|p| p.key().replace('_', "-") == text)
+            .ok_or_else(|| "expected meta-train, meta-val or meta-test".into())
+    }
+
     /// The JSON key of this part.
     pub fn key(self) -> &'static str {
         match self {
