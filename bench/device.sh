@@ -26,7 +26,7 @@ for round in 1 2 3 4 5; do
   echo "round $round: peak $(cat "$out/peak-$round.txt") GFLOP/s" >&2
 done
 # Instructions per glimpse: the difference of 110 and 10 glimpses, over 100.
-for engine in native tract; do
+for engine in native native-int8 tract; do
   for n in 10 110; do
     valgrind --tool=callgrind --callgrind-out-file="$out/callgrind-$engine-$n.out" \
       target/release/metaview-runtime bench --model "$model" --engine "$engine" --glimpses-only "$n" \

@@ -55,6 +55,8 @@ row("FMA peak, one core, AVX2 (bench/fma_peak.c)", f"{peak:.1f} ({min(peaks):.1f
 row("arithmetic floor: FLOPs of one glimpse (direct conv) at that peak", f"{floor_us:.1f}", "us")
 timed("one glimpse, native (f32, " + benches[0]["kernels"] + ")", "native_glimpse_us", "<= 1.5x floor")
 timed("one glimpse, native, portable kernels", "native_portable_glimpse_us")
+timed("one glimpse, native int8 dense layers (" + benches[0]["kernels"] + ")", "native_int8_glimpse_us")
+timed("one glimpse, native int8, portable kernels", "native_int8_portable_glimpse_us")
 timed("one glimpse, tract", "tract_glimpse_us")
 timed(f"one glimpse, ONNX Runtime {orts[0]['onnxruntime']}, 1 thread, same perception.onnx", "ort_glimpse_us", source=orts)
 
@@ -68,9 +70,15 @@ floors = [flops / (p * 1e3) for p in peaks]
 paired("native / floor, per round", [b["native_glimpse_us"] / f for b, f in zip(benches, floors)], "<= 1.5")
 paired("native / ONNX Runtime, per round", [b["native_glimpse_us"] / o["ort_glimpse_us"] for b, o in zip(benches, orts)], "< 1")
 paired("tract / native, per round", [b["tract_glimpse_us"] / b["native_glimpse_us"] for b in benches], ">= 3")
+if all("native_int8_glimpse_us" in b for b in benches):
+    paired("native f32 / native int8, per round", [b["native_glimpse_us"] / b["native_int8_glimpse_us"] for b in benches], ">= 1.5")
 row("instructions per glimpse, native (callgrind)", f"{instructions('native'):,.0f}", "instructions")
 row("instructions per glimpse, tract (callgrind)", f"{instructions('tract'):,.0f}", "instructions")
+if (out / "callgrind-native-int8-110.out").exists():
+    row("instructions per glimpse, native int8 (callgrind)", f"{instructions('native-int8'):,.0f}", "instructions")
 row("heap allocations per glimpse, native", f"{field('native_allocs_per_glimpse')[0]:.0f}", "", "0")
+if field("native_int8_allocs_per_glimpse"):
+    row("heap allocations per glimpse, native int8", f"{field('native_int8_allocs_per_glimpse')[0]:.0f}", "", "0")
 row("heap allocations per glimpse, tract", f"{field('tract_allocs_per_glimpse')[0]:.0f}", "")
 timed("640x480 JPEG frame to a view (DCT-scaled decode)", "jpeg_640x480_to_view_us", "<= 500")
 timed("640x480 JPEG frame to a view, full decode (the old path)", "jpeg_640x480_full_decode_to_view_us")
@@ -86,6 +94,8 @@ row("recognitions per second, two cores", f"{r2[0]:.0f} ({r2[1]:.0f}-{r2[2]:.0f}
 paired("two cores / one, per round", [b["two_over_one_core"] for b in benches], ">= 1.8")
 row("activation arena", f"{benches[0]['arena_bytes']:,}", "bytes", "<= 65,536")
 row("weights file", f"{benches[0]['weights_bytes']:,}", "bytes")
+if "int8_weights_bytes" in benches[0]:
+    row("int8 weights file", f"{benches[0]['int8_weights_bytes']:,}", "bytes")
 
 table = "\n".join(
     [

@@ -8,7 +8,8 @@
 //! runtime's own engine) and candle-onnx must both agree with the trainer's candle network, and
 //! the native engine with tract, within the tolerance, or the export fails and writes no
 //! manifest. [`add_weights`] gives a folder exported before the weights file existed its weights
-//! file, verified against tract the same way.
+//! file, verified against tract the same way. [`add_int8`] gives a folder the int8 form of its
+//! native weights, calibrated on real views and verified against the f32 engine.
 
 pub mod onnx;
 pub mod weights;
@@ -20,12 +21,16 @@ use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor};
 use metaview_runtime::atomic::write_atomically;
 use metaview_runtime::dataset::ViewGridDataset;
-use metaview_runtime::engine::{load_engine, native_engine, PerceptionEngine, TractEngine};
+use metaview_runtime::device::native::format::{quantize_file, ACTIVATION_SCALES};
+use metaview_runtime::device::native::kernels::INT16_MAX_CODE;
+use metaview_runtime::device::native::{Architecture, Precision};
+use metaview_runtime::engine::{load_engine, native_engine, native_engine_of, PerceptionEngine, TractEngine};
 use metaview_runtime::episode::{TaskPool, TaskShape};
 use metaview_runtime::model::{
-    adaptation_file, check_weights, sha256_hex, AdaptationSpec, ImageSpec, Manifest, ModelBundle, NativeSpec, Producer,
-    UnknownCalibration, Verification, ADAPTATION_FILE, INPUT_PREVIOUS_MOVE, INPUT_STATE, INPUT_VIEW, MANIFEST_FILE,
-    MODEL_FORMAT, MODEL_FORMAT_VERSION, OUTPUT_POLICY, OUTPUT_STATE, PERCEPTION_FILE, WEIGHTS_FILE,
+    adaptation_file, check_weights, sha256_hex, AdaptationSpec, ImageSpec, Int8Spec, Manifest, ModelBundle, NativeSpec,
+    Producer, UnknownCalibration, Verification, ADAPTATION_FILE, INPUT_PREVIOUS_MOVE, INPUT_STATE, INPUT_VIEW,
+    INT8_WEIGHTS_FILE, MANIFEST_FILE, MODEL_FORMAT, MODEL_FORMAT_VERSION, OUTPUT_POLICY, OUTPUT_STATE, PERCEPTION_FILE,
+    WEIGHTS_FILE,
 };
 use metaview_runtime::recognizer::{evaluate_open_set, RuntimePolicy};
 use metaview_runtime::split::{ClassSplit, SplitPart};
@@ -147,6 +152,7 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
             tolerance: options.tolerance,
         },
         native: None,
+        int8: None,
         files: BTreeMap::from([
             (PERCEPTION_FILE.to_string(), sha256_hex(&perception)),
             (ADAPTATION_FILE.to_string(), sha256_hex(&adaptation)),
@@ -161,6 +167,7 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
         manifest: manifest.clone(),
         perception: perception.clone(),
         weights: None,
+        int8_weights: None,
     };
     let differences = verify(&trained, &dataset, &bundle, options.samples, 0)?;
     let (bundle, native) = with_weights(bundle, weights_bytes.clone())?;
@@ -204,7 +211,8 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
 /// `bundle` with the weights file `bytes` loaded as the runtime would load it, and the
 /// manifest's `native` section for it (verification fields unset).
 fn with_weights(mut bundle: ModelBundle, bytes: Vec<u8>) -> Result<(ModelBundle, NativeSpec)> {
-    let words = check_weights(&bytes, &bundle.manifest, bundle.moves.len()).map_err(anyhow::Error::msg)?;
+    let words =
+        check_weights(&bytes, &bundle.manifest, bundle.moves.len(), Precision::F32).map_err(anyhow::Error::msg)?;
     let engine = {
         bundle.weights = Some(words);
         native_engine(&bundle, None)?
@@ -354,6 +362,130 @@ pub fn add_weights(
         write_atomically(&path, bytes).with_context(|| format!("{}: cannot write", path.display()))
     };
     write(WEIGHTS_FILE, &bytes)?;
+    write(MANIFEST_FILE, (serde_json::to_string_pretty(&manifest)? + "\n").as_bytes())?;
+    ModelBundle::load(dir)?;
+    Ok(manifest)
+}
+
+/// How [`add_int8`] calibrates and checks.
+#[derive(Clone, Debug)]
+pub struct Int8Options {
+    /// The split part whose objects' views calibrate the activation scales (never meta-test).
+    pub part: SplitPart,
+    /// Calibration views (walks of T glimpses from the zero state, each glimpse a random view of a
+    /// random object of the part with a random previous move), and their stream's seed.
+    pub views: usize,
+    pub seed: u64,
+    /// Glimpse steps compared against the f32 engine, and the largest difference allowed.
+    pub samples: usize,
+    pub tolerance: f32,
+}
+
+/// Headroom of the fusion and GRU inputs' int16 range over the largest value calibration saw:
+/// inputs up to twice that are represented, beyond it they saturate; 14 bits remain for the
+/// calibrated range.
+pub const INT8_ACTIVATION_HEADROOM: f32 = 2.0;
+
+/// Gives the model folder `dir` (which must have the f32 native weights) `perception.int8.weights`:
+/// its dense layers quantised to int8 per output row ([`quantize_file`]), their inputs' int16
+/// scales calibrated on `options.views` real views of the split part (the f32 engine's largest
+/// fusion and GRU inputs, times [`INT8_ACTIVATION_HEADROOM`]; the state's scale is fixed by the
+/// GRU's range, |h| < 1). Verified against the f32 engine on `options.samples` glimpse steps,
+/// or nothing is written. Rewrites the manifest (format version 4, `int8` section) atomically;
+/// the model's id changes with it. Returns the new manifest.
+pub fn add_int8(
+    dir: &std::path::Path,
+    dataset: &ViewGridDataset,
+    split: &ClassSplit,
+    options: &Int8Options,
+) -> Result<Manifest> {
+    let mut bundle = ModelBundle::load(dir)?;
+    if dataset.grid() != &bundle.grid || dataset.image_size() != bundle.manifest.image.size {
+        bail!("{}: its views are not the model's grid and size", dataset.path().display());
+    }
+    if options.views == 0 || options.samples == 0 {
+        bail!("int8 calibration needs at least one view and one verification sample");
+    }
+    let mut engine = native_engine(&bundle, None)?;
+    let arch: Architecture = *engine.model().architecture();
+    let classes = split.class_indices(dataset, options.part)?;
+    let objects: Vec<usize> = classes.iter().flat_map(|&c| dataset.objects_of_class(c).iter().copied()).collect();
+    if objects.is_empty() {
+        bail!("{}: no object of the calibration part {}", dataset.path().display(), options.part.key());
+    }
+    engine.observe_activations();
+    let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
+    let (mut state, mut logits) = (vec![0f32; arch.hidden], vec![0f32; arch.moves]);
+    let grid = dataset.grid();
+    let glimpses = bundle.manifest.glimpses;
+    for i in 0..options.views {
+        // Walks of T glimpses from the zero state, as recognition runs them, so the states are
+        // real ones too.
+        if i % glimpses == 0 {
+            state.fill(0.0);
+        }
+        let object = objects[rng.random_range(0..objects.len())];
+        let pose = grid.pose_at(rng.random_range(0..grid.view_count())).expect("index below count");
+        let view = bundle.normalize(dataset.view(object, pose));
+        engine.step(&view, rng.random_range(0..arch.moves), &mut state, &mut logits)?;
+    }
+    let ranges = engine.activation_ranges().expect("observed above");
+    if !ranges[..2].iter().all(|r| r.is_finite() && *r > 0.0) {
+        bail!("calibration saw no activation (ranges {ranges:?}): the model's dense inputs are all zero");
+    }
+    let scales: [f32; ACTIVATION_SCALES] = [
+        ranges[0] * INT8_ACTIVATION_HEADROOM / INT16_MAX_CODE,
+        ranges[1] * INT8_ACTIVATION_HEADROOM / INT16_MAX_CODE,
+        1.0 / INT16_MAX_CODE,
+    ];
+    let f32_words = bundle.weights.clone().expect("the f32 engine loaded");
+    let mut words = vec![0f32; arch.file_words_for(Precision::Int8Dense)?];
+    quantize_file(&f32_words, scales, &mut words)?;
+    let bytes: Vec<u8> = words.iter().flat_map(|w| w.to_bits().to_le_bytes()).collect();
+    bundle.int8_weights = Some(
+        check_weights(&bytes, &bundle.manifest, bundle.moves.len(), Precision::Int8Dense)
+            .map_err(anyhow::Error::msg)?,
+    );
+    // Verification: the same glimpse steps through both engines.
+    let mut f32_engine = native_engine(&bundle, None)?;
+    let mut int8_engine = native_engine_of(&bundle, Precision::Int8Dense, None)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(options.seed + 1);
+    let mut worst = 0f32;
+    for _ in 0..options.samples {
+        let (view, previous, state) = sample(dataset, &bundle, &mut rng);
+        let (mut a_state, mut a_logits) = (state.clone(), vec![0f32; arch.moves]);
+        let (mut b_state, mut b_logits) = (state, vec![0f32; arch.moves]);
+        f32_engine.step(&view, previous, &mut a_state, &mut a_logits)?;
+        int8_engine.step(&view, previous, &mut b_state, &mut b_logits)?;
+        worst = worst.max(max_abs_diff(&[a_state, a_logits].concat(), &[b_state, b_logits].concat()));
+    }
+    if !(worst <= options.tolerance) {
+        bail!("int8 verification failed: int8 against f32 {worst:.3e}, tolerance {:.1e}", options.tolerance);
+    }
+    let mut manifest = bundle.manifest.clone();
+    manifest.format_version = MODEL_FORMAT_VERSION;
+    manifest.int8 = Some(Int8Spec {
+        file: INT8_WEIGHTS_FILE.to_string(),
+        weights_bytes: bytes.len(),
+        weights: "int8 dense layers (fusion, GRU, policy), symmetric, one scale per output row; convolutions f32"
+            .into(),
+        activations: "int16 inputs of the dense layers, symmetric, one scale per layer input".into(),
+        activation_scales: scales,
+        calibration_dataset: dataset.path().file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+        calibration_part: options.part.key().to_string(),
+        calibration_views: options.views,
+        calibration_seed: options.seed,
+        calibration_ranges: ranges,
+        samples: options.samples,
+        max_abs_diff_f32: worst,
+    });
+    manifest.files.insert(INT8_WEIGHTS_FILE.to_string(), sha256_hex(&bytes));
+    manifest.check_ranges().map_err(|m| anyhow::anyhow!("{}: the new manifest: {m}", dir.display()))?;
+    let write = |name: &str, bytes: &[u8]| {
+        let path = dir.join(name);
+        write_atomically(&path, bytes).with_context(|| format!("{}: cannot write", path.display()))
+    };
+    write(INT8_WEIGHTS_FILE, &bytes)?;
     write(MANIFEST_FILE, (serde_json::to_string_pretty(&manifest)? + "\n").as_bytes())?;
     ModelBundle::load(dir)?;
     Ok(manifest)

@@ -1,8 +1,11 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
+use anyhow::Context;
 use clap::Parser;
-use metaview_export::{add_weights, calibrate_unknown, export_run, CalibrationOptions, ExportOptions};
+use metaview_export::{
+    add_int8, add_weights, calibrate_unknown, export_run, CalibrationOptions, ExportOptions, Int8Options,
+};
 use metaview_runtime::dataset::ViewGridDataset;
 use metaview_runtime::episode::TaskShape;
 use metaview_runtime::split::{ClassSplit, SplitPart};
@@ -17,7 +20,7 @@ use metaview_trainer::config::TrainConfig;
 #[command(name = "metaview-export", version)]
 struct Cli {
     /// The trainer's run folder (its config.toml and best.safetensors).
-    #[arg(long, required_unless_present_any = ["add_weights", "model"], requires = "out")]
+    #[arg(long, required_unless_present_any = ["add_weights", "add_int8", "model"], requires = "out")]
     checkpoint: Option<PathBuf>,
     /// The model folder to write.
     #[arg(long)]
@@ -27,6 +30,20 @@ struct Cli {
     /// --dataset's views, which is then required) and a version 2 manifest.
     #[arg(long, value_name = "DIR", conflicts_with_all = ["checkpoint", "out"], requires = "dataset")]
     add_weights: Option<PathBuf>,
+    /// Instead of exporting a run: give the model folder DIR (with native weights) the int8 form
+    /// of them, `perception.int8.weights`: dense layers int8 per output row, their inputs int16
+    /// with scales calibrated on --calibration-views views of --calibration-part of --dataset
+    /// split by --split, verified against the f32 engine (--int8-tolerance). The model's id
+    /// changes with its manifest.
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["checkpoint", "out", "add_weights", "model"], requires_all = ["dataset", "split"])]
+    add_int8: Option<PathBuf>,
+    /// With --add-int8: calibration views.
+    #[arg(long, default_value_t = 4096, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
+    calibration_views: u32,
+    /// With --add-int8: the largest allowed absolute difference of any output against the f32
+    /// engine.
+    #[arg(long, default_value_t = 0.05)]
+    int8_tolerance: f32,
     /// Dataset of real views for the verification (default: the run's).
     #[arg(long)]
     dataset: Option<PathBuf>,
@@ -109,6 +126,36 @@ fn main() -> ExitCode {
         (cli.calibrate_unknown, &cli.model, &cli.dataset, &cli.split)
     {
         return match calibrate(&cli, rate, dir, dataset, split) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => fail(e),
+        };
+    }
+    if let (Some(dir), Some(dataset), Some(split)) = (&cli.add_int8, &cli.dataset, &cli.split) {
+        let run = || -> anyhow::Result<()> {
+            let dataset = ViewGridDataset::open(dataset)?;
+            let split = ClassSplit::load(split)?;
+            let options = Int8Options {
+                part: cli.calibration_part,
+                views: cli.calibration_views as usize,
+                seed: 11,
+                samples: cli.native_samples,
+                tolerance: cli.int8_tolerance,
+            };
+            let manifest = add_int8(dir, &dataset, &split, &options)?;
+            let q = manifest.int8.as_ref().context("the new manifest has no `int8` section")?;
+            println!(
+                "{}: {} ({} bytes) calibrated on {} {} views, verified against the f32 engine on {} glimpse steps: max abs diff {:.2e}",
+                dir.display(),
+                q.file,
+                q.weights_bytes,
+                q.calibration_views,
+                q.calibration_part,
+                q.samples,
+                q.max_abs_diff_f32
+            );
+            Ok(())
+        };
+        return match run() {
             Ok(()) => ExitCode::SUCCESS,
             Err(e) => fail(e),
         };

@@ -25,6 +25,7 @@ use std::sync::OnceLock;
 use libfuzzer_sys::fuzz_target;
 use metaview_runtime::device::engine::PerceptionEngine;
 use metaview_runtime::device::native::format::{crc32_words, header_words};
+use metaview_runtime::device::native::Precision;
 use metaview_runtime::device::native::{Architecture, Kernels, NativeEngine, NativeModel};
 use metaview_runtime::model::{
     check_weights, sha256_hex, Manifest, ModelBundle, ADAPTATION_FILE, MANIFEST_FILE, PERCEPTION_FILE, WEIGHTS_FILE,
@@ -229,7 +230,7 @@ fuzz_target!(|data: &[u8]| {
                 fix_crc(&mut weights);
             }
             // The weights check on its own, against the base manifest.
-            let _ = check_weights(&weights, &base.manifest, base.moves);
+            let _ = check_weights(&weights, &base.manifest, base.moves, Precision::F32);
             let manifest =
                 if rehash { rehashed_manifest(base, WEIGHTS_FILE, &weights) } else { base.manifest_text.clone() };
             lay_out(setup, base, &[(MANIFEST_FILE, &manifest), (WEIGHTS_FILE, &weights)]);

@@ -1,13 +1,14 @@
 //! The host's perception engines, behind the device core's [`PerceptionEngine`] trait:
 //!
 //! - [`HostNativeEngine`]: the core's native engine over the model folder's weights file and an
-//!   arena it owns (the default wherever a model has a weights file);
+//!   arena it owns (the default wherever a model has a weights file), or over its int8 weights
+//!   file (`native-int8`);
 //! - [`TractEngine`] (feature `tract`): `perception.onnx` on tract-onnx, loaded and optimized
 //!   once, its execution state kept between glimpses: the reference, and the engine of model
 //!   folders exported before the weights file existed.
 
 pub use crate::device::engine::{EngineError, PerceptionEngine};
-use crate::device::native::{Kernels, NativeEngine, NativeModel};
+use crate::device::native::{Kernels, NativeEngine, NativeModel, Precision};
 use crate::model::ModelBundle;
 
 /// A model that no engine of the requested kind can run.
@@ -22,6 +23,8 @@ pub struct EngineLoadError(pub String);
 pub enum EngineKind {
     /// The native engine of the device core (needs the model's `perception.weights`).
     Native,
+    /// The native engine with int8 dense layers (needs the model's `perception.int8.weights`).
+    NativeInt8,
     /// tract-onnx on `perception.onnx`.
     Tract,
 }
@@ -31,14 +34,30 @@ pub type HostNativeEngine = NativeEngine<Vec<f32>, Vec<f32>>;
 
 /// The native engine for `bundle`, with `kernels` (default: the fastest this CPU has).
 pub fn native_engine(bundle: &ModelBundle, kernels: Option<Kernels>) -> Result<HostNativeEngine, EngineLoadError> {
-    let words = bundle.weights.clone().ok_or_else(|| {
-        EngineLoadError(format!(
-            "{}: the model has no native weights file (exported before format version 2): \
-             use --engine tract, or add one with `metaview-export --add-weights {}`",
-            bundle.dir.display(),
-            bundle.dir.display()
-        ))
-    })?;
+    native_engine_of(bundle, Precision::F32, kernels)
+}
+
+/// The native engine for `bundle`'s weights file of `precision`, with `kernels`.
+pub fn native_engine_of(
+    bundle: &ModelBundle,
+    precision: Precision,
+    kernels: Option<Kernels>,
+) -> Result<HostNativeEngine, EngineLoadError> {
+    let dir = bundle.dir.display();
+    let words = match precision {
+        Precision::F32 => bundle.weights.clone().ok_or_else(|| {
+            EngineLoadError(format!(
+                "{dir}: the model has no native weights file (exported before format version 2): \
+                 use --engine tract, or add one with `metaview-export --add-weights {dir}`"
+            ))
+        })?,
+        Precision::Int8Dense => bundle.int8_weights.clone().ok_or_else(|| {
+            EngineLoadError(format!(
+                "{dir}: the model has no int8 weights file: add one with \
+                 `metaview-export --add-int8 {dir} --dataset FILE --split FILE`"
+            ))
+        })?,
+    };
     let model = NativeModel::new(words).map_err(|e| EngineLoadError(format!("{}: {e}", bundle.dir.display())))?;
     let arena = vec![0f32; model.architecture().arena_len()];
     NativeEngine::with_kernels(model, arena, kernels.unwrap_or_else(Kernels::detect))
@@ -55,6 +74,7 @@ pub fn load_engine(
     let kind = kind.unwrap_or(if bundle.weights.is_some() { EngineKind::Native } else { EngineKind::Tract });
     Ok(match kind {
         EngineKind::Native => (Box::new(native_engine(bundle, None)?), kind),
+        EngineKind::NativeInt8 => (Box::new(native_engine_of(bundle, Precision::Int8Dense, None)?), kind),
         EngineKind::Tract => (Box::new(TractEngine::new(bundle)?), kind),
     })
 }

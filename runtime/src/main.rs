@@ -56,8 +56,9 @@ struct Common {
 
 #[derive(Debug, Clone, Copy, clap::Args)]
 struct EngineArg {
-    /// Which engine runs the network: the native engine of the device core, or tract on
-    /// perception.onnx. Default: native where the model has a weights file, else tract.
+    /// Which engine runs the network: the native engine of the device core (f32, or with int8
+    /// dense layers where the model has `perception.int8.weights`), or tract on perception.onnx.
+    /// Default: native where the model has a weights file, else tract.
     #[arg(long, value_enum)]
     engine: Option<EngineKind>,
 }
@@ -217,6 +218,11 @@ struct EvalArgs {
     roc: Option<PathBuf>,
     #[command(flatten)]
     engine: EngineArg,
+    /// Also run the same tasks (closed set) with this engine and report its accuracy beside
+    /// --engine's, and the difference: `--engine native-int8 --compare-with native` states what
+    /// int8 costs.
+    #[arg(long, value_enum, value_name = "ENGINE")]
+    compare_with: Option<EngineKind>,
 }
 
 fn parse_timeout(text: &str) -> Result<f64, String> {
@@ -429,7 +435,7 @@ fn eval(args: EvalArgs) -> Result<()> {
     let (result, scores) = evaluate_open_set(
         &rt.bundle,
         rt.engine.as_mut(),
-        dataset,
+        dataset.clone(),
         &pool,
         args.tasks,
         args.seed,
@@ -437,6 +443,23 @@ fn eval(args: EvalArgs) -> Result<()> {
         unknown_classes,
     )?;
     let open_set = args.open_set.map(|_| scores.report(unknown_classes, rt.bundle.manifest.unknown_below));
+    let compared = match args.compare_with {
+        None => None,
+        Some(kind) => {
+            let (mut engine, _) = load_engine(&rt.bundle, Some(kind))?;
+            let (other, _) = evaluate_open_set(
+                &rt.bundle,
+                engine.as_mut(),
+                dataset.clone(),
+                &pool,
+                args.tasks,
+                args.seed,
+                args.policy,
+                0,
+            )?;
+            Some((kind, other))
+        }
+    };
     if let Some(path) = &args.roc {
         let mut csv = String::from("false_accept_rate,known_accepted\n");
         for (far, accepted) in scores.roc() {
@@ -449,6 +472,10 @@ fn eval(args: EvalArgs) -> Result<()> {
         value["engine"] = json!(rt.kind);
         if let Some(report) = &open_set {
             value["open_set"] = serde_json::to_value(report)?;
+        }
+        if let Some((kind, other)) = &compared {
+            value["compare"] = json!({"engine": kind, "accuracy": other.accuracy, "ci95": other.ci95,
+                                      "difference": result.accuracy - other.accuracy});
         }
         println!("{}", serde_json::to_string(&value)?);
     } else {
@@ -465,6 +492,15 @@ fn eval(args: EvalArgs) -> Result<()> {
             result.network_ms_per_glimpse,
             clock.elapsed().as_secs_f64()
         );
+        if let Some((kind, other)) = &compared {
+            println!(
+                "the same tasks, {kind:?} engine: {:.2} +- {:.2} %; {:?} minus {kind:?}: {:+.2} points",
+                100.0 * other.accuracy,
+                100.0 * other.ci95,
+                rt.kind,
+                100.0 * (result.accuracy - other.accuracy)
+            );
+        }
         if let Some(r) = &open_set {
             println!(
                 "open set, {} unknown classes per task ({} known, {} unknown queries): AUROC {:.3} \

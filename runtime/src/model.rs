@@ -11,6 +11,10 @@
 //! `image.scale`), `previous_move [1, M]` (one-hot), `state [1, H]`; outputs `next_state [1, H]`,
 //! `policy_logits [1, M]`. `adaptation.safetensors` holds `adapt.step_sizes [k]`.
 //!
+//! From format version 4 a folder may also hold `perception.int8.weights` (the `int8` section):
+//! the native engine's weights with int8 dense layers, calibrated at export
+//! ([`crate::device::native::Precision::Int8Dense`]).
+//!
 //! Version 1 folders (no `native` section, no weights file) still load; the runtime serves them
 //! with tract.
 
@@ -20,7 +24,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use crate::device::native::NativeModel;
+use crate::device::native::{NativeModel, Precision};
 use crate::device::walk::MAX_GLIMPSES;
 use crate::gallery_file::MAX_EMBEDDING;
 use crate::geometry::{GridSpec, MoveSet};
@@ -28,8 +32,9 @@ use crate::limits::{
     read_limited, MAX_ADAPTATION_STEPS, MAX_MANIFEST_BYTES, MAX_MODEL_FILES, MAX_MODEL_FILE_BYTES, MAX_VIEW_SIDE,
 };
 
-/// The model format version this build writes (3: the `unknown_calibration` section).
-pub const MODEL_FORMAT_VERSION: u32 = 3;
+/// The model format version this build writes (3: the `unknown_calibration` section; 4: the
+/// `int8` section).
+pub const MODEL_FORMAT_VERSION: u32 = 4;
 /// The oldest model format version this build reads.
 pub const MODEL_FORMAT_OLDEST: u32 = 1;
 /// The manifest's `format` value.
@@ -38,6 +43,7 @@ pub const MANIFEST_FILE: &str = "manifest.json";
 pub const PERCEPTION_FILE: &str = "perception.onnx";
 pub const ADAPTATION_FILE: &str = "adaptation.safetensors";
 pub const WEIGHTS_FILE: &str = "perception.weights";
+pub const INT8_WEIGHTS_FILE: &str = "perception.int8.weights";
 /// Names of the perception graph's inputs and outputs.
 pub const INPUT_VIEW: &str = "view";
 pub const INPUT_PREVIOUS_MOVE: &str = "previous_move";
@@ -117,6 +123,32 @@ pub struct NativeSpec {
     pub tolerance: f32,
 }
 
+/// The native engine's int8 weights file (`metaview-export --add-int8`) and how it was made.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Int8Spec {
+    /// The weights file (listed in `files`; element type 1, int8 dense layers).
+    pub file: String,
+    pub weights_bytes: usize,
+    /// What is quantised, in words: the weights' and the activations' schemes.
+    pub weights: String,
+    pub activations: String,
+    /// The activation scales (fusion input, GRU input, state), as in the file.
+    pub activation_scales: [f32; 3],
+    /// The calibration: dataset file name, split part, views (random views of the part's
+    /// objects, each with a random previous move), seed, and the largest input of each dense
+    /// layer seen on them.
+    pub calibration_dataset: String,
+    pub calibration_part: String,
+    pub calibration_views: usize,
+    pub calibration_seed: u64,
+    pub calibration_ranges: [f32; 3],
+    /// Glimpse steps compared against the f32 native engine (real views, random states and
+    /// moves), and the largest absolute difference of any output.
+    pub samples: usize,
+    pub max_abs_diff_f32: f32,
+}
+
 /// How `unknown_below` was calibrated (`metaview-export --calibrate-unknown RATE`): open-set tasks
 /// of a split part ([`crate::open_set`]), and what the threshold gave on them.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -173,6 +205,9 @@ pub struct Manifest {
     /// The native engine's weights (format version 2; absent in version 1 folders).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub native: Option<NativeSpec>,
+    /// The native engine's int8 weights (format version 4; optional).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub int8: Option<Int8Spec>,
     /// SHA-256 (hex) of every other file of the folder.
     pub files: BTreeMap<String, String>,
 }
@@ -285,6 +320,8 @@ pub struct ModelBundle {
     /// The native weights file as words (checked: header, length, CRC-32, and that it is the
     /// manifest's architecture), when the folder has one.
     pub weights: Option<Vec<f32>>,
+    /// The int8 weights file as words, checked the same way, when the folder has one.
+    pub int8_weights: Option<Vec<f32>>,
     /// SHA-256 of the manifest: identifies the model (galleries record it).
     pub id: String,
 }
@@ -320,9 +357,16 @@ impl ModelBundle {
         if found < 3 && manifest.unknown_calibration.is_some() {
             return Err(invalid(format!("a version {found} manifest has no `unknown_calibration` section")));
         }
-        if let Some(native) = &manifest.native {
-            if !manifest.files.contains_key(&native.file) {
-                return Err(invalid(format!("`files` lacks the weights file {}", native.file)));
+        if found < 4 && manifest.int8.is_some() {
+            return Err(invalid(format!("a version {found} manifest has no `int8` section")));
+        }
+        if manifest.int8.is_some() && manifest.native.is_none() {
+            return Err(invalid("an `int8` section needs the `native` section".into()));
+        }
+        let weight_files = manifest.native.iter().map(|n| &n.file).chain(manifest.int8.iter().map(|q| &q.file));
+        for file in weight_files {
+            if !manifest.files.contains_key(file) {
+                return Err(invalid(format!("`files` lacks the weights file {file}")));
             }
         }
         if manifest.adaptation.head_init != "prototype" {
@@ -357,15 +401,13 @@ impl ModelBundle {
                 )),
             ));
         }
-        let weights = match &manifest.native {
-            None => None,
-            Some(native) => {
-                let path = dir.join(&native.file);
-                let words = check_weights(&contents[&native.file], &manifest, moves.len())
-                    .map_err(|m| err(&path, ModelErrorKind::Weights(m)))?;
-                Some(words)
-            }
+        let load_weights = |file: &String, precision: Precision| -> Result<Vec<f32>, ModelError> {
+            let path = dir.join(file);
+            check_weights(&contents[file], &manifest, moves.len(), precision)
+                .map_err(|m| err(&path, ModelErrorKind::Weights(m)))
         };
+        let weights = manifest.native.as_ref().map(|n| load_weights(&n.file, Precision::F32)).transpose()?;
+        let int8_weights = manifest.int8.as_ref().map(|q| load_weights(&q.file, Precision::Int8Dense)).transpose()?;
         let perception = contents.remove(PERCEPTION_FILE).expect("checked above");
         Ok(ModelBundle {
             dir: dir.to_path_buf(),
@@ -376,6 +418,7 @@ impl ModelBundle {
             step_sizes,
             perception,
             weights,
+            int8_weights,
         })
     }
 
@@ -395,13 +438,22 @@ impl ModelBundle {
     }
 }
 
-/// A weights file's bytes as words, checked, and checked against the manifest's shapes.
-pub fn check_weights(bytes: &[u8], manifest: &Manifest, moves: usize) -> Result<Vec<f32>, String> {
+/// A weights file's bytes as words, checked, and checked against the manifest's shapes and the
+/// expected precision.
+pub fn check_weights(
+    bytes: &[u8],
+    manifest: &Manifest,
+    moves: usize,
+    precision: Precision,
+) -> Result<Vec<f32>, String> {
     if bytes.len() % 4 != 0 {
         return Err(format!("{} bytes is not a whole number of 32-bit words", bytes.len()));
     }
     let words: Vec<f32> = bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
     let model = NativeModel::new(words.as_slice()).map_err(|e| e.to_string())?;
+    if model.precision() != precision {
+        return Err(format!("its dense layers are {}, expected {}", model.precision().name(), precision.name()));
+    }
     let arch = model.architecture();
     if arch.image != manifest.image.size || arch.hidden != manifest.hidden || arch.moves != moves {
         return Err(format!(

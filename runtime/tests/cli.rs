@@ -47,7 +47,9 @@ fn damaged_models_are_refused_by_name() {
     let model = model_copy();
     let manifest = model.path().join("manifest.json");
     let text = std::fs::read_to_string(&manifest).unwrap();
-    std::fs::write(&manifest, text.replacen("\"format_version\": 2", "\"format_version\": 9", 1)).unwrap();
+    let mut value: serde_json::Value = serde_json::from_str(&text).unwrap();
+    value["format_version"] = 9.into();
+    std::fs::write(&manifest, serde_json::to_string_pretty(&value).unwrap()).unwrap();
     fails_with(&mut recognize(model.path()), "format version 9");
     std::fs::write(&manifest, text.replacen("\"hidden\": 256", "\"hidden\": 128", 1)).unwrap();
     fails_with(runtime().arg("demo").arg("--model").arg(model.path()), "perception.weights: not a usable weights file");
@@ -65,16 +67,18 @@ fn damaged_models_are_refused_by_name() {
     fails_with(&mut recognize(model.path()), "perception.weights: not a usable weights file: checksum mismatch");
 }
 
-/// The shipped model as a version 1 folder: no weights file, no `native` section.
+/// The shipped model as a version 1 folder: no weights files, no `native` or `int8` section.
 fn version_1_copy() -> tempfile::TempDir {
     let model = model_copy();
     let manifest = model.path().join("manifest.json");
     let mut value: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&manifest).unwrap()).unwrap();
     value["format_version"] = 1.into();
-    value.as_object_mut().unwrap().remove("native");
-    value["files"].as_object_mut().unwrap().remove("perception.weights");
+    for (section, file) in [("native", "perception.weights"), ("int8", "perception.int8.weights")] {
+        value.as_object_mut().unwrap().remove(section);
+        value["files"].as_object_mut().unwrap().remove(file);
+        std::fs::remove_file(model.path().join(file)).unwrap();
+    }
     std::fs::write(&manifest, serde_json::to_string_pretty(&value).unwrap()).unwrap();
-    std::fs::remove_file(model.path().join("perception.weights")).unwrap();
     model
 }
 
@@ -98,6 +102,13 @@ fn version_1_folders_are_served_by_tract_and_native_needs_weights() {
     let out = dataset_free(Some("native"));
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("no native weights file"));
+    let out = dataset_free(Some("native-int8"));
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("no int8 weights file"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }
 
 #[test]

@@ -5,13 +5,14 @@
 
 use std::sync::Arc;
 
-use metaview_export::verify_native;
+use metaview_export::{add_int8, verify_native, Int8Options};
 use metaview_runtime::dataset::ViewGridDataset;
-use metaview_runtime::device::native::Kernels;
-use metaview_runtime::engine::{native_engine, PerceptionEngine, TractEngine};
+use metaview_runtime::device::native::{Kernels, Precision};
+use metaview_runtime::engine::{native_engine, native_engine_of, PerceptionEngine, TractEngine};
 use metaview_runtime::episode::{TaskMode, TaskPool, TaskShape};
 use metaview_runtime::model::ModelBundle;
 use metaview_runtime::recognizer::{evaluate, RuntimePolicy};
+use metaview_runtime::split::{ClassSplit, SplitPart};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -74,4 +75,46 @@ fn eval_gives_the_same_accuracy_on_both_engines_over_1000_tasks() {
     assert_eq!((a.tasks, b.tasks), (1000, 1000));
     assert!(a.accuracy > 0.3, "well above chance on the procedural classes: {}", a.accuracy);
     assert!((a.accuracy - b.accuracy).abs() <= 0.001, "native {} vs tract {}", a.accuracy, b.accuracy);
+}
+
+#[test]
+fn int8_export_is_calibrated_checked_and_close_to_f32() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("model");
+    std::fs::create_dir(&model).unwrap();
+    for entry in std::fs::read_dir(metaview_tests::shipped_model()).unwrap() {
+        let entry = entry.unwrap();
+        std::fs::copy(entry.path(), model.join(entry.file_name())).unwrap();
+    }
+    let path = metaview_tests::procedural_dataset_at(dir.path(), 8, 32);
+    let dataset = Arc::new(ViewGridDataset::open(&path).unwrap());
+    let split = ClassSplit::load(&metaview_tests::procedural_split(&path)).unwrap();
+    let options = Int8Options { part: SplitPart::MetaTrain, views: 600, seed: 3, samples: 256, tolerance: 0.05 };
+    let manifest = add_int8(&model, &dataset, &split, &options).unwrap();
+    let q = manifest.int8.as_ref().expect("an int8 section");
+    assert_eq!((q.calibration_views, q.samples, q.calibration_part.as_str()), (600, 256, "meta_train"));
+    assert!(q.max_abs_diff_f32 > 0.0 && q.max_abs_diff_f32 <= 0.05, "{}", q.max_abs_diff_f32);
+    assert!(q.calibration_ranges.iter().all(|&r| r > 0.0), "{:?}", q.calibration_ranges);
+    assert!(q.weights_bytes * 2 < manifest.native.as_ref().unwrap().weights_bytes, "int8 is under half the f32 file");
+
+    // Loaded as the runtime loads it; the same tasks through both precisions.
+    let bundle = ModelBundle::load(&model).unwrap();
+    let classes: Vec<usize> = (0..dataset.classes().len()).collect();
+    let shape = TaskShape { mode: TaskMode::Category, way: 5, shot: 1, query: 2 };
+    let pool = TaskPool::new(&dataset, &classes, shape).unwrap();
+    let mut f32_engine = native_engine(&bundle, None).unwrap();
+    let mut int8_engine = native_engine_of(&bundle, Precision::Int8Dense, None).unwrap();
+    let a = evaluate(&bundle, &mut f32_engine, dataset.clone(), &pool, 300, 2024, RuntimePolicy::Metaview).unwrap();
+    let b = evaluate(&bundle, &mut int8_engine, dataset, &pool, 300, 2024, RuntimePolicy::Metaview).unwrap();
+    assert!(a.accuracy > 0.3, "{}", a.accuracy);
+    assert!((a.accuracy - b.accuracy).abs() <= 0.02, "f32 {} vs int8 {}", a.accuracy, b.accuracy);
+
+    // A flipped byte of the int8 file is refused by its checksum, naming the file.
+    let file = model.join(&q.file);
+    let mut bytes = std::fs::read(&file).unwrap();
+    let n = bytes.len();
+    bytes[n / 2] ^= 1;
+    std::fs::write(&file, &bytes).unwrap();
+    let message = ModelBundle::load(&model).err().expect("a corrupt int8 file is refused").to_string();
+    assert!(message.contains("perception.int8.weights"), "{message}");
 }

@@ -2,9 +2,10 @@
 //! device core's loop (engine, selection, camera), under a counting global allocator. One test
 //! in its own binary, so no other test allocates meanwhile.
 
+use metaview_runtime::device::native::Precision;
 use metaview_runtime::device::selection::MoveRule;
 use metaview_runtime::device::walk::{walk, Camera};
-use metaview_runtime::engine::{native_engine, PerceptionEngine};
+use metaview_runtime::engine::{native_engine, native_engine_of, PerceptionEngine};
 use metaview_runtime::gallery_file::HostGallery;
 use metaview_runtime::heap::CountingAllocator;
 use metaview_runtime::model::ModelBundle;
@@ -51,6 +52,16 @@ fn glimpses_walks_and_decisions_allocate_nothing() {
     }
     let glimpses = HEAP.stats().since(&before);
     assert_eq!(glimpses.allocations, 0, "100 native glimpses allocated {} times", glimpses.allocations);
+
+    // The int8 form of the same engine (the shipped model carries one).
+    let mut int8 = native_engine_of(&bundle, Precision::Int8Dense, None).unwrap();
+    int8.step(&image, 0, &mut state, &mut logits).unwrap();
+    let before = HEAP.stats();
+    for i in 0..100 {
+        int8.step(&image, i % m, &mut state, &mut logits).unwrap();
+    }
+    let glimpses = HEAP.stats().since(&before);
+    assert_eq!(glimpses.allocations, 0, "100 int8 glimpses allocated {} times", glimpses.allocations);
 
     let before = HEAP.stats();
     for c in 0..5 {

@@ -50,7 +50,7 @@ fn the_calibrated_threshold_is_in_the_manifest_and_honoured_by_recognize() {
     // The folder loads with it, and that is the threshold the runtime uses.
     let bundle = ModelBundle::load(model.path()).unwrap();
     assert_eq!(bundle.manifest.unknown_below, manifest.unknown_below);
-    assert_eq!(bundle.manifest.format_version, 3);
+    assert_eq!(bundle.manifest.format_version, metaview_runtime::model::MODEL_FORMAT_VERSION);
 
     // Enrol a chair and a lamp; recognise objects of all three classes: the answer is a label
     // exactly when the confidence reaches the calibrated threshold, and "unknown" (with the

@@ -6,9 +6,12 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use metaview_runtime::device::native::Kernels;
+use metaview_runtime::device::native::Precision;
 use metaview_runtime::device::selection::MoveRule;
 use metaview_runtime::device::walk::{walk, Camera};
-use metaview_runtime::engine::{native_engine, EngineKind, PerceptionEngine, TractEngine};
+use metaview_runtime::engine::{
+    load_engine, native_engine, native_engine_of, EngineKind, PerceptionEngine, TractEngine,
+};
 use metaview_runtime::gallery_file::HostGallery;
 use metaview_runtime::heap::CountingAllocator;
 use metaview_runtime::model::ModelBundle;
@@ -186,6 +189,11 @@ pub fn run(bundle: &ModelBundle, repeat: usize, kind: Option<EngineKind>, heap: 
         engines.push(("native", Box::new(native)));
         engines.push(("native_portable", Box::new(native_engine(bundle, Some(Kernels::Portable))?)));
     }
+    if bundle.int8_weights.is_some() {
+        engines.push(("native_int8", Box::new(native_engine_of(bundle, Precision::Int8Dense, None)?)));
+        let portable = native_engine_of(bundle, Precision::Int8Dense, Some(Kernels::Portable))?;
+        engines.push(("native_int8_portable", Box::new(portable)));
+    }
     engines.push(("tract", Box::new(TractEngine::new(bundle)?)));
     let mut glimpse = std::collections::HashMap::new();
     for (name, engine) in engines.iter_mut() {
@@ -204,20 +212,21 @@ pub fn run(bundle: &ModelBundle, repeat: usize, kind: Option<EngineKind>, heap: 
     if let (Some(n), Some(t)) = (glimpse.get("native"), glimpse.get("tract")) {
         put("tract_over_native", json!(round(t / n)));
     }
+    if let (Some(n), Some(q)) = (glimpse.get("native"), glimpse.get("native_int8")) {
+        put("native_over_native_int8", json!(round(n / q)));
+    }
     if let Some(native) = &bundle.manifest.native {
         put("arena_bytes", json!(native.arena_bytes));
         put("weights_bytes", json!(native.weights_bytes));
+    }
+    if let Some(int8) = &bundle.manifest.int8 {
+        put("int8_weights_bytes", json!(int8.weights_bytes));
     }
 
     // Enrolment and recognition compute (views in memory), with the chosen engine.
     let kind = kind.unwrap_or(if bundle.weights.is_some() { EngineKind::Native } else { EngineKind::Tract });
     put("engine", json!(kind));
-    let make = |kind: EngineKind| -> Result<Box<dyn PerceptionEngine>> {
-        Ok(match kind {
-            EngineKind::Native => Box::new(native_engine(bundle, None)?),
-            EngineKind::Tract => Box::new(TractEngine::new(bundle)?),
-        })
-    };
+    let make = |kind: EngineKind| -> Result<Box<dyn PerceptionEngine>> { Ok(load_engine(bundle, Some(kind))?.0) };
     let mut engine = make(kind)?;
     let objects: Vec<Vec<Vec<f32>>> = (0..64)
         .map(|_| {

@@ -6,7 +6,7 @@
 //! |---|---|
 //! | 0 | magic `MVWT` ([`WEIGHTS_MAGIC`]) |
 //! | 1 | format version ([`WEIGHTS_VERSION`]) |
-//! | 2 | element type: 0 = f32 |
+//! | 2 | element type ([`Precision`]): 0 = f32, 1 = int8 dense layers |
 //! | 3..=9 | the [`Architecture`]: image side S, blocks B, filters F, moves M, move embedding E, fusion U, hidden H |
 //! | 10 | payload word count P |
 //! | 11..11+P | the payload, tensors in [`TENSOR_ORDER`], f32 |
@@ -25,6 +25,17 @@
 //! - `gru.input.weight` `[3H][U]`, `gru.input.bias` `[3H]`, `gru.hidden.weight` `[3H][H]`,
 //!   `gru.hidden.bias` `[3H]` (gate rows r, z, n);
 //! - `policy.weight` `[M][H]`, `policy.bias` `[M]`.
+//!
+//! **Element type 1, int8 dense layers** ([`Precision::Int8Dense`]): the same tensors in the same
+//! order, but each dense weight (`fusion`, `gru.input`, `gru.hidden`, `policy`) is int8,
+//! symmetric, one scale per output row (per output channel): its `rows * cols` bytes, row-major,
+//! packed four to a word (the last word zero-padded), followed by the `[rows]` f32 scales
+//! (`w ≈ scale[r] * q[r][c]`), then the f32 bias as before. The payload ends with three f32
+//! activation scales, `activation.scale` (the fusion input, the GRU input, the state): the
+//! engine quantises each dense layer's input to int16 with its scale (calibrated at export on
+//! real views), multiplies in int32, and dequantises per row. Convolutions and the move
+//! embedding stay f32: on CPUs without int8 dot products, the f32 Winograd blocks multiply no
+//! slower than int8 would, while the dense layers are bound by the bytes of their weights.
 
 /// `MVWT`, little-endian.
 pub const WEIGHTS_MAGIC: u32 = u32::from_le_bytes(*b"MVWT");
@@ -32,6 +43,46 @@ pub const WEIGHTS_MAGIC: u32 = u32::from_le_bytes(*b"MVWT");
 pub const WEIGHTS_VERSION: u32 = 1;
 /// Element type code of f32 payloads.
 pub const DTYPE_F32: u32 = 0;
+/// Element type code of int8 dense layers ([`Precision::Int8Dense`]).
+pub const DTYPE_INT8_DENSE: u32 = 1;
+/// Activation scales at the end of an int8 payload (fusion input, GRU input, state).
+pub const ACTIVATION_SCALES: usize = 3;
+
+/// How a weights file stores its dense layers (the header's element type).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Precision {
+    /// Every tensor f32.
+    F32,
+    /// Dense weights int8 with per-row scales, int16 activations (see the module docs).
+    Int8Dense,
+}
+
+impl Precision {
+    /// The header's element type code.
+    pub const fn code(self) -> u32 {
+        match self {
+            Precision::F32 => DTYPE_F32,
+            Precision::Int8Dense => DTYPE_INT8_DENSE,
+        }
+    }
+
+    /// The precision of an element type code.
+    pub const fn from_code(code: u32) -> Result<Precision, WeightsError> {
+        match code {
+            DTYPE_F32 => Ok(Precision::F32),
+            DTYPE_INT8_DENSE => Ok(Precision::Int8Dense),
+            other => Err(WeightsError::Dtype(other)),
+        }
+    }
+
+    /// Name for reports.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::Int8Dense => "int8",
+        }
+    }
+}
 /// Words before the payload.
 pub const HEADER_WORDS: usize = 11;
 /// Winograd F(2x2, 3x3) tiles transformed and multiplied together (the scratch is sized for
@@ -67,7 +118,7 @@ pub enum WeightsError {
     Magic,
     #[error("weights format version {0} is not supported (this build reads version {WEIGHTS_VERSION})")]
     Version(u32),
-    #[error("element type {0} is not supported (0 = f32)")]
+    #[error("element type {0} is not supported (0 = f32, 1 = int8 dense layers)")]
     Dtype(u32),
     #[error("invalid architecture: {0}")]
     Architecture(&'static str),
@@ -100,9 +151,11 @@ pub struct Architecture {
     pub hidden: usize,
 }
 
-/// Where each tensor starts in the file's words.
+/// Where each tensor starts in the file's words. For [`Precision::Int8Dense`], a dense weight's
+/// offset is that of its packed bytes, and `*_scale` are its row scales (0 in f32 files).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Layout {
+    pub precision: Precision,
     pub conv_weight: [usize; MAX_BLOCKS],
     pub conv_bias: [usize; MAX_BLOCKS],
     pub embedding_weight: usize,
@@ -115,6 +168,12 @@ pub struct Layout {
     pub gru_hidden_bias: usize,
     pub policy_weight: usize,
     pub policy_bias: usize,
+    pub fusion_scale: usize,
+    pub gru_input_scale: usize,
+    pub gru_hidden_scale: usize,
+    pub policy_scale: usize,
+    /// The [`ACTIVATION_SCALES`] activation scales (int8 files; 0 in f32 files).
+    pub activation_scales: usize,
     /// Payload words.
     pub payload: usize,
 }
@@ -180,9 +239,16 @@ impl Architecture {
         self.features() + self.move_embedding
     }
 
-    /// Tensor offsets (from the start of the file) and the payload size, with checked arithmetic.
+    /// Tensor offsets (from the start of the file) and the payload size of an f32 file, with
+    /// checked arithmetic.
     pub fn layout(&self) -> Result<Layout, WeightsError> {
+        self.layout_for(Precision::F32)
+    }
+
+    /// [`Architecture::layout`] for a file of `precision`.
+    pub fn layout_for(&self, precision: Precision) -> Result<Layout, WeightsError> {
         self.validate()?;
+        let int8 = precision == Precision::Int8Dense;
         let mut at = HEADER_WORDS;
         let mut take = |n: usize| -> Result<usize, WeightsError> {
             let start = at;
@@ -198,17 +264,22 @@ impl Architecture {
         }
         let embedding_weight = take(mul(self.moves, self.move_embedding)?)?;
         let embedding_bias = take(self.move_embedding)?;
-        let fusion_weight = take(mul(self.fusion, self.fusion_input())?)?;
-        let fusion_bias = take(self.fusion)?;
+        // A dense layer: weight, then (int8) row scales, then bias.
+        let mut dense = |rows: usize, cols: usize| -> Result<[usize; 3], WeightsError> {
+            let values = mul(rows, cols)?;
+            let weight = take(if int8 { values.div_ceil(4) } else { values })?;
+            let scale = if int8 { take(rows)? } else { 0 };
+            Ok([weight, scale, take(rows)?])
+        };
         let gates = mul(3, h)?;
-        let gru_input_weight = take(mul(gates, self.fusion)?)?;
-        let gru_input_bias = take(gates)?;
-        let gru_hidden_weight = take(mul(gates, h)?)?;
-        let gru_hidden_bias = take(gates)?;
-        let policy_weight = take(mul(self.moves, h)?)?;
-        let policy_bias = take(self.moves)?;
+        let [fusion_weight, fusion_scale, fusion_bias] = dense(self.fusion, self.fusion_input())?;
+        let [gru_input_weight, gru_input_scale, gru_input_bias] = dense(gates, self.fusion)?;
+        let [gru_hidden_weight, gru_hidden_scale, gru_hidden_bias] = dense(gates, h)?;
+        let [policy_weight, policy_scale, policy_bias] = dense(self.moves, h)?;
+        let activation_scales = if int8 { take(ACTIVATION_SCALES)? } else { 0 };
         let payload = take(0)? - HEADER_WORDS;
         Ok(Layout {
+            precision,
             conv_weight,
             conv_bias,
             embedding_weight,
@@ -221,13 +292,23 @@ impl Architecture {
             gru_hidden_bias,
             policy_weight,
             policy_bias,
+            fusion_scale,
+            gru_input_scale,
+            gru_hidden_scale,
+            policy_scale,
+            activation_scales,
             payload,
         })
     }
 
-    /// Words of the whole file: header, payload, checksum.
+    /// Words of the whole f32 file: header, payload, checksum.
     pub fn file_words(&self) -> Result<usize, WeightsError> {
-        add(add(HEADER_WORDS, self.layout()?.payload)?, 1)
+        self.file_words_for(Precision::F32)
+    }
+
+    /// Words of the whole file of `precision`.
+    pub fn file_words_for(&self, precision: Precision) -> Result<usize, WeightsError> {
+        add(add(HEADER_WORDS, self.layout_for(precision)?.payload)?, 1)
     }
 
     /// The activation arena's three regions (f32 values): two ping-pong buffers and the
@@ -385,9 +466,7 @@ pub fn read_header(words: &[f32]) -> Result<(Architecture, Layout), WeightsError
     if word(1) != WEIGHTS_VERSION {
         return Err(WeightsError::Version(word(1)));
     }
-    if word(2) != DTYPE_F32 {
-        return Err(WeightsError::Dtype(word(2)));
-    }
+    let precision = Precision::from_code(word(2))?;
     let dim = |i: usize| word(i) as usize;
     let arch = Architecture {
         image: dim(3),
@@ -398,21 +477,26 @@ pub fn read_header(words: &[f32]) -> Result<(Architecture, Layout), WeightsError
         fusion: dim(8),
         hidden: dim(9),
     };
-    let layout = arch.layout()?;
+    let layout = arch.layout_for(precision)?;
     if dim(10) != layout.payload {
         return Err(WeightsError::Length { expected: HEADER_WORDS + layout.payload + 1, found: words.len() });
     }
     Ok((arch, layout))
 }
 
-/// The header words of a file for `arch` (the writer's half of [`read_header`]).
+/// The header words of an f32 file for `arch` (the writer's half of [`read_header`]).
 pub fn header_words(arch: &Architecture) -> Result<[u32; HEADER_WORDS], WeightsError> {
-    let layout = arch.layout()?;
+    header_words_for(arch, Precision::F32)
+}
+
+/// The header words of a file of `precision` for `arch`.
+pub fn header_words_for(arch: &Architecture, precision: Precision) -> Result<[u32; HEADER_WORDS], WeightsError> {
+    let layout = arch.layout_for(precision)?;
     let as_word = |d: usize| d as u32;
     Ok([
         WEIGHTS_MAGIC,
         WEIGHTS_VERSION,
-        DTYPE_F32,
+        precision.code(),
         as_word(arch.image),
         as_word(arch.blocks),
         as_word(arch.filters),
@@ -422,6 +506,98 @@ pub fn header_words(arch: &Architecture) -> Result<[u32; HEADER_WORDS], WeightsE
         as_word(arch.hidden),
         as_word(layout.payload),
     ])
+}
+
+/// Largest int8 weight code (symmetric: -127..=127).
+pub const INT8_MAX_CODE: f32 = 127.0;
+
+/// Writes into `out` the [`Precision::Int8Dense`] form of the f32 weights file `file` (whole:
+/// header, payload, checksum; checked as [`super::NativeModel::new`] checks it), with the given
+/// activation scales (fusion input, GRU input, state; finite, above 0). `out` must hold exactly
+/// [`Architecture::file_words_for`] words. Each dense row's scale is its largest `|w|` / 127
+/// (1 for an all-zero row), its codes `w / scale` rounded half away from zero. No allocation.
+pub fn quantize_file(
+    file: &[f32],
+    activation_scales: [f32; ACTIVATION_SCALES],
+    out: &mut [f32],
+) -> Result<(), WeightsError> {
+    let (arch, from) = read_header(file)?;
+    if from.precision != Precision::F32 {
+        return Err(WeightsError::Dtype(from.precision.code()));
+    }
+    let expected = HEADER_WORDS + from.payload + 1;
+    if file.len() != expected {
+        return Err(WeightsError::Length { expected, found: file.len() });
+    }
+    let stored = file[expected - 1].to_bits();
+    let computed = crc32_words(&file[..expected - 1]);
+    if stored != computed {
+        return Err(WeightsError::Checksum { stored, computed });
+    }
+    if !activation_scales.iter().all(|s| s.is_finite() && *s > 0.0) {
+        return Err(WeightsError::Architecture("activation scales must be finite and above 0"));
+    }
+    let to = arch.layout_for(Precision::Int8Dense)?;
+    let words = HEADER_WORDS + to.payload + 1;
+    if out.len() != words {
+        return Err(WeightsError::Length { expected: words, found: out.len() });
+    }
+    for (o, w) in out.iter_mut().zip(header_words_for(&arch, Precision::Int8Dense)?) {
+        *o = f32::from_bits(w);
+    }
+    // The convolutions and the move embedding: the same words at the same offsets.
+    out[HEADER_WORDS..from.fusion_weight].copy_from_slice(&file[HEADER_WORDS..from.fusion_weight]);
+    let (h, u, m) = (arch.hidden, arch.fusion, arch.moves);
+    let layers = [
+        (
+            u,
+            arch.fusion_input(),
+            from.fusion_weight,
+            from.fusion_bias,
+            to.fusion_weight,
+            to.fusion_scale,
+            to.fusion_bias,
+        ),
+        (
+            3 * h,
+            u,
+            from.gru_input_weight,
+            from.gru_input_bias,
+            to.gru_input_weight,
+            to.gru_input_scale,
+            to.gru_input_bias,
+        ),
+        (
+            3 * h,
+            h,
+            from.gru_hidden_weight,
+            from.gru_hidden_bias,
+            to.gru_hidden_weight,
+            to.gru_hidden_scale,
+            to.gru_hidden_bias,
+        ),
+        (m, h, from.policy_weight, from.policy_bias, to.policy_weight, to.policy_scale, to.policy_bias),
+    ];
+    for (rows, cols, weight, bias, q_weight, q_scale, q_bias) in layers {
+        out[q_weight..q_weight + (rows * cols).div_ceil(4)].fill(0.0);
+        for r in 0..rows {
+            let row = &file[weight + r * cols..][..cols];
+            let largest = row.iter().fold(0f32, |a, w| a.max(w.abs()));
+            let scale = if largest > 0.0 { largest / INT8_MAX_CODE } else { 1.0 };
+            for (c, &w) in row.iter().enumerate() {
+                let v = (w / scale).clamp(-INT8_MAX_CODE, INT8_MAX_CODE);
+                let code = (if v >= 0.0 { v + 0.5 } else { v - 0.5 }) as i8;
+                let at = r * cols + c;
+                let word = &mut out[q_weight + at / 4];
+                *word = f32::from_bits(word.to_bits() | ((code as u8 as u32) << (8 * (at % 4))));
+            }
+            out[q_scale + r] = scale;
+        }
+        out[q_bias..q_bias + rows].copy_from_slice(&file[bias..bias + rows]);
+    }
+    out[to.activation_scales..to.activation_scales + ACTIVATION_SCALES].copy_from_slice(&activation_scales);
+    out[words - 1] = f32::from_bits(crc32_words(&out[..words - 1]));
+    Ok(())
 }
 
 /// A weights file held in memory as bytes (flash, `include_bytes!`) viewed as words without a

@@ -299,6 +299,70 @@ pub fn dense(kernels: Kernels, weight: &[f32], bias: &[f32], x: &[f32], y: &mut 
     }
 }
 
+/// Activation values quantised at a time by [`dense_int8`] (its stack buffer, 512 bytes). It also
+/// bounds each int32 sum: 256 products of an int8 weight (|q| <= 127) and an int16 activation
+/// (|q| <= 32767) stay below 2^31.
+pub const INT8_CHUNK: usize = 256;
+
+/// Largest int16 activation code (symmetric: -32767..=32767).
+pub const INT16_MAX_CODE: f32 = 32767.0;
+
+/// `x / scale` rounded half away from zero to an int16 code, saturating at ±32767 (NaN to 0).
+#[inline(always)]
+pub fn quantize_i16(x: f32, inverse_scale: f32) -> i16 {
+    let v = (x * inverse_scale).clamp(-INT16_MAX_CODE, INT16_MAX_CODE);
+    (if v >= 0.0 { v + 0.5 } else { v - 0.5 }) as i16
+}
+
+/// `y = W x + b` (then `max(0, y)` with `relu`) with int8 weights: `W[r][c] = scales[r] *
+/// weight[r][c]`, `weight` row-major `[y.len()][x.len()]`. The input is quantised to int16 codes
+/// of step `x_scale` ([`quantize_i16`], [`INT8_CHUNK`] values at a time, on the stack), the
+/// products summed exactly in int32 per chunk, and each row dequantised once. No allocation.
+#[allow(clippy::too_many_arguments)]
+pub fn dense_int8(
+    kernels: Kernels,
+    weight: &[i8],
+    scales: &[f32],
+    bias: &[f32],
+    x: &[f32],
+    x_scale: f32,
+    y: &mut [f32],
+    relu: bool,
+) {
+    let (rows, cols) = (y.len(), x.len());
+    assert!(weight.len() >= rows * cols && scales.len() >= rows && bias.len() >= rows, "int8 dense weights");
+    let inverse = 1.0 / x_scale;
+    let mut codes = [0i16; INT8_CHUNK];
+    y.fill(0.0);
+    let mut c0 = 0;
+    while c0 < cols {
+        let n = INT8_CHUNK.min(cols - c0);
+        for (q, &v) in codes.iter_mut().zip(&x[c0..c0 + n]) {
+            *q = quantize_i16(v, inverse);
+        }
+        let chunk = &codes[..n];
+        #[cfg(target_arch = "x86_64")]
+        if kernels == Kernels::Avx2Fma && n % 16 == 0 {
+            // SAFETY: AVX2 was detected; rows * cols bytes of weights were asserted above, and
+            // the chunk lies within the columns.
+            unsafe { x86::dense_int8_chunk(weight, cols, c0, chunk, y) };
+            c0 += n;
+            continue;
+        }
+        let _ = kernels;
+        for (r, out) in y.iter_mut().enumerate() {
+            let row = &weight[r * cols + c0..][..n];
+            let sum: i32 = row.iter().zip(chunk).map(|(&w, &q)| w as i32 * q as i32).sum();
+            *out += sum as f32;
+        }
+        c0 += n;
+    }
+    for ((out, &s), &b) in y.iter_mut().zip(scales).zip(bias) {
+        let v = *out * (s * x_scale) + b;
+        *out = if relu { v.max(0.0) } else { v };
+    }
+}
+
 /// `e^x` to about 2 ulp over the f32 range (Cephes' polynomial), branch-free so that it
 /// vectorizes; inputs are clamped to `[-87.3, 88.3]`.
 #[inline(always)]
@@ -638,6 +702,50 @@ mod x86 {
         }
     }
 
+    #[inline(always)]
+    unsafe fn hsum_epi32(v: __m256i) -> i32 {
+        let s = _mm_add_epi32(_mm256_castsi256_si128(v), _mm256_extracti128_si256(v, 1));
+        let s = _mm_add_epi32(s, _mm_shuffle_epi32(s, 0b01_00_11_10));
+        let s = _mm_add_epi32(s, _mm_shuffle_epi32(s, 0b10_11_00_01));
+        _mm_cvtsi128_si32(s)
+    }
+
+    /// One chunk of [`super::dense_int8`]: `y[r] += Σ_j weight[r][c0 + j] * codes[j]`, exact in
+    /// int32; `codes.len() % 16 == 0`, `weight` holds `y.len() * cols` bytes. Four rows at a time:
+    /// 16 weights widened to int16, multiplied and pair-summed into 8 int32 lanes (`vpmaddwd`).
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn dense_int8_chunk(weight: &[i8], cols: usize, c0: usize, codes: &[i16], y: &mut [f32]) {
+        let (rows, n) = (y.len(), codes.len());
+        let (wp, qp) = (weight.as_ptr(), codes.as_ptr());
+        let row = |r: usize, c: usize| _mm256_cvtepi8_epi16(_mm_loadu_si128(wp.add(r * cols + c0 + c).cast()));
+        let mut r = 0;
+        while r + 4 <= rows {
+            let mut acc = [_mm256_setzero_si256(); 4];
+            let mut c = 0;
+            while c < n {
+                let x = _mm256_loadu_si256(qp.add(c).cast());
+                for (k, a) in acc.iter_mut().enumerate() {
+                    *a = _mm256_add_epi32(*a, _mm256_madd_epi16(row(r + k, c), x));
+                }
+                c += 16;
+            }
+            for (k, a) in acc.iter().enumerate() {
+                y[r + k] += hsum_epi32(*a) as f32;
+            }
+            r += 4;
+        }
+        while r < rows {
+            let mut a = _mm256_setzero_si256();
+            let mut c = 0;
+            while c < n {
+                a = _mm256_add_epi32(a, _mm256_madd_epi16(row(r, c), _mm256_loadu_si256(qp.add(c).cast())));
+                c += 16;
+            }
+            y[r] += hsum_epi32(a) as f32;
+            r += 1;
+        }
+    }
+
     /// [`super::gru_update`]'s body compiled for AVX2 + FMA (the compiler vectorizes it).
     #[target_feature(enable = "avx2,fma")]
     pub unsafe fn gru(gi: &[f32], gh: &[f32], state: &mut [f32]) {
@@ -801,5 +909,45 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn both_int8_dense_kernels_match_the_integer_definition() {
+        // Exact integer arithmetic: the two kernels agree with the definition to f32 rounding,
+        // across chunk boundaries (cols above INT8_CHUNK), odd row counts and saturated inputs.
+        let mut seed = 5;
+        for (rows, cols) in [(25, 256), (7, 48), (6, 528), (5, 13)] {
+            let w: std::vec::Vec<i8> = (0..rows * cols).map(|_| (lcg(&mut seed) * 254.0) as i8).collect();
+            let scales: std::vec::Vec<f32> = (0..rows).map(|_| 0.01 + lcg(&mut seed).abs() * 0.01).collect();
+            let b: std::vec::Vec<f32> = (0..rows).map(|_| lcg(&mut seed)).collect();
+            let mut x: std::vec::Vec<f32> = (0..cols).map(|_| lcg(&mut seed) * 2.0).collect();
+            x[0] = 50.0; // beyond the scale's range: saturates at the largest code
+            let x_scale = 1.0 / 16384.0;
+            for k in [Kernels::Portable, Kernels::detect()] {
+                for relu in [false, true] {
+                    let mut y = std::vec![0f32; rows];
+                    dense_int8(k, &w, &scales, &b, &x, x_scale, &mut y, relu);
+                    for r in 0..rows {
+                        let sum: i64 =
+                            (0..cols).map(|c| w[r * cols + c] as i64 * quantize_i16(x[c], 1.0 / x_scale) as i64).sum();
+                        let mut want = sum as f64 * scales[r] as f64 * x_scale as f64 + b[r] as f64;
+                        if relu {
+                            want = want.max(0.0);
+                        }
+                        let tolerance = 1e-5 * (1.0 + want.abs());
+                        assert!(
+                            ((y[r] as f64) - want).abs() < tolerance,
+                            "{k:?} {rows}x{cols} row {r}: {} vs {want}",
+                            y[r]
+                        );
+                    }
+                }
+            }
+        }
+        assert_eq!(quantize_i16(1e9, 1.0), 32767);
+        assert_eq!(quantize_i16(-1e9, 1.0), -32767);
+        assert_eq!(quantize_i16(f32::NAN, 1.0), 0);
+        assert_eq!(quantize_i16(2.5, 1.0), 3);
+        assert_eq!(quantize_i16(-2.5, 1.0), -3);
     }
 }

@@ -17,11 +17,11 @@
 pub mod format;
 pub mod kernels;
 
-pub use format::{Architecture, WeightsError};
+pub use format::{Architecture, Precision, WeightsError};
 pub use kernels::Kernels;
 
 use super::engine::{check_step_buffers, EngineError, PerceptionEngine};
-use format::{read_header, Layout, HEADER_WORDS};
+use format::{read_header, Layout, ACTIVATION_SCALES, HEADER_WORDS};
 
 /// Arena values for [`Architecture::PAPER`].
 pub const PAPER_ARENA: usize = Architecture::PAPER.arena_len();
@@ -69,7 +69,22 @@ impl<W: AsRef<[f32]>> NativeModel<W> {
         if stored != computed {
             return Err(WeightsError::Checksum { stored, computed });
         }
+        if layout.precision == Precision::Int8Dense {
+            // The int8 bytes are read in place, in the file's (little-endian) byte order.
+            if cfg!(target_endian = "big") {
+                return Err(WeightsError::BigEndian);
+            }
+            let scales = &all[layout.activation_scales..][..ACTIVATION_SCALES];
+            if !scales.iter().all(|s| s.is_finite() && *s > 0.0) {
+                return Err(WeightsError::Architecture("activation scales must be finite and above 0"));
+            }
+        }
         Ok(NativeModel { words, arch, layout })
+    }
+
+    /// How the file stores its dense layers.
+    pub fn precision(&self) -> Precision {
+        self.layout.precision
     }
 
     pub fn architecture(&self) -> &Architecture {
@@ -84,6 +99,54 @@ impl<W: AsRef<[f32]>> NativeModel<W> {
     fn tensor(&self, start: usize, len: usize) -> &[f32] {
         &self.words.as_ref()[start..start + len]
     }
+
+    /// `len` int8 values packed from word `start` on.
+    fn int8s(&self, start: usize, len: usize) -> &[i8] {
+        let words = &self.words.as_ref()[start..start + len.div_ceil(4)];
+        // SAFETY: the words are borrowed for the result's lifetime and hold at least `len`
+        // bytes; i8 has alignment 1 and every bit pattern is a valid i8. On a little-endian
+        // target (checked in `new`) the bytes are in the file's order.
+        unsafe { core::slice::from_raw_parts(words.as_ptr().cast::<i8>(), len) }
+    }
+
+    /// The activation scale `i` (0: fusion input, 1: GRU input, 2: state); 0 in f32 files.
+    pub fn activation_scale(&self, i: usize) -> f32 {
+        match self.layout.precision {
+            Precision::F32 => 0.0,
+            Precision::Int8Dense => self.words.as_ref()[self.layout.activation_scales + i],
+        }
+    }
+
+    /// One dense layer `y = W x + b` (ReLU with `relu`) whose weight, row scales and bias start
+    /// at the given words, its input quantised with activation scale `input` in int8 files.
+    #[allow(clippy::too_many_arguments)]
+    fn dense(&self, k: Kernels, [weight, scale, bias]: [usize; 3], input: usize, x: &[f32], y: &mut [f32], relu: bool) {
+        let (rows, cols) = (y.len(), x.len());
+        match self.layout.precision {
+            Precision::F32 => kernels::dense(k, self.tensor(weight, rows * cols), self.tensor(bias, rows), x, y, relu),
+            Precision::Int8Dense => kernels::dense_int8(
+                k,
+                self.int8s(weight, rows * cols),
+                self.tensor(scale, rows),
+                self.tensor(bias, rows),
+                x,
+                self.activation_scale(input),
+                y,
+                relu,
+            ),
+        }
+    }
+}
+
+/// The largest absolute value of each dense layer's input seen since
+/// [`NativeEngine::observe_activations`]: the fusion input, the GRU input, the state (the
+/// export calibrates the int16 activation scales on them).
+pub type ActivationRanges = [f32; ACTIVATION_SCALES];
+
+fn track(range: &mut f32, values: &[f32]) {
+    for v in values {
+        *range = range.max(v.abs());
+    }
 }
 
 /// One glimpse of the exported network, in this core. See the module docs.
@@ -91,6 +154,7 @@ pub struct NativeEngine<W, A> {
     model: NativeModel<W>,
     arena: A,
     kernels: Kernels,
+    ranges: Option<ActivationRanges>,
 }
 
 impl<W: AsRef<[f32]>, A: AsMut<[f32]>> NativeEngine<W, A> {
@@ -111,7 +175,17 @@ impl<W: AsRef<[f32]>, A: AsMut<[f32]>> NativeEngine<W, A> {
         if kernels == Kernels::Avx2Fma && Kernels::detect() != Kernels::Avx2Fma {
             return Err(EngineError::Backend("avx2-fma kernels on a CPU without AVX2 and FMA"));
         }
-        Ok(NativeEngine { model, arena, kernels })
+        Ok(NativeEngine { model, arena, kernels, ranges: None })
+    }
+
+    /// From now on, track the dense layers' input ranges ([`ActivationRanges`]), from zero.
+    pub fn observe_activations(&mut self) {
+        self.ranges = Some([0.0; ACTIVATION_SCALES]);
+    }
+
+    /// The ranges tracked since [`NativeEngine::observe_activations`] (`None` if never called).
+    pub fn activation_ranges(&self) -> Option<ActivationRanges> {
+        self.ranges
     }
 
     pub fn model(&self) -> &NativeModel<W> {
@@ -185,17 +259,19 @@ impl<W: AsRef<[f32]>, A: AsMut<[f32]>> PerceptionEngine for NativeEngine<W, A> {
         let (gi, rest) = rest.split_at_mut(3 * h);
         let (gh, rest) = rest.split_at_mut(3 * h);
         let next = &mut rest[..h];
-        let fusion_w = model.tensor(layout.fusion_weight, u * d);
-        kernels::dense(k, fusion_w, model.tensor(layout.fusion_bias, u), joined, fused, true);
-        let gi_w = model.tensor(layout.gru_input_weight, 3 * h * u);
-        kernels::dense(k, gi_w, model.tensor(layout.gru_input_bias, 3 * h), fused, gi, false);
-        let gh_w = model.tensor(layout.gru_hidden_weight, 3 * h * h);
-        kernels::dense(k, gh_w, model.tensor(layout.gru_hidden_bias, 3 * h), state, gh, false);
+        let l = layout;
+        model.dense(k, [l.fusion_weight, l.fusion_scale, l.fusion_bias], 0, joined, fused, true);
+        model.dense(k, [l.gru_input_weight, l.gru_input_scale, l.gru_input_bias], 1, fused, gi, false);
+        model.dense(k, [l.gru_hidden_weight, l.gru_hidden_scale, l.gru_hidden_bias], 2, state, gh, false);
+        if let Some(r) = &mut self.ranges {
+            track(&mut r[0], joined);
+            track(&mut r[1], fused);
+            track(&mut r[2], state);
+        }
         next.copy_from_slice(state);
         kernels::gru_update(k, gi, gh, next);
         state.copy_from_slice(next);
-        let policy_w = model.tensor(layout.policy_weight, arch.moves * h);
-        kernels::dense(k, policy_w, model.tensor(layout.policy_bias, arch.moves), state, logits, false);
+        model.dense(k, [l.policy_weight, l.policy_scale, l.policy_bias], 2, state, logits, false);
         Ok(())
     }
 }
@@ -261,5 +337,66 @@ mod tests {
             Err(EngineError::MoveIndex { index: 5, moves: 5 })
         );
         engine.step(&[0.0; 64], 4, &mut state, &mut logits).unwrap();
+    }
+
+    /// The int8 form of `words` with activation scales for inputs up to `range`.
+    fn int8_file(arch: &Architecture, words: &[f32], range: f32) -> std::vec::Vec<f32> {
+        let mut out = std::vec![0f32; arch.file_words_for(Precision::Int8Dense).unwrap()];
+        let scales = [range / 16384.0, range / 16384.0, 1.0 / 32767.0];
+        format::quantize_file(words, scales, &mut out).unwrap();
+        out
+    }
+
+    #[test]
+    fn int8_engine_follows_the_f32_engine() {
+        let words = file(&SMALL, 3);
+        // Calibrate as the export does: the f32 engine's dense inputs on the views to come.
+        let view: std::vec::Vec<f32> = (0..64).map(|i| ((i * 5) % 11) as f32 / 11.0).collect();
+        let mut f32_engine =
+            NativeEngine::new(NativeModel::new(words.as_slice()).unwrap(), std::vec![0f32; SMALL.arena_len()]).unwrap();
+        f32_engine.observe_activations();
+        let (mut state, mut logits) = (std::vec![0f32; 16], std::vec![0f32; 5]);
+        for t in 0..3 {
+            f32_engine.step(&view, t, &mut state, &mut logits).unwrap();
+        }
+        let ranges = f32_engine.activation_ranges().unwrap();
+        assert!(ranges.iter().all(|&r| r > 0.0), "{ranges:?}");
+        let int8 = int8_file(&SMALL, &words, ranges[0].max(ranges[1]) * 2.0);
+        let model = NativeModel::new(int8.as_slice()).unwrap();
+        assert_eq!(model.precision(), Precision::Int8Dense);
+        assert!(model.bytes() < words.len() * 4, "smaller than the f32 file");
+        let mut engines = [Kernels::Portable, Kernels::detect()].map(|k| {
+            NativeEngine::with_kernels(
+                NativeModel::new(int8.as_slice()).unwrap(),
+                std::vec![0f32; SMALL.arena_len()],
+                k,
+            )
+            .unwrap()
+        });
+        let mut reference = (std::vec![0f32; 16], std::vec![0f32; 5]);
+        let mut outs = [(std::vec![0f32; 16], std::vec![0f32; 5]), (std::vec![0f32; 16], std::vec![0f32; 5])];
+        for t in 0..3 {
+            f32_engine.step(&view, t, &mut reference.0, &mut reference.1).unwrap();
+            for (engine, (state, logits)) in engines.iter_mut().zip(outs.iter_mut()) {
+                engine.step(&view, t, state, logits).unwrap();
+            }
+            let scale = reference.1.iter().fold(0f32, |a, v| a.max(v.abs()));
+            for (a, b) in outs[0].0.iter().zip(&outs[1].0).chain(outs[0].1.iter().zip(&outs[1].1)) {
+                assert!((a - b).abs() < 1e-5, "portable and detected int8 kernels: {a} vs {b}");
+            }
+            for (a, r) in outs[0].0.iter().zip(&reference.0).chain(outs[0].1.iter().zip(&reference.1)) {
+                assert!((a - r).abs() < 0.02 * scale.max(1.0), "int8 {a} vs f32 {r}");
+            }
+        }
+        assert_ne!(outs[0].1, reference.1, "the int8 path really ran");
+        // A corrupt int8 file is refused like an f32 one; bad activation scales too.
+        let mut bad = int8.clone();
+        let n = bad.len();
+        bad[n / 2] = f32::from_bits(bad[n / 2].to_bits() ^ 1);
+        assert!(matches!(NativeModel::new(bad.as_slice()), Err(WeightsError::Checksum { .. })));
+        let mut out = std::vec![0f32; int8.len()];
+        assert!(format::quantize_file(&words, [0.0, 1.0, 1.0], &mut out).is_err());
+        assert!(format::quantize_file(&int8, [1.0; 3], &mut out).is_err(), "an int8 file is not quantised again");
+        assert!(format::quantize_file(&words, [1.0; 3], &mut out[1..]).is_err());
     }
 }
