@@ -551,23 +551,27 @@ impl Learner {
         Ok(())
     }
 
-    /// The paper's inner step on a task's support: the network and N-way head after one
-    /// first-order gradient step of the support's per-object loss on every weight. Deployment mode (`train = false`) looks greedily and uses running
-    /// BatchNorm statistics, as a device adapting on its own would.
+    /// The paper's inner step on a task's support: `net` (the learner's network, or a copy of it
+    /// with private running statistics) and the N-way head after one first-order gradient step of
+    /// the support's per-object loss on every weight. Moves come from `policy`; `batch_statistics`
+    /// runs BatchNorm on the support batch's statistics (and records them in `net`'s running
+    /// ones), as the variant trains and is evaluated ([`Learner::forward_task`]); otherwise the
+    /// running statistics are used.
     #[allow(clippy::too_many_arguments)]
     pub fn all_parameter_step(
         &self,
+        net: &MetaViewNet,
         step: &AllParameterStep,
         dataset: &ViewGridDataset,
         task: &Episode,
         glimpses: usize,
         policy: MovePolicy,
         no_revisit: bool,
-        train: bool,
+        batch_statistics: bool,
         rng: &mut ChaCha8Rng,
     ) -> Result<(MetaViewNet, crate::head::LinearHead)> {
         let support: Vec<&TaskItem> = task.support.iter().collect();
-        let rollout = look_at(&self.net, dataset, &support, glimpses, policy, no_revisit, train, rng)?;
+        let rollout = look_at(net, dataset, &support, glimpses, policy, no_revisit, batch_statistics, rng)?;
         let labels: Vec<u32> = task.support.iter().map(|i| i.label as u32).collect();
         let logits = step.head.logits(&rollout.embedding)?;
         let (loss, _) = recognition_loss(&logits, &rollout, &labels, &step.head, step.weights)?;
@@ -579,7 +583,7 @@ impl Learner {
             }
         };
         let head = crate::head::LinearHead { weight: adapt(&step.head.weight)?, bias: adapt(&step.head.bias)? };
-        Ok((self.net.map_weights(&mut adapt)?, head))
+        Ok((net.map_weights(&mut adapt)?, head))
     }
 
     /// The head of a task from its support embeddings `[n, H]`, by [`Learner::head_rule`].
@@ -625,9 +629,25 @@ impl Learner {
         rng: &mut ChaCha8Rng,
     ) -> Result<(Tensor, crate::model::Rollout, crate::head::LinearHead)> {
         if let Some(step) = &self.all_parameters {
-            let (net, head) = self.all_parameter_step(step, dataset, task, glimpses, policy, no_revisit, train, rng)?;
+            // The variant runs BatchNorm on batch statistics in training and in evaluation alike
+            // (the transductive BatchNorm of MAML's reference implementation): the inner step on
+            // the support batch, the queries as one batch. Evaluation works on a copy whose
+            // running statistics it leaves untouched. With running statistics instead, the
+            // support gradient's channel-shift components, which batch statistics cancel and
+            // meta-training therefore never shapes, are applied too; at the paper's rates they
+            // drove channels below the ReLU and gave every query one class (validation exactly
+            // at chance).
+            let private;
+            let net = if train {
+                &self.net
+            } else {
+                private = self.net.with_private_statistics()?;
+                &private
+            };
+            let (adapted, head) =
+                self.all_parameter_step(net, step, dataset, task, glimpses, policy, no_revisit, true, rng)?;
             let query: Vec<&TaskItem> = task.query.iter().collect();
-            let rollout = look_at(&net, dataset, &query, glimpses, policy, no_revisit, train, rng)?;
+            let rollout = look_at(&adapted, dataset, &query, glimpses, policy, no_revisit, true, rng)?;
             return Ok((head.logits(&rollout.embedding)?, rollout, head));
         }
         if let Some(support_policy) = self.support_policy.filter(|&p| p != policy && !train) {

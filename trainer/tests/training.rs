@@ -626,12 +626,56 @@ fn all_parameter_step_lowers_the_support_loss() {
     for task_index in 0..3 {
         let task = pool.sample(9, task_index);
         let mut rng = move_rng(9, task_index);
-        let (net, head) =
-            learner.all_parameter_step(&step, d, &task, 3, MovePolicy::Largest, true, false, &mut rng).unwrap();
+        let (net, head) = learner
+            .all_parameter_step(&learner.net, &step, d, &task, 3, MovePolicy::Largest, true, false, &mut rng)
+            .unwrap();
         let (before, after) = (support_loss(&learner.net, &step.head, &task), support_loss(&net, &head, &task));
         assert!(after < before - 1e-5, "task {task_index}: support loss {before} -> {after}");
     }
     run::start(config, &dir.path().join("run"), false).unwrap();
+}
+
+/// The all-parameter variant evaluates as it trains: the inner step and the query pass on batch
+/// statistics, so an evaluation (`train = false`) gives the training-mode logits for the same
+/// moves, and leaves the running statistics as they were. (Evaluating on running statistics
+/// applied support gradients that training never shaped and gave every query one class:
+/// validation was at chance while training accuracy rose.)
+#[test]
+fn all_parameter_variant_evaluates_as_it_trains() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = procedural(dir.path(), 4);
+    let sets = ["adaptation.variant=\"all-parameters\"", "adaptation.inner_rate=0.5"];
+    let config = tiny_config(&dataset, &sets);
+    let data = TaskData::open(&config).unwrap();
+    let pool = data.pool(SplitPart::MetaTrain, config.data.task).unwrap();
+    let d = &data.dataset;
+    let learner = run::learner_for(&config, d).unwrap();
+    let head_var = learner.named_vars().into_iter().find(|(n, _)| n == "maml_head.weight").unwrap().1;
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let values: Vec<f32> = (0..16).map(|_| rng.random_range(-1.0..1.0)).collect();
+    head_var.set(&Tensor::from_vec(values, (2, 8), &candle_core::Device::Cpu).unwrap()).unwrap();
+    let restore_running = running_statistics_restorer(&learner);
+    let running = || -> Vec<Vec<f32>> {
+        let vars = learner.named_vars().into_iter().filter(|(n, _)| n.contains("running_"));
+        vars.map(|(_, v)| v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap()).collect()
+    };
+    let logits_of = |train: bool, task_index: u64| -> Vec<Vec<f32>> {
+        let task = pool.sample(9, task_index);
+        let (logits, _, _) =
+            learner.forward_task(d, &task, 3, MovePolicy::Largest, true, train, &mut move_rng(9, task_index)).unwrap();
+        logits.to_vec2::<f32>().unwrap()
+    };
+    for task_index in 0..3 {
+        restore_running();
+        let before = running();
+        let evaluated = logits_of(false, task_index);
+        assert_eq!(running(), before, "task {task_index}: evaluation changed the running statistics");
+        let trained = logits_of(true, task_index);
+        assert_ne!(running(), before, "training records its batch statistics");
+        for (e, t) in evaluated.iter().flatten().zip(trained.iter().flatten()) {
+            assert!((e - t).abs() < 1e-5, "task {task_index}: evaluation logit {e} vs training {t}");
+        }
+    }
 }
 
 /// `loss.lookahead_shapes_state = false` confines the imitation to the policy head: adding the
