@@ -1,18 +1,21 @@
 #!/usr/bin/env bash
 # The deployable variant (heads only) against the paper's variant (MAML on every weight, one
 # first-order step on the support's per-object loss, a meta-learned fixed 5-way head), Table I's
-# setup (category level, 5-way 1-shot, canonical INFOMR split). The paper's inner rate 1e-3 and
-# a larger one. Resumable.
+# setup (category level, 5-way 1-shot, canonical INFOMR split), after the evaluation fix (the
+# variant evaluates on batch statistics, as it trains; trainer/tests/training.rs,
+# all_parameter_variant_evaluates_as_it_trains). Inner rates 0.1 and 0.5, validated every 300
+# tasks. Resumable: `bash experiments/paper_variant.sh 6000` trains the runs on to 6,000 tasks.
+# (The runs cat5w1s-paper-lr0.001 / -lr0.1 of experiments/results/ are from before the fix.)
 #
 #   bash experiments/paper_variant.sh [TASKS]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source experiments/common.sh
-tasks=${1:-2000}
+tasks=${1:-1200}
 export RAYON_NUM_THREADS=1
-paper=(--set adaptation.variant='"all-parameters"')
-train cat5w1s-paper-lr0.001 "$tasks" "${paper[@]}" --set adaptation.inner_rate=0.001 \
-  & train cat5w1s-paper-lr0.1 "$tasks" "${paper[@]}" --set adaptation.inner_rate=0.1 \
+paper=(--set adaptation.variant='"all-parameters"' --set optim.validate_every=300)
+train cat5w1s-paper-fixed-lr0.1 "$tasks" "${paper[@]}" --set adaptation.inner_rate=0.1 \
+  & train cat5w1s-paper-fixed-lr0.5 "$tasks" "${paper[@]}" --set adaptation.inner_rate=0.5 \
   & wait
-evaluate cat5w1s-paper-lr0.001
-evaluate cat5w1s-paper-lr0.1
+evaluate cat5w1s-paper-fixed-lr0.1
+evaluate cat5w1s-paper-fixed-lr0.5
