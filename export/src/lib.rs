@@ -320,6 +320,20 @@ pub fn verify_native(dataset: &ViewGridDataset, bundle: &ModelBundle, samples: u
     }
     let mut native = native_engine(bundle, None)?;
     let mut tract = TractEngine::new(bundle)?;
+    largest_difference(dataset, bundle, &mut native, &mut tract, samples, seed)
+}
+
+/// Runs `samples` glimpse steps ([`sample`]: real views of `dataset`, random states and previous
+/// moves, stream `seed`) through engines `a` and `b` and returns the largest absolute difference
+/// of any output.
+fn largest_difference(
+    dataset: &ViewGridDataset,
+    bundle: &ModelBundle,
+    a: &mut dyn PerceptionEngine,
+    b: &mut dyn PerceptionEngine,
+    samples: usize,
+    seed: u64,
+) -> Result<f32> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let m = bundle.moves.len();
     let mut worst = 0f32;
@@ -327,11 +341,24 @@ pub fn verify_native(dataset: &ViewGridDataset, bundle: &ModelBundle, samples: u
         let (view, previous, state) = sample(dataset, bundle, &mut rng);
         let (mut a_state, mut a_logits) = (state.clone(), vec![0f32; m]);
         let (mut b_state, mut b_logits) = (state, vec![0f32; m]);
-        native.step(&view, previous, &mut a_state, &mut a_logits)?;
-        tract.step(&view, previous, &mut b_state, &mut b_logits)?;
+        a.step(&view, previous, &mut a_state, &mut a_logits)?;
+        b.step(&view, previous, &mut b_state, &mut b_logits)?;
         worst = worst.max(max_abs_diff(&[a_state, a_logits].concat(), &[b_state, b_logits].concat()));
     }
     Ok(worst)
+}
+
+/// Writes the weights file `name` of the model folder `dir`, then its new `manifest`, each
+/// atomically, and checks that the folder loads.
+fn write_with_manifest(dir: &std::path::Path, name: &str, bytes: &[u8], manifest: &Manifest) -> Result<()> {
+    let write = |name: &str, bytes: &[u8]| {
+        let path = dir.join(name);
+        write_atomically(&path, bytes).with_context(|| format!("{}: cannot write", path.display()))
+    };
+    write(name, bytes)?;
+    write(MANIFEST_FILE, (serde_json::to_string_pretty(manifest)? + "\n").as_bytes())?;
+    ModelBundle::load(dir)?;
+    Ok(())
 }
 
 /// Gives the model folder `dir` (of any readable format version) the native weights file made
@@ -357,13 +384,7 @@ pub fn add_weights(
     manifest.format_version = MODEL_FORMAT_VERSION;
     manifest.native = Some(NativeSpec { samples, max_abs_diff_tract: diff, tolerance, ..native });
     manifest.files.insert(WEIGHTS_FILE.to_string(), sha256_hex(&bytes));
-    let write = |name: &str, bytes: &[u8]| {
-        let path = dir.join(name);
-        write_atomically(&path, bytes).with_context(|| format!("{}: cannot write", path.display()))
-    };
-    write(WEIGHTS_FILE, &bytes)?;
-    write(MANIFEST_FILE, (serde_json::to_string_pretty(&manifest)? + "\n").as_bytes())?;
-    ModelBundle::load(dir)?;
+    write_with_manifest(dir, WEIGHTS_FILE, &bytes, &manifest)?;
     Ok(manifest)
 }
 
@@ -449,16 +470,8 @@ pub fn add_int8(
     // Verification: the same glimpse steps through both engines.
     let mut f32_engine = native_engine(&bundle, None)?;
     let mut int8_engine = native_engine_of(&bundle, Precision::Int8Dense, None)?;
-    let mut rng = ChaCha8Rng::seed_from_u64(options.seed + 1);
-    let mut worst = 0f32;
-    for _ in 0..options.samples {
-        let (view, previous, state) = sample(dataset, &bundle, &mut rng);
-        let (mut a_state, mut a_logits) = (state.clone(), vec![0f32; arch.moves]);
-        let (mut b_state, mut b_logits) = (state, vec![0f32; arch.moves]);
-        f32_engine.step(&view, previous, &mut a_state, &mut a_logits)?;
-        int8_engine.step(&view, previous, &mut b_state, &mut b_logits)?;
-        worst = worst.max(max_abs_diff(&[a_state, a_logits].concat(), &[b_state, b_logits].concat()));
-    }
+    let worst =
+        largest_difference(dataset, &bundle, &mut f32_engine, &mut int8_engine, options.samples, options.seed + 1)?;
     if !(worst <= options.tolerance) {
         bail!("int8 verification failed: int8 against f32 {worst:.3e}, tolerance {:.1e}", options.tolerance);
     }
@@ -481,13 +494,7 @@ pub fn add_int8(
     });
     manifest.files.insert(INT8_WEIGHTS_FILE.to_string(), sha256_hex(&bytes));
     manifest.check_ranges().map_err(|m| anyhow::anyhow!("{}: the new manifest: {m}", dir.display()))?;
-    let write = |name: &str, bytes: &[u8]| {
-        let path = dir.join(name);
-        write_atomically(&path, bytes).with_context(|| format!("{}: cannot write", path.display()))
-    };
-    write(INT8_WEIGHTS_FILE, &bytes)?;
-    write(MANIFEST_FILE, (serde_json::to_string_pretty(&manifest)? + "\n").as_bytes())?;
-    ModelBundle::load(dir)?;
+    write_with_manifest(dir, INT8_WEIGHTS_FILE, &bytes, &manifest)?;
     Ok(manifest)
 }
 

@@ -43,25 +43,18 @@ fn glimpses_walks_and_decisions_allocate_nothing() {
     let mut gallery = Box::new(HostGallery::new(h));
     let mut scores = vec![0f32; 5];
     let start = bundle.grid.pose(2, 0).unwrap();
-    // Warm up (nothing lazily allocated may hide in the first call).
-    engine.step(&image, 0, &mut state, &mut logits).unwrap();
-
-    let before = HEAP.stats();
-    for i in 0..100 {
-        engine.step(&image, i % m, &mut state, &mut logits).unwrap();
-    }
-    let glimpses = HEAP.stats().since(&before);
-    assert_eq!(glimpses.allocations, 0, "100 native glimpses allocated {} times", glimpses.allocations);
-
-    // The int8 form of the same engine (the shipped model carries one).
+    // The f32 engine and its int8 form (the shipped model carries one), each warmed up first
+    // (nothing lazily allocated may hide in the first call).
     let mut int8 = native_engine_of(&bundle, Precision::Int8Dense, None).unwrap();
-    int8.step(&image, 0, &mut state, &mut logits).unwrap();
-    let before = HEAP.stats();
-    for i in 0..100 {
-        int8.step(&image, i % m, &mut state, &mut logits).unwrap();
+    for (name, engine) in [("native", &mut engine), ("int8", &mut int8)] {
+        engine.step(&image, 0, &mut state, &mut logits).unwrap();
+        let before = HEAP.stats();
+        for i in 0..100 {
+            engine.step(&image, i % m, &mut state, &mut logits).unwrap();
+        }
+        let glimpses = HEAP.stats().since(&before);
+        assert_eq!(glimpses.allocations, 0, "100 {name} glimpses allocated {} times", glimpses.allocations);
     }
-    let glimpses = HEAP.stats().since(&before);
-    assert_eq!(glimpses.allocations, 0, "100 int8 glimpses allocated {} times", glimpses.allocations);
 
     let before = HEAP.stats();
     for c in 0..5 {
