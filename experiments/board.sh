@@ -10,26 +10,9 @@
 # Resumable.
 #
 #   bash experiments/board.sh [TASKS]
+#
+# Declared in experiments/runs.toml (experiment `board`), run by experiments/driver.py;
+# `python3 experiments/driver.py board --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-board_world 1
-tasks=${1:-6000}
-export RAYON_NUM_THREADS=1  # two single-threaded runs at a time use both cores best
-train board-metaview "$tasks" --set optim.policy=sample & train board-largest "$tasks" --set optim.policy=largest & wait
-# The random-move baselines at 5,000 tasks (run after the others, for time).
-train board-random 5000 --set optim.policy=random & train board-oneview 5000 --set optim.policy=random --set model.glimpses=1 & wait
-export RAYON_NUM_THREADS=2
-train board-value "$tasks" --set optim.policy=sample --set loss.lookahead=1.0 \
-  --set loss.lookahead_fit='"regress"' --set loss.lookahead_temperature=1.0
-for name in board-largest board-random board-oneview; do
-  evaluate "$name"
-done
-evaluate_as board-random-largest-moves board-random --policy largest
-for name in board-metaview board-value; do
-  evaluate_as "$name-vs-largest" "$name" --versus largest
-  evaluate_as "$name-walk-ceiling" "$name" --policy largest --walk-ceiling
-done
-target/release/metaview-train trajectories --checkpoint runs/board-value --objects 5 \
-  --out docs/images/trajectories-board-value.png
-bash experiments/glimpses.sh board-value
+exec python3 experiments/driver.py board ${1:+--tasks "$1"}

@@ -5,12 +5,9 @@
 # clutter grows. Resumable.
 #
 #   bash experiments/board2.sh [TASKS]
+#
+# Declared in experiments/runs.toml (experiment `board2`), run by experiments/driver.py;
+# `python3 experiments/driver.py board2 --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-board_world 2
-tasks=${1:-5000}
-RAYON_NUM_THREADS=1 train board2-random "$tasks" --set optim.policy=random
-[ -f experiments/results/board2-random-walk-ceiling.json ] ||
-  evaluate_as board2-random-walk-ceiling board2-random --policy largest --walk-ceiling
-[ -f experiments/results/board2-random.json ] || evaluate board2-random
+exec python3 experiments/driver.py board2 ${1:+--tasks "$1"}

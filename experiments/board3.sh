@@ -9,23 +9,9 @@
 # run MetaView was stopped at 3,000 tasks: at chance, its policy collapsed from 2,000 on.)
 #
 #   bash experiments/board3.sh [TASKS]
+#
+# Declared in experiments/runs.toml (experiment `board3`), run by experiments/driver.py;
+# `python3 experiments/driver.py board3 --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-board_world 3
-tasks=${1:-5000}
-export RAYON_NUM_THREADS=1  # two single-threaded runs at a time use both cores best
-train board3-random "$tasks" --set optim.policy=random & train board3-metaview "$tasks" --set optim.policy=sample & wait
-end_of_walk=(--set loss.lookahead_horizon='"end-of-walk"')
-refit_policy_head board3-random-head-regress 4000 runs/board3-random "${end_of_walk[@]}" \
-  --set loss.lookahead_fit='"regress"' --set loss.lookahead_temperature=1.0 &
-refit_policy_head board3-random-head-imitate 4000 runs/board3-random "${end_of_walk[@]}" \
-  --set loss.lookahead_fit='"imitate"' --set loss.lookahead_temperature=0.0 &
-wait
-export RAYON_NUM_THREADS=2
-[ -f experiments/results/board3-random-walk-ceiling.json ] ||
-  evaluate_as board3-random-walk-ceiling board3-random --policy largest --walk-ceiling
-[ -f experiments/results/board3-random.json ] || evaluate board3-random
-for name in board3-random-head-regress board3-random-head-imitate board3-metaview; do
-  versus_largest_at_best_and_last "$name"
-done
+exec python3 experiments/driver.py board3 ${1:+--tasks "$1"}

@@ -17,29 +17,9 @@
 #   bash experiments/board3_visibility_state.sh 15000 0 5 # the teacher's loss weighted 5 (default 1)
 #
 #   bash experiments/board3_visibility_state.sh [TASKS] [SEED] [TEACHER_WEIGHT]
+#
+# Declared in experiments/runs.toml (experiment `board3_visibility_state`), run by experiments/driver.py;
+# `python3 experiments/driver.py board3_visibility_state --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-board_world 3
-tasks=${1:-5000}
-seed=${2:-0}
-weight=${3:-1}
-name=board3-visible$([ "$seed" = 0 ] || echo "-seed$seed")$([ "$weight" = 1 ] || echo "-w$weight")
-train "$name" "$tasks" --set optim.seed="$seed" --set optim.policy=sample --set loss.reinforce=0.0 \
-  --set loss.lookahead="$weight" --set loss.lookahead_horizon='"next-visibility"' --set loss.lookahead_fit='"regress"' \
-  --set loss.lookahead_temperature=1.0
-tag=$name-$((tasks / 1000))k
-[ -d "runs/$tag" ] || snapshot_run "$name" "$tag"
-versus_largest_at_best_and_last "$tag"
-for run in "$tag" "$tag-last"; do
-  [ -f "experiments/results/$run-walk-ceiling.json" ] || evaluate_as "$run-walk-ceiling" "$run" --walk-ceiling
-done
-[ -s "experiments/results/$tag-walk-chosen-on-validation.json" ] ||
-  evaluate_as "$tag-walk-chosen-on-validation" "$tag" --walk-ceiling --walk-chosen-on meta-val --choice-tasks 500
-# LargestMultiView trained in the same world for as many tasks (seed 0).
-[ "$seed" = 0 ] || exit 0
-largest_tag=board3-largest-$((tasks / 1000))k
-[ -f "experiments/results/$largest_tag.json" ] && exit 0
-train board3-largest "$tasks" --set optim.policy=largest
-[ -d "runs/$largest_tag" ] || snapshot_run board3-largest "$largest_tag"
-evaluate "$largest_tag"
+exec python3 experiments/driver.py board3_visibility_state ${1:+--tasks "$1"} ${2:+--param seed="$2"} ${3:+--param weight="$3"}

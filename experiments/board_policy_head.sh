@@ -9,17 +9,9 @@
 # (paired), and every walk scored. Resumable; run after board.sh.
 #
 #   bash experiments/board_policy_head.sh [TASKS]
+#
+# Declared in experiments/runs.toml (experiment `board_policy_head`), run by experiments/driver.py;
+# `python3 experiments/driver.py board_policy_head --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-board_world 1
-tasks=${1:-4000}
-base=runs/board-random
-runs=(board-random-head-end:end-of-walk board-random-head-next:next-glimpse)
-export RAYON_NUM_THREADS=1  # two single-threaded runs at a time use both cores best
-for spec in "${runs[@]}"; do
-  IFS=: read -r name horizon <<< "$spec"
-  refit_policy_head "$name" "$tasks" "$base" --set loss.lookahead_fit='"regress"' \
-    --set loss.lookahead_temperature=1.0 --set loss.lookahead_horizon="\"$horizon\"" &
-done
-versus_largest_after_refits "${runs[@]}"
+exec python3 experiments/driver.py board_policy_head ${1:+--tasks "$1"}

@@ -8,17 +8,9 @@
 # Resumable; run after board.sh and board3.sh.
 #
 #   bash experiments/board_visibility_teacher.sh [TASKS]
+#
+# Declared in experiments/runs.toml (experiment `board_visibility_teacher`), run by experiments/driver.py;
+# `python3 experiments/driver.py board_visibility_teacher --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-tasks=${1:-4000}
-# NAME:BASE:DATASET
-runs=(board-random-head-visible:board-random:runs/infomr-pca-board.safetensors
-  board3-random-head-visible:board3-random:runs/infomr-pca-board3.safetensors)
-export RAYON_NUM_THREADS=1  # two single-threaded runs at a time use both cores best
-for spec in "${runs[@]}"; do
-  IFS=: read -r name base dataset <<< "$spec"
-  refit_policy_head "$name" "$tasks" "runs/$base" --set loss.lookahead_horizon='"next-visibility"' \
-    --set loss.lookahead_fit='"regress"' --set loss.lookahead_temperature=1.0 &
-done
-versus_largest_after_refits "${runs[@]}"
+exec python3 experiments/driver.py board_visibility_teacher ${1:+--tasks "$1"}

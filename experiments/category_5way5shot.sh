@@ -8,23 +8,9 @@
 #   bash experiments/category_5way5shot.sh [TASKS]
 #
 # Writes runs/ (checkpoints, not committed) and experiments/results/*.json (committed).
+#
+# Declared in experiments/runs.toml (experiment `category_5way5shot`), run by experiments/driver.py;
+# `python3 experiments/driver.py category_5way5shot --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-tasks=${1:-5000}
-export RAYON_NUM_THREADS=1  # two single-threaded runs at a time use both cores best
-five=(--set data.task.shot=5)
-train cat5w5s-metaview "$tasks" "${five[@]}" --set optim.policy=sample \
-  & train cat5w5s-random "$tasks" "${five[@]}" --set optim.policy=random & wait
-train cat5w5s-largest "$tasks" "${five[@]}" --set optim.policy=largest \
-  & train cat5w5s-oneview "$tasks" "${five[@]}" --set optim.policy=random --set model.glimpses=1 & wait
-export RAYON_NUM_THREADS=2
-for name in metaview random largest oneview; do
-  evaluate cat5w5s-$name
-done
-evaluate_as cat5w5s-metaview-largest-moves cat5w5s-metaview --policy largest
-# Evaluation only: networks trained at 1 shot, on the same 5-shot tasks.
-for name in metaview random largest oneview; do
-  [ -d runs/cat5w1s-$name ] && evaluate_as cat5w1s-$name-at-5shot cat5w1s-$name --shot 5
-done
-[ -d runs/cat5w1s-manyshot ] && evaluate_as cat5w1s-manyshot-at-5shot cat5w1s-manyshot --shot 5
+exec python3 experiments/driver.py category_5way5shot ${1:+--tasks "$1"}

@@ -6,23 +6,9 @@
 # tasks. Resumable.
 #
 #   bash experiments/coil.sh [TASKS]
+#
+# Declared in experiments/runs.toml (experiment `coil`), run by experiments/driver.py;
+# `python3 experiments/driver.py coil --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-tasks=${1:-1500}
-export RAYON_NUM_THREADS=1
-coil=runs/coil20-1x12.safetensors
-[ -f "$coil" ] || target/release/metaview-sim import-images --layout coil --dir "$data/coil-20" --grid 1x12 \
-  --size 32 --one-class coil --out "$coil"
-# The canonical INFOMR split does not apply: the instance fractions cut the one class.
-setup=(--set data.dataset="$coil" --set data.split='""' --set data.task.mode='"intra-instance"'
-  --set data.intra_class=coil --set 'data.instance_fractions=[0.25, 0.34]' --set optim.validate_every=500)
-train coil5w1s-metaview "$tasks" "${setup[@]}" --set optim.policy=sample \
-  & train coil5w1s-random "$tasks" "${setup[@]}" --set optim.policy=random \
-  & wait
-train coil5w1s-largest "$tasks" "${setup[@]}" --set optim.policy=largest \
-  & train coil5w1s-oneview "$tasks" "${setup[@]}" --set optim.policy=random --set model.glimpses=1 \
-  & wait
-for name in metaview random largest oneview; do
-  evaluate coil5w1s-$name
-done
+exec python3 experiments/driver.py coil ${1:+--tasks "$1"}

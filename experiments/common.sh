@@ -1,3 +1,6 @@
+# Declarative form: experiments/runs.toml lists every experiment below (runs, overrides, evaluations)
+# and `python3 experiments/driver.py NAME [--tasks N] [--dry-run]` runs it, stamping each result JSON
+# with its git revision and config hash (experiments/README.md). These scripts are kept for now.
 # Shared by the experiment scripts: build, render the INFOMR dataset once, train resumably, evaluate.
 # Source from the repository root after `set -euo pipefail`.
 data=../shared/data

@@ -4,13 +4,9 @@
 # with lambda2 = 0.003 in experiments/category_5way1shot.sh. Resumable.
 #
 #   bash experiments/entropy_sweep.sh [TASKS]
+#
+# Declared in experiments/runs.toml (experiment `entropy_sweep`), run by experiments/driver.py;
+# `python3 experiments/driver.py entropy_sweep --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-tasks=${1:-5000}
-export RAYON_NUM_THREADS=1
-train cat5w1s-metaview-ent0.05 "$tasks" --set loss.entropy=0.05 &
-train cat5w1s-metaview-ent0.3 "$tasks" --set loss.entropy=0.3 &
-wait
-evaluate cat5w1s-metaview-ent0.05
-evaluate cat5w1s-metaview-ent0.3
+exec python3 experiments/driver.py entropy_sweep ${1:+--tasks "$1"}

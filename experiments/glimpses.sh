@@ -4,11 +4,9 @@
 # meta-test tasks. Evaluation only: the paper trains one network per T.
 #
 #   bash experiments/glimpses.sh [RUN]
+#
+# Declared in experiments/runs.toml (experiment `glimpses`), run by experiments/driver.py;
+# `python3 experiments/driver.py glimpses --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-run=${1:-cat5w1s-metaview}
-for t in 1 2 3 4 5; do
-  evaluate_as "$run-T$t" "$run" --glimpses "$t"
-  [ "$t" = 1 ] || evaluate_as "$run-T$t-random-moves" "$run" --glimpses "$t" --policy random
-done
+exec python3 experiments/driver.py glimpses ${1:+--param run="$1"}

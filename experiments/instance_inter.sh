@@ -7,18 +7,9 @@
 # budget and test tasks. Resumable.
 #
 #   bash experiments/instance_inter.sh [TASKS]
+#
+# Declared in experiments/runs.toml (experiment `instance_inter`), run by experiments/driver.py;
+# `python3 experiments/driver.py instance_inter --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-tasks=${1:-2000}
-export RAYON_NUM_THREADS=1
-inter=(--set data.task.mode='"inter-instance"')
-for run in ent0.01:0.01 ent0.005:0.005 ent0.003:0.003 ent0.001:0.001; do
-  train "inter5w1s-${run%%:*}" "$tasks" "${inter[@]}" --set loss.entropy="${run##*:}" &
-done
-train inter5w1s-random "$tasks" "${inter[@]}" --set optim.policy=random &
-train inter5w1s-largest "$tasks" "${inter[@]}" --set optim.policy=largest &
-wait
-for name in ent0.01 ent0.005 ent0.003 ent0.001 random largest; do
-  evaluate inter5w1s-$name
-done
+exec python3 experiments/driver.py instance_inter ${1:+--tasks "$1"}

@@ -6,19 +6,9 @@
 # test tasks. Resumable.
 #
 #   bash experiments/instance_intra.sh [TASKS]
+#
+# Declared in experiments/runs.toml (experiment `instance_intra`), run by experiments/driver.py;
+# `python3 experiments/driver.py instance_intra --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-tasks=${1:-5000}
-export RAYON_NUM_THREADS=1
-intra=(--set data.task.mode='"intra-instance"' --set data.intra_class=Jet)
-train intra5w1s-jet-metaview "$tasks" "${intra[@]}" --set optim.policy=sample \
-  & train intra5w1s-jet-random "$tasks" "${intra[@]}" --set optim.policy=random \
-  & wait
-train intra5w1s-jet-largest "$tasks" "${intra[@]}" --set optim.policy=largest \
-  & train intra5w1s-jet-oneview "$tasks" "${intra[@]}" --set optim.policy=random --set model.glimpses=1 \
-  & wait
-for name in metaview random largest oneview; do
-  evaluate intra5w1s-jet-$name
-done
-evaluate_as intra5w1s-jet-metaview-largest-moves intra5w1s-jet-metaview --policy largest
+exec python3 experiments/driver.py instance_intra ${1:+--tasks "$1"}

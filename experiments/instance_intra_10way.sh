@@ -4,9 +4,9 @@
 # N; evaluation only). 1,000 tasks, seed 2024, the same for every method.
 #
 #   bash experiments/instance_intra_10way.sh
+#
+# Declared in experiments/runs.toml (experiment `instance_intra_10way`), run by experiments/driver.py;
+# `python3 experiments/driver.py instance_intra_10way --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-for name in metaview random largest oneview; do
-  evaluate_as "intra10w1s-jet-$name" "intra5w1s-jet-$name" --way 10
-done
+exec python3 experiments/driver.py instance_intra_10way

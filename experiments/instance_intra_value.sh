@@ -5,18 +5,9 @@
 # RandomMultiView's network (instance_intra.sh) with the largest move. Resumable.
 #
 #   bash experiments/instance_intra_value.sh [TASKS]
+#
+# Declared in experiments/runs.toml (experiment `instance_intra_value`), run by experiments/driver.py;
+# `python3 experiments/driver.py instance_intra_value --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-tasks=${1:-5000}
-export RAYON_NUM_THREADS=1
-name=intra5w1s-jet-value
-train "$name" "$tasks" --set data.task.mode='"intra-instance"' --set data.intra_class=Jet \
-  --set optim.policy=sample --set loss.lookahead=1.0 --set loss.lookahead_fit='"regress"' \
-  --set loss.lookahead_temperature=1.0
-last_checkpoint "$name"
-for run in "$name" "$name-last"; do
-  evaluate "$run"
-  evaluate_as "$run-largest-moves" "$run" --policy largest
-done
-evaluate_as intra5w1s-jet-random-largest-moves intra5w1s-jet-random --policy largest
+exec python3 experiments/driver.py instance_intra_value ${1:+--tasks "$1"}

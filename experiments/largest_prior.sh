@@ -13,23 +13,9 @@
 #    views where it learned, and does that carry over to unseen classes?
 #
 #   bash experiments/largest_prior.sh [PRIOR_FOR_TEST]
+#
+# Declared in experiments/runs.toml (experiment `largest_prior`), run by experiments/driver.py;
+# `python3 experiments/driver.py largest_prior --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-export RAYON_NUM_THREADS=2
-nets=(cat5w1s-value-t1.0 cat5w1s-walk)
-if [ $# -eq 0 ]; then
-  for net in "${nets[@]}"; do
-    evaluate_as "$net-support-largest-query-greedy" "$net" --support-policy largest
-    evaluate_as "$net-support-greedy-query-largest" "$net" --policy largest --support-policy greedy
-    evaluate_as "$net-train-vs-largest" "$net" --part meta-train --versus largest
-    for prior in 0 0.1 0.25 0.5 1 2; do
-      evaluate_as "$net-prior$prior-val-vs-largest" "$net" --part meta-val --largest-move-prior "$prior" \
-        --versus largest
-    done
-  done
-else
-  for net in "${nets[@]}"; do
-    evaluate_as "$net-prior$1-vs-largest" "$net" --largest-move-prior "$1" --versus largest
-  done
-fi
+exec python3 experiments/driver.py largest_prior ${1:+--param prior="$1"}

@@ -6,15 +6,9 @@
 # term, on the same 1,000 meta-test tasks. Resumable.
 #
 #   bash experiments/lookahead.sh [TASKS]
+#
+# Declared in experiments/runs.toml (experiment `lookahead`), run by experiments/driver.py;
+# `python3 experiments/driver.py lookahead --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-tasks=${1:-10000}
-export RAYON_NUM_THREADS=1
-train cat5w1s-lookahead "$tasks" --set optim.policy=sample --set loss.lookahead=1.0 \
-  & train cat5w1s-lookahead-only "$tasks" --set optim.policy=sample --set loss.lookahead=1.0 --set loss.reinforce=0.0 \
-  & wait
-for name in lookahead lookahead-only; do
-  evaluate cat5w1s-$name
-  evaluate_as cat5w1s-$name-largest-moves cat5w1s-$name --policy largest
-done
+exec python3 experiments/driver.py lookahead ${1:+--tasks "$1"}

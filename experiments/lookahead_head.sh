@@ -4,12 +4,9 @@
 # to the cross-entropy and REINFORCE. Resumable.
 #
 #   bash experiments/lookahead_head.sh [TASKS]
+#
+# Declared in experiments/runs.toml (experiment `lookahead_head`), run by experiments/driver.py;
+# `python3 experiments/driver.py lookahead_head --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-tasks=${1:-5000}
-export RAYON_NUM_THREADS=1
-train cat5w1s-lookahead-head "$tasks" --set optim.policy=sample --set loss.lookahead=1.0 \
-  --set loss.lookahead_shapes_state=false
-evaluate cat5w1s-lookahead-head
-evaluate_as cat5w1s-lookahead-head-largest-moves cat5w1s-lookahead-head --policy largest
+exec python3 experiments/driver.py lookahead_head ${1:+--tasks "$1"}

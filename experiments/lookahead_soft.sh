@@ -5,16 +5,9 @@
 # Resumable.
 #
 #   bash experiments/lookahead_soft.sh [TASKS]
+#
+# Declared in experiments/runs.toml (experiment `lookahead_soft`), run by experiments/driver.py;
+# `python3 experiments/driver.py lookahead_soft --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-tasks=${1:-3000}
-export RAYON_NUM_THREADS=1
-for temperature in 0.1 1.0; do
-  train "cat5w1s-lookahead-soft$temperature" "$tasks" --set optim.policy=sample --set loss.lookahead=1.0 \
-    --set loss.lookahead_temperature="$temperature" &
-done
-wait
-for temperature in 0.1 1.0; do
-  evaluate "cat5w1s-lookahead-soft$temperature"
-done
+exec python3 experiments/driver.py lookahead_soft ${1:+--tasks "$1"}

@@ -9,27 +9,9 @@
 # tasks. Resumable.
 #
 #   bash experiments/lookahead_value.sh [TASKS]
+#
+# Declared in experiments/runs.toml (experiment `lookahead_value`), run by experiments/driver.py;
+# `python3 experiments/driver.py lookahead_value --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-tasks=${1:-8000}
-export RAYON_NUM_THREADS=1
-for temperature in 1.0 0.1; do
-  train "cat5w1s-value-t$temperature" "$tasks" --set optim.policy=sample --set loss.lookahead=1.0 \
-    --set loss.lookahead_fit='"regress"' --set loss.lookahead_temperature="$temperature" &
-done
-wait
-export RAYON_NUM_THREADS=2
-for temperature in 1.0 0.1; do
-  name=cat5w1s-value-t$temperature
-  last_checkpoint "$name"
-  for run in "$name" "$name-last"; do
-    evaluate "$run"
-    evaluate_as "$run-largest-moves" "$run" --policy largest
-  done
-done
-# Control: RandomMultiView's network (category_5way1shot.sh) with the largest move.
-evaluate_as cat5w1s-random-largest-moves cat5w1s-random --policy largest
-# The temperature-1.0 network (trained at 1 shot) on Table I's 5-shot tasks, evaluation only.
-evaluate_as cat5w1s-value-t1.0-at-5shot cat5w1s-value-t1.0 --shot 5
-evaluate_as cat5w1s-value-t1.0-largest-moves-at-5shot cat5w1s-value-t1.0 --shot 5 --policy largest
+exec python3 experiments/driver.py lookahead_value ${1:+--tasks "$1"}

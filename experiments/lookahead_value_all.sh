@@ -5,17 +5,9 @@
 # last checkpoint, greedy and with the largest move. Resumable.
 #
 #   bash experiments/lookahead_value_all.sh [TASKS]
+#
+# Declared in experiments/runs.toml (experiment `lookahead_value_all`), run by experiments/driver.py;
+# `python3 experiments/driver.py lookahead_value_all --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-tasks=${1:-5000}
-export RAYON_NUM_THREADS=1
-name=cat5w1s-value-all
-train "$name" "$tasks" --set optim.policy=sample --set loss.lookahead=1.0 --set loss.lookahead_fit='"regress"' \
-  --set loss.lookahead_temperature=1.0 --set loss.lookahead_objects=25
-export RAYON_NUM_THREADS=2
-last_checkpoint "$name"
-for run in "$name" "$name-last"; do
-  evaluate "$run"
-  evaluate_as "$run-largest-moves" "$run" --policy largest
-done
+exec python3 experiments/driver.py lookahead_value_all ${1:+--tasks "$1"}

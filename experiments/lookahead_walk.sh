@@ -8,21 +8,9 @@
 # move (the same network, the best fixed move). Resumable.
 #
 #   bash experiments/lookahead_walk.sh [TASKS]
+#
+# Declared in experiments/runs.toml (experiment `lookahead_walk`), run by experiments/driver.py;
+# `python3 experiments/driver.py lookahead_walk --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-tasks=${1:-8000}
-export RAYON_NUM_THREADS=1
-walk=(--set optim.policy=sample --set loss.lookahead=1.0 --set loss.lookahead_fit='"regress"'
-  --set loss.lookahead_temperature=1.0 --set loss.lookahead_horizon='"end-of-walk"')
-train cat5w1s-walk "$tasks" "${walk[@]}" &
-train cat5w1s-walk-value-only "$tasks" "${walk[@]}" --set loss.reinforce=0.0 &
-wait
-export RAYON_NUM_THREADS=2
-for name in cat5w1s-walk cat5w1s-walk-value-only; do
-  last_checkpoint "$name"
-  for run in "$name" "$name-last"; do
-    evaluate "$run"
-    evaluate_as "$run-largest-moves" "$run" --policy largest
-  done
-done
+exec python3 experiments/driver.py lookahead_walk ${1:+--tasks "$1"}

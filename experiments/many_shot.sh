@@ -7,14 +7,9 @@
 # 10,000 tasks by default) and Table II (intra-instance, Jet, half the budget). Resumable.
 #
 #   bash experiments/many_shot.sh [TASKS]
+#
+# Declared in experiments/runs.toml (experiment `many_shot`), run by experiments/driver.py;
+# `python3 experiments/driver.py many_shot --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-tasks=${1:-10000}
-export RAYON_NUM_THREADS=1
-intra=(--set data.task.mode='"intra-instance"' --set data.intra_class=Jet)
-train cat5w1s-manyshot "$tasks" --set optim.policy=sample --set optim.objective='"many-shot"' \
-  & train intra5w1s-jet-manyshot "$((tasks / 2))" "${intra[@]}" --set optim.policy=sample --set optim.objective='"many-shot"' \
-  & wait
-evaluate cat5w1s-manyshot
-evaluate intra5w1s-jet-manyshot
+exec python3 experiments/driver.py many_shot ${1:+--tasks "$1"}

@@ -7,13 +7,9 @@
 # lookahead_walk.sh.
 #
 #   bash experiments/paired_versus_largest.sh
+#
+# Declared in experiments/runs.toml (experiment `paired_versus_largest`), run by experiments/driver.py;
+# `python3 experiments/driver.py paired_versus_largest --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-export RAYON_NUM_THREADS=2
-for name in cat5w1s-metaview cat5w1s-value-t1.0 cat5w1s-value-all-last \
-  cat5w1s-walk cat5w1s-walk-last cat5w1s-walk-value-only cat5w1s-walk-value-only-last; do
-  if [ -d "runs/$name" ]; then
-    evaluate_as "$name-vs-largest" "$name" --versus largest
-  fi
-done
+exec python3 experiments/driver.py paired_versus_largest

@@ -8,14 +8,9 @@
 # (The runs cat5w1s-paper-lr0.001 / -lr0.1 of experiments/results/ are from before the fix.)
 #
 #   bash experiments/paper_variant.sh [TASKS]
+#
+# Declared in experiments/runs.toml (experiment `paper_variant`), run by experiments/driver.py;
+# `python3 experiments/driver.py paper_variant --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-tasks=${1:-1200}
-export RAYON_NUM_THREADS=1
-paper=(--set adaptation.variant='"all-parameters"' --set optim.validate_every=300)
-train cat5w1s-paper-fixed-lr0.1 "$tasks" "${paper[@]}" --set adaptation.inner_rate=0.1 \
-  & train cat5w1s-paper-fixed-lr0.5 "$tasks" "${paper[@]}" --set adaptation.inner_rate=0.5 \
-  & wait
-evaluate cat5w1s-paper-fixed-lr0.1
-evaluate cat5w1s-paper-fixed-lr0.5
+exec python3 experiments/driver.py paper_variant ${1:+--tasks "$1"}

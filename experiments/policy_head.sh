@@ -8,19 +8,9 @@
 # the same tasks (paired). Resumable.
 #
 #   bash experiments/policy_head.sh [TASKS]
+#
+# Declared in experiments/runs.toml (experiment `policy_head`), run by experiments/driver.py;
+# `python3 experiments/driver.py policy_head --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-tasks=${1:-10000}
-base=runs/cat5w1s-value-t1.0
-# NAME:TEMPERATURE:HORIZON; the next-glimpse run asks whether the one-step scores are any more
-# predictable than the end-of-walk ones.
-runs=(cat5w1s-value-head-t1.0:1.0:end-of-walk cat5w1s-value-head-t0.3:0.3:end-of-walk
-  cat5w1s-value-head-next:1.0:next-glimpse)
-export RAYON_NUM_THREADS=1
-for spec in "${runs[@]}"; do
-  IFS=: read -r name temperature horizon <<< "$spec"
-  refit_policy_head "$name" "$tasks" "$base" --set loss.lookahead_fit='"regress"' \
-    --set loss.lookahead_temperature="$temperature" --set loss.lookahead_horizon="\"$horizon\"" &
-done
-versus_largest_after_refits "${runs[@]}"
+exec python3 experiments/driver.py policy_head ${1:+--tasks "$1"}

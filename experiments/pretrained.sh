@@ -5,12 +5,9 @@
 # runs/cat5w1s-manyshot's best checkpoint at 9,000 tasks). Resumable.
 #
 #   bash experiments/pretrained.sh [TASKS] [INIT]
+#
+# Declared in experiments/runs.toml (experiment `pretrained`), run by experiments/driver.py;
+# `python3 experiments/driver.py pretrained --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-tasks=${1:-3000}
-init=${2:-runs/cat5w1s-manyshot-at9000}
-export RAYON_NUM_THREADS=1
-train cat5w1s-metaview-pretrained "$tasks" --set optim.policy=sample --set optim.init_from="$init"
-evaluate cat5w1s-metaview-pretrained
-evaluate_as cat5w1s-metaview-pretrained-largest-moves cat5w1s-metaview-pretrained --policy largest
+exec python3 experiments/driver.py pretrained ${1:+--tasks "$1"} ${2:+--param init="$2"}

@@ -5,13 +5,9 @@
 # split and test tasks as experiments/category_5way1shot.sh. Resumable.
 #
 #   bash experiments/reward_gain.sh [TASKS]
+#
+# Declared in experiments/runs.toml (experiment `reward_gain`), run by experiments/driver.py;
+# `python3 experiments/driver.py reward_gain --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-tasks=${1:-10000}
-export RAYON_NUM_THREADS=1
-train cat5w1s-gain "$tasks" --set optim.policy=sample --set loss.reward='"log-prob-gain"' \
-  & train cat5w1s-gain-ent0.03 "$tasks" --set optim.policy=sample --set loss.reward='"log-prob-gain"' --set loss.entropy=0.03 \
-  & wait
-evaluate cat5w1s-gain
-evaluate cat5w1s-gain-ent0.03
+exec python3 experiments/driver.py reward_gain ${1:+--tasks "$1"}

@@ -7,11 +7,9 @@
 # fixed walk, as "What walk choice could give" does for the aligned renders. Resumable.
 #
 #   bash experiments/unaligned.sh [TASKS]
+#
+# Declared in experiments/runs.toml (experiment `unaligned`), run by experiments/driver.py;
+# `python3 experiments/driver.py unaligned --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-unaligned_world
-tasks=${1:-5000}
-train unaligned-random "$tasks" --set optim.policy=random
-[ -f experiments/results/unaligned-random-walk-ceiling.json ] ||
-  evaluate_as unaligned-random-walk-ceiling unaligned-random --policy largest --walk-ceiling
+exec python3 experiments/driver.py unaligned ${1:+--tasks "$1"}

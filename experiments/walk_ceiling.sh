@@ -6,17 +6,9 @@
 # greedy policy is also compared with the largest move (paired), as in docs/RESULTS.md. Resumable.
 #
 #   bash experiments/walk_ceiling.sh [TASKS]
+#
+# Declared in experiments/runs.toml (experiment `walk_ceiling`), run by experiments/driver.py;
+# `python3 experiments/driver.py walk_ceiling --dry-run` prints the commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source experiments/common.sh
-tasks=${1:-10000}
-export RAYON_NUM_THREADS=1  # two single-threaded runs at a time use both cores best
-train cat5w1s-metaview "$tasks" --set optim.policy=sample &
-train cat5w1s-value-t1.0 8000 --set optim.policy=sample --set loss.lookahead=1.0 \
-  --set loss.lookahead_fit='"regress"' --set loss.lookahead_temperature=1.0 &
-wait
-export RAYON_NUM_THREADS=2
-for name in cat5w1s-metaview cat5w1s-value-t1.0; do
-  evaluate_as "$name-walk-ceiling" "$name" --policy largest --walk-ceiling
-done
-evaluate_as cat5w1s-value-t1.0-vs-largest-rerun cat5w1s-value-t1.0 --versus largest
+exec python3 experiments/driver.py walk_ceiling ${1:+--tasks "$1"}
