@@ -1,8 +1,8 @@
-# Declarative form: experiments/runs.toml lists every experiment below (runs, overrides, evaluations)
-# and `python3 experiments/driver.py NAME [--tasks N] [--dry-run]` runs it, stamping each result JSON
-# with its git revision and config hash (experiments/README.md). These scripts are kept for now.
-# Shared by the experiment scripts: build, render the INFOMR dataset once, train resumably, evaluate.
-# Source from the repository root after `set -euo pipefail`.
+# Bash helpers for models/reproduce-default.sh: build, render the INFOMR dataset once, train
+# resumably, evaluate. The experiments themselves are declared in experiments/runs.toml and run by
+# `python3 experiments/driver.py NAME [--tasks N] [--dry-run]` (experiments/README.md), which
+# does the same steps and stamps each result JSON with its git revision and config hash; the
+# experiments/*.sh scripts call it. Source from the repository root after `set -euo pipefail`.
 data=../shared/data
 dataset=runs/infomr-pca.safetensors
 mkdir -p runs experiments/results

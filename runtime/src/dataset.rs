@@ -57,6 +57,15 @@ pub struct ObjectRecord {
     pub source: String,
 }
 
+/// What an augmented copy's name adds to its mesh's (`Mug/m123~aug2` is copy 2 of `Mug/m123`):
+/// tasks treat every rendering of one mesh as one object ([`crate::episode::Groups`]).
+pub const AUGMENTED_COPY_MARK: &str = "~aug";
+
+/// The name of the mesh an object renders: its own name, or an augmented copy's original's.
+pub fn original_name(name: &str) -> &str {
+    name.split_once(AUGMENTED_COPY_MARK).map_or(name, |(mesh, _)| mesh)
+}
+
 /// A dataset file that could not be read or written, naming the file.
 #[derive(Debug, thiserror::Error)]
 #[error("{}: {kind}", path.display())]

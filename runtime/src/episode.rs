@@ -10,7 +10,7 @@
 //! - [`TaskMode::InterInstance`]: each task first picks one class of the pool, then N of its
 //!   instances as labels, as above.
 
-use crate::dataset::ViewGridDataset;
+use crate::dataset::{original_name, ViewGridDataset, AUGMENTED_COPY_MARK};
 use crate::{GridSpec, Pose};
 use rand::seq::{IndexedRandom, SliceRandom};
 use rand::{Rng, SeedableRng};
@@ -92,21 +92,64 @@ pub const MAX_TASK_OBJECTS: usize = 1 << 16;
 pub struct TaskPool {
     shape: TaskShape,
     grid: GridSpec,
-    /// Category mode: candidate classes with at least `shot + query` objects. Instance modes:
-    /// candidate classes with at least `way` instances.
-    classes: Vec<Vec<usize>>,
+    /// Category mode: candidate classes with at least `shot + query` meshes. Instance modes:
+    /// candidate classes with at least `way` instances. Each class's objects are grouped by
+    /// mesh ([`Groups`]).
+    classes: Vec<Groups>,
+}
+
+/// A class's objects grouped by mesh: every rendering of one mesh (the original first, then its
+/// augmented copies, named with [`AUGMENTED_COPY_MARK`]) is one group, so that a task never
+/// holds two renderings of one mesh. Without augmented copies every group is one object, and
+/// tasks are drawn exactly as from a plain list of objects.
+pub type Groups = Vec<Vec<usize>>;
+
+/// One object of `group`: its only one, or (augmented copies) a random one.
+fn pick(group: &[usize], rng: &mut ChaCha8Rng) -> usize {
+    match group {
+        [only] => *only,
+        many => *many.choose(rng).expect("groups are never empty"),
+    }
 }
 
 impl TaskPool {
     /// The pool of `classes` (dataset class indices) of `dataset`, checked against `shape`:
     /// classes too small for the shape are left out; too few usable classes is an error.
+    /// Augmented copies of a mesh ([`AUGMENTED_COPY_MARK`]) are grouped with it ([`Groups`]).
     pub fn new(dataset: &ViewGridDataset, classes: &[usize], shape: TaskShape) -> Result<TaskPool, PoolError> {
-        let objects: Vec<Vec<usize>> = classes.iter().map(|&c| dataset.objects_of_class(c).to_vec()).collect();
-        TaskPool::from_objects(*dataset.grid(), objects, shape)
+        let records = dataset.objects();
+        let groups = classes
+            .iter()
+            .map(|&c| {
+                let mut groups: Groups = Vec::new();
+                let mut at: std::collections::HashMap<&str, usize> = std::collections::HashMap::new();
+                for &object in dataset.objects_of_class(c) {
+                    let mesh = original_name(&records[object].name);
+                    match at.get(mesh) {
+                        Some(&g) => groups[g].push(object),
+                        None => {
+                            at.insert(mesh, groups.len());
+                            groups.push(vec![object]);
+                        }
+                    }
+                }
+                groups
+            })
+            .collect();
+        TaskPool::from_groups(*dataset.grid(), groups, shape)
     }
 
-    /// As [`TaskPool::new`], from explicit object lists.
+    /// As [`TaskPool::new`], from explicit object lists (every object its own mesh).
     pub fn from_objects(grid: GridSpec, classes: Vec<Vec<usize>>, shape: TaskShape) -> Result<TaskPool, PoolError> {
+        let groups = classes.into_iter().map(|objects| objects.into_iter().map(|o| vec![o]).collect()).collect();
+        TaskPool::from_groups(grid, groups, shape)
+    }
+
+    /// As [`TaskPool::new`], from explicit groups (each group's first object its original).
+    pub fn from_groups(grid: GridSpec, classes: Vec<Groups>, shape: TaskShape) -> Result<TaskPool, PoolError> {
+        if classes.iter().flatten().any(|g| g.is_empty()) {
+            return Err(PoolError::EmptyShape);
+        }
         let TaskShape { mode, way, shot, query } = shape;
         if way == 0 || shot == 0 || query == 0 {
             return Err(PoolError::EmptyShape);
@@ -116,9 +159,9 @@ impl TaskPool {
             return Err(PoolError::TooLarge { way, shot, query });
         }
         let too_small = |need: String, have: String| PoolError::TooSmall { mode, way, shot, query, need, have };
-        let usable: Vec<Vec<usize>> = match mode {
+        let usable: Vec<Groups> = match mode {
             TaskMode::Category => {
-                let usable: Vec<Vec<usize>> = classes.into_iter().filter(|c| c.len() >= shot + query).collect();
+                let usable: Vec<Groups> = classes.into_iter().filter(|c| c.len() >= shot + query).collect();
                 if usable.len() < way {
                     return Err(too_small(
                         format!("{way} classes with at least {} objects", shot + query),
@@ -134,7 +177,7 @@ impl TaskPool {
                         format!("{} views per object", grid.view_count()),
                     ));
                 }
-                let usable: Vec<Vec<usize>> = classes.into_iter().filter(|c| c.len() >= way).collect();
+                let usable: Vec<Groups> = classes.into_iter().filter(|c| c.len() >= way).collect();
                 if usable.is_empty() {
                     return Err(too_small(format!("a class with at least {way} instances"), "none".into()));
                 }
@@ -163,10 +206,11 @@ impl TaskPool {
         let pose = |i: usize| self.grid.pose_at(i).expect("index below view_count");
         match mode {
             TaskMode::Category => {
-                let picked: Vec<&Vec<usize>> = self.classes.choose_multiple(&mut rng, way).collect();
-                for (label, objects) in picked.into_iter().enumerate() {
-                    let chosen: Vec<usize> = objects.choose_multiple(&mut rng, shot + query).copied().collect();
-                    for (k, &object) in chosen.iter().enumerate() {
+                let picked: Vec<&Groups> = self.classes.choose_multiple(&mut rng, way).collect();
+                for (label, groups) in picked.into_iter().enumerate() {
+                    let chosen: Vec<&Vec<usize>> = groups.choose_multiple(&mut rng, shot + query).collect();
+                    for (k, group) in chosen.into_iter().enumerate() {
+                        let object = pick(group, &mut rng);
                         let item = TaskItem { object, label, start: pose(rng.random_range(0..views)) };
                         if k < shot {
                             support.push(item);
@@ -178,7 +222,8 @@ impl TaskPool {
             }
             TaskMode::IntraInstance | TaskMode::InterInstance => {
                 let class = self.classes.choose(&mut rng).expect("pool is never empty");
-                let instances: Vec<usize> = class.choose_multiple(&mut rng, way).copied().collect();
+                // An instance is a mesh as it is: augmented copies are not instances of their own.
+                let instances: Vec<usize> = class.choose_multiple(&mut rng, way).map(|g| g[0]).collect();
                 for (label, &object) in instances.iter().enumerate() {
                     let mut starts: Vec<usize> = (0..views).collect();
                     starts.shuffle(&mut rng);
@@ -221,8 +266,8 @@ impl TaskPool {
                 have: format!("{mode:?}"),
             });
         }
-        let used = |c: &&Vec<usize>| task.support.iter().chain(&task.query).any(|item| c.contains(&item.object));
-        let others: Vec<&Vec<usize>> = self.classes.iter().filter(|c| !used(c)).collect();
+        let used = |c: &&Groups| task.support.iter().chain(&task.query).any(|item| c.iter().any(|g| g.contains(&item.object)));
+        let others: Vec<&Groups> = self.classes.iter().filter(|c| !used(c)).collect();
         if others.len() < classes {
             return Err(PoolError::TooSmall {
                 mode,
@@ -237,8 +282,10 @@ impl TaskPool {
         rng.set_stream(index);
         let views = self.grid.view_count();
         let mut items = Vec::with_capacity(classes * query);
-        for objects in others.choose_multiple(&mut rng, classes) {
-            for &object in objects.choose_multiple(&mut rng, query) {
+        for groups in others.choose_multiple(&mut rng, classes) {
+            let chosen: Vec<&Vec<usize>> = groups.choose_multiple(&mut rng, query).collect();
+            for group in chosen {
+                let object = pick(group, &mut rng);
                 let start = self.grid.pose_at(rng.random_range(0..views)).expect("index below view_count");
                 items.push(TaskItem { object, label: way, start });
             }
