@@ -4,10 +4,11 @@
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use metaview_runtime::dataset::{DatasetBuilder, ObjectRecord};
+use metaview_runtime::dataset::{DatasetBuilder, ObjectRecord, AUGMENTED_COPY_MARK};
 use metaview_runtime::GridSpec;
 use rayon::prelude::*;
 
+use crate::augment::{Augmentation, Jitter, AMBIENT as AUGMENT_AMBIENT, MAX_TILT_DEG, MIN_SCALE};
 use crate::mesh::{load_mesh, Alignment, Mesh, MeshError, MESH_EXTENSIONS};
 use crate::occluder::OccluderLayout;
 use crate::procedural::{procedural_object, PROCEDURAL_CLASSES};
@@ -177,6 +178,9 @@ pub struct BulkRender {
     pub skip_invalid: bool,
     /// A board beside each object (entry index = the layout's object index), or none.
     pub occluder: Option<OccluderLayout>,
+    /// Augmented copies of the meshes of some classes ([`crate::augment`]), or none. Not
+    /// combined with an occluder.
+    pub augment: Option<Augmentation>,
 }
 
 /// The result of [`render_catalog`]: the dataset and the meshes that were skipped.
@@ -193,12 +197,25 @@ pub fn render_catalog(
     progress: &(dyn Fn() + Sync),
 ) -> Result<Rendered, MeshError> {
     let failed = AtomicBool::new(false);
-    // `None`: not attempted because another mesh already failed (without `skip_invalid`).
-    let results: Vec<Option<Result<RenderedObject, MeshError>>> = catalog
+    // Every entry (copy 0), then, right after it, its augmented copies 1..=n.
+    let jobs: Vec<(usize, u32)> = catalog
         .entries
-        .par_iter()
+        .iter()
         .enumerate()
-        .map(|(index, entry)| {
+        .flat_map(|(index, entry)| {
+            let copies = match &settings.augment {
+                Some(a) if a.classes.get(entry.class).copied().unwrap_or(false) => a.copies,
+                _ => 0,
+            };
+            (0..=copies).map(move |copy| (index, copy))
+        })
+        .collect();
+    let azimuth_step = 360.0 / settings.grid.azimuth_count() as f32;
+    // `None`: not attempted because another mesh already failed (without `skip_invalid`).
+    let results: Vec<Option<Result<RenderedObject, MeshError>>> = jobs
+        .par_iter()
+        .map(|&(index, copy)| {
+            let entry = &catalog.entries[index];
             if failed.load(Ordering::Relaxed) {
                 return None;
             }
@@ -209,6 +226,12 @@ pub fn render_catalog(
                     line: None,
                     problem: e.to_string(),
                 })?;
+                let mut options = settings.options;
+                if let (Some(a), true) = (&settings.augment, copy > 0) {
+                    let jitter = Jitter::draw(a.seed, index, copy, azimuth_step);
+                    jitter.apply(&mut mesh);
+                    options = jitter.options(&options);
+                }
                 match &settings.occluder {
                     Some(layout) => {
                         let scene = layout.place(&mesh, index).map_err(|e| MeshError {
@@ -216,27 +239,30 @@ pub fn render_catalog(
                             line: None,
                             problem: e.to_string(),
                         })?;
-                        let views = render_grid(&scene, &settings.grid, &settings.options);
-                        Ok((views, Some(visibility_grid(&mesh, &scene, &settings.grid, &settings.options))))
+                        let views = render_grid(&scene, &settings.grid, &options);
+                        Ok((views, Some(visibility_grid(&mesh, &scene, &settings.grid, &options))))
                     }
-                    None => Ok((render_grid(&mesh, &settings.grid, &settings.options), None)),
+                    None => Ok((render_grid(&mesh, &settings.grid, &options), None)),
                 }
             });
             if result.is_err() && !settings.skip_invalid {
                 failed.store(true, Ordering::Relaxed);
             }
-            progress();
+            if copy == 0 {
+                progress();
+            }
             Some(result)
         })
         .collect();
     let mut kept_classes = vec![false; catalog.classes.len()];
     let mut views = Vec::with_capacity(results.len());
     let mut skipped = Vec::new();
-    for (entry, result) in catalog.entries.iter().zip(results) {
+    for (&(index, copy), result) in jobs.iter().zip(results) {
+        let entry = &catalog.entries[index];
         match result {
             Some(Ok(v)) => {
                 kept_classes[entry.class] = true;
-                views.push((entry, v));
+                views.push((index, copy, v));
             }
             Some(Err(e)) if settings.skip_invalid => skipped.push(e),
             Some(Err(e)) => return Err(e),
@@ -255,12 +281,20 @@ pub fn render_catalog(
         .collect();
     let classes = catalog.classes.iter().zip(&kept_classes).filter(|(_, &k)| k).map(|(c, _)| c.clone()).collect();
     let mut dataset = DatasetBuilder::new(settings.grid, settings.options.size as usize, classes);
-    for (entry, (v, visibility)) in views {
-        let record = ObjectRecord {
-            name: entry.name.clone(),
-            class: class_map[entry.class].expect("a rendered object's class is kept"),
-            source: entry.source.describe(),
+    for (index, copy, (v, visibility)) in views {
+        let entry = &catalog.entries[index];
+        let (name, source) = match (&settings.augment, copy) {
+            (Some(a), 1..) => {
+                let jitter = Jitter::draw(a.seed, index, copy, azimuth_step);
+                (
+                    format!("{}{AUGMENTED_COPY_MARK}{copy}", entry.name),
+                    format!("{} ({})", entry.source.describe(), jitter.describe()),
+                )
+            }
+            _ => (entry.name.clone(), entry.source.describe()),
         };
+        let record =
+            ObjectRecord { name, class: class_map[entry.class].expect("a rendered object's class is kept"), source };
         let pushed = match visibility {
             Some(visibility) => dataset.push_with_visibility(record, &v, &visibility),
             None => dataset.push(record, &v),
@@ -279,6 +313,19 @@ pub fn render_catalog(
             o.size, o.supersample, o.camera_distance, o.margin, o.ambient, settings.alignment
         ),
     );
+    if let Some(a) = &settings.augment {
+        dataset.provenance(
+            "augmentation",
+            format!(
+                "{} augmented copies (`~aug<k>`) of every mesh of {} classes, seed {}: yaw uniform in [0, {azimuth_step}) deg, tilt in [-{MAX_TILT_DEG}, {MAX_TILT_DEG}] deg, scale in [{MIN_SCALE}, 1], mirrored with probability 1/2, ambient in [{}, {}]",
+                a.copies,
+                a.classes.iter().filter(|&&c| c).count(),
+                a.seed,
+                AUGMENT_AMBIENT.0,
+                AUGMENT_AMBIENT.1
+            ),
+        );
+    }
     if let Some(layout) = &settings.occluder {
         let b = layout.board;
         dataset.provenance(
@@ -301,7 +348,8 @@ mod tests {
     fn render_to(dir: &Path, name: &str, occluder: Option<OccluderLayout>) -> ViewGridDataset {
         let grid = GridSpec::PAPER;
         let options = RenderOptions { size: 16, supersample: 1, ..Default::default() };
-        let settings = BulkRender { grid, options, alignment: Alignment::None, skip_invalid: false, occluder };
+        let settings =
+            BulkRender { grid, options, alignment: Alignment::None, skip_invalid: false, occluder, augment: None };
         let path = dir.join(name);
         render_catalog(&Catalog::procedural(2), &settings, &|| {}).unwrap().dataset.write(&path).unwrap();
         ViewGridDataset::open(&path).unwrap()
@@ -344,5 +392,73 @@ mod tests {
             }
         }
         assert!(occluded.has_visibility() && !plain.has_visibility());
+    }
+
+    /// Augmentation changes views but never labels: every copy has its mesh's class and other
+    /// pixels; only the chosen classes get copies; and no task holds two renderings of one mesh.
+    #[test]
+    fn augmented_copies_keep_their_class_change_their_views_and_never_share_a_task() {
+        use metaview_runtime::dataset::original_name;
+        use metaview_runtime::episode::{TaskMode, TaskPool, TaskShape};
+        let dir = tempfile::tempdir().unwrap();
+        let catalog = Catalog::procedural(3);
+        let augmented: Vec<bool> = (0..catalog.classes.len()).map(|c| c % 2 == 0).collect();
+        let options = RenderOptions { size: 16, supersample: 1, ..Default::default() };
+        let settings = BulkRender {
+            grid: GridSpec::PAPER,
+            options,
+            alignment: Alignment::None,
+            skip_invalid: false,
+            occluder: None,
+            augment: Some(Augmentation { copies: 2, seed: 5, classes: augmented.clone() }),
+        };
+        let path = dir.path().join("augmented.safetensors");
+        render_catalog(&catalog, &settings, &|| {}).unwrap().dataset.write(&path).unwrap();
+        let dataset = ViewGridDataset::open(&path).unwrap();
+        let plain = render_to(dir.path(), "plain.safetensors", None);
+        let originals = augmented.iter().map(|&a| if a { 3 * 3 } else { 3 }).sum::<usize>();
+        assert_eq!(dataset.len(), originals);
+        assert!(dataset.provenance().get("augmentation").is_some_and(|p| p.contains("seed 5")));
+        let mut copies = 0;
+        for (object, record) in dataset.objects().iter().enumerate() {
+            let mesh = original_name(&record.name);
+            let original = dataset.find_object(mesh).expect("every copy's mesh is in the dataset");
+            assert_eq!(record.class, dataset.objects()[original].class, "{}: the label never changes", record.name);
+            if mesh != record.name {
+                copies += 1;
+                assert!(augmented[record.class as usize], "{}: a copy of a class not augmented", record.name);
+                assert_ne!(
+                    dataset.object_views(object),
+                    dataset.object_views(original),
+                    "{}: other views",
+                    record.name
+                );
+                assert!(record.source.contains("augmented: yaw"), "{}", record.source);
+            }
+        }
+        assert_eq!(copies, augmented.iter().filter(|&&a| a).count() * 3 * 2);
+        // The originals are the plain render's, pixel for pixel (copy 0 is never jittered).
+        let first = dataset.find_object(&plain.objects()[0].name).unwrap();
+        assert_eq!(dataset.object_views(first), plain.object_views(0));
+        let classes: Vec<usize> = (0..dataset.classes().len()).collect();
+        let shape = TaskShape { mode: TaskMode::Category, way: 2, shot: 1, query: 2 };
+        let pool = TaskPool::new(&dataset, &classes, shape).unwrap();
+        let mut saw_copy = false;
+        for index in 0..300 {
+            let task = pool.sample(1, index);
+            let meshes: Vec<&str> = task
+                .support
+                .iter()
+                .chain(&task.query)
+                .map(|i| original_name(&dataset.objects()[i.object].name))
+                .collect();
+            let mut unique = meshes.clone();
+            unique.sort();
+            unique.dedup();
+            assert_eq!(unique.len(), meshes.len(), "task {index} holds two renderings of one mesh: {meshes:?}");
+            saw_copy |=
+                task.support.iter().chain(&task.query).any(|i| dataset.objects()[i.object].name.contains("~aug"));
+        }
+        assert!(saw_copy, "tasks do draw augmented copies");
     }
 }

@@ -12,6 +12,7 @@ use metaview_runtime::dataset::ViewGridDataset;
 use metaview_runtime::split::ClassSplit;
 use metaview_runtime::GridSpec;
 
+use crate::augment::Augmentation;
 use crate::catalog::{render_catalog, BulkRender, Catalog};
 use crate::mesh::Alignment;
 use crate::occluder::{Occluder, OccluderLayout, MAX_BOARDS};
@@ -219,6 +220,18 @@ pub struct RenderArgs {
     /// Boards beside every object, each placed as the first (they may cross).
     #[arg(long, default_value_t = 1, requires = "occluder_seed", value_parser = clap::value_parser!(u32).range(1..=MAX_BOARDS as i64))]
     pub occluder_count: u32,
+    /// Augmented copies: render N more copies of every mesh of the meta-training classes of
+    /// --augment-split, each turned off the azimuth lattice, tilted, scaled, maybe mirrored and
+    /// lit otherwise (`<name>~aug<k>`, same class). Tasks never hold two renderings of one mesh.
+    #[arg(long, value_name = "N", requires = "augment_split", conflicts_with = "occluder_seed", value_parser = clap::value_parser!(u32).range(1..=crate::augment::MAX_COPIES as i64))]
+    pub augment: Option<u32>,
+    /// With --augment: the class split whose meta-training classes are augmented (validation and
+    /// test classes stay plain).
+    #[arg(long, requires = "augment")]
+    pub augment_split: Option<PathBuf>,
+    /// With --augment: the seed of the copies' jitters.
+    #[arg(long, default_value_t = 1, requires = "augment")]
+    pub augment_seed: u64,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -440,11 +453,42 @@ fn render(args: RenderArgs) -> Result<()> {
         }
         None => None,
     };
-    let settings =
-        BulkRender { grid: args.grid, options, alignment: args.align, skip_invalid: args.skip_invalid, occluder };
+    let augment = match (args.augment, &args.augment_split) {
+        (Some(copies), Some(path)) => {
+            let split = metaview_runtime::split::ClassSplit::load(path)?;
+            let train = split.part(metaview_runtime::split::SplitPart::MetaTrain);
+            if let Some(missing) = train.iter().find(|c| !catalog.classes.contains(c)) {
+                bail!("{}: meta-training class `{missing}` is not in the mesh tree", path.display());
+            }
+            let classes = catalog.classes.iter().map(|c| train.contains(c)).collect();
+            Some(Augmentation { copies, seed: args.augment_seed, classes })
+        }
+        _ => None,
+    };
+    let copies: u64 = augment.as_ref().map_or(0, |a| {
+        let augmented = catalog.entries.iter().filter(|e| a.classes[e.class]).count() as u64;
+        augmented * a.copies as u64
+    });
+    let total = catalog.entries.len() as u64 + copies;
+    if total
+        .checked_mul(args.grid.view_count() as u64 * args.size as u64 * args.size as u64)
+        .is_none_or(|b| b > MAX_DATASET_VIEW_BYTES)
+    {
+        bail!(
+            "{total} objects with their augmented copies are above the dataset limit of {MAX_DATASET_VIEW_BYTES} bytes"
+        );
+    }
+    let settings = BulkRender {
+        grid: args.grid,
+        options,
+        alignment: args.align,
+        skip_invalid: args.skip_invalid,
+        occluder,
+        augment,
+    };
     eprintln!(
-        "rendering {} objects in {} classes on a {} grid at {}px, {} threads",
-        catalog.entries.len(),
+        "rendering {} objects ({copies} of them augmented copies) in {} classes on a {} grid at {}px, {} threads",
+        total,
         catalog.classes.len(),
         args.grid,
         args.size,

@@ -10,7 +10,7 @@
 //! - [`TaskMode::InterInstance`]: each task first picks one class of the pool, then N of its
 //!   instances as labels, as above.
 
-use crate::dataset::{original_name, ViewGridDataset, AUGMENTED_COPY_MARK};
+use crate::dataset::{original_name, ViewGridDataset};
 use crate::{GridSpec, Pose};
 use rand::seq::{IndexedRandom, SliceRandom};
 use rand::{Rng, SeedableRng};
@@ -99,7 +99,7 @@ pub struct TaskPool {
 }
 
 /// A class's objects grouped by mesh: every rendering of one mesh (the original first, then its
-/// augmented copies, named with [`AUGMENTED_COPY_MARK`]) is one group, so that a task never
+/// augmented copies, named with [`crate::dataset::AUGMENTED_COPY_MARK`]) is one group, so that a task never
 /// holds two renderings of one mesh. Without augmented copies every group is one object, and
 /// tasks are drawn exactly as from a plain list of objects.
 pub type Groups = Vec<Vec<usize>>;
@@ -115,7 +115,7 @@ fn pick(group: &[usize], rng: &mut ChaCha8Rng) -> usize {
 impl TaskPool {
     /// The pool of `classes` (dataset class indices) of `dataset`, checked against `shape`:
     /// classes too small for the shape are left out; too few usable classes is an error.
-    /// Augmented copies of a mesh ([`AUGMENTED_COPY_MARK`]) are grouped with it ([`Groups`]).
+    /// Augmented copies of a mesh ([`crate::dataset::AUGMENTED_COPY_MARK`]) are grouped with it ([`Groups`]).
     pub fn new(dataset: &ViewGridDataset, classes: &[usize], shape: TaskShape) -> Result<TaskPool, PoolError> {
         let records = dataset.objects();
         let groups = classes
@@ -266,7 +266,8 @@ impl TaskPool {
                 have: format!("{mode:?}"),
             });
         }
-        let used = |c: &&Groups| task.support.iter().chain(&task.query).any(|item| c.iter().any(|g| g.contains(&item.object)));
+        let used =
+            |c: &&Groups| task.support.iter().chain(&task.query).any(|item| c.iter().any(|g| g.contains(&item.object)));
         let others: Vec<&Groups> = self.classes.iter().filter(|c| !used(c)).collect();
         if others.len() < classes {
             return Err(PoolError::TooSmall {

@@ -121,6 +121,7 @@ fn render_procedural(
         alignment: metaview_firmware_sim::mesh::Alignment::None,
         skip_invalid: false,
         occluder,
+        augment: None,
     };
     let rendered =
         render_catalog(&Catalog::procedural(instances), &settings, &|| {}).expect("procedural meshes render");
@@ -148,6 +149,7 @@ pub fn infomr_slice(data: &std::path::Path, dir: &std::path::Path) -> (PathBuf, 
         alignment: metaview_firmware_sim::mesh::Alignment::Pca,
         skip_invalid: false,
         occluder: None,
+        augment: None,
     };
     let dataset = dir.join("slice.safetensors");
     render_catalog(&catalog, &settings, &|| {}).expect("the slice renders").dataset.write(&dataset).expect("writable");

@@ -44,6 +44,7 @@ fn every_modelnet_sample_parses_and_renders() {
         alignment: Alignment::None,
         skip_invalid: false,
         occluder: None,
+        augment: None,
     };
     let rendered = render_catalog(&catalog, &settings, &|| {}).unwrap();
     assert_eq!(rendered.dataset.len(), 20);
@@ -92,6 +93,7 @@ fn infomr_slice_renders_and_fits_the_canonical_split() {
         alignment: Alignment::Pca,
         skip_invalid: false,
         occluder: None,
+        augment: None,
     };
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("slice.safetensors");
