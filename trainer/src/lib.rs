@@ -9,7 +9,9 @@
 //! - [`parallel`]: the tasks of a meta-batch or an evaluation on worker threads, in task order.
 //! - [`plot`]: the run folder's accuracy and entropy curves as PNG.
 //! - [`learner`]: the meta-training loss, evaluation, checkpoints, the optimizer.
+//! - [`analysis`]: research diagnostics of walk choice (every walk scored, fixed walks, oracles).
 
+pub mod analysis;
 pub mod config;
 pub mod head;
 pub mod kernels;

@@ -4,6 +4,7 @@ use std::process::ExitCode;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use metaview_runtime::split::SplitPart;
+use metaview_trainer::analysis;
 use metaview_trainer::config::{Objective, TrainConfig};
 use metaview_trainer::episode::{TaskMode, TaskShape};
 use metaview_trainer::learner::{HeadRule, Variant};
@@ -309,12 +310,13 @@ fn eval(args: EvalArgs) -> Result<()> {
         .map(|part| {
             let choice_pool = data.pool(part, shape)?;
             let on_choice = EvalTasks { pool: &choice_pool, tasks: args.choice_tasks, ..on(policy) };
-            let choice = run::choose_matched_walk(&learner, &on_choice)?;
+            let choice = analysis::choose_matched_walk(&learner, &on_choice)?;
             eprintln!("fixed walk chosen on {} tasks of {}: {:?}", choice.choice_tasks, part.key(), choice.moves);
             anyhow::Ok(choice)
         })
         .transpose()?;
-    let ceiling = args.walk_ceiling.then(|| run::evaluate_walks(&learner, &on(policy), choice.as_ref())).transpose()?;
+    let ceiling =
+        args.walk_ceiling.then(|| analysis::evaluate_walks(&learner, &on(policy), choice.as_ref())).transpose()?;
     if args.json {
         let mut out = serde_json::json!({
             "run": args.run.checkpoint, "dataset": config.data.dataset, "part": args.run.part.key(),
@@ -359,74 +361,7 @@ fn eval(args: EvalArgs) -> Result<()> {
             println!("paired difference, {policy:?} - {other:?}: {:+.2} +- {:.2} points", 100.0 * mean, 100.0 * ci95);
         }
         if let Some(c) = &ceiling {
-            let pct = |(mean, ci95): (f64, f64)| format!("{:.2} +- {:.2} %", 100.0 * mean, 100.0 * ci95);
-            println!("walks, support by {policy:?}: largest-move walk {}", pct(c.largest_walk));
-            println!("  best fixed walk in hindsight {:?}: {}", c.best_fixed_walk_moves, pct(c.best_fixed_walk));
-            println!("  oracle, per query the walk rating the true class highest: {}", pct(c.oracle_best_walk));
-            println!("  oracle, per query right if any walk is: {}", pct(c.oracle_any_walk));
-            println!("  per query the most confident walk (no label, every view seen): {}", pct(c.most_confident_walk));
-            println!("  per query the class most walks predict (no label, every view seen): {}", pct(c.majority_vote));
-            println!(
-                "  best fixed walk chosen on the other half of the tasks: {}",
-                pct(c.best_fixed_walk_cross_fitted)
-            );
-            println!(
-                "  best walk per start elevation in hindsight {:?}: {}",
-                c.best_walk_per_start_elevation_moves,
-                pct(c.best_walk_per_start_elevation)
-            );
-            println!(
-                "  best walk per start elevation chosen on the other half: {}",
-                pct(c.best_walk_per_start_elevation_cross_fitted)
-            );
-            println!(
-                "  per task the walk best on the other half of its queries: {}",
-                pct(c.best_walk_per_task_cross_fitted)
-            );
-            println!(
-                "support walks, queries by {policy:?}: best fixed in hindsight {:?}: {}; chosen on the other half: {}",
-                c.best_fixed_support_walk_moves,
-                pct(c.best_fixed_support_walk),
-                pct(c.best_fixed_support_walk_cross_fitted)
-            );
-            println!(
-                "  each support object enrolled with its mean state over every walk: {}",
-                pct(c.support_pooled_over_every_walk)
-            );
-            println!(
-                "support and queries on one fixed walk: best in hindsight {:?}: {}; chosen on the other half: {}",
-                c.best_fixed_matched_walk_moves,
-                pct(c.best_fixed_matched_walk),
-                pct(c.best_fixed_matched_walk_cross_fitted)
-            );
-            let (mean, ci95) = c.policy_minus_best_fixed_matched_walk;
-            println!(
-                "  {policy:?} (support and queries): {}; paired difference to the cross-fitted walk: {:+.2} +- {:.2} points",
-                pct(c.policy),
-                100.0 * mean,
-                100.0 * ci95
-            );
-            if let (Some(part), Some(w)) = (args.walk_chosen_on, &c.chosen_matched_walk) {
-                let (mean, ci95) = w.policy_minus_walk;
-                println!(
-                    "  the fixed walk chosen on {} tasks of {} {:?} ({} there): {}; paired difference to it: {:+.2} +- {:.2} points",
-                    w.choice.choice_tasks,
-                    part.key(),
-                    w.choice.moves,
-                    pct(w.choice.accuracy_where_chosen),
-                    pct(w.accuracy),
-                    100.0 * mean,
-                    100.0 * ci95
-                );
-            }
-            println!("  per query a random walk: {}", pct(c.random_walk));
-            if let (Some(least), Some(h)) = (c.least_hidden_walk, &c.hidden_glimpses) {
-                println!("  per query a random walk among those with the fewest hidden glimpses: {}", pct(least));
-                println!(
-                    "  hidden glimpses per query walk: largest {:.3}, best fixed {:.3}, random {:.3}, fewest {:.3}",
-                    h.largest_walk, h.best_fixed_walk, h.random_walk, h.least_hidden_walk
-                );
-            }
+            analysis::print_walk_ceiling(c, policy, args.walk_chosen_on);
         }
     }
     Ok(())

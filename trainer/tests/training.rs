@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Tensor};
 use metaview_runtime::dataset::ViewGridDataset;
 use metaview_runtime::split::SplitPart;
+use metaview_trainer::analysis;
 use metaview_trainer::config::TrainConfig;
 use metaview_trainer::episode::move_rng;
 use metaview_trainer::learner::Learner;
@@ -346,7 +347,9 @@ fn walk_outcomes_cover_every_walk_and_bound_the_fixed_ones() {
     let largest = learner.net.moves.index(learner.net.moves.largest()).unwrap();
     for i in 0..3u64 {
         let task = pool.sample(7, i);
-        let o = learner.walk_outcomes(&data.dataset, &task, 3, MovePolicy::Largest, true, &mut move_rng(7, i)).unwrap();
+        let o =
+            analysis::walk_outcomes(&learner, &data.dataset, &task, 3, MovePolicy::Largest, true, &mut move_rng(7, i))
+                .unwrap();
         assert_eq!(o.correct_per_walk.len(), m * m);
         assert_eq!(o.queries, task.query.len());
         let (logits, _, _) = learner
@@ -359,7 +362,8 @@ fn walk_outcomes_cover_every_walk_and_bound_the_fixed_ones() {
         assert_eq!(o.correct_per_support_walk[largest * m + largest], o.correct_per_walk[largest * m + largest]);
         assert_eq!(o.correct_per_matched_walk[largest * m + largest], o.correct_per_walk[largest * m + largest]);
         let random =
-            learner.walk_outcomes(&data.dataset, &task, 3, MovePolicy::Random, true, &mut move_rng(7, i)).unwrap();
+            analysis::walk_outcomes(&learner, &data.dataset, &task, 3, MovePolicy::Random, true, &mut move_rng(7, i))
+                .unwrap();
         assert_eq!(random.correct_per_matched_walk, o.correct_per_matched_walk);
         assert!(o.pooled_support_correct <= o.queries);
         let best_fixed = *o.correct_per_walk.iter().max().unwrap();
@@ -375,7 +379,7 @@ fn walk_outcomes_cover_every_walk_and_bound_the_fixed_ones() {
         }
     }
     let on = six_largest_move_tasks(&data.dataset, &pool);
-    let c = run::evaluate_walks(&learner, &on, None).unwrap();
+    let c = analysis::evaluate_walks(&learner, &on, None).unwrap();
     assert_eq!(c.tasks, 6);
     assert_eq!(c.best_walk_per_start_elevation_moves.len(), learner.net.grid.elevation_count());
     let hindsight = [c.largest_walk.0, c.best_fixed_walk.0, c.best_walk_per_start_elevation.0];
@@ -394,15 +398,15 @@ fn walk_outcomes_cover_every_walk_and_bound_the_fixed_ones() {
     assert!(c.chosen_matched_walk.is_none());
     // A walk chosen on these very tasks is the hindsight walk; chosen on other tasks, it does no
     // better here than the hindsight walk, and its paired difference is the difference of means.
-    let here = run::choose_matched_walk(&learner, &on).unwrap();
+    let here = analysis::choose_matched_walk(&learner, &on).unwrap();
     assert_eq!(
         (here.moves.clone(), here.accuracy_where_chosen),
         (c.best_fixed_matched_walk_moves.clone(), c.best_fixed_matched_walk)
     );
-    let elsewhere = run::choose_matched_walk(&learner, &EvalTasks { seed: 8, tasks: 4, ..on }).unwrap();
+    let elsewhere = analysis::choose_matched_walk(&learner, &EvalTasks { seed: 8, tasks: 4, ..on }).unwrap();
     assert_eq!(elsewhere.choice_tasks, 4);
     let [scored_here, scored_elsewhere] = [&here, &elsewhere]
-        .map(|choice| run::evaluate_walks(&learner, &on, Some(choice)).unwrap().chosen_matched_walk.unwrap());
+        .map(|choice| analysis::evaluate_walks(&learner, &on, Some(choice)).unwrap().chosen_matched_walk.unwrap());
     for scored in [&scored_here, &scored_elsewhere] {
         assert!(scored.accuracy.0 <= c.best_fixed_matched_walk.0 + 1e-12);
         assert!((scored.policy_minus_walk.0 - (c.policy.0 - scored.accuracy.0)).abs() < 1e-12);
@@ -422,7 +426,7 @@ fn hidden_glimpses_agree_between_the_policy_and_the_walk_enumeration() {
     assert!(d.has_visibility());
     let on = six_largest_move_tasks(d, &pool);
     let largest = run::evaluate(&learner, &on).unwrap();
-    let c = run::evaluate_walks(&learner, &on, None).unwrap();
+    let c = analysis::evaluate_walks(&learner, &on, None).unwrap();
     let h = c.hidden_glimpses.as_ref().unwrap();
     let counted = largest.hidden_glimpses_per_walk.unwrap();
     assert!((counted - h.largest_walk).abs() < 1e-12, "evaluate {counted} vs enumeration {}", h.largest_walk);
