@@ -1,0 +1,200 @@
+//! The per-object loss of a set of objects: its weights ([`LossWeights`], with the look-ahead
+//! teacher's settings), the policy's reward, the recognition loss itself (cross-entropy,
+//! REINFORCE with a leave-one-out baseline, entropy) and the figures of a task ([`TaskStats`]).
+
+use candle_core::{DType, Result, Tensor, D};
+use serde::{Deserialize, Serialize};
+
+/// What the policy is rewarded for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Reward {
+    /// The paper: 1 if the final prediction is right, for every move; leave-one-out baseline
+    /// over the task's queries.
+    Correct,
+    /// Per move, what the rest of the walk added to the log-probability of the true class
+    /// (`log p_T(y) - log p_t(y)`, the head applied to the state after each glimpse); leave-one-out
+    /// baseline per step over the task's queries.
+    LogProbGain,
+}
+
+/// How the policy learns from the look-ahead teacher's move scores.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LookaheadFit {
+    /// Cross-entropy against the teacher's target distribution over the moves.
+    Imitate,
+    /// Squared error between the policy's and the teacher's centred scores.
+    Regress,
+}
+
+/// What the look-ahead teacher scores a move by.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LookaheadHorizon {
+    /// The true class's log-probability right after the move's glimpse (one step).
+    NextGlimpse,
+    /// The true class's log-probability at the last glimpse, the walk continued after the move
+    /// by the current policy, greedy (the move's value under the policy being learned).
+    EndOfWalk,
+    /// How much of the object the move's next view shows, as the dataset records it (renders
+    /// with boards): a simulator's privileged teacher that knows where every board stands and
+    /// nothing of the label. Scores in [0, 1].
+    NextVisibility,
+}
+
+/// Weights of the loss terms.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LossWeights {
+    /// lambda1, REINFORCE (paper: 10).
+    pub reinforce: f64,
+    /// lambda2, negative policy entropy (paper: 0.003).
+    pub entropy: f64,
+    /// The policy's reward (paper: `correct`).
+    pub reward: Reward,
+    /// lambda3, imitation of a one-step look-ahead teacher (not in the paper; 0 = off): per move
+    /// of a query object, the cross-entropy of the policy against the allowed move whose next
+    /// glimpse would give the true class the highest probability under the task's adapted head.
+    /// Training only: the deployed policy is the same head, greedy.
+    pub lookahead: f64,
+    /// The teacher's target: 0 = the best move only (one-hot), otherwise a softmax of the move
+    /// scores (log-probabilities of the true class, nats) at this temperature. Either way the
+    /// target is a constant of the loss: no gradient flows through the teacher.
+    pub lookahead_temperature: f64,
+    /// How the policy learns from the teacher's scores: `imitate` (cross-entropy against the
+    /// target above) or `regress` (the policy's log-probabilities, times the temperature, fit the
+    /// scores, both centred over the allowed moves, squared error in nats^2; the temperature must
+    /// be positive). Regression makes the policy logits a one-step value of each move, whose
+    /// argmax is the move with the best expected score given the state whatever the true class,
+    /// and the training policy Boltzmann exploration over those values at the temperature. The
+    /// scores are constants of the loss (a semi-gradient, as in temporal-difference learning).
+    pub lookahead_fit: LookaheadFit,
+    /// How far the teacher looks: `next-glimpse` (the move's next glimpse) or `end-of-walk` (the
+    /// final state after the move and the current greedy policy's remaining moves; on the last
+    /// policy step the two agree); or `next-visibility`, a teacher that scores a move by how much
+    /// of the object its next view shows (datasets that record visibility).
+    pub lookahead_horizon: LookaheadHorizon,
+    /// Whether the look-ahead imitation trains the whole network through the states (`true`) or
+    /// only the policy head, on detached states (`false`).
+    pub lookahead_shapes_state: bool,
+    /// Query objects per task that the look-ahead teacher scores (evenly spaced over the query
+    /// list; at most all of them): each costs one encoding of every view of the grid.
+    pub lookahead_objects: usize,
+}
+
+impl Default for LossWeights {
+    fn default() -> Self {
+        LossWeights {
+            reinforce: 10.0,
+            entropy: 0.003,
+            reward: Reward::Correct,
+            lookahead: 0.0,
+            lookahead_temperature: 0.0,
+            lookahead_fit: LookaheadFit::Imitate,
+            lookahead_horizon: LookaheadHorizon::NextGlimpse,
+            lookahead_shapes_state: true,
+            lookahead_objects: 5,
+        }
+    }
+}
+
+/// The paper's per-object loss of a set of objects, averaged:
+/// `CE + lambda1 * REINFORCE + lambda2 * (-entropy)` from their logits `[B, N]` under `head`,
+/// their rollout and true labels (the look-ahead term is not included).
+pub fn recognition_loss(
+    logits: &Tensor,
+    rollout: &crate::model::Rollout,
+    labels: &[u32],
+    head: &crate::head::LinearHead,
+    weights: LossWeights,
+) -> Result<(Tensor, TaskStats)> {
+    let targets = Tensor::new(labels, logits.device())?;
+    let ce = candle_nn::loss::cross_entropy(logits, &targets)?;
+    let predicted: Vec<u32> = logits.argmax(D::Minus1)?.to_vec1()?;
+    let rewards: Vec<f32> = predicted.iter().zip(labels).map(|(p, l)| f32::from(u8::from(p == l))).collect();
+    let n = rewards.len();
+    let total: f32 = rewards.iter().sum();
+    let as_tensor = |v: &[f32]| Tensor::new(v, logits.device())?.to_dtype(logits.dtype());
+    let reinforce = match weights.reward {
+        Reward::Correct => (as_tensor(&leave_one_out(&rewards))? * &rollout.log_prob)?.mean_all()?.neg()?,
+        Reward::LogProbGain => {
+            let targets = Tensor::new(labels, logits.device())?.unsqueeze(1)?;
+            let true_log_prob = |state: &Tensor| -> Result<Vec<f32>> {
+                let lp = candle_nn::ops::log_softmax(&head.logits(&state.detach())?, D::Minus1)?;
+                lp.gather(&targets, 1)?.squeeze(1)?.to_dtype(DType::F32)?.to_vec1::<f32>()
+            };
+            let last = true_log_prob(rollout.states.last().expect("at least one glimpse"))?;
+            let mut surrogate = Tensor::zeros(n, logits.dtype(), logits.device())?;
+            for (t, step_log_prob) in rollout.step_log_probs.iter().enumerate() {
+                let before = true_log_prob(&rollout.states[t])?;
+                let gain: Vec<f32> = last.iter().zip(&before).map(|(l, b)| l - b).collect();
+                surrogate = (surrogate + (as_tensor(&leave_one_out(&gain))? * step_log_prob)?)?;
+            }
+            surrogate.mean_all()?.neg()?
+        }
+    };
+    let entropy = rollout.entropy.mean_all()?;
+    let loss = ((&ce + (&reinforce * weights.reinforce)?)? - (&entropy * weights.entropy)?)?;
+    let scalar = |t: &Tensor| t.to_dtype(DType::F64)?.to_scalar::<f64>();
+    let stats = TaskStats {
+        loss: scalar(&loss)?,
+        cross_entropy: scalar(&ce)?,
+        reinforce: scalar(&reinforce)?,
+        entropy: scalar(&entropy)?,
+        lookahead: 0.0,
+        lookahead_variance: 0.0,
+        accuracy: total as f64 / n as f64,
+    };
+    Ok((loss, stats))
+}
+
+/// `values[i] - mean of the others`, the leave-one-out baseline (zeros for a single value).
+fn leave_one_out(values: &[f32]) -> Vec<f32> {
+    let n = values.len();
+    let total: f32 = values.iter().sum();
+    values.iter().map(|&v| if n > 1 { v - (total - v) / (n - 1) as f32 } else { 0.0 }).collect()
+}
+
+/// Figures of one task (or their sum or mean over tasks).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct TaskStats {
+    pub loss: f64,
+    pub cross_entropy: f64,
+    pub reinforce: f64,
+    pub entropy: f64,
+    /// The look-ahead term (0 when off).
+    pub lookahead: f64,
+    /// The mean square of the look-ahead teacher's move scores centred over the allowed moves
+    /// (nats^2; 0 when off): the regression error of a policy that rates every move alike, so
+    /// that with `lookahead_fit = regress`, `1 - lookahead / lookahead_variance` is the fraction
+    /// of the scores' spread that the policy explains.
+    pub lookahead_variance: f64,
+    pub accuracy: f64,
+}
+
+impl TaskStats {
+    /// Field-wise sum.
+    pub fn add(&mut self, other: &TaskStats) {
+        self.loss += other.loss;
+        self.cross_entropy += other.cross_entropy;
+        self.reinforce += other.reinforce;
+        self.entropy += other.entropy;
+        self.lookahead += other.lookahead;
+        self.lookahead_variance += other.lookahead_variance;
+        self.accuracy += other.accuracy;
+    }
+
+    /// Every field divided by `n`.
+    pub fn divided(&self, n: f64) -> TaskStats {
+        TaskStats {
+            loss: self.loss / n,
+            cross_entropy: self.cross_entropy / n,
+            reinforce: self.reinforce / n,
+            entropy: self.entropy / n,
+            lookahead: self.lookahead / n,
+            lookahead_variance: self.lookahead_variance / n,
+            accuracy: self.accuracy / n,
+        }
+    }
+}

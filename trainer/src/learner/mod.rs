@@ -1,0 +1,453 @@
+//! Meta-learning MetaView: the network, its per-task adaptation (the deployable variant's head
+//! steps, the paper's all-parameter step, or the many-shot baseline's fine-tuned layer), the
+//! per-task loss, evaluation, checkpoints and the optimizer.
+//!
+//! Per-task loss on the query set after adapting on the support set:
+//! `CE + lambda1 * REINFORCE + lambda2 * (-entropy)`. REINFORCE rewards 1 for a correct final
+//! prediction; its baseline is the leave-one-out mean reward of the task's other queries, which
+//! removes the task's difficulty from the signal without a learned critic.
+//!
+//! - [`loss`]: the loss weights, the reward, the per-object recognition loss and the task figures.
+//! - [`teacher`]: the look-ahead teacher (its move scores and the term that fits the policy to them).
+//! - [`optimiser`]: Adam with savable moments.
+//! - [`checkpoint`]: saving and loading the learner's variables, the optimizer and header metadata.
+//!
+//! Everything public in them is re-exported here.
+
+use std::collections::HashMap;
+
+use candle_core::{DType, Device, Result, Tensor, Var, D};
+use candle_nn::{Init, VarBuilder, VarMap};
+use metaview_runtime::dataset::ViewGridDataset;
+use metaview_runtime::{GridSpec, MoveSet, Pose};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::episode::{Episode, TaskItem};
+use crate::head::adapt;
+use crate::model::{MetaViewNet, ModelConfig, MovePolicy};
+
+pub mod checkpoint;
+pub mod loss;
+pub mod optimiser;
+pub mod teacher;
+
+pub use checkpoint::*;
+pub use loss::*;
+pub use optimiser::*;
+pub use teacher::*;
+
+/// The fraction of `task`'s queries whose logits (`[Q, N]`, in query order) rank the true label
+/// first.
+pub fn query_accuracy(logits: &Tensor, task: &Episode) -> Result<f64> {
+    let predicted: Vec<u32> = logits.argmax(D::Minus1)?.to_vec1()?;
+    let correct = predicted.iter().zip(&task.query).filter(|(&p, i)| p as usize == i.label).count();
+    Ok(correct as f64 / task.query.len() as f64)
+}
+
+/// `net`'s rollout of task items, each from its start pose (one batch per glimpse).
+#[allow(clippy::too_many_arguments)]
+fn look_at(
+    net: &MetaViewNet,
+    dataset: &ViewGridDataset,
+    items: &[&TaskItem],
+    glimpses: usize,
+    policy: MovePolicy,
+    no_revisit: bool,
+    train: bool,
+    rng: &mut ChaCha8Rng,
+) -> Result<crate::model::Rollout> {
+    let objects: Vec<usize> = items.iter().map(|i| i.object).collect();
+    let starts: Vec<Pose> = items.iter().map(|i| i.start).collect();
+    net.rollout(dataset, &objects, &starts, glimpses, policy, no_revisit, train, rng)
+}
+
+/// How the head adapts to a task.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AdaptationConfig {
+    /// Closed-form gradient steps after the prototype initialisation.
+    pub steps: usize,
+    /// Initial value of every meta-learned step size.
+    pub initial_step_size: f64,
+    /// `heads` (deployable: prototypes and the meta-learned closed-form steps) or
+    /// `all-parameters` (the paper: one SGD step of every weight on the support loss, with a
+    /// meta-learned N-way head `maml_head.*` that the step adapts too).
+    pub variant: Variant,
+    /// All-parameter variant: the inner learning rate alpha (paper: 1e-3).
+    pub inner_rate: f64,
+    /// All-parameter variant: treat the inner gradient as a constant (first-order MAML). The
+    /// second-order form needs the double backward of the custom kernels, which they lack, so
+    /// `false` is refused.
+    pub first_order: bool,
+    /// Many-shot baseline: gradient-descent iterations of the fresh last layer on the support
+    /// (validation during training; `metaview-train eval` tunes it on meta-validation tasks).
+    pub fine_tune_iterations: usize,
+    /// Many-shot baseline: the fine-tuning learning rate.
+    pub fine_tune_rate: f64,
+}
+
+impl Default for AdaptationConfig {
+    fn default() -> Self {
+        AdaptationConfig {
+            steps: 1,
+            initial_step_size: 0.1,
+            variant: Variant::Heads,
+            inner_rate: 1e-3,
+            first_order: true,
+            fine_tune_iterations: 50,
+            fine_tune_rate: 0.1,
+        }
+    }
+}
+
+/// Which parameters a task adapts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Variant {
+    /// The deployable variant: only the head, from prototypes, by meta-learned closed-form steps.
+    Heads,
+    /// The paper's MAML: every weight, one gradient step of the per-object loss on the support.
+    AllParameters,
+}
+
+/// The paper's inner step: the meta-learned N-way head and the step's rate and loss weights.
+#[derive(Clone, Debug)]
+pub struct AllParameterStep {
+    /// `maml_head.{weight,bias}`, `[N, H]` and `[N]`.
+    pub head: crate::head::LinearHead,
+    pub rate: f64,
+    /// The support loss of the inner step (the same per-object loss as the outer one).
+    pub weights: LossWeights,
+}
+
+/// How a task's head is made from its support embeddings.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum HeadRule {
+    /// Prototypes, then the meta-learned closed-form steps ([`crate::head::adapt`]).
+    MetaLearned,
+    /// A fresh layer fine-tuned on the support ([`crate::head::fine_tuned_head`]).
+    FineTuned { iterations: usize, rate: f64 },
+}
+
+/// How many of the glimpses of `object` along `path` are hidden
+/// ([`ViewGridDataset::hidden`]), or `None` when `dataset` does not record visibility.
+pub fn hidden_glimpses(dataset: &ViewGridDataset, object: usize, path: &[Pose]) -> Option<usize> {
+    path.iter().map(|&pose| dataset.hidden(object, pose).map(usize::from)).sum()
+}
+
+/// The network, the adaptation step sizes, and all their variables. A clone shares them.
+#[derive(Clone)]
+pub struct Learner {
+    pub varmap: VarMap,
+    pub net: MetaViewNet,
+    /// `[k]` meta-learned step sizes (`adapt.step_sizes`).
+    pub step_sizes: Tensor,
+    /// How evaluation makes a task's head.
+    pub head_rule: HeadRule,
+    /// The many-shot classifier over all training labels (`classifier.{weight,bias}`), when
+    /// trained so: [`Learner::task_loss`] then classifies every object of the task with it.
+    pub classifier: Option<crate::head::LinearHead>,
+    /// The paper's all-parameter variant, when set: every task adapts all weights.
+    pub all_parameters: Option<AllParameterStep>,
+    /// Deployment mode only: the support objects' move policy when it differs from the queries'
+    /// (a diagnostic: do walks that differ between support and query hurt?); `None` = the
+    /// queries' policy.
+    pub support_policy: Option<MovePolicy>,
+}
+
+impl Learner {
+    /// A freshly initialised F32 learner; `seed` fixes the initial weights.
+    pub fn new(
+        config: ModelConfig,
+        adaptation: AdaptationConfig,
+        grid: GridSpec,
+        moves: MoveSet,
+        image_size: usize,
+        seed: u64,
+    ) -> Result<Learner> {
+        Learner::with_dtype(config, adaptation, grid, moves, image_size, seed, DType::F32)
+    }
+
+    /// As [`Learner::new`] with weights of `dtype` (F64 for gradient checks).
+    pub fn with_dtype(
+        config: ModelConfig,
+        adaptation: AdaptationConfig,
+        grid: GridSpec,
+        moves: MoveSet,
+        image_size: usize,
+        seed: u64,
+        dtype: DType,
+    ) -> Result<Learner> {
+        let device = Device::Cpu;
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, dtype, &device);
+        let net = MetaViewNet::new(config, grid, moves, image_size, vb.clone())?;
+        let step_sizes =
+            vb.get_with_hints(adaptation.steps, "adapt.step_sizes", Init::Const(adaptation.initial_step_size))?;
+        let learner = Learner {
+            varmap,
+            net,
+            step_sizes,
+            head_rule: HeadRule::MetaLearned,
+            support_policy: None,
+            classifier: None,
+            all_parameters: None,
+        };
+        learner.initialize(seed)?;
+        Ok(learner)
+    }
+
+    /// Re-draws every convolution and linear layer from a ChaCha8 stream seeded by `seed`
+    /// (candle's CPU generator cannot be seeded): weights and biases uniform in
+    /// `±1/sqrt(fan_in)`, PyTorch's default. BatchNorm and step sizes keep their constants.
+    fn initialize(&self, seed: u64) -> Result<()> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let vars = self.named_vars();
+        let fan_in: HashMap<String, usize> = vars
+            .iter()
+            .filter(|(name, var)| name.ends_with(".weight") && var.rank() >= 2)
+            .map(|(name, var)| (name.trim_end_matches(".weight").to_string(), var.elem_count() / var.dims()[0]))
+            .collect();
+        for (name, var) in vars {
+            let Some((layer, _)) = name.rsplit_once('.') else { continue };
+            let Some(&fan) = fan_in.get(layer) else { continue };
+            let bound = 1.0 / (fan as f32).sqrt();
+            let values: Vec<f32> = (0..var.elem_count()).map(|_| rng.random_range(-bound..bound)).collect();
+            var.set(&Tensor::from_vec(values, var.dims(), var.device())?.to_dtype(var.dtype())?)?;
+        }
+        Ok(())
+    }
+
+    /// Adds the many-shot classifier over `labels` training labels (zero weights), its
+    /// variables named `classifier.weight` `[labels, H]` and `classifier.bias` `[labels]`.
+    pub fn add_classifier(&mut self, labels: usize) -> Result<()> {
+        let vb = VarBuilder::from_varmap(&self.varmap, self.net.dtype, &Device::Cpu).pp("classifier");
+        let weight = vb.get_with_hints((labels, self.net.config.hidden), "weight", Init::Const(0.0))?;
+        let bias = vb.get_with_hints(labels, "bias", Init::Const(0.0))?;
+        self.classifier = Some(crate::head::LinearHead { weight, bias });
+        Ok(())
+    }
+
+    /// Switches to the paper's all-parameter variant for `way`-way tasks: adds the N-way head
+    /// (zero weights) named `maml_head.weight` `[way, H]` and `maml_head.bias` `[way]`.
+    pub fn use_all_parameter_step(&mut self, way: usize, rate: f64, weights: LossWeights) -> Result<()> {
+        let vb = VarBuilder::from_varmap(&self.varmap, self.net.dtype, &Device::Cpu).pp("maml_head");
+        let weight = vb.get_with_hints((way, self.net.config.hidden), "weight", Init::Const(0.0))?;
+        let bias = vb.get_with_hints(way, "bias", Init::Const(0.0))?;
+        let head = crate::head::LinearHead { weight, bias };
+        self.all_parameters = Some(AllParameterStep { head, rate, weights });
+        Ok(())
+    }
+
+    /// The paper's inner step on a task's support: `net` (the learner's network, or a copy of it
+    /// with private running statistics) and the N-way head after one first-order gradient step of
+    /// the support's per-object loss on every weight. Moves come from `policy`; `batch_statistics`
+    /// runs BatchNorm on the support batch's statistics (and records them in `net`'s running
+    /// ones), as the variant trains and is evaluated ([`Learner::forward_task`]); otherwise the
+    /// running statistics are used.
+    #[allow(clippy::too_many_arguments)]
+    pub fn all_parameter_step(
+        &self,
+        net: &MetaViewNet,
+        step: &AllParameterStep,
+        dataset: &ViewGridDataset,
+        task: &Episode,
+        glimpses: usize,
+        policy: MovePolicy,
+        no_revisit: bool,
+        batch_statistics: bool,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(MetaViewNet, crate::head::LinearHead)> {
+        let support: Vec<&TaskItem> = task.support.iter().collect();
+        let rollout = look_at(net, dataset, &support, glimpses, policy, no_revisit, batch_statistics, rng)?;
+        let labels: Vec<u32> = task.support.iter().map(|i| i.label as u32).collect();
+        let logits = step.head.logits(&rollout.embedding)?;
+        let (loss, _) = recognition_loss(&logits, &rollout, &labels, &step.head, step.weights)?;
+        let grads = loss.backward()?;
+        let mut adapt = |w: &Tensor| -> Result<Tensor> {
+            match grads.get(w) {
+                Some(g) => w - (g.detach() * step.rate)?,
+                None => Ok(w.clone()),
+            }
+        };
+        let head = crate::head::LinearHead { weight: adapt(&step.head.weight)?, bias: adapt(&step.head.bias)? };
+        Ok((net.map_weights(&mut adapt)?, head))
+    }
+
+    /// The head of a task from its support embeddings `[n, H]`, by [`Learner::head_rule`].
+    pub fn task_head(&self, support: &Tensor, labels: &[usize], way: usize) -> Result<crate::head::LinearHead> {
+        match self.head_rule {
+            HeadRule::MetaLearned => adapt(support, labels, way, &self.step_sizes),
+            HeadRule::FineTuned { iterations, rate } => {
+                crate::head::fine_tuned_head(support, labels, way, iterations, rate)
+            }
+        }
+    }
+
+    /// Looks at a task's support and query objects (one batch per glimpse) and returns the
+    /// rollout of all of them, support first.
+    #[allow(clippy::too_many_arguments)]
+    pub fn look_at_task(
+        &self,
+        dataset: &ViewGridDataset,
+        task: &Episode,
+        glimpses: usize,
+        policy: MovePolicy,
+        no_revisit: bool,
+        train: bool,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<crate::model::Rollout> {
+        let items: Vec<&TaskItem> = task.support.iter().chain(&task.query).collect();
+        look_at(&self.net, dataset, &items, glimpses, policy, no_revisit, train, rng)
+    }
+
+    /// Looks at a task's support and query objects (one batch per glimpse), makes the head from
+    /// the support and returns the query logits `[Q, N]`, the rollout of the queries and the head.
+    /// With the many-shot classifier, the task has no support and its queries are classified by
+    /// the classifier.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_task(
+        &self,
+        dataset: &ViewGridDataset,
+        task: &Episode,
+        glimpses: usize,
+        policy: MovePolicy,
+        no_revisit: bool,
+        train: bool,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(Tensor, crate::model::Rollout, crate::head::LinearHead)> {
+        if let Some(step) = &self.all_parameters {
+            // The variant runs BatchNorm on batch statistics in training and in evaluation alike
+            // (the transductive BatchNorm of MAML's reference implementation): the inner step on
+            // the support batch, the queries as one batch. Evaluation works on a copy whose
+            // running statistics it leaves untouched. With running statistics instead, the
+            // support gradient's channel-shift components, which batch statistics cancel and
+            // meta-training therefore never shapes, are applied too; at the paper's rates they
+            // drove channels below the ReLU and gave every query one class (validation exactly
+            // at chance).
+            let private;
+            let net = if train {
+                &self.net
+            } else {
+                private = self.net.with_private_statistics()?;
+                &private
+            };
+            let (adapted, head) =
+                self.all_parameter_step(net, step, dataset, task, glimpses, policy, no_revisit, true, rng)?;
+            let query: Vec<&TaskItem> = task.query.iter().collect();
+            let rollout = look_at(&adapted, dataset, &query, glimpses, policy, no_revisit, true, rng)?;
+            return Ok((head.logits(&rollout.embedding)?, rollout, head));
+        }
+        if let Some(support_policy) = self.support_policy.filter(|&p| p != policy && !train) {
+            let support: Vec<&TaskItem> = task.support.iter().collect();
+            let query: Vec<&TaskItem> = task.query.iter().collect();
+            let support = look_at(&self.net, dataset, &support, glimpses, support_policy, no_revisit, train, rng)?;
+            let rollout = look_at(&self.net, dataset, &query, glimpses, policy, no_revisit, train, rng)?;
+            let labels: Vec<usize> = task.support.iter().map(|i| i.label).collect();
+            let head = self.task_head(&support.embedding, &labels, task.way)?;
+            return Ok((head.logits(&rollout.embedding)?, rollout, head));
+        }
+        let rollout = self.look_at_task(dataset, task, glimpses, policy, no_revisit, train, rng)?;
+        let ns = task.support.len();
+        let nq = task.query.len();
+        let head = match (&self.classifier, train) {
+            (Some(classifier), true) => classifier.clone(),
+            _ => {
+                let labels: Vec<usize> = task.support.iter().map(|i| i.label).collect();
+                self.task_head(&rollout.embedding.narrow(0, 0, ns)?, &labels, task.way)?
+            }
+        };
+        let logits = head.logits(&rollout.embedding.narrow(0, ns, nq)?)?;
+        let query_rollout = crate::model::Rollout {
+            embedding: rollout.embedding.narrow(0, ns, nq)?,
+            log_prob: rollout.log_prob.narrow(0, ns, nq)?,
+            step_log_probs: rollout.step_log_probs.iter().map(|t| t.narrow(0, ns, nq)).collect::<Result<_>>()?,
+            step_log_policies: rollout.step_log_policies.iter().map(|t| t.narrow(0, ns, nq)).collect::<Result<_>>()?,
+            states: rollout.states.iter().map(|t| t.narrow(0, ns, nq)).collect::<Result<_>>()?,
+            entropy: rollout.entropy.narrow(0, ns, nq)?,
+            paths: rollout.paths[ns..].to_vec(),
+            moves: rollout.moves[ns..].to_vec(),
+        };
+        Ok((logits, query_rollout, head))
+    }
+
+    /// The meta-training loss of one task (training mode: batch statistics, sampled moves).
+    pub fn task_loss(
+        &self,
+        dataset: &ViewGridDataset,
+        task: &Episode,
+        policy: MovePolicy,
+        no_revisit: bool,
+        weights: LossWeights,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(Tensor, TaskStats)> {
+        let glimpses = self.net.config.glimpses;
+        let (logits, rollout, head) = self.forward_task(dataset, task, glimpses, policy, no_revisit, true, rng)?;
+        let labels: Vec<u32> = task.query.iter().map(|i| i.label as u32).collect();
+        let (lookahead, variance) = if weights.lookahead > 0.0 {
+            self.lookahead_term(dataset, task, &rollout, &head, no_revisit, weights)?
+        } else {
+            (Tensor::zeros((), logits.dtype(), logits.device())?, 0.0)
+        };
+        let (loss, mut stats) = recognition_loss(&logits, &rollout, &labels, &head, weights)?;
+        let loss = (loss + (&lookahead * weights.lookahead)?)?;
+        stats.lookahead = lookahead.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        stats.lookahead_variance = variance;
+        stats.loss = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        Ok((loss, stats))
+    }
+
+    /// The training loss of `optim.objective = "policy-head"`: the look-ahead term alone, on a
+    /// deployment-mode rollout (running statistics, nothing updated) with moves by `policy`, the
+    /// states detached, so that only the policy head learns. Its stats carry the query accuracy
+    /// of the rollout and the policy's entropy; the other terms are 0.
+    pub fn policy_head_loss(
+        &self,
+        dataset: &ViewGridDataset,
+        task: &Episode,
+        policy: MovePolicy,
+        no_revisit: bool,
+        weights: LossWeights,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(Tensor, TaskStats)> {
+        let glimpses = self.net.config.glimpses;
+        let (logits, rollout, head) = self.forward_task(dataset, task, glimpses, policy, no_revisit, false, rng)?;
+        let weights = LossWeights { lookahead_shapes_state: false, ..weights };
+        let (loss, variance) = self.lookahead_term(dataset, task, &rollout, &head, no_revisit, weights)?;
+        let lookahead = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        let stats = TaskStats {
+            loss: lookahead,
+            lookahead,
+            lookahead_variance: variance,
+            entropy: rollout.entropy.mean_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?,
+            accuracy: query_accuracy(&logits, task)?,
+            ..TaskStats::default()
+        };
+        Ok((loss, stats))
+    }
+
+    /// Query accuracy of one task in deployment mode (running statistics), moves by `policy`,
+    /// with the queries' rollout.
+    pub fn evaluate_task(
+        &self,
+        dataset: &ViewGridDataset,
+        task: &Episode,
+        glimpses: usize,
+        policy: MovePolicy,
+        no_revisit: bool,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(f64, crate::model::Rollout)> {
+        let (logits, rollout, _) = self.forward_task(dataset, task, glimpses, policy, no_revisit, false, rng)?;
+        Ok((query_accuracy(&logits, task)?, rollout))
+    }
+
+    /// Every variable by name (model, step sizes, BatchNorm running statistics).
+    pub fn named_vars(&self) -> Vec<(String, Var)> {
+        let data = self.varmap.data().lock().expect("var map lock");
+        let mut vars: Vec<(String, Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        vars
+    }
+}
