@@ -428,7 +428,8 @@ impl Learner {
         Ok((loss, stats))
     }
 
-    /// Query accuracy of one task in deployment mode (running statistics), moves by `policy`,
+    /// Query accuracy of one task in deployment mode (running statistics; the all-parameter
+    /// variant on batch statistics, as it trains: [`Learner::forward_task`]), moves by `policy`,
     /// with the queries' rollout.
     pub fn evaluate_task(
         &self,
