@@ -315,12 +315,18 @@ pub fn calibrate_unknown(
 /// stream `seed`) through the native engine and tract, and returns the largest absolute
 /// difference of any output.
 pub fn verify_native(dataset: &ViewGridDataset, bundle: &ModelBundle, samples: usize, seed: u64) -> Result<f32> {
-    if dataset.grid() != &bundle.grid || dataset.image_size() != bundle.manifest.image.size {
-        bail!("{}: its views are not the model's grid and size", dataset.path().display());
-    }
+    check_views_fit(dataset, bundle)?;
     let mut native = native_engine(bundle, None)?;
     let mut tract = TractEngine::new(bundle)?;
     largest_difference(dataset, bundle, &mut native, &mut tract, samples, seed)
+}
+
+/// Refuses a dataset whose views are not the model's grid and size.
+fn check_views_fit(dataset: &ViewGridDataset, bundle: &ModelBundle) -> Result<()> {
+    if dataset.grid() != &bundle.grid || dataset.image_size() != bundle.manifest.image.size {
+        bail!("{}: its views are not the model's grid and size", dataset.path().display());
+    }
+    Ok(())
 }
 
 /// Runs `samples` glimpse steps ([`sample`]: real views of `dataset`, random states and previous
@@ -421,9 +427,7 @@ pub fn add_int8(
     options: &Int8Options,
 ) -> Result<Manifest> {
     let mut bundle = ModelBundle::load(dir)?;
-    if dataset.grid() != &bundle.grid || dataset.image_size() != bundle.manifest.image.size {
-        bail!("{}: its views are not the model's grid and size", dataset.path().display());
-    }
+    check_views_fit(dataset, &bundle)?;
     if options.views == 0 || options.samples == 0 {
         bail!("int8 calibration needs at least one view and one verification sample");
     }

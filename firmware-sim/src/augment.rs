@@ -43,7 +43,7 @@ impl Jitter {
     /// Copy `copy` (from 1) of catalog entry `object`, drawn from the stream `(seed, object)`, for
     /// a grid whose azimuths are `azimuth_step_deg` apart.
     pub fn draw(seed: u64, object: usize, copy: u32, azimuth_step_deg: f32) -> Jitter {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6175_676d_656e_74);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x61_7567_6d65_6e74);
         rng.set_stream(((object as u64) << 8) | copy as u64);
         Jitter {
             yaw_deg: rng.random_range(0.0..azimuth_step_deg),

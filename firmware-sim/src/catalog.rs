@@ -197,24 +197,26 @@ pub fn render_catalog(
     progress: &(dyn Fn() + Sync),
 ) -> Result<Rendered, MeshError> {
     let failed = AtomicBool::new(false);
-    // Every entry (copy 0), then, right after it, its augmented copies 1..=n.
-    let jobs: Vec<(usize, u32)> = catalog
+    // Every entry (copy 0, no jitter), then, right after it, its augmented copies 1..=n, each
+    // with its jitter.
+    let azimuth_step = 360.0 / settings.grid.azimuth_count() as f32;
+    let jobs: Vec<(usize, u32, Option<Jitter>)> = catalog
         .entries
         .iter()
         .enumerate()
         .flat_map(|(index, entry)| {
-            let copies = match &settings.augment {
-                Some(a) if a.classes.get(entry.class).copied().unwrap_or(false) => a.copies,
-                _ => 0,
-            };
-            (0..=copies).map(move |copy| (index, copy))
+            let augment = settings.augment.as_ref().filter(|a| a.classes.get(entry.class).copied().unwrap_or(false));
+            let copies = augment.map_or(0, |a| a.copies);
+            (0..=copies).map(move |copy| {
+                let jitter = augment.filter(|_| copy > 0).map(|a| Jitter::draw(a.seed, index, copy, azimuth_step));
+                (index, copy, jitter)
+            })
         })
         .collect();
-    let azimuth_step = 360.0 / settings.grid.azimuth_count() as f32;
     // `None`: not attempted because another mesh already failed (without `skip_invalid`).
     let results: Vec<Option<Result<RenderedObject, MeshError>>> = jobs
         .par_iter()
-        .map(|&(index, copy)| {
+        .map(|&(index, copy, jitter)| {
             let entry = &catalog.entries[index];
             if failed.load(Ordering::Relaxed) {
                 return None;
@@ -227,8 +229,7 @@ pub fn render_catalog(
                     problem: e.to_string(),
                 })?;
                 let mut options = settings.options;
-                if let (Some(a), true) = (&settings.augment, copy > 0) {
-                    let jitter = Jitter::draw(a.seed, index, copy, azimuth_step);
+                if let Some(jitter) = jitter {
                     jitter.apply(&mut mesh);
                     options = jitter.options(&options);
                 }
@@ -257,12 +258,12 @@ pub fn render_catalog(
     let mut kept_classes = vec![false; catalog.classes.len()];
     let mut views = Vec::with_capacity(results.len());
     let mut skipped = Vec::new();
-    for (&(index, copy), result) in jobs.iter().zip(results) {
+    for (&(index, copy, jitter), result) in jobs.iter().zip(results) {
         let entry = &catalog.entries[index];
         match result {
             Some(Ok(v)) => {
                 kept_classes[entry.class] = true;
-                views.push((index, copy, v));
+                views.push((index, copy, jitter, v));
             }
             Some(Err(e)) if settings.skip_invalid => skipped.push(e),
             Some(Err(e)) => return Err(e),
@@ -281,17 +282,14 @@ pub fn render_catalog(
         .collect();
     let classes = catalog.classes.iter().zip(&kept_classes).filter(|(_, &k)| k).map(|(c, _)| c.clone()).collect();
     let mut dataset = DatasetBuilder::new(settings.grid, settings.options.size as usize, classes);
-    for (index, copy, (v, visibility)) in views {
+    for (index, copy, jitter, (v, visibility)) in views {
         let entry = &catalog.entries[index];
-        let (name, source) = match (&settings.augment, copy) {
-            (Some(a), 1..) => {
-                let jitter = Jitter::draw(a.seed, index, copy, azimuth_step);
-                (
-                    format!("{}{AUGMENTED_COPY_MARK}{copy}", entry.name),
-                    format!("{} ({})", entry.source.describe(), jitter.describe()),
-                )
-            }
-            _ => (entry.name.clone(), entry.source.describe()),
+        let (name, source) = match jitter {
+            Some(jitter) => (
+                format!("{}{AUGMENTED_COPY_MARK}{copy}", entry.name),
+                format!("{} ({})", entry.source.describe(), jitter.describe()),
+            ),
+            None => (entry.name.clone(), entry.source.describe()),
         };
         let record =
             ObjectRecord { name, class: class_map[entry.class].expect("a rendered object's class is kept"), source };

@@ -424,14 +424,31 @@ fn render(args: RenderArgs) -> Result<()> {
         }
         catalog.retain_classes(&args.classes);
     }
-    let views = (catalog.entries.len() as u64)
+    let augment = match (args.augment, &args.augment_split) {
+        (Some(copies), Some(path)) => {
+            let split = metaview_runtime::split::ClassSplit::load(path)?;
+            let train = split.part(metaview_runtime::split::SplitPart::MetaTrain);
+            if let Some(missing) = train.iter().find(|c| !catalog.classes.contains(c)) {
+                bail!("{}: meta-training class `{missing}` is not in the mesh tree", path.display());
+            }
+            let classes = catalog.classes.iter().map(|c| train.contains(c)).collect();
+            Some(Augmentation { copies, seed: args.augment_seed, classes })
+        }
+        _ => None,
+    };
+    // Every object, augmented copies included, checked before anything is rendered.
+    let copies: u64 = augment.as_ref().map_or(0, |a| {
+        let augmented = catalog.entries.iter().filter(|e| a.classes[e.class]).count() as u64;
+        augmented * a.copies as u64
+    });
+    let total = catalog.entries.len() as u64 + copies;
+    let views = total
         .checked_mul(args.grid.view_count() as u64)
         .and_then(|v| v.checked_mul(args.size as u64 * args.size as u64))
         .filter(|&bytes| bytes <= MAX_DATASET_VIEW_BYTES);
     if views.is_none() {
         bail!(
-            "{} objects x {} views of {}x{} px is above the dataset limit of {MAX_DATASET_VIEW_BYTES} bytes",
-            catalog.entries.len(),
+            "{total} objects ({copies} of them augmented copies) x {} views of {}x{} px is above the dataset limit of {MAX_DATASET_VIEW_BYTES} bytes",
             args.grid.view_count(),
             args.size,
             args.size
@@ -453,31 +470,6 @@ fn render(args: RenderArgs) -> Result<()> {
         }
         None => None,
     };
-    let augment = match (args.augment, &args.augment_split) {
-        (Some(copies), Some(path)) => {
-            let split = metaview_runtime::split::ClassSplit::load(path)?;
-            let train = split.part(metaview_runtime::split::SplitPart::MetaTrain);
-            if let Some(missing) = train.iter().find(|c| !catalog.classes.contains(c)) {
-                bail!("{}: meta-training class `{missing}` is not in the mesh tree", path.display());
-            }
-            let classes = catalog.classes.iter().map(|c| train.contains(c)).collect();
-            Some(Augmentation { copies, seed: args.augment_seed, classes })
-        }
-        _ => None,
-    };
-    let copies: u64 = augment.as_ref().map_or(0, |a| {
-        let augmented = catalog.entries.iter().filter(|e| a.classes[e.class]).count() as u64;
-        augmented * a.copies as u64
-    });
-    let total = catalog.entries.len() as u64 + copies;
-    if total
-        .checked_mul(args.grid.view_count() as u64 * args.size as u64 * args.size as u64)
-        .is_none_or(|b| b > MAX_DATASET_VIEW_BYTES)
-    {
-        bail!(
-            "{total} objects with their augmented copies are above the dataset limit of {MAX_DATASET_VIEW_BYTES} bytes"
-        );
-    }
     let settings = BulkRender {
         grid: args.grid,
         options,

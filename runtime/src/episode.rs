@@ -145,11 +145,11 @@ impl TaskPool {
         TaskPool::from_groups(grid, groups, shape)
     }
 
-    /// As [`TaskPool::new`], from explicit groups (each group's first object its original).
+    /// As [`TaskPool::new`], from explicit groups (each group's first object its original; an
+    /// empty group is no mesh and is left out).
     pub fn from_groups(grid: GridSpec, classes: Vec<Groups>, shape: TaskShape) -> Result<TaskPool, PoolError> {
-        if classes.iter().flatten().any(|g| g.is_empty()) {
-            return Err(PoolError::EmptyShape);
-        }
+        let classes: Vec<Groups> =
+            classes.into_iter().map(|groups| groups.into_iter().filter(|g| !g.is_empty()).collect()).collect();
         let TaskShape { mode, way, shot, query } = shape;
         if way == 0 || shot == 0 || query == 0 {
             return Err(PoolError::EmptyShape);

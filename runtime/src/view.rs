@@ -258,26 +258,12 @@ fn resample_body(pixels: &[u8], stride: usize, rows: usize, window: Window, size
     }
     let mut weights = Vec::new();
     let mut column = vec![0f32; cols * size];
-    // The vertical pass in strips of STRIP columns whose sums stay in registers over all the
-    // taps (the same additions in the same order as tap by tap over whole rows).
-    const STRIP: usize = 32;
     for oy in 0..size {
         let top = taps(oy, size, window.y0, window.side, y_lo, y_hi, &mut weights);
         let acc = &mut column[oy * cols..(oy + 1) * cols];
-        let whole = cols - cols % STRIP;
-        for (si, strip) in acc[..whole].chunks_exact_mut(STRIP).enumerate() {
-            let mut sums = [0f32; STRIP];
-            for (k, &w) in weights.iter().enumerate() {
-                let row = &pixels[(top + k) * stride + x_lo + si * STRIP..][..STRIP];
-                for (a, &p) in sums.iter_mut().zip(row) {
-                    *a += w * p as f32;
-                }
-            }
-            strip.copy_from_slice(&sums);
-        }
         for (k, &w) in weights.iter().enumerate() {
-            let row = &pixels[(top + k) * stride + x_lo + whole..][..cols - whole];
-            for (a, &p) in acc[whole..].iter_mut().zip(row) {
+            let row = &pixels[(top + k) * stride + x_lo..][..cols];
+            for (a, &p) in acc.iter_mut().zip(row) {
                 *a += w * p as f32;
             }
         }

@@ -508,6 +508,15 @@ pub fn header_words_for(arch: &Architecture, precision: Precision) -> Result<[u3
     ])
 }
 
+/// Refuses activation scales that are not finite and above 0.
+pub fn check_activation_scales(scales: &[f32]) -> Result<(), WeightsError> {
+    if scales.iter().all(|s| s.is_finite() && *s > 0.0) {
+        Ok(())
+    } else {
+        Err(WeightsError::Architecture("activation scales must be finite and above 0"))
+    }
+}
+
 /// Largest int8 weight code (symmetric: -127..=127).
 pub const INT8_MAX_CODE: f32 = 127.0;
 
@@ -521,22 +530,12 @@ pub fn quantize_file(
     activation_scales: [f32; ACTIVATION_SCALES],
     out: &mut [f32],
 ) -> Result<(), WeightsError> {
-    let (arch, from) = read_header(file)?;
-    if from.precision != Precision::F32 {
-        return Err(WeightsError::Dtype(from.precision.code()));
+    let model = super::NativeModel::new(file)?;
+    if model.precision() != Precision::F32 {
+        return Err(WeightsError::Dtype(model.precision().code()));
     }
-    let expected = HEADER_WORDS + from.payload + 1;
-    if file.len() != expected {
-        return Err(WeightsError::Length { expected, found: file.len() });
-    }
-    let stored = file[expected - 1].to_bits();
-    let computed = crc32_words(&file[..expected - 1]);
-    if stored != computed {
-        return Err(WeightsError::Checksum { stored, computed });
-    }
-    if !activation_scales.iter().all(|s| s.is_finite() && *s > 0.0) {
-        return Err(WeightsError::Architecture("activation scales must be finite and above 0"));
-    }
+    check_activation_scales(&activation_scales)?;
+    let (arch, from) = (model.arch, model.layout);
     let to = arch.layout_for(Precision::Int8Dense)?;
     let words = HEADER_WORDS + to.payload + 1;
     if out.len() != words {

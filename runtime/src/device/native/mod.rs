@@ -74,10 +74,7 @@ impl<W: AsRef<[f32]>> NativeModel<W> {
             if cfg!(target_endian = "big") {
                 return Err(WeightsError::BigEndian);
             }
-            let scales = &all[layout.activation_scales..][..ACTIVATION_SCALES];
-            if !scales.iter().all(|s| s.is_finite() && *s > 0.0) {
-                return Err(WeightsError::Architecture("activation scales must be finite and above 0"));
-            }
+            format::check_activation_scales(&all[layout.activation_scales..][..ACTIVATION_SCALES])?;
         }
         Ok(NativeModel { words, arch, layout })
     }
