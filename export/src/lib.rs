@@ -26,9 +26,11 @@ use metaview_runtime::device::native::kernels::INT16_MAX_CODE;
 use metaview_runtime::device::native::{Architecture, Precision};
 use metaview_runtime::engine::{load_engine, native_engine, native_engine_of, PerceptionEngine, TractEngine};
 use metaview_runtime::episode::{TaskPool, TaskShape};
+use metaview_runtime::gallery::Embedding;
 use metaview_runtime::model::{
     adaptation_file, check_weights, sha256_hex, AdaptationSpec, ImageSpec, Int8Spec, Manifest, ModelBundle, NativeSpec,
-    Producer, UnknownCalibration, Verification, ADAPTATION_FILE, INPUT_PREVIOUS_MOVE, INPUT_STATE, INPUT_VIEW,
+    Producer, UnknownCalibration, Verification, ADAPTATION_FILE, EMBEDDING_NORMALISED, EMBEDDING_STATE,
+    INPUT_PREVIOUS_MOVE, INPUT_STATE, INPUT_VIEW,
     INT8_WEIGHTS_FILE, MANIFEST_FILE, MODEL_FORMAT, MODEL_FORMAT_VERSION, OUTPUT_POLICY, OUTPUT_STATE, PERCEPTION_FILE,
     WEIGHTS_FILE,
 };
@@ -113,7 +115,8 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
     let revision = revision();
     let graph = onnx::perception_graph(net, &revision)?;
     let perception = graph.encode_to_vec();
-    let adaptation = adaptation_file(&step_sizes);
+    let embedding = learner.head_input.embedding()?;
+    let adaptation = adaptation_file(&step_sizes, embedding);
     let arch = weights::architecture(&graph, net.image_size)?;
     let weights_bytes = weights::weights_file(&graph, &arch)?;
 
@@ -134,7 +137,15 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
             offset: 0.0,
         },
         hidden: net.config.hidden,
-        adaptation: AdaptationSpec { head_init: "prototype".into(), steps: step_sizes.len() },
+        adaptation: AdaptationSpec {
+            head_init: "prototype".into(),
+            steps: step_sizes.len(),
+            embedding: match embedding {
+                Embedding::State => EMBEDDING_STATE,
+                Embedding::Normalised { .. } => EMBEDDING_NORMALISED,
+            }
+            .into(),
+        },
         unknown_below: options.unknown_below,
         unknown_calibration: None,
         onnx_opset: onnx::OPSET,
@@ -163,6 +174,7 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
         grid: net.grid,
         moves: net.moves,
         step_sizes,
+        embedding,
         id: String::new(),
         manifest: manifest.clone(),
         perception: perception.clone(),

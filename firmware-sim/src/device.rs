@@ -279,7 +279,7 @@ pub fn run_device(
                     break 'tasks;
                 }
             }
-            if let Err(e) = gallery.adapt(&bundle.step_sizes) {
+            if let Err(e) = gallery.adapt(bundle.head()) {
                 outcome = Err(e.to_string());
                 break;
             }

@@ -19,6 +19,7 @@ use std::collections::HashMap;
 use arbitrary::{Arbitrary, Unstructured};
 use digest::checksum;
 use libfuzzer_sys::fuzz_target;
+use metaview_runtime::gallery::{Embedding, Head};
 use metaview_runtime::gallery_file::{load_gallery, save_gallery};
 use safetensors::tensor::TensorView;
 use safetensors::Dtype;
@@ -187,8 +188,14 @@ fuzz_target!(|data: &[u8]| {
             None => return,
         }
     };
+    // Bit 1 of the mode: the normalised head instead of the state's.
+    let head = if mode & 2 == 0 {
+        Head::on_states(&steps)
+    } else {
+        Head { step_sizes: &steps, embedding: Embedding::Normalised { scale: 3.0 } }
+    };
     let path = common::write_scratch("fuzz.gallery", &file);
-    let Ok(mut gallery) = load_gallery(&path, MODEL, dim, &steps) else { return };
+    let Ok(mut gallery) = load_gallery(&path, MODEL, dim, head) else { return };
 
     // A loaded gallery is usable.
     let classes = gallery.labels().len();
@@ -201,14 +208,14 @@ fuzz_target!(|data: &[u8]| {
     // Saving and loading again gives the same objects.
     let again = common::scratch().join("again.gallery");
     save_gallery(&gallery, MODEL, &again).expect("a loaded gallery saves");
-    let reloaded = load_gallery(&again, MODEL, dim, &steps).expect("a saved gallery loads");
+    let reloaded = load_gallery(&again, MODEL, dim, head).expect("a saved gallery loads");
     assert_eq!(reloaded.len(), gallery.len());
     assert_eq!(reloaded.labels(), gallery.labels());
     // Removing a label and adapting again.
     if let Some(first) = gallery.labels().first().cloned() {
         gallery.remove(first.as_str());
         if !gallery.is_empty() {
-            let _ = gallery.adapt(&steps);
+            let _ = gallery.adapt(head);
         }
     }
 });

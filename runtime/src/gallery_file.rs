@@ -14,7 +14,7 @@ use safetensors::{Dtype, SafeTensors};
 use sha2::{Digest, Sha256};
 
 use crate::atomic::{remove_stale_temporaries, write_atomically};
-use crate::gallery::{Gallery, GalleryError};
+use crate::gallery::{Gallery, GalleryError, Head};
 use crate::limits::{read_limited, MAX_GALLERY_BYTES};
 
 pub const GALLERY_FORMAT_VERSION: u32 = 1;
@@ -149,12 +149,12 @@ pub fn save_gallery(gallery: &HostGallery, model_id: &str, path: &Path) -> Resul
 }
 
 /// Reads the gallery at `path`, checking it was made with model `model_id` (embedding size
-/// `dim`), and adapts its head with `step_sizes`.
+/// `dim`), and adapts its head by `head`.
 pub fn load_gallery(
     path: &Path,
     model_id: &str,
     dim: usize,
-    step_sizes: &[f32],
+    head: Head<'_>,
 ) -> Result<Box<HostGallery>, GalleryFileError> {
     let fail = |message: String| GalleryFileError { path: path.to_path_buf(), message };
     let bytes = read_limited(path, MAX_GALLERY_BYTES).map_err(fail)?;
@@ -216,7 +216,7 @@ pub fn load_gallery(
         }
     }
     if !gallery.is_empty() {
-        gallery.adapt(step_sizes).map_err(|e: GalleryError| fail(e.to_string()))?;
+        gallery.adapt(head).map_err(|e: GalleryError| fail(e.to_string()))?;
     }
     Ok(gallery)
 }
@@ -249,7 +249,7 @@ mod tests {
         let mut gallery = HostGallery::new(2);
         gallery.enroll("a", &[0.5, 0.25]).unwrap();
         gallery.enroll("b", &[1.0, 0.0]).unwrap();
-        gallery.adapt(&[0.1]).unwrap();
+        gallery.adapt(Head::on_states(&[0.1])).unwrap();
         let first = dir.path().join("first.gallery");
         save_gallery(&gallery, "m", &first).unwrap();
         for _ in 0..5 {
@@ -257,7 +257,7 @@ mod tests {
             save_gallery(&gallery, "m", &again).unwrap();
             assert_eq!(std::fs::read(&first).unwrap(), std::fs::read(&again).unwrap());
         }
-        assert_eq!(load_gallery(&first, "m", 2, &[0.1]).unwrap().labels(), gallery.labels());
+        assert_eq!(load_gallery(&first, "m", 2, Head::on_states(&[0.1])).unwrap().labels(), gallery.labels());
     }
 
     #[test]
@@ -279,16 +279,16 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("g.gallery");
         crafted(&path, &[0.5, 0.25, 1.0, 0.0], vec![2, 2], &[0, 1], vec![2]);
-        assert_eq!(load_gallery(&path, "m", 2, &[0.1]).unwrap().len(), 2);
+        assert_eq!(load_gallery(&path, "m", 2, Head::on_states(&[0.1])).unwrap().len(), 2);
         // `classes` not 1-D: [1, 2] holds two classes for one embedding row, and used to index
         // past the embeddings.
         crafted(&path, &[0.5, 0.25], vec![1, 2], &[0, 1], vec![1, 2]);
-        let e = load_gallery(&path, "m", 2, &[0.1]).unwrap_err().to_string();
+        let e = load_gallery(&path, "m", 2, Head::on_states(&[0.1])).unwrap_err().to_string();
         assert!(e.contains("`classes` should be U32 [n]"), "{e}");
         // NaN or infinite embeddings, checksummed.
         for bad in [f32::NAN, f32::INFINITY] {
             crafted(&path, &[0.5, bad, 1.0, 0.0], vec![2, 2], &[0, 1], vec![2]);
-            let e = load_gallery(&path, "m", 2, &[0.1]).unwrap_err().to_string();
+            let e = load_gallery(&path, "m", 2, Head::on_states(&[0.1])).unwrap_err().to_string();
             assert!(e.contains("NaN or infinite"), "{e}");
         }
     }

@@ -10,6 +10,7 @@ use metaview_runtime::atomic::write_atomically;
 use metaview_runtime::dataset::ViewGridDataset;
 use metaview_runtime::engine::{load_engine, EngineKind, PerceptionEngine};
 use metaview_runtime::episode::{TaskMode, TaskPool, TaskShape};
+use metaview_runtime::gallery::Head;
 use metaview_runtime::gallery_file::{load_gallery, save_gallery, GalleryLock, HostGallery};
 use metaview_runtime::heap::CountingAllocator;
 use metaview_runtime::model::ModelBundle;
@@ -293,8 +294,9 @@ fn enroll(common: Common, objects: Vec<String>, gallery_path: PathBuf, add: bool
     let mut rt = Runtime::load(&common.model, common.engine)?;
     let start = start_pose(&rt.bundle.grid, common.start)?;
     let timeout = Duration::from_secs_f64(common.rig_timeout);
-    let (id, hidden, step_sizes) = (rt.bundle.id.clone(), rt.bundle.manifest.hidden, rt.bundle.step_sizes.clone());
-    let load = || load_gallery(&gallery_path, &id, hidden, &step_sizes);
+    let (id, hidden) = (rt.bundle.id.clone(), rt.bundle.manifest.hidden);
+    let (step_sizes, embedding) = (rt.bundle.step_sizes.clone(), rt.bundle.embedding);
+    let load = || load_gallery(&gallery_path, &id, hidden, Head { step_sizes: &step_sizes, embedding });
     if add {
         // Fail before the camera moves if the gallery cannot be extended at all.
         load()?;
@@ -319,7 +321,7 @@ fn enroll(common: Common, objects: Vec<String>, gallery_path: PathBuf, add: bool
     for (name, embedding) in &seen {
         gallery.enroll(name, embedding).with_context(|| format!("enrolling `{name}`"))?;
     }
-    gallery.adapt(&rt.bundle.step_sizes)?;
+    gallery.adapt(rt.bundle.head())?;
     save_gallery(&gallery, &rt.bundle.id, &gallery_path)?;
     let labels: Vec<&str> = gallery.labels().iter().map(|l| l.as_str()).collect();
     writeln!(out, "{}", json!({"event": "gallery", "file": gallery_path, "objects": gallery.len(), "labels": labels}))?;
@@ -336,7 +338,7 @@ fn recognize(
 ) -> Result<()> {
     let mut rt = Runtime::load(&common.model, common.engine)?;
     let start = start_pose(&rt.bundle.grid, common.start)?;
-    let gallery = load_gallery(&gallery_path, &rt.bundle.id, rt.bundle.manifest.hidden, &rt.bundle.step_sizes)?;
+    let gallery = load_gallery(&gallery_path, &rt.bundle.id, rt.bundle.manifest.hidden, rt.bundle.head())?;
     if gallery.is_empty() {
         bail!("{}: the gallery is empty; enroll objects first", gallery_path.display());
     }
@@ -389,7 +391,7 @@ fn gallery_action(action: GalleryAction) -> Result<()> {
     match action {
         GalleryAction::List { model, gallery } => {
             let bundle = ModelBundle::load(&model)?;
-            let g = load_gallery(&gallery, &bundle.id, bundle.manifest.hidden, &bundle.step_sizes)?;
+            let g = load_gallery(&gallery, &bundle.id, bundle.manifest.hidden, bundle.head())?;
             for (c, label) in g.labels().iter().enumerate() {
                 let n = g.objects().iter().filter(|o| o.class == c).count();
                 println!("{label}\t{n}");
@@ -398,13 +400,13 @@ fn gallery_action(action: GalleryAction) -> Result<()> {
         GalleryAction::Remove { model, gallery, name } => {
             let bundle = ModelBundle::load(&model)?;
             let _lock = GalleryLock::acquire(&gallery, LOCK_WAIT)?;
-            let mut g = load_gallery(&gallery, &bundle.id, bundle.manifest.hidden, &bundle.step_sizes)?;
+            let mut g = load_gallery(&gallery, &bundle.id, bundle.manifest.hidden, bundle.head())?;
             let removed = g.remove(&name);
             if removed == 0 {
                 bail!("{}: no label `{name}`", gallery.display());
             }
             if !g.is_empty() {
-                g.adapt(&bundle.step_sizes)?;
+                g.adapt(bundle.head())?;
             }
             save_gallery(&g, &bundle.id, &gallery)?;
             eprintln!("removed `{name}` ({removed} objects)");
@@ -570,7 +572,7 @@ fn demo(model: PathBuf, sim: Option<PathBuf>, queries: u32, seed: u64) -> Result
         gallery.enroll(class, &seen.embedding)?;
         println!("  {class:<7} views (elevation, azimuth) {}", path.join(" -> "));
     }
-    gallery.adapt(&rt.bundle.step_sizes)?;
+    gallery.adapt(rt.bundle.head())?;
     println!("\nrecognizing {queries} new objects of each class from random start views:");
     let mut correct = 0;
     let mut total = 0;

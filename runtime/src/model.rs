@@ -9,7 +9,9 @@
 //!
 //! `perception.onnx` is one glimpse: inputs `view [1, 1, S, S]` (pixels scaled by
 //! `image.scale`), `previous_move [1, M]` (one-hot), `state [1, H]`; outputs `next_state [1, H]`,
-//! `policy_logits [1, M]`. `adaptation.safetensors` holds `adapt.step_sizes [k]`.
+//! `policy_logits [1, M]`. `adaptation.safetensors` holds `adapt.step_sizes [k]` and, for a
+//! normalised head (`adaptation.embedding = "normalised"`, format version 5),
+//! `adapt.embedding_scale [1]`.
 //!
 //! From format version 4 a folder may also hold `perception.int8.weights` (the `int8` section):
 //! the native engine's weights with int8 dense layers, calibrated at export
@@ -26,6 +28,7 @@ use sha2::{Digest, Sha256};
 
 use crate::device::native::{NativeModel, Precision};
 use crate::device::walk::MAX_GLIMPSES;
+use crate::gallery::{Embedding, Head};
 use crate::gallery_file::MAX_EMBEDDING;
 use crate::geometry::{GridSpec, MoveSet};
 use crate::limits::{
@@ -33,8 +36,8 @@ use crate::limits::{
 };
 
 /// The model format version this build writes (3: the `unknown_calibration` section; 4: the
-/// `int8` section).
-pub const MODEL_FORMAT_VERSION: u32 = 4;
+/// `int8` section; 5: `adaptation.embedding`).
+pub const MODEL_FORMAT_VERSION: u32 = 5;
 /// The oldest model format version this build reads.
 pub const MODEL_FORMAT_OLDEST: u32 = 1;
 /// The manifest's `format` value.
@@ -52,6 +55,11 @@ pub const OUTPUT_STATE: &str = "next_state";
 pub const OUTPUT_POLICY: &str = "policy_logits";
 /// The adaptation file's tensor.
 pub const STEP_SIZES_TENSOR: &str = "adapt.step_sizes";
+/// The adaptation file's scale of a normalised head.
+pub const EMBEDDING_SCALE_TENSOR: &str = "adapt.embedding_scale";
+/// `adaptation.embedding` values.
+pub const EMBEDDING_STATE: &str = "state";
+pub const EMBEDDING_NORMALISED: &str = "normalised";
 
 /// How a camera frame becomes the network's view.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -79,6 +87,15 @@ pub struct AdaptationSpec {
     /// Closed-form gradient steps on the support cross-entropy (the length of
     /// `adapt.step_sizes`).
     pub steps: usize,
+    /// What the head sees of a state ([`crate::gallery::Embedding`]): `state` (the state itself;
+    /// every folder before format version 5) or `normalised` (scaled to the length
+    /// `adapt.embedding_scale`).
+    #[serde(default = "state_embedding")]
+    pub embedding: String,
+}
+
+fn state_embedding() -> String {
+    EMBEDDING_STATE.into()
 }
 
 /// What made the model.
@@ -315,6 +332,8 @@ pub struct ModelBundle {
     pub moves: MoveSet,
     /// `[k]` meta-learned step sizes.
     pub step_sizes: Vec<f32>,
+    /// The head's embedding rule (`adaptation.embedding`, with the file's scale).
+    pub embedding: Embedding,
     /// The ONNX graph's bytes.
     pub perception: Vec<u8>,
     /// The native weights file as words (checked: header, length, CRC-32, and that it is the
@@ -372,6 +391,16 @@ impl ModelBundle {
         if manifest.adaptation.head_init != "prototype" {
             return Err(invalid(format!("unknown head_init `{}`", manifest.adaptation.head_init)));
         }
+        let normalised = match manifest.adaptation.embedding.as_str() {
+            EMBEDDING_STATE => false,
+            EMBEDDING_NORMALISED if found >= 5 => true,
+            EMBEDDING_NORMALISED => return Err(invalid(format!("a version {found} manifest has no normalised head"))),
+            other => {
+                return Err(invalid(format!(
+                    "unknown adaptation.embedding `{other}` (expected `{EMBEDDING_STATE}` or `{EMBEDDING_NORMALISED}`)"
+                )))
+            }
+        };
         for name in [PERCEPTION_FILE, ADAPTATION_FILE] {
             if !manifest.files.contains_key(name) {
                 return Err(invalid(format!("`files` lacks {name}")));
@@ -389,7 +418,7 @@ impl ModelBundle {
             contents.insert(name.clone(), bytes);
         }
         let adaptation_path = dir.join(ADAPTATION_FILE);
-        let step_sizes = read_step_sizes(&contents[ADAPTATION_FILE])
+        let (step_sizes, embedding) = read_adaptation(&contents[ADAPTATION_FILE], normalised)
             .map_err(|m| err(&adaptation_path, ModelErrorKind::Adaptation(m)))?;
         if step_sizes.len() != manifest.adaptation.steps {
             return Err(err(
@@ -416,10 +445,16 @@ impl ModelBundle {
             grid,
             moves,
             step_sizes,
+            embedding,
             perception,
             weights,
             int8_weights,
         })
+    }
+
+    /// The head's recipe for [`crate::gallery::Gallery::adapt`].
+    pub fn head(&self) -> Head<'_> {
+        Head { step_sizes: &self.step_sizes, embedding: self.embedding }
     }
 
     /// A frame's pixels (`size x size` bytes) as network input values.
@@ -471,7 +506,9 @@ pub fn check_weights(
     Ok(words)
 }
 
-fn read_step_sizes(bytes: &[u8]) -> Result<Vec<f32>, String> {
+/// The step sizes and the embedding rule of an adaptation file: `adapt.step_sizes` (F32 `[k]`,
+/// finite) and, when `normalised`, `adapt.embedding_scale` (F32 `[1]`, finite and positive).
+fn read_adaptation(bytes: &[u8], normalised: bool) -> Result<(Vec<f32>, Embedding), String> {
     let tensors = safetensors::SafeTensors::deserialize(bytes).map_err(|e| e.to_string())?;
     let t = tensors.tensor(STEP_SIZES_TENSOR).map_err(|_| format!("lacks `{STEP_SIZES_TENSOR}`"))?;
     if t.dtype() != safetensors::Dtype::F32 || t.shape().len() != 1 {
@@ -481,16 +518,49 @@ fn read_step_sizes(bytes: &[u8]) -> Result<Vec<f32>, String> {
     if let Some(i) = steps.iter().position(|s| !s.is_finite()) {
         return Err(format!("step size {i} is {}: every step size must be finite", steps[i]));
     }
-    Ok(steps)
+    let scale = tensors.tensor(EMBEDDING_SCALE_TENSOR).ok();
+    let embedding = match (normalised, scale) {
+        (false, None) => Embedding::State,
+        (false, Some(_)) => {
+            return Err(format!("has `{EMBEDDING_SCALE_TENSOR}`, but the manifest's head sees the state itself"))
+        }
+        (true, None) => return Err(format!("lacks `{EMBEDDING_SCALE_TENSOR}`, which a normalised head needs")),
+        (true, Some(t)) => {
+            if t.dtype() != safetensors::Dtype::F32 || t.shape() != [1] {
+                return Err(format!(
+                    "`{EMBEDDING_SCALE_TENSOR}` must be F32 [1], found {:?} {:?}",
+                    t.dtype(),
+                    t.shape()
+                ));
+            }
+            let d = t.data();
+            let scale = f32::from_le_bytes([d[0], d[1], d[2], d[3]]);
+            if !(scale.is_finite() && scale > 0.0) {
+                return Err(format!("the embedding scale is {scale}: it must be finite and positive"));
+            }
+            Embedding::Normalised { scale }
+        }
+    };
+    Ok((steps, embedding))
 }
 
-/// Serialises step sizes as the adaptation file.
-pub fn adaptation_file(step_sizes: &[f32]) -> Vec<u8> {
+/// Serialises the step sizes and, for a normalised head, its scale as the adaptation file.
+pub fn adaptation_file(step_sizes: &[f32], embedding: Embedding) -> Vec<u8> {
     let bytes: Vec<u8> = step_sizes.iter().flat_map(|v| v.to_le_bytes()).collect();
     let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![step_sizes.len()], &bytes)
         .expect("shape matches the data");
+    let scale_bytes = match embedding {
+        Embedding::State => None,
+        Embedding::Normalised { scale } => Some(scale.to_le_bytes()),
+    };
+    let mut views = vec![(STEP_SIZES_TENSOR, view)];
+    if let Some(b) = &scale_bytes {
+        let scale = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![1], b)
+            .expect("shape matches the data");
+        views.push((EMBEDDING_SCALE_TENSOR, scale));
+    }
     let metadata = Some(std::collections::HashMap::from([("format".to_string(), "metaview-adaptation".to_string())]));
-    safetensors::serialize([(STEP_SIZES_TENSOR, view)], metadata).expect("serialising in memory cannot fail")
+    safetensors::serialize(views, metadata).expect("serialising in memory cannot fail")
 }
 
 #[cfg(test)]
@@ -504,10 +574,25 @@ mod tests {
 
     #[test]
     fn non_finite_step_sizes_are_refused() {
-        assert_eq!(read_step_sizes(&adaptation_file(&[0.1, 0.2])).unwrap(), [0.1, 0.2]);
+        let state = Embedding::State;
+        assert_eq!(read_adaptation(&adaptation_file(&[0.1, 0.2], state), false).unwrap(), (vec![0.1, 0.2], state));
         for bad in [f32::NAN, f32::INFINITY] {
-            let e = read_step_sizes(&adaptation_file(&[0.1, bad])).unwrap_err();
+            let e = read_adaptation(&adaptation_file(&[0.1, bad], state), false).unwrap_err();
             assert!(e.contains("step size 1"), "{e}");
+        }
+    }
+
+    #[test]
+    fn a_normalised_head_needs_a_positive_scale_and_nothing_else_has_one() {
+        let rule = Embedding::Normalised { scale: 3.5 };
+        assert_eq!(read_adaptation(&adaptation_file(&[0.1], rule), true).unwrap(), (vec![0.1], rule));
+        let e = read_adaptation(&adaptation_file(&[0.1], Embedding::State), true).unwrap_err();
+        assert!(e.contains("lacks `adapt.embedding_scale`"), "{e}");
+        let e = read_adaptation(&adaptation_file(&[0.1], rule), false).unwrap_err();
+        assert!(e.contains("sees the state itself"), "{e}");
+        for bad in [0.0, -1.0, f32::NAN, f32::INFINITY] {
+            let e = read_adaptation(&adaptation_file(&[0.1], Embedding::Normalised { scale: bad }), true).unwrap_err();
+            assert!(e.contains("finite and positive"), "{bad}: {e}");
         }
     }
 

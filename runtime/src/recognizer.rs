@@ -280,7 +280,7 @@ pub fn evaluate_open_set(
             let seen = look(item.object, item.start, &mut rng)?;
             gallery.enroll(&format!("label {}", item.label), &seen.embedding)?;
         }
-        gallery.adapt(&bundle.step_sizes)?;
+        gallery.adapt(bundle.head())?;
         let mut scores = vec![0f32; gallery.labels().len()];
         let mut correct = 0usize;
         for item in &task.query {

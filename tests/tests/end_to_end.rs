@@ -39,7 +39,7 @@ fn fixture() -> Option<&'static Fixture> {
             let data = metaview_tests::shared_data()?;
             let dir = tempfile::tempdir().unwrap();
             let (dataset, split) = metaview_tests::infomr_slice(&data, dir.path());
-            Some(train_and_export(dir, dataset, split, 3))
+            Some(train_and_export(dir, dataset, split, 3, &[]))
         })
         .as_ref()
 }
@@ -48,18 +48,26 @@ fn fixture() -> Option<&'static Fixture> {
 /// meta-validation and 1 meta-test class, 6 instances each, 2-way tasks.
 fn procedural_fixture() -> &'static Fixture {
     static FIXTURE: OnceLock<Fixture> = OnceLock::new();
-    FIXTURE.get_or_init(|| {
-        let dir = tempfile::tempdir().unwrap();
-        let dataset = metaview_tests::procedural_dataset(dir.path(), 6);
-        let split_path = metaview_tests::procedural_split(&dataset);
-        train_and_export(dir, dataset, split_path, 2)
-    })
+    FIXTURE.get_or_init(|| procedural_model(&[]))
 }
 
-/// Trains a tiny `way`-way model on `dataset` (seconds) into `dir/run` and exports it, verified,
-/// into `dir/model`.
-fn train_and_export(dir: tempfile::TempDir, dataset: PathBuf, split: PathBuf, way: usize) -> Fixture {
-    let sets: Vec<String> = [
+/// The procedural fixture's training with the normalised head.
+fn normalised_fixture() -> &'static Fixture {
+    static FIXTURE: OnceLock<Fixture> = OnceLock::new();
+    FIXTURE.get_or_init(|| procedural_model(&["adaptation.embedding=\"normalised\""]))
+}
+
+fn procedural_model(extra: &[&str]) -> Fixture {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = metaview_tests::procedural_dataset(dir.path(), 6);
+    let split_path = metaview_tests::procedural_split(&dataset);
+    train_and_export(dir, dataset, split_path, 2, extra)
+}
+
+/// Trains a tiny `way`-way model on `dataset` (seconds; `extra` config settings) into `dir/run`
+/// and exports it, verified, into `dir/model`.
+fn train_and_export(dir: tempfile::TempDir, dataset: PathBuf, split: PathBuf, way: usize, extra: &[&str]) -> Fixture {
+    let mut sets: Vec<String> = [
         format!("data.dataset={}", dataset.display()),
         format!("data.split={}", split.display()),
         format!("data.task.way={way}"),
@@ -74,6 +82,7 @@ fn train_and_export(dir: tempfile::TempDir, dataset: PathBuf, split: PathBuf, wa
         "optim.learning_rate=0.003".into(),
     ]
     .into();
+    sets.extend(extra.iter().map(|s| s.to_string()));
     let config = TrainConfig::load(None, &sets).unwrap();
     let run = dir.path().join("run");
     run::start(config, &run, false).unwrap();
@@ -132,15 +141,15 @@ fn enroll_and_recognize_through_the_simulated_rig() {
         assert_eq!(poses.len(), bundle.manifest.glimpses, "greedy moves never revisit a view");
         gallery.enroll(&dataset.classes()[class], &through_rig.embedding).unwrap();
     }
-    gallery.adapt(&bundle.step_sizes).unwrap();
+    gallery.adapt(bundle.head()).unwrap();
 
     // The gallery survives the file round trip, and refuses another model.
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("gallery.safetensors");
     save_gallery(&gallery, &bundle.id, &path).unwrap();
-    let loaded = load_gallery(&path, &bundle.id, bundle.manifest.hidden, &bundle.step_sizes).unwrap();
+    let loaded = load_gallery(&path, &bundle.id, bundle.manifest.hidden, bundle.head()).unwrap();
     assert_eq!(loaded.labels(), gallery.labels());
-    assert!(load_gallery(&path, "another model", bundle.manifest.hidden, &bundle.step_sizes).is_err());
+    assert!(load_gallery(&path, "another model", bundle.manifest.hidden, bundle.head()).is_err());
 
     // Recognize other objects of the enrolled classes through the rig.
     let mut scores = vec![0f32; gallery.labels().len()];
@@ -267,4 +276,20 @@ fn runtime_accuracy_equals_the_trainers_on_the_same_tasks() {
 #[test]
 fn runtime_accuracy_equals_the_trainers_on_procedural_objects() {
     runtime_agrees_with_the_trainer(procedural_fixture(), SplitPart::MetaVal);
+}
+
+/// And with the normalised head: the exported folder carries its rule and learned scale, and the
+/// runtime's gallery applies them as the trainer's head does.
+#[test]
+fn runtime_accuracy_equals_the_trainers_with_a_normalised_head() {
+    let f = normalised_fixture();
+    let bundle = ModelBundle::load(&f.model).unwrap();
+    assert_eq!(bundle.manifest.adaptation.embedding, "normalised");
+    let config = TrainConfig::load(Some(&f.run.join("config.toml")), &[]).unwrap();
+    let data = TaskData::open(&config).unwrap();
+    let trained = TrainedRun::load(&f.run, &data.dataset).unwrap();
+    let learned = trained.learner.head_input.embedding().unwrap();
+    assert_eq!(bundle.embedding, learned);
+    assert!(learned != metaview_runtime::gallery::Embedding::Normalised { scale: 3.0 }, "the scale was trained");
+    runtime_agrees_with_the_trainer(f, SplitPart::MetaVal);
 }

@@ -77,7 +77,7 @@ fn glimpses_walks_and_decisions_allocate_nothing() {
         let name: heapless::String<8> = heapless::String::try_from(["a", "b", "c", "d", "e"][c]).unwrap();
         gallery.enroll(&name, &state).unwrap();
     }
-    gallery.adapt(&bundle.step_sizes).unwrap();
+    gallery.adapt(bundle.head()).unwrap();
     let decision = gallery.classify(&state, 0.0, &mut scores).unwrap();
     let walks = HEAP.stats().since(&before);
     assert_eq!(walks.allocations, 0, "5 walks, adaptation and a decision allocated {} times", walks.allocations);

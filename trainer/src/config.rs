@@ -205,6 +205,13 @@ impl TrainConfig {
             "all-parameters is a meta-learning variant (optim.objective = meta)",
         )?;
         range(!a.learn_inner_rates || all, "adaptation.learn_inner_rates", "only with the all-parameter variant")?;
+        let scale_ok = a.initial_embedding_scale.is_finite() && a.initial_embedding_scale > 0.0;
+        range(scale_ok, "adaptation.initial_embedding_scale", "finite, > 0")?;
+        range(
+            a.embedding == crate::learner::EmbeddingKind::State || (self.optim.objective == Objective::Meta && !all),
+            "adaptation.embedding",
+            "a normalised head is the deployable variant's (optim.objective = meta, adaptation.variant = heads)",
+        )?;
         range(!all || self.loss.lookahead == 0.0, "loss.lookahead", "not with the all-parameter variant")?;
         range(a.fine_tune_rate.is_finite() && a.fine_tune_rate > 0.0, "adaptation.fine_tune_rate", "finite, > 0")?;
         let l = &self.loss;
@@ -321,6 +328,15 @@ mod tests {
             let sets: Vec<String> = [d.clone()].into_iter().chain(refused.map(String::from)).collect();
             let e = TrainConfig::load(None, &sets).unwrap_err();
             assert!(e.to_string().contains("loss.unknown"), "{refused:?}: {e}");
+        }
+        for refused in [
+            ["adaptation.embedding=\"normalised\"", "optim.objective=\"many-shot\""],
+            ["adaptation.embedding=\"normalised\"", "adaptation.variant=\"all-parameters\""],
+            ["adaptation.embedding=\"normalised\"", "adaptation.initial_embedding_scale=0.0"],
+        ] {
+            let sets: Vec<String> = [d.clone()].into_iter().chain(refused.map(String::from)).collect();
+            let e = TrainConfig::load(None, &sets).unwrap_err();
+            assert!(e.to_string().contains("embedding"), "{refused:?}: {e}");
         }
         let e = TrainConfig::load(None, &[d.clone(), "loss.unknown_classes=0".into()]).unwrap_err();
         assert!(e.to_string().contains("loss.unknown_classes"), "{e}");

@@ -91,8 +91,22 @@ fn running_statistics_restorer(learner: &Learner) -> impl Fn() {
 /// training mode) equals central finite differences, in F64 along fixed random directions.
 #[test]
 fn whole_loss_gradient_matches_finite_differences() {
+    whole_loss_gradient_check(&["adaptation.steps=2"], None);
+}
+
+/// The same with the normalised head, along every variable and along its scale alone.
+#[test]
+fn normalised_head_gradient_matches_finite_differences() {
+    let sets = ["adaptation.steps=2", "adaptation.embedding=\"normalised\"", "adaptation.initial_embedding_scale=2.0"];
+    whole_loss_gradient_check(&sets, None);
+    whole_loss_gradient_check(&sets, Some("adapt.embedding_scale"));
+}
+
+/// [`whole_loss_gradient_matches_finite_differences`] for the config `sets`, along random
+/// directions of every variable, or of the variable named `only`.
+fn whole_loss_gradient_check(sets: &[&str], only: Option<&str>) {
     let dir = tempfile::tempdir().unwrap();
-    let (data, pool, learner) = tiny_f64_learner(dir.path(), &["adaptation.steps=2"]);
+    let (data, pool, learner) = tiny_f64_learner(dir.path(), sets);
     let d = &data.dataset;
     let weights = LossWeights {
         reinforce: 1.0,
@@ -111,7 +125,9 @@ fn whole_loss_gradient_matches_finite_differences() {
         .named_vars()
         .into_iter()
         .filter(|(n, _)| !n.ends_with("running_mean") && !n.ends_with("running_var"))
+        .filter(|(n, _)| only.is_none_or(|o| o == n))
         .collect();
+    assert!(!vars.is_empty(), "no variable {only:?}");
     let mut rng = ChaCha8Rng::seed_from_u64(11);
     for task_index in 0..3 {
         let task = pool.sample(3, task_index);
@@ -159,7 +175,7 @@ fn whole_loss_gradient_matches_finite_differences() {
         let tolerance = 1e-3 * analytic.abs().max(numeric.abs()) + 1e-6;
         assert!(
             (analytic - numeric).abs() < tolerance,
-            "task {task_index}: autograd {analytic} vs finite differences {numeric}"
+            "{only:?} task {task_index}: autograd {analytic} vs finite differences {numeric}"
         );
         assert!(analytic.abs() > 1e-3, "a vanishing gradient proves nothing");
     }

@@ -243,7 +243,7 @@ pub fn run(bundle: &ModelBundle, repeat: usize, kind: Option<EngineKind>, heap: 
                 look(bundle, engine.as_mut(), &objects[i % 64], start, &mut scratch)?;
                 gallery.enroll(&format!("class {}", i % way), &scratch.state)?;
             }
-            Ok(gallery.adapt(&bundle.step_sizes)?)
+            Ok(gallery.adapt(bundle.head())?)
         })?;
         timed(key, t, &mut put);
     }
@@ -252,7 +252,7 @@ pub fn run(bundle: &ModelBundle, repeat: usize, kind: Option<EngineKind>, heap: 
         look(bundle, engine.as_mut(), object, start, &mut scratch)?;
         gallery.enroll(&format!("class {i}"), &scratch.state)?;
     }
-    gallery.adapt(&bundle.step_sizes)?;
+    gallery.adapt(bundle.head())?;
     let mut scores = vec![0f32; 5];
     let t = time_us(repeat, || {
         look(bundle, engine.as_mut(), &objects[9], start, &mut scratch)?;
@@ -266,7 +266,7 @@ pub fn run(bundle: &ModelBundle, repeat: usize, kind: Option<EngineKind>, heap: 
             let e: Vec<f32> = (0..h).map(|_| rng.random_range(-1.0..1.0)).collect();
             g.enroll(&format!("class {}", i % way), &e)?;
         }
-        timed(&format!("adapt_{way}w{shot}s_us"), time_us(repeat, || Ok(g.adapt(&bundle.step_sizes)?))?, &mut put);
+        timed(&format!("adapt_{way}w{shot}s_us"), time_us(repeat, || Ok(g.adapt(bundle.head())?))?, &mut put);
     }
 
     // Recognitions per second on one and on two threads, each with its own engine.

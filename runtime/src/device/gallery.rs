@@ -7,6 +7,12 @@
 //! size on the mean support cross-entropy, with the closed-form gradient
 //! `G = (softmax(E W^T + b) - Y) / n`, `dW = G^T E`, `db = sum_rows(G)`.
 //!
+//! What the head sees of a state is the model's [`Embedding`] rule: the state itself, or the
+//! state scaled to a meta-learned length (a normalised prototype head: its logits are the scaled
+//! cosine similarity to each class direction, up to a term common to all classes). Objects are
+//! stored as enrolled (the state); the rule is applied by [`Gallery::adapt`] and
+//! [`Gallery::classify`], so a gallery file stays the same whatever the rule.
+//!
 //! Capacities are const generics: `OBJECTS` support objects, embeddings of at most `DIM` values,
 //! `CLASSES` labels. Exceeding one is a [`GalleryError`] naming it, never a panic.
 
@@ -45,6 +51,46 @@ pub enum GalleryError {
     ScoresBuffer { got: usize, classes: usize },
 }
 
+/// The smallest norm [`Embedding::Normalised`] divides by: a state shorter than this is scaled
+/// by `scale / NORM_FLOOR` (the trainer's `HeadInput` uses the same constant).
+pub const NORM_FLOOR: f32 = 1e-6;
+
+/// What the head sees of a state `x` (`H` values).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Embedding {
+    /// `x` itself (the prototype head on squared Euclidean distances).
+    State,
+    /// `scale * x / max(|x|, NORM_FLOOR)`: every embedding on the sphere of radius `scale`.
+    Normalised { scale: f32 },
+}
+
+impl Embedding {
+    /// The factor the rule multiplies `x` by.
+    pub fn factor(self, x: &[f32]) -> f32 {
+        match self {
+            Embedding::State => 1.0,
+            Embedding::Normalised { scale } => {
+                let norm = libm::sqrtf(x.iter().map(|v| v * v).sum::<f32>());
+                scale / norm.max(NORM_FLOOR)
+            }
+        }
+    }
+}
+
+/// The adapted head's recipe: the closed-form step sizes and the embedding rule.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Head<'a> {
+    pub step_sizes: &'a [f32],
+    pub embedding: Embedding,
+}
+
+impl<'a> Head<'a> {
+    /// The prototype head on the state itself, with `step_sizes`.
+    pub const fn on_states(step_sizes: &'a [f32]) -> Self {
+        Head { step_sizes, embedding: Embedding::State }
+    }
+}
+
 /// One support object: its class (index into the labels) and embedding (first `dim` values).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Enrolled<const DIM: usize> {
@@ -73,6 +119,8 @@ pub struct Gallery<const OBJECTS: usize, const DIM: usize, const CLASSES: usize>
     bias: [f32; CLASSES],
     gradient_weight: [[f32; DIM]; CLASSES],
     gradient_bias: [f32; CLASSES],
+    /// The rule of the last adaptation (what `classify` applies).
+    embedding: Embedding,
     adapted: bool,
 }
 
@@ -87,6 +135,7 @@ impl<const OBJECTS: usize, const DIM: usize, const CLASSES: usize> Gallery<OBJEC
             bias: [0.0; CLASSES],
             gradient_weight: [[0.0; DIM]; CLASSES],
             gradient_bias: [0.0; CLASSES],
+            embedding: Embedding::State,
             adapted: false,
         }
     }
@@ -179,23 +228,25 @@ impl<const OBJECTS: usize, const DIM: usize, const CLASSES: usize> Gallery<OBJEC
         before - self.objects.len()
     }
 
-    /// Builds the head from the support objects: prototypes, then one closed-form gradient step
-    /// per entry of `step_sizes`.
+    /// Builds the head from the support objects, each seen through `head.embedding`:
+    /// prototypes, then one closed-form gradient step per entry of `head.step_sizes`.
     // Class indices address several parallel arrays at once.
     #[allow(clippy::needless_range_loop)]
-    pub fn adapt(&mut self, step_sizes: &[f32]) -> Result<(), GalleryError> {
+    pub fn adapt(&mut self, head: Head<'_>) -> Result<(), GalleryError> {
         if self.objects.is_empty() {
             return Err(GalleryError::Empty);
         }
         let (d, classes) = (self.dim, self.labels.len());
+        self.embedding = head.embedding;
         let mut counts = [0usize; CLASSES];
         for row in self.weight[..classes].iter_mut() {
             row[..d].fill(0.0);
         }
         for o in &self.objects {
             counts[o.class] += 1;
+            let f = head.embedding.factor(&o.embedding[..d]);
             for (w, e) in self.weight[o.class][..d].iter_mut().zip(&o.embedding[..d]) {
-                *w += e;
+                *w += f * e;
             }
         }
         for c in 0..classes {
@@ -210,19 +261,21 @@ impl<const OBJECTS: usize, const DIM: usize, const CLASSES: usize> Gallery<OBJEC
         }
         let n = self.objects.len() as f32;
         let mut probabilities = [0.0f32; CLASSES];
-        for &alpha in step_sizes {
+        for &alpha in head.step_sizes {
             for row in self.gradient_weight[..classes].iter_mut() {
                 row[..d].fill(0.0);
             }
             self.gradient_bias[..classes].fill(0.0);
             for o in &self.objects {
                 let e = &o.embedding[..d];
-                self.softmax_into(e, &mut probabilities[..classes]);
+                let f = head.embedding.factor(e);
+                self.softmax_into(e, f, &mut probabilities[..classes]);
                 for c in 0..classes {
                     let g = (probabilities[c] - f32::from(u8::from(c == o.class))) / n;
                     self.gradient_bias[c] += g;
+                    let gf = g * f;
                     for (gw, x) in self.gradient_weight[c][..d].iter_mut().zip(e) {
-                        *gw += g * x;
+                        *gw += gf * x;
                     }
                 }
             }
@@ -247,12 +300,18 @@ impl<const OBJECTS: usize, const DIM: usize, const CLASSES: usize> Gallery<OBJEC
         (&self.weight[c][..self.dim], self.bias[c])
     }
 
-    /// Softmax of the head's logits for `embedding`, into `out` (one value per label).
-    fn softmax_into(&self, embedding: &[f32], out: &mut [f32]) {
+    /// The rule of the last adaptation.
+    pub fn embedding(&self) -> Embedding {
+        self.embedding
+    }
+
+    /// Softmax of the head's logits for the state `x` scaled by `factor` (the embedding rule's),
+    /// into `out` (one value per label).
+    fn softmax_into(&self, x: &[f32], factor: f32, out: &mut [f32]) {
         let mut max = f32::NEG_INFINITY;
         for (c, p) in out.iter_mut().enumerate() {
-            let logit: f32 =
-                self.bias[c] + self.weight[c][..self.dim].iter().zip(embedding).map(|(w, x)| w * x).sum::<f32>();
+            let logit: f32 = self.bias[c]
+                + factor * self.weight[c][..self.dim].iter().zip(x).map(|(w, x)| w * x).sum::<f32>();
             *p = logit;
             max = max.max(logit);
         }
@@ -279,7 +338,7 @@ impl<const OBJECTS: usize, const DIM: usize, const CLASSES: usize> Gallery<OBJEC
         if scores.len() != classes {
             return Err(GalleryError::ScoresBuffer { got: scores.len(), classes });
         }
-        self.softmax_into(embedding, scores);
+        self.softmax_into(embedding, self.embedding.factor(embedding), scores);
         let class = scores.iter().enumerate().fold(0, |best, (i, &p)| if p > scores[best] { i } else { best });
         let confidence = scores[class];
         Ok(Decision { class, confidence, known: confidence >= threshold })
@@ -302,7 +361,7 @@ mod tests {
     fn prototypes_classify_by_nearest_mean() {
         let mut g = gallery();
         assert_eq!(g.classify(&[1.0, 0.0, 0.0], 0.0, &mut [0.0; 2]), Err(GalleryError::NotAdapted));
-        g.adapt(&[]).unwrap();
+        g.adapt(Head::on_states(&[])).unwrap();
         let (w, b) = g.head_row(0);
         assert!((w[0] - 1.8).abs() < 1e-6 && (w[1] - 0.2).abs() < 1e-6, "2 * mean of the mugs");
         assert!((b + 0.82).abs() < 1e-6, "-|mean|^2 = -(0.81 + 0.01)");
@@ -317,7 +376,7 @@ mod tests {
     fn steps_raise_the_support_likelihood() {
         let support_loss = |steps: &[f32]| {
             let mut g = gallery();
-            g.adapt(steps).unwrap();
+            g.adapt(Head::on_states(steps)).unwrap();
             let mut scores = [0.0; 2];
             g.objects()
                 .to_vec()
@@ -330,6 +389,30 @@ mod tests {
         };
         let (l0, l1, l2) = (support_loss(&[]), support_loss(&[0.5]), support_loss(&[0.5, 0.5]));
         assert!(l1 < l0 && l2 < l1, "{l0} {l1} {l2}");
+    }
+
+    #[test]
+    fn a_normalised_head_sees_only_directions() {
+        let rule = Embedding::Normalised { scale: 2.0 };
+        assert!((rule.factor(&[3.0, 4.0]) - 0.4).abs() < 1e-7, "2 / |(3, 4)|");
+        assert_eq!(rule.factor(&[0.0, 0.0]), 2.0 / NORM_FLOOR, "a zero state divides by the floor");
+        assert_eq!(Embedding::State.factor(&[3.0, 4.0]), 1.0);
+        let mut g = gallery();
+        g.adapt(Head { step_sizes: &[], embedding: rule }).unwrap();
+        assert_eq!(g.embedding(), rule);
+        let (w, b) = g.head_row(1);
+        assert!((w[1] - 4.0).abs() < 1e-6 && (b + 4.0).abs() < 1e-6, "2 * the chair of length 2, -|2|^2");
+        g.adapt(Head { step_sizes: &[0.3], embedding: rule }).unwrap();
+        // Lengths do not matter, directions do: a long and a short state decide alike.
+        let (mut short, mut long) = ([0.0; 2], [0.0; 2]);
+        let a = g.classify(&[0.1, 0.3, 0.05], 0.0, &mut short).unwrap();
+        let b = g.classify(&[10.0, 30.0, 5.0], 0.0, &mut long).unwrap();
+        assert_eq!(a.class, b.class);
+        assert!((a.confidence - b.confidence).abs() < 1e-6 && short.iter().zip(&long).all(|(x, y)| (x - y).abs() < 1e-6));
+        // On the state itself the long one is far from both prototypes and decides otherwise.
+        g.adapt(Head::on_states(&[0.3])).unwrap();
+        let c = g.classify(&[10.0, 30.0, 5.0], 0.0, &mut long).unwrap();
+        assert!((c.confidence - a.confidence).abs() > 0.01);
     }
 
     #[test]
@@ -346,7 +429,7 @@ mod tests {
         let mut big: Gallery<2, 2, 2> = Gallery::new(3);
         assert_eq!(big.enroll("a", &[0.0; 3]), Err(GalleryError::DimensionCapacity(3, 2)));
         let mut empty: Gallery<2, 3, 2> = Gallery::new(3);
-        assert_eq!(empty.adapt(&[0.1]), Err(GalleryError::Empty));
+        assert_eq!(empty.adapt(Head::on_states(&[0.1])), Err(GalleryError::Empty));
         assert_eq!(empty.enroll(&"x".repeat(49), &[0.0; 3]), Err(GalleryError::NameTooLong(49)));
         assert_eq!(empty.enroll("mug\nchair\t1", &[0.0; 3]), Err(GalleryError::UnprintableName));
         assert_eq!(empty.enroll("mug", &[0.0, f32::NAN, 0.0]), Err(GalleryError::NotFinite));
@@ -362,7 +445,7 @@ mod tests {
         assert_eq!(g.remove("mug"), 2);
         assert_eq!(g.remove("mug"), 0);
         assert_eq!(g.labels().iter().map(|l| l.as_str()).collect::<std::vec::Vec<_>>(), ["chair", "lamp"]);
-        g.adapt(&[0.1]).unwrap();
+        g.adapt(Head::on_states(&[0.1])).unwrap();
         assert_eq!(g.classify(&[0.0, 0.0, 1.0], 0.0, &mut [0.0; 2]).unwrap().class, 1);
     }
 }

@@ -84,6 +84,13 @@ pub struct AdaptationConfig {
     /// All-parameter variant: meta-learn one inner rate per weight tensor (`maml_rates.<name>`,
     /// each starting at `inner_rate`; the layer-wise rates of MAML++), instead of one fixed rate.
     pub learn_inner_rates: bool,
+    /// The deployable head's input: `state` (the recurrent state itself; the paper) or
+    /// `normalised` (the state scaled to a meta-learned length, `adapt.embedding_scale`: a
+    /// normalised prototype head, i.e. scaled cosine similarity to the class directions).
+    pub embedding: EmbeddingKind,
+    /// Normalised head: the initial length of every embedding (its square is the logits'
+    /// initial temperature on the cosine similarity, up to a factor 2).
+    pub initial_embedding_scale: f64,
     /// Many-shot baseline: gradient-descent iterations of the fresh last layer on the support
     /// (validation during training; `metaview-train eval` tunes it on meta-validation tasks).
     pub fine_tune_iterations: usize,
@@ -100,10 +107,20 @@ impl Default for AdaptationConfig {
             inner_rate: 1e-3,
             first_order: true,
             learn_inner_rates: false,
+            embedding: EmbeddingKind::State,
+            initial_embedding_scale: 3.0,
             fine_tune_iterations: 50,
             fine_tune_rate: 0.1,
         }
     }
+}
+
+/// What the deployable head sees of a state ([`crate::head::HeadInput`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum EmbeddingKind {
+    State,
+    Normalised,
 }
 
 /// Which parameters a task adapts.
@@ -152,6 +169,9 @@ pub struct Learner {
     pub net: MetaViewNet,
     /// `[k]` meta-learned step sizes (`adapt.step_sizes`).
     pub step_sizes: Tensor,
+    /// What the deployable head sees of a state (`adaptation.embedding`; a normalised head's
+    /// scale is the variable `adapt.embedding_scale`, `[1]`).
+    pub head_input: crate::head::HeadInput,
     /// How evaluation makes a task's head.
     pub head_rule: HeadRule,
     /// The many-shot classifier over all training labels (`classifier.{weight,bias}`), when
@@ -194,10 +214,19 @@ impl Learner {
         let net = MetaViewNet::new(config, grid, moves, image_size, vb.clone())?;
         let step_sizes =
             vb.get_with_hints(adaptation.steps, "adapt.step_sizes", Init::Const(adaptation.initial_step_size))?;
+        let head_input = match adaptation.embedding {
+            EmbeddingKind::State => crate::head::HeadInput::State,
+            EmbeddingKind::Normalised => crate::head::HeadInput::Normalised(vb.get_with_hints(
+                1,
+                "adapt.embedding_scale",
+                Init::Const(adaptation.initial_embedding_scale),
+            )?),
+        };
         let learner = Learner {
             varmap,
             net,
             step_sizes,
+            head_input,
             head_rule: HeadRule::MetaLearned,
             support_policy: None,
             classifier: None,
@@ -234,7 +263,7 @@ impl Learner {
         let vb = VarBuilder::from_varmap(&self.varmap, self.net.dtype, &Device::Cpu).pp("classifier");
         let weight = vb.get_with_hints((labels, self.net.config.hidden), "weight", Init::Const(0.0))?;
         let bias = vb.get_with_hints(labels, "bias", Init::Const(0.0))?;
-        self.classifier = Some(crate::head::LinearHead { weight, bias });
+        self.classifier = Some(crate::head::LinearHead::on_states(weight, bias));
         Ok(())
     }
 
@@ -253,11 +282,11 @@ impl Learner {
         let head_vb = vb.pp("maml_head");
         let weight = head_vb.get_with_hints((way, self.net.config.hidden), "weight", Init::Const(0.0))?;
         let bias = head_vb.get_with_hints(way, "bias", Init::Const(0.0))?;
-        let head = crate::head::LinearHead { weight, bias };
+        let head = crate::head::LinearHead::on_states(weight, bias);
         let mut rates = HashMap::new();
         if learn_rates {
             let adapted = self.named_vars().into_iter().filter(|(name, _)| {
-                !name.contains("running_") && name != "adapt.step_sizes" && !name.starts_with("classifier.")
+                !name.contains("running_") && !name.starts_with("adapt.") && !name.starts_with("classifier.")
             });
             for (name, var) in adapted.collect::<Vec<_>>() {
                 let rate = vb.get_with_hints((), &format!("maml_rates.{name}"), Init::Const(rate))?;
@@ -300,14 +329,14 @@ impl Learner {
                 (None, _) => Ok(w.clone()),
             }
         };
-        let head = crate::head::LinearHead { weight: adapt(&step.head.weight)?, bias: adapt(&step.head.bias)? };
+        let head = crate::head::LinearHead::on_states(adapt(&step.head.weight)?, adapt(&step.head.bias)?);
         Ok((net.map_weights(&mut adapt)?, head))
     }
 
     /// The head of a task from its support embeddings `[n, H]`, by [`Learner::head_rule`].
     pub fn task_head(&self, support: &Tensor, labels: &[usize], way: usize) -> Result<crate::head::LinearHead> {
         match self.head_rule {
-            HeadRule::MetaLearned => adapt(support, labels, way, &self.step_sizes),
+            HeadRule::MetaLearned => adapt(support, labels, way, &self.step_sizes, &self.head_input),
             HeadRule::FineTuned { iterations, rate } => {
                 crate::head::fine_tuned_head(support, labels, way, iterations, rate)
             }

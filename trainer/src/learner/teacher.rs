@@ -149,7 +149,7 @@ impl Learner {
         let every_pose: Vec<Pose> = (0..q).flat_map(|_| grid_poses.iter().copied()).collect();
         let features = net.encode(&net.gather_views(dataset, &every_object, &every_pose, &device)?, false)?.detach();
         let glimpse = |rows: &[u32]| features.index_select(&Tensor::new(rows, &device)?, 0);
-        let head = crate::head::LinearHead { weight: head.weight.detach(), bias: head.bias.detach() };
+        let head = head.detach();
         let all_moves: Vec<usize> = (0..m).collect();
         let previous = net.one_hot(&all_moves, &device)?.repeat((q, 1))?;
         let true_class: Vec<u32> = labels.iter().flat_map(|&l| std::iter::repeat_n(l, m)).collect();
