@@ -320,23 +320,18 @@ mod tests {
         let head_only = ["optim.objective=\"policy-head\"".into(), "loss.lookahead=1.0".into()];
         let e = TrainConfig::load(None, &[[d.clone()].as_slice(), &head_only].concat()).unwrap_err();
         assert!(e.to_string().contains("optim.init_from"), "{e}");
-        for refused in [
-            ["loss.unknown=0.5", "optim.objective=\"many-shot\""],
-            ["loss.unknown=0.5", "adaptation.variant=\"all-parameters\""],
-            ["loss.unknown=0.5", "data.task.mode=\"intra-instance\""],
+        let normalised = "adaptation.embedding=\"normalised\"";
+        for (refused, needle) in [
+            (["loss.unknown=0.5", "optim.objective=\"many-shot\""], "loss.unknown"),
+            (["loss.unknown=0.5", "adaptation.variant=\"all-parameters\""], "loss.unknown"),
+            (["loss.unknown=0.5", "data.task.mode=\"intra-instance\""], "loss.unknown"),
+            ([normalised, "optim.objective=\"many-shot\""], "adaptation.embedding"),
+            ([normalised, "adaptation.variant=\"all-parameters\""], "adaptation.embedding"),
+            ([normalised, "adaptation.initial_embedding_scale=0.0"], "adaptation.initial_embedding_scale"),
         ] {
             let sets: Vec<String> = [d.clone()].into_iter().chain(refused.map(String::from)).collect();
             let e = TrainConfig::load(None, &sets).unwrap_err();
-            assert!(e.to_string().contains("loss.unknown"), "{refused:?}: {e}");
-        }
-        for refused in [
-            ["adaptation.embedding=\"normalised\"", "optim.objective=\"many-shot\""],
-            ["adaptation.embedding=\"normalised\"", "adaptation.variant=\"all-parameters\""],
-            ["adaptation.embedding=\"normalised\"", "adaptation.initial_embedding_scale=0.0"],
-        ] {
-            let sets: Vec<String> = [d.clone()].into_iter().chain(refused.map(String::from)).collect();
-            let e = TrainConfig::load(None, &sets).unwrap_err();
-            assert!(e.to_string().contains("embedding"), "{refused:?}: {e}");
+            assert!(e.to_string().contains(needle), "{refused:?}: {e}");
         }
         let e = TrainConfig::load(None, &[d.clone(), "loss.unknown_classes=0".into()]).unwrap_err();
         assert!(e.to_string().contains("loss.unknown_classes"), "{e}");
