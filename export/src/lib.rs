@@ -26,13 +26,11 @@ use metaview_runtime::device::native::kernels::INT16_MAX_CODE;
 use metaview_runtime::device::native::{Architecture, Precision};
 use metaview_runtime::engine::{load_engine, native_engine, native_engine_of, PerceptionEngine, TractEngine};
 use metaview_runtime::episode::{TaskPool, TaskShape};
-use metaview_runtime::gallery::Embedding;
 use metaview_runtime::model::{
-    adaptation_file, check_weights, sha256_hex, AdaptationSpec, ImageSpec, Int8Spec, Manifest, ModelBundle, NativeSpec,
-    Producer, UnknownCalibration, Verification, ADAPTATION_FILE, EMBEDDING_NORMALISED, EMBEDDING_STATE,
-    INPUT_PREVIOUS_MOVE, INPUT_STATE, INPUT_VIEW,
-    INT8_WEIGHTS_FILE, MANIFEST_FILE, MODEL_FORMAT, MODEL_FORMAT_VERSION, OUTPUT_POLICY, OUTPUT_STATE, PERCEPTION_FILE,
-    WEIGHTS_FILE,
+    adaptation_file, check_weights, embedding_name, sha256_hex, AdaptationSpec, ImageSpec, Int8Spec, Manifest,
+    ModelBundle, NativeSpec, Producer, UnknownCalibration, Verification, ADAPTATION_FILE, INPUT_PREVIOUS_MOVE,
+    INPUT_STATE, INPUT_VIEW, INT8_WEIGHTS_FILE, MANIFEST_FILE, MODEL_FORMAT, MODEL_FORMAT_VERSION, OUTPUT_POLICY,
+    OUTPUT_STATE, PERCEPTION_FILE, WEIGHTS_FILE,
 };
 use metaview_runtime::recognizer::{evaluate_open_set, RuntimePolicy};
 use metaview_runtime::split::{ClassSplit, SplitPart};
@@ -140,11 +138,7 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
         adaptation: AdaptationSpec {
             head_init: "prototype".into(),
             steps: step_sizes.len(),
-            embedding: match embedding {
-                Embedding::State => EMBEDDING_STATE,
-                Embedding::Normalised { .. } => EMBEDDING_NORMALISED,
-            }
-            .into(),
+            embedding: embedding_name(embedding).into(),
         },
         unknown_below: options.unknown_below,
         unknown_calibration: None,

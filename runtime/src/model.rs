@@ -98,6 +98,14 @@ fn state_embedding() -> String {
     EMBEDDING_STATE.into()
 }
 
+/// The `adaptation.embedding` value of a rule.
+pub fn embedding_name(embedding: Embedding) -> &'static str {
+    match embedding {
+        Embedding::State => EMBEDDING_STATE,
+        Embedding::Normalised { .. } => EMBEDDING_NORMALISED,
+    }
+}
+
 /// What made the model.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -555,8 +563,8 @@ pub fn adaptation_file(step_sizes: &[f32], embedding: Embedding) -> Vec<u8> {
     };
     let mut views = vec![(STEP_SIZES_TENSOR, view)];
     if let Some(b) = &scale_bytes {
-        let scale = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![1], b)
-            .expect("shape matches the data");
+        let scale =
+            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![1], b).expect("shape matches the data");
         views.push((EMBEDDING_SCALE_TENSOR, scale));
     }
     let metadata = Some(std::collections::HashMap::from([("format".to_string(), "metaview-adaptation".to_string())]));

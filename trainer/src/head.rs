@@ -50,9 +50,9 @@ impl HeadInput {
     pub fn embedding(&self) -> Result<Embedding> {
         Ok(match self {
             HeadInput::State => Embedding::State,
-            HeadInput::Normalised(scale) => {
-                Embedding::Normalised { scale: scale.to_dtype(candle_core::DType::F32)?.flatten_all()?.get(0)?.to_scalar()? }
-            }
+            HeadInput::Normalised(scale) => Embedding::Normalised {
+                scale: scale.to_dtype(candle_core::DType::F32)?.flatten_all()?.get(0)?.to_scalar()?,
+            },
         })
     }
 }
@@ -250,7 +250,8 @@ mod tests {
         let steps = Tensor::new(&[0.2f32, 0.1], &Device::Cpu).unwrap();
         let through = adapt(&e, &labels, 3, &steps, &input).unwrap();
         let direct = adapt(&made, &labels, 3, &steps, &HeadInput::State).unwrap();
-        let diff = |a: &Tensor, b: &Tensor| (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let diff =
+            |a: &Tensor, b: &Tensor| (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
         assert!(diff(&through.weight, &direct.weight) < 1e-5 && diff(&through.bias, &direct.bias) < 1e-5);
         let long = (&e * 7.0).unwrap();
         assert!(diff(&through.logits(&long).unwrap(), &direct.logits(&made).unwrap()) < 1e-4, "only directions count");

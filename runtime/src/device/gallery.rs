@@ -310,8 +310,8 @@ impl<const OBJECTS: usize, const DIM: usize, const CLASSES: usize> Gallery<OBJEC
     fn softmax_into(&self, x: &[f32], factor: f32, out: &mut [f32]) {
         let mut max = f32::NEG_INFINITY;
         for (c, p) in out.iter_mut().enumerate() {
-            let logit: f32 = self.bias[c]
-                + factor * self.weight[c][..self.dim].iter().zip(x).map(|(w, x)| w * x).sum::<f32>();
+            let logit: f32 =
+                self.bias[c] + factor * self.weight[c][..self.dim].iter().zip(x).map(|(w, x)| w * x).sum::<f32>();
             *p = logit;
             max = max.max(logit);
         }
@@ -408,7 +408,9 @@ mod tests {
         let a = g.classify(&[0.1, 0.3, 0.05], 0.0, &mut short).unwrap();
         let b = g.classify(&[10.0, 30.0, 5.0], 0.0, &mut long).unwrap();
         assert_eq!(a.class, b.class);
-        assert!((a.confidence - b.confidence).abs() < 1e-6 && short.iter().zip(&long).all(|(x, y)| (x - y).abs() < 1e-6));
+        assert!(
+            (a.confidence - b.confidence).abs() < 1e-6 && short.iter().zip(&long).all(|(x, y)| (x - y).abs() < 1e-6)
+        );
         // On the state itself the long one is far from both prototypes and decides otherwise.
         g.adapt(Head::on_states(&[0.3])).unwrap();
         let c = g.classify(&[10.0, 30.0, 5.0], 0.0, &mut long).unwrap();
