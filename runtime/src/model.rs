@@ -541,8 +541,10 @@ fn read_adaptation(bytes: &[u8], normalised: bool) -> Result<(Vec<f32>, Embeddin
                     t.shape()
                 ));
             }
-            let d = t.data();
-            let scale = f32::from_le_bytes([d[0], d[1], d[2], d[3]]);
+            let scale = match t.data() {
+                &[a, b, c, d] => f32::from_le_bytes([a, b, c, d]),
+                other => return Err(format!("`{EMBEDDING_SCALE_TENSOR}` holds {} bytes, not 4", other.len())),
+            };
             if !(scale.is_finite() && scale > 0.0) {
                 return Err(format!("the embedding scale is {scale}: it must be finite and positive"));
             }
