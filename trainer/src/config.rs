@@ -195,9 +195,9 @@ impl TrainConfig {
         let all = a.variant == crate::learner::Variant::AllParameters;
         range(a.inner_rate.is_finite() && a.inner_rate > 0.0, "adaptation.inner_rate", "finite, > 0")?;
         range(
-            !all || a.first_order,
+            all || a.first_order,
             "adaptation.first_order",
-            "the all-parameter variant is first-order only (the custom kernels have no double backward)",
+            "only the all-parameter variant has a first-order form (the heads' closed-form steps are always differentiated)",
         )?;
         range(
             !all || self.optim.objective == Objective::Meta,
@@ -328,11 +328,15 @@ mod tests {
             ([normalised, "optim.objective=\"many-shot\""], "adaptation.embedding"),
             ([normalised, "adaptation.variant=\"all-parameters\""], "adaptation.embedding"),
             ([normalised, "adaptation.initial_embedding_scale=0.0"], "adaptation.initial_embedding_scale"),
+            (["adaptation.first_order=false", "adaptation.variant=\"heads\""], "adaptation.first_order"),
         ] {
             let sets: Vec<String> = [d.clone()].into_iter().chain(refused.map(String::from)).collect();
             let e = TrainConfig::load(None, &sets).unwrap_err();
             assert!(e.to_string().contains(needle), "{refused:?}: {e}");
         }
+        let second_order = ["adaptation.variant=\"all-parameters\"".into(), "adaptation.first_order=false".into()];
+        let c = TrainConfig::load(None, &[[d.clone()].as_slice(), &second_order].concat()).unwrap();
+        assert!(c.adaptation.second_order(), "the all-parameter variant has a second-order form");
         let e = TrainConfig::load(None, &[d.clone(), "loss.unknown_classes=0".into()]).unwrap_err();
         assert!(e.to_string().contains("loss.unknown_classes"), "{e}");
         assert!(TrainConfig::load(None, &[]).is_err(), "a dataset is required");

@@ -817,6 +817,87 @@ fn bn_relu_pool_backward<T: Element>(
     out
 }
 
+/// The encoder's operations in plain candle ops, whose backward candle can differentiate again
+/// (the second-order all-parameter step, [`crate::learner::AllParameterStep::first_order`]).
+/// The custom ops above compute their gradients outside candle's graph, so a gradient through
+/// them is a constant; these compute the same values and gradients, slower and with more
+/// memory, but every gradient they give is itself a graph of differentiable ops.
+pub mod plain {
+    use candle_core::{Result, Tensor};
+
+    /// [`super::conv3x3`] as nine shifted views of the zero-padded input, stacked into the
+    /// unfolded columns `[C*9, B*H*W]`, and one matrix product: `x [C, B, H, W]`,
+    /// `weight [O, C, 3, 3]`, `bias [O]` to `[O, B, H, W]`.
+    pub fn conv3x3(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
+        let (c, b, h, w) = x.dims4()?;
+        let (o, wc, kh, kw) = weight.dims4()?;
+        if (wc, kh, kw) != (c, 3, 3) || bias.dims1()? != o {
+            candle_core::bail!(
+                "plain conv3x3: weight {:?} and bias {:?} do not fit {c} input channels",
+                weight.dims(),
+                bias.dims()
+            );
+        }
+        let padded = x.pad_with_zeros(2, 1, 1)?.pad_with_zeros(3, 1, 1)?;
+        let mut taps = Vec::with_capacity(9);
+        for dy in 0..3 {
+            for dx in 0..3 {
+                taps.push(padded.narrow(2, dy, h)?.narrow(3, dx, w)?);
+            }
+        }
+        // [C, 9, B, H, W]: row c * 9 + 3 dy + dx, the weight's own order.
+        let columns = Tensor::stack(&taps, 1)?.reshape((c * 9, b * h * w))?;
+        let z = weight.reshape((o, c * 9))?.matmul(&columns)?.broadcast_add(&bias.reshape((o, 1))?)?;
+        z.reshape((o, b, h, w))
+    }
+
+    /// [`super::max_pool2x2`] on `[A, B, H, W]` (H, W even): each window's maximum, with its
+    /// gradient split evenly among the window's maxima (the tie shares are constants of the
+    /// graph, so the second derivative is 0, as it is for the maximum).
+    pub fn max_pool2x2(x: &Tensor) -> Result<Tensor> {
+        let (a, b, h, w) = x.dims4()?;
+        if h % 2 != 0 || w % 2 != 0 {
+            candle_core::bail!("plain max_pool2x2 needs even height and width, got {h}x{w}");
+        }
+        let windows = x.contiguous()?.reshape((a * b * h / 2, 2, w / 2, 2))?;
+        let maximum = windows.max_keepdim(3)?.max_keepdim(1)?;
+        let ties = windows.broadcast_eq(&maximum)?.to_dtype(x.dtype())?;
+        let shares = ties.broadcast_div(&ties.sum_keepdim(3)?.sum_keepdim(1)?)?;
+        (windows * shares)?.sum_keepdim(3)?.sum_keepdim(1)?.reshape((a, b, h / 2, w / 2))
+    }
+
+    /// [`super::conv_block_train`]: the convolution, batch normalisation on the batch's
+    /// statistics, ReLU (gradient passed where its input is `>= 0`, as candle's) and pooling, on
+    /// `x [C, B, H, W]` to `[O, B, H/2, W/2]`, with the batch `[O]` mean and biased variance of
+    /// the pre-activation (detached).
+    pub fn conv_block_train(
+        x: &Tensor,
+        conv_weight: &Tensor,
+        conv_bias: &Tensor,
+        bn_weight: &Tensor,
+        bn_bias: &Tensor,
+        eps: f64,
+    ) -> Result<(Tensor, Tensor, Tensor)> {
+        let z = conv3x3(x, conv_weight, conv_bias)?;
+        let (o, b, h, w) = z.dims4()?;
+        if bn_weight.dims1()? != o || bn_bias.dims1()? != o {
+            candle_core::bail!(
+                "plain conv_block_train: {o} channels, but batch-norm weight {:?} and bias {:?}",
+                bn_weight.dims(),
+                bn_bias.dims()
+            );
+        }
+        let flat = z.reshape((o, b * h * w))?;
+        let mean = flat.mean_keepdim(1)?;
+        let centred = flat.broadcast_sub(&mean)?;
+        let var = centred.sqr()?.mean_keepdim(1)?;
+        let normalised = centred.broadcast_div(&(&var + eps)?.sqrt()?)?;
+        let y = normalised.broadcast_mul(&bn_weight.reshape((o, 1))?)?.broadcast_add(&bn_bias.reshape((o, 1))?)?;
+        let pooled = max_pool2x2(&y.relu()?.reshape((o, b, h, w))?)?;
+        Ok((pooled, mean.squeeze(1)?.detach(), var.squeeze(1)?.detach()))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -963,5 +1044,69 @@ mod tests {
             y.flatten_all().unwrap().to_vec1::<f64>().unwrap(),
             reference.flatten_all().unwrap().to_vec1::<f64>().unwrap()
         );
+    }
+    /// The plain-op forms give the custom ops' values, moments and gradients (ties included: one
+    /// input image is blank), and their gradients are differentiable again: the gradient of
+    /// `<grad, r2>` along a direction equals central differences of `<grad, r2>`.
+    #[test]
+    fn plain_forms_match_the_kernels_and_differentiate_twice() {
+        use candle_core::DType;
+        let d = Device::Cpu;
+        let noise = Tensor::randn(0.5f64, 2.0, (2, 3, 4, 6), &d).unwrap();
+        let blank = Tensor::zeros((2, 1, 4, 6), DType::F64, &d).unwrap();
+        let x = Var::from_tensor(&Tensor::cat(&[&noise, &blank], 1).unwrap()).unwrap();
+        let cw = Var::from_tensor(&Tensor::randn(0f64, 0.5, (3, 2, 3, 3), &d).unwrap()).unwrap();
+        let cb = Var::from_tensor(&Tensor::new(&[0.2f64, -0.1, 0.05], &d).unwrap()).unwrap();
+        let w = Var::from_tensor(&Tensor::new(&[1.5f64, 0.8, 1.1], &d).unwrap()).unwrap();
+        let b = Var::from_tensor(&Tensor::new(&[0.1f64, -0.3, 0.0], &d).unwrap()).unwrap();
+        let r = Tensor::randn(0f64, 1.0, (3, 4, 2, 3), &d).unwrap();
+        let args = [&x, &cw, &cb, &w, &b].map(|v| v.as_tensor().clone());
+        let fused = conv_block_train(&args[0], &args[1], &args[2], &args[3], &args[4], 1e-5).unwrap();
+        let ours = plain::conv_block_train(&args[0], &args[1], &args[2], &args[3], &args[4], 1e-5).unwrap();
+        assert!(max_diff(&ours.0, &fused.0) < 1e-10);
+        assert!(max_diff(&ours.1, &fused.1) < 1e-12);
+        assert!(max_diff(&ours.2, &fused.2) < 1e-12);
+        let g1 = (&ours.0 * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = (&fused.0 * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        for v in [&x, &cw, &cb, &w, &b] {
+            assert!(max_diff(g1.get(v.as_tensor()).unwrap(), g2.get(v.as_tensor()).unwrap()) < 1e-9);
+        }
+        let conv = plain::conv3x3(&args[0], &args[1], &args[2]).unwrap();
+        assert!(max_diff(&conv, &conv3x3(&args[0], &args[1], &args[2]).unwrap()) < 1e-12);
+        let pooled = plain::max_pool2x2(&args[0]).unwrap();
+        assert!(max_diff(&pooled, &max_pool2x2(&args[0]).unwrap()) < 1e-15);
+
+        // Second order needs candle to keep the gradients' graphs (the variable is read once per
+        // thread, so on a thread of our own).
+        crate::learner::keep_gradient_graphs();
+        std::thread::spawn(move || {
+            let r2 = Tensor::randn(0f64, 1.0, (3, 2, 3, 3), &d).unwrap();
+            let direction = Tensor::randn(0f64, 1.0, (3, 2, 3, 3), &d).unwrap();
+            // h(cw) = <d loss / d cw, r2>, loss = <block(x; cw), r>.
+            let h = |cw: &Tensor| -> Tensor {
+                let (y, _, _) = plain::conv_block_train(&args[0], cw, &args[2], &args[3], &args[4], 1e-5).unwrap();
+                let grads = (y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+                (grads.get(cw).unwrap() * &r2).unwrap().sum_all().unwrap()
+            };
+            let analytic = {
+                let grads = h(cw.as_tensor()).backward().unwrap();
+                (grads.get(cw.as_tensor()).expect("a second derivative") * &direction)
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f64>()
+                    .unwrap()
+            };
+            let at = |s: f64| {
+                let moved = Var::from_tensor(&(cw.as_tensor() + (&direction * s).unwrap()).unwrap()).unwrap();
+                h(moved.as_tensor()).to_scalar::<f64>().unwrap()
+            };
+            let eps = 1e-5;
+            let numeric = (at(eps) - at(-eps)) / (2.0 * eps);
+            assert!((analytic - numeric).abs() < 1e-5 * analytic.abs().max(1.0), "{analytic} vs {numeric}");
+            assert!(analytic.abs() > 1e-3, "a vanishing second derivative proves nothing");
+        })
+        .join()
+        .unwrap();
     }
 }

@@ -370,6 +370,9 @@ fn eval(args: EvalArgs) -> Result<()> {
 fn bench(args: BenchArgs) -> Result<()> {
     use std::time::Instant;
     let config = TrainConfig::load(args.config.as_deref(), &args.overrides)?;
+    if config.adaptation.second_order() {
+        metaview_trainer::learner::keep_gradient_graphs();
+    }
     let data = TaskData::open(&config)?;
     let pool = data.pool(SplitPart::MetaTrain, config.data.task)?;
     let learner = run::learner_for(&config, &data.dataset)?;

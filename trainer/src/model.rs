@@ -23,7 +23,19 @@ use serde::{Deserialize, Serialize};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 
-use crate::kernels::{conv3x3, conv_block_train, max_pool2x2};
+use crate::kernels::{conv3x3, conv_block_train, max_pool2x2, plain};
+
+/// Which kernels the encoder runs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Ops {
+    /// The fused custom ops of [`crate::kernels`] (fast; their gradients are constants of the
+    /// graph).
+    #[default]
+    Fused,
+    /// The same layers in plain candle ops ([`crate::kernels::plain`]), whose gradients candle
+    /// can differentiate again (second-order MAML's inner step).
+    Plain,
+}
 
 /// Sizes of the network.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -140,18 +152,23 @@ impl ConvBlock {
 
     /// Channel-major `[C_in, B, S, S]` to `[C_out, B, S/2, S/2]`; `train` uses batch statistics
     /// and updates the running ones, otherwise the running statistics are used (as the runtime
-    /// does).
-    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+    /// does), by the kernels of `ops`.
+    pub fn forward(&self, x: &Tensor, train: bool, ops: Ops) -> Result<Tensor> {
         let bias =
             self.conv.bias().ok_or_else(|| candle_core::Error::Msg("encoder convolution without bias".into()))?;
-        if train {
-            let bn = &self.bn;
-            let (y, mean, var) = conv_block_train(x, self.conv.weight(), bias, &bn.weight, &bn.bias, bn.eps)?;
-            // Statistics over (B, H, W) of the pre-pooling activations: 4 per pooled value.
-            bn.record_batch_statistics(&mean, &var, 4 * y.elem_count() / y.dim(0)?)?;
-            Ok(y)
-        } else {
-            max_pool2x2(&self.bn.forward_running(&conv3x3(x, self.conv.weight(), bias)?)?.relu()?)
+        let (w, bn) = (self.conv.weight(), &self.bn);
+        match (train, ops) {
+            (true, _) => {
+                let (y, mean, var) = match ops {
+                    Ops::Fused => conv_block_train(x, w, bias, &bn.weight, &bn.bias, bn.eps)?,
+                    Ops::Plain => plain::conv_block_train(x, w, bias, &bn.weight, &bn.bias, bn.eps)?,
+                };
+                // Statistics over (B, H, W) of the pre-pooling activations: 4 per pooled value.
+                bn.record_batch_statistics(&mean, &var, 4 * y.elem_count() / y.dim(0)?)?;
+                Ok(y)
+            }
+            (false, Ops::Fused) => max_pool2x2(&bn.forward_running(&conv3x3(x, w, bias)?)?.relu()?),
+            (false, Ops::Plain) => plain::max_pool2x2(&bn.forward_running(&plain::conv3x3(x, w, bias)?)?.relu()?),
         }
     }
 }
@@ -259,6 +276,8 @@ pub struct MetaViewNet {
     pub largest_move_prior: f64,
     /// Element type of the weights and activations (F32; F64 for gradient checks).
     pub dtype: DType,
+    /// The encoder's kernels ([`Ops::Fused`] unless a copy is made by [`MetaViewNet::with_ops`]).
+    pub ops: Ops,
 }
 
 impl MetaViewNet {
@@ -287,6 +306,7 @@ impl MetaViewNet {
             policy: candle_nn::linear(config.hidden, moves.len(), vb.pp("policy"))?,
             largest_move_prior: 0.0,
             dtype: vb.dtype(),
+            ops: Ops::Fused,
         })
     }
 
@@ -320,6 +340,11 @@ impl MetaViewNet {
         })
     }
 
+    /// A copy sharing every weight (and the running statistics) whose encoder runs `ops`.
+    pub fn with_ops(&self, ops: Ops) -> MetaViewNet {
+        MetaViewNet { ops, ..self.clone() }
+    }
+
     /// A copy sharing every weight whose BatchNorm running statistics are its own, for one task
     /// of a meta-batch run beside others; [`MetaViewNet::absorb_statistics`] folds them back.
     pub fn with_private_statistics(&self) -> Result<MetaViewNet> {
@@ -348,7 +373,7 @@ impl MetaViewNet {
         // The blocks run channel-major, [C, B, S, S] (see `crate::kernels`).
         let mut x = views.transpose(0, 1)?;
         for block in &self.encoder {
-            x = block.forward_t(&x, train)?;
+            x = block.forward(&x, train, self.ops)?;
         }
         x.transpose(0, 1)?.flatten_from(1)
     }
@@ -386,12 +411,7 @@ impl MetaViewNet {
 
     /// One-hot rows of move indices, `[B, M]`.
     pub fn one_hot(&self, indices: &[usize], device: &Device) -> Result<Tensor> {
-        let m = self.moves.len();
-        let mut data = vec![0f32; indices.len() * m];
-        for (row, &i) in indices.iter().enumerate() {
-            data[row * m + i] = 1.0;
-        }
-        Tensor::from_vec(data, (indices.len(), m), device)?.to_dtype(self.dtype)
+        one_hot(indices, self.moves.len(), self.dtype, device)
     }
 
     /// Per move of the set, whether it may be taken from `pose` without revisiting a view of
@@ -492,8 +512,7 @@ impl MetaViewNet {
                         let probs: Vec<Vec<f32>> = p.to_dtype(DType::F32)?.to_vec2()?;
                         probs.iter().map(|row| sample_index(row, rng)).collect()
                     };
-                    let idx = Tensor::from_vec(chosen.iter().map(|&c| c as u32).collect::<Vec<_>>(), (b, 1), &device)?;
-                    let chosen_log_p = log_p.gather(&idx, 1)?.squeeze(1)?;
+                    let chosen_log_p = pick(&log_p, &chosen)?;
                     log_prob = (log_prob + &chosen_log_p)?;
                     step_log_probs.push(chosen_log_p);
                     step_log_policies.push(log_p);
@@ -516,6 +535,30 @@ impl MetaViewNet {
         }
         Ok(Rollout { embedding: state, log_prob, entropy, step_log_probs, step_log_policies, states, paths, moves })
     }
+}
+
+/// `values[i, indices[i]]` of every row of `values [B, M]`, as `[B]`: the sum of each row times
+/// a one-hot row, whose backward candle can differentiate again (the backward of candle 0.11's
+/// `gather` is a scatter-add whose own backward fails a shape check, which second-order MAML
+/// would reach).
+pub fn pick(values: &Tensor, indices: &[usize]) -> Result<Tensor> {
+    let (b, m) = values.dims2()?;
+    if indices.len() != b {
+        candle_core::bail!("pick: {} indices for {b} rows", indices.len());
+    }
+    (values * one_hot(indices, m, values.dtype(), values.device())?)?.sum(1)
+}
+
+/// One-hot rows `[B, width]` of `indices` (each below `width`).
+pub fn one_hot(indices: &[usize], width: usize, dtype: DType, device: &Device) -> Result<Tensor> {
+    let mut data = vec![0f32; indices.len() * width];
+    for (row, &i) in indices.iter().enumerate() {
+        if i >= width {
+            candle_core::bail!("one_hot: index {i} of row {row} is not below {width}");
+        }
+        data[row * width + i] = 1.0;
+    }
+    Tensor::from_vec(data, (indices.len(), width), device)?.to_dtype(dtype)
 }
 
 /// The index of the highest value, by the runtime's one tie rule (lowest index among equals,

@@ -193,7 +193,7 @@ pub fn learner_for(config: &TrainConfig, dataset: &ViewGridDataset) -> Result<Le
     let a = config.adaptation;
     let mut learner = Learner::new(config.model, a, *dataset.grid(), moves, dataset.image_size(), config.optim.seed)?;
     if a.variant == Variant::AllParameters {
-        learner.use_all_parameter_step(config.data.task.way, a.inner_rate, a.learn_inner_rates, config.loss)?;
+        learner.use_all_parameter_step(config.data.task.way, &a, config.loss)?;
     }
     Ok(learner)
 }
@@ -466,6 +466,9 @@ pub fn train_batch(
 }
 
 fn train(dir: &Path, config: &TrainConfig, progress: bool) -> Result<RunState> {
+    if config.adaptation.second_order() {
+        crate::learner::keep_gradient_graphs();
+    }
     let data = TaskData::open(config)?;
     data.partition.save(&data.dataset, dir)?;
     let shape = config.data.task;

@@ -33,15 +33,23 @@ fn tiny_f64_learner(dir: &Path, extra: &[&str]) -> (TaskData, metaview_runtime::
     tiny_f64_learner_on(&procedural(dir, 4), extra)
 }
 
-/// [`tiny_f64_learner`] on the dataset at `dataset`.
+/// [`tiny_f64_learner`] on the dataset at `dataset`. With the all-parameter variant, its N-way
+/// head starts random (a zero head passes no gradient to the network).
 fn tiny_f64_learner_on(dataset: &Path, extra: &[&str]) -> (TaskData, metaview_runtime::episode::TaskPool, Learner) {
     let config = tiny_config(dataset, extra);
     let data = TaskData::open(&config).unwrap();
     let pool = data.pool(SplitPart::MetaTrain, config.data.task).unwrap();
     let d = &data.dataset;
     let moves = metaview_runtime::MoveSet::for_grid(d.grid());
-    let learner =
+    let mut learner =
         Learner::with_dtype(config.model, config.adaptation, *d.grid(), moves, d.image_size(), 5, DType::F64).unwrap();
+    if config.adaptation.variant == metaview_trainer::learner::Variant::AllParameters {
+        learner.use_all_parameter_step(config.data.task.way, &config.adaptation, config.loss).unwrap();
+        let head = learner.named_vars().into_iter().find(|(n, _)| n == "maml_head.weight").unwrap().1;
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let values: Vec<f64> = (0..head.elem_count()).map(|_| rng.random_range(-1.0..1.0)).collect();
+        head.set(&Tensor::from_vec(values, head.dims(), head.device()).unwrap()).unwrap();
+    }
     (data, pool, learner)
 }
 
@@ -102,12 +110,47 @@ fn normalised_head_gradient_matches_finite_differences() {
     whole_loss_gradient_check(&sets, Some("adapt.embedding_scale"));
 }
 
+/// The paper's all-parameter variant in its second-order form (`adaptation.first_order =
+/// false`): the outer gradient, through the inner step's own gradient, equals central finite
+/// differences of the whole loss with the inner step inside (F64, fixed random directions). The
+/// first-order gradient of the same loss does not, so the check tells the two apart.
+#[test]
+fn second_order_all_parameter_gradient_matches_finite_differences() {
+    // candle reads the switch once per thread: on a fresh thread.
+    metaview_trainer::learner::keep_gradient_graphs();
+    std::thread::spawn(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let sets =
+            ["adaptation.variant=\"all-parameters\"", "adaptation.inner_rate=0.5", "adaptation.first_order=false"];
+        let (data, pool, learner) = tiny_f64_learner(dir.path(), &sets);
+        let weights = LossWeights { reinforce: 1.0, entropy: 0.5, ..LossWeights::default() };
+        let second = directional_derivatives(&learner, &data.dataset, &pool, weights, false, None);
+        for (task, &(analytic, numeric)) in second.iter().enumerate() {
+            assert!(close(analytic, numeric), "task {task}: second-order {analytic} vs finite differences {numeric}");
+            assert!(analytic.abs() > 1e-3, "a vanishing gradient proves nothing");
+        }
+        let mut first_order = learner.clone();
+        first_order.all_parameters.as_mut().unwrap().first_order = true;
+        let first = directional_derivatives(&first_order, &data.dataset, &pool, weights, false, None);
+        assert!(
+            first.iter().any(|&(analytic, numeric)| !close(analytic, numeric)),
+            "the first-order gradient also matched: the check cannot see the second-order term ({first:?})"
+        );
+    })
+    .join()
+    .unwrap();
+}
+
+/// Whether a directional derivative by autograd and by finite differences agree (relative 1e-3).
+fn close(analytic: f64, numeric: f64) -> bool {
+    (analytic - numeric).abs() < 1e-3 * analytic.abs().max(numeric.abs()) + 1e-6
+}
+
 /// [`whole_loss_gradient_matches_finite_differences`] for the config `sets`, along random
 /// directions of every variable, or of the variable named `only`.
 fn whole_loss_gradient_check(sets: &[&str], only: Option<&str>) {
     let dir = tempfile::tempdir().unwrap();
     let (data, pool, learner) = tiny_f64_learner(dir.path(), sets);
-    let d = &data.dataset;
     let weights = LossWeights {
         reinforce: 1.0,
         entropy: 0.5,
@@ -121,6 +164,26 @@ fn whole_loss_gradient_check(sets: &[&str], only: Option<&str>) {
         unknown: 0.4,
         unknown_classes: 1,
     };
+    for (task, (analytic, numeric)) in
+        directional_derivatives(&learner, &data.dataset, &pool, weights, true, only).into_iter().enumerate()
+    {
+        assert!(close(analytic, numeric), "{only:?} task {task}: autograd {analytic} vs finite differences {numeric}");
+        assert!(analytic.abs() > 1e-3, "a vanishing gradient proves nothing");
+    }
+}
+
+/// Per task of three of `pool`, the directional derivative of `learner`'s whole task loss (moves
+/// sampled, with unknown objects of a further class when `with_unknown`) along a random
+/// direction of every variable, or of the variable named `only`: by autograd, and by central
+/// finite differences.
+fn directional_derivatives(
+    learner: &Learner,
+    d: &ViewGridDataset,
+    pool: &metaview_runtime::episode::TaskPool,
+    weights: LossWeights,
+    with_unknown: bool,
+    only: Option<&str>,
+) -> Vec<(f64, f64)> {
     let vars: Vec<_> = learner
         .named_vars()
         .into_iter()
@@ -129,9 +192,14 @@ fn whole_loss_gradient_check(sets: &[&str], only: Option<&str>) {
         .collect();
     assert!(!vars.is_empty(), "no variable {only:?}");
     let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let mut out = Vec::new();
     for task_index in 0..3 {
         let task = pool.sample(3, task_index);
-        let unknown = every_class_pool(d).sample_unknown(3, task_index, &task, 1).unwrap();
+        let unknown = if with_unknown {
+            every_class_pool(d).sample_unknown(3, task_index, &task, 1).unwrap()
+        } else {
+            Vec::new()
+        };
         // Every call starts from the same BatchNorm running statistics (the teacher uses them).
         let restore_running = running_statistics_restorer(&learner);
         let loss_of = || {
@@ -172,13 +240,9 @@ fn whole_loss_gradient_check(sets: &[&str], only: Option<&str>) {
         // The loss is sharply curved (BatchNorm over six objects): larger steps see the curvature.
         let eps = 1e-6;
         let numeric = (loss_at(eps, &direction) - loss_at(-eps, &direction)) / (2.0 * eps);
-        let tolerance = 1e-3 * analytic.abs().max(numeric.abs()) + 1e-6;
-        assert!(
-            (analytic - numeric).abs() < tolerance,
-            "{only:?} task {task_index}: autograd {analytic} vs finite differences {numeric}"
-        );
-        assert!(analytic.abs() > 1e-3, "a vanishing gradient proves nothing");
+        out.push((analytic, numeric));
     }
+    out
 }
 
 /// The unknown-object term: objects of a further class, walked with the queries, add exactly
@@ -736,7 +800,7 @@ fn all_parameter_step_lowers_the_support_loss() {
         let task = pool.sample(9, task_index);
         let mut rng = move_rng(9, task_index);
         let (net, head) = learner
-            .all_parameter_step(&learner.net, &step, d, &task, 3, MovePolicy::Largest, true, false, &mut rng)
+            .all_parameter_step(&learner.net, &step, d, &task, 3, MovePolicy::Largest, true, false, false, &mut rng)
             .unwrap();
         let (before, after) = (support_loss(&learner.net, &step.head, &task), support_loss(&net, &head, &task));
         assert!(after < before - 1e-5, "task {task_index}: support loss {before} -> {after}");
@@ -806,7 +870,7 @@ fn learned_inner_rates_start_at_the_fixed_rate_and_receive_the_outer_gradient() 
             Learner::with_dtype(config.model, config.adaptation, *d.grid(), moves, d.image_size(), 5, DType::F64)
                 .unwrap();
         let a = config.adaptation;
-        l.use_all_parameter_step(config.data.task.way, a.inner_rate, a.learn_inner_rates, config.loss).unwrap();
+        l.use_all_parameter_step(config.data.task.way, &a, config.loss).unwrap();
         // A zero head passes no gradient to the network: start from a random one.
         let head = l.named_vars().into_iter().find(|(n, _)| n == "maml_head.weight").unwrap().1;
         let mut rng = ChaCha8Rng::seed_from_u64(4);

@@ -120,8 +120,7 @@ pub fn recognition_loss(
     head: &crate::head::LinearHead,
     weights: LossWeights,
 ) -> Result<(Tensor, TaskStats)> {
-    let targets = Tensor::new(labels, logits.device())?;
-    let ce = candle_nn::loss::cross_entropy(logits, &targets)?;
+    let ce = cross_entropy(logits, labels)?;
     let predicted: Vec<u32> = logits.argmax(D::Minus1)?.to_vec1()?;
     let rewards: Vec<f32> = predicted.iter().zip(labels).map(|(p, l)| f32::from(u8::from(p == l))).collect();
     let n = rewards.len();
@@ -159,6 +158,14 @@ pub fn recognition_loss(
         accuracy: total as f64 / n as f64,
     };
     Ok((loss, stats))
+}
+
+/// The mean cross-entropy of logits `[B, N]` against `labels` (candle-nn's, by
+/// [`crate::model::pick`] instead of `gather`, so that it can be differentiated twice).
+pub fn cross_entropy(logits: &Tensor, labels: &[u32]) -> Result<Tensor> {
+    let labels: Vec<usize> = labels.iter().map(|&l| l as usize).collect();
+    let log_p = candle_nn::ops::log_softmax(logits, D::Minus1)?;
+    crate::model::pick(&log_p, &labels)?.sum_all()?.affine(-1.0 / labels.len() as f64, 0.0)
 }
 
 /// The unknown-object term of logits `[U, N]` of objects of no label: the mean over objects of

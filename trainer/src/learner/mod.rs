@@ -77,9 +77,11 @@ pub struct AdaptationConfig {
     pub variant: Variant,
     /// All-parameter variant: the inner learning rate alpha (paper: 1e-3).
     pub inner_rate: f64,
-    /// All-parameter variant: treat the inner gradient as a constant (first-order MAML). The
-    /// second-order form needs the double backward of the custom kernels, which they lack, so
-    /// `false` is refused.
+    /// All-parameter variant: treat the inner gradient as a constant (first-order MAML), or
+    /// (`false`) differentiate through it (MAML proper: the outer gradient carries the inner
+    /// step's Hessian-vector term). Second order runs the support pass on plain-op kernels
+    /// ([`crate::model::Ops::Plain`]) and keeps candle's gradient graphs
+    /// ([`keep_gradient_graphs`]); it costs several times the first-order step.
     pub first_order: bool,
     /// All-parameter variant: meta-learn one inner rate per weight tensor (`maml_rates.<name>`,
     /// each starting at `inner_rate`; the layer-wise rates of MAML++), instead of one fixed rate.
@@ -115,6 +117,14 @@ impl Default for AdaptationConfig {
     }
 }
 
+impl AdaptationConfig {
+    /// Whether training differentiates through an inner step (the all-parameter variant, not
+    /// first-order).
+    pub fn second_order(&self) -> bool {
+        self.variant == Variant::AllParameters && !self.first_order
+    }
+}
+
 /// What the deployable head sees of a state ([`crate::head::HeadInput`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -140,11 +150,51 @@ pub struct AllParameterStep {
     pub head: crate::head::LinearHead,
     /// The inner rate of every weight without a learned one.
     pub rate: f64,
+    /// Whether training treats the inner gradient as a constant (first-order MAML) or
+    /// differentiates through it ([`AdaptationConfig::first_order`]). Evaluation needs no outer
+    /// gradient and always steps first-order: the adapted weights are the same.
+    pub first_order: bool,
     /// The meta-learned rates (`adaptation.learn_inner_rates`): per adapted tensor (by id), its
     /// scalar rate `maml_rates.<name>`, `[]`. Empty: every tensor steps at `rate`.
     pub rates: HashMap<candle_core::TensorId, Tensor>,
     /// The support loss of the inner step (the same per-object loss as the outer one).
     pub weights: LossWeights,
+}
+
+/// Makes candle keep the graph of every gradient it computes from now on, in threads that have
+/// not yet run a backward pass, so that a gradient can be differentiated again (second-order
+/// MAML). candle reads the switch, the environment variable `CANDLE_GRAD_DO_NOT_DETACH`, once
+/// per thread, at its first backward pass. Gradients keep their values; a gradient then holds
+/// its graph, and the forward graph under it, alive for as long as it lives. Call it before
+/// starting other threads (it sets an environment variable).
+pub fn keep_gradient_graphs() {
+    std::env::set_var("CANDLE_GRAD_DO_NOT_DETACH", "1");
+}
+
+thread_local! {
+    static GRADIENT_GRAPHS_KEPT: std::cell::OnceCell<bool> = const { std::cell::OnceCell::new() };
+}
+
+/// Whether candle keeps gradient graphs on this thread ([`keep_gradient_graphs`]): the second
+/// derivative of `(x^2)^2` at 1 is 12. (Without the switch candle detaches the gradient of
+/// every inner node, while the local derivatives still depend on the forward values: the
+/// gradient is then differentiable, but along part of the chain only, and gives 4.) Probed once
+/// per thread, so call it only after the switch could have been set.
+pub fn gradient_graphs_kept() -> Result<bool> {
+    let probe = || -> Result<bool> {
+        let x = Var::new(1f64, &Device::Cpu)?;
+        let grads = x.as_tensor().sqr()?.sqr()?.backward()?;
+        let Some(g) = grads.get(x.as_tensor()) else { return Ok(false) };
+        let second = g.backward()?.get(x.as_tensor()).map(|h| h.to_scalar::<f64>()).transpose()?;
+        Ok(second == Some(12.0))
+    };
+    GRADIENT_GRAPHS_KEPT.with(|kept| match kept.get() {
+        Some(&k) => Ok(k),
+        None => {
+            let k = probe()?;
+            Ok(*kept.get_or_init(|| k))
+        }
+    })
 }
 
 /// How a task's head is made from its support embeddings.
@@ -274,10 +324,11 @@ impl Learner {
     pub fn use_all_parameter_step(
         &mut self,
         way: usize,
-        rate: f64,
-        learn_rates: bool,
+        adaptation: &AdaptationConfig,
         weights: LossWeights,
     ) -> Result<()> {
+        let (rate, learn_rates, first_order) =
+            (adaptation.inner_rate, adaptation.learn_inner_rates, adaptation.first_order);
         let vb = VarBuilder::from_varmap(&self.varmap, self.net.dtype, &Device::Cpu);
         let head_vb = vb.pp("maml_head");
         let weight = head_vb.get_with_hints((way, self.net.config.hidden), "weight", Init::Const(0.0))?;
@@ -293,16 +344,19 @@ impl Learner {
                 rates.insert(var.as_tensor().id(), rate);
             }
         }
-        self.all_parameters = Some(AllParameterStep { head, rate, rates, weights });
+        self.all_parameters = Some(AllParameterStep { head, rate, first_order, rates, weights });
         Ok(())
     }
 
     /// The paper's inner step on a task's support: `net` (the learner's network, or a copy of it
-    /// with private running statistics) and the N-way head after one first-order gradient step of
-    /// the support's per-object loss on every weight. Moves come from `policy`; `batch_statistics`
+    /// with private running statistics) and the N-way head after one gradient step of the
+    /// support's per-object loss on every weight. Moves come from `policy`; `batch_statistics`
     /// runs BatchNorm on the support batch's statistics (and records them in `net`'s running
     /// ones), as the variant trains and is evaluated ([`Learner::forward_task`]); otherwise the
-    /// running statistics are used.
+    /// running statistics are used. With `second_order`, the support pass runs on plain-op
+    /// kernels and the step's gradient stays a differentiable function of the weights (needs
+    /// [`keep_gradient_graphs`] before this thread's first backward; an error otherwise);
+    /// without, it is a constant (first-order MAML).
     #[allow(clippy::too_many_arguments)]
     pub fn all_parameter_step(
         &self,
@@ -314,18 +368,28 @@ impl Learner {
         policy: MovePolicy,
         no_revisit: bool,
         batch_statistics: bool,
+        second_order: bool,
         rng: &mut ChaCha8Rng,
     ) -> Result<(MetaViewNet, crate::head::LinearHead)> {
+        if second_order && !gradient_graphs_kept()? {
+            candle_core::bail!(
+                "second-order MAML (adaptation.first_order = false) needs candle's gradient graphs: \
+                 call keep_gradient_graphs() before this thread's first backward pass"
+            );
+        }
         let support: Vec<&TaskItem> = task.support.iter().collect();
-        let rollout = look_at(net, dataset, &support, glimpses, policy, no_revisit, batch_statistics, rng)?;
+        let ops = if second_order { crate::model::Ops::Plain } else { net.ops };
+        let rollout =
+            look_at(&net.with_ops(ops), dataset, &support, glimpses, policy, no_revisit, batch_statistics, rng)?;
         let labels: Vec<u32> = task.support.iter().map(|i| i.label as u32).collect();
         let logits = step.head.logits(&rollout.embedding)?;
         let (loss, _) = recognition_loss(&logits, &rollout, &labels, &step.head, step.weights)?;
         let grads = loss.backward()?;
+        let gradient = |g: &Tensor| if second_order { g.clone() } else { g.detach() };
         let mut adapt = |w: &Tensor| -> Result<Tensor> {
             match (grads.get(w), step.rates.get(&w.id())) {
-                (Some(g), Some(rate)) => w - g.detach().broadcast_mul(rate)?,
-                (Some(g), None) => w - (g.detach() * step.rate)?,
+                (Some(g), Some(rate)) => w - gradient(g).broadcast_mul(rate)?,
+                (Some(g), None) => w - (gradient(g) * step.rate)?,
                 (None, _) => Ok(w.clone()),
             }
         };
@@ -391,8 +455,19 @@ impl Learner {
                 private = self.net.with_private_statistics()?;
                 &private
             };
-            let (adapted, head) =
-                self.all_parameter_step(net, step, dataset, task, glimpses, policy, no_revisit, true, rng)?;
+            let second_order = train && !step.first_order;
+            let (adapted, head) = self.all_parameter_step(
+                net,
+                step,
+                dataset,
+                task,
+                glimpses,
+                policy,
+                no_revisit,
+                true,
+                second_order,
+                rng,
+            )?;
             let query: Vec<&TaskItem> = task.query.iter().collect();
             let rollout = look_at(&adapted, dataset, &query, glimpses, policy, no_revisit, true, rng)?;
             return Ok((head.logits(&rollout.embedding)?, rollout, head));

@@ -51,7 +51,9 @@ impl Adam {
         for (_, var, m, v, decays) in &mut self.vars {
             let mut parts = grads.iter().filter_map(|store| store.get(var.as_tensor()));
             let Some(first) = parts.next() else { continue };
-            let g = (parts.try_fold(first.clone(), |sum, g| sum + g)? / grads.len() as f64)?;
+            // Detached: under `keep_gradient_graphs` a gradient holds its whole graph, which the
+            // moments would otherwise chain from step to step.
+            let g = (parts.try_fold(first.detach(), |sum, g| sum + g.detach())? / grads.len() as f64)?;
             *m = ((&*m * BETA1)? + (&g * (1.0 - BETA1))?)?;
             *v = ((&*v * BETA2)? + (g.sqr()? * (1.0 - BETA2))?)?;
             let mut update = ((&*m * scale_m)? / ((&*v * scale_v)?.sqrt()? + EPSILON)?)?;
