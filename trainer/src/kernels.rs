@@ -979,13 +979,12 @@ mod tests {
         assert!(err.contains("do not fit 2 input channels"), "{err}");
     }
 
-    /// The fused block equals candle's convolution, candle-nn's training-mode batch norm, candle's
-    /// ReLU and the tie-correct pooling in a row, and so do its moments and all five gradients;
-    /// one image of the batch is blank, so that pooling windows tie, and the batch-norm
-    /// parameters make pre-activations of both signs.
-    #[test]
-    fn conv_block_train_matches_the_four_layers() {
-        use candle_core::{DType, ModuleT};
+    /// A training block's inputs `[x, conv weight, conv bias, bn weight, bn bias]` (F64, 2 input
+    /// channels, 3 output channels, batch 4 of 4x6 images; one image is blank, so that pooling
+    /// windows tie, and the batch-norm parameters make pre-activations of both signs) and a
+    /// random weighting `[3, 4, 2, 3]` of the block's output.
+    fn block_case() -> ([Var; 5], Tensor) {
+        use candle_core::DType;
         let d = Device::Cpu;
         let noise = Tensor::randn(0.5f64, 2.0, (2, 3, 4, 6), &d).unwrap();
         let blank = Tensor::zeros((2, 1, 4, 6), DType::F64, &d).unwrap();
@@ -995,6 +994,18 @@ mod tests {
         let w = Var::from_tensor(&Tensor::new(&[1.5f64, 0.8, 1.1], &d).unwrap()).unwrap();
         let b = Var::from_tensor(&Tensor::new(&[0.1f64, -0.3, 0.0], &d).unwrap()).unwrap();
         let r = Tensor::randn(0f64, 1.0, (3, 4, 2, 3), &d).unwrap();
+        ([x, cw, cb, w, b], r)
+    }
+
+    /// The fused block equals candle's convolution, candle-nn's training-mode batch norm, candle's
+    /// ReLU and the tie-correct pooling in a row, and so do its moments and all five gradients;
+    /// one image of the batch is blank, so that pooling windows tie, and the batch-norm
+    /// parameters make pre-activations of both signs.
+    #[test]
+    fn conv_block_train_matches_the_four_layers() {
+        use candle_core::{DType, ModuleT};
+        let d = Device::Cpu;
+        let ([x, cw, cb, w, b], r) = block_case();
         let (ours, mean, var) =
             conv_block_train(x.as_tensor(), cw.as_tensor(), cb.as_tensor(), w.as_tensor(), b.as_tensor(), 1e-5)
                 .unwrap();
@@ -1050,16 +1061,8 @@ mod tests {
     /// `<grad, r2>` along a direction equals central differences of `<grad, r2>`.
     #[test]
     fn plain_forms_match_the_kernels_and_differentiate_twice() {
-        use candle_core::DType;
         let d = Device::Cpu;
-        let noise = Tensor::randn(0.5f64, 2.0, (2, 3, 4, 6), &d).unwrap();
-        let blank = Tensor::zeros((2, 1, 4, 6), DType::F64, &d).unwrap();
-        let x = Var::from_tensor(&Tensor::cat(&[&noise, &blank], 1).unwrap()).unwrap();
-        let cw = Var::from_tensor(&Tensor::randn(0f64, 0.5, (3, 2, 3, 3), &d).unwrap()).unwrap();
-        let cb = Var::from_tensor(&Tensor::new(&[0.2f64, -0.1, 0.05], &d).unwrap()).unwrap();
-        let w = Var::from_tensor(&Tensor::new(&[1.5f64, 0.8, 1.1], &d).unwrap()).unwrap();
-        let b = Var::from_tensor(&Tensor::new(&[0.1f64, -0.3, 0.0], &d).unwrap()).unwrap();
-        let r = Tensor::randn(0f64, 1.0, (3, 4, 2, 3), &d).unwrap();
+        let ([x, cw, cb, w, b], r) = block_case();
         let args = [&x, &cw, &cb, &w, &b].map(|v| v.as_tensor().clone());
         let fused = conv_block_train(&args[0], &args[1], &args[2], &args[3], &args[4], 1e-5).unwrap();
         let ours = plain::conv_block_train(&args[0], &args[1], &args[2], &args[3], &args[4], 1e-5).unwrap();
