@@ -194,16 +194,42 @@ fn matmul_into<T: Element>(
 /// a gradient nine times the size of `x`). Channel-major keeps the product's output in place:
 /// no transpose between layers.
 pub fn conv3x3(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    check_conv3x3("conv3x3", x, weight, bias)?;
+    x.contiguous()?.apply_op3(&weight.contiguous()?, &bias.contiguous()?, Conv3x3)
+}
+
+/// Checks that `weight [O, C, 3, 3]` and `bias [O]` fit `x [C, ..]`; returns `O`.
+fn check_conv3x3(what: &str, x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<usize> {
     let (c, _, _, _) = x.dims4()?;
     let (o, wc, kh, kw) = weight.dims4()?;
     if (wc, kh, kw) != (c, 3, 3) || bias.dims1()? != o {
         candle_core::bail!(
-            "conv3x3: weight {:?} and bias {:?} do not fit {c} input channels",
+            "{what}: weight {:?} and bias {:?} do not fit {c} input channels",
             weight.dims(),
             bias.dims()
         );
     }
-    x.contiguous()?.apply_op3(&weight.contiguous()?, &bias.contiguous()?, Conv3x3)
+    Ok(o)
+}
+
+/// [`check_conv3x3`], and that the batch norm's `[O]` weight and bias fit; returns `O`.
+fn check_block(
+    what: &str,
+    x: &Tensor,
+    conv_weight: &Tensor,
+    conv_bias: &Tensor,
+    bn_weight: &Tensor,
+    bn_bias: &Tensor,
+) -> Result<usize> {
+    let o = check_conv3x3(what, x, conv_weight, conv_bias)?;
+    if bn_weight.dims1()? != o || bn_bias.dims1()? != o {
+        candle_core::bail!(
+            "{what}: {o} channels, but batch-norm weight {:?} and bias {:?}",
+            bn_weight.dims(),
+            bn_bias.dims()
+        );
+    }
+    Ok(o)
 }
 
 struct Conv3x3;
@@ -488,22 +514,8 @@ pub fn conv_block_train(
     bn_bias: &Tensor,
     eps: f64,
 ) -> Result<(Tensor, Tensor, Tensor)> {
-    let (c, _, h, w) = x.dims4()?;
-    let (o, wc, kh, kw) = conv_weight.dims4()?;
-    if (wc, kh, kw) != (c, 3, 3) || conv_bias.dims1()? != o {
-        candle_core::bail!(
-            "conv_block_train: weight {:?} and bias {:?} do not fit {c} input channels",
-            conv_weight.dims(),
-            conv_bias.dims()
-        );
-    }
-    if bn_weight.dims1()? != o || bn_bias.dims1()? != o {
-        candle_core::bail!(
-            "conv_block_train: {o} channels, but batch-norm weight {:?} and bias {:?}",
-            bn_weight.dims(),
-            bn_bias.dims()
-        );
-    }
+    let (_, _, h, w) = x.dims4()?;
+    let o = check_block("conv_block_train", x, conv_weight, conv_bias, bn_weight, bn_bias)?;
     if h % 2 != 0 || w % 2 != 0 {
         candle_core::bail!("conv_block_train needs even height and width, got {h}x{w}");
     }
@@ -830,14 +842,7 @@ pub mod plain {
     /// `weight [O, C, 3, 3]`, `bias [O]` to `[O, B, H, W]`.
     pub fn conv3x3(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
         let (c, b, h, w) = x.dims4()?;
-        let (o, wc, kh, kw) = weight.dims4()?;
-        if (wc, kh, kw) != (c, 3, 3) || bias.dims1()? != o {
-            candle_core::bail!(
-                "plain conv3x3: weight {:?} and bias {:?} do not fit {c} input channels",
-                weight.dims(),
-                bias.dims()
-            );
-        }
+        let o = super::check_conv3x3("plain conv3x3", x, weight, bias)?;
         let padded = x.pad_with_zeros(2, 1, 1)?.pad_with_zeros(3, 1, 1)?;
         let mut taps = Vec::with_capacity(9);
         for dy in 0..3 {
@@ -878,15 +883,9 @@ pub mod plain {
         bn_bias: &Tensor,
         eps: f64,
     ) -> Result<(Tensor, Tensor, Tensor)> {
+        super::check_block("plain conv_block_train", x, conv_weight, conv_bias, bn_weight, bn_bias)?;
         let z = conv3x3(x, conv_weight, conv_bias)?;
         let (o, b, h, w) = z.dims4()?;
-        if bn_weight.dims1()? != o || bn_bias.dims1()? != o {
-            candle_core::bail!(
-                "plain conv_block_train: {o} channels, but batch-norm weight {:?} and bias {:?}",
-                bn_weight.dims(),
-                bn_bias.dims()
-            );
-        }
         let flat = z.reshape((o, b * h * w))?;
         let mean = flat.mean_keepdim(1)?;
         let centred = flat.broadcast_sub(&mean)?;
