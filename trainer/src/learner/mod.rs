@@ -81,7 +81,8 @@ pub struct AdaptationConfig {
     /// (`false`) differentiate through it (MAML proper: the outer gradient carries the inner
     /// step's Hessian-vector term). Second order runs the support pass on plain-op kernels
     /// ([`crate::model::Ops::Plain`]) and keeps candle's gradient graphs
-    /// ([`keep_gradient_graphs`]); it costs several times the first-order step.
+    /// ([`keep_gradient_graphs`]); it takes about 3x the first-order step's time and 18x its
+    /// memory (docs/BENCHMARKS.md).
     pub first_order: bool,
     /// All-parameter variant: meta-learn one inner rate per weight tensor (`maml_rates.<name>`,
     /// each starting at `inner_rate`; the layer-wise rates of MAML++), instead of one fixed rate.
