@@ -1,5 +1,5 @@
 //! MetaView model export: a trained run's meta-learned initialization and adaptation step as a
-//! model folder the runtime loads (see `metaview_runtime::model` for the format).
+//! model folder the runtime loads (see `metaview_runtime::model_folder` for the format).
 //!
 //! [`export_run`] writes `perception.onnx` ([`onnx::perception_graph`]), `perception.weights`
 //! (the native engine's weights, [`weights::weights_file`], made from the graph's initializers),
@@ -19,21 +19,21 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor};
+use metaview_core::native::format::{quantize_file, ACTIVATION_SCALES};
+use metaview_core::native::kernels::INT16_MAX_CODE;
+use metaview_core::native::{Architecture, Precision};
 use metaview_runtime::atomic::write_atomically;
-use metaview_runtime::dataset::ViewGridDataset;
-use metaview_runtime::device::native::format::{quantize_file, ACTIVATION_SCALES};
-use metaview_runtime::device::native::kernels::INT16_MAX_CODE;
-use metaview_runtime::device::native::{Architecture, Precision};
+use metaview_runtime::data::dataset::ViewGridDataset;
+use metaview_runtime::data::episode::{TaskPool, TaskShape};
+use metaview_runtime::data::split::{ClassSplit, SplitPart};
 use metaview_runtime::engine::{load_engine, native_engine, native_engine_of, PerceptionEngine, TractEngine};
-use metaview_runtime::episode::{TaskPool, TaskShape};
-use metaview_runtime::model::{
+use metaview_runtime::model_folder::{
     adaptation_file, check_weights, embedding_name, sha256_hex, AdaptationSpec, ImageSpec, Int8Spec, Manifest,
     ModelBundle, NativeSpec, Producer, UnknownCalibration, Verification, ADAPTATION_FILE, INPUT_PREVIOUS_MOVE,
     INPUT_STATE, INPUT_VIEW, INT8_WEIGHTS_FILE, MANIFEST_FILE, MODEL_FORMAT, MODEL_FORMAT_VERSION, OUTPUT_POLICY,
     OUTPUT_STATE, PERCEPTION_FILE, WEIGHTS_FILE,
 };
 use metaview_runtime::recognizer::{evaluate_open_set, RuntimePolicy};
-use metaview_runtime::split::{ClassSplit, SplitPart};
 use metaview_trainer::run::TrainedRun;
 use prost::Message;
 use rand::{Rng, SeedableRng};

@@ -6,9 +6,9 @@ use clap::Parser;
 use metaview_export::{
     add_int8, add_weights, calibrate_unknown, export_run, CalibrationOptions, ExportOptions, Int8Options,
 };
-use metaview_runtime::dataset::ViewGridDataset;
-use metaview_runtime::episode::TaskShape;
-use metaview_runtime::split::{ClassSplit, SplitPart};
+use metaview_runtime::data::dataset::ViewGridDataset;
+use metaview_runtime::data::episode::TaskShape;
+use metaview_runtime::data::split::{ClassSplit, SplitPart};
 use metaview_trainer::config::TrainConfig;
 
 /// Export a trained MetaView run as a model folder for the runtime: `perception.onnx` (one

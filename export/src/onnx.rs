@@ -8,8 +8,8 @@
 //! kernel).
 
 use candle_core::{DType, Tensor};
-use metaview_runtime::model::{INPUT_PREVIOUS_MOVE, INPUT_STATE, INPUT_VIEW, OUTPUT_POLICY, OUTPUT_STATE};
-use metaview_trainer::model::MetaViewNet;
+use metaview_runtime::model_folder::{INPUT_PREVIOUS_MOVE, INPUT_STATE, INPUT_VIEW, OUTPUT_POLICY, OUTPUT_STATE};
+use metaview_trainer::network::MetaViewNet;
 use tract_onnx::pb::{
     attribute_proto::AttributeType, tensor_proto::DataType, tensor_shape_proto, type_proto, AttributeProto, GraphProto,
     ModelProto, NodeProto, OperatorSetIdProto, TensorProto, TensorShapeProto, TypeProto, ValueInfoProto,

@@ -1,12 +1,12 @@
 //! The native engine's weights file, made from the perception graph's initializers (so the ONNX
 //! graph and the weights file hold the same numbers by construction), rearranged into the
-//! layouts of `metaview_runtime::device::native::format` (the convolutions after the first
+//! layouts of `metaview_core::native::format` (the convolutions after the first
 //! transformed into the Winograd domain).
 
 use std::collections::HashMap;
 
 use anyhow::{bail, Context, Result};
-use metaview_runtime::device::native::format::{crc32_words, header_words, winograd_filter, Architecture};
+use metaview_core::native::format::{crc32_words, header_words, winograd_filter, Architecture};
 use tract_onnx::pb::{tensor_proto::DataType, ModelProto, TensorProto};
 
 /// A float initializer: its dims and values.

@@ -5,8 +5,8 @@
 //! azimuth lattice, tilts it a little about the horizontal axis, scales it down a little,
 //! mirrors it or not, and lights it with another ambient level. Every copy keeps its mesh's class
 //! (the label never changes), and is named `<mesh name>~aug<k>`
-//! ([`metaview_runtime::dataset::AUGMENTED_COPY_MARK`]), so that tasks treat every rendering of
-//! one mesh as one object ([`metaview_runtime::episode::Groups`]).
+//! ([`metaview_runtime::data::dataset::AUGMENTED_COPY_MARK`]), so that tasks treat every rendering of
+//! one mesh as one object ([`metaview_runtime::data::episode::Groups`]).
 
 use nalgebra::{Matrix3, Rotation3, Vector3};
 use rand::{Rng, SeedableRng};

@@ -4,8 +4,8 @@
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use metaview_runtime::dataset::{DatasetBuilder, ObjectRecord, AUGMENTED_COPY_MARK};
-use metaview_runtime::GridSpec;
+use metaview_core::GridSpec;
+use metaview_runtime::data::dataset::{DatasetBuilder, ObjectRecord, AUGMENTED_COPY_MARK};
 use rayon::prelude::*;
 
 use crate::augment::{Augmentation, Jitter, AMBIENT as AUGMENT_AMBIENT, MAX_TILT_DEG, MIN_SCALE};
@@ -341,7 +341,7 @@ pub fn render_catalog(
 mod tests {
     use super::*;
     use crate::occluder::{Occluder, OccluderLayout};
-    use metaview_runtime::dataset::ViewGridDataset;
+    use metaview_runtime::data::dataset::ViewGridDataset;
 
     fn render_to(dir: &Path, name: &str, occluder: Option<OccluderLayout>) -> ViewGridDataset {
         let grid = GridSpec::PAPER;
@@ -396,8 +396,8 @@ mod tests {
     /// pixels; only the chosen classes get copies; and no task holds two renderings of one mesh.
     #[test]
     fn augmented_copies_keep_their_class_change_their_views_and_never_share_a_task() {
-        use metaview_runtime::dataset::original_name;
-        use metaview_runtime::episode::{TaskMode, TaskPool, TaskShape};
+        use metaview_runtime::data::dataset::original_name;
+        use metaview_runtime::data::episode::{TaskMode, TaskPool, TaskShape};
         let dir = tempfile::tempdir().unwrap();
         let catalog = Catalog::procedural(3);
         let augmented: Vec<bool> = (0..catalog.classes.len()).map(|c| c % 2 == 0).collect();

@@ -7,10 +7,10 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
+use metaview_core::GridSpec;
 use metaview_runtime::atomic::write_atomically;
-use metaview_runtime::dataset::ViewGridDataset;
-use metaview_runtime::split::ClassSplit;
-use metaview_runtime::GridSpec;
+use metaview_runtime::data::dataset::ViewGridDataset;
+use metaview_runtime::data::split::ClassSplit;
 
 use crate::augment::Augmentation;
 use crate::catalog::{render_catalog, BulkRender, Catalog};
@@ -71,7 +71,7 @@ pub struct DeviceArgs {
     #[arg(long)]
     pub split: Option<PathBuf>,
     #[arg(long, default_value = "meta-test", value_parser = parse_part)]
-    pub part: metaview_runtime::split::SplitPart,
+    pub part: metaview_runtime::data::split::SplitPart,
     #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..=64))]
     pub way: u32,
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=64))]
@@ -96,8 +96,8 @@ pub struct DeviceArgs {
     pub json: bool,
 }
 
-fn parse_part(text: &str) -> Result<metaview_runtime::split::SplitPart, String> {
-    metaview_runtime::split::SplitPart::ALL
+fn parse_part(text: &str) -> Result<metaview_runtime::data::split::SplitPart, String> {
+    metaview_runtime::data::split::SplitPart::ALL
         .into_iter()
         .find(|p| p.key().replace('_', "-") == text)
         .ok_or_else(|| "expected meta-train, meta-val or meta-test".into())
@@ -320,9 +320,9 @@ pub fn run(cli: Cli, heap: &metaview_runtime::heap::CountingAllocator) -> Result
 }
 
 fn device(args: DeviceArgs, heap: &metaview_runtime::heap::CountingAllocator) -> Result<()> {
-    use crate::device::{run_device, DeviceOptions};
-    use metaview_runtime::episode::{TaskMode, TaskPool, TaskShape};
-    let bundle = metaview_runtime::model::ModelBundle::load(&args.model)?;
+    use crate::firmware::{run_device, DeviceOptions};
+    use metaview_runtime::data::episode::{TaskMode, TaskPool, TaskShape};
+    let bundle = metaview_runtime::model_folder::ModelBundle::load(&args.model)?;
     let dataset = open_dataset(&args.dataset)?;
     let classes: Vec<usize> = match &args.split {
         Some(path) => ClassSplit::load(path)?.class_indices(&dataset, args.part)?,
@@ -426,8 +426,8 @@ fn render(args: RenderArgs) -> Result<()> {
     }
     let augment = match (args.augment, &args.augment_split) {
         (Some(copies), Some(path)) => {
-            let split = metaview_runtime::split::ClassSplit::load(path)?;
-            let train = split.part(metaview_runtime::split::SplitPart::MetaTrain);
+            let split = metaview_runtime::data::split::ClassSplit::load(path)?;
+            let train = split.part(metaview_runtime::data::split::SplitPart::MetaTrain);
             if let Some(missing) = train.iter().find(|c| !catalog.classes.contains(c)) {
                 bail!("{}: meta-training class `{missing}` is not in the mesh tree", path.display());
             }

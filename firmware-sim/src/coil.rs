@@ -4,9 +4,9 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use metaview_runtime::dataset::{DatasetBuilder, ObjectRecord};
+use metaview_core::GridSpec;
+use metaview_runtime::data::dataset::{DatasetBuilder, ObjectRecord};
 use metaview_runtime::view::to_view;
-use metaview_runtime::GridSpec;
 use rayon::prelude::*;
 
 /// Degrees between two COIL turntable poses.
@@ -145,7 +145,7 @@ mod tests {
         let built = import_coil(dir.path(), &GridSpec::TURNTABLE, 8, None).unwrap();
         let path = dir.path().join("coil.safetensors");
         built.write(&path).unwrap();
-        let d = metaview_runtime::dataset::ViewGridDataset::open(&path).unwrap();
+        let d = metaview_runtime::data::dataset::ViewGridDataset::open(&path).unwrap();
         assert_eq!(d.classes(), &["obj2".to_string(), "obj10".to_string()]);
         let single = import_coil(dir.path(), &GridSpec::TURNTABLE, 8, Some("coil")).unwrap();
         assert_eq!(single.len(), 2);

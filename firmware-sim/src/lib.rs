@@ -15,7 +15,7 @@ pub mod augment;
 pub mod catalog;
 pub mod cli;
 pub mod coil;
-pub mod device;
+pub mod firmware;
 pub mod mesh;
 pub mod occluder;
 pub mod procedural;

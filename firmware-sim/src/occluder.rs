@@ -114,7 +114,7 @@ impl OccluderLayout {
         board: Occluder,
         boards: usize,
         seed: u64,
-        grid: &metaview_runtime::GridSpec,
+        grid: &metaview_core::GridSpec,
         options: &RenderOptions,
     ) -> Result<OccluderLayout, OccluderError> {
         board.validate()?;
@@ -180,7 +180,7 @@ mod tests {
     }
 
     fn layout(seed: u64, board: Occluder) -> OccluderLayout {
-        OccluderLayout::for_grid(board, 1, seed, &metaview_runtime::GridSpec::PAPER, &RenderOptions::default()).unwrap()
+        OccluderLayout::for_grid(board, 1, seed, &metaview_core::GridSpec::PAPER, &RenderOptions::default()).unwrap()
     }
 
     /// Elevation and azimuth (degrees) of a direction.
@@ -236,7 +236,7 @@ mod tests {
 
     #[test]
     fn boards_that_do_not_fit_are_named() {
-        let grid = metaview_runtime::GridSpec::PAPER;
+        let grid = metaview_core::GridSpec::PAPER;
         let fits = |board: Occluder| {
             OccluderLayout::for_grid(board, 1, 1, &grid, &RenderOptions::default()).and_then(|l| l.turn(0)).map(|_| ())
         };
@@ -254,7 +254,7 @@ mod tests {
     #[test]
     fn more_boards_keep_the_first_where_it_was_and_hide_more() {
         let options = RenderOptions { supersample: 1, size: 16, ..Default::default() };
-        let grid = metaview_runtime::GridSpec::PAPER;
+        let grid = metaview_core::GridSpec::PAPER;
         let with = |boards| OccluderLayout::for_grid(Occluder::default(), boards, 5, &grid, &options).unwrap();
         let (one, three) = (with(1), with(3));
         let plain = object();

@@ -290,7 +290,7 @@ mod tests {
         let options = RenderOptions::default();
         let mut mug = procedural_object(3, 0);
         mug.prepare(Alignment::None).unwrap();
-        let grid = metaview_runtime::GridSpec::PAPER;
+        let grid = metaview_core::GridSpec::PAPER;
         let views: Vec<Vec<u8>> = grid
             .poses()
             .map(|pose| {

@@ -5,8 +5,8 @@
 use std::io::{BufRead, Write};
 
 use anyhow::{bail, Context, Result};
-use metaview_runtime::dataset::ViewGridDataset;
-use metaview_runtime::{GridSpec, Move, Pose};
+use metaview_core::{GridSpec, Move, Pose};
+use metaview_runtime::data::dataset::ViewGridDataset;
 
 use crate::mesh::Mesh;
 use crate::render::{render, Camera, RenderOptions};

@@ -3,7 +3,7 @@
 //! neighbour, on a mid-grey background so the black view backgrounds stand out.
 
 use image::{GrayImage, Luma};
-use metaview_runtime::dataset::ViewGridDataset;
+use metaview_runtime::data::dataset::ViewGridDataset;
 
 /// Gap between tiles, in output pixels.
 const GAP: u32 = 2;

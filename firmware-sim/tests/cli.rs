@@ -3,7 +3,7 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use metaview_runtime::dataset::ViewGridDataset;
+use metaview_runtime::data::dataset::ViewGridDataset;
 
 fn sim(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_metaview-sim")).args(args).output().expect("metaview-sim runs")
@@ -180,7 +180,7 @@ fn split_is_written_down_and_reproducible() {
         assert!(o.status.success(), "{}", stderr(&o));
     }
     assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
-    let split = metaview_runtime::split::ClassSplit::load(&a).unwrap();
+    let split = metaview_runtime::data::split::ClassSplit::load(&a).unwrap();
     assert_eq!(split.seed, Some(9));
     let o = sim(&[
         "split",

@@ -17,7 +17,7 @@ use std::collections::HashMap;
 
 use arbitrary::{Arbitrary, Unstructured};
 use libfuzzer_sys::fuzz_target;
-use metaview_runtime::dataset::ViewGridDataset;
+use metaview_runtime::data::dataset::ViewGridDataset;
 use safetensors::tensor::TensorView;
 use safetensors::Dtype;
 
@@ -86,7 +86,7 @@ fn fill(pattern: &[u8], len: usize) -> Vec<u8> {
 }
 
 fn sha(parts: &[&[u8]]) -> String {
-    metaview_runtime::model::sha256_hex(&parts.concat())
+    metaview_runtime::model_folder::sha256_hex(&parts.concat())
 }
 
 fn build(b: &Built) -> Option<Vec<u8>> {

@@ -21,7 +21,7 @@ mod common;
 use libfuzzer_sys::fuzz_target;
 use metaview_runtime::source::{read_encoded_frame, FrameStreamSource, ViewSource};
 use metaview_runtime::view::{check_dimensions, frame_to_view, Frame};
-use metaview_runtime::{GridSpec, Move};
+use metaview_core::{GridSpec, Move};
 
 /// A PNM (`P1`..`P6`) or PAM (`P7`) header from binary fields, then `body`.
 fn pnm_header(fields: &[u8], body: &[u8]) -> Vec<u8> {

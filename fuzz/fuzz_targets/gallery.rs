@@ -19,7 +19,7 @@ use std::collections::HashMap;
 use arbitrary::{Arbitrary, Unstructured};
 use digest::checksum;
 use libfuzzer_sys::fuzz_target;
-use metaview_runtime::gallery::{Embedding, Head};
+use metaview_core::gallery::{Embedding, Head};
 use metaview_runtime::gallery_file::{load_gallery, save_gallery};
 use safetensors::tensor::TensorView;
 use safetensors::Dtype;
@@ -34,7 +34,7 @@ mod digest {
         let mut all = Vec::with_capacity(embeddings.len() + classes.len());
         all.extend_from_slice(embeddings);
         all.extend_from_slice(classes);
-        metaview_runtime::model::sha256_hex(&all)
+        metaview_runtime::model_folder::sha256_hex(&all)
     }
 }
 

@@ -23,11 +23,11 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use libfuzzer_sys::fuzz_target;
-use metaview_runtime::device::engine::PerceptionEngine;
-use metaview_runtime::device::native::format::{crc32_words, header_words};
-use metaview_runtime::device::native::Precision;
-use metaview_runtime::device::native::{Architecture, Kernels, NativeEngine, NativeModel};
-use metaview_runtime::model::{
+use metaview_core::perception::PerceptionEngine;
+use metaview_core::native::format::{crc32_words, header_words};
+use metaview_core::native::Precision;
+use metaview_core::native::{Architecture, Kernels, NativeEngine, NativeModel};
+use metaview_runtime::model_folder::{
     check_weights, sha256_hex, Manifest, ModelBundle, ADAPTATION_FILE, MANIFEST_FILE, PERCEPTION_FILE, WEIGHTS_FILE,
 };
 

@@ -17,9 +17,9 @@
 mod common;
 
 use libfuzzer_sys::fuzz_target;
-use metaview_runtime::device::engine::PerceptionEngine;
-use metaview_runtime::device::native::format::{crc32_words, header_words, read_header, words_from_le_bytes};
-use metaview_runtime::device::native::{Architecture, Kernels, NativeEngine, NativeModel};
+use metaview_core::perception::PerceptionEngine;
+use metaview_core::native::format::{crc32_words, header_words, read_header, words_from_le_bytes};
+use metaview_core::native::{Architecture, Kernels, NativeEngine, NativeModel};
 
 fn words_of(bytes: &[u8]) -> Vec<f32> {
     bytes.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect()

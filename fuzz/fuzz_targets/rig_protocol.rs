@@ -14,7 +14,7 @@ use libfuzzer_sys::fuzz_target;
 use metaview_runtime::limits::{MAX_RIG_FRAME_BYTES, MAX_RIG_LINE_BYTES};
 use metaview_runtime::source::{read_rig_answer, read_rig_line};
 use metaview_runtime::view::{frame_to_view, Frame};
-use metaview_runtime::GridSpec;
+use metaview_core::GridSpec;
 
 fuzz_target!(|data: &[u8]| {
     let Some((&how, output)) = data.split_first() else { return };

@@ -18,9 +18,9 @@ mod common;
 
 use arbitrary::{Arbitrary, Unstructured};
 use libfuzzer_sys::fuzz_target;
-use metaview_runtime::episode::{TaskMode, TaskPool, TaskShape};
-use metaview_runtime::split::{ClassSplit, SplitPart};
-use metaview_runtime::GridSpec;
+use metaview_runtime::data::episode::{TaskMode, TaskPool, TaskShape};
+use metaview_runtime::data::split::{ClassSplit, SplitPart};
+use metaview_core::GridSpec;
 
 #[derive(Arbitrary, Debug)]
 struct Pool {

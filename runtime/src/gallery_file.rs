@@ -14,8 +14,8 @@ use safetensors::{Dtype, SafeTensors};
 use sha2::{Digest, Sha256};
 
 use crate::atomic::{remove_stale_temporaries, write_atomically};
-use crate::gallery::{Gallery, GalleryError, Head};
 use crate::limits::{read_limited, MAX_GALLERY_BYTES};
+use metaview_core::gallery::{Gallery, GalleryError, Head};
 
 pub const GALLERY_FORMAT_VERSION: u32 = 1;
 const GALLERY_FORMAT: &str = "metaview-gallery";

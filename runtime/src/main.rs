@@ -6,25 +6,26 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
+use metaview_core::gallery::Head;
+use metaview_core::{GridSpec, Pose};
 use metaview_runtime::atomic::write_atomically;
-use metaview_runtime::dataset::ViewGridDataset;
+use metaview_runtime::data::dataset::ViewGridDataset;
+use metaview_runtime::data::episode::{TaskMode, TaskPool, TaskShape};
+use metaview_runtime::data::split::{ClassSplit, SplitPart};
 use metaview_runtime::engine::{load_engine, EngineKind, PerceptionEngine};
-use metaview_runtime::episode::{TaskMode, TaskPool, TaskShape};
-use metaview_runtime::gallery::Head;
 use metaview_runtime::gallery_file::{load_gallery, save_gallery, GalleryLock, HostGallery};
 use metaview_runtime::heap::CountingAllocator;
-use metaview_runtime::model::ModelBundle;
+use metaview_runtime::model_folder::ModelBundle;
 use metaview_runtime::recognizer::{evaluate_open_set, observe, Glimpse, Observation, RuntimePolicy};
 use metaview_runtime::source::open_source;
-use metaview_runtime::split::{ClassSplit, SplitPart};
 use metaview_runtime::trace::draw_trace;
-use metaview_runtime::{GridSpec, Pose};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 
-#[path = "cli/bench.rs"]
-mod bench;
+mod cli;
+
+use cli::bench;
 
 /// Counts the heap, for the benchmark's allocations per glimpse.
 #[global_allocator]

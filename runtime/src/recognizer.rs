@@ -8,18 +8,18 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::dataset::ViewGridDataset;
-use crate::device::selection::MoveRule;
-use crate::device::walk::{walk, Camera, WalkError};
+use crate::data::dataset::ViewGridDataset;
+use crate::data::episode::{mean_ci95, move_rng, PoolError, TaskPool};
 use crate::engine::{EngineError, PerceptionEngine};
-use crate::episode::{mean_ci95, move_rng, PoolError, TaskPool};
-use crate::gallery::GalleryError;
 use crate::gallery_file::HostGallery;
-use crate::geometry::{Move, Pose};
-use crate::model::ModelBundle;
+use crate::model_folder::ModelBundle;
 use crate::open_set::{nearest_support_cosine, OpenSetScores};
 use crate::source::{DatasetSource, SourceError, ViewSource};
 use crate::view::{frame_to_view, Frame};
+use metaview_core::gallery::GalleryError;
+use metaview_core::geometry::{Move, Pose};
+use metaview_core::selection::MoveRule;
+use metaview_core::walk::{walk, Camera, WalkError};
 
 /// How the next view is chosen.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, clap::ValueEnum)]

@@ -28,8 +28,8 @@ use crate::limits::{
 };
 use crate::view::{check_dimensions, Frame};
 
-use crate::dataset::ViewGridDataset;
-use crate::geometry::{GridSpec, Move, Pose};
+use crate::data::dataset::ViewGridDataset;
+use metaview_core::geometry::{GridSpec, Move, Pose};
 
 /// A source that cannot deliver a view.
 #[derive(Debug, thiserror::Error)]

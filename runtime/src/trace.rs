@@ -8,8 +8,8 @@ use std::path::Path;
 use image::{GrayImage, Luma};
 
 use crate::atomic::write_atomically;
-use crate::geometry::{GridSpec, Pose};
 use crate::recognizer::Observation;
+use metaview_core::geometry::{GridSpec, Pose};
 
 /// 3 x 5 bitmaps of the digits 0-9, one row per 3 bits.
 const DIGITS: [[u8; 5]; 10] = [

@@ -62,8 +62,9 @@ fn damaged_models_are_refused_by_name() {
     std::fs::write(&weights, &bytes).unwrap();
     let manifest = model.path().join("manifest.json");
     let text = std::fs::read_to_string(&manifest).unwrap();
-    let old = metaview_runtime::model::sha256_hex(&std::fs::read(shipped_model().join("perception.weights")).unwrap());
-    std::fs::write(&manifest, text.replace(&old, &metaview_runtime::model::sha256_hex(&bytes))).unwrap();
+    let old =
+        metaview_runtime::model_folder::sha256_hex(&std::fs::read(shipped_model().join("perception.weights")).unwrap());
+    std::fs::write(&manifest, text.replace(&old, &metaview_runtime::model_folder::sha256_hex(&bytes))).unwrap();
     fails_with(&mut recognize(model.path()), "perception.weights: not a usable weights file: checksum mismatch");
 }
 
@@ -232,7 +233,7 @@ fn enrolls_from_a_grid_folder_and_a_frame_stream() {
     let model = shipped_model();
     let dir = tempfile::tempdir().unwrap();
     // Two "objects" photographed on the whole grid: a bright disc and a dark square, 48 x 64 px.
-    let grid = metaview_runtime::GridSpec::PAPER;
+    let grid = metaview_core::GridSpec::PAPER;
     for (name, disc) in [("disc", true), ("square", false)] {
         let folder = dir.path().join(name);
         std::fs::create_dir(&folder).unwrap();
@@ -348,8 +349,8 @@ fn numbers_out_of_range_are_refused_by_name_not_panics() {
     // A dataset of views of another size than the model's is refused, not resampled.
     let dataset = dir.path().join("small.safetensors");
     let mut builder =
-        metaview_runtime::dataset::DatasetBuilder::new(metaview_runtime::GridSpec::PAPER, 16, vec!["a".into()]);
-    let record = metaview_runtime::dataset::ObjectRecord { name: "a/0".into(), class: 0, source: "test".into() };
+        metaview_runtime::data::dataset::DatasetBuilder::new(metaview_core::GridSpec::PAPER, 16, vec!["a".into()]);
+    let record = metaview_runtime::data::dataset::ObjectRecord { name: "a/0".into(), class: 0, source: "test".into() };
     builder.push(record, &vec![0u8; 30 * 16 * 16]).unwrap();
     builder.write(&dataset).unwrap();
     let mut c = runtime();

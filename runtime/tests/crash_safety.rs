@@ -21,7 +21,7 @@ fn shipped_model() -> PathBuf {
 fn grid_folder(dir: &Path, name: &str, seed: u32) -> String {
     let folder = dir.join(name);
     std::fs::create_dir_all(&folder).unwrap();
-    for pose in metaview_runtime::GridSpec::PAPER.poses() {
+    for pose in metaview_core::GridSpec::PAPER.poses() {
         let (cx, cy) = ((seed * 7 + pose.azimuth as u32 * 3) % 20 + 6, (seed * 5 + pose.elevation as u32 * 4) % 20 + 6);
         let img = image::GrayImage::from_fn(32, 32, |x, y| {
             let d = (x as i32 - cx as i32).pow(2) + (y as i32 - cy as i32).pow(2);

@@ -32,7 +32,7 @@ fn alive(pattern: &str) -> bool {
 fn gallery(dir: &Path) -> PathBuf {
     let folder = dir.join("blank");
     std::fs::create_dir(&folder).unwrap();
-    for pose in metaview_runtime::GridSpec::PAPER.poses() {
+    for pose in metaview_core::GridSpec::PAPER.poses() {
         let stem = metaview_runtime::source::grid_file_stem(pose);
         image::GrayImage::from_pixel(32, 32, image::Luma([pose.azimuth as u8 * 30]))
             .save(folder.join(format!("{stem}.png")))

@@ -47,7 +47,7 @@ pub fn procedural_split(dataset: &std::path::Path) -> PathBuf {
     let path = dataset.with_file_name("procedural-split.json");
     if !path.exists() {
         let names = |n: &[&str]| n.iter().map(|s| s.to_string()).collect();
-        let split = metaview_runtime::split::ClassSplit {
+        let split = metaview_runtime::data::split::ClassSplit {
             meta_train: names(&["bottle", "chair"]),
             meta_val: names(&["lamp", "mug"]),
             meta_test: names(&["table"]),
@@ -99,7 +99,7 @@ pub fn shipped_model() -> PathBuf {
 /// `dir/procedural-board.safetensors`: it records how much of each object every view shows.
 pub fn procedural_board_dataset(dir: &std::path::Path, instances: u32) -> PathBuf {
     use metaview_firmware_sim::occluder::{Occluder, OccluderLayout};
-    let layout = OccluderLayout::for_grid(Occluder::default(), 1, 1, &metaview_runtime::GridSpec::PAPER, &options())
+    let layout = OccluderLayout::for_grid(Occluder::default(), 1, 1, &metaview_core::GridSpec::PAPER, &options())
         .expect("the default board fits the paper's grid");
     render_procedural(&dir.join("procedural-board.safetensors"), instances, Some(layout), options())
 }
@@ -116,7 +116,7 @@ fn render_procedural(
 ) -> PathBuf {
     use metaview_firmware_sim::catalog::{render_catalog, BulkRender, Catalog};
     let settings = BulkRender {
-        grid: metaview_runtime::GridSpec::PAPER,
+        grid: metaview_core::GridSpec::PAPER,
         options,
         alignment: metaview_firmware_sim::mesh::Alignment::None,
         skip_invalid: false,
@@ -144,7 +144,7 @@ pub fn infomr_slice(data: &std::path::Path, dir: &std::path::Path) -> (PathBuf, 
     let keep: Vec<String> = [names(&SLICE_TRAIN), names(&SLICE_VAL), names(&SLICE_TEST)].concat();
     catalog.retain_classes(&keep);
     let settings = BulkRender {
-        grid: metaview_runtime::GridSpec::PAPER,
+        grid: metaview_core::GridSpec::PAPER,
         options: metaview_firmware_sim::render::RenderOptions { size: 16, supersample: 2, ..Default::default() },
         alignment: metaview_firmware_sim::mesh::Alignment::Pca,
         skip_invalid: false,
@@ -153,7 +153,7 @@ pub fn infomr_slice(data: &std::path::Path, dir: &std::path::Path) -> (PathBuf, 
     };
     let dataset = dir.join("slice.safetensors");
     render_catalog(&catalog, &settings, &|| {}).expect("the slice renders").dataset.write(&dataset).expect("writable");
-    let split = metaview_runtime::split::ClassSplit {
+    let split = metaview_runtime::data::split::ClassSplit {
         meta_train: names(&SLICE_TRAIN),
         meta_val: names(&SLICE_VAL),
         meta_test: names(&SLICE_TEST),

@@ -1,7 +1,7 @@
 //! The runtime's `no_std` adaptation step is the trainer's inner loop: same head, same numbers.
 
 use candle_core::{Device, Tensor};
-use metaview_runtime::gallery::{Embedding, Gallery, Head};
+use metaview_core::gallery::{Embedding, Gallery, Head};
 use metaview_trainer::head::{adapt, HeadInput};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

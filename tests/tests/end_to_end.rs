@@ -8,16 +8,16 @@ use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 
 use metaview_export::{export_run, ExportOptions};
-use metaview_runtime::dataset::ViewGridDataset;
+use metaview_runtime::data::dataset::ViewGridDataset;
+use metaview_runtime::data::episode::TaskPool;
+use metaview_runtime::data::split::{ClassSplit, SplitPart};
 use metaview_runtime::engine::TractEngine;
-use metaview_runtime::episode::TaskPool;
 use metaview_runtime::gallery_file::{load_gallery, save_gallery, HostGallery};
-use metaview_runtime::model::ModelBundle;
+use metaview_runtime::model_folder::ModelBundle;
 use metaview_runtime::recognizer::{evaluate as runtime_evaluate, observe, RuntimePolicy};
 use metaview_runtime::source::{DatasetSource, RigSource};
-use metaview_runtime::split::{ClassSplit, SplitPart};
 use metaview_trainer::config::TrainConfig;
-use metaview_trainer::model::MovePolicy;
+use metaview_trainer::network::MovePolicy;
 use metaview_trainer::run::{self, evaluate as trainer_evaluate, TaskData, TrainedRun};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -290,6 +290,6 @@ fn runtime_accuracy_equals_the_trainers_with_a_normalised_head() {
     let trained = TrainedRun::load(&f.run, &data.dataset).unwrap();
     let learned = trained.learner.head_input.embedding().unwrap();
     assert_eq!(bundle.embedding, learned);
-    assert!(learned != metaview_runtime::gallery::Embedding::Normalised { scale: 3.0 }, "the scale was trained");
+    assert!(learned != metaview_core::gallery::Embedding::Normalised { scale: 3.0 }, "the scale was trained");
     runtime_agrees_with_the_trainer(f, SplitPart::MetaVal);
 }

@@ -5,14 +5,14 @@
 
 use std::sync::Arc;
 
+use metaview_core::native::{Kernels, Precision};
 use metaview_export::{add_int8, verify_native, Int8Options};
-use metaview_runtime::dataset::ViewGridDataset;
-use metaview_runtime::device::native::{Kernels, Precision};
+use metaview_runtime::data::dataset::ViewGridDataset;
+use metaview_runtime::data::episode::{TaskMode, TaskPool, TaskShape};
+use metaview_runtime::data::split::{ClassSplit, SplitPart};
 use metaview_runtime::engine::{native_engine, native_engine_of, PerceptionEngine, TractEngine};
-use metaview_runtime::episode::{TaskMode, TaskPool, TaskShape};
-use metaview_runtime::model::ModelBundle;
+use metaview_runtime::model_folder::ModelBundle;
 use metaview_runtime::recognizer::{evaluate, RuntimePolicy};
-use metaview_runtime::split::{ClassSplit, SplitPart};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

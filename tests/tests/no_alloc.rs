@@ -2,21 +2,21 @@
 //! device core's loop (engine, selection, camera), under a counting global allocator. One test
 //! in its own binary, so no other test allocates meanwhile.
 
-use metaview_runtime::device::native::Precision;
-use metaview_runtime::device::selection::MoveRule;
-use metaview_runtime::device::walk::{walk, Camera};
+use metaview_core::native::Precision;
+use metaview_core::selection::MoveRule;
+use metaview_core::walk::{walk, Camera};
+use metaview_core::{Move, Pose};
 use metaview_runtime::engine::{native_engine, native_engine_of, PerceptionEngine};
 use metaview_runtime::gallery_file::HostGallery;
 use metaview_runtime::heap::CountingAllocator;
-use metaview_runtime::model::ModelBundle;
-use metaview_runtime::{Move, Pose};
+use metaview_runtime::model_folder::ModelBundle;
 
 #[global_allocator]
 static HEAP: CountingAllocator = CountingAllocator::new();
 
 /// A camera that shows a fixed view everywhere.
 struct Still<'a> {
-    grid: metaview_runtime::GridSpec,
+    grid: metaview_core::GridSpec,
     pose: Pose,
     view: &'a [f32],
 }

@@ -6,10 +6,10 @@ use std::process::Command;
 use std::sync::Arc;
 
 use metaview_export::{calibrate_unknown, CalibrationOptions};
-use metaview_runtime::dataset::ViewGridDataset;
-use metaview_runtime::episode::{TaskMode, TaskShape};
-use metaview_runtime::model::ModelBundle;
-use metaview_runtime::split::{ClassSplit, SplitPart};
+use metaview_runtime::data::dataset::ViewGridDataset;
+use metaview_runtime::data::episode::{TaskMode, TaskShape};
+use metaview_runtime::data::split::{ClassSplit, SplitPart};
+use metaview_runtime::model_folder::ModelBundle;
 
 fn copy_of_shipped_model() -> tempfile::TempDir {
     let dir = tempfile::tempdir().unwrap();
@@ -50,7 +50,7 @@ fn the_calibrated_threshold_is_in_the_manifest_and_honoured_by_recognize() {
     // The folder loads with it, and that is the threshold the runtime uses.
     let bundle = ModelBundle::load(model.path()).unwrap();
     assert_eq!(bundle.manifest.unknown_below, manifest.unknown_below);
-    assert_eq!(bundle.manifest.format_version, metaview_runtime::model::MODEL_FORMAT_VERSION);
+    assert_eq!(bundle.manifest.format_version, metaview_runtime::model_folder::MODEL_FORMAT_VERSION);
 
     // Enrol a chair and a lamp; recognise objects of all three classes: the answer is a label
     // exactly when the confidence reaches the calibrated threshold, and "unknown" (with the

@@ -1,13 +1,13 @@
 //! The simulated world on the real data sets: genuine ModelNet OFF files, COIL-20 photographs and
 //! INFOMR meshes with the canonical class split.
 
+use metaview_core::GridSpec;
 use metaview_firmware_sim::catalog::{render_catalog, BulkRender, Catalog};
 use metaview_firmware_sim::coil::import_coil;
 use metaview_firmware_sim::mesh::{load_mesh, Alignment};
 use metaview_firmware_sim::render::RenderOptions;
-use metaview_runtime::dataset::ViewGridDataset;
-use metaview_runtime::split::{ClassSplit, SplitPart};
-use metaview_runtime::GridSpec;
+use metaview_runtime::data::dataset::ViewGridDataset;
+use metaview_runtime::data::split::{ClassSplit, SplitPart};
 use metaview_tests::shared_data;
 
 #[test]

@@ -5,9 +5,9 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::episode::TaskShape;
 use crate::learner::{AdaptationConfig, LookaheadFit, LossWeights};
-use crate::model::{ModelConfig, MovePolicy};
+use crate::network::{ModelConfig, MovePolicy};
+use metaview_runtime::data::episode::TaskShape;
 
 /// Where tasks come from.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -236,7 +236,7 @@ impl TrainConfig {
             "the unknown-object term needs optim.objective = meta and adaptation.variant = heads",
         )?;
         range(
-            !open || t.mode == crate::episode::TaskMode::Category,
+            !open || t.mode == metaview_runtime::data::episode::TaskMode::Category,
             "loss.unknown",
             "the unknown-object term needs category tasks (unknown objects are of further classes)",
         )?;
@@ -255,7 +255,7 @@ impl TrainConfig {
         range(!self.data.dataset.as_os_str().is_empty(), "data.dataset", "a dataset file is required")?;
         let fractions_ok = self.data.instance_fractions.iter().all(|f| (0.0..1.0).contains(f) && *f > 0.0);
         range(fractions_ok, "data.instance_fractions", "two fractions in (0, 1)")?;
-        let intra = t.mode == crate::episode::TaskMode::IntraInstance;
+        let intra = t.mode == metaview_runtime::data::episode::TaskMode::IntraInstance;
         range(!intra || !self.data.intra_class.is_empty(), "data.intra_class", "intra-instance tasks need a class")?;
         Ok(())
     }

@@ -13,7 +13,7 @@
 //! a meta-learned length (the runtime's `gallery::Embedding`, same formula and floor).
 
 use candle_core::{Device, Result, Tensor, D};
-use metaview_runtime::gallery::{Embedding, NORM_FLOOR};
+use metaview_core::gallery::{Embedding, NORM_FLOOR};
 
 /// What a head sees of the states `x [B, H]` it classifies or is built from.
 #[derive(Debug, Clone)]

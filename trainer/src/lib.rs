@@ -14,11 +14,11 @@
 pub mod analysis;
 pub mod config;
 pub mod head;
-pub mod kernels;
 pub mod learner;
-pub mod model;
+pub mod network;
 pub mod parallel;
 pub mod plot;
 pub mod run;
+pub mod training_ops;
 
-pub use metaview_runtime::episode;
+pub use metaview_runtime::data::episode;

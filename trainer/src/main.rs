@@ -3,12 +3,12 @@ use std::process::ExitCode;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use metaview_runtime::split::SplitPart;
+use metaview_runtime::data::split::SplitPart;
 use metaview_trainer::analysis;
 use metaview_trainer::config::{Objective, TrainConfig};
 use metaview_trainer::episode::{TaskMode, TaskShape};
 use metaview_trainer::learner::{HeadRule, Variant};
-use metaview_trainer::model::MovePolicy;
+use metaview_trainer::network::MovePolicy;
 use metaview_trainer::run::{self, deploy_policy, evaluate, EvalTasks, TaskData, TrainedRun};
 
 /// candle allocates a fresh buffer for every op: glibc's allocator returns the large ones to the
@@ -203,7 +203,7 @@ fn trajectories(args: TrajectoryArgs) -> Result<()> {
     let objects: Vec<usize> = (0..args.objects)
         .map(|i| classes[i % classes.len()][rng.random_range(0..classes[i % classes.len()].len())])
         .collect();
-    let starts: Vec<metaview_runtime::Pose> = objects
+    let starts: Vec<metaview_core::Pose> = objects
         .iter()
         .map(|_| grid.pose_at(rng.random_range(0..grid.view_count())).expect("index below count"))
         .collect();
@@ -226,7 +226,7 @@ fn trajectories(args: TrajectoryArgs) -> Result<()> {
     save_png(&compose(&rows), &args.out).with_context(|| format!("{}: cannot write", args.out.display()))?;
     for (i, &o) in objects.iter().enumerate() {
         let name = &data.dataset.objects()[o].name;
-        let fmt = |path: &[metaview_runtime::Pose]| {
+        let fmt = |path: &[metaview_core::Pose]| {
             path.iter().map(|p| format!("({},{})", p.elevation, p.azimuth)).collect::<Vec<_>>().join(" -> ")
         };
         eprintln!("{name:<28} learned {}   random {}", fmt(&learned[i]), fmt(&random[i]));

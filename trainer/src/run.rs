@@ -14,21 +14,21 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
+use metaview_core::MoveSet;
 use metaview_runtime::atomic::write_atomically;
-use metaview_runtime::dataset::ViewGridDataset;
-use metaview_runtime::split::{ClassSplit, InstanceSplit, SplitPart};
-use metaview_runtime::MoveSet;
+use metaview_runtime::data::dataset::ViewGridDataset;
+use metaview_runtime::data::split::{ClassSplit, InstanceSplit, SplitPart};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{Objective, TrainConfig};
-use crate::episode::{mean_ci95, move_rng};
-use crate::episode::{Episode, TaskItem, TaskMode, TaskPool, TaskShape};
 use crate::learner::{
     checkpoint_metadata, load_checkpoint, save_checkpoint, save_checkpoint_with, Adam, HeadRule, Learner, TaskStats,
     Variant,
 };
-use crate::model::MovePolicy;
+use crate::network::MovePolicy;
+use metaview_runtime::data::episode::{mean_ci95, move_rng};
+use metaview_runtime::data::episode::{Episode, TaskItem, TaskMode, TaskPool, TaskShape};
 
 /// Seed offset of the validation task stream (disjoint from training's).
 const VALIDATION_STREAM: u64 = 0x7661_6c69_6461_7465;

@@ -4,14 +4,14 @@
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Tensor};
-use metaview_runtime::dataset::ViewGridDataset;
-use metaview_runtime::split::SplitPart;
+use metaview_runtime::data::dataset::ViewGridDataset;
+use metaview_runtime::data::split::SplitPart;
 use metaview_trainer::analysis;
 use metaview_trainer::config::TrainConfig;
 use metaview_trainer::episode::move_rng;
 use metaview_trainer::learner::Learner;
 use metaview_trainer::learner::{best_moves, LookaheadFit, LookaheadHorizon, LossWeights};
-use metaview_trainer::model::MovePolicy;
+use metaview_trainer::network::MovePolicy;
 use metaview_trainer::run::{self, evaluate, EvalTasks, TaskData};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -29,18 +29,21 @@ fn tiny_config(dataset: &Path, extra: &[&str]) -> TrainConfig {
 
 /// The tiny configuration on the procedural set (4 instances per class), its data, its
 /// meta-training pool and an F64 learner (seed 5) for gradient-level checks.
-fn tiny_f64_learner(dir: &Path, extra: &[&str]) -> (TaskData, metaview_runtime::episode::TaskPool, Learner) {
+fn tiny_f64_learner(dir: &Path, extra: &[&str]) -> (TaskData, metaview_runtime::data::episode::TaskPool, Learner) {
     tiny_f64_learner_on(&procedural(dir, 4), extra)
 }
 
 /// [`tiny_f64_learner`] on the dataset at `dataset`. With the all-parameter variant, its N-way
 /// head starts random (a zero head passes no gradient to the network).
-fn tiny_f64_learner_on(dataset: &Path, extra: &[&str]) -> (TaskData, metaview_runtime::episode::TaskPool, Learner) {
+fn tiny_f64_learner_on(
+    dataset: &Path,
+    extra: &[&str],
+) -> (TaskData, metaview_runtime::data::episode::TaskPool, Learner) {
     let config = tiny_config(dataset, extra);
     let data = TaskData::open(&config).unwrap();
     let pool = data.pool(SplitPart::MetaTrain, config.data.task).unwrap();
     let d = &data.dataset;
-    let moves = metaview_runtime::MoveSet::for_grid(d.grid());
+    let moves = metaview_core::MoveSet::for_grid(d.grid());
     let mut learner =
         Learner::with_dtype(config.model, config.adaptation, *d.grid(), moves, d.image_size(), 5, DType::F64).unwrap();
     if config.adaptation.variant == metaview_trainer::learner::Variant::AllParameters {
@@ -56,17 +59,17 @@ fn tiny_f64_learner_on(dataset: &Path, extra: &[&str]) -> (TaskData, metaview_ru
 /// Six tasks of `pool` (seed 7), three glimpses walked by the largest move.
 fn six_largest_move_tasks<'a>(
     dataset: &'a ViewGridDataset,
-    pool: &'a metaview_runtime::episode::TaskPool,
+    pool: &'a metaview_runtime::data::episode::TaskPool,
 ) -> EvalTasks<'a> {
     EvalTasks { dataset, pool, tasks: 6, seed: 7, glimpses: 3, policy: MovePolicy::Largest, no_revisit: true }
 }
 
 /// A pool of every class of the procedural set (its meta-training part has two, too few for
 /// unknown objects of a further class beside 2-way tasks).
-fn every_class_pool(dataset: &ViewGridDataset) -> metaview_runtime::episode::TaskPool {
+fn every_class_pool(dataset: &ViewGridDataset) -> metaview_runtime::data::episode::TaskPool {
     let classes: Vec<usize> = (0..dataset.classes().len()).collect();
-    let shape = metaview_runtime::episode::TaskShape { way: 2, query: 2, ..Default::default() };
-    metaview_runtime::episode::TaskPool::new(dataset, &classes, shape).unwrap()
+    let shape = metaview_runtime::data::episode::TaskShape { way: 2, query: 2, ..Default::default() };
+    metaview_runtime::data::episode::TaskPool::new(dataset, &classes, shape).unwrap()
 }
 
 fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
@@ -74,8 +77,8 @@ fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
 }
 
 /// The views of `grid` that a walk through `poses` has seen.
-fn views_seen(grid: &metaview_runtime::GridSpec, poses: &[metaview_runtime::Pose]) -> metaview_runtime::ViewSet {
-    let mut seen = metaview_runtime::ViewSet::new();
+fn views_seen(grid: &metaview_core::GridSpec, poses: &[metaview_core::Pose]) -> metaview_core::ViewSet {
+    let mut seen = metaview_core::ViewSet::new();
     for &p in poses {
         seen.insert(grid.view_index(p));
     }
@@ -179,7 +182,7 @@ fn whole_loss_gradient_check(sets: &[&str], only: Option<&str>) {
 fn directional_derivatives(
     learner: &Learner,
     d: &ViewGridDataset,
-    pool: &metaview_runtime::episode::TaskPool,
+    pool: &metaview_runtime::data::episode::TaskPool,
     weights: LossWeights,
     with_unknown: bool,
     only: Option<&str>,
@@ -782,7 +785,7 @@ fn all_parameter_step_lowers_the_support_loss() {
     let mut rng = ChaCha8Rng::seed_from_u64(4);
     let values: Vec<f32> = (0..16).map(|_| rng.random_range(-1.0..1.0)).collect();
     head_var.set(&Tensor::from_vec(values, (2, 8), &candle_core::Device::Cpu).unwrap()).unwrap();
-    let support_loss = |net: &metaview_trainer::model::MetaViewNet,
+    let support_loss = |net: &metaview_trainer::network::MetaViewNet,
                         head: &metaview_trainer::head::LinearHead,
                         task: &metaview_trainer::episode::Episode| {
         let objects: Vec<usize> = task.support.iter().map(|i| i.object).collect();
@@ -864,7 +867,7 @@ fn learned_inner_rates_start_at_the_fixed_rate_and_receive_the_outer_gradient() 
     let data = TaskData::open(&fixed).unwrap();
     let pool = data.pool(SplitPart::MetaTrain, fixed.data.task).unwrap();
     let d = &data.dataset;
-    let moves = metaview_runtime::MoveSet::for_grid(d.grid());
+    let moves = metaview_core::MoveSet::for_grid(d.grid());
     let make = |config: &TrainConfig| {
         let mut l =
             Learner::with_dtype(config.model, config.adaptation, *d.grid(), moves, d.image_size(), 5, DType::F64)

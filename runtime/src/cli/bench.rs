@@ -5,18 +5,18 @@
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use metaview_runtime::device::native::Kernels;
-use metaview_runtime::device::native::Precision;
-use metaview_runtime::device::selection::MoveRule;
-use metaview_runtime::device::walk::{walk, Camera};
+use metaview_core::native::Kernels;
+use metaview_core::native::Precision;
+use metaview_core::selection::MoveRule;
+use metaview_core::walk::{walk, Camera};
+use metaview_core::{Move, Pose};
 use metaview_runtime::engine::{
     load_engine, native_engine, native_engine_of, EngineKind, PerceptionEngine, TractEngine,
 };
 use metaview_runtime::gallery_file::HostGallery;
 use metaview_runtime::heap::CountingAllocator;
-use metaview_runtime::model::ModelBundle;
+use metaview_runtime::model_folder::ModelBundle;
 use metaview_runtime::view::{decode_to_view, frame_to_view, Frame};
-use metaview_runtime::{Move, Pose};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::{json, Map, Value};
@@ -45,7 +45,7 @@ pub fn time_us(repeat: usize, mut f: impl FnMut() -> Result<()>) -> Result<Timin
 
 /// A camera over views held in memory: every pose shows view `pose index % views.len()`.
 struct MemoryCamera<'a> {
-    grid: metaview_runtime::GridSpec,
+    grid: metaview_core::GridSpec,
     pose: Pose,
     views: &'a [Vec<f32>],
 }

@@ -7,14 +7,14 @@
 //! module.
 
 use anyhow::Result;
-use metaview_runtime::split::SplitPart;
-use metaview_runtime::MoveSet;
+use metaview_core::MoveSet;
+use metaview_runtime::data::split::SplitPart;
 use serde::Serialize;
 
-use crate::episode::mean_ci95;
 use crate::learner::Learner;
-use crate::model::MovePolicy;
+use crate::network::MovePolicy;
 use crate::run::EvalTasks;
+use metaview_runtime::data::episode::mean_ci95;
 
 pub mod walks;
 
@@ -114,7 +114,7 @@ pub struct ChosenMatchedWalk {
 }
 
 /// Hidden glimpses per query walk
-/// ([`ViewGridDataset::hidden`](metaview_runtime::dataset::ViewGridDataset::hidden)) under the
+/// ([`ViewGridDataset::hidden`](metaview_runtime::data::dataset::ViewGridDataset::hidden)) under the
 /// rules of [`WalkCeiling`], on average.
 #[derive(Clone, Debug, Serialize)]
 pub struct HiddenGlimpses {

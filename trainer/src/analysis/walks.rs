@@ -4,13 +4,13 @@
 //! the policy.
 
 use candle_core::{DType, Device, Result, Tensor, D};
-use metaview_runtime::dataset::ViewGridDataset;
-use metaview_runtime::{GridSpec, MoveSet, Pose};
+use metaview_core::{GridSpec, MoveSet, Pose};
+use metaview_runtime::data::dataset::ViewGridDataset;
 use rand_chacha::ChaCha8Rng;
 
-use crate::episode::{Episode, TaskItem};
 use crate::learner::{query_accuracy, Learner};
-use crate::model::{argmax, MovePolicy};
+use crate::network::{argmax, MovePolicy};
+use metaview_runtime::data::episode::{Episode, TaskItem};
 
 /// Per walk of `glimpses` glimpses from `item`'s start view (every sequence of `moves`, revisits
 /// included, in the order of [`walk_outcomes`]), its hidden glimpses; `None` when

@@ -115,7 +115,7 @@ impl Default for LossWeights {
 /// their rollout and true labels (the look-ahead term is not included).
 pub fn recognition_loss(
     logits: &Tensor,
-    rollout: &crate::model::Rollout,
+    rollout: &crate::network::Rollout,
     labels: &[u32],
     head: &crate::head::LinearHead,
     weights: LossWeights,
@@ -161,11 +161,11 @@ pub fn recognition_loss(
 }
 
 /// The mean cross-entropy of logits `[B, N]` against `labels` (candle-nn's, by
-/// [`crate::model::pick`] instead of `gather`, so that it can be differentiated twice).
+/// [`crate::network::pick`] instead of `gather`, so that it can be differentiated twice).
 pub fn cross_entropy(logits: &Tensor, labels: &[u32]) -> Result<Tensor> {
     let labels: Vec<usize> = labels.iter().map(|&l| l as usize).collect();
     let log_p = candle_nn::ops::log_softmax(logits, D::Minus1)?;
-    crate::model::pick(&log_p, &labels)?.sum_all()?.affine(-1.0 / labels.len() as f64, 0.0)
+    crate::network::pick(&log_p, &labels)?.sum_all()?.affine(-1.0 / labels.len() as f64, 0.0)
 }
 
 /// The unknown-object term of logits `[U, N]` of objects of no label: the mean over objects of

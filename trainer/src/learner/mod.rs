@@ -18,15 +18,15 @@ use std::collections::HashMap;
 
 use candle_core::{DType, Device, Result, Tensor, Var, D};
 use candle_nn::{Init, VarBuilder, VarMap};
-use metaview_runtime::dataset::ViewGridDataset;
-use metaview_runtime::{GridSpec, MoveSet, Pose};
+use metaview_core::{GridSpec, MoveSet, Pose};
+use metaview_runtime::data::dataset::ViewGridDataset;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::episode::{Episode, TaskItem};
 use crate::head::adapt;
-use crate::model::{MetaViewNet, ModelConfig, MovePolicy};
+use crate::network::{MetaViewNet, ModelConfig, MovePolicy};
+use metaview_runtime::data::episode::{Episode, TaskItem};
 
 pub mod checkpoint;
 pub mod loss;
@@ -57,7 +57,7 @@ fn look_at(
     no_revisit: bool,
     train: bool,
     rng: &mut ChaCha8Rng,
-) -> Result<crate::model::Rollout> {
+) -> Result<crate::network::Rollout> {
     let objects: Vec<usize> = items.iter().map(|i| i.object).collect();
     let starts: Vec<Pose> = items.iter().map(|i| i.start).collect();
     net.rollout(dataset, &objects, &starts, glimpses, policy, no_revisit, train, rng)
@@ -80,7 +80,7 @@ pub struct AdaptationConfig {
     /// All-parameter variant: treat the inner gradient as a constant (first-order MAML), or
     /// (`false`) differentiate through it (MAML proper: the outer gradient carries the inner
     /// step's Hessian-vector term). Second order runs the support pass on plain-op kernels
-    /// ([`crate::model::Ops::Plain`]) and keeps candle's gradient graphs
+    /// ([`crate::network::Ops::Plain`]) and keeps candle's gradient graphs
     /// ([`keep_gradient_graphs`]); it takes about 3x the first-order step's time and 18x its
     /// memory (docs/BENCHMARKS.md).
     pub first_order: bool,
@@ -379,7 +379,7 @@ impl Learner {
             );
         }
         let support: Vec<&TaskItem> = task.support.iter().collect();
-        let ops = if second_order { crate::model::Ops::Plain } else { net.ops };
+        let ops = if second_order { crate::network::Ops::Plain } else { net.ops };
         let rollout =
             look_at(&net.with_ops(ops), dataset, &support, glimpses, policy, no_revisit, batch_statistics, rng)?;
         let labels: Vec<u32> = task.support.iter().map(|i| i.label as u32).collect();
@@ -420,7 +420,7 @@ impl Learner {
         no_revisit: bool,
         train: bool,
         rng: &mut ChaCha8Rng,
-    ) -> Result<crate::model::Rollout> {
+    ) -> Result<crate::network::Rollout> {
         let items: Vec<&TaskItem> = task.support.iter().chain(&task.query).collect();
         look_at(&self.net, dataset, &items, glimpses, policy, no_revisit, train, rng)
     }
@@ -439,7 +439,7 @@ impl Learner {
         no_revisit: bool,
         train: bool,
         rng: &mut ChaCha8Rng,
-    ) -> Result<(Tensor, crate::model::Rollout, crate::head::LinearHead)> {
+    ) -> Result<(Tensor, crate::network::Rollout, crate::head::LinearHead)> {
         if let Some(step) = &self.all_parameters {
             // The variant runs BatchNorm on batch statistics in training and in evaluation alike
             // (the transductive BatchNorm of MAML's reference implementation): the inner step on
@@ -581,7 +581,7 @@ impl Learner {
         policy: MovePolicy,
         no_revisit: bool,
         rng: &mut ChaCha8Rng,
-    ) -> Result<(f64, crate::model::Rollout)> {
+    ) -> Result<(f64, crate::network::Rollout)> {
         let (logits, rollout, _) = self.forward_task(dataset, task, glimpses, policy, no_revisit, false, rng)?;
         Ok((query_accuracy(&logits, task)?, rollout))
     }

@@ -3,12 +3,12 @@
 //! choice and target, and the look-ahead term that fits the policy to them.
 
 use candle_core::{DType, Device, Module, Result, Tensor, D};
-use metaview_runtime::dataset::ViewGridDataset;
-use metaview_runtime::selection::argmax_allowed;
-use metaview_runtime::{Pose, ViewSet};
+use metaview_core::selection::argmax_allowed;
+use metaview_core::{Pose, ViewSet};
+use metaview_runtime::data::dataset::ViewGridDataset;
 
 use super::{Learner, LookaheadFit, LookaheadHorizon, LossWeights};
-use crate::episode::Episode;
+use metaview_runtime::data::episode::Episode;
 
 /// The look-ahead teacher's choice from [`Learner::lookahead_scores`]: per policy step, per
 /// scored query, the allowed move with the highest score.
@@ -17,7 +17,7 @@ pub fn best_moves(scores: &[Vec<Vec<Option<f32>>>]) -> Vec<Vec<u32>> {
 }
 
 /// The index of the highest score among the allowed moves (`Some`), by the runtime's one tie
-/// rule ([`metaview_runtime::selection::argmax_allowed`]); 0 when none is allowed.
+/// rule ([`metaview_core::selection::argmax_allowed`]); 0 when none is allowed.
 fn best_move(scores: &[Option<f32>]) -> u32 {
     let values: Vec<f32> = scores.iter().map(|s| s.unwrap_or(f32::NEG_INFINITY)).collect();
     argmax_allowed(&values, |k| scores[k].is_some()).map_or(0, |k| k as u32)
@@ -79,7 +79,7 @@ impl Learner {
         &self,
         dataset: &ViewGridDataset,
         task: &Episode,
-        rollout: &crate::model::Rollout,
+        rollout: &crate::network::Rollout,
         head: &crate::head::LinearHead,
         no_revisit: bool,
         weights: LossWeights,
@@ -128,7 +128,7 @@ impl Learner {
         dataset: &ViewGridDataset,
         task: &Episode,
         scored: &[usize],
-        rollout: &crate::model::Rollout,
+        rollout: &crate::network::Rollout,
         head: &crate::head::LinearHead,
         no_revisit: bool,
         horizon: LookaheadHorizon,
@@ -211,7 +211,7 @@ impl Learner {
         dataset: &ViewGridDataset,
         task: &Episode,
         scored: &[usize],
-        rollout: &crate::model::Rollout,
+        rollout: &crate::network::Rollout,
         no_revisit: bool,
     ) -> Result<Vec<Vec<Vec<Option<f32>>>>> {
         if !dataset.has_visibility() {

@@ -1,6 +1,6 @@
 //! An exported model folder: `manifest.json`, `perception.onnx`, `adaptation.safetensors` and,
 //! from format version 2, `perception.weights` (the native engine's weights, see
-//! [`crate::device::native::format`]).
+//! [`metaview_core::native::format`]).
 //!
 //! The manifest (format `metaview-model`, version [`MODEL_FORMAT_VERSION`]) records everything the
 //! runtime needs besides the network: the view grid and move set, T, how a camera frame becomes a
@@ -15,7 +15,7 @@
 //!
 //! From format version 4 a folder may also hold `perception.int8.weights` (the `int8` section):
 //! the native engine's weights with int8 dense layers, calibrated at export
-//! ([`crate::device::native::Precision::Int8Dense`]).
+//! ([`metaview_core::native::Precision::Int8Dense`]).
 //!
 //! Version 1 folders (no `native` section, no weights file) still load; the runtime serves them
 //! with tract.
@@ -26,14 +26,14 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use crate::device::native::{NativeModel, Precision};
-use crate::device::walk::MAX_GLIMPSES;
-use crate::gallery::{Embedding, Head};
 use crate::gallery_file::MAX_EMBEDDING;
-use crate::geometry::{GridSpec, MoveSet};
 use crate::limits::{
     read_limited, MAX_ADAPTATION_STEPS, MAX_MANIFEST_BYTES, MAX_MODEL_FILES, MAX_MODEL_FILE_BYTES, MAX_VIEW_SIDE,
 };
+use metaview_core::gallery::{Embedding, Head};
+use metaview_core::geometry::{GridSpec, MoveSet};
+use metaview_core::native::{NativeModel, Precision};
+use metaview_core::walk::MAX_GLIMPSES;
 
 /// The model format version this build writes (3: the `unknown_calibration` section; 4: the
 /// `int8` section; 5: `adaptation.embedding`).
@@ -87,7 +87,7 @@ pub struct AdaptationSpec {
     /// Closed-form gradient steps on the support cross-entropy (the length of
     /// `adapt.step_sizes`).
     pub steps: usize,
-    /// What the head sees of a state ([`crate::gallery::Embedding`]): `state` (the state itself;
+    /// What the head sees of a state ([`metaview_core::gallery::Embedding`]): `state` (the state itself;
     /// every folder before format version 5) or `normalised` (scaled to the length
     /// `adapt.embedding_scale`).
     #[serde(default = "state_embedding")]
@@ -460,7 +460,7 @@ impl ModelBundle {
         })
     }
 
-    /// The head's recipe for [`crate::gallery::Gallery::adapt`].
+    /// The head's recipe for [`metaview_core::gallery::Gallery::adapt`].
     pub fn head(&self) -> Head<'_> {
         Head { step_sizes: &self.step_sizes, embedding: self.embedding }
     }

@@ -20,7 +20,7 @@ pub mod kernels;
 pub use format::{Architecture, Precision, WeightsError};
 pub use kernels::Kernels;
 
-use super::engine::{check_step_buffers, EngineError, PerceptionEngine};
+use crate::perception::{check_step_buffers, EngineError, PerceptionEngine};
 use format::{read_header, Layout, ACTIVATION_SCALES, HEADER_WORDS};
 
 /// Arena values for [`Architecture::PAPER`].

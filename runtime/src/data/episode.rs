@@ -10,8 +10,8 @@
 //! - [`TaskMode::InterInstance`]: each task first picks one class of the pool, then N of its
 //!   instances as labels, as above.
 
-use crate::dataset::{original_name, ViewGridDataset};
-use crate::{GridSpec, Pose};
+use crate::data::dataset::{original_name, ViewGridDataset};
+use metaview_core::{GridSpec, Pose};
 use rand::seq::{IndexedRandom, SliceRandom};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -99,7 +99,7 @@ pub struct TaskPool {
 }
 
 /// A class's objects grouped by mesh: every rendering of one mesh (the original first, then its
-/// augmented copies, named with [`crate::dataset::AUGMENTED_COPY_MARK`]) is one group, so that a task never
+/// augmented copies, named with [`crate::data::dataset::AUGMENTED_COPY_MARK`]) is one group, so that a task never
 /// holds two renderings of one mesh. Without augmented copies every group is one object, and
 /// tasks are drawn exactly as from a plain list of objects.
 pub type Groups = Vec<Vec<usize>>;
@@ -115,7 +115,7 @@ fn pick(group: &[usize], rng: &mut ChaCha8Rng) -> usize {
 impl TaskPool {
     /// The pool of `classes` (dataset class indices) of `dataset`, checked against `shape`:
     /// classes too small for the shape are left out; too few usable classes is an error.
-    /// Augmented copies of a mesh ([`crate::dataset::AUGMENTED_COPY_MARK`]) are grouped with it ([`Groups`]).
+    /// Augmented copies of a mesh ([`crate::data::dataset::AUGMENTED_COPY_MARK`]) are grouped with it ([`Groups`]).
     pub fn new(dataset: &ViewGridDataset, classes: &[usize], shape: TaskShape) -> Result<TaskPool, PoolError> {
         let records = dataset.objects();
         let groups = classes

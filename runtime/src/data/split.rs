@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::atomic::write_atomically;
-use crate::dataset::ViewGridDataset;
+use crate::data::dataset::ViewGridDataset;
 use crate::limits::{read_limited, MAX_SPLIT_BYTES};
 
 /// Which part of a [`ClassSplit`].

@@ -7,9 +7,9 @@
 
 use heapless::Vec;
 
-use super::engine::{EngineError, PerceptionEngine};
 use super::selection::{next_move, MoveRule};
 use crate::geometry::{GridSpec, Move, MoveSet, Pose, ViewSet};
+use crate::perception::{EngineError, PerceptionEngine};
 
 /// Most glimpses a walk (and a model manifest) may have.
 pub const MAX_GLIMPSES: usize = 64;

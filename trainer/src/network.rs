@@ -14,25 +14,25 @@
 
 use candle_core::{DType, Device, Module, Result, Tensor, Var, D};
 use candle_nn::{Conv2d, Init, Linear, VarBuilder};
-use metaview_runtime::dataset::ViewGridDataset;
-use metaview_runtime::selection::{argmax_allowed, random_unseen_move, unseen_rule};
-use metaview_runtime::{GridSpec, Move, MoveSet, Pose, ViewSet};
+use metaview_core::selection::{argmax_allowed, random_unseen_move, unseen_rule};
+use metaview_core::{GridSpec, Move, MoveSet, Pose, ViewSet};
+use metaview_runtime::data::dataset::ViewGridDataset;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 
-use crate::kernels::{conv3x3, conv_block_train, max_pool2x2, plain};
+use crate::training_ops::{conv3x3, conv_block_train, max_pool2x2, plain};
 
 /// Which kernels the encoder runs.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum Ops {
-    /// The fused custom ops of [`crate::kernels`] (fast; their gradients are constants of the
+    /// The fused custom ops of [`crate::training_ops`] (fast; their gradients are constants of the
     /// graph).
     #[default]
     Fused,
-    /// The same layers in plain candle ops ([`crate::kernels::plain`]), whose gradients candle
+    /// The same layers in plain candle ops ([`crate::training_ops::plain`]), whose gradients candle
     /// can differentiate again (second-order MAML's inner step).
     Plain,
 }
@@ -370,7 +370,7 @@ impl MetaViewNet {
 
     /// Encodes views `[B, 1, S, S]` (pixels / 255) into features `[B, F (S/16)^2]`.
     pub fn encode(&self, views: &Tensor, train: bool) -> Result<Tensor> {
-        // The blocks run channel-major, [C, B, S, S] (see `crate::kernels`).
+        // The blocks run channel-major, [C, B, S, S] (see `crate::training_ops`).
         let mut x = views.transpose(0, 1)?;
         for block in &self.encoder {
             x = block.forward(&x, train, self.ops)?;
@@ -416,7 +416,7 @@ impl MetaViewNet {
 
     /// Per move of the set, whether it may be taken from `pose` without revisiting a view of
     /// `seen`; every move when all reachable views have been seen (the runtime's no-revisit
-    /// rule, [`metaview_runtime::selection::unseen_rule`]).
+    /// rule, [`metaview_core::selection::unseen_rule`]).
     pub fn unvisited_moves(&self, pose: Pose, seen: &ViewSet) -> Vec<bool> {
         let allowed = unseen_rule(&self.grid, &self.moves, pose, seen);
         (0..self.moves.len()).map(allowed).collect()
@@ -562,7 +562,7 @@ pub fn one_hot(indices: &[usize], width: usize, dtype: DType, device: &Device) -
 }
 
 /// The index of the highest value, by the runtime's one tie rule (lowest index among equals,
-/// NaN never wins; [`metaview_runtime::selection::argmax_allowed`]); 0 for an empty row.
+/// NaN never wins; [`metaview_core::selection::argmax_allowed`]); 0 for an empty row.
 pub(crate) fn argmax(row: &[f32]) -> usize {
     argmax_allowed(row, |_| true).unwrap_or(0)
 }

@@ -33,7 +33,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::atomic::write_atomically;
-use crate::geometry::{GridSpec, Pose};
+use metaview_core::geometry::{GridSpec, Pose};
 
 /// Value of the `format` metadata entry.
 pub const DATASET_FORMAT: &str = "metaview.view-grid-dataset";
@@ -58,7 +58,7 @@ pub struct ObjectRecord {
 }
 
 /// What an augmented copy's name adds to its mesh's (`Mug/m123~aug2` is copy 2 of `Mug/m123`):
-/// tasks treat every rendering of one mesh as one object ([`crate::episode::Groups`]).
+/// tasks treat every rendering of one mesh as one object ([`crate::data::episode::Groups`]).
 pub const AUGMENTED_COPY_MARK: &str = "~aug";
 
 /// The name of the mesh an object renders: its own name, or an augmented copy's original's.

@@ -5,7 +5,7 @@
 //!   the requested pose (the dataset's stored view, as a camera and its preprocessing would hand
 //!   it over) and normalizes it into the network's input buffer.
 //! - **Inference core** (the calling thread): the device core's glimpse loop
-//!   ([`metaview_runtime::device::walk`]) on the native engine, the gallery's enrolment,
+//!   ([`metaview_core::walk`]) on the native engine, the gallery's enrolment,
 //!   adaptation and decision.
 //!
 //! The cores pass two preallocated view buffers back and forth over bounded channels, so once
@@ -17,15 +17,15 @@ use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use metaview_runtime::dataset::ViewGridDataset;
-use metaview_runtime::device::selection::MoveRule;
-use metaview_runtime::device::walk::{walk, Camera, WalkError};
+use metaview_core::selection::MoveRule;
+use metaview_core::walk::{walk, Camera, WalkError};
+use metaview_core::{Move, Pose};
+use metaview_runtime::data::dataset::ViewGridDataset;
+use metaview_runtime::data::episode::{mean_ci95, Episode, TaskPool};
 use metaview_runtime::engine::{native_engine, PerceptionEngine};
-use metaview_runtime::episode::{mean_ci95, Episode, TaskPool};
 use metaview_runtime::gallery_file::HostGallery;
 use metaview_runtime::heap::{CountingAllocator, HeapStats};
-use metaview_runtime::model::ModelBundle;
-use metaview_runtime::{Move, Pose};
+use metaview_runtime::model_folder::ModelBundle;
 use serde::Serialize;
 
 /// What to run.

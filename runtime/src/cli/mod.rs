@@ -1,0 +1,3 @@
+//! The `metaview-runtime` subcommands that live in files of their own.
+
+pub mod bench;

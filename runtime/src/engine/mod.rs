@@ -1,0 +1,85 @@
+//! The host's perception engines, behind the device core's [`PerceptionEngine`] trait:
+//!
+//! - [`HostNativeEngine`]: the core's native engine over the model folder's weights file and an
+//!   arena it owns (the default wherever a model has a weights file), or over its int8 weights
+//!   file (`native-int8`);
+//! - [`TractEngine`] (feature `tract`, `engine/tract.rs`): `perception.onnx` on tract-onnx, loaded
+//!   and optimized once, its execution state kept between glimpses: the reference, and the engine
+//!   of model folders exported before the weights file existed.
+
+use crate::model_folder::ModelBundle;
+use metaview_core::native::{Kernels, NativeEngine, NativeModel, Precision};
+pub use metaview_core::perception::{EngineError, PerceptionEngine};
+
+/// A model that no engine of the requested kind can run.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct EngineLoadError(pub String);
+
+/// Which engine runs the glimpses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[cfg_attr(feature = "tract", derive(clap::ValueEnum))]
+#[serde(rename_all = "kebab-case")]
+pub enum EngineKind {
+    /// The native engine of the device core (needs the model's `perception.weights`).
+    Native,
+    /// The native engine with int8 dense layers (needs the model's `perception.int8.weights`).
+    NativeInt8,
+    /// tract-onnx on `perception.onnx`.
+    Tract,
+}
+
+/// The native engine over owned words and an owned arena.
+pub type HostNativeEngine = NativeEngine<Vec<f32>, Vec<f32>>;
+
+/// The native engine for `bundle`, with `kernels` (default: the fastest this CPU has).
+pub fn native_engine(bundle: &ModelBundle, kernels: Option<Kernels>) -> Result<HostNativeEngine, EngineLoadError> {
+    native_engine_of(bundle, Precision::F32, kernels)
+}
+
+/// The native engine for `bundle`'s weights file of `precision`, with `kernels`.
+pub fn native_engine_of(
+    bundle: &ModelBundle,
+    precision: Precision,
+    kernels: Option<Kernels>,
+) -> Result<HostNativeEngine, EngineLoadError> {
+    let dir = bundle.dir.display();
+    let words = match precision {
+        Precision::F32 => bundle.weights.clone().ok_or_else(|| {
+            EngineLoadError(format!(
+                "{dir}: the model has no native weights file (exported before format version 2): \
+                 use --engine tract, or add one with `metaview-export --add-weights {dir}`"
+            ))
+        })?,
+        Precision::Int8Dense => bundle.int8_weights.clone().ok_or_else(|| {
+            EngineLoadError(format!(
+                "{dir}: the model has no int8 weights file: add one with \
+                 `metaview-export --add-int8 {dir} --dataset FILE --split FILE`"
+            ))
+        })?,
+    };
+    let model = NativeModel::new(words).map_err(|e| EngineLoadError(format!("{}: {e}", bundle.dir.display())))?;
+    let arena = vec![0f32; model.architecture().arena_len()];
+    NativeEngine::with_kernels(model, arena, kernels.unwrap_or_else(Kernels::detect))
+        .map_err(|e| EngineLoadError(format!("{}: {e}", bundle.dir.display())))
+}
+
+/// The engine `kind` asks for; `None` means native where the model has weights, else tract
+/// (the kind chosen is returned too).
+#[cfg(feature = "tract")]
+pub fn load_engine(
+    bundle: &ModelBundle,
+    kind: Option<EngineKind>,
+) -> Result<(Box<dyn PerceptionEngine>, EngineKind), EngineLoadError> {
+    let kind = kind.unwrap_or(if bundle.weights.is_some() { EngineKind::Native } else { EngineKind::Tract });
+    Ok(match kind {
+        EngineKind::Native => (Box::new(native_engine(bundle, None)?), kind),
+        EngineKind::NativeInt8 => (Box::new(native_engine_of(bundle, Precision::Int8Dense, None)?), kind),
+        EngineKind::Tract => (Box::new(TractEngine::new(bundle)?), kind),
+    })
+}
+
+#[cfg(feature = "tract")]
+mod tract;
+#[cfg(feature = "tract")]
+pub use tract::TractEngine;
