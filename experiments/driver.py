@@ -1,12 +1,12 @@
 #!/usr/bin/env python3
-"""Runs an experiment of experiments/runs.toml: the declarative form of experiments/*.sh.
+"""Runs an experiment of experiments/runs.toml, the one list of this project's experiments.
 
     python3 experiments/driver.py --list
     python3 experiments/driver.py EXPERIMENT [--tasks N] [--param NAME=VALUE ...] [--dry-run]
 
-Builds the binaries and renders the datasets as experiments/common.sh does, trains or resumes
-every run as its `train` does (a run that has trained more tasks than asked is left as it is),
-side by side where a step lists several runs, and evaluates into experiments/results/LABEL.json
+Builds the binaries and renders the datasets (each once), trains or resumes every run (a run
+that has trained more tasks than asked is left as it is), side by side where a step lists
+several runs, and evaluates into experiments/results/LABEL.json
 (written as LABEL.json.partial, then renamed), each result stamped with a "provenance" object:
 git revision (+"-dirty"), sha256 of the run folder's config.toml, experiment, eval argv.
 `--dry-run` prints every command in order, as shell, and runs nothing. Schema: experiments/README.md.
@@ -41,7 +41,7 @@ EXPERIMENT_KEYS = {"description", "tasks", "dataset", "threads", "params", "vars
 
 
 class Stop(Exception):
-    """A `stop` step: the experiment ends here (the scripts' `exit 0`)."""
+    """A `stop` step: the experiment ends here (`exit 0`)."""
 
 
 class ConfigError(Exception):
@@ -186,7 +186,7 @@ class Driver:
             raise ConfigError(f"unknown dataset {name!r}")
         return expand(self.datasets[name]["path"], self.base_env())
 
-    # -- preparation (common.sh's first lines, board_world, unaligned_world, coil.sh's import)
+    # -- preparation: build, then render the pca dataset and the experiment's own (boards, unaligned, COIL's import)
 
     def prepare(self, exp, build, depth, threads):
         if build:
@@ -202,7 +202,7 @@ class Driver:
             env = self.base_env() | {"path": self.dataset_path(name)}
             argv = [expand(a, env) for a in ds["render"]]
             line = f"[ -f {shlex.quote(env['path'])} ] || {shlex.join(argv)}"
-            if "threads" in ds:  # coil.sh exports RAYON_NUM_THREADS=1 before its import
+            if "threads" in ds:  # COIL's import runs with RAYON_NUM_THREADS=1
                 line = f"[ -f {shlex.quote(env['path'])} ] || RAYON_NUM_THREADS={ds['threads']} {shlex.join(argv)}"
             self.out(line, depth)
             if not self.dry and not (ROOT / env["path"]).is_file():
@@ -297,9 +297,9 @@ class Driver:
 
     def do_include(self, step, env, ctx, depth):
         params = {k: expand(v, env) for k, v in step.get("params", {}).items()}
-        # As `bash experiments/NAME.sh`: its own preparation (cargo build, datasets), the
+        # As a run of its own: its own preparation (cargo build, datasets), the
         # thread setting inherited, and whatever it sets undone afterwards.
-        self.out(f"# include {step['include']} (as `bash experiments/{step['include']}.sh`)", depth)
+        self.out(f"# include {step['include']}", depth)
         self.run_experiment(step["include"], None, params, depth + 1, threads=ctx["threads"])
 
     def do_command(self, step, env, ctx, depth):
@@ -308,7 +308,7 @@ class Driver:
         if not self.dry:
             subprocess.run(argv, cwd=ROOT, env=self.env_for(ctx["threads"]), check=True)
 
-    # -- train (common.sh's train and refit_policy_head)
+    # -- train (and refit: a run's policy head refitted alone)
 
     def train_argv(self, run, env, ctx):
         unknown = set(run) - RUN_KEYS
@@ -474,9 +474,9 @@ class Driver:
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("experiment", nargs="?")
-    ap.add_argument("--tasks", type=int, help="the task budget (the scripts' first argument)")
+    ap.add_argument("--tasks", type=int, help="the task budget (default: the experiment's `tasks`)")
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
-                    help="an experiment parameter (the scripts' further arguments)")
+                    help="an experiment parameter (`--list` shows them)")
     ap.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     ap.add_argument("--list", action="store_true", help="list the experiments")
     ap.add_argument("--config", default=str(RUNS_TOML), help=argparse.SUPPRESS)
