@@ -22,6 +22,7 @@ use candle_core::{Device, Tensor};
 use metaview_core::native::format::{quantize_file, ACTIVATION_SCALES};
 use metaview_core::native::kernels::INT16_MAX_CODE;
 use metaview_core::native::{Architecture, Precision};
+use metaview_core::selection::MovePolicy;
 use metaview_runtime::atomic::write_atomically;
 use metaview_runtime::data::dataset::ViewGridDataset;
 use metaview_runtime::data::episode::{TaskPool, TaskShape};
@@ -33,7 +34,7 @@ use metaview_runtime::model_folder::{
     INPUT_STATE, INPUT_VIEW, INT8_WEIGHTS_FILE, MANIFEST_FILE, MODEL_FORMAT, MODEL_FORMAT_VERSION, OUTPUT_POLICY,
     OUTPUT_STATE, PERCEPTION_FILE, WEIGHTS_FILE,
 };
-use metaview_runtime::recognizer::{evaluate_open_set, RuntimePolicy};
+use metaview_runtime::recognizer::evaluate_open_set;
 use metaview_trainer::run::TrainedRun;
 use prost::Message;
 use rand::{Rng, SeedableRng};
@@ -286,7 +287,7 @@ pub fn calibrate_unknown(
         &pool,
         options.tasks,
         options.seed,
-        RuntimePolicy::Metaview,
+        MovePolicy::Greedy,
         options.unknown_classes,
     )?;
     let threshold = scores.threshold_for(rate);

@@ -17,7 +17,8 @@ use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use metaview_core::selection::MoveRule;
+use metaview_core::gallery::GalleryError;
+use metaview_core::selection::{MovePolicy, WalkSettings};
 use metaview_core::walk::{walk, Camera, WalkError};
 use metaview_core::{Move, Pose};
 use metaview_runtime::data::dataset::ViewGridDataset;
@@ -90,6 +91,18 @@ struct LinkedCamera {
 /// The camera link failed (the camera core stopped).
 #[derive(Clone, Copy, Debug)]
 struct LinkDown;
+
+/// Why the inference core's loop stopped. Made without the heap: the loop runs under the heap
+/// limit.
+#[derive(Debug, thiserror::Error)]
+enum LoopError {
+    #[error("the camera core stopped")]
+    CameraStopped,
+    #[error("{0:?}")]
+    Walk(WalkError<LinkDown>),
+    #[error("{0}")]
+    Gallery(GalleryError),
+}
 
 impl LinkedCamera {
     fn exchange(&mut self, make: impl FnOnce(Vec<f32>) -> Request, view: &mut [f32]) -> Result<Pose, LinkDown> {
@@ -167,14 +180,13 @@ fn look(
     buffers: &mut Buffers,
     object: usize,
     pose: Pose,
-) -> Result<usize, String> {
+) -> Result<usize, LoopError> {
     camera.object = object;
     camera.pose = pose;
     let walked = walk(
         &bundle.grid,
         &bundle.moves,
-        bundle.manifest.glimpses,
-        MoveRule::Greedy,
+        &WalkSettings::new(MovePolicy::Greedy, bundle.manifest.glimpses),
         engine,
         camera,
         &mut buffers.view,
@@ -185,8 +197,8 @@ fn look(
     );
     match walked {
         Ok(w) => Ok(w.poses.len()),
-        Err(WalkError::Camera(LinkDown)) => Err("the camera core stopped".to_string()),
-        Err(other) => Err(format!("{other:?}")),
+        Err(WalkError::Camera(LinkDown)) => Err(LoopError::CameraStopped),
+        Err(other) => Err(LoopError::Walk(other)),
     }
 }
 
@@ -247,7 +259,7 @@ pub fn run_device(
         let camera_thread = scope.spawn(|| camera_core(bundle, dataset, options.capture, request_rx, frame_tx));
         // Warm-up walks: the channels register their waiting threads (a one-time allocation)
         // before anything is counted.
-        let mut outcome: Result<(), String> = Ok(());
+        let mut outcome: Result<(), LoopError> = Ok(());
         for _ in 0..3 {
             let first = tasks.first().and_then(|t| t.support.first());
             if let Some(item) = first {
@@ -275,12 +287,12 @@ pub fn run_device(
                     }
                 }
                 if let Err(e) = gallery.enroll(&label(item.label), &buffers.state) {
-                    outcome = Err(e.to_string());
+                    outcome = Err(LoopError::Gallery(e));
                     break 'tasks;
                 }
             }
             if let Err(e) = gallery.adapt(bundle.head()) {
-                outcome = Err(e.to_string());
+                outcome = Err(LoopError::Gallery(e));
                 break;
             }
             let mut right = 0usize;
@@ -297,7 +309,7 @@ pub fn run_device(
                 let decision = match gallery.classify(&buffers.state, 0.0, &mut scores[..gallery.labels().len()]) {
                     Ok(d) => d,
                     Err(e) => {
-                        outcome = Err(e.to_string());
+                        outcome = Err(LoopError::Gallery(e));
                         break 'tasks;
                     }
                 };
@@ -314,7 +326,7 @@ pub fn run_device(
         let _ = camera_thread.join();
         (start, end, outcome)
     });
-    outcome.map_err(anyhow::Error::msg)?;
+    outcome.map_err(|e| anyhow::Error::msg(e.to_string()))?;
     let used: HeapStats = end.since(&start);
     let (accuracy, ci95) = mean_ci95(&accuracies);
     latencies.sort_by(f64::total_cmp);

@@ -219,7 +219,7 @@ pub const MAX_MESH_FACES: usize = 1 << 24;
 /// but a regular file of at most [`MAX_MESH_FILE_BYTES`] is refused before it is opened.
 pub fn load_mesh(path: &Path) -> Result<Mesh, MeshError> {
     let refuse = |problem: String| MeshError { path: path.into(), line: None, problem };
-    metaview_runtime::limits::check_regular_file(path, MAX_MESH_FILE_BYTES).map_err(refuse)?;
+    metaview_runtime::limits::check_regular_file(path, MAX_MESH_FILE_BYTES).map_err(|e| refuse(e.to_string()))?;
     let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
     let mesh = match ext.as_deref() {
         Some("obj") => load_obj(path)?,

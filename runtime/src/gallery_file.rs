@@ -99,23 +99,37 @@ fn try_lock(file: &std::fs::File) -> std::io::Result<bool> {
     }
 }
 
+/// Why the just-written safetensors header could not be put in key order.
+#[derive(Debug, thiserror::Error)]
+enum HeaderError {
+    #[error("no header")]
+    Missing,
+    #[error("a short header")]
+    Short,
+    #[error("{0}")]
+    Json(serde_json::Error),
+    #[error("the sorted header takes {sorted} bytes, not {end}")]
+    Size { sorted: usize, end: usize },
+}
+
 /// Rewrites a safetensors header that `safetensors::serialize` just wrote with its keys in sorted
 /// order (the metadata map comes out in hash order, which differs from run to run), so the same
 /// gallery is always the same bytes. The same keys and values take the same bytes in any order,
 /// so the header's length and every offset stay as they are.
-fn sort_header(bytes: &mut [u8]) -> Result<(), String> {
+fn sort_header(bytes: &mut [u8]) -> Result<(), HeaderError> {
     type Header = BTreeMap<String, serde_json::Value>;
-    let n = bytes.get(..8).and_then(|b| b.try_into().ok()).map(u64::from_le_bytes).ok_or("no header")? as usize;
-    let header = bytes.get(8..8usize.saturating_add(n)).ok_or("a short header")?;
+    let n =
+        bytes.get(..8).and_then(|b| b.try_into().ok()).map(u64::from_le_bytes).ok_or(HeaderError::Missing)? as usize;
+    let header = bytes.get(8..8usize.saturating_add(n)).ok_or(HeaderError::Short)?;
     let end = header.iter().rposition(|&b| b != b' ').map_or(0, |i| i + 1);
-    let mut value: Header = serde_json::from_slice(&header[..end]).map_err(|e| e.to_string())?;
+    let mut value: Header = serde_json::from_slice(&header[..end]).map_err(HeaderError::Json)?;
     if let Some(meta) = value.remove("__metadata__") {
-        let meta: BTreeMap<String, String> = serde_json::from_value(meta).map_err(|e| e.to_string())?;
-        value.insert("__metadata__".into(), serde_json::to_value(meta).map_err(|e| e.to_string())?);
+        let meta: BTreeMap<String, String> = serde_json::from_value(meta).map_err(HeaderError::Json)?;
+        value.insert("__metadata__".into(), serde_json::to_value(meta).map_err(HeaderError::Json)?);
     }
-    let sorted = serde_json::to_vec(&value).map_err(|e| e.to_string())?;
+    let sorted = serde_json::to_vec(&value).map_err(HeaderError::Json)?;
     if sorted.len() != end {
-        return Err(format!("the sorted header takes {} bytes, not {end}", sorted.len()));
+        return Err(HeaderError::Size { sorted: sorted.len(), end });
     }
     bytes[8..8 + end].copy_from_slice(&sorted);
     Ok(())
@@ -143,7 +157,7 @@ pub fn save_gallery(gallery: &HostGallery, model_id: &str, path: &Path) -> Resul
     ];
     let mut bytes = safetensors::serialize(views, Some(metadata))
         .map_err(|e| GalleryFileError { path: path.into(), message: e.to_string() })?;
-    sort_header(&mut bytes).map_err(|m| GalleryFileError { path: path.into(), message: m })?;
+    sort_header(&mut bytes).map_err(|e| GalleryFileError { path: path.into(), message: e.to_string() })?;
     write_atomically(path, &bytes)
         .map_err(|e| GalleryFileError { path: path.into(), message: format!("cannot write: {e}") })
 }
@@ -157,7 +171,7 @@ pub fn load_gallery(
     head: Head<'_>,
 ) -> Result<Box<HostGallery>, GalleryFileError> {
     let fail = |message: String| GalleryFileError { path: path.to_path_buf(), message };
-    let bytes = read_limited(path, MAX_GALLERY_BYTES).map_err(fail)?;
+    let bytes = read_limited(path, MAX_GALLERY_BYTES).map_err(|e| fail(e.to_string()))?;
     let (_, header) = SafeTensors::read_metadata(&bytes)
         .map_err(|e| fail(format!("not a readable gallery (truncated or corrupt?): {e}")))?;
     let meta = header.metadata().clone().unwrap_or_default();

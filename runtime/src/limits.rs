@@ -31,30 +31,70 @@ pub const MAX_RIG_LINE_BYTES: usize = 4096;
 /// Largest frame a rig driver may announce, in bytes.
 pub const MAX_RIG_FRAME_BYTES: u64 = 64 << 20;
 
+/// Why a bounded read refused a file. The messages are about the file; the caller names it.
+#[derive(Debug, thiserror::Error)]
+pub enum ReadError {
+    /// The I/O error is kept whole (its kind and message), not chained as a source: the message
+    /// already holds it, and an error chain printed with `{:#}` would say it twice.
+    #[error("cannot read: {0}")]
+    Io(std::io::Error),
+    #[error("not a regular file")]
+    NotRegular,
+    #[error("{found} bytes is above the limit of {limit}")]
+    TooLarge { found: u64, limit: u64 },
+    #[error("grew past the limit of {limit} bytes while being read")]
+    Grew { limit: u64 },
+}
+
+impl From<std::io::Error> for ReadError {
+    fn from(e: std::io::Error) -> ReadError {
+        ReadError::Io(e)
+    }
+}
+
+impl ReadError {
+    /// The error's `io::ErrorKind`: the I/O error's own, `InvalidInput` for a file that is not
+    /// a regular one, `InvalidData` for one over the limit.
+    pub fn kind(&self) -> std::io::ErrorKind {
+        match self {
+            ReadError::Io(e) => e.kind(),
+            ReadError::NotRegular => std::io::ErrorKind::InvalidInput,
+            ReadError::TooLarge { .. } | ReadError::Grew { .. } => std::io::ErrorKind::InvalidData,
+        }
+    }
+}
+
+impl From<ReadError> for std::io::Error {
+    /// An I/O error of the same [`ReadError::kind`] whose message is the read error's and whose
+    /// inner error (`get_ref`) is the read error itself, the original I/O error inside.
+    fn from(e: ReadError) -> std::io::Error {
+        std::io::Error::new(e.kind(), e)
+    }
+}
+
 /// The length of the regular file at `path` if it is at most `limit` bytes, checked without
-/// opening it (so a FIFO cannot block the caller); errors are messages about `path`.
-pub fn check_regular_file(path: &Path, limit: u64) -> Result<u64, String> {
-    let meta = std::fs::metadata(path).map_err(|e| format!("cannot read: {e}"))?;
+/// opening it (so a FIFO cannot block the caller).
+pub fn check_regular_file(path: &Path, limit: u64) -> Result<u64, ReadError> {
+    let meta = std::fs::metadata(path)?;
     if !meta.is_file() {
-        return Err("not a regular file".into());
+        return Err(ReadError::NotRegular);
     }
     if meta.len() > limit {
-        return Err(format!("{} bytes is above the limit of {limit}", meta.len()));
+        return Err(ReadError::TooLarge { found: meta.len(), limit });
     }
     Ok(meta.len())
 }
 
 /// Reads the regular file at `path`, of at most `limit` bytes. A FIFO, a device or a folder is
 /// refused before it is opened (so a FIFO cannot block the reader), and a file that grows past
-/// the limit while being read is refused too. Errors are messages about `path` (the caller
-/// names it).
-pub fn read_limited(path: &Path, limit: u64) -> Result<Vec<u8>, String> {
+/// the limit while being read is refused too. Errors are about `path` (the caller names it).
+pub fn read_limited(path: &Path, limit: u64) -> Result<Vec<u8>, ReadError> {
     let len = check_regular_file(path, limit)?;
-    let file = std::fs::File::open(path).map_err(|e| format!("cannot read: {e}"))?;
+    let file = std::fs::File::open(path)?;
     let mut bytes = Vec::with_capacity(len as usize);
-    file.take(limit + 1).read_to_end(&mut bytes).map_err(|e| format!("cannot read: {e}"))?;
+    file.take(limit + 1).read_to_end(&mut bytes)?;
     if bytes.len() as u64 > limit {
-        return Err(format!("grew past the limit of {limit} bytes while being read"));
+        return Err(ReadError::Grew { limit });
     }
     Ok(bytes)
 }
@@ -69,17 +109,17 @@ mod tests {
         let path = dir.path().join("f");
         std::fs::write(&path, b"12345").unwrap();
         assert_eq!(read_limited(&path, 5).unwrap(), b"12345");
-        assert!(read_limited(&path, 4).unwrap_err().contains("above the limit of 4"));
-        assert!(read_limited(dir.path(), 5).unwrap_err().contains("not a regular file"));
-        assert!(read_limited(&dir.path().join("missing"), 5).unwrap_err().contains("cannot read"));
+        assert!(read_limited(&path, 4).unwrap_err().to_string().contains("above the limit of 4"));
+        assert!(read_limited(dir.path(), 5).unwrap_err().to_string().contains("not a regular file"));
+        assert!(read_limited(&dir.path().join("missing"), 5).unwrap_err().to_string().contains("cannot read"));
         #[cfg(unix)]
         {
             let fifo = dir.path().join("fifo");
             let c = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
             // SAFETY: mkfifo(3) on a NUL-terminated path; it touches no memory of ours.
             assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
-            assert!(read_limited(&fifo, 5).unwrap_err().contains("not a regular file"));
-            assert!(read_limited(Path::new("/dev/zero"), 5).unwrap_err().contains("not a regular file"));
+            assert!(read_limited(&fifo, 5).unwrap_err().to_string().contains("not a regular file"));
+            assert!(read_limited(Path::new("/dev/zero"), 5).unwrap_err().to_string().contains("not a regular file"));
         }
     }
 }

@@ -7,6 +7,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use metaview_core::gallery::Head;
+use metaview_core::selection::MovePolicy;
 use metaview_core::{GridSpec, Pose};
 use metaview_runtime::atomic::write_atomically;
 use metaview_runtime::data::dataset::ViewGridDataset;
@@ -16,7 +17,7 @@ use metaview_runtime::engine::{load_engine, EngineKind, PerceptionEngine};
 use metaview_runtime::gallery_file::{load_gallery, save_gallery, GalleryLock, HostGallery};
 use metaview_runtime::heap::CountingAllocator;
 use metaview_runtime::model_folder::ModelBundle;
-use metaview_runtime::recognizer::{evaluate_open_set, observe, Glimpse, Observation, RuntimePolicy};
+use metaview_runtime::recognizer::{evaluate_open_set, observe, policy_name, Glimpse, Observation};
 use metaview_runtime::source::open_source;
 use metaview_runtime::trace::draw_trace;
 use rand::SeedableRng;
@@ -26,6 +27,19 @@ use serde_json::json;
 mod cli;
 
 use cli::bench;
+
+/// `--policy`: the runtime's names of the move policies (the core's [`MovePolicy`]).
+fn policy_parser() -> impl clap::builder::TypedValueParser<Value = MovePolicy> {
+    use clap::builder::{PossibleValue, PossibleValuesParser, TypedValueParser};
+    PossibleValuesParser::new([
+        PossibleValue::new("metaview")
+            .help("The learned policy, greedy, never revisiting while an unseen view is reachable"),
+        PossibleValue::new("random").help("A uniformly random move to an unseen view (RandomMultiView)"),
+        PossibleValue::new("largest").help("The largest move every time (LargestMultiView)"),
+        PossibleValue::new("one-view").help("A single glimpse (RandomOneView)"),
+    ])
+    .try_map(|name| name.parse::<MovePolicy>())
+}
 
 /// Counts the heap, for the benchmark's allocations per glimpse.
 #[global_allocator]
@@ -103,8 +117,8 @@ enum Command {
         #[arg(long)]
         source: String,
         /// How to choose moves.
-        #[arg(long, value_enum, default_value = "metaview")]
-        policy: RuntimePolicy,
+        #[arg(long, default_value = "metaview", value_parser = policy_parser())]
+        policy: MovePolicy,
         /// Human-readable output instead of JSON lines.
         #[arg(long)]
         pretty: bool,
@@ -202,8 +216,8 @@ struct EvalArgs {
     /// Tasks (1 to 1,000,000).
     #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
     tasks: u64,
-    #[arg(long, value_enum, default_value = "metaview")]
-    policy: RuntimePolicy,
+    #[arg(long, default_value = "metaview", value_parser = policy_parser())]
+    policy: MovePolicy,
     /// Seed of the task stream (the trainer's `eval --seed` gives the same tasks).
     #[arg(long, default_value_t = 2024)]
     seed: u64,
@@ -274,7 +288,7 @@ impl Runtime {
         spec: &str,
         common_start: Pose,
         timeout: Duration,
-        policy: RuntimePolicy,
+        policy: MovePolicy,
         rng: &mut ChaCha8Rng,
         mut report: impl FnMut(usize, &Glimpse),
     ) -> Result<Observation> {
@@ -308,7 +322,7 @@ fn enroll(common: Common, objects: Vec<String>, gallery_path: PathBuf, add: bool
     for spec in &objects {
         let (name, source) =
             spec.split_once('=').with_context(|| format!("--object `{spec}`: expected NAME=SOURCE"))?;
-        let observation = rt.look(source, start, timeout, RuntimePolicy::Metaview, &mut rng, |step, g| {
+        let observation = rt.look(source, start, timeout, MovePolicy::Greedy, &mut rng, |step, g| {
             let _ = writeln!(out, "{}", glimpse_line(Some(name), step, g));
         })?;
         eprintln!("looked at `{name}` through {source}");
@@ -333,7 +347,7 @@ fn recognize(
     common: Common,
     gallery_path: PathBuf,
     source: String,
-    policy: RuntimePolicy,
+    policy: MovePolicy,
     pretty: bool,
     trace: Option<PathBuf>,
 ) -> Result<()> {
@@ -483,11 +497,11 @@ fn eval(args: EvalArgs) -> Result<()> {
         println!("{}", serde_json::to_string(&value)?);
     } else {
         println!(
-            "{:?} {}-way {}-shot, policy {:?}, {:?} engine: {:.2} +- {:.2} % over {} tasks ({:.3} ms per glimpse, {:.1} s)",
+            "{:?} {}-way {}-shot, policy {}, {:?} engine: {:.2} +- {:.2} % over {} tasks ({:.3} ms per glimpse, {:.1} s)",
             args.mode,
             args.way,
             args.shot,
-            args.policy,
+            policy_name(args.policy),
             rt.kind,
             100.0 * result.accuracy,
             100.0 * result.ci95,
@@ -567,9 +581,8 @@ fn demo(model: PathBuf, sim: Option<PathBuf>, queries: u32, seed: u64) -> Result
     for class in classes {
         let start = start_of(&mut rng);
         let mut path = Vec::new();
-        let seen = rt.look(&rig(class, 0, start), start, timeout, RuntimePolicy::Metaview, &mut rng, |_, g| {
-            path.push(describe(g))
-        })?;
+        let seen = rt
+            .look(&rig(class, 0, start), start, timeout, MovePolicy::Greedy, &mut rng, |_, g| path.push(describe(g)))?;
         gallery.enroll(class, &seen.embedding)?;
         println!("  {class:<7} views (elevation, azimuth) {}", path.join(" -> "));
     }
@@ -584,7 +597,7 @@ fn demo(model: PathBuf, sim: Option<PathBuf>, queries: u32, seed: u64) -> Result
             let mut path = Vec::new();
             let clock = Instant::now();
             let seen =
-                rt.look(&rig(class, instance, start), start, timeout, RuntimePolicy::Metaview, &mut rng, |_, g| {
+                rt.look(&rig(class, instance, start), start, timeout, MovePolicy::Greedy, &mut rng, |_, g| {
                     path.push(describe(g))
                 })?;
             let d = gallery.classify(&seen.embedding, 0.0, &mut scores)?;

@@ -31,7 +31,7 @@ use crate::limits::{
     read_limited, MAX_ADAPTATION_STEPS, MAX_MANIFEST_BYTES, MAX_MODEL_FILES, MAX_MODEL_FILE_BYTES, MAX_VIEW_SIDE,
 };
 use metaview_core::gallery::{Embedding, Head};
-use metaview_core::geometry::{GridSpec, MoveSet};
+use metaview_core::geometry::{GridError, GridSpec, MoveSet};
 use metaview_core::native::{NativeModel, Precision};
 use metaview_core::walk::MAX_GLIMPSES;
 
@@ -242,21 +242,16 @@ impl Manifest {
     /// hidden size, adaptation steps, the image conversion (only the one this build implements),
     /// a finite threshold in [0, 1], and the listed files (at most [`MAX_MODEL_FILES`], each a
     /// plain name inside the folder).
-    pub fn check_ranges(&self) -> Result<(), String> {
-        if self.glimpses > MAX_GLIMPSES {
-            return Err(format!("glimpses {} is above the limit of {MAX_GLIMPSES}", self.glimpses));
-        }
-        if self.image.size > MAX_VIEW_SIDE {
-            return Err(format!("image.size {} is above the limit of {MAX_VIEW_SIDE}", self.image.size));
-        }
-        if self.hidden > MAX_EMBEDDING {
-            return Err(format!("hidden {} is above the limit of {MAX_EMBEDDING}", self.hidden));
-        }
-        if self.adaptation.steps > MAX_ADAPTATION_STEPS {
-            return Err(format!(
-                "adaptation.steps {} is above the limit of {MAX_ADAPTATION_STEPS}",
-                self.adaptation.steps
-            ));
+    pub fn check_ranges(&self) -> Result<(), ManifestError> {
+        for (field, value, limit) in [
+            ("glimpses", self.glimpses, MAX_GLIMPSES),
+            ("image.size", self.image.size, MAX_VIEW_SIDE),
+            ("hidden", self.hidden, MAX_EMBEDDING),
+            ("adaptation.steps", self.adaptation.steps, MAX_ADAPTATION_STEPS),
+        ] {
+            if value > limit {
+                return Err(ManifestError::AboveLimit { field, value, limit });
+            }
         }
         for (field, value, only) in [
             ("image.color", &self.image.color, "grayscale"),
@@ -264,39 +259,61 @@ impl Manifest {
             ("image.resize", &self.image.resize, "triangle"),
         ] {
             if value != only {
-                return Err(format!("{field} `{value}` is not supported (this build converts frames with `{only}`)"));
+                return Err(ManifestError::Unsupported { field, value: value.clone(), only });
             }
         }
         if !(self.image.scale.is_finite() && self.image.scale != 0.0 && self.image.offset.is_finite()) {
-            return Err("image.scale must be finite and non-zero, image.offset finite".into());
+            return Err(ManifestError::ImageScale);
         }
         if !(0.0..=1.0).contains(&self.unknown_below) {
-            return Err(format!("unknown_below {} is not in [0, 1]", self.unknown_below));
+            return Err(ManifestError::UnknownBelow(self.unknown_below));
         }
         if self.files.len() > MAX_MODEL_FILES {
-            return Err(format!("`files` lists {} files, above the limit of {MAX_MODEL_FILES}", self.files.len()));
+            return Err(ManifestError::TooManyFiles(self.files.len()));
         }
         for name in self.files.keys() {
             let plain = Path::new(name).file_name().is_some_and(|f| f == name.as_str()) && name != MANIFEST_FILE;
             if !plain {
-                return Err(format!("`files` entry `{}` is not a plain file name of the folder", name.escape_debug()));
+                return Err(ManifestError::NotPlainName(name.escape_debug().to_string()));
             }
         }
         Ok(())
     }
 
-    pub fn grid(&self) -> Result<GridSpec, String> {
-        GridSpec::new(&self.elevations_deg, self.azimuths).map_err(|e| e.to_string())
+    pub fn grid(&self) -> Result<GridSpec, ManifestError> {
+        GridSpec::new(&self.elevations_deg, self.azimuths).map_err(ManifestError::Grid)
     }
 
-    pub fn move_set(&self) -> Result<MoveSet, String> {
-        let set = MoveSet::new(self.move_radius[0], self.move_radius[1]).map_err(|e| e.to_string())?;
+    pub fn move_set(&self) -> Result<MoveSet, ManifestError> {
+        let set = MoveSet::new(self.move_radius[0], self.move_radius[1]).map_err(ManifestError::Grid)?;
         let listed: Vec<[i8; 2]> = set.iter().map(|m| [m.d_elevation, m.d_azimuth]).collect();
         if listed != self.moves {
-            return Err("`moves` does not list the move set of `move_radius` in index order".into());
+            return Err(ManifestError::Moves);
         }
         Ok(set)
     }
+}
+
+/// A manifest whose values are out of range or not supported by this build.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum ManifestError {
+    #[error("{field} {value} is above the limit of {limit}")]
+    AboveLimit { field: &'static str, value: usize, limit: usize },
+    #[error("{field} `{value}` is not supported (this build converts frames with `{only}`)")]
+    Unsupported { field: &'static str, value: String, only: &'static str },
+    #[error("image.scale must be finite and non-zero, image.offset finite")]
+    ImageScale,
+    #[error("unknown_below {0} is not in [0, 1]")]
+    UnknownBelow(f32),
+    #[error("`files` lists {0} files, above the limit of {MAX_MODEL_FILES}")]
+    TooManyFiles(usize),
+    /// The name, escaped.
+    #[error("`files` entry `{0}` is not a plain file name of the folder")]
+    NotPlainName(String),
+    #[error("{0}")]
+    Grid(GridError),
+    #[error("`moves` does not list the move set of `move_radius` in index order")]
+    Moves,
 }
 
 /// A model folder that cannot be used.
@@ -311,13 +328,15 @@ pub struct ModelError {
 pub enum ModelErrorKind {
     /// Missing, not a regular file, too large, or unreadable.
     #[error("{0}")]
-    Unreadable(String),
+    Unreadable(crate::limits::ReadError),
     #[error("not a MetaView model manifest: {0}")]
     NotAManifest(String),
     #[error("format version {found} is not supported (this build reads versions {MODEL_FORMAT_OLDEST} to {MODEL_FORMAT_VERSION})")]
     UnsupportedVersion { found: u32 },
     #[error("invalid manifest: {0}")]
     Invalid(String),
+    #[error("invalid manifest: {0}")]
+    Range(ManifestError),
     #[error("checksum mismatch: the manifest says {expected}, the file hashes to {actual} (corrupt or replaced?)")]
     Checksum { expected: String, actual: String },
     #[error("not a readable adaptation file: {0}")]
@@ -372,12 +391,13 @@ impl ModelBundle {
         let manifest: Manifest =
             serde_json::from_value(value).map_err(|e| err(&manifest_path, ModelErrorKind::Invalid(e.to_string())))?;
         let invalid = |m: String| err(&manifest_path, ModelErrorKind::Invalid(m));
-        let grid = manifest.grid().map_err(invalid)?;
-        let moves = manifest.move_set().map_err(invalid)?;
+        let range = |e| err(&manifest_path, ModelErrorKind::Range(e));
+        let grid = manifest.grid().map_err(range)?;
+        let moves = manifest.move_set().map_err(range)?;
         if manifest.glimpses == 0 || manifest.hidden == 0 || manifest.image.size == 0 {
             return Err(invalid("glimpses, hidden and image.size must be positive".into()));
         }
-        manifest.check_ranges().map_err(invalid)?;
+        manifest.check_ranges().map_err(range)?;
         if found < 2 && manifest.native.is_some() {
             return Err(invalid("a version 1 manifest has no `native` section".into()));
         }
@@ -624,7 +644,7 @@ mod tests {
             let mut m = shipped_manifest();
             damage(&mut m);
             let e = m.check_ranges().unwrap_err();
-            assert!(e.contains(needle), "expected `{needle}` in: {e}");
+            assert!(e.to_string().contains(needle), "expected `{needle}` in: {e}");
         }
     }
 }

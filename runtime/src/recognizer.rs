@@ -18,21 +18,20 @@ use crate::source::{DatasetSource, SourceError, ViewSource};
 use crate::view::{frame_to_view, Frame};
 use metaview_core::gallery::GalleryError;
 use metaview_core::geometry::{Move, Pose};
-use metaview_core::selection::MoveRule;
+use metaview_core::selection::{MovePolicy, WalkSettings};
 use metaview_core::walk::{walk, Camera, WalkError};
 
-/// How the next view is chosen.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, clap::ValueEnum)]
-#[serde(rename_all = "kebab-case")]
-pub enum RuntimePolicy {
-    /// The learned policy, greedy, never revisiting while an unseen view is reachable.
-    Metaview,
-    /// A uniformly random move to an unseen view (RandomMultiView).
-    Random,
-    /// The largest move every time (LargestMultiView).
-    Largest,
-    /// A single glimpse (RandomOneView).
-    OneView,
+/// The runtime's name of a move policy, as `--policy` takes it and the reports print it:
+/// `metaview` for the greedy learned policy, the core's [`MovePolicy::name`] for the others.
+pub const fn policy_name(policy: MovePolicy) -> &'static str {
+    match policy {
+        MovePolicy::Greedy => "metaview",
+        other => other.name(),
+    }
+}
+
+fn serialize_policy<S: serde::Serializer>(policy: &MovePolicy, s: S) -> Result<S::Ok, S::Error> {
+    s.serialize_str(policy_name(*policy))
 }
 
 /// One glimpse of an observation.
@@ -72,18 +71,6 @@ pub enum ObserveError {
     Walk(String),
     #[error("the task pool: {0}")]
     Pool(#[from] PoolError),
-}
-
-impl RuntimePolicy {
-    /// The device core's move rule for this policy.
-    pub const fn rule(self) -> MoveRule {
-        match self {
-            RuntimePolicy::Metaview => MoveRule::Greedy,
-            RuntimePolicy::Random => MoveRule::RandomUnseen,
-            RuntimePolicy::Largest => MoveRule::Largest,
-            RuntimePolicy::OneView => MoveRule::OneView,
-        }
-    }
 }
 
 /// A host [`ViewSource`] as the device core's [`Camera`]: each frame converted as the manifest
@@ -150,14 +137,14 @@ impl<E: PerceptionEngine + ?Sized> PerceptionEngine for Timed<'_, E> {
 }
 
 /// Looks at the object in front of `source` for the model's T glimpses (one for
-/// [`RuntimePolicy::OneView`]) through the device core's loop ([`walk`]), choosing moves by
+/// [`MovePolicy::OneView`]) through the device core's loop ([`walk`]), choosing moves by
 /// `policy` (`rng` for the random one). `on_glimpse` is called after each glimpse, before the
 /// next move.
 pub fn observe(
     bundle: &ModelBundle,
     engine: &mut dyn PerceptionEngine,
     source: &mut dyn ViewSource,
-    policy: RuntimePolicy,
+    policy: MovePolicy,
     rng: &mut ChaCha8Rng,
     mut on_glimpse: impl FnMut(&Glimpse),
 ) -> Result<Observation, ObserveError> {
@@ -173,8 +160,7 @@ pub fn observe(
     let walked = walk(
         grid,
         moves,
-        bundle.manifest.glimpses,
-        policy.rule(),
+        &WalkSettings::new(policy, bundle.manifest.glimpses),
         &mut timed,
         &mut camera,
         &mut view,
@@ -200,7 +186,9 @@ pub fn observe(
         Ok(_) => Ok(Observation { embedding: state, glimpses: record, views: camera.views }),
         Err(WalkError::Camera(e)) => Err(e.into()),
         Err(WalkError::Engine(e)) => Err(e.into()),
-        Err(e @ (WalkError::Glimpses(_) | WalkError::OffGrid)) => Err(ObserveError::Walk(e.to_string())),
+        Err(e @ (WalkError::Glimpses(_) | WalkError::OffGrid | WalkError::Policy(_))) => {
+            Err(ObserveError::Walk(e.to_string()))
+        }
     }
 }
 
@@ -220,7 +208,8 @@ pub struct RuntimeEvaluation {
     pub tasks: usize,
     pub accuracy: f64,
     pub ci95: f64,
-    pub policy: RuntimePolicy,
+    #[serde(serialize_with = "serialize_policy")]
+    pub policy: MovePolicy,
     /// Mean network time per glimpse, milliseconds.
     pub network_ms_per_glimpse: f64,
 }
@@ -236,7 +225,7 @@ pub fn evaluate(
     pool: &TaskPool,
     tasks: u64,
     seed: u64,
-    policy: RuntimePolicy,
+    policy: MovePolicy,
 ) -> Result<RuntimeEvaluation, ObserveError> {
     evaluate_open_set(bundle, engine, dataset, pool, tasks, seed, policy, 0).map(|(e, _)| e)
 }
@@ -253,7 +242,7 @@ pub fn evaluate_open_set(
     pool: &TaskPool,
     tasks: u64,
     seed: u64,
-    policy: RuntimePolicy,
+    policy: MovePolicy,
     unknown_classes: usize,
 ) -> Result<(RuntimeEvaluation, OpenSetScores), ObserveError> {
     let mut accuracies = Vec::with_capacity(tasks as usize);

@@ -151,7 +151,7 @@ impl GridFolderSource {
             let path = self.dir.join(format!("{stem}.{ext}"));
             if path.exists() {
                 let bytes = read_limited(&path, MAX_ENCODED_FRAME_BYTES)
-                    .map_err(|message| SourceError { source_name: path.display().to_string(), message })?;
+                    .map_err(|e| SourceError { source_name: path.display().to_string(), message: e.to_string() })?;
                 return Ok((self.pose, Frame::Encoded(bytes)));
             }
         }
@@ -477,7 +477,7 @@ pub struct RigSource {
     command: String,
     child: Child,
     stdin: Option<ChildStdin>,
-    answers: Receiver<Result<RigFrame, String>>,
+    answers: Receiver<Result<RigFrame, RigProtocolError>>,
     grid: GridSpec,
     timeout: Duration,
     frames: usize,
@@ -541,7 +541,7 @@ impl RigSource {
         stdin.write_all(line.as_bytes()).and_then(|_| stdin.flush()).map_err(|e| fail(format!("cannot send: {e}")))?;
         let (e, a, bytes) = match self.answers.recv_timeout(self.timeout) {
             Ok(Ok(frame)) => frame,
-            Ok(Err(message)) => return Err(fail(message)),
+            Ok(Err(e)) => return Err(fail(e.to_string())),
             Err(RecvTimeoutError::Timeout) => return Err(fail(format!("no answer within {:?}", self.timeout))),
             Err(RecvTimeoutError::Disconnected) => return Err(fail("the driver exited".into())),
         };
@@ -564,30 +564,55 @@ impl RigSource {
 /// A rig driver's frame: elevation index, azimuth index, encoded image bytes.
 pub type RigFrame = (usize, usize, Vec<u8>);
 
+/// Why a rig driver's output is not a protocol line or answer. Driver text in a message is cut
+/// to 80 characters with control characters escaped.
+#[derive(Debug, thiserror::Error)]
+pub enum RigProtocolError {
+    /// The I/O error is kept whole, not chained (the message already holds it).
+    #[error("unreadable answer: {0}")]
+    Unreadable(std::io::Error),
+    #[error("the driver's output ends inside a line")]
+    EndsInsideLine,
+    #[error("a line longer than {MAX_RIG_LINE_BYTES} bytes")]
+    LongLine,
+    #[error("a line that is not UTF-8")]
+    NotUtf8,
+    #[error("the driver closed its output")]
+    Closed,
+    #[error("the driver reports: {0}")]
+    Reports(String),
+    #[error("garbage from the driver: `{0}`")]
+    Garbage(String),
+    #[error("a frame of {0} bytes (the limit is 1 to {MAX_RIG_FRAME_BYTES})")]
+    FrameSize(u64),
+    #[error("the driver stopped inside a frame")]
+    StoppedInFrame,
+}
+
 /// One protocol line of a rig driver without its `\n` (and a `\r` before it), read at most
 /// [`MAX_RIG_LINE_BYTES`] bytes at a time: `Ok(None)` at the end of the driver's output, an
 /// error for a longer line, one that is not UTF-8, or a failed read. A driver that writes bytes
 /// and never a newline costs this bound, not memory without end.
-pub fn read_rig_line(reader: &mut impl BufRead) -> Result<Option<String>, String> {
+pub fn read_rig_line(reader: &mut impl BufRead) -> Result<Option<String>, RigProtocolError> {
     let mut line = Vec::new();
     loop {
         let buffer = match reader.fill_buf() {
             Ok(b) => b,
             Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
-            Err(e) => return Err(format!("unreadable answer: {e}")),
+            Err(e) => return Err(RigProtocolError::Unreadable(e)),
         };
         if buffer.is_empty() {
             if line.is_empty() {
                 return Ok(None);
             }
-            return Err("the driver's output ends inside a line".into());
+            return Err(RigProtocolError::EndsInsideLine);
         }
         let (used, done) = match buffer.iter().position(|&b| b == b'\n') {
             Some(i) => (i + 1, true),
             None => (buffer.len(), false),
         };
         if line.len() + used > MAX_RIG_LINE_BYTES {
-            return Err(format!("a line longer than {MAX_RIG_LINE_BYTES} bytes"));
+            return Err(RigProtocolError::LongLine);
         }
         line.extend_from_slice(&buffer[..used]);
         reader.consume(used);
@@ -596,7 +621,7 @@ pub fn read_rig_line(reader: &mut impl BufRead) -> Result<Option<String>, String
             if line.last() == Some(&b'\r') {
                 line.pop();
             }
-            return String::from_utf8(line).map(Some).map_err(|_| "a line that is not UTF-8".into());
+            return String::from_utf8(line).map(Some).map_err(|_| RigProtocolError::NotUtf8);
         }
     }
 }
@@ -609,10 +634,10 @@ fn printable(line: &str) -> String {
 /// One answer of a rig driver (a `FRAME` line and its bytes, or an `ERROR` line), or why it is
 /// not one. The byte count is checked against [`MAX_RIG_FRAME_BYTES`] before anything is
 /// allocated.
-pub fn read_rig_answer(reader: &mut impl BufRead) -> Result<RigFrame, String> {
-    let line = read_rig_line(reader)?.ok_or("the driver closed its output")?;
+pub fn read_rig_answer(reader: &mut impl BufRead) -> Result<RigFrame, RigProtocolError> {
+    let line = read_rig_line(reader)?.ok_or(RigProtocolError::Closed)?;
     if let Some(message) = line.strip_prefix("ERROR ") {
-        return Err(format!("the driver reports: {}", printable(message)));
+        return Err(RigProtocolError::Reports(printable(message)));
     }
     let fields: Vec<&str> = line.split(' ').collect();
     let parsed = match fields.as_slice() {
@@ -620,13 +645,13 @@ pub fn read_rig_answer(reader: &mut impl BufRead) -> Result<RigFrame, String> {
         _ => None,
     };
     let Some(((e, a), n)) = parsed else {
-        return Err(format!("garbage from the driver: `{}`", printable(&line)));
+        return Err(RigProtocolError::Garbage(printable(&line)));
     };
     if n == 0 || n > MAX_RIG_FRAME_BYTES {
-        return Err(format!("a frame of {n} bytes (the limit is 1 to {MAX_RIG_FRAME_BYTES})"));
+        return Err(RigProtocolError::FrameSize(n));
     }
     let mut bytes = vec![0; n as usize];
-    reader.read_exact(&mut bytes).map_err(|_| "the driver stopped inside a frame".to_string())?;
+    reader.read_exact(&mut bytes).map_err(|_| RigProtocolError::StoppedInFrame)?;
     Ok((e, a, bytes))
 }
 
@@ -707,16 +732,16 @@ mod tests {
     #[test]
     fn rig_lines_are_bounded_and_frames_checked_before_allocating() {
         let mut long = std::io::Cursor::new(vec![b'x'; MAX_RIG_LINE_BYTES * 3]);
-        assert!(read_rig_line(&mut long).unwrap_err().contains("longer than"));
+        assert!(read_rig_line(&mut long).unwrap_err().to_string().contains("longer than"));
         let mut crlf = std::io::Cursor::new(b"METAVIEW-RIG 1 5x6\r\nFRAME".to_vec());
         assert_eq!(read_rig_line(&mut crlf).unwrap().as_deref(), Some("METAVIEW-RIG 1 5x6"));
-        assert!(read_rig_line(&mut crlf).unwrap_err().contains("ends inside a line"));
+        assert!(read_rig_line(&mut crlf).unwrap_err().to_string().contains("ends inside a line"));
         assert_eq!(read_rig_line(&mut std::io::Cursor::new(Vec::new())).unwrap(), None);
         for claim in ["FRAME 2 0 1099511627776\n", "FRAME 2 0 0\n", "FRAME 2 0 99999999999999999999999\n"] {
-            let e = read_rig_answer(&mut std::io::Cursor::new(claim.as_bytes().to_vec())).unwrap_err();
+            let e = read_rig_answer(&mut std::io::Cursor::new(claim.as_bytes().to_vec())).unwrap_err().to_string();
             assert!(e.contains("a frame of") || e.contains("garbage"), "{claim}: {e}");
         }
-        let e = read_rig_answer(&mut std::io::Cursor::new(b"ERROR lens\x1b[2Jcap\n".to_vec())).unwrap_err();
+        let e = read_rig_answer(&mut std::io::Cursor::new(b"ERROR lens\x1b[2Jcap\n".to_vec())).unwrap_err().to_string();
         // A PNM header whose comment never ends is bounded too.
         let mut comment = b"P5 #".to_vec();
         comment.extend(std::iter::repeat_n(b'x', 10_000));

@@ -196,8 +196,22 @@ fn the_cores_dependency_tree_holds_no_host_crate() {
         deps.entry(name).or_default().extend(list);
     }
     assert!(deps.contains_key("metaview-core"), "Cargo.lock has metaview-core");
-    let mut seen = BTreeSet::new();
-    let mut stack = vec!["metaview-core".to_string()];
+    // The lock file lists dev-dependencies too: the core's own (its tests') are no part of what a
+    // firmware links, so the walk starts from its other dependencies.
+    let manifest = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("core/Cargo.toml")).unwrap();
+    let dev: Vec<&str> = manifest
+        .split("[dev-dependencies]")
+        .nth(1)
+        .map(|section| section.split("\n[").next().unwrap_or(""))
+        .unwrap_or("")
+        .lines()
+        .filter_map(|l| l.split(['=', '.']).next().map(str::trim))
+        .filter(|name| !name.is_empty() && !name.starts_with('#'))
+        .collect();
+    assert!(dev.contains(&"proptest"), "the core's dev-dependencies were read: {dev:?}");
+    let roots: Vec<String> = deps["metaview-core"].iter().filter(|d| !dev.contains(&d.as_str())).cloned().collect();
+    let mut seen = BTreeSet::from(["metaview-core".to_string()]);
+    let mut stack = roots;
     while let Some(n) = stack.pop() {
         if seen.insert(n.clone()) {
             stack.extend(deps.get(&n).cloned().unwrap_or_default());

@@ -7,6 +7,7 @@ use std::process::Command;
 use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 
+use metaview_core::selection::{MovePolicy, WalkSettings};
 use metaview_export::{export_run, ExportOptions};
 use metaview_runtime::data::dataset::ViewGridDataset;
 use metaview_runtime::data::episode::TaskPool;
@@ -14,10 +15,9 @@ use metaview_runtime::data::split::{ClassSplit, SplitPart};
 use metaview_runtime::engine::TractEngine;
 use metaview_runtime::gallery_file::{load_gallery, save_gallery, HostGallery};
 use metaview_runtime::model_folder::ModelBundle;
-use metaview_runtime::recognizer::{evaluate as runtime_evaluate, observe, RuntimePolicy};
+use metaview_runtime::recognizer::{evaluate as runtime_evaluate, observe};
 use metaview_runtime::source::{DatasetSource, RigSource};
 use metaview_trainer::config::TrainConfig;
-use metaview_trainer::network::MovePolicy;
 use metaview_trainer::run::{self, evaluate as trainer_evaluate, TaskData, TrainedRun};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -129,10 +129,10 @@ fn enroll_and_recognize_through_the_simulated_rig() {
     for &class in &test_classes {
         let object = dataset.objects_of_class(class)[0];
         let mut rig = rig_for(object);
-        let through_rig = observe(&bundle, &mut engine, &mut rig, RuntimePolicy::Metaview, &mut rng, |_| {}).unwrap();
+        let through_rig = observe(&bundle, &mut engine, &mut rig, MovePolicy::Greedy, &mut rng, |_| {}).unwrap();
         // The rig's PNG frames are the dataset's views: the same walk and the same embedding.
         let mut direct = DatasetSource::new(dataset.clone(), object, start);
-        let reference = observe(&bundle, &mut engine, &mut direct, RuntimePolicy::Metaview, &mut rng, |_| {}).unwrap();
+        let reference = observe(&bundle, &mut engine, &mut direct, MovePolicy::Greedy, &mut rng, |_| {}).unwrap();
         assert_eq!(through_rig.embedding, reference.embedding);
         assert_eq!(through_rig.glimpses.len(), bundle.manifest.glimpses);
         let mut poses: Vec<_> = through_rig.glimpses.iter().map(|g| g.pose).collect();
@@ -156,7 +156,7 @@ fn enroll_and_recognize_through_the_simulated_rig() {
     for &class in &test_classes {
         let object = dataset.objects_of_class(class)[1];
         let mut rig = rig_for(object);
-        let seen = observe(&bundle, &mut engine, &mut rig, RuntimePolicy::Metaview, &mut rng, |_| {}).unwrap();
+        let seen = observe(&bundle, &mut engine, &mut rig, MovePolicy::Greedy, &mut rng, |_| {}).unwrap();
         let d = loaded.classify(&seen.embedding, 0.0, &mut scores).unwrap();
         assert!(d.class < test_classes.len() && (0.0..=1.0).contains(&d.confidence));
         assert!((scores.iter().sum::<f32>() - 1.0).abs() < 1e-4);
@@ -247,15 +247,13 @@ fn runtime_agrees_with_the_trainer(f: &Fixture, part: SplitPart) {
         pool: &pool,
         tasks,
         seed,
-        glimpses,
-        policy: MovePolicy::Greedy,
-        no_revisit: true,
+        walk: WalkSettings::new(MovePolicy::Greedy, glimpses),
     };
     let reference = trainer_evaluate(&trained.learner, &on).unwrap();
     let bundle = ModelBundle::load(&f.model).unwrap();
     let mut engine = TractEngine::new(&bundle).unwrap();
     let dataset = Arc::new(ViewGridDataset::open(&f.dataset).unwrap());
-    let runtime = runtime_evaluate(&bundle, &mut engine, dataset, &pool, tasks, seed, RuntimePolicy::Metaview).unwrap();
+    let runtime = runtime_evaluate(&bundle, &mut engine, dataset, &pool, tasks, seed, MovePolicy::Greedy).unwrap();
     assert_eq!(runtime.tasks as u64, tasks);
     eprintln!("runtime {:.4} vs trainer {:.4} over {tasks} tasks", runtime.accuracy, reference.accuracy);
     assert!(

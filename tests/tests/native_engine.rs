@@ -6,13 +6,14 @@
 use std::sync::Arc;
 
 use metaview_core::native::{Kernels, Precision};
+use metaview_core::selection::MovePolicy;
 use metaview_export::{add_int8, verify_native, Int8Options};
 use metaview_runtime::data::dataset::ViewGridDataset;
 use metaview_runtime::data::episode::{TaskMode, TaskPool, TaskShape};
 use metaview_runtime::data::split::{ClassSplit, SplitPart};
 use metaview_runtime::engine::{native_engine, native_engine_of, PerceptionEngine, TractEngine};
 use metaview_runtime::model_folder::ModelBundle;
-use metaview_runtime::recognizer::{evaluate, RuntimePolicy};
+use metaview_runtime::recognizer::evaluate;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -70,8 +71,8 @@ fn eval_gives_the_same_accuracy_on_both_engines_over_1000_tasks() {
     let pool = TaskPool::new(&dataset, &classes, shape).unwrap();
     let mut native = native_engine(&bundle, None).unwrap();
     let mut tract = TractEngine::new(&bundle).unwrap();
-    let a = evaluate(&bundle, &mut native, dataset.clone(), &pool, 1000, 2024, RuntimePolicy::Metaview).unwrap();
-    let b = evaluate(&bundle, &mut tract, dataset, &pool, 1000, 2024, RuntimePolicy::Metaview).unwrap();
+    let a = evaluate(&bundle, &mut native, dataset.clone(), &pool, 1000, 2024, MovePolicy::Greedy).unwrap();
+    let b = evaluate(&bundle, &mut tract, dataset, &pool, 1000, 2024, MovePolicy::Greedy).unwrap();
     assert_eq!((a.tasks, b.tasks), (1000, 1000));
     assert!(a.accuracy > 0.3, "well above chance on the procedural classes: {}", a.accuracy);
     assert!((a.accuracy - b.accuracy).abs() <= 0.001, "native {} vs tract {}", a.accuracy, b.accuracy);
@@ -104,8 +105,8 @@ fn int8_export_is_calibrated_checked_and_close_to_f32() {
     let pool = TaskPool::new(&dataset, &classes, shape).unwrap();
     let mut f32_engine = native_engine(&bundle, None).unwrap();
     let mut int8_engine = native_engine_of(&bundle, Precision::Int8Dense, None).unwrap();
-    let a = evaluate(&bundle, &mut f32_engine, dataset.clone(), &pool, 300, 2024, RuntimePolicy::Metaview).unwrap();
-    let b = evaluate(&bundle, &mut int8_engine, dataset, &pool, 300, 2024, RuntimePolicy::Metaview).unwrap();
+    let a = evaluate(&bundle, &mut f32_engine, dataset.clone(), &pool, 300, 2024, MovePolicy::Greedy).unwrap();
+    let b = evaluate(&bundle, &mut int8_engine, dataset, &pool, 300, 2024, MovePolicy::Greedy).unwrap();
     assert!(a.accuracy > 0.3, "{}", a.accuracy);
     assert!((a.accuracy - b.accuracy).abs() <= 0.02, "f32 {} vs int8 {}", a.accuracy, b.accuracy);
 

@@ -3,7 +3,7 @@
 //! in its own binary, so no other test allocates meanwhile.
 
 use metaview_core::native::Precision;
-use metaview_core::selection::MoveRule;
+use metaview_core::selection::{MovePolicy, WalkSettings};
 use metaview_core::walk::{walk, Camera};
 use metaview_core::{Move, Pose};
 use metaview_runtime::engine::{native_engine, native_engine_of, PerceptionEngine};
@@ -59,12 +59,11 @@ fn glimpses_walks_and_decisions_allocate_nothing() {
     let before = HEAP.stats();
     for c in 0..5 {
         let mut camera = Still { grid: bundle.grid, pose: start, view: &image };
-        let rule = [MoveRule::Greedy, MoveRule::RandomUnseen, MoveRule::Largest][c % 3];
+        let policy = [MovePolicy::Greedy, MovePolicy::Random, MovePolicy::Largest][c % 3];
         walk(
             &bundle.grid,
             &bundle.moves,
-            bundle.manifest.glimpses,
-            rule,
+            &WalkSettings::new(policy, bundle.manifest.glimpses),
             &mut engine,
             &mut camera,
             &mut view,

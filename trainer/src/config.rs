@@ -6,7 +6,8 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::learner::{AdaptationConfig, LookaheadFit, LossWeights};
-use crate::network::{ModelConfig, MovePolicy};
+use crate::network::ModelConfig;
+use metaview_core::selection::MovePolicy;
 use metaview_runtime::data::episode::TaskShape;
 
 /// Where tasks come from.
@@ -79,6 +80,7 @@ pub struct OptimConfig {
     /// many-shot baseline).
     pub objective: Objective,
     /// Move policy while training: `sample` (MetaView), `random` or `largest` (baselines).
+    #[serde(with = "policy_name")]
     pub policy: MovePolicy,
     /// Never move to a view already seen while an unseen one is reachable.
     pub no_revisit: bool,
@@ -105,6 +107,26 @@ impl Default for OptimConfig {
             no_revisit: true,
             validate_every: 1_000,
             validation_tasks: 200,
+        }
+    }
+}
+
+/// `optim.policy` in the TOML: the core's [`MovePolicy`] by its name, one of `sample`, `greedy`,
+/// `random` and `largest` (the policies a run can be configured with).
+mod policy_name {
+    use metaview_core::selection::MovePolicy;
+
+    const NAMES: [&str; 4] = ["sample", "greedy", "random", "largest"];
+
+    pub fn serialize<S: serde::Serializer>(policy: &MovePolicy, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(policy.name())
+    }
+
+    pub fn deserialize<'de, D: serde::Deserializer<'de>>(d: D) -> Result<MovePolicy, D::Error> {
+        let name = <String as serde::Deserialize>::deserialize(d)?;
+        match name.parse::<MovePolicy>() {
+            Ok(policy) if NAMES.contains(&policy.name()) && name == policy.name() => Ok(policy),
+            _ => Err(serde::de::Error::unknown_variant(&name, &NAMES)),
         }
     }
 }

@@ -3,12 +3,12 @@ use std::process::ExitCode;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
+use metaview_core::selection::{MovePolicy, WalkSettings};
 use metaview_runtime::data::split::SplitPart;
 use metaview_trainer::analysis;
 use metaview_trainer::config::{Objective, TrainConfig};
 use metaview_trainer::episode::{TaskMode, TaskShape};
 use metaview_trainer::learner::{HeadRule, Variant};
-use metaview_trainer::network::MovePolicy;
 use metaview_trainer::run::{self, deploy_policy, evaluate, EvalTasks, TaskData, TrainedRun};
 
 /// candle allocates a fresh buffer for every op: glibc's allocator returns the large ones to the
@@ -136,14 +136,14 @@ struct EvalArgs {
     #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
     tasks: u64,
     /// Move policy (default: greedy for a learned policy, the training rule for baselines).
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = policy_parser())]
     policy: Option<MovePolicy>,
     /// Also evaluate this move policy on the same tasks and report the paired difference of the
     /// accuracy (the first policy minus this one, with its 95% interval).
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = policy_parser())]
     versus: Option<MovePolicy>,
     /// Move policy of the support objects (default: the queries'); a diagnostic.
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = policy_parser())]
     support_policy: Option<MovePolicy>,
     /// Greedy policy: nats added to the largest move's log-probability before the argmax (0 = the
     /// plain greedy policy; large = always the largest move).
@@ -207,10 +207,14 @@ fn trajectories(args: TrajectoryArgs) -> Result<()> {
         .iter()
         .map(|_| grid.pose_at(rng.random_range(0..grid.view_count())).expect("index below count"))
         .collect();
-    let glimpses = config.model.glimpses;
-    let no_revisit = config.optim.no_revisit;
     let walks = |policy: MovePolicy, rng: &mut rand_chacha::ChaCha8Rng| {
-        net.rollout(&data.dataset, &objects, &starts, glimpses, policy, no_revisit, false, rng).map(|r| r.paths)
+        let walk = WalkSettings {
+            policy,
+            no_revisit: config.optim.no_revisit,
+            largest_move_prior: 0.0,
+            glimpses: config.model.glimpses,
+        };
+        net.rollout(&data.dataset, &objects, &starts, &walk, false, rng).map(|r| r.paths)
     };
     let learned = walks(deploy_policy(config.optim.policy), &mut rng)?;
     let random = walks(MovePolicy::Random, &mut rng)?;
@@ -232,6 +236,19 @@ fn trajectories(args: TrajectoryArgs) -> Result<()> {
         eprintln!("{name:<28} learned {}   random {}", fmt(&learned[i]), fmt(&random[i]));
     }
     Ok(())
+}
+
+/// `--policy`, `--versus`, `--support-policy`: the trainer's names of the move policies (the
+/// core's [`MovePolicy`]).
+fn policy_parser() -> impl clap::builder::TypedValueParser<Value = MovePolicy> {
+    use clap::builder::{PossibleValue, PossibleValuesParser, TypedValueParser};
+    PossibleValuesParser::new([
+        PossibleValue::new("sample").help("Sample from the policy head (training)"),
+        PossibleValue::new("greedy").help("The policy head's most likely move (MetaView at test time)"),
+        PossibleValue::new("random").help("A uniformly random move (RandomMultiView)"),
+        PossibleValue::new("largest").help("Always the largest move (LargestMultiView)"),
+    ])
+    .try_map(|name| name.parse::<MovePolicy>())
 }
 
 fn parse_part(text: &str) -> Result<SplitPart, String> {
@@ -265,7 +282,12 @@ fn eval(args: EvalArgs) -> Result<()> {
     let glimpses = args.glimpses.unwrap_or(run_config.model.glimpses);
     let mut learner = trained.learner;
     learner.support_policy = args.support_policy;
-    learner.net.largest_move_prior = args.largest_move_prior;
+    let walk = |policy| WalkSettings {
+        policy,
+        no_revisit: run_config.optim.no_revisit,
+        largest_move_prior: args.largest_move_prior as f32,
+        glimpses,
+    };
     // The many-shot baseline's fine-tuning is tuned on meta-validation tasks of the same shape.
     let fine_tuning = if run_config.optim.objective == Objective::ManyShot {
         let val_pool = data.pool(SplitPart::MetaVal, shape)?;
@@ -275,9 +297,7 @@ fn eval(args: EvalArgs) -> Result<()> {
             pool: &val_pool,
             tasks,
             seed: run::validation_seed(run_config.optim.seed),
-            glimpses,
-            policy,
-            no_revisit: run_config.optim.no_revisit,
+            walk: walk(policy),
         };
         let scores = run::tune_fine_tuning(&learner, &on_validation)?;
         let best = scores[0];
@@ -292,15 +312,12 @@ fn eval(args: EvalArgs) -> Result<()> {
     } else {
         None
     };
-    let no_revisit = run_config.optim.no_revisit;
     let on = |policy| EvalTasks {
         dataset: &data.dataset,
         pool: &pool,
         tasks: args.tasks,
         seed: args.seed,
-        glimpses,
-        policy,
-        no_revisit,
+        walk: walk(policy),
     };
     let e = evaluate(&learner, &on(policy))?;
     let versus = args.versus.map(|other| evaluate(&learner, &on(other)).map(|o| (other, o))).transpose()?;
@@ -320,13 +337,13 @@ fn eval(args: EvalArgs) -> Result<()> {
     if args.json {
         let mut out = serde_json::json!({
             "run": args.run.checkpoint, "dataset": config.data.dataset, "part": args.run.part.key(),
-            "shape": shape, "policy": policy, "glimpses": glimpses, "seed": args.seed, "evaluation": e,
-            "fine_tuning_on_meta_val": fine_tuning, "support_policy": args.support_policy,
+            "shape": shape, "policy": policy.name(), "glimpses": glimpses, "seed": args.seed, "evaluation": e,
+            "fine_tuning_on_meta_val": fine_tuning, "support_policy": args.support_policy.map(MovePolicy::name),
             "largest_move_prior": args.largest_move_prior,
         });
         if let (Some((other, o)), Some((mean, ci95))) = (&versus, difference) {
             out["versus"] = serde_json::json!({
-                "policy": other, "evaluation": o, "paired_difference": { "mean": mean, "ci95": ci95 },
+                "policy": other.name(), "evaluation": o, "paired_difference": { "mean": mean, "ci95": ci95 },
             });
         }
         if let Some(ceiling) = &ceiling {

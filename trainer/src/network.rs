@@ -14,7 +14,7 @@
 
 use candle_core::{DType, Device, Module, Result, Tensor, Var, D};
 use candle_nn::{Conv2d, Init, Linear, VarBuilder};
-use metaview_core::selection::{argmax_allowed, random_unseen_move, unseen_rule};
+use metaview_core::selection::{argmax_allowed, choose_move, unseen_rule, MoveDraw, MovePolicy, WalkSettings};
 use metaview_core::{GridSpec, Move, MoveSet, Pose, ViewSet};
 use metaview_runtime::data::dataset::ViewGridDataset;
 use rand::Rng;
@@ -203,20 +203,6 @@ impl GruCell {
     }
 }
 
-/// How the next view is chosen.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "kebab-case")]
-pub enum MovePolicy {
-    /// Sample from the policy head (training).
-    Sample,
-    /// The policy head's most likely move (MetaView at test time).
-    Greedy,
-    /// A uniformly random move (RandomMultiView).
-    Random,
-    /// Always the largest move (LargestMultiView).
-    Largest,
-}
-
 /// What one pass over a batch of objects produced.
 #[derive(Debug)]
 pub struct Rollout {
@@ -270,10 +256,6 @@ pub struct MetaViewNet {
     pub fusion: Linear,
     pub gru: GruCell,
     pub policy: Linear,
-    /// Greedy choice only: nats added to the largest move's log-probability before the argmax, a
-    /// prior towards the best fixed move (the policy deviates from it only where it rates
-    /// another move this much higher); 0 = the plain greedy policy.
-    pub largest_move_prior: f64,
     /// Element type of the weights and activations (F32; F64 for gradient checks).
     pub dtype: DType,
     /// The encoder's kernels ([`Ops::Fused`] unless a copy is made by [`MetaViewNet::with_ops`]).
@@ -304,7 +286,6 @@ impl MetaViewNet {
             fusion: candle_nn::linear(features + config.move_embedding, config.fusion, vb.pp("fusion"))?,
             gru: GruCell::new(config.fusion, config.hidden, vb.pp("gru"))?,
             policy: candle_nn::linear(config.hidden, moves.len(), vb.pp("policy"))?,
-            largest_move_prior: 0.0,
             dtype: vb.dtype(),
             ops: Ops::Fused,
         })
@@ -422,21 +403,23 @@ impl MetaViewNet {
         (0..self.moves.len()).map(allowed).collect()
     }
 
-    /// Looks at `objects` from `starts` for `glimpses` glimpses, choosing moves by `policy`.
-    /// With `no_revisit`, moves to an already-seen view are excluded while an unseen one is
-    /// reachable (for the learned and random policies).
-    #[allow(clippy::too_many_arguments)]
+    /// Looks at `objects` from `starts` for `walk.glimpses()` glimpses, each object's next move
+    /// chosen by the core's one step rule ([`choose_move`]) under `walk`: with `no_revisit`, moves
+    /// to an already-seen view are excluded while an unseen one is reachable (for the learned and
+    /// random policies); the greedy policy adds `largest_move_prior` to the largest move's
+    /// log-probability.
     pub fn rollout(
         &self,
         dataset: &ViewGridDataset,
         objects: &[usize],
         starts: &[Pose],
-        glimpses: usize,
-        policy: MovePolicy,
-        no_revisit: bool,
+        walk: &WalkSettings,
         train: bool,
         rng: &mut ChaCha8Rng,
     ) -> Result<Rollout> {
+        let glimpses = walk.glimpses();
+        let policy = walk.policy;
+        let no_revisit = walk.no_revisit;
         let device = Device::Cpu;
         let b = objects.len();
         let m = self.moves.len();
@@ -468,7 +451,7 @@ impl MetaViewNet {
                 break;
             }
             let mut mask = vec![0f32; b * m];
-            if no_revisit && matches!(policy, MovePolicy::Sample | MovePolicy::Greedy | MovePolicy::Random) {
+            if no_revisit && matches!(policy, MovePolicy::Sample | MovePolicy::Greedy | MovePolicy::OneView) {
                 for i in 0..b {
                     for (k, allowed) in self.unvisited_moves(poses[i], &seen[i]).into_iter().enumerate() {
                         if !allowed {
@@ -478,40 +461,28 @@ impl MetaViewNet {
                 }
             }
             let chosen: Vec<usize> = match policy {
-                MovePolicy::Largest => {
-                    vec![self.moves.index(self.moves.largest()).expect("largest move is in the set"); b]
-                }
-                MovePolicy::Random => (0..b)
+                MovePolicy::Largest | MovePolicy::Random => (0..b)
                     .map(|i| {
-                        if no_revisit {
-                            random_unseen_move(&self.grid, &self.moves, poses[i], &seen[i], |n| rng.random_range(0..n))
-                        } else {
-                            rng.random_range(0..m)
-                        }
+                        choose_move(walk, &self.grid, &self.moves, poses[i], &seen[i], &[], &mut RngDraw(&mut *rng))
                     })
                     .collect(),
-                MovePolicy::Sample | MovePolicy::Greedy => {
+                MovePolicy::Sample | MovePolicy::Greedy | MovePolicy::OneView => {
                     let masked = logits
                         .broadcast_add(&Tensor::from_vec(mask.clone(), (b, m), &device)?.to_dtype(self.dtype)?)?;
                     let log_p = candle_nn::ops::log_softmax(&masked, D::Minus1)?;
                     let p = log_p.exp()?;
                     // Entropy over allowed moves: masked ones have p = 0 and contribute nothing.
                     let h = (p.clone() * log_p.clamp(-1e4, 0.0)?)?.sum(D::Minus1)?.neg()?;
-                    let chosen: Vec<usize> = if policy == MovePolicy::Greedy {
-                        let largest = self.moves.index(self.moves.largest()).expect("largest move is in the set");
-                        let mut rows: Vec<Vec<f32>> = log_p.to_dtype(DType::F32)?.to_vec2()?;
-                        rows.iter_mut()
-                            .enumerate()
-                            .map(|(i, row)| {
-                                row[largest] += self.largest_move_prior as f32;
-                                let open = |k: usize| mask[i * m + k] == 0.0;
-                                argmax_allowed(row, open).unwrap_or(self.moves.null_index())
-                            })
-                            .collect()
-                    } else {
-                        let probs: Vec<Vec<f32>> = p.to_dtype(DType::F32)?.to_vec2()?;
-                        probs.iter().map(|row| sample_index(row, rng)).collect()
-                    };
+                    // Greedy: the log-probabilities; sampling: the probabilities (masked moves at 0).
+                    let rows: Vec<Vec<f32>> =
+                        if policy == MovePolicy::Sample { &p } else { &log_p }.to_dtype(DType::F32)?.to_vec2()?;
+                    let chosen: Vec<usize> = rows
+                        .iter()
+                        .enumerate()
+                        .map(|(i, row)| {
+                            choose_move(walk, &self.grid, &self.moves, poses[i], &seen[i], row, &mut RngDraw(&mut *rng))
+                        })
+                        .collect();
                     let chosen_log_p = pick(&log_p, &chosen)?;
                     log_prob = (log_prob + &chosen_log_p)?;
                     step_log_probs.push(chosen_log_p);
@@ -565,6 +536,19 @@ pub fn one_hot(indices: &[usize], width: usize, dtype: DType, device: &Device) -
 /// NaN never wins; [`metaview_core::selection::argmax_allowed`]); 0 for an empty row.
 pub(crate) fn argmax(row: &[f32]) -> usize {
     argmax_allowed(row, |_| true).unwrap_or(0)
+}
+
+/// The rollout's randomness as the core's [`MoveDraw`]: uniform indices and weighted draws from
+/// the task's move stream.
+struct RngDraw<'a>(&'a mut ChaCha8Rng);
+
+impl MoveDraw for RngDraw<'_> {
+    fn uniform(&mut self, n: usize) -> usize {
+        self.0.random_range(0..n)
+    }
+    fn weighted(&mut self, weights: &[f32]) -> usize {
+        sample_index(weights, self.0)
+    }
 }
 
 fn sample_index(row: &[f32], rng: &mut ChaCha8Rng) -> usize {

@@ -26,7 +26,7 @@ use crate::learner::{
     checkpoint_metadata, load_checkpoint, save_checkpoint, save_checkpoint_with, Adam, HeadRule, Learner, TaskStats,
     Variant,
 };
-use crate::network::MovePolicy;
+use metaview_core::selection::{MovePolicy, WalkSettings};
 use metaview_runtime::data::episode::{mean_ci95, move_rng};
 use metaview_runtime::data::episode::{Episode, TaskItem, TaskMode, TaskPool, TaskShape};
 
@@ -234,17 +234,15 @@ impl Evaluation {
 }
 
 /// The tasks an evaluation runs: tasks `0 .. tasks` of `pool`'s stream from `seed` (the same
-/// seed gives every method the same tasks), each object looked at for `glimpses` glimpses with
-/// moves by `policy` (`no_revisit`: no move back to a seen view while an unseen one is reachable).
+/// seed gives every method the same tasks), each object walked under `walk` (policy, no revisit,
+/// largest-move prior, glimpses).
 #[derive(Clone, Copy)]
 pub struct EvalTasks<'a> {
     pub dataset: &'a ViewGridDataset,
     pub pool: &'a TaskPool,
     pub tasks: u64,
     pub seed: u64,
-    pub glimpses: usize,
-    pub policy: MovePolicy,
-    pub no_revisit: bool,
+    pub walk: WalkSettings,
 }
 
 impl EvalTasks<'_> {
@@ -258,12 +256,11 @@ impl EvalTasks<'_> {
 
 /// Accuracy over the tasks of `on`, deployment mode.
 pub fn evaluate(learner: &Learner, on: &EvalTasks) -> Result<Evaluation> {
-    let steps = on.glimpses.saturating_sub(1);
+    let steps = on.walk.glimpses().saturating_sub(1);
     let mut counts = vec![vec![0usize; learner.net.moves.len()]; steps];
     let results = on.map(|task, rng| {
         // Only the moves leave the task: the rollout's tensors hold the task's whole graph.
-        let (accuracy, rollout) =
-            learner.evaluate_task(on.dataset, task, on.glimpses, on.policy, on.no_revisit, rng)?;
+        let (accuracy, rollout) = learner.evaluate_task(on.dataset, task, &on.walk, rng)?;
         let hidden: Option<usize> = task
             .query
             .iter()
@@ -431,9 +428,15 @@ pub fn train_batch(
         let mut local = learner.clone();
         local.net = learner.net.with_private_statistics()?;
         let mut rng = move_rng(o.seed, index);
+        let walk = WalkSettings {
+            policy: o.policy,
+            no_revisit: o.no_revisit,
+            largest_move_prior: 0.0,
+            glimpses: local.net.config.glimpses,
+        };
         let started = Instant::now();
         let (loss, stats) = if o.objective == Objective::PolicyHead {
-            local.policy_head_loss(dataset, &task, o.policy, o.no_revisit, config.loss, &mut rng)?
+            local.policy_head_loss(dataset, &task, &walk, config.loss, &mut rng)?
         } else {
             let unknown = if config.loss.unknown > 0.0 {
                 pool.sample_unknown(o.seed, index, &task, config.loss.unknown_classes)
@@ -441,7 +444,7 @@ pub fn train_batch(
             } else {
                 Vec::new()
             };
-            local.task_loss(dataset, &task, &unknown, o.policy, o.no_revisit, config.loss, &mut rng)?
+            local.task_loss(dataset, &task, &unknown, &walk, config.loss, &mut rng)?
         };
         let forward = started.elapsed().as_secs_f64();
         let grads = loss.backward()?;
@@ -533,9 +536,12 @@ fn train(dir: &Path, config: &TrainConfig, progress: bool) -> Result<RunState> {
                 pool: &val_pool,
                 tasks: o.validation_tasks,
                 seed: validation_seed(o.seed),
-                glimpses: config.model.glimpses,
-                policy: deploy_policy(o.policy),
-                no_revisit: o.no_revisit,
+                walk: WalkSettings {
+                    policy: deploy_policy(o.policy),
+                    no_revisit: o.no_revisit,
+                    largest_move_prior: 0.0,
+                    glimpses: config.model.glimpses,
+                },
             };
             let eval = evaluate(&learner, &on)?;
             let s = interval.0;
@@ -604,7 +610,7 @@ pub fn tune_fine_tuning(learner: &Learner, on: &EvalTasks) -> Result<Vec<FineTun
     let settings: Vec<(usize, f64)> =
         iteration_grid.iter().flat_map(|&i| rate_grid.iter().map(move |&r| (i, r))).collect();
     let per_task = on.map(|task, rng| {
-        let rollout = learner.look_at_task(on.dataset, task, on.glimpses, on.policy, on.no_revisit, false, rng)?;
+        let rollout = learner.look_at_task(on.dataset, task, &on.walk, false, rng)?;
         let ns = task.support.len();
         let support = rollout.embedding.narrow(0, 0, ns)?;
         let query = rollout.embedding.narrow(0, ns, task.query.len())?;

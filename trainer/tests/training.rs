@@ -4,6 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Tensor};
+use metaview_core::selection::{MovePolicy, WalkSettings};
 use metaview_runtime::data::dataset::ViewGridDataset;
 use metaview_runtime::data::split::SplitPart;
 use metaview_trainer::analysis;
@@ -11,10 +12,14 @@ use metaview_trainer::config::TrainConfig;
 use metaview_trainer::episode::move_rng;
 use metaview_trainer::learner::Learner;
 use metaview_trainer::learner::{best_moves, LookaheadFit, LookaheadHorizon, LossWeights};
-use metaview_trainer::network::MovePolicy;
 use metaview_trainer::run::{self, evaluate, EvalTasks, TaskData};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+
+/// A walk under `policy` with no revisits and no prior, `glimpses` glimpses.
+fn walk(policy: MovePolicy, glimpses: usize) -> WalkSettings {
+    WalkSettings { policy, no_revisit: true, largest_move_prior: 0.0, glimpses }
+}
 
 /// The procedural set at 16 px: 5 classes x `instances`.
 fn procedural(dir: &Path, instances: u32) -> PathBuf {
@@ -61,7 +66,7 @@ fn six_largest_move_tasks<'a>(
     dataset: &'a ViewGridDataset,
     pool: &'a metaview_runtime::data::episode::TaskPool,
 ) -> EvalTasks<'a> {
-    EvalTasks { dataset, pool, tasks: 6, seed: 7, glimpses: 3, policy: MovePolicy::Largest, no_revisit: true }
+    EvalTasks { dataset, pool, tasks: 6, seed: 7, walk: walk(MovePolicy::Largest, 3) }
 }
 
 /// A pool of every class of the procedural set (its meta-training part has two, too few for
@@ -208,7 +213,14 @@ fn directional_derivatives(
         let loss_of = || {
             restore_running();
             let (loss, _) = learner
-                .task_loss(d, &task, &unknown, MovePolicy::Sample, true, weights, &mut move_rng(1, task_index))
+                .task_loss(
+                    d,
+                    &task,
+                    &unknown,
+                    &walk(MovePolicy::Sample, learner.net.config.glimpses),
+                    weights,
+                    &mut move_rng(1, task_index),
+                )
                 .unwrap();
             loss
         };
@@ -269,7 +281,14 @@ fn unknown_objects_add_their_weighted_term_and_nothing_else() {
             restore_running();
             let weights = LossWeights { unknown: weight, ..LossWeights::default() };
             let (loss, stats) = learner
-                .task_loss(d, &task, &unknown, MovePolicy::Sample, true, weights, &mut move_rng(4, task_index))
+                .task_loss(
+                    d,
+                    &task,
+                    &unknown,
+                    &walk(MovePolicy::Sample, learner.net.config.glimpses),
+                    weights,
+                    &mut move_rng(4, task_index),
+                )
                 .unwrap();
             (loss.to_scalar::<f64>().unwrap(), stats)
         };
@@ -295,7 +314,14 @@ fn weight_decay_shrinks_layer_weights_only() {
     let (data, pool, learner) = tiny_f64_learner(dir.path(), &[]);
     let task = pool.sample(2, 0);
     let (loss, _) = learner
-        .task_loss(&data.dataset, &task, &[], MovePolicy::Sample, true, LossWeights::default(), &mut move_rng(2, 0))
+        .task_loss(
+            &data.dataset,
+            &task,
+            &[],
+            &walk(MovePolicy::Sample, learner.net.config.glimpses),
+            LossWeights::default(),
+            &mut move_rng(2, 0),
+        )
         .unwrap();
     let grads = [loss.backward().unwrap()];
     let vars = learner.named_vars();
@@ -340,7 +366,7 @@ fn lookahead_teacher_picks_the_best_next_glimpse() {
     for task_index in 0..3 {
         let task = pool.sample(4, task_index);
         let mut rng = move_rng(2, task_index);
-        let (_, rollout, head) = learner.forward_task(d, &task, 3, MovePolicy::Sample, true, true, &mut rng).unwrap();
+        let (_, rollout, head) = learner.forward_task(d, &task, &walk(MovePolicy::Sample, 3), true, &mut rng).unwrap();
         let scored: Vec<usize> = (0..task.query.len()).collect();
         let teacher = best_moves(
             &learner.lookahead_scores(d, &task, &scored, &rollout, &head, true, LookaheadHorizon::NextGlimpse).unwrap(),
@@ -388,7 +414,7 @@ fn end_of_walk_teacher_follows_the_greedy_policy_to_the_last_glimpse() {
     let mut rng = move_rng(2, 0);
     let glimpses = 4;
     let (_, rollout, head) =
-        learner.forward_task(d, &task, glimpses, MovePolicy::Sample, true, true, &mut rng).unwrap();
+        learner.forward_task(d, &task, &walk(MovePolicy::Sample, glimpses), true, &mut rng).unwrap();
     let scored: Vec<usize> = (0..task.query.len()).collect();
     let scores = |horizon| learner.lookahead_scores(d, &task, &scored, &rollout, &head, true, horizon).unwrap();
     let (walk, next) = (scores(LookaheadHorizon::EndOfWalk), scores(LookaheadHorizon::NextGlimpse));
@@ -480,8 +506,16 @@ fn a_meta_batch_on_two_threads_equals_its_tasks_in_a_row() {
         .map(|j| {
             let task = pool.sample(o.seed, j);
             let mut rng = move_rng(o.seed, j);
-            let (loss, _) =
-                learner.task_loss(&data.dataset, &task, &[], o.policy, o.no_revisit, config.loss, &mut rng).unwrap();
+            let (loss, _) = learner
+                .task_loss(
+                    &data.dataset,
+                    &task,
+                    &[],
+                    &WalkSettings { no_revisit: o.no_revisit, ..walk(o.policy, learner.net.config.glimpses) },
+                    config.loss,
+                    &mut rng,
+                )
+                .unwrap();
             loss.backward().unwrap()
         })
         .collect();
@@ -520,12 +554,12 @@ fn walk_outcomes_cover_every_walk_and_bound_the_fixed_ones() {
     for i in 0..3u64 {
         let task = pool.sample(7, i);
         let o =
-            analysis::walk_outcomes(&learner, &data.dataset, &task, 3, MovePolicy::Largest, true, &mut move_rng(7, i))
+            analysis::walk_outcomes(&learner, &data.dataset, &task, &walk(MovePolicy::Largest, 3), &mut move_rng(7, i))
                 .unwrap();
         assert_eq!(o.correct_per_walk.len(), m * m);
         assert_eq!(o.queries, task.query.len());
         let (logits, _, _) = learner
-            .forward_task(&data.dataset, &task, 3, MovePolicy::Largest, true, false, &mut move_rng(7, i))
+            .forward_task(&data.dataset, &task, &walk(MovePolicy::Largest, 3), false, &mut move_rng(7, i))
             .unwrap();
         let accuracy = metaview_trainer::learner::query_accuracy(&logits, &task).unwrap();
         assert_eq!(o.policy_correct, (accuracy * o.queries as f64).round() as usize);
@@ -534,7 +568,7 @@ fn walk_outcomes_cover_every_walk_and_bound_the_fixed_ones() {
         assert_eq!(o.correct_per_support_walk[largest * m + largest], o.correct_per_walk[largest * m + largest]);
         assert_eq!(o.correct_per_matched_walk[largest * m + largest], o.correct_per_walk[largest * m + largest]);
         let random =
-            analysis::walk_outcomes(&learner, &data.dataset, &task, 3, MovePolicy::Random, true, &mut move_rng(7, i))
+            analysis::walk_outcomes(&learner, &data.dataset, &task, &walk(MovePolicy::Random, 3), &mut move_rng(7, i))
                 .unwrap();
         assert_eq!(random.correct_per_matched_walk, o.correct_per_matched_walk);
         assert!(o.pooled_support_correct <= o.queries);
@@ -612,7 +646,7 @@ fn hidden_glimpses_agree_between_the_policy_and_the_walk_enumeration() {
     // The visibility teacher scores each open move by its next view's recorded visibility.
     let task = pool.sample(7, 0);
     let (_, rollout, head) =
-        learner.forward_task(d, &task, 3, MovePolicy::Sample, true, true, &mut move_rng(7, 0)).unwrap();
+        learner.forward_task(d, &task, &walk(MovePolicy::Sample, 3), true, &mut move_rng(7, 0)).unwrap();
     let scored: Vec<usize> = (0..task.query.len()).collect();
     let teacher = learner.lookahead_scores(d, &task, &scored, &rollout, &head, true, LookaheadHorizon::NextVisibility);
     let teacher = teacher.unwrap();
@@ -633,7 +667,7 @@ fn hidden_glimpses_agree_between_the_policy_and_the_walk_enumeration() {
     assert_eq!(run::evaluate(&plain_learner, &on).unwrap().hidden_glimpses_per_walk, None);
     let task = plain_pool.sample(7, 0);
     let (_, rollout, head) = plain_learner
-        .forward_task(&plain.dataset, &task, 3, MovePolicy::Sample, true, true, &mut move_rng(7, 0))
+        .forward_task(&plain.dataset, &task, &walk(MovePolicy::Sample, 3), true, &mut move_rng(7, 0))
         .unwrap();
     let e = plain_learner
         .lookahead_scores(&plain.dataset, &task, &[0], &rollout, &head, true, LookaheadHorizon::NextVisibility)
@@ -678,15 +712,8 @@ fn short_run_on_real_meshes_beats_chance() {
     let trained = run::TrainedRun::load(&run_dir, &opened).unwrap();
     let data = TaskData::open(&config).unwrap();
     let pool = data.pool(SplitPart::MetaTest, config.data.task).unwrap();
-    let on = run::EvalTasks {
-        dataset: &data.dataset,
-        pool: &pool,
-        tasks: 100,
-        seed: 7,
-        glimpses: 3,
-        policy: MovePolicy::Greedy,
-        no_revisit: true,
-    };
+    let on =
+        run::EvalTasks { dataset: &data.dataset, pool: &pool, tasks: 100, seed: 7, walk: walk(MovePolicy::Greedy, 3) };
     let e = evaluate(&trained.learner, &on).unwrap();
     let chance = 1.0 / 3.0;
     assert!(e.accuracy - e.ci95 > chance, "3-way accuracy {} +- {} does not beat chance", e.accuracy, e.ci95);
@@ -737,15 +764,8 @@ fn many_shot_baseline_trains_a_classifier_and_fine_tunes_a_fresh_head() {
     assert_eq!(trained.learner.head_rule, metaview_trainer::learner::HeadRule::FineTuned { iterations: 50, rate: 0.1 });
     let data = TaskData::open(&config).unwrap();
     let pool = data.pool(SplitPart::MetaVal, config.data.task).unwrap();
-    let on = run::EvalTasks {
-        dataset: &data.dataset,
-        pool: &pool,
-        tasks: 6,
-        seed: 1,
-        glimpses: 3,
-        policy: MovePolicy::Greedy,
-        no_revisit: true,
-    };
+    let on =
+        run::EvalTasks { dataset: &data.dataset, pool: &pool, tasks: 6, seed: 1, walk: walk(MovePolicy::Greedy, 3) };
     let scores = run::tune_fine_tuning(&trained.learner, &on).unwrap();
     assert_eq!(scores.len(), 16);
     assert!(scores.windows(2).all(|w| w[0].accuracy >= w[1].accuracy), "best first");
@@ -791,7 +811,7 @@ fn all_parameter_step_lowers_the_support_loss() {
         let objects: Vec<usize> = task.support.iter().map(|i| i.object).collect();
         let starts: Vec<_> = task.support.iter().map(|i| i.start).collect();
         let mut rng = move_rng(0, 0);
-        let r = net.rollout(d, &objects, &starts, 3, MovePolicy::Largest, true, false, &mut rng).unwrap();
+        let r = net.rollout(d, &objects, &starts, &walk(MovePolicy::Largest, 3), false, &mut rng).unwrap();
         let labels: Vec<u32> = task.support.iter().map(|i| i.label as u32).collect();
         let targets = Tensor::new(labels.as_slice(), &candle_core::Device::Cpu).unwrap();
         candle_nn::loss::cross_entropy(&head.logits(&r.embedding).unwrap(), &targets)
@@ -803,7 +823,7 @@ fn all_parameter_step_lowers_the_support_loss() {
         let task = pool.sample(9, task_index);
         let mut rng = move_rng(9, task_index);
         let (net, head) = learner
-            .all_parameter_step(&learner.net, &step, d, &task, 3, MovePolicy::Largest, true, false, false, &mut rng)
+            .all_parameter_step(&learner.net, &step, d, &task, &walk(MovePolicy::Largest, 3), false, false, &mut rng)
             .unwrap();
         let (before, after) = (support_loss(&learner.net, &step.head, &task), support_loss(&net, &head, &task));
         assert!(after < before - 1e-5, "task {task_index}: support loss {before} -> {after}");
@@ -838,7 +858,7 @@ fn all_parameter_variant_evaluates_as_it_trains() {
     let logits_of = |train: bool, task_index: u64| -> Vec<Vec<f32>> {
         let task = pool.sample(9, task_index);
         let (logits, _, _) =
-            learner.forward_task(d, &task, 3, MovePolicy::Largest, true, train, &mut move_rng(9, task_index)).unwrap();
+            learner.forward_task(d, &task, &walk(MovePolicy::Largest, 3), train, &mut move_rng(9, task_index)).unwrap();
         logits.to_vec2::<f32>().unwrap()
     };
     for task_index in 0..3 {
@@ -889,7 +909,9 @@ fn learned_inner_rates_start_at_the_fixed_rate_and_receive_the_outer_gradient() 
     let task = pool.sample(5, 0);
     let loss_of = |l: &Learner| {
         let weights = LossWeights { reinforce: 0.0, ..LossWeights::default() };
-        l.task_loss(d, &task, &[], MovePolicy::Largest, true, weights, &mut move_rng(5, 0)).unwrap().0
+        l.task_loss(d, &task, &[], &walk(MovePolicy::Largest, l.net.config.glimpses), weights, &mut move_rng(5, 0))
+            .unwrap()
+            .0
     };
     let restore_fixed = running_statistics_restorer(&fixed_learner);
     let restore = running_statistics_restorer(&learner);
@@ -928,8 +950,16 @@ fn detached_lookahead_trains_only_the_policy_head() {
         let grad = |weight: f64| {
             restore_running();
             let weights = LossWeights { lookahead: weight, lookahead_shapes_state: shapes_state, ..Default::default() };
-            let (loss, _) =
-                learner.task_loss(d, &task, &[], MovePolicy::Sample, true, weights, &mut move_rng(3, 0)).unwrap();
+            let (loss, _) = learner
+                .task_loss(
+                    d,
+                    &task,
+                    &[],
+                    &walk(MovePolicy::Sample, learner.net.config.glimpses),
+                    weights,
+                    &mut move_rng(3, 0),
+                )
+                .unwrap();
             let var = learner.named_vars().into_iter().find(|(n, _)| n == name).unwrap().1;
             loss.backward().unwrap().get(var.as_tensor()).unwrap().copy().unwrap()
         };
@@ -950,18 +980,18 @@ fn largest_move_prior_and_support_policy_agree_with_the_fixed_walk() {
     let (data, pool, mut learner) = tiny_f64_learner(dir.path(), &[]);
     let d = &data.dataset;
     let task = pool.sample(4, 0);
-    let outputs = |learner: &Learner, policy| {
-        let (logits, rollout, _) = learner.forward_task(d, &task, 3, policy, true, false, &mut move_rng(4, 0)).unwrap();
+    let outputs = |learner: &Learner, policy, prior: f32| {
+        let on = WalkSettings { largest_move_prior: prior, ..walk(policy, 3) };
+        let (logits, rollout, _) = learner.forward_task(d, &task, &on, false, &mut move_rng(4, 0)).unwrap();
         (logits.to_vec2::<f64>().unwrap(), rollout.paths)
     };
-    let (largest_logits, largest_paths) = outputs(&learner, MovePolicy::Largest);
-    let (_, greedy_paths) = outputs(&learner, MovePolicy::Greedy);
+    let (largest_logits, largest_paths) = outputs(&learner, MovePolicy::Largest, 0.0);
+    let (_, greedy_paths) = outputs(&learner, MovePolicy::Greedy, 0.0);
     assert_ne!(greedy_paths, largest_paths, "the tiny policy must not already be the largest move");
-    learner.net.largest_move_prior = 1e6;
-    let (logits, paths) = outputs(&learner, MovePolicy::Greedy);
+    let (logits, paths) = outputs(&learner, MovePolicy::Greedy, 1e6);
     assert_eq!(paths, largest_paths);
     learner.support_policy = Some(MovePolicy::Greedy);
-    let (split_logits, split_paths) = outputs(&learner, MovePolicy::Largest);
+    let (split_logits, split_paths) = outputs(&learner, MovePolicy::Largest, 1e6);
     assert_eq!(split_paths, largest_paths, "the rollout is the queries'");
     for (a, b) in largest_logits.iter().flatten().zip(logits.iter().flatten()) {
         assert!((a - b).abs() < 1e-9, "greedy under the prior: {a} vs {b}");

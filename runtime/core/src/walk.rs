@@ -2,14 +2,14 @@
 //!
 //! [`walk`] drives a [`Camera`] (anything that can move over the view grid and hand over the
 //! network's input view) and a [`PerceptionEngine`], choosing each next move by a
-//! [`MoveRule`] of [`super::selection`]. The host's recognizer, the simulated firmware and a
+//! [`WalkSettings`] with [`choose_move`], the one step rule of [`crate::selection`]. The host's recognizer, the simulated firmware and a
 //! device all run this one loop.
 
 use heapless::Vec;
 
-use super::selection::{next_move, MoveRule};
 use crate::geometry::{GridSpec, Move, MoveSet, Pose, ViewSet};
 use crate::perception::{EngineError, PerceptionEngine};
+use crate::selection::{choose_move, MovePolicy, Uniform, WalkSettings};
 
 /// Most glimpses a walk (and a model manifest) may have.
 pub const MAX_GLIMPSES: usize = 64;
@@ -44,6 +44,8 @@ pub enum WalkError<C> {
     Glimpses(usize),
     #[error("the camera reported a pose off the model's grid")]
     OffGrid,
+    #[error("the {0} policy needs the policy's probabilities, which only the trainer's rollout has")]
+    Policy(MovePolicy),
 }
 
 /// What the loop knows after glimpse `step`.
@@ -58,28 +60,32 @@ pub struct GlimpseEvent<'a> {
     pub logits: &'a [f32],
 }
 
-/// Takes `rule.glimpses(glimpses)` glimpses: the camera's first view, then per glimpse the
-/// engine step (state in `state`, zeroed first) and the next move by `rule` (`pick(n)`: a uniform
-/// index below `n`, for [`MoveRule::RandomUnseen`]). `view` and `logits` are scratch of
-/// `S * S` and `M` values. `on_glimpse` sees every glimpse before the next move.
+/// Takes `settings.glimpses()` glimpses: the camera's first view, then per glimpse the engine
+/// step (state in `state`, zeroed first) and the next move by [`choose_move`] (`pick(n)`: a uniform
+/// index below `n`, for [`MovePolicy::Random`]; [`MovePolicy::Sample`] is the trainer's and is
+/// refused). `view` and `logits` are scratch of `S * S` and `M` values. `on_glimpse` sees every
+/// glimpse before the next move.
 #[allow(clippy::too_many_arguments)]
 pub fn walk<E: PerceptionEngine + ?Sized, C: Camera + ?Sized>(
     grid: &GridSpec,
     moves: &MoveSet,
-    glimpses: usize,
-    rule: MoveRule,
+    settings: &WalkSettings,
     engine: &mut E,
     camera: &mut C,
     view: &mut [f32],
     state: &mut [f32],
     logits: &mut [f32],
-    mut pick: impl FnMut(usize) -> usize,
+    pick: impl FnMut(usize) -> usize,
     mut on_glimpse: impl FnMut(&GlimpseEvent),
 ) -> Result<Walk, WalkError<C::Error>> {
-    let glimpses = rule.glimpses(glimpses);
+    let glimpses = settings.glimpses();
     if glimpses == 0 || glimpses > MAX_GLIMPSES {
         return Err(WalkError::Glimpses(glimpses));
     }
+    if settings.policy == MovePolicy::Sample {
+        return Err(WalkError::Policy(settings.policy));
+    }
+    let mut draw = Uniform(pick);
     state.fill(0.0);
     let mut seen = ViewSet::new();
     let mut record = Walk::default();
@@ -103,7 +109,7 @@ pub fn walk<E: PerceptionEngine + ?Sized, C: Camera + ?Sized>(
         }
         on_glimpse(&GlimpseEvent { step: t, pose, moved, logits });
         if t + 1 < glimpses {
-            let k = next_move(rule, grid, moves, pose, &seen, logits, &mut pick);
+            let k = choose_move(settings, grid, moves, pose, &seen, logits, &mut draw);
             moved = Some(k);
             previous = k;
         }
@@ -158,8 +164,7 @@ mod tests {
         let w = walk(
             &grid,
             &moves,
-            3,
-            MoveRule::Greedy,
+            &WalkSettings::new(MovePolicy::Greedy, 3),
             &mut engine,
             &mut Rig(start),
             &mut view,
@@ -174,8 +179,7 @@ mod tests {
         let w = walk(
             &grid,
             &moves,
-            3,
-            MoveRule::OneView,
+            &WalkSettings::new(MovePolicy::OneView, 3),
             &mut engine,
             &mut Rig(start),
             &mut view,
@@ -189,8 +193,7 @@ mod tests {
         let too_many = walk(
             &grid,
             &moves,
-            MAX_GLIMPSES + 1,
-            MoveRule::Largest,
+            &WalkSettings::new(MovePolicy::Largest, MAX_GLIMPSES + 1),
             &mut engine,
             &mut Rig(start),
             &mut view,
@@ -200,5 +203,18 @@ mod tests {
             |_| {},
         );
         assert_eq!(too_many, Err(WalkError::Glimpses(MAX_GLIMPSES + 1)));
+        let sampled = walk(
+            &grid,
+            &moves,
+            &WalkSettings::new(MovePolicy::Sample, 3),
+            &mut engine,
+            &mut Rig(start),
+            &mut view,
+            &mut state,
+            &mut logits,
+            |_| 0,
+            |_| {},
+        );
+        assert_eq!(sampled, Err(WalkError::Policy(MovePolicy::Sample)));
     }
 }

@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use metaview_core::native::Kernels;
 use metaview_core::native::Precision;
-use metaview_core::selection::MoveRule;
+use metaview_core::selection::{MovePolicy, WalkSettings};
 use metaview_core::walk::{walk, Camera};
 use metaview_core::{Move, Pose};
 use metaview_runtime::engine::{
@@ -77,8 +77,7 @@ fn look(
     walk(
         &bundle.grid,
         &bundle.moves,
-        bundle.manifest.glimpses,
-        MoveRule::Greedy,
+        &WalkSettings::new(MovePolicy::Greedy, bundle.manifest.glimpses),
         engine,
         &mut camera,
         &mut scratch.view,

@@ -282,8 +282,7 @@ impl ViewGridDataset {
     pub fn open(path: &Path) -> Result<ViewGridDataset, DatasetError> {
         let err = |kind| DatasetError { path: path.to_path_buf(), kind };
         // A FIFO or a device would block or never end: only regular files are mapped.
-        crate::limits::check_regular_file(path, u64::MAX)
-            .map_err(|m| err(DatasetErrorKind::Io(std::io::Error::other(m))))?;
+        crate::limits::check_regular_file(path, u64::MAX).map_err(|e| err(DatasetErrorKind::Io(e.into())))?;
         let file = std::fs::File::open(path).map_err(|e| err(DatasetErrorKind::Io(e)))?;
         // SAFETY: the map is read-only; a file truncated or rewritten under us by another process
         // is outside this crate's contract (datasets are replaced by rename, never in place).

@@ -24,15 +24,17 @@ pub enum SplitPart {
     MetaTest,
 }
 
+/// A name that is not a split part's.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("expected meta-train, meta-val or meta-test")]
+pub struct UnknownPart;
+
 impl SplitPart {
     pub const ALL: [SplitPart; 3] = [SplitPart::MetaTrain, SplitPart::MetaVal, SplitPart::MetaTest];
 
     /// The part written as on the command line: `meta-train`, `meta-val` or `meta-test`.
-    pub fn parse(text: &str) -> Result<SplitPart, String> {
-        SplitPart::ALL
-            .into_iter()
-            .find(|p| p.key().replace('_', "-") == text)
-            .ok_or_else(|| "expected meta-train, meta-val or meta-test".into())
+    pub fn parse(text: &str) -> Result<SplitPart, UnknownPart> {
+        SplitPart::ALL.into_iter().find(|p| p.key().replace('_', "-") == text).ok_or(UnknownPart)
     }
 
     /// The JSON key of this part.
@@ -109,8 +111,8 @@ impl ClassSplit {
 
     /// Reads and validates a split file.
     pub fn load(path: &Path) -> Result<ClassSplit, SplitError> {
-        let text = read_limited(path, MAX_SPLIT_BYTES)
-            .map_err(|m| SplitError::Io { path: path.into(), source: std::io::Error::other(m) })?;
+        let text =
+            read_limited(path, MAX_SPLIT_BYTES).map_err(|e| SplitError::Io { path: path.into(), source: e.into() })?;
         let split: ClassSplit =
             serde_json::from_slice(&text).map_err(|source| SplitError::Json { path: path.into(), source })?;
         split.validate()?;

@@ -12,8 +12,8 @@ use metaview_runtime::data::split::SplitPart;
 use serde::Serialize;
 
 use crate::learner::Learner;
-use crate::network::MovePolicy;
 use crate::run::EvalTasks;
+use metaview_core::selection::MovePolicy;
 use metaview_runtime::data::episode::mean_ci95;
 
 pub mod walks;
@@ -126,7 +126,7 @@ pub struct HiddenGlimpses {
 
 /// Every walk of every task of `on` scored ([`walk_outcomes`]), in task order.
 fn walk_outcomes_over(learner: &Learner, on: &EvalTasks) -> Result<Vec<WalkOutcomes>> {
-    on.map(|task, rng| Ok(walk_outcomes(learner, on.dataset, task, on.glimpses, on.policy, on.no_revisit, rng)?))
+    on.map(|task, rng| Ok(walk_outcomes(learner, on.dataset, task, &on.walk, rng)?))
 }
 
 /// The index of the walk that always takes the largest move, among the walks of `glimpses`.
@@ -181,10 +181,10 @@ pub fn choose_matched_walk(learner: &Learner, on: &EvalTasks) -> Result<MatchedW
     let outcomes = walk_outcomes_over(learner, on)?;
     let moves = &learner.net.moves;
     let right = tally_walks(&outcomes, &|o| &o.correct_per_matched_walk, &|_| true);
-    let walk = most_right_walk(&right, largest_walk_index(moves, on.glimpses));
+    let walk = most_right_walk(&right, largest_walk_index(moves, on.walk.glimpses()));
     Ok(MatchedWalkChoice {
         walk,
-        moves: walk_moves(moves, on.glimpses, walk),
+        moves: walk_moves(moves, on.walk.glimpses(), walk),
         choice_tasks: outcomes.len(),
         accuracy_where_chosen: per_task_accuracy(&outcomes, |_, o| o.correct_per_matched_walk[walk]),
     })
@@ -196,7 +196,7 @@ pub fn evaluate_walks(learner: &Learner, on: &EvalTasks, chosen: Option<&Matched
     let moves = learner.net.moves;
     let walks = outcomes.first().map_or(0, |o| o.correct_per_walk.len());
     let per_task = |count: &dyn Fn(usize, &WalkOutcomes) -> usize| per_task_accuracy(&outcomes, count);
-    let largest_walk = largest_walk_index(&moves, on.glimpses);
+    let largest_walk = largest_walk_index(&moves, on.walk.glimpses());
     let tally = |correct: &dyn Fn(&WalkOutcomes) -> &[usize], choosing: &dyn Fn(usize) -> bool| {
         tally_walks(&outcomes, correct, choosing)
     };
@@ -238,7 +238,7 @@ pub fn evaluate_walks(learner: &Learner, on: &EvalTasks, chosen: Option<&Matched
             .collect();
         mean_ci95(&accuracies)
     };
-    let digits = |w: usize| walk_moves(&moves, on.glimpses, w);
+    let digits = |w: usize| walk_moves(&moves, on.walk.glimpses(), w);
     let per_task_choice = |i: usize, o: &WalkOutcomes| -> usize {
         let prior = &half_tallies[1 - i % 2];
         (0..2)

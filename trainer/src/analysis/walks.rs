@@ -9,7 +9,8 @@ use metaview_runtime::data::dataset::ViewGridDataset;
 use rand_chacha::ChaCha8Rng;
 
 use crate::learner::{query_accuracy, Learner};
-use crate::network::{argmax, MovePolicy};
+use crate::network::argmax;
+use metaview_core::selection::WalkSettings;
 use metaview_runtime::data::episode::{Episode, TaskItem};
 
 /// Per walk of `glimpses` glimpses from `item`'s start view (every sequence of `moves`, revisits
@@ -132,18 +133,16 @@ pub fn walk_outcomes(
     learner: &Learner,
     dataset: &ViewGridDataset,
     task: &Episode,
-    glimpses: usize,
-    policy: MovePolicy,
-    no_revisit: bool,
+    walk: &WalkSettings,
     rng: &mut ChaCha8Rng,
 ) -> Result<WalkOutcomes> {
+    let glimpses = walk.glimpses();
     if learner.all_parameters.is_some() {
         candle_core::bail!(
             "scoring every walk needs the deployable variant (an all-parameter run adapts the network per task)"
         );
     }
-    let (logits, query_rollout, head) =
-        learner.forward_task(dataset, task, glimpses, policy, no_revisit, false, rng)?;
+    let (logits, query_rollout, head) = learner.forward_task(dataset, task, walk, false, rng)?;
     let q = task.query.len();
     let state = every_walk_state(learner, dataset, &task.query, glimpses)?;
     let walks = state.dim(0)? / q.max(1);

@@ -25,7 +25,8 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::head::adapt;
-use crate::network::{MetaViewNet, ModelConfig, MovePolicy};
+use crate::network::{MetaViewNet, ModelConfig};
+use metaview_core::selection::{MovePolicy, WalkSettings};
 use metaview_runtime::data::episode::{Episode, TaskItem};
 
 pub mod checkpoint;
@@ -47,20 +48,17 @@ pub fn query_accuracy(logits: &Tensor, task: &Episode) -> Result<f64> {
 }
 
 /// `net`'s rollout of task items, each from its start pose (one batch per glimpse).
-#[allow(clippy::too_many_arguments)]
 fn look_at(
     net: &MetaViewNet,
     dataset: &ViewGridDataset,
     items: &[&TaskItem],
-    glimpses: usize,
-    policy: MovePolicy,
-    no_revisit: bool,
+    walk: &WalkSettings,
     train: bool,
     rng: &mut ChaCha8Rng,
 ) -> Result<crate::network::Rollout> {
     let objects: Vec<usize> = items.iter().map(|i| i.object).collect();
     let starts: Vec<Pose> = items.iter().map(|i| i.start).collect();
-    net.rollout(dataset, &objects, &starts, glimpses, policy, no_revisit, train, rng)
+    net.rollout(dataset, &objects, &starts, walk, train, rng)
 }
 
 /// How the head adapts to a task.
@@ -365,9 +363,7 @@ impl Learner {
         step: &AllParameterStep,
         dataset: &ViewGridDataset,
         task: &Episode,
-        glimpses: usize,
-        policy: MovePolicy,
-        no_revisit: bool,
+        walk: &WalkSettings,
         batch_statistics: bool,
         second_order: bool,
         rng: &mut ChaCha8Rng,
@@ -380,8 +376,7 @@ impl Learner {
         }
         let support: Vec<&TaskItem> = task.support.iter().collect();
         let ops = if second_order { crate::network::Ops::Plain } else { net.ops };
-        let rollout =
-            look_at(&net.with_ops(ops), dataset, &support, glimpses, policy, no_revisit, batch_statistics, rng)?;
+        let rollout = look_at(&net.with_ops(ops), dataset, &support, walk, batch_statistics, rng)?;
         let labels: Vec<u32> = task.support.iter().map(|i| i.label as u32).collect();
         let logits = step.head.logits(&rollout.embedding)?;
         let (loss, _) = recognition_loss(&logits, &rollout, &labels, &step.head, step.weights)?;
@@ -410,33 +405,27 @@ impl Learner {
 
     /// Looks at a task's support and query objects (one batch per glimpse) and returns the
     /// rollout of all of them, support first.
-    #[allow(clippy::too_many_arguments)]
     pub fn look_at_task(
         &self,
         dataset: &ViewGridDataset,
         task: &Episode,
-        glimpses: usize,
-        policy: MovePolicy,
-        no_revisit: bool,
+        walk: &WalkSettings,
         train: bool,
         rng: &mut ChaCha8Rng,
     ) -> Result<crate::network::Rollout> {
         let items: Vec<&TaskItem> = task.support.iter().chain(&task.query).collect();
-        look_at(&self.net, dataset, &items, glimpses, policy, no_revisit, train, rng)
+        look_at(&self.net, dataset, &items, walk, train, rng)
     }
 
     /// Looks at a task's support and query objects (one batch per glimpse), makes the head from
     /// the support and returns the query logits `[Q, N]`, the rollout of the queries and the head.
     /// With the many-shot classifier, the task has no support and its queries are classified by
     /// the classifier.
-    #[allow(clippy::too_many_arguments)]
     pub fn forward_task(
         &self,
         dataset: &ViewGridDataset,
         task: &Episode,
-        glimpses: usize,
-        policy: MovePolicy,
-        no_revisit: bool,
+        walk: &WalkSettings,
         train: bool,
         rng: &mut ChaCha8Rng,
     ) -> Result<(Tensor, crate::network::Rollout, crate::head::LinearHead)> {
@@ -457,32 +446,22 @@ impl Learner {
                 &private
             };
             let second_order = train && !step.first_order;
-            let (adapted, head) = self.all_parameter_step(
-                net,
-                step,
-                dataset,
-                task,
-                glimpses,
-                policy,
-                no_revisit,
-                true,
-                second_order,
-                rng,
-            )?;
+            let (adapted, head) = self.all_parameter_step(net, step, dataset, task, walk, true, second_order, rng)?;
             let query: Vec<&TaskItem> = task.query.iter().collect();
-            let rollout = look_at(&adapted, dataset, &query, glimpses, policy, no_revisit, true, rng)?;
+            let rollout = look_at(&adapted, dataset, &query, walk, true, rng)?;
             return Ok((head.logits(&rollout.embedding)?, rollout, head));
         }
-        if let Some(support_policy) = self.support_policy.filter(|&p| p != policy && !train) {
+        if let Some(support_policy) = self.support_policy.filter(|&p| p != walk.policy && !train) {
             let support: Vec<&TaskItem> = task.support.iter().collect();
             let query: Vec<&TaskItem> = task.query.iter().collect();
-            let support = look_at(&self.net, dataset, &support, glimpses, support_policy, no_revisit, train, rng)?;
-            let rollout = look_at(&self.net, dataset, &query, glimpses, policy, no_revisit, train, rng)?;
+            let support =
+                look_at(&self.net, dataset, &support, &WalkSettings { policy: support_policy, ..*walk }, train, rng)?;
+            let rollout = look_at(&self.net, dataset, &query, walk, train, rng)?;
             let labels: Vec<usize> = task.support.iter().map(|i| i.label).collect();
             let head = self.task_head(&support.embedding, &labels, task.way)?;
             return Ok((head.logits(&rollout.embedding)?, rollout, head));
         }
-        let rollout = self.look_at_task(dataset, task, glimpses, policy, no_revisit, train, rng)?;
+        let rollout = self.look_at_task(dataset, task, walk, train, rng)?;
         let ns = task.support.len();
         let nq = task.query.len();
         let head = match (&self.classifier, train) {
@@ -501,31 +480,28 @@ impl Learner {
     /// the unknown-object term on `unknown` (objects of no label of `task`, see
     /// [`LossWeights::unknown`]; empty: none). The unknown objects are walked with the queries,
     /// one batch, but take no part in the other terms or the stats' accuracy.
-    #[allow(clippy::too_many_arguments)]
     pub fn task_loss(
         &self,
         dataset: &ViewGridDataset,
         task: &Episode,
         unknown: &[TaskItem],
-        policy: MovePolicy,
-        no_revisit: bool,
+        walk: &WalkSettings,
         weights: LossWeights,
         rng: &mut ChaCha8Rng,
     ) -> Result<(Tensor, TaskStats)> {
-        let glimpses = self.net.config.glimpses;
         let nq = task.query.len();
         let (logits, rollout, head, unknown_term) = if unknown.is_empty() {
-            let (logits, rollout, head) = self.forward_task(dataset, task, glimpses, policy, no_revisit, true, rng)?;
+            let (logits, rollout, head) = self.forward_task(dataset, task, walk, true, rng)?;
             (logits, rollout, head, None)
         } else {
             let seen = Episode { query: task.query.iter().chain(unknown).copied().collect(), ..task.clone() };
-            let (logits, rollout, head) = self.forward_task(dataset, &seen, glimpses, policy, no_revisit, true, rng)?;
+            let (logits, rollout, head) = self.forward_task(dataset, &seen, walk, true, rng)?;
             let term = unknown_loss(&logits.narrow(0, nq, unknown.len())?)?;
             (logits.narrow(0, 0, nq)?, rollout.narrow(0, nq)?, head, Some(term))
         };
         let labels: Vec<u32> = task.query.iter().map(|i| i.label as u32).collect();
         let (lookahead, variance) = if weights.lookahead > 0.0 {
-            self.lookahead_term(dataset, task, &rollout, &head, no_revisit, weights)?
+            self.lookahead_term(dataset, task, &rollout, &head, walk.no_revisit, weights)?
         } else {
             (Tensor::zeros((), logits.dtype(), logits.device())?, 0.0)
         };
@@ -549,15 +525,13 @@ impl Learner {
         &self,
         dataset: &ViewGridDataset,
         task: &Episode,
-        policy: MovePolicy,
-        no_revisit: bool,
+        walk: &WalkSettings,
         weights: LossWeights,
         rng: &mut ChaCha8Rng,
     ) -> Result<(Tensor, TaskStats)> {
-        let glimpses = self.net.config.glimpses;
-        let (logits, rollout, head) = self.forward_task(dataset, task, glimpses, policy, no_revisit, false, rng)?;
+        let (logits, rollout, head) = self.forward_task(dataset, task, walk, false, rng)?;
         let weights = LossWeights { lookahead_shapes_state: false, ..weights };
-        let (loss, variance) = self.lookahead_term(dataset, task, &rollout, &head, no_revisit, weights)?;
+        let (loss, variance) = self.lookahead_term(dataset, task, &rollout, &head, walk.no_revisit, weights)?;
         let lookahead = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
         let stats = TaskStats {
             loss: lookahead,
@@ -577,12 +551,10 @@ impl Learner {
         &self,
         dataset: &ViewGridDataset,
         task: &Episode,
-        glimpses: usize,
-        policy: MovePolicy,
-        no_revisit: bool,
+        walk: &WalkSettings,
         rng: &mut ChaCha8Rng,
     ) -> Result<(f64, crate::network::Rollout)> {
-        let (logits, rollout, _) = self.forward_task(dataset, task, glimpses, policy, no_revisit, false, rng)?;
+        let (logits, rollout, _) = self.forward_task(dataset, task, walk, false, rng)?;
         Ok((query_accuracy(&logits, task)?, rollout))
     }
 
