@@ -13,13 +13,15 @@ expanded, its parameters and task budget free. A match says which entry writes t
 that it would write the same numbers. Python 3.11 standard library only.
 """
 import argparse
-import itertools
 import json
 import re
 import subprocess
 import sys
 import tomllib
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from driver import bindings  # noqa: E402  (the driver's foreach rule, one definition)
 
 ROOT = Path(__file__).resolve().parent.parent
 LEGACY = ROOT / "experiments" / "results" / "legacy"
@@ -60,15 +62,6 @@ def git(*args, found_nothing_ok=False):
 
 
 # ---------------------------------------------------------------- label templates as regular expressions
-
-def bindings(foreach):
-    if foreach is None:
-        return [{}]
-    if isinstance(foreach, list):
-        return [{k: str(v) for k, v in b.items()} for b in foreach]
-    keys = list(foreach)
-    return [dict(zip(keys, map(str, c))) for c in itertools.product(*(foreach[k] for k in keys))]
-
 
 def labels(steps, env):
     """(label template, bindings) for every eval and runtime_eval of the steps, foreach values bound."""

@@ -17,7 +17,6 @@ pub mod weights;
 use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 
-use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor};
 use metaview_core::native::format::{quantize_file, ACTIVATION_SCALES};
 use metaview_core::native::kernels::INT16_MAX_CODE;
@@ -39,6 +38,88 @@ use metaview_trainer::run::TrainedRun;
 use prost::Message;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+
+/// Why an export, a calibration or a verification failed. The errors of the crates below pass
+/// through whole; a variant that adds context keeps the error it wraps as its source.
+#[derive(Debug, thiserror::Error)]
+pub enum ExportError {
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    #[error(transparent)]
+    Config(#[from] metaview_trainer::config::ConfigError),
+    #[error(transparent)]
+    Run(#[from] metaview_trainer::run::RunError),
+    #[error(transparent)]
+    Model(#[from] metaview_runtime::model_folder::ModelError),
+    #[error(transparent)]
+    EngineLoad(#[from] metaview_runtime::engine::EngineLoadError),
+    #[error(transparent)]
+    Engine(#[from] metaview_runtime::engine::EngineError),
+    #[error(transparent)]
+    Observe(#[from] metaview_runtime::recognizer::ObserveError),
+    #[error(transparent)]
+    Split(#[from] metaview_runtime::data::split::SplitError),
+    #[error(transparent)]
+    Dataset(#[from] metaview_runtime::data::dataset::DatasetError),
+    #[error(transparent)]
+    Layout(#[from] metaview_core::native::WeightsError),
+    #[error(transparent)]
+    GraphWeights(#[from] weights::GraphWeightsError),
+    #[error(transparent)]
+    WeightsFile(#[from] metaview_runtime::model_folder::WeightsFileError),
+    #[error(transparent)]
+    Json(#[from] serde_json::Error),
+    /// A temporary file of the verification.
+    #[error(transparent)]
+    Io(#[from] std::io::Error),
+    /// A file or folder of the model that could not be written or created.
+    #[error("{}: cannot {action}", path.display())]
+    File { path: PathBuf, action: &'static str, source: std::io::Error },
+    #[error(
+        "{}: the runtime's adaptation step is the deployable variant's (heads only, meta-learned), \
+         so only runs with optim.objective = meta and adaptation.variant = heads export",
+        .0.display()
+    )]
+    NotDeployable(PathBuf),
+    #[error("verification failed: native engine against tract {diff:.3e}, tolerance {tolerance:.1e}")]
+    NativeMismatch { diff: f32, tolerance: f32 },
+    #[error(
+        "verification failed: max abs diff tract {tract:.3e}, candle-onnx {candle_onnx:.3e} against candle, tolerance {tolerance:.1e}"
+    )]
+    Mismatch { tract: f32, candle_onnx: f32, tolerance: f32 },
+    #[error("int8 verification failed: int8 against f32 {worst:.3e}, tolerance {tolerance:.1e}")]
+    Int8Mismatch { worst: f32, tolerance: f32 },
+    #[error("--calibrate-unknown {0}: the false-accept rate must be above 0 and below 1")]
+    FalseAcceptRate(f64),
+    #[error("the calibration tasks")]
+    CalibrationTasks(#[source] metaview_runtime::data::episode::PoolError),
+    /// A manifest made here that its own range checks refuse.
+    #[error("{}: the {which} manifest: {error}", dir.display())]
+    Manifest { dir: PathBuf, which: &'static str, error: metaview_runtime::model_folder::ManifestError },
+    #[error("{}: its views are not the model's grid and size", .0.display())]
+    ViewsMismatch(PathBuf),
+    #[error("{}: perception.onnx is not a readable ONNX model", dir.display())]
+    NotOnnx { dir: PathBuf, source: prost::DecodeError },
+    #[error("int8 calibration needs at least one view and one verification sample")]
+    NoCalibrationSamples,
+    #[error("{}: no object of the calibration part {part}", dataset.display())]
+    EmptyPart { dataset: PathBuf, part: &'static str },
+    #[error("calibration saw no activation (ranges {0}): the model's dense inputs are all zero")]
+    NoActivation(String),
+    #[error("candle-onnx gave no `{0}`")]
+    MissingOutput(String),
+}
+
+type Result<T, E = ExportError> = std::result::Result<T, E>;
+
+/// A write of a model file, its error naming the file.
+fn write_file(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
+    write_atomically(path, bytes).map_err(|source| ExportError::File {
+        path: path.to_path_buf(),
+        action: "write",
+        source,
+    })
+}
 
 /// What to export and how to check it.
 #[derive(Clone, Debug)]
@@ -90,8 +171,11 @@ fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
 /// verification's figures.
 pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
     let config_path = options.run.join("config.toml");
-    let run_config =
-        std::fs::read_to_string(&config_path).with_context(|| format!("{}: cannot read", config_path.display()))?;
+    let run_config = std::fs::read_to_string(&config_path).map_err(|source| ExportError::File {
+        path: config_path.clone(),
+        action: "read",
+        source,
+    })?;
     let dataset_path = match &options.dataset {
         Some(p) => p.clone(),
         None => metaview_trainer::config::TrainConfig::load(Some(&config_path), &[])?.data.dataset,
@@ -102,11 +186,7 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
     if c.optim.objective != metaview_trainer::config::Objective::Meta
         || c.adaptation.variant != metaview_trainer::learner::Variant::Heads
     {
-        bail!(
-            "{}: the runtime's adaptation step is the deployable variant's (heads only, meta-learned), \
-             so only runs with optim.objective = meta and adaptation.variant = heads export",
-            options.run.display()
-        );
+        return Err(ExportError::NotDeployable(options.run.clone()));
     }
     let learner = &trained.learner;
     let net = &learner.net;
@@ -180,10 +260,7 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
     let (bundle, native) = with_weights(bundle, weights_bytes.clone())?;
     let native_diff = verify_native(&dataset, &bundle, options.native_samples, 1)?;
     if !(native_diff <= options.tolerance) {
-        bail!(
-            "verification failed: native engine against tract {native_diff:.3e}, tolerance {:.1e}",
-            options.tolerance
-        );
+        return Err(ExportError::NativeMismatch { diff: native_diff, tolerance: options.tolerance });
     }
     manifest.native = Some(NativeSpec {
         samples: options.native_samples,
@@ -195,18 +272,18 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
     manifest.verification.max_abs_diff_tract = differences.tract;
     manifest.verification.max_abs_diff_candle_onnx = differences.candle_onnx;
     if !(differences.tract <= options.tolerance && differences.candle_onnx <= options.tolerance) {
-        bail!(
-            "verification failed: max abs diff tract {:.3e}, candle-onnx {:.3e} against candle, tolerance {:.1e}",
-            differences.tract,
-            differences.candle_onnx,
-            options.tolerance
-        );
+        return Err(ExportError::Mismatch {
+            tract: differences.tract,
+            candle_onnx: differences.candle_onnx,
+            tolerance: options.tolerance,
+        });
     }
-    std::fs::create_dir_all(&options.out).with_context(|| format!("{}: cannot create", options.out.display()))?;
-    let write = |name: &str, bytes: &[u8]| {
-        let path = options.out.join(name);
-        write_atomically(&path, bytes).with_context(|| format!("{}: cannot write", path.display()))
-    };
+    std::fs::create_dir_all(&options.out).map_err(|source| ExportError::File {
+        path: options.out.clone(),
+        action: "create",
+        source,
+    })?;
+    let write = |name: &str, bytes: &[u8]| write_file(&options.out.join(name), bytes);
     write(PERCEPTION_FILE, &perception)?;
     write(WEIGHTS_FILE, &weights_bytes)?;
     write(ADAPTATION_FILE, &adaptation)?;
@@ -218,8 +295,7 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
 /// `bundle` with the weights file `bytes` loaded as the runtime would load it, and the
 /// manifest's `native` section for it (verification fields unset).
 fn with_weights(mut bundle: ModelBundle, bytes: Vec<u8>) -> Result<(ModelBundle, NativeSpec)> {
-    let words =
-        check_weights(&bytes, &bundle.manifest, bundle.moves.len(), Precision::F32).map_err(anyhow::Error::msg)?;
+    let words = check_weights(&bytes, &bundle.manifest, bundle.moves.len(), Precision::F32)?;
     let engine = {
         bundle.weights = Some(words);
         native_engine(&bundle, None)?
@@ -274,12 +350,12 @@ pub fn calibrate_unknown(
 ) -> Result<Manifest> {
     let rate = options.false_accept_rate;
     if !(rate > 0.0 && rate < 1.0) {
-        bail!("--calibrate-unknown {rate}: the false-accept rate must be above 0 and below 1");
+        return Err(ExportError::FalseAcceptRate(rate));
     }
     let bundle = ModelBundle::load(dir)?;
     let (mut engine, _) = load_engine(&bundle, None)?;
     let classes = split.class_indices(&dataset, options.part)?;
-    let pool = TaskPool::new(&dataset, &classes, options.shape).context("the calibration tasks")?;
+    let pool = TaskPool::new(&dataset, &classes, options.shape).map_err(ExportError::CalibrationTasks)?;
     let (_, scores) = evaluate_open_set(
         &bundle,
         engine.as_mut(),
@@ -310,10 +386,12 @@ pub fn calibrate_unknown(
         closed_accuracy: report.closed_accuracy,
         auroc: report.auroc,
     });
-    manifest.check_ranges().map_err(|m| anyhow::anyhow!("{}: the calibrated manifest: {m}", dir.display()))?;
-    let path = dir.join(MANIFEST_FILE);
-    write_atomically(&path, (serde_json::to_string_pretty(&manifest)? + "\n").as_bytes())
-        .with_context(|| format!("{}: cannot write", path.display()))?;
+    manifest.check_ranges().map_err(|error| ExportError::Manifest {
+        dir: dir.to_path_buf(),
+        which: "calibrated",
+        error,
+    })?;
+    write_file(&dir.join(MANIFEST_FILE), (serde_json::to_string_pretty(&manifest)? + "\n").as_bytes())?;
     ModelBundle::load(dir)?;
     Ok(manifest)
 }
@@ -331,7 +409,7 @@ pub fn verify_native(dataset: &ViewGridDataset, bundle: &ModelBundle, samples: u
 /// Refuses a dataset whose views are not the model's grid and size.
 fn check_views_fit(dataset: &ViewGridDataset, bundle: &ModelBundle) -> Result<()> {
     if dataset.grid() != &bundle.grid || dataset.image_size() != bundle.manifest.image.size {
-        bail!("{}: its views are not the model's grid and size", dataset.path().display());
+        return Err(ExportError::ViewsMismatch(dataset.path().to_path_buf()));
     }
     Ok(())
 }
@@ -364,10 +442,7 @@ fn largest_difference(
 /// Writes the weights file `name` of the model folder `dir`, then its new `manifest`, each
 /// atomically, and checks that the folder loads.
 fn write_with_manifest(dir: &std::path::Path, name: &str, bytes: &[u8], manifest: &Manifest) -> Result<()> {
-    let write = |name: &str, bytes: &[u8]| {
-        let path = dir.join(name);
-        write_atomically(&path, bytes).with_context(|| format!("{}: cannot write", path.display()))
-    };
+    let write = |name: &str, bytes: &[u8]| write_file(&dir.join(name), bytes);
     write(name, bytes)?;
     write(MANIFEST_FILE, (serde_json::to_string_pretty(manifest)? + "\n").as_bytes())?;
     ModelBundle::load(dir)?;
@@ -385,14 +460,14 @@ pub fn add_weights(
 ) -> Result<Manifest> {
     let bundle = ModelBundle::load(dir)?;
     let graph = tract_onnx::pb::ModelProto::decode(bundle.perception.as_slice())
-        .with_context(|| format!("{}: perception.onnx is not a readable ONNX model", dir.display()))?;
+        .map_err(|source| ExportError::NotOnnx { dir: dir.to_path_buf(), source })?;
     let arch = weights::architecture(&graph, bundle.manifest.image.size)?;
     let bytes = weights::weights_file(&graph, &arch)?;
     let mut manifest = bundle.manifest.clone();
     let (bundle, native) = with_weights(bundle, bytes.clone())?;
     let diff = verify_native(dataset, &bundle, samples, 1)?;
     if !(diff <= tolerance) {
-        bail!("verification failed: native engine against tract {diff:.3e}, tolerance {tolerance:.1e}");
+        return Err(ExportError::NativeMismatch { diff, tolerance });
     }
     manifest.format_version = MODEL_FORMAT_VERSION;
     manifest.native = Some(NativeSpec { samples, max_abs_diff_tract: diff, tolerance, ..native });
@@ -436,14 +511,14 @@ pub fn add_int8(
     let mut bundle = ModelBundle::load(dir)?;
     check_views_fit(dataset, &bundle)?;
     if options.views == 0 || options.samples == 0 {
-        bail!("int8 calibration needs at least one view and one verification sample");
+        return Err(ExportError::NoCalibrationSamples);
     }
     let mut engine = native_engine(&bundle, None)?;
     let arch: Architecture = *engine.model().architecture();
     let classes = split.class_indices(dataset, options.part)?;
     let objects: Vec<usize> = classes.iter().flat_map(|&c| dataset.objects_of_class(c).iter().copied()).collect();
     if objects.is_empty() {
-        bail!("{}: no object of the calibration part {}", dataset.path().display(), options.part.key());
+        return Err(ExportError::EmptyPart { dataset: dataset.path().to_path_buf(), part: options.part.key() });
     }
     engine.observe_activations();
     let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
@@ -463,7 +538,7 @@ pub fn add_int8(
     }
     let ranges = engine.activation_ranges().expect("observed above");
     if !ranges[..2].iter().all(|r| r.is_finite() && *r > 0.0) {
-        bail!("calibration saw no activation (ranges {ranges:?}): the model's dense inputs are all zero");
+        return Err(ExportError::NoActivation(format!("{ranges:?}")));
     }
     let scales: [f32; ACTIVATION_SCALES] = [
         ranges[0] * INT8_ACTIVATION_HEADROOM / INT16_MAX_CODE,
@@ -474,17 +549,14 @@ pub fn add_int8(
     let mut words = vec![0f32; arch.file_words_for(Precision::Int8Dense)?];
     quantize_file(&f32_words, scales, &mut words)?;
     let bytes: Vec<u8> = words.iter().flat_map(|w| w.to_bits().to_le_bytes()).collect();
-    bundle.int8_weights = Some(
-        check_weights(&bytes, &bundle.manifest, bundle.moves.len(), Precision::Int8Dense)
-            .map_err(anyhow::Error::msg)?,
-    );
+    bundle.int8_weights = Some(check_weights(&bytes, &bundle.manifest, bundle.moves.len(), Precision::Int8Dense)?);
     // Verification: the same glimpse steps through both engines.
     let mut f32_engine = native_engine(&bundle, None)?;
     let mut int8_engine = native_engine_of(&bundle, Precision::Int8Dense, None)?;
     let worst =
         largest_difference(dataset, &bundle, &mut f32_engine, &mut int8_engine, options.samples, options.seed + 1)?;
     if !(worst <= options.tolerance) {
-        bail!("int8 verification failed: int8 against f32 {worst:.3e}, tolerance {:.1e}", options.tolerance);
+        return Err(ExportError::Int8Mismatch { worst, tolerance: options.tolerance });
     }
     let mut manifest = bundle.manifest.clone();
     manifest.format_version = MODEL_FORMAT_VERSION;
@@ -504,7 +576,7 @@ pub fn add_int8(
         max_abs_diff_f32: worst,
     });
     manifest.files.insert(INT8_WEIGHTS_FILE.to_string(), sha256_hex(&bytes));
-    manifest.check_ranges().map_err(|m| anyhow::anyhow!("{}: the new manifest: {m}", dir.display()))?;
+    manifest.check_ranges().map_err(|error| ExportError::Manifest { dir: dir.to_path_buf(), which: "new", error })?;
     write_with_manifest(dir, INT8_WEIGHTS_FILE, &bytes, &manifest)?;
     Ok(manifest)
 }
@@ -560,7 +632,7 @@ pub fn verify(
         let get = |name: &str| -> Result<Vec<f32>> {
             Ok(outputs
                 .get(name)
-                .with_context(|| format!("candle-onnx gave no `{name}`"))?
+                .ok_or_else(|| ExportError::MissingOutput(name.to_string()))?
                 .flatten_all()?
                 .to_vec1::<f32>()?)
         };

@@ -115,7 +115,8 @@ fn calibrate(cli: &Cli, rate: f64, dir: &Path, dataset: &Path, split: &Path) -> 
     Ok(())
 }
 
-fn fail(e: anyhow::Error) -> ExitCode {
+fn fail(e: impl Into<anyhow::Error>) -> ExitCode {
+    let e: anyhow::Error = e.into();
     eprintln!("error: {e:#}");
     ExitCode::from(2)
 }
@@ -163,7 +164,7 @@ fn main() -> ExitCode {
     if let (Some(dir), Some(dataset)) = (&cli.add_weights, &cli.dataset) {
         let dataset = match ViewGridDataset::open(dataset) {
             Ok(d) => d,
-            Err(e) => return fail(e.into()),
+            Err(e) => return fail(e),
         };
         return match add_weights(dir, &dataset, cli.native_samples, cli.tolerance) {
             Ok(manifest) => match &manifest.native {

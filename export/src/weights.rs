@@ -5,22 +5,54 @@
 
 use std::collections::HashMap;
 
-use anyhow::{bail, Context, Result};
 use metaview_core::native::format::{crc32_words, header_words, winograd_filter, Architecture};
+use metaview_core::native::WeightsError;
 use tract_onnx::pb::{tensor_proto::DataType, ModelProto, TensorProto};
+
+/// Why the perception graph's initializers do not make a weights file.
+#[derive(Debug, thiserror::Error)]
+pub enum GraphWeightsError {
+    #[error("the ONNX model has no graph")]
+    NoGraph,
+    #[error("initializer `{0}`: a negative dimension")]
+    NegativeDim(String),
+    #[error("initializer `{0}`: raw data is not a whole number of floats")]
+    RawData(String),
+    #[error("perception.onnx has no initializer `{0}`")]
+    Missing(String),
+    #[error("encoder.0.conv.weight has no dims")]
+    NoDims,
+    #[error("perception.onnx: move_embedding, fusion and gru.hidden weights must be matrices")]
+    NotMatrices,
+    #[error("perception.onnx: {0}")]
+    Architecture(WeightsError),
+    #[error("perception.onnx: `{name}` has shape {found:?}, the architecture implies {shape:?}")]
+    Shape { name: String, found: Vec<usize>, shape: Vec<usize> },
+    #[error(transparent)]
+    Layout(#[from] WeightsError),
+    #[error("weights file: {written} words written, the layout has {expected}")]
+    Length { written: usize, expected: usize },
+}
+
+type Result<T, E = GraphWeightsError> = std::result::Result<T, E>;
 
 /// A float initializer: its dims and values.
 type Initializer = (Vec<usize>, Vec<f32>);
 
 /// The graph's float initializers by name.
 fn initializers(graph: &ModelProto) -> Result<HashMap<&str, Initializer>> {
-    let g = graph.graph.as_ref().context("the ONNX model has no graph")?;
+    let g = graph.graph.as_ref().ok_or(GraphWeightsError::NoGraph)?;
     let mut out = HashMap::new();
     for t in &g.initializer {
         if t.data_type != DataType::Float as i32 {
             continue;
         }
-        let dims: Vec<usize> = t.dims.iter().map(|&d| usize::try_from(d)).collect::<Result<_, _>>()?;
+        let dims: Vec<usize> = t
+            .dims
+            .iter()
+            .map(|&d| usize::try_from(d))
+            .collect::<Result<_, _>>()
+            .map_err(|_| GraphWeightsError::NegativeDim(t.name.clone()))?;
         out.insert(t.name.as_str(), (dims, float_values(t)?));
     }
     Ok(out)
@@ -31,7 +63,7 @@ fn float_values(t: &TensorProto) -> Result<Vec<f32>> {
         return Ok(t.float_data.clone());
     }
     if t.raw_data.len() % 4 != 0 {
-        bail!("initializer `{}`: raw data is not a whole number of floats", t.name);
+        return Err(GraphWeightsError::RawData(t.name.clone()));
     }
     Ok(t.raw_data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
 }
@@ -41,14 +73,14 @@ fn float_values(t: &TensorProto) -> Result<Vec<f32>> {
 pub fn architecture(graph: &ModelProto, image: usize) -> Result<Architecture> {
     let init = initializers(graph)?;
     let dims = |name: &str| -> Result<&Vec<usize>> {
-        Ok(&init.get(name).with_context(|| format!("perception.onnx has no initializer `{name}`"))?.0)
+        Ok(&init.get(name).ok_or_else(|| GraphWeightsError::Missing(name.to_string()))?.0)
     };
     let blocks = (0..).take_while(|i| init.contains_key(format!("encoder.{i}.conv.weight").as_str())).count();
-    let filters = *dims("encoder.0.conv.weight")?.first().context("encoder.0.conv.weight has no dims")?;
+    let filters = *dims("encoder.0.conv.weight")?.first().ok_or(GraphWeightsError::NoDims)?;
     let embedding = dims("move_embedding.weight")?;
     let (fusion, hidden) = (dims("fusion.weight")?, dims("gru.hidden.weight")?);
     if embedding.len() != 2 || fusion.len() != 2 || hidden.len() != 2 {
-        bail!("perception.onnx: move_embedding, fusion and gru.hidden weights must be matrices");
+        return Err(GraphWeightsError::NotMatrices);
     }
     let arch = Architecture {
         image,
@@ -59,7 +91,7 @@ pub fn architecture(graph: &ModelProto, image: usize) -> Result<Architecture> {
         fusion: fusion[0],
         hidden: hidden[1],
     };
-    arch.validate().map_err(|e| anyhow::anyhow!("perception.onnx: {e}"))?;
+    arch.validate().map_err(GraphWeightsError::Architecture)?;
     let (f, h, u) = (arch.filters, arch.hidden, arch.fusion);
     let mut expected: Vec<(String, Vec<usize>)> = Vec::new();
     for i in 0..blocks {
@@ -80,7 +112,7 @@ pub fn architecture(graph: &ModelProto, image: usize) -> Result<Architecture> {
     for (name, shape) in expected {
         let found = dims(&name)?;
         if *found != shape {
-            bail!("perception.onnx: `{name}` has shape {found:?}, the architecture implies {shape:?}");
+            return Err(GraphWeightsError::Shape { name, found: found.clone(), shape });
         }
     }
     Ok(arch)
@@ -144,7 +176,7 @@ pub fn weights_file(graph: &ModelProto, arch: &Architecture) -> Result<Vec<u8>> 
     words.extend_from_slice(get("policy.bias"));
     let expected = arch.file_words()? - 1;
     if words.len() != expected {
-        bail!("weights file: {} words written, the layout has {expected}", words.len());
+        return Err(GraphWeightsError::Length { written: words.len(), expected });
     }
     let crc = crc32_words(&words);
     words.push(f32::from_bits(crc));

@@ -405,7 +405,7 @@ fn rig(args: RigArgs) -> Result<()> {
         (World::Dataset { dataset, object }, grid)
     };
     let start = parse_start(&grid, &args.start)?;
-    serve(&world, grid, start, std::io::stdin().lock(), std::io::stdout().lock())
+    Ok(serve(&world, grid, start, std::io::stdin().lock(), std::io::stdout().lock())?)
 }
 
 fn open_dataset(path: &Path) -> Result<ViewGridDataset> {

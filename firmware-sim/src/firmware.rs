@@ -16,7 +16,6 @@
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
 use std::time::{Duration, Instant};
 
-use anyhow::{bail, Context, Result};
 use metaview_core::gallery::GalleryError;
 use metaview_core::selection::{MovePolicy, WalkSettings};
 use metaview_core::walk::{walk, Camera, WalkError};
@@ -91,6 +90,20 @@ struct LinkedCamera {
 /// The camera link failed (the camera core stopped).
 #[derive(Clone, Copy, Debug)]
 struct LinkDown;
+
+/// Why the simulated firmware could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum FirmwareError {
+    #[error("{}: its grid and view size are not the model's", .0.display())]
+    Mismatch(std::path::PathBuf),
+    #[error(transparent)]
+    EngineLoad(#[from] metaview_runtime::engine::EngineLoadError),
+    #[error("an empty grid")]
+    EmptyGrid,
+    /// The inference core's loop stopped.
+    #[error("{0}")]
+    Loop(String),
+}
 
 /// Why the inference core's loop stopped. Made without the heap: the loop runs under the heap
 /// limit.
@@ -225,9 +238,9 @@ pub fn run_device(
     pool: &TaskPool,
     options: &DeviceOptions,
     heap: &CountingAllocator,
-) -> Result<DeviceReport> {
+) -> Result<DeviceReport, FirmwareError> {
     if dataset.grid() != &bundle.grid || dataset.image_size() != bundle.manifest.image.size {
-        bail!("{}: its grid and view size are not the model's", dataset.path().display());
+        return Err(FirmwareError::Mismatch(dataset.path().to_path_buf()));
     }
     let mut engine = native_engine(bundle, None)?;
     let arch = *engine.model().architecture();
@@ -250,7 +263,7 @@ pub fn run_device(
         frames: frame_rx,
         spare: Some(vec![0f32; s * s]),
         object: 0,
-        pose: bundle.grid.pose_at(0).context("an empty grid")?,
+        pose: bundle.grid.pose_at(0).ok_or(FirmwareError::EmptyGrid)?,
         waited: Duration::ZERO,
     };
     let mut glimpses = 0usize;
@@ -326,7 +339,7 @@ pub fn run_device(
         let _ = camera_thread.join();
         (start, end, outcome)
     });
-    outcome.map_err(|e| anyhow::Error::msg(e.to_string()))?;
+    outcome.map_err(|e| FirmwareError::Loop(e.to_string()))?;
     let used: HeapStats = end.since(&start);
     let (accuracy, ci95) = mean_ci95(&accuracies);
     latencies.sort_by(f64::total_cmp);

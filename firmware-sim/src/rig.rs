@@ -4,8 +4,7 @@
 
 use std::io::{BufRead, Write};
 
-use anyhow::{bail, Context, Result};
-use metaview_core::{GridSpec, Move, Pose};
+use metaview_core::{GridError, GridSpec, Move, Pose};
 use metaview_runtime::data::dataset::ViewGridDataset;
 
 use crate::mesh::Mesh;
@@ -32,8 +31,28 @@ impl World {
     }
 }
 
+/// Why the simulated rig stopped, or could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum RigError {
+    #[error("frame size")]
+    FrameSize,
+    #[error(transparent)]
+    Image(#[from] image::ImageError),
+    /// The protocol's input or output failed.
+    #[error(transparent)]
+    Io(#[from] std::io::Error),
+    #[error("--start `{0}`: expected E,A")]
+    StartFormat(String),
+    #[error("--start `{0}`: expected E,A grid indices")]
+    StartIndices(String),
+    #[error("--start `{text}`")]
+    StartPose { text: String, source: GridError },
+}
+
+type Result<T, E = RigError> = std::result::Result<T, E>;
+
 fn png(size: u32, pixels: Vec<u8>) -> Result<Vec<u8>> {
-    let image = image::GrayImage::from_raw(size, size, pixels).context("frame size")?;
+    let image = image::GrayImage::from_raw(size, size, pixels).ok_or(RigError::FrameSize)?;
     let mut bytes = std::io::Cursor::new(Vec::new());
     image::DynamicImage::ImageLuma8(image).write_to(&mut bytes, image::ImageFormat::Png)?;
     Ok(bytes.into_inner())
@@ -75,11 +94,11 @@ pub fn serve(world: &World, grid: GridSpec, start: Pose, input: impl BufRead, mu
 
 /// Parses `E,A` grid indices into a pose of `grid`.
 pub fn parse_start(grid: &GridSpec, text: &str) -> Result<Pose> {
-    let Some((e, a)) = text.split_once(',') else { bail!("--start `{text}`: expected E,A") };
+    let Some((e, a)) = text.split_once(',') else { return Err(RigError::StartFormat(text.to_string())) };
     let (e, a) = (e.trim().parse::<usize>(), a.trim().parse::<usize>());
     match (e, a) {
-        (Ok(e), Ok(a)) => Ok(grid.pose(e, a).with_context(|| format!("--start `{text}`"))?),
-        _ => bail!("--start `{text}`: expected E,A grid indices"),
+        (Ok(e), Ok(a)) => grid.pose(e, a).map_err(|source| RigError::StartPose { text: text.to_string(), source }),
+        _ => Err(RigError::StartIndices(text.to_string())),
     }
 }
 

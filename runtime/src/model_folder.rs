@@ -32,7 +32,7 @@ use crate::limits::{
 };
 use metaview_core::gallery::{Embedding, Head};
 use metaview_core::geometry::{GridError, GridSpec, MoveSet};
-use metaview_core::native::{NativeModel, Precision};
+use metaview_core::native::{NativeModel, Precision, WeightsError};
 use metaview_core::walk::MAX_GLIMPSES;
 
 /// The model format version this build writes (3: the `unknown_calibration` section; 4: the
@@ -340,9 +340,9 @@ pub enum ModelErrorKind {
     #[error("checksum mismatch: the manifest says {expected}, the file hashes to {actual} (corrupt or replaced?)")]
     Checksum { expected: String, actual: String },
     #[error("not a readable adaptation file: {0}")]
-    Adaptation(String),
+    Adaptation(AdaptationFileError),
     #[error("not a usable weights file: {0}")]
-    Weights(String),
+    Weights(WeightsFileError),
 }
 
 /// Hex SHA-256 of a byte string.
@@ -451,11 +451,10 @@ impl ModelBundle {
         if step_sizes.len() != manifest.adaptation.steps {
             return Err(err(
                 &adaptation_path,
-                ModelErrorKind::Adaptation(format!(
-                    "{} step sizes, the manifest says {} steps",
-                    step_sizes.len(),
-                    manifest.adaptation.steps
-                )),
+                ModelErrorKind::Adaptation(AdaptationFileError::Steps {
+                    found: step_sizes.len(),
+                    steps: manifest.adaptation.steps,
+                }),
             ));
         }
         let load_weights = |file: &String, precision: Precision| -> Result<Vec<f32>, ModelError> {
@@ -501,6 +500,48 @@ impl ModelBundle {
     }
 }
 
+/// A weights file that is not one, or not the manifest's.
+#[derive(Debug, thiserror::Error)]
+pub enum WeightsFileError {
+    #[error("{0} bytes is not a whole number of 32-bit words")]
+    NotWords(usize),
+    #[error("{0}")]
+    Format(WeightsError),
+    #[error("its dense layers are {found}, expected {expected}")]
+    Precision { found: &'static str, expected: &'static str },
+    /// View side, state size and move count: the file's and the manifest's.
+    #[error(
+        "its architecture ({0}x{0} views, state {1}, {2} moves) is not the manifest's ({3}x{3}, {4}, {5})",
+        .found[0], .found[1], .found[2], .manifest[0], .manifest[1], .manifest[2]
+    )]
+    Architecture { found: [usize; 3], manifest: [usize; 3] },
+}
+
+/// An adaptation file that is not one, or not the manifest's head's.
+#[derive(Debug, thiserror::Error)]
+pub enum AdaptationFileError {
+    #[error("{0}")]
+    Container(safetensors::SafeTensorError),
+    #[error("lacks `{0}`")]
+    Lacks(&'static str),
+    #[error("`{STEP_SIZES_TENSOR}` must be F32 [k], found {dtype:?} {shape:?}")]
+    StepSizesShape { dtype: safetensors::Dtype, shape: Vec<usize> },
+    #[error("step size {index} is {value}: every step size must be finite")]
+    StepSize { index: usize, value: f32 },
+    #[error("has `{EMBEDDING_SCALE_TENSOR}`, but the manifest's head sees the state itself")]
+    UnexpectedScale,
+    #[error("lacks `{EMBEDDING_SCALE_TENSOR}`, which a normalised head needs")]
+    MissingScale,
+    #[error("`{EMBEDDING_SCALE_TENSOR}` must be F32 [1], found {dtype:?} {shape:?}")]
+    ScaleShape { dtype: safetensors::Dtype, shape: Vec<usize> },
+    #[error("`{EMBEDDING_SCALE_TENSOR}` holds {0} bytes, not 4")]
+    ScaleBytes(usize),
+    #[error("the embedding scale is {0}: it must be finite and positive")]
+    Scale(f32),
+    #[error("{found} step sizes, the manifest says {steps} steps")]
+    Steps { found: usize, steps: usize },
+}
+
 /// A weights file's bytes as words, checked, and checked against the manifest's shapes and the
 /// expected precision.
 pub fn check_weights(
@@ -508,65 +549,52 @@ pub fn check_weights(
     manifest: &Manifest,
     moves: usize,
     precision: Precision,
-) -> Result<Vec<f32>, String> {
+) -> Result<Vec<f32>, WeightsFileError> {
     if bytes.len() % 4 != 0 {
-        return Err(format!("{} bytes is not a whole number of 32-bit words", bytes.len()));
+        return Err(WeightsFileError::NotWords(bytes.len()));
     }
     let words: Vec<f32> = bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-    let model = NativeModel::new(words.as_slice()).map_err(|e| e.to_string())?;
+    let model = NativeModel::new(words.as_slice()).map_err(WeightsFileError::Format)?;
     if model.precision() != precision {
-        return Err(format!("its dense layers are {}, expected {}", model.precision().name(), precision.name()));
+        return Err(WeightsFileError::Precision { found: model.precision().name(), expected: precision.name() });
     }
     let arch = model.architecture();
     if arch.image != manifest.image.size || arch.hidden != manifest.hidden || arch.moves != moves {
-        return Err(format!(
-            "its architecture ({}x{} views, state {}, {} moves) is not the manifest's ({}x{}, {}, {})",
-            arch.image,
-            arch.image,
-            arch.hidden,
-            arch.moves,
-            manifest.image.size,
-            manifest.image.size,
-            manifest.hidden,
-            moves
-        ));
+        return Err(WeightsFileError::Architecture {
+            found: [arch.image, arch.hidden, arch.moves],
+            manifest: [manifest.image.size, manifest.hidden, moves],
+        });
     }
     Ok(words)
 }
 
 /// The step sizes and the embedding rule of an adaptation file: `adapt.step_sizes` (F32 `[k]`,
 /// finite) and, when `normalised`, `adapt.embedding_scale` (F32 `[1]`, finite and positive).
-fn read_adaptation(bytes: &[u8], normalised: bool) -> Result<(Vec<f32>, Embedding), String> {
-    let tensors = safetensors::SafeTensors::deserialize(bytes).map_err(|e| e.to_string())?;
-    let t = tensors.tensor(STEP_SIZES_TENSOR).map_err(|_| format!("lacks `{STEP_SIZES_TENSOR}`"))?;
+fn read_adaptation(bytes: &[u8], normalised: bool) -> Result<(Vec<f32>, Embedding), AdaptationFileError> {
+    let tensors = safetensors::SafeTensors::deserialize(bytes).map_err(AdaptationFileError::Container)?;
+    let t = tensors.tensor(STEP_SIZES_TENSOR).map_err(|_| AdaptationFileError::Lacks(STEP_SIZES_TENSOR))?;
     if t.dtype() != safetensors::Dtype::F32 || t.shape().len() != 1 {
-        return Err(format!("`{STEP_SIZES_TENSOR}` must be F32 [k], found {:?} {:?}", t.dtype(), t.shape()));
+        return Err(AdaptationFileError::StepSizesShape { dtype: t.dtype(), shape: t.shape().to_vec() });
     }
     let steps: Vec<f32> = t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-    if let Some(i) = steps.iter().position(|s| !s.is_finite()) {
-        return Err(format!("step size {i} is {}: every step size must be finite", steps[i]));
+    if let Some(index) = steps.iter().position(|s| !s.is_finite()) {
+        return Err(AdaptationFileError::StepSize { index, value: steps[index] });
     }
     let scale = tensors.tensor(EMBEDDING_SCALE_TENSOR).ok();
     let embedding = match (normalised, scale) {
         (false, None) => Embedding::State,
-        (false, Some(_)) => {
-            return Err(format!("has `{EMBEDDING_SCALE_TENSOR}`, but the manifest's head sees the state itself"))
-        }
-        (true, None) => return Err(format!("lacks `{EMBEDDING_SCALE_TENSOR}`, which a normalised head needs")),
+        (false, Some(_)) => return Err(AdaptationFileError::UnexpectedScale),
+        (true, None) => return Err(AdaptationFileError::MissingScale),
         (true, Some(t)) => {
             if t.dtype() != safetensors::Dtype::F32 || t.shape() != [1] {
-                return Err(format!(
-                    "`{EMBEDDING_SCALE_TENSOR}` must be F32 [1], found {:?} {:?}",
-                    t.dtype(),
-                    t.shape()
-                ));
+                return Err(AdaptationFileError::ScaleShape { dtype: t.dtype(), shape: t.shape().to_vec() });
             }
             let scale = match t.data() {
                 &[a, b, c, d] => f32::from_le_bytes([a, b, c, d]),
-                other => return Err(format!("`{EMBEDDING_SCALE_TENSOR}` holds {} bytes, not 4", other.len())),
+                other => return Err(AdaptationFileError::ScaleBytes(other.len())),
             };
             if !(scale.is_finite() && scale > 0.0) {
-                return Err(format!("the embedding scale is {scale}: it must be finite and positive"));
+                return Err(AdaptationFileError::Scale(scale));
             }
             Embedding::Normalised { scale }
         }
@@ -608,7 +636,7 @@ mod tests {
         assert_eq!(read_adaptation(&adaptation_file(&[0.1, 0.2], state), false).unwrap(), (vec![0.1, 0.2], state));
         for bad in [f32::NAN, f32::INFINITY] {
             let e = read_adaptation(&adaptation_file(&[0.1, bad], state), false).unwrap_err();
-            assert!(e.contains("step size 1"), "{e}");
+            assert!(e.to_string().contains("step size 1"), "{e}");
         }
     }
 
@@ -617,12 +645,12 @@ mod tests {
         let rule = Embedding::Normalised { scale: 3.5 };
         assert_eq!(read_adaptation(&adaptation_file(&[0.1], rule), true).unwrap(), (vec![0.1], rule));
         let e = read_adaptation(&adaptation_file(&[0.1], Embedding::State), true).unwrap_err();
-        assert!(e.contains("lacks `adapt.embedding_scale`"), "{e}");
+        assert!(e.to_string().contains("lacks `adapt.embedding_scale`"), "{e}");
         let e = read_adaptation(&adaptation_file(&[0.1], rule), false).unwrap_err();
-        assert!(e.contains("sees the state itself"), "{e}");
+        assert!(e.to_string().contains("sees the state itself"), "{e}");
         for bad in [0.0, -1.0, f32::NAN, f32::INFINITY] {
             let e = read_adaptation(&adaptation_file(&[0.1], Embedding::Normalised { scale: bad }), true).unwrap_err();
-            assert!(e.contains("finite and positive"), "{bad}: {e}");
+            assert!(e.to_string().contains("finite and positive"), "{bad}: {e}");
         }
     }
 

@@ -441,14 +441,14 @@ fn main() -> ExitCode {
         Some(Command::Eval(args)) => eval(args),
         Some(Command::Bench(args)) => bench(args),
         Some(Command::Trajectories(args)) => trajectories(args),
-        Some(Command::Plot { run }) => metaview_trainer::plot::draw_run_plots(&run),
+        Some(Command::Plot { run }) => metaview_trainer::plot::draw_run_plots(&run).map_err(anyhow::Error::from),
         None => match (&cli.resume, &cli.out) {
-            (Some(dir), _) => {
-                run::resume(dir, cli.tasks, !cli.quiet).map(|s| eprintln!("done: {} tasks", s.tasks_done))
-            }
+            (Some(dir), _) => run::resume(dir, cli.tasks, !cli.quiet)
+                .map(|s| eprintln!("done: {} tasks", s.tasks_done))
+                .map_err(anyhow::Error::from),
             (None, Some(dir)) => TrainConfig::load(cli.config.as_deref(), &cli.overrides)
                 .map_err(anyhow::Error::from)
-                .and_then(|config| run::start(config, dir, !cli.quiet))
+                .and_then(|config| Ok(run::start(config, dir, !cli.quiet)?))
                 .map(|s| {
                     eprintln!(
                         "done: {} tasks, best validation accuracy {:.3} at {}",

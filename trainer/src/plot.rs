@@ -3,12 +3,39 @@
 //! mean entropy on training tasks and the entropy of the validation's first moves), against
 //! training tasks, drawn from `metrics.csv`. Text uses the bundled DejaVu Sans font.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Once;
 
-use anyhow::{bail, Context, Result};
 use metaview_runtime::atomic::write_atomically;
 use plotters::prelude::*;
+
+/// Why the run's plots could not be drawn.
+#[derive(Debug, thiserror::Error)]
+pub enum PlotError {
+    #[error("{}: cannot read", path.display())]
+    Read { path: PathBuf, source: std::io::Error },
+    #[error("{}: not a metrics table", path.display())]
+    NotATable { path: PathBuf, source: std::num::ParseFloatError },
+    #[error("{}: no rows yet", .0.display())]
+    NoRows(PathBuf),
+    #[error("metrics.csv lacks `{0}`")]
+    MissingColumn(String),
+    /// plotters' message (its error type is generic over the backend).
+    #[error("{0}")]
+    Draw(String),
+    #[error("plot buffer")]
+    Buffer,
+    #[error(transparent)]
+    Image(#[from] image::ImageError),
+    #[error("{}: cannot write", path.display())]
+    Write { path: PathBuf, source: std::io::Error },
+}
+
+type Result<T, E = PlotError> = std::result::Result<T, E>;
+
+fn drawing(e: impl std::fmt::Display) -> PlotError {
+    PlotError::Draw(e.to_string())
+}
 
 static FONT: Once = Once::new();
 
@@ -28,7 +55,7 @@ struct Curve {
 }
 
 fn column(header: &[&str], rows: &[Vec<f64>], name: &str) -> Result<Vec<(f64, f64)>> {
-    let i = header.iter().position(|h| *h == name).with_context(|| format!("metrics.csv lacks `{name}`"))?;
+    let i = header.iter().position(|h| *h == name).ok_or_else(|| PlotError::MissingColumn(name.to_string()))?;
     Ok(rows.iter().map(|r| (r[0], r[i])).collect())
 }
 
@@ -37,7 +64,7 @@ fn draw(path: &Path, title: &str, y_label: &str, curves: &[Curve], band: Option<
     let mut pixels = vec![0u8; (w * h * 3) as usize];
     {
         let root = BitMapBackend::with_buffer(&mut pixels, (w, h)).into_drawing_area();
-        root.fill(&WHITE)?;
+        root.fill(&WHITE).map_err(drawing)?;
         let x_max = curves.iter().flat_map(|c| c.points.iter().map(|p| p.0)).fold(1.0, f64::max);
         let values = curves.iter().flat_map(|c| c.points.iter().map(|p| p.1));
         let (lo, hi) = values.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
@@ -47,25 +74,27 @@ fn draw(path: &Path, title: &str, y_label: &str, curves: &[Curve], band: Option<
             .margin(12)
             .x_label_area_size(40)
             .y_label_area_size(56)
-            .build_cartesian_2d(0.0..x_max, (lo - pad).max(0.0)..hi + pad)?;
+            .build_cartesian_2d(0.0..x_max, (lo - pad).max(0.0)..hi + pad)
+            .map_err(drawing)?;
         chart
             .configure_mesh()
             .x_label_formatter(&|x| format!("{x:.0}"))
             .x_desc("training tasks")
             .y_desc(y_label)
             .label_style(("sans-serif", 14))
-            .draw()?;
+            .draw()
+            .map_err(drawing)?;
         if let Some(band) = band {
             let upper: Vec<(f64, f64)> = band.iter().map(|&(x, m, c)| (x, m + c)).collect();
             let lower: Vec<(f64, f64)> = band.iter().rev().map(|&(x, m, c)| (x, m - c)).collect();
-            chart.draw_series(std::iter::once(Polygon::new(
-                [upper, lower].concat(),
-                RGBColor(200, 215, 240).filled(),
-            )))?;
+            chart
+                .draw_series(std::iter::once(Polygon::new([upper, lower].concat(), RGBColor(200, 215, 240).filled())))
+                .map_err(drawing)?;
         }
         for c in curves {
             chart
-                .draw_series(LineSeries::new(c.points.iter().copied(), c.color.stroke_width(2)))?
+                .draw_series(LineSeries::new(c.points.iter().copied(), c.color.stroke_width(2)))
+                .map_err(drawing)?
                 .label(c.name)
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.color.stroke_width(2)));
         }
@@ -74,28 +103,29 @@ fn draw(path: &Path, title: &str, y_label: &str, curves: &[Curve], band: Option<
             .background_style(WHITE.mix(0.8))
             .border_style(BLACK)
             .label_font(("sans-serif", 14))
-            .draw()?;
-        root.present()?;
+            .draw()
+            .map_err(drawing)?;
+        root.present().map_err(drawing)?;
     }
-    let image = image::RgbImage::from_raw(w, h, pixels).context("plot buffer")?;
+    let image = image::RgbImage::from_raw(w, h, pixels).ok_or(PlotError::Buffer)?;
     let mut png = std::io::Cursor::new(Vec::new());
     image::DynamicImage::ImageRgb8(image).write_to(&mut png, image::ImageFormat::Png)?;
-    write_atomically(path, png.get_ref()).with_context(|| format!("{}: cannot write", path.display()))
+    write_atomically(path, png.get_ref()).map_err(|source| PlotError::Write { path: path.to_path_buf(), source })
 }
 
 /// Draws `accuracy.png` and `entropy.png` in the run folder `dir` from its `metrics.csv`.
 pub fn draw_run_plots(dir: &Path) -> Result<()> {
     register_font();
     let path = dir.join("metrics.csv");
-    let text = std::fs::read_to_string(&path).with_context(|| format!("{}: cannot read", path.display()))?;
+    let text = std::fs::read_to_string(&path).map_err(|source| PlotError::Read { path: path.clone(), source })?;
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
     let rows: Vec<Vec<f64>> = lines
         .map(|l| l.split(',').map(|v| v.parse::<f64>()).collect::<Result<Vec<_>, _>>())
         .collect::<Result<_, _>>()
-        .with_context(|| format!("{}: not a metrics table", path.display()))?;
+        .map_err(|source| PlotError::NotATable { path: path.clone(), source })?;
     if rows.is_empty() {
-        bail!("{}: no rows yet", path.display());
+        return Err(PlotError::NoRows(path));
     }
     let val = column(&header, &rows, "val_accuracy")?;
     let ci = column(&header, &rows, "val_ci95")?;

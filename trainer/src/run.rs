@@ -13,7 +13,6 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{bail, Context, Result};
 use metaview_core::MoveSet;
 use metaview_runtime::atomic::write_atomically;
 use metaview_runtime::data::dataset::ViewGridDataset;
@@ -21,14 +20,64 @@ use metaview_runtime::data::split::{ClassSplit, InstanceSplit, SplitPart};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::config::{Objective, TrainConfig};
+use crate::config::{ConfigError, Objective, TrainConfig};
 use crate::learner::{
     checkpoint_metadata, load_checkpoint, save_checkpoint, save_checkpoint_with, Adam, HeadRule, Learner, TaskStats,
     Variant,
 };
 use metaview_core::selection::{MovePolicy, WalkSettings};
+use metaview_runtime::data::dataset::DatasetError;
 use metaview_runtime::data::episode::{mean_ci95, move_rng};
-use metaview_runtime::data::episode::{Episode, TaskItem, TaskMode, TaskPool, TaskShape};
+use metaview_runtime::data::episode::{Episode, PoolError, TaskItem, TaskMode, TaskPool, TaskShape};
+use metaview_runtime::data::split::SplitError;
+
+/// Why a run could not be started, resumed, trained, evaluated or loaded. The network's and the
+/// data layer's own errors pass through whole; a variant that adds context keeps the error it
+/// wraps as its source.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    #[error(transparent)]
+    Dataset(#[from] DatasetError),
+    #[error(transparent)]
+    Split(#[from] SplitError),
+    #[error(transparent)]
+    Pool(#[from] PoolError),
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    #[error(transparent)]
+    Json(#[from] serde_json::Error),
+    #[error(transparent)]
+    Plot(#[from] crate::plot::PlotError),
+    /// A file or folder of the run that could not be written or created.
+    #[error("{}: cannot {action}", path.display())]
+    File { path: PathBuf, action: &'static str, source: std::io::Error },
+    #[error("{}: corrupt run state", path.display())]
+    CorruptState { path: PathBuf, source: serde_json::Error },
+    #[error(
+        "loss.lookahead_horizon = \"next-visibility\": {} does not record visibility (render it with --occluder-seed)",
+        .0.display()
+    )]
+    NoVisibility(PathBuf),
+    #[error("data.intra_class: no class `{class}` in {}", dataset.display())]
+    NoClass { class: String, dataset: PathBuf },
+    #[error("{}: a seeded split", dataset.display())]
+    SeededSplit { dataset: PathBuf, source: SplitError },
+    #[error("{part} part of {}", dataset.display())]
+    Part { part: &'static str, dataset: PathBuf, source: PoolError },
+    #[error("{}: already holds a run; use --resume to continue it", .0.display())]
+    Exists(PathBuf),
+    #[error("{}: --tasks {tasks} is fewer than the {done} tasks the run has trained", dir.display())]
+    FewerTasks { dir: PathBuf, tasks: u64, done: u64 },
+    #[error("{}: --tasks", dir.display())]
+    Tasks { dir: PathBuf, source: ConfigError },
+    #[error("optim.init_from")]
+    InitFrom(#[source] candle_core::Error),
+}
+
+/// The run module's results.
+pub type Result<T, E = RunError> = std::result::Result<T, E>;
 
 /// Seed offset of the validation task stream (disjoint from training's).
 const VALIDATION_STREAM: u64 = 0x7661_6c69_6461_7465;
@@ -142,16 +191,13 @@ impl TaskData {
         let visibility_teacher = config.loss.lookahead > 0.0
             && config.loss.lookahead_horizon == crate::learner::LookaheadHorizon::NextVisibility;
         if visibility_teacher && !dataset.has_visibility() {
-            bail!(
-                "loss.lookahead_horizon = \"next-visibility\": {} does not record visibility (render it with --occluder-seed)",
-                config.data.dataset.display()
-            );
+            return Err(RunError::NoVisibility(config.data.dataset.clone()));
         }
         let partition = if config.data.task.mode == TaskMode::IntraInstance {
             let name = &config.data.intra_class;
             let class = dataset
                 .class_index(name)
-                .with_context(|| format!("data.intra_class: no class `{name}` in {}", config.data.dataset.display()))?;
+                .ok_or_else(|| RunError::NoClass { class: name.clone(), dataset: config.data.dataset.clone() })?;
             Partition::instances(&dataset, class, config.data.instance_fractions, config.data.split_seed)
         } else if config.data.split.as_os_str().is_empty() {
             let n = dataset.classes().len();
@@ -159,7 +205,7 @@ impl TaskData {
             let val = (n * 15 / 100).max(1);
             Partition::Classes(
                 ClassSplit::seeded(dataset.classes(), n.saturating_sub(test + val), val, test, config.data.split_seed)
-                    .with_context(|| format!("{}: a seeded split", config.data.dataset.display()))?,
+                    .map_err(|source| RunError::SeededSplit { dataset: config.data.dataset.clone(), source })?,
             )
         } else {
             Partition::Classes(ClassSplit::load(&config.data.split)?)
@@ -182,8 +228,11 @@ impl TaskData {
 
     pub fn pool(&self, part: SplitPart, shape: TaskShape) -> Result<TaskPool> {
         let classes = self.partition.part_classes(&self.dataset, part)?;
-        TaskPool::from_objects(*self.dataset.grid(), classes, shape)
-            .with_context(|| format!("{} part of {}", part.key(), self.dataset.path().display()))
+        TaskPool::from_objects(*self.dataset.grid(), classes, shape).map_err(|source| RunError::Part {
+            part: part.key(),
+            dataset: self.dataset.path().to_path_buf(),
+            source,
+        })
     }
 }
 
@@ -319,7 +368,11 @@ pub fn evaluate(learner: &Learner, on: &EvalTasks) -> Result<Evaluation> {
 }
 
 fn write_text(path: &Path, text: &str) -> Result<()> {
-    write_atomically(path, text.as_bytes()).with_context(|| format!("{}: cannot write", path.display()))
+    write_atomically(path, text.as_bytes()).map_err(|source| RunError::File {
+        path: path.to_path_buf(),
+        action: "write",
+        source,
+    })
 }
 
 /// Reads `metrics.csv` rows (as text) up to `tasks`.
@@ -335,9 +388,13 @@ fn metrics_rows_until(dir: &Path, tasks: u64) -> Vec<String> {
 /// Starts a run in `dir` (which must not hold a run yet).
 pub fn start(config: TrainConfig, dir: &Path, progress: bool) -> Result<RunState> {
     if saved_run_state(dir)?.is_some() {
-        bail!("{}: already holds a run; use --resume to continue it", dir.display());
+        return Err(RunError::Exists(dir.to_path_buf()));
     }
-    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+    std::fs::create_dir_all(dir).map_err(|source| RunError::File {
+        path: dir.to_path_buf(),
+        action: "create",
+        source,
+    })?;
     write_text(&dir.join("config.toml"), &config.to_toml())?;
     train(dir, &config, progress)
 }
@@ -353,10 +410,10 @@ pub fn resume(dir: &Path, extend_to: Option<u64>, progress: bool) -> Result<RunS
     if let Some(tasks) = extend_to {
         let done = saved_run_state(dir)?.map_or(0, |state| state.tasks_done);
         if tasks < done {
-            bail!("{}: --tasks {tasks} is fewer than the {done} tasks the run has trained", dir.display());
+            return Err(RunError::FewerTasks { dir: dir.to_path_buf(), tasks, done });
         }
         config.optim.tasks = tasks;
-        config.validate().with_context(|| format!("{}: --tasks", dir.display()))?;
+        config.validate().map_err(|source| RunError::Tasks { dir: dir.to_path_buf(), source })?;
         write_text(&config_path, &config.to_toml())?;
     }
     train(dir, &config, progress)
@@ -372,14 +429,15 @@ const RUN_STATE_ENTRY: &str = "run_state";
 fn saved_run_state(dir: &Path) -> Result<Option<RunState>> {
     let latest = dir.join("latest.safetensors");
     if let Some(text) = checkpoint_metadata(&latest)?.and_then(|mut m| m.remove(RUN_STATE_ENTRY)) {
-        let state = serde_json::from_str(&text).with_context(|| format!("{}: corrupt run state", latest.display()))?;
+        let state =
+            serde_json::from_str(&text).map_err(|source| RunError::CorruptState { path: latest.clone(), source })?;
         return Ok(Some(state));
     }
     let path = dir.join("state.json");
     match std::fs::read_to_string(&path) {
-        Ok(text) => {
-            Ok(Some(serde_json::from_str(&text).with_context(|| format!("{}: corrupt run state", path.display()))?))
-        }
+        Ok(text) => Ok(Some(
+            serde_json::from_str(&text).map_err(|source| RunError::CorruptState { path: path.clone(), source })?,
+        )),
         Err(_) => Ok(None),
     }
 }
@@ -498,7 +556,7 @@ fn train(dir: &Path, config: &TrainConfig, progress: bool) -> Result<RunState> {
         None => {
             if !config.optim.init_from.as_os_str().is_empty() {
                 load_checkpoint(&learner, None, &config.optim.init_from.join("best.safetensors"))
-                    .context("optim.init_from")?;
+                    .map_err(RunError::InitFrom)?;
             }
             RunState::default()
         }

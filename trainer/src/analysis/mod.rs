@@ -6,7 +6,7 @@
 //! Diagnostics only: training, [`crate::run::evaluate`] and checkpoints do not depend on this
 //! module.
 
-use anyhow::Result;
+use crate::run::Result;
 use metaview_core::MoveSet;
 use metaview_runtime::data::split::SplitPart;
 use serde::Serialize;
