@@ -103,6 +103,21 @@ fn train_and_export(dir: tempfile::TempDir, dataset: PathBuf, split: PathBuf, wa
     Fixture { _dir: dir, dataset, split, run, model }
 }
 
+/// An encoder of another depth than Conv4 (the capacity study's row E has five blocks; the
+/// procedural 16 px views take at most four, so three here): the trainer builds it, the export
+/// verifies candle against tract and candle-onnx and the native engine against tract
+/// (`train_and_export` asserts all three at 1e-4), and the native engine runs the blocks the
+/// weights file declares.
+#[test]
+fn an_encoder_of_another_depth_trains_exports_and_runs_natively() {
+    let f = procedural_model(&["model.blocks=3"]);
+    let bundle = ModelBundle::load(&f.model).unwrap();
+    let engine = metaview_runtime::engine::native_engine(&bundle, None).unwrap();
+    assert_eq!(engine.model().architecture().blocks, 3);
+    let config = std::fs::read_to_string(f.run.join("config.toml")).unwrap();
+    assert!(config.contains("blocks = 3"), "a non-Conv4 run records its blocks: {config}");
+}
+
 #[test]
 fn enroll_and_recognize_through_the_simulated_rig() {
     let Some(f) = fixture() else { return };

@@ -208,6 +208,7 @@ impl TrainConfig {
         let m = &self.model;
         range((1..=16).contains(&m.glimpses), "model.glimpses", "1 to 16")?;
         range(m.filters >= 1 && m.filters <= 512, "model.filters", "1 to 512")?;
+        range((1..=8).contains(&m.blocks), "model.blocks", "1 to 8")?;
         range(m.hidden >= 1 && m.hidden <= 4096, "model.hidden", "1 to 4096")?;
         range(m.move_embedding >= 1, "model.move_embedding", "at least 1")?;
         range(m.fusion >= 1, "model.fusion", "at least 1")?;
@@ -292,6 +293,18 @@ impl TrainConfig {
 mod tests {
     use super::*;
     use crate::learner::LookaheadHorizon;
+
+    #[test]
+    fn a_conv4_config_is_written_as_before_and_other_block_counts_round_trip() {
+        let conv4 = TrainConfig::default().to_toml();
+        assert!(!conv4.contains("blocks"), "Conv4 configs keep their bytes (and hashes): {conv4}");
+        let five = TrainConfig::load(None, &["data.dataset=\"d\"".into(), "model.blocks=5".into()]).unwrap();
+        assert!(five.to_toml().contains("blocks = 5"));
+        let again: TrainConfig = toml::from_str(&five.to_toml()).unwrap();
+        assert_eq!(again.model.blocks, 5);
+        let e = TrainConfig::load(None, &["data.dataset=\"d\"".into(), "model.blocks=9".into()]).unwrap_err();
+        assert!(e.to_string().contains("model.blocks"), "{e}");
+    }
 
     #[test]
     fn defaults_are_the_papers_and_overrides_apply() {

@@ -1,14 +1,16 @@
 //! The MetaView network (the paper's pipeline) on candle.
 //!
-//! Per glimpse `t`: a Conv4 encoder (4 x Conv3x3-BatchNorm-ReLU-MaxPool2) turns the view
-//! `[B, 1, S, S]` into features `[B, F * (S/16)^2]`; the previous move's one-hot `[B, M]` goes
+//! Per glimpse `t`: an encoder of `model.blocks` blocks (the paper's Conv4: 4 x
+//! Conv3x3-BatchNorm-ReLU-MaxPool2) turns the view `[B, 1, S, S]` into features
+//! `[B, F * (S/2^blocks)^2]`; the previous move's one-hot `[B, M]` goes
 //! through a linear embedding `[B, E]`; both are concatenated and fused by a linear layer + ReLU
 //! into `[B, U]`; a GRU cell updates the state `[B, H]`. Before the last glimpse a linear policy
 //! head gives move logits `[B, M]`. The final state is the object's embedding, classified by a
 //! head made per task (see [`crate::head`]).
 //!
 //! Tensor names (`vb.pp(..)`), shared by checkpoints and exported models:
-//! `encoder.{0..3}.conv.{weight,bias}`, `encoder.{0..3}.bn.{weight,bias,running_mean,running_var}`,
+//! `encoder.{i}.conv.{weight,bias}`, `encoder.{i}.bn.{weight,bias,running_mean,running_var}` for
+//! every block `i`,
 //! `move_embedding.{weight,bias}`, `fusion.{weight,bias}`, `gru.input.{weight,bias}`,
 //! `gru.hidden.{weight,bias}`, `policy.{weight,bias}`.
 
@@ -37,12 +39,21 @@ pub enum Ops {
     Plain,
 }
 
+fn is_conv4(blocks: &usize) -> bool {
+    *blocks == 4
+}
+
 /// Sizes of the network.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ModelConfig {
     /// Filters of every encoder convolution (the paper: 32; 64 optional).
     pub filters: usize,
+    /// Encoder blocks B, each Conv3x3-BatchNorm-ReLU-MaxPool2 (the paper's Conv4: 4; 1 to 8, the
+    /// native engine's limit). The view side must be a multiple of 2^B. Left out of a written
+    /// config at 4, so that the configs of Conv4 runs stay as they were.
+    #[serde(skip_serializing_if = "is_conv4")]
+    pub blocks: usize,
     /// GRU state size H.
     pub hidden: usize,
     /// Move embedding size E.
@@ -55,7 +66,7 @@ pub struct ModelConfig {
 
 impl Default for ModelConfig {
     fn default() -> Self {
-        ModelConfig { filters: 32, hidden: 256, move_embedding: 64, fusion: 256, glimpses: 3 }
+        ModelConfig { filters: 32, blocks: 4, hidden: 256, move_embedding: 64, fusion: 256, glimpses: 3 }
     }
 }
 
@@ -265,17 +276,22 @@ pub struct MetaViewNet {
 impl MetaViewNet {
     /// Builds the network for `image_size` views (a multiple of 16) on `grid` with `moves`.
     pub fn new(config: ModelConfig, grid: GridSpec, moves: MoveSet, image_size: usize, vb: VarBuilder) -> Result<Self> {
-        if image_size % 16 != 0 || image_size == 0 {
-            candle_core::bail!("image size {image_size} must be a positive multiple of 16 (four 2x2 poolings)");
+        let b = config.blocks;
+        if !(1..=8).contains(&b) {
+            candle_core::bail!("{b} encoder blocks: 1 to 8");
+        }
+        let pooled = 1usize << b;
+        if image_size % pooled != 0 || image_size == 0 {
+            candle_core::bail!("image size {image_size} must be a positive multiple of {pooled} ({b} 2x2 poolings)");
         }
         if config.glimpses == 0 {
             candle_core::bail!("glimpses must be at least 1");
         }
         let f = config.filters;
-        let encoder = (0..4)
+        let encoder = (0..b)
             .map(|i| ConvBlock::new(if i == 0 { 1 } else { f }, f, vb.pp("encoder").pp(i)))
             .collect::<Result<Vec<_>>>()?;
-        let features = f * (image_size / 16) * (image_size / 16);
+        let features = f * (image_size / pooled) * (image_size / pooled);
         Ok(MetaViewNet {
             config,
             grid,
