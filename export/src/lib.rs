@@ -108,6 +108,8 @@ pub enum ExportError {
     NoActivation(String),
     #[error("candle-onnx gave no `{0}`")]
     MissingOutput(String),
+    #[error("a verification of 0 glimpse steps verifies nothing: give at least one (--samples, --native-samples)")]
+    NoVerifiedSteps,
 }
 
 type Result<T, E = ExportError> = std::result::Result<T, E>;
@@ -164,7 +166,17 @@ fn revision() -> String {
 }
 
 fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(if a.len() == b.len() { 0.0 } else { f32::INFINITY }, f32::max)
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(if a.len() == b.len() { 0.0 } else { f32::INFINITY }, worse)
+}
+
+/// The larger of two differences, NaN when either is: a NaN output fails the verification
+/// (`f32::max` would drop it and report the model as verified).
+fn worse(a: f32, b: f32) -> f32 {
+    if a.is_nan() || b.is_nan() {
+        f32::NAN
+    } else {
+        a.max(b)
+    }
 }
 
 /// Exports `options.run` into `options.out` and returns the manifest written, with the
@@ -425,6 +437,9 @@ fn largest_difference(
     samples: usize,
     seed: u64,
 ) -> Result<f32> {
+    if samples == 0 {
+        return Err(ExportError::NoVerifiedSteps);
+    }
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let m = bundle.moves.len();
     let mut worst = 0f32;
@@ -434,7 +449,7 @@ fn largest_difference(
         let (mut b_state, mut b_logits) = (state, vec![0f32; m]);
         a.step(&view, previous, &mut a_state, &mut a_logits)?;
         b.step(&view, previous, &mut b_state, &mut b_logits)?;
-        worst = worst.max(max_abs_diff(&[a_state, a_logits].concat(), &[b_state, b_logits].concat()));
+        worst = worse(worst, max_abs_diff(&[a_state, a_logits].concat(), &[b_state, b_logits].concat()));
     }
     Ok(worst)
 }
@@ -591,6 +606,9 @@ pub fn verify(
     samples: usize,
     seed: u64,
 ) -> Result<Differences> {
+    if samples == 0 {
+        return Err(ExportError::NoVerifiedSteps);
+    }
     let net = &trained.learner.net;
     let (s, m, h) = (net.image_size, net.moves.len(), net.config.hidden);
     let mut engine = TractEngine::new(bundle)?;
@@ -619,7 +637,7 @@ pub fn verify(
         let clock = std::time::Instant::now();
         engine.step(&view, previous, &mut tract_state, &mut tract_logits)?;
         worst.tract_us += micros(clock);
-        worst.tract = worst.tract.max(max_abs_diff(&[tract_state, tract_logits].concat(), &reference));
+        worst.tract = worse(worst.tract, max_abs_diff(&[tract_state, tract_logits].concat(), &reference));
 
         let inputs = HashMap::from([
             (INPUT_VIEW.to_string(), view_t),
@@ -637,7 +655,25 @@ pub fn verify(
                 .to_vec1::<f32>()?)
         };
         let onnx_values = [get(OUTPUT_STATE)?, get(OUTPUT_POLICY)?].concat();
-        worst.candle_onnx = worst.candle_onnx.max(max_abs_diff(&onnx_values, &reference));
+        worst.candle_onnx = worse(worst.candle_onnx, max_abs_diff(&onnx_values, &reference));
     }
     Ok(worst)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_nan_difference_is_never_dropped() {
+        assert_eq!(max_abs_diff(&[1.0, 2.0], &[1.5, 2.0]), 0.5);
+        assert!(max_abs_diff(&[1.0, f32::NAN, 3.0], &[1.0, 2.0, 3.0]).is_nan(), "f32::max would say 0");
+        assert!(max_abs_diff(&[f32::NAN], &[f32::NAN]).is_nan());
+        assert_eq!(max_abs_diff(&[1.0], &[1.0, 2.0]), f32::INFINITY, "lengths differ");
+        assert!(worse(0.0, f32::NAN).is_nan() && worse(f32::NAN, 0.0).is_nan());
+        assert_eq!(worse(1e-6, 2e-6), 2e-6);
+        // A NaN difference fails the check every caller makes.
+        let tolerance = 1e-4f32;
+        assert!(!(worse(0.0, f32::NAN) <= tolerance));
+    }
 }
