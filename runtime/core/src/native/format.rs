@@ -124,6 +124,8 @@ pub enum WeightsError {
     Architecture(&'static str),
     #[error("the file has {found} words, its header implies {expected}")]
     Length { expected: usize, found: usize },
+    #[error("the header declares a payload of {declared} words, its architecture implies {implied}")]
+    Payload { declared: usize, implied: usize },
     #[error("checksum mismatch: stored {stored:#010x}, computed {computed:#010x} (corrupt file?)")]
     Checksum { stored: u32, computed: u32 },
     #[error("the bytes are not 4-byte aligned, or their length is not a multiple of 4")]
@@ -479,7 +481,7 @@ pub fn read_header(words: &[f32]) -> Result<(Architecture, Layout), WeightsError
     };
     let layout = arch.layout_for(precision)?;
     if dim(10) != layout.payload {
-        return Err(WeightsError::Length { expected: HEADER_WORDS + layout.payload + 1, found: words.len() });
+        return Err(WeightsError::Payload { declared: dim(10), implied: layout.payload });
     }
     Ok((arch, layout))
 }

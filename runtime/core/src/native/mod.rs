@@ -319,6 +319,16 @@ mod tests {
         let mut words = file(&SMALL, 2);
         assert!(NativeModel::new(&words[..5]).is_err());
         assert!(matches!(NativeModel::new(&words[..words.len() - 1]), Err(WeightsError::Length { .. })));
+        // A header whose payload word disagrees with its architecture names both numbers.
+        let mut forged = words.to_vec();
+        forged[10] = f32::from_bits(forged[10].to_bits() + 1);
+        match NativeModel::new(forged.as_slice()) {
+            Err(e @ WeightsError::Payload { declared, implied }) => {
+                assert_eq!(declared, implied + 1);
+                assert!(std::format!("{e}").contains(&std::format!("{declared} words")), "{e}");
+            }
+            other => panic!("expected a payload error, got {other:?}"),
+        }
         let n = words.len();
         words[n / 2] = 9.0;
         assert!(matches!(NativeModel::new(words.as_slice()), Err(WeightsError::Checksum { .. })));
