@@ -72,7 +72,7 @@ fn run(words: &[f32], prev: usize, view_bytes: &[u8]) {
     let view: Vec<f32> = (0..side * side)
         .map(|i| if view_bytes.is_empty() { 0.5 } else { view_bytes[i % view_bytes.len()] as f32 / 255.0 })
         .collect();
-    for kernels in [Kernels::Portable, Kernels::detect()] {
+    for kernels in [Kernels::PORTABLE, Kernels::detect()] {
         let model = NativeModel::new(words).unwrap();
         let mut engine = NativeEngine::with_kernels(model, vec![0f32; arena], kernels).expect("arena_len suffices");
         assert_eq!(engine.hidden(), arch.hidden);

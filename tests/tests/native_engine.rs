@@ -31,7 +31,7 @@ fn native_matches_tract_on_1024_real_glimpses_with_random_states_and_moves() {
 
     // Both kernel sets, step by step, with states carried over as in a walk.
     let mut tract = TractEngine::new(&bundle).unwrap();
-    let mut engines = [Kernels::Portable, Kernels::detect()].map(|k| native_engine(&bundle, Some(k)).unwrap());
+    let mut engines = [Kernels::PORTABLE, Kernels::detect()].map(|k| native_engine(&bundle, Some(k)).unwrap());
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let (h, m) = (bundle.manifest.hidden, bundle.moves.len());
     let mut worst = 0f32;

@@ -186,11 +186,11 @@ pub fn run(bundle: &ModelBundle, repeat: usize, kind: Option<EngineKind>, heap: 
         let native = native_engine(bundle, None)?;
         put("flops_per_glimpse", json!(2 * native.model().architecture().macs()));
         engines.push(("native", Box::new(native)));
-        engines.push(("native_portable", Box::new(native_engine(bundle, Some(Kernels::Portable))?)));
+        engines.push(("native_portable", Box::new(native_engine(bundle, Some(Kernels::PORTABLE))?)));
     }
     if bundle.int8_weights.is_some() {
         engines.push(("native_int8", Box::new(native_engine_of(bundle, Precision::Int8Dense, None)?)));
-        let portable = native_engine_of(bundle, Precision::Int8Dense, Some(Kernels::Portable))?;
+        let portable = native_engine_of(bundle, Precision::Int8Dense, Some(Kernels::PORTABLE))?;
         engines.push(("native_int8_portable", Box::new(portable)));
     }
     engines.push(("tract", Box::new(TractEngine::new(bundle)?)));

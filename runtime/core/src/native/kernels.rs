@@ -1,17 +1,25 @@
 //! The native engine's kernels. None allocates; each works in the buffers it is given.
 //!
 //! Two implementations of each, chosen once at run time ([`Kernels::detect`]):
-//! - [`Kernels::Portable`]: plain Rust that runs anywhere (a device's NEON included, through the
+//! - [`Kernels::PORTABLE`]: plain Rust that runs anywhere (a device's NEON included, through the
 //!   compiler's vectorizer);
-//! - [`Kernels::Avx2Fma`] (x86-64 only): AVX2 and FMA intrinsics, used when the CPU and the OS
+//! - AVX2 + FMA (x86-64 only, [`Kernels::avx2_fma`]): intrinsics, used when the CPU and the OS
 //!   support them. Detection uses `cpuid` and `xgetbv` directly, so it works under `no_std`.
+//!
+//! [`Kernels`] is a token: safe code gets one only from detection (or the portable set), so no
+//! safe call can run instructions the CPU lacks. A firmware that knows its core without asking
+//! uses the `unsafe` [`Kernels::avx2_fma_unchecked`].
 //!
 //! Layouts: activations are channels-last (`[y][x][c]`), convolution inputs zero-padded by one
 //! pixel; convolution weights `[ky][kx][c_in][c_out]`; dense weights row-major `[out][in]`.
 
-/// Which kernel implementation runs.
+/// Which kernel implementation runs: a token that only CPU detection (or the portable set, or an
+/// `unsafe` promise) creates.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Kernels {
+pub struct Kernels(Set);
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Set {
     /// Plain Rust.
     Portable,
     /// x86-64 AVX2 + FMA.
@@ -19,23 +27,46 @@ pub enum Kernels {
 }
 
 impl Kernels {
+    /// Plain Rust, on any CPU.
+    pub const PORTABLE: Kernels = Kernels(Set::Portable);
+
     /// The fastest implementation this CPU supports.
     pub fn detect() -> Kernels {
+        Kernels::avx2_fma().unwrap_or(Kernels::PORTABLE)
+    }
+
+    /// The AVX2 + FMA kernels, where this CPU and its OS support them.
+    pub fn avx2_fma() -> Option<Kernels> {
         #[cfg(target_arch = "x86_64")]
         {
             if x86::avx2_fma_supported() {
-                return Kernels::Avx2Fma;
+                return Some(Kernels(Set::Avx2Fma));
             }
         }
-        Kernels::Portable
+        None
+    }
+
+    /// The AVX2 + FMA kernels without asking the CPU.
+    ///
+    /// # Safety
+    ///
+    /// The program must run on an x86-64 CPU with AVX2 and FMA, and an OS that saves the AVX
+    /// registers: every kernel call with this token executes those instructions.
+    pub const unsafe fn avx2_fma_unchecked() -> Kernels {
+        Kernels(Set::Avx2Fma)
     }
 
     /// Name for reports.
     pub const fn name(self) -> &'static str {
-        match self {
-            Kernels::Portable => "portable",
-            Kernels::Avx2Fma => "avx2-fma",
+        match self.0 {
+            Set::Portable => "portable",
+            Set::Avx2Fma => "avx2-fma",
         }
+    }
+
+    /// Whether these are the AVX2 + FMA kernels (the token vouches for the CPU).
+    const fn avx2(self) -> bool {
+        matches!(self.0, Set::Avx2Fma)
     }
 }
 
@@ -71,8 +102,9 @@ pub fn conv_relu_pool(
     assert!(weight.len() >= 9 * cin * filters && bias.len() >= filters, "conv weights");
     assert!(out.len() >= ow * ow * filters, "conv output buffer");
     #[cfg(target_arch = "x86_64")]
-    if kernels == Kernels::Avx2Fma && filters % 16 == 0 {
-        // SAFETY: AVX2 and FMA were detected; every access is within the lengths asserted above.
+    if kernels.avx2() && filters % 16 == 0 {
+        // SAFETY: the token vouches for AVX2 and FMA (detected, or promised by the caller of
+        // `avx2_fma_unchecked`); every access is within the lengths asserted above.
         unsafe { x86::conv_relu_pool(input, side, cin, weight, bias, filters, out, pad) };
         return;
     }
@@ -156,8 +188,9 @@ pub fn winograd_relu_pool(
     assert!(out.len() >= os * os * filters, "winograd output buffer");
     assert!(scratch.len() >= 16 * TILES * (cin + filters), "winograd scratch");
     #[cfg(target_arch = "x86_64")]
-    if kernels == Kernels::Avx2Fma && filters % 16 == 0 && cin % 8 == 0 {
-        // SAFETY: AVX2 and FMA were detected; every access is within the lengths asserted above.
+    if kernels.avx2() && filters % 16 == 0 && cin % 8 == 0 {
+        // SAFETY: the token vouches for AVX2 and FMA (detected, or promised by the caller of
+        // `avx2_fma_unchecked`); every access is within the lengths asserted above.
         unsafe { x86::winograd_relu_pool(input, side, cin, u, bias, filters, out, scratch) };
         return;
     }
@@ -274,8 +307,9 @@ pub fn dense(kernels: Kernels, weight: &[f32], bias: &[f32], x: &[f32], y: &mut 
     let (rows, cols) = (y.len(), x.len());
     assert!(weight.len() >= rows * cols && bias.len() >= rows, "dense weights");
     #[cfg(target_arch = "x86_64")]
-    if kernels == Kernels::Avx2Fma && cols % 16 == 0 {
-        // SAFETY: AVX2 and FMA were detected; the lengths are asserted above.
+    if kernels.avx2() && cols % 16 == 0 {
+        // SAFETY: the token vouches for AVX2 and FMA (detected, or promised by the caller of
+        // `avx2_fma_unchecked`); the lengths are asserted above.
         unsafe { x86::dense(weight, bias, x, y, relu) };
         return;
     }
@@ -342,7 +376,7 @@ pub fn dense_int8(
         }
         let chunk = &codes[..n];
         #[cfg(target_arch = "x86_64")]
-        if kernels == Kernels::Avx2Fma && n % 16 == 0 {
+        if kernels.avx2() && n % 16 == 0 {
             // SAFETY: AVX2 was detected; rows * cols bytes of weights were asserted above, and
             // the chunk lies within the columns.
             unsafe { x86::dense_int8_chunk(weight, cols, c0, chunk, y) };
@@ -417,8 +451,9 @@ pub fn gru_update(kernels: Kernels, gi: &[f32], gh: &[f32], state: &mut [f32]) {
     assert!(gi.len() >= 3 * h && gh.len() >= 3 * h, "GRU gate buffers");
     let (gi, gh) = (&gi[..3 * h], &gh[..3 * h]);
     #[cfg(target_arch = "x86_64")]
-    if kernels == Kernels::Avx2Fma {
-        // SAFETY: AVX2 and FMA were detected; the body is safe code.
+    if kernels.avx2() {
+        // SAFETY: the token vouches for AVX2 and FMA (detected, or promised by the caller of
+        // `avx2_fma_unchecked`); the body is safe code.
         unsafe { x86::gru(gi, gh, state) };
         return;
     }
@@ -758,6 +793,17 @@ mod tests {
     use super::*;
 
     #[test]
+    fn only_detection_hands_out_the_avx2_token() {
+        // Safe code has three ways to a token: the portable set, detection, and the checked
+        // constructor; the last two agree with each other and with the CPU.
+        assert_eq!(Kernels::PORTABLE.name(), "portable");
+        match Kernels::avx2_fma() {
+            Some(k) => assert_eq!((k, k.name()), (Kernels::detect(), "avx2-fma")),
+            None => assert_eq!(Kernels::detect(), Kernels::PORTABLE),
+        }
+    }
+
+    #[test]
     fn exp_is_accurate() {
         let mut x = -80.0f32;
         while x < 80.0 {
@@ -828,7 +874,7 @@ mod tests {
             let weight: std::vec::Vec<f32> = (0..9 * cin * f).map(|_| lcg(&mut seed)).collect();
             let bias: std::vec::Vec<f32> = (0..f).map(|_| lcg(&mut seed)).collect();
             let want = reference_conv(&input, side, cin, &weight, &bias, f);
-            for k in [Kernels::Portable, Kernels::detect()] {
+            for k in [Kernels::PORTABLE, Kernels::detect()] {
                 for pad in [0, 1] {
                     let (os, ow) = (side / 2, side / 2 + 2 * pad);
                     let mut out = std::vec![0f32; ow * ow * f];
@@ -877,7 +923,7 @@ mod tests {
                 }
             }
             let want = reference_conv(&padded, side, cin, &weight, &bias, f);
-            for k in [Kernels::Portable, Kernels::detect()] {
+            for k in [Kernels::PORTABLE, Kernels::detect()] {
                 let mut out = std::vec![0f32; (side / 2) * (side / 2) * f];
                 let mut scratch = std::vec![0f32; 16 * TILES * (cin + f)];
                 winograd_relu_pool(k, &plain, side, cin, &u, &bias, f, &mut out, &mut scratch);
@@ -895,7 +941,7 @@ mod tests {
             let w: std::vec::Vec<f32> = (0..rows * cols).map(|_| lcg(&mut seed)).collect();
             let b: std::vec::Vec<f32> = (0..rows).map(|_| lcg(&mut seed)).collect();
             let x: std::vec::Vec<f32> = (0..cols).map(|_| lcg(&mut seed)).collect();
-            for k in [Kernels::Portable, Kernels::detect()] {
+            for k in [Kernels::PORTABLE, Kernels::detect()] {
                 for relu in [false, true] {
                     let mut y = std::vec![0f32; rows];
                     dense(k, &w, &b, &x, &mut y, relu);
@@ -923,7 +969,7 @@ mod tests {
             let mut x: std::vec::Vec<f32> = (0..cols).map(|_| lcg(&mut seed) * 2.0).collect();
             x[0] = 50.0; // beyond the scale's range: saturates at the largest code
             let x_scale = 1.0 / 16384.0;
-            for k in [Kernels::Portable, Kernels::detect()] {
+            for k in [Kernels::PORTABLE, Kernels::detect()] {
                 for relu in [false, true] {
                     let mut y = std::vec![0f32; rows];
                     dense_int8(k, &w, &scales, &b, &x, x_scale, &mut y, relu);

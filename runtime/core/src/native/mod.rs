@@ -161,16 +161,13 @@ impl<W: AsRef<[f32]>, A: AsMut<[f32]>> NativeEngine<W, A> {
         Self::with_kernels(model, arena, Kernels::detect())
     }
 
-    /// As [`NativeEngine::new`] with the kernels chosen by the caller ([`Kernels::Portable`]
-    /// always works; [`Kernels::Avx2Fma`] is refused where the CPU lacks it).
+    /// As [`NativeEngine::new`] with the kernels chosen by the caller (a [`Kernels`] token: the
+    /// portable set, or one that detection vouched for).
     pub fn with_kernels(model: NativeModel<W>, mut arena: A, kernels: Kernels) -> Result<Self, EngineError> {
         let need = model.arch.arena_len();
         let found = arena.as_mut().len();
         if found < need {
             return Err(EngineError::Shape { buffer: "arena", expected: need, found });
-        }
-        if kernels == Kernels::Avx2Fma && Kernels::detect() != Kernels::Avx2Fma {
-            return Err(EngineError::Backend("avx2-fma kernels on a CPU without AVX2 and FMA"));
         }
         Ok(NativeEngine { model, arena, kernels, ranges: None })
     }
@@ -297,7 +294,7 @@ mod tests {
     #[test]
     fn portable_and_detected_kernels_agree() {
         let words = file(&SMALL, 1);
-        let mut engines = [Kernels::Portable, Kernels::detect()].map(|k| {
+        let mut engines = [Kernels::PORTABLE, Kernels::detect()].map(|k| {
             let model = NativeModel::new(words.as_slice()).unwrap();
             NativeEngine::with_kernels(model, std::vec![0f32; SMALL.arena_len()], k).unwrap()
         });
@@ -372,7 +369,7 @@ mod tests {
         let model = NativeModel::new(int8.as_slice()).unwrap();
         assert_eq!(model.precision(), Precision::Int8Dense);
         assert!(model.bytes() < words.len() * 4, "smaller than the f32 file");
-        let mut engines = [Kernels::Portable, Kernels::detect()].map(|k| {
+        let mut engines = [Kernels::PORTABLE, Kernels::detect()].map(|k| {
             NativeEngine::with_kernels(
                 NativeModel::new(int8.as_slice()).unwrap(),
                 std::vec![0f32; SMALL.arena_len()],
