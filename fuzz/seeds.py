@@ -65,7 +65,7 @@ def u32s(values):
 
 
 # ---------------------------------------------------------------------------------------------
-# The native weights file (runtime/src/device/native/format.rs) for a tiny architecture.
+# The native weights file (runtime/core/src/native/format.rs) for a tiny architecture.
 
 def tiny_weights():
     image, blocks, filters, moves, emb, fusion, hidden = 8, 1, 1, 25, 1, 1, 1
