@@ -1,4 +1,4 @@
-//! The native engine's weights file (`perception.weights`, `device::native::format`) and the
+//! The native engine's weights file (`perception.weights`, `metaview_core::native::format`) and the
 //! engine run on what it accepts.
 //!
 //! Input: `[mode] ...`
