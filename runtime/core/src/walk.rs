@@ -176,45 +176,24 @@ mod tests {
         .unwrap();
         assert_eq!((w.poses.len(), w.moves.len(), events, state[0]), (3, 2, 3, 3.0));
         assert!(w.poses[1] != w.poses[0] && w.poses[2] != w.poses[1] && w.poses[2] != w.poses[0]);
-        let w = walk(
-            &grid,
-            &moves,
-            &WalkSettings::new(MovePolicy::OneView, 3),
-            &mut engine,
-            &mut Rig(start),
-            &mut view,
-            &mut state,
-            &mut logits,
-            |_| 0,
-            |_| {},
-        )
-        .unwrap();
-        assert_eq!(w.poses.len(), 1);
-        let too_many = walk(
-            &grid,
-            &moves,
-            &WalkSettings::new(MovePolicy::Largest, MAX_GLIMPSES + 1),
-            &mut engine,
-            &mut Rig(start),
-            &mut view,
-            &mut state,
-            &mut logits,
-            |_| 0,
-            |_| {},
-        );
-        assert_eq!(too_many, Err(WalkError::Glimpses(MAX_GLIMPSES + 1)));
-        let sampled = walk(
-            &grid,
-            &moves,
-            &WalkSettings::new(MovePolicy::Sample, 3),
-            &mut engine,
-            &mut Rig(start),
-            &mut view,
-            &mut state,
-            &mut logits,
-            |_| 0,
-            |_| {},
-        );
+        // The other policies' walks, with no glimpse callback.
+        let mut walk_with = |policy, glimpses| {
+            walk(
+                &grid,
+                &moves,
+                &WalkSettings::new(policy, glimpses),
+                &mut engine,
+                &mut Rig(start),
+                &mut view,
+                &mut state,
+                &mut logits,
+                |_| 0,
+                |_| {},
+            )
+        };
+        assert_eq!(walk_with(MovePolicy::OneView, 3).unwrap().poses.len(), 1);
+        assert_eq!(walk_with(MovePolicy::Largest, MAX_GLIMPSES + 1), Err(WalkError::Glimpses(MAX_GLIMPSES + 1)));
+        let sampled = walk_with(MovePolicy::Sample, 3);
         assert_eq!(sampled, Err(WalkError::Policy(MovePolicy::Sample)));
     }
 }
