@@ -223,7 +223,7 @@ pub fn load_gallery(
     for (i, &c) in class_of.iter().enumerate() {
         let label =
             labels.get(c).ok_or_else(|| fail(format!("object {i} has class {c} of {} labels", labels.len())))?;
-        gallery.enroll(label, &values[i * dim..(i + 1) * dim]).map_err(|e| fail(e.to_string()))?;
+        gallery.enroll(label, &values[i * dim..(i + 1) * dim]).map_err(|e| fail(format!("object {i}: {e}")))?;
         // Labels are created in first-enrollment order, which is the saved class order.
         if gallery.objects()[i].class != c {
             return Err(fail(format!("object {i}: classes are not in first-enrollment order")));

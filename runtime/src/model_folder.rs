@@ -30,7 +30,7 @@ use crate::gallery_file::MAX_EMBEDDING;
 use crate::limits::{
     read_limited, MAX_ADAPTATION_STEPS, MAX_MANIFEST_BYTES, MAX_MODEL_FILES, MAX_MODEL_FILE_BYTES, MAX_VIEW_SIDE,
 };
-use metaview_core::gallery::{Embedding, Head};
+use metaview_core::gallery::{check_step_sizes, Embedding, GalleryError, Head, MAX_STEP_SIZE};
 use metaview_core::geometry::{GridError, GridSpec, MoveSet};
 use metaview_core::native::{NativeModel, Precision, WeightsError};
 use metaview_core::walk::MAX_GLIMPSES;
@@ -526,7 +526,7 @@ pub enum AdaptationFileError {
     Lacks(&'static str),
     #[error("`{STEP_SIZES_TENSOR}` must be F32 [k], found {dtype:?} {shape:?}")]
     StepSizesShape { dtype: safetensors::Dtype, shape: Vec<usize> },
-    #[error("step size {index} is {value}: every step size must be finite")]
+    #[error("step size {index} is {value}: every step size must be finite and in [-{MAX_STEP_SIZE}, {MAX_STEP_SIZE}]")]
     StepSize { index: usize, value: f32 },
     #[error("has `{EMBEDDING_SCALE_TENSOR}`, but the manifest's head sees the state itself")]
     UnexpectedScale,
@@ -569,7 +569,8 @@ pub fn check_weights(
 }
 
 /// The step sizes and the embedding rule of an adaptation file: `adapt.step_sizes` (F32 `[k]`,
-/// finite) and, when `normalised`, `adapt.embedding_scale` (F32 `[1]`, finite and positive).
+/// each finite and in `[-MAX_STEP_SIZE, MAX_STEP_SIZE]`, the core's range) and, when
+/// `normalised`, `adapt.embedding_scale` (F32 `[1]`, finite and positive).
 fn read_adaptation(bytes: &[u8], normalised: bool) -> Result<(Vec<f32>, Embedding), AdaptationFileError> {
     let tensors = safetensors::SafeTensors::deserialize(bytes).map_err(AdaptationFileError::Container)?;
     let t = tensors.tensor(STEP_SIZES_TENSOR).map_err(|_| AdaptationFileError::Lacks(STEP_SIZES_TENSOR))?;
@@ -577,7 +578,7 @@ fn read_adaptation(bytes: &[u8], normalised: bool) -> Result<(Vec<f32>, Embeddin
         return Err(AdaptationFileError::StepSizesShape { dtype: t.dtype(), shape: t.shape().to_vec() });
     }
     let steps: Vec<f32> = t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-    if let Some(index) = steps.iter().position(|s| !s.is_finite()) {
+    if let Err(GalleryError::StepSize { index }) = check_step_sizes(&steps) {
         return Err(AdaptationFileError::StepSize { index, value: steps[index] });
     }
     let scale = tensors.tensor(EMBEDDING_SCALE_TENSOR).ok();
@@ -634,9 +635,9 @@ mod tests {
     fn non_finite_step_sizes_are_refused() {
         let state = Embedding::State;
         assert_eq!(read_adaptation(&adaptation_file(&[0.1, 0.2], state), false).unwrap(), (vec![0.1, 0.2], state));
-        for bad in [f32::NAN, f32::INFINITY] {
+        for bad in [f32::NAN, f32::INFINITY, 1e38, -1e6] {
             let e = read_adaptation(&adaptation_file(&[0.1, bad], state), false).unwrap_err();
-            assert!(e.to_string().contains("step size 1"), "{e}");
+            assert!(e.to_string().contains("step size 1") && e.to_string().contains("[-100, 100]"), "{e}");
         }
     }
 

@@ -15,6 +15,13 @@
 //!
 //! Capacities are const generics: `OBJECTS` support objects, embeddings of at most `DIM` values,
 //! `CLASSES` labels. Exceeding one is a [`GalleryError`] naming it, never a panic.
+//!
+//! Numbers stay finite: any finite embeddings (up to `f32::MAX`) with step sizes in range
+//! ([`MAX_STEP_SIZE`]) give a finite head and finite probabilities that sum to 1. The softmax
+//! subtracts the largest logit (log-sum-exp), and a gallery or state whose values exceed 2^20
+//! is computed in a power-of-two scaled form (see [`Gallery::adapt`]) so that no sum of squares
+//! or dot product overflows; below 2^20 the arithmetic is the plain formulas', bit for bit. A
+//! non-finite result would be an error ([`GalleryError::ResultNotFinite`]), never a NaN score.
 
 use heapless::Vec;
 
@@ -49,6 +56,75 @@ pub enum GalleryError {
     NotAdapted,
     #[error("a score buffer of {got} values for {classes} classes")]
     ScoresBuffer { got: usize, classes: usize },
+    /// A step size that is NaN, infinite or outside `[-MAX_STEP_SIZE, MAX_STEP_SIZE]`.
+    #[error("step size {index} is not finite or outside [-{MAX_STEP_SIZE}, {MAX_STEP_SIZE}]")]
+    StepSize { index: usize },
+    /// A normalised embedding's scale that is NaN, infinite, 0 or negative.
+    #[error("the normalised embedding's scale is not finite and above 0")]
+    EmbeddingScale,
+    /// A head value or a logit overflowed. Finite embeddings with step sizes in range do not
+    /// get here (the scaled form bounds every value); it guards what the bound does not cover.
+    #[error("a head value or score is not finite (step sizes too large for these embeddings?)")]
+    ResultNotFinite,
+}
+
+/// The largest step size magnitude: [`Gallery::adapt`] takes step sizes that are finite and in
+/// `[-MAX_STEP_SIZE, MAX_STEP_SIZE]` ([`check_step_sizes`]).
+///
+/// Why this range: a step moves each weight of a class row by at most `|alpha|` times the
+/// largest embedding value (the gradient of the mean cross-entropy sums `|p - y| / n <= 1 / n`
+/// over the `n` objects) and its bias by at most `|alpha|`, against a prototype row of
+/// `2 * mean`: at 100, one step can outweigh the prototype initialisation fifty times over,
+/// which no trained head does. The trainer starts the meta-learned step sizes at
+/// `adaptation.initial_step_size` (0.1 in the shipped config) and the shipped model's single
+/// step is 0.138, 700 times inside the bound. Negative values are allowed because the trainer
+/// does not constrain the sign of a meta-learned step. With at most 64 steps (the runtime's
+/// limit) the head stays within `(2 + 6400)` times the embeddings' scale: no overflow.
+pub const MAX_STEP_SIZE: f32 = 100.0;
+
+/// Refuses a step size that is NaN, infinite or outside `[-MAX_STEP_SIZE, MAX_STEP_SIZE]`,
+/// naming the first ([`GalleryError::StepSize`]).
+pub fn check_step_sizes(step_sizes: &[f32]) -> Result<(), GalleryError> {
+    match step_sizes.iter().position(|a| !(a.is_finite() && a.abs() <= MAX_STEP_SIZE)) {
+        Some(index) => Err(GalleryError::StepSize { index }),
+        None => Ok(()),
+    }
+}
+
+/// Magnitudes up to this are used as they are, so the numbers of every usual state are the
+/// plain formulas', bit for bit; a state (or a normalised scale) beyond it is scaled by a power
+/// of two first, exactly. With values at most 2^20, `DIM` of them and at most 64 steps of at
+/// most [`MAX_STEP_SIZE`], no logit comes near `f32::MAX` (about 2^128).
+const UNSCALED: f32 = 1_048_576.0;
+
+/// `v * 2^n`, exact unless it leaves the normal range; `v` itself when `n` is 0.
+#[inline]
+fn scaled(v: f32, n: i32) -> f32 {
+    if n == 0 {
+        v
+    } else {
+        libm::scalbnf(v, n)
+    }
+}
+
+/// The power of two that brings a magnitude above [`UNSCALED`] into `[1, 2)`; 0 for any other.
+fn exponent_of(magnitude: f32) -> i32 {
+    if magnitude > UNSCALED {
+        libm::ilogbf(magnitude)
+    } else {
+        0
+    }
+}
+
+/// A state `x` as an embedding rule sees it, in a scaled form: the embedding is
+/// `2^exp * factor * (x * 2^-shift)`, with every `|factor * x_i * 2^-shift|` at most 2^20 (and
+/// below 2 once `shift` or `exp` is above 0). `shift` and `exp` are 0 for any state and scale
+/// up to 2^20, where the form is the plain `factor * x`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Seen {
+    shift: i32,
+    factor: f32,
+    exp: i32,
 }
 
 /// The smallest norm [`Embedding::Normalised`] divides by: a state shorter than this is scaled
@@ -65,13 +141,34 @@ pub enum Embedding {
 }
 
 impl Embedding {
-    /// The factor the rule multiplies `x` by.
+    /// The factor the rule multiplies `x` by. The norm is taken of `x` scaled by a power of two
+    /// when its values exceed 2^20, so a long state does not overflow the sum of squares (the
+    /// factor of a state longer than `f32::MAX` underflows towards 0, as it should).
     pub fn factor(self, x: &[f32]) -> f32 {
+        let seen = self.seen(x);
+        scaled(seen.factor, seen.exp - seen.shift)
+    }
+
+    /// `x` seen through the rule, in the scaled form [`Seen`].
+    fn seen(self, x: &[f32]) -> Seen {
+        let largest = x.iter().fold(0f32, |a, v| a.max(v.abs()));
+        let shift = exponent_of(largest);
         match self {
-            Embedding::State => 1.0,
+            Embedding::State => Seen { shift, factor: 1.0, exp: shift },
             Embedding::Normalised { scale } => {
-                let norm = libm::sqrtf(x.iter().map(|v| v * v).sum::<f32>());
-                scale / norm.max(NORM_FLOOR)
+                // |x| = 2^shift |x 2^-shift|, and scale = 2^exp (scale 2^-exp): the powers of two
+                // cancel in `scale / |x|` but for `exp`. A shifted state is longer than 2^20, so
+                // the floor only ever applies unshifted.
+                let exp = exponent_of(scale.abs());
+                let norm = libm::sqrtf(
+                    x.iter()
+                        .map(|&v| {
+                            let v = scaled(v, -shift);
+                            v * v
+                        })
+                        .sum::<f32>(),
+                );
+                Seen { shift, factor: scaled(scale, -exp) / norm.max(NORM_FLOOR), exp }
             }
         }
     }
@@ -88,6 +185,17 @@ impl<'a> Head<'a> {
     /// The prototype head on the state itself, with `step_sizes`.
     pub const fn on_states(step_sizes: &'a [f32]) -> Self {
         Head { step_sizes, embedding: Embedding::State }
+    }
+
+    /// Checks the recipe: every step size finite and in `[-MAX_STEP_SIZE, MAX_STEP_SIZE]`
+    /// ([`GalleryError::StepSize`]), a normalised scale finite and above 0
+    /// ([`GalleryError::EmbeddingScale`]). [`Gallery::adapt`] calls it first.
+    pub fn validate(&self) -> Result<(), GalleryError> {
+        check_step_sizes(self.step_sizes)?;
+        match self.embedding {
+            Embedding::Normalised { scale } if !(scale.is_finite() && scale > 0.0) => Err(GalleryError::EmbeddingScale),
+            _ => Ok(()),
+        }
     }
 }
 
@@ -121,6 +229,9 @@ pub struct Gallery<const OBJECTS: usize, const DIM: usize, const CLASSES: usize>
     gradient_bias: [f32; CLASSES],
     /// The rule of the last adaptation (what `classify` applies).
     embedding: Embedding,
+    /// The head's scale `k`: the true weights are `2^k weight`, the true biases `2^(2k) bias`
+    /// (0 unless an embedding exceeds 2^20).
+    exponent: i32,
     adapted: bool,
 }
 
@@ -136,6 +247,7 @@ impl<const OBJECTS: usize, const DIM: usize, const CLASSES: usize> Gallery<OBJEC
             gradient_weight: [[0.0; DIM]; CLASSES],
             gradient_bias: [0.0; CLASSES],
             embedding: Embedding::State,
+            exponent: 0,
             adapted: false,
         }
     }
@@ -229,24 +341,38 @@ impl<const OBJECTS: usize, const DIM: usize, const CLASSES: usize> Gallery<OBJEC
     }
 
     /// Builds the head from the support objects, each seen through `head.embedding`:
-    /// prototypes, then one closed-form gradient step per entry of `head.step_sizes`.
+    /// prototypes, then one closed-form gradient step per entry of `head.step_sizes`. The head
+    /// is checked first ([`Head::validate`]: on error the gallery is unchanged).
+    ///
+    /// The head is kept in a scaled form so that any finite embeddings give finite numbers:
+    /// with `k` the power of two of the largest embedding value (0 up to 2^20), the stored
+    /// weights are the true ones times `2^-k` and the biases times `2^-2k`, the logits are
+    /// computed in those units and the softmax multiplies their differences back by `2^2k`.
+    /// Powers of two scale exactly, so this is the plain computation wherever that one does not
+    /// overflow (bar values that would underflow to subnormals), and for `k = 0` it is the plain
+    /// computation itself. A non-finite value is [`GalleryError::ResultNotFinite`].
     // Class indices address several parallel arrays at once.
     #[allow(clippy::needless_range_loop)]
     pub fn adapt(&mut self, head: Head<'_>) -> Result<(), GalleryError> {
         if self.objects.is_empty() {
             return Err(GalleryError::Empty);
         }
+        head.validate()?;
+        self.adapted = false;
         let (d, classes) = (self.dim, self.labels.len());
         self.embedding = head.embedding;
+        let k = self.objects.iter().map(|o| head.embedding.seen(&o.embedding[..d]).exp).max().unwrap_or(0);
+        self.exponent = k;
         let mut counts = [0usize; CLASSES];
         for row in self.weight[..classes].iter_mut() {
             row[..d].fill(0.0);
         }
         for o in &self.objects {
             counts[o.class] += 1;
-            let f = head.embedding.factor(&o.embedding[..d]);
+            let seen = head.embedding.seen(&o.embedding[..d]);
+            let (f, to_head) = (seen.factor, seen.exp - k);
             for (w, e) in self.weight[o.class][..d].iter_mut().zip(&o.embedding[..d]) {
-                *w += f * e;
+                *w += scaled(f * scaled(*e, -seen.shift), to_head);
             }
         }
         for c in 0..classes {
@@ -268,14 +394,15 @@ impl<const OBJECTS: usize, const DIM: usize, const CLASSES: usize> Gallery<OBJEC
             self.gradient_bias[..classes].fill(0.0);
             for o in &self.objects {
                 let e = &o.embedding[..d];
-                let f = head.embedding.factor(e);
-                self.softmax_into(e, f, &mut probabilities[..classes]);
+                let seen = head.embedding.seen(e);
+                let to_head = seen.exp - k;
+                self.softmax_into(e, seen, to_head, 0, 2 * k, &mut probabilities[..classes])?;
                 for c in 0..classes {
                     let g = (probabilities[c] - f32::from(u8::from(c == o.class))) / n;
                     self.gradient_bias[c] += g;
-                    let gf = g * f;
+                    let gf = g * seen.factor;
                     for (gw, x) in self.gradient_weight[c][..d].iter_mut().zip(e) {
-                        *gw += gf * x;
+                        *gw += scaled(gf * scaled(*x, -seen.shift), to_head);
                     }
                 }
             }
@@ -283,8 +410,14 @@ impl<const OBJECTS: usize, const DIM: usize, const CLASSES: usize> Gallery<OBJEC
                 for (w, gw) in self.weight[c][..d].iter_mut().zip(&self.gradient_weight[c][..d]) {
                     *w -= alpha * gw;
                 }
-                self.bias[c] -= alpha * self.gradient_bias[c];
+                // The bias is in units of 2^2k.
+                self.bias[c] -= scaled(alpha * self.gradient_bias[c], -2 * k);
             }
+        }
+        let finite =
+            (0..classes).all(|c| self.bias[c].is_finite() && self.weight[c][..d].iter().all(|w| w.is_finite()));
+        if !finite {
+            return Err(GalleryError::ResultNotFinite);
         }
         self.adapted = true;
         Ok(())
@@ -295,9 +428,16 @@ impl<const OBJECTS: usize, const DIM: usize, const CLASSES: usize> Gallery<OBJEC
         self.adapted
     }
 
-    /// The adapted head's weight row and bias of class `c` (first `dim` values).
+    /// The adapted head's weight row and bias of class `c` (first `dim` values), in the head's
+    /// units: the true row is `2^k` times it and the true bias `2^(2k)` times it, with `k`
+    /// [`Gallery::head_exponent`] (0, and so the true values, unless an embedding exceeds 2^20).
     pub fn head_row(&self, c: usize) -> (&[f32], f32) {
         (&self.weight[c][..self.dim], self.bias[c])
+    }
+
+    /// The power of two `k` of the head's units ([`Gallery::head_row`], [`Gallery::adapt`]).
+    pub fn head_exponent(&self) -> i32 {
+        self.exponent
     }
 
     /// The rule of the last adaptation.
@@ -305,28 +445,46 @@ impl<const OBJECTS: usize, const DIM: usize, const CLASSES: usize> Gallery<OBJEC
         self.embedding
     }
 
-    /// Softmax of the head's logits for the state `x` scaled by `factor` (the embedding rule's),
-    /// into `out` (one value per label).
-    fn softmax_into(&self, x: &[f32], factor: f32, out: &mut [f32]) {
+    /// Softmax of the head's logits for the state `x` seen as `seen`, into `out` (one value
+    /// per label), in the scaled form: the logits are
+    /// `2^temperature (bias 2^bias_exp + (factor w . x 2^-shift) 2^dot_exp)`, and the softmax
+    /// subtracts the largest before scaling the differences (each at most 0) by `2^temperature`
+    /// and exponentiating, so every probability is finite and their sum is at least 1. With
+    /// every exponent 0 this is the plain `softmax(bias + factor w . x)`.
+    #[allow(clippy::too_many_arguments)]
+    fn softmax_into(
+        &self,
+        x: &[f32],
+        seen: Seen,
+        dot_exp: i32,
+        bias_exp: i32,
+        temperature: i32,
+        out: &mut [f32],
+    ) -> Result<(), GalleryError> {
         let mut max = f32::NEG_INFINITY;
         for (c, p) in out.iter_mut().enumerate() {
-            let logit: f32 =
-                self.bias[c] + factor * self.weight[c][..self.dim].iter().zip(x).map(|(w, x)| w * x).sum::<f32>();
+            let dot = self.weight[c][..self.dim].iter().zip(x).map(|(w, &v)| w * scaled(v, -seen.shift)).sum::<f32>();
+            let logit: f32 = scaled(self.bias[c], bias_exp) + scaled(seen.factor * dot, dot_exp);
+            if !logit.is_finite() {
+                return Err(GalleryError::ResultNotFinite);
+            }
             *p = logit;
             max = max.max(logit);
         }
         let mut total = 0.0;
         for p in out.iter_mut() {
-            *p = libm::expf(*p - max);
+            *p = libm::expf(scaled(*p - max, temperature));
             total += *p;
         }
         for p in out.iter_mut() {
             *p /= total;
         }
+        Ok(())
     }
 
     /// Classifies `embedding`: softmax probabilities into `scores` (one per label) and the
-    /// decision, "known" when the confidence reaches `threshold`.
+    /// decision, "known" when the confidence reaches `threshold`. Any finite embedding gives
+    /// finite scores that sum to 1 (a NaN or infinite one is [`GalleryError::NotFinite`]).
     pub fn classify(&self, embedding: &[f32], threshold: f32, scores: &mut [f32]) -> Result<Decision, GalleryError> {
         if !self.adapted {
             return Err(GalleryError::NotAdapted);
@@ -338,7 +496,14 @@ impl<const OBJECTS: usize, const DIM: usize, const CLASSES: usize> Gallery<OBJEC
         if scores.len() != classes {
             return Err(GalleryError::ScoresBuffer { got: scores.len(), classes });
         }
-        self.softmax_into(embedding, self.embedding.factor(embedding), scores);
+        if !embedding.iter().all(|v| v.is_finite()) {
+            return Err(GalleryError::NotFinite);
+        }
+        // True logits: 2^(exp + k) factor (w . x 2^-shift) + 2^2k bias; factor out the larger
+        // power of two, so that neither term overflows.
+        let (seen, k) = (self.embedding.seen(embedding), self.exponent);
+        let t = (seen.exp + k).max(2 * k);
+        self.softmax_into(embedding, seen, seen.exp + k - t, 2 * k - t, t, scores)?;
         let class = scores.iter().enumerate().fold(0, |best, (i, &p)| if p > scores[best] { i } else { best });
         let confidence = scores[class];
         Ok(Decision { class, confidence, known: confidence >= threshold })
@@ -438,6 +603,146 @@ mod tests {
         assert_eq!(empty.enroll("mug", &[f32::INFINITY, 0.0, 0.0]), Err(GalleryError::NotFinite));
         assert!(empty.is_empty(), "refused enrollments change nothing");
         empty.enroll("mug 2 (blue)", &[0.0; 3]).unwrap();
+    }
+
+    /// Every score finite, in [0, 1], summing to 1; the decision the largest.
+    fn assert_probabilities(scores: &[f32], d: &Decision) {
+        assert!(scores.iter().all(|p| p.is_finite() && (0.0..=1.0).contains(p)), "{scores:?}");
+        assert!((scores.iter().sum::<f32>() - 1.0).abs() < 1e-5, "{scores:?}");
+        assert!(d.confidence.is_finite() && d.confidence == scores[d.class], "{d:?} {scores:?}");
+    }
+
+    #[test]
+    fn huge_finite_galleries_and_states_give_finite_probabilities() {
+        let rules = [Embedding::State, Embedding::Normalised { scale: 2.0 }, Embedding::Normalised { scale: 3e38 }];
+        for amp in [1e30f32, 3e38, f32::MAX] {
+            for rule in rules {
+                for steps in [&[][..], &[0.5, 0.5], &[MAX_STEP_SIZE, -MAX_STEP_SIZE]] {
+                    let mut g: Gallery<6, 4, 3> = Gallery::new(3);
+                    g.enroll("mug", &[amp, 0.0, 0.0]).unwrap();
+                    g.enroll("chair", &[0.0, amp, -amp]).unwrap();
+                    g.enroll("mug", &[amp, amp * 0.25, 0.0]).unwrap();
+                    g.enroll("lamp", &[-amp, -amp, amp]).unwrap();
+                    g.adapt(Head { step_sizes: steps, embedding: rule }).unwrap();
+                    let mut scores = [0.0; 3];
+                    for query in [[amp, 0.0, 0.0], [-amp, amp, amp], [1.0, 0.0, 0.0], [0.0; 3], [1e-30, -1e-30, 0.0]] {
+                        let d = g.classify(&query, 0.5, &mut scores).unwrap();
+                        assert_probabilities(&scores, &d);
+                    }
+                    if steps.is_empty() {
+                        // The prototypes still decide by direction and distance.
+                        assert_eq!(g.classify(&[amp, amp * 0.1, 0.0], 0.0, &mut scores).unwrap().class, 0, "{rule:?}");
+                        assert_eq!(g.classify(&[-amp, -amp, amp], 0.0, &mut scores).unwrap().class, 2, "{rule:?}");
+                    }
+                }
+            }
+        }
+        // Huge queries on a gallery of usual states, and the other way round, and both mixed.
+        let mut g = gallery();
+        g.adapt(Head::on_states(&[0.5])).unwrap();
+        let mut scores = [0.0; 2];
+        for query in [[3e38, 0.0, 0.0], [1e30, -3e38, 1.0], [f32::MAX, f32::MAX, f32::MAX]] {
+            let d = g.classify(&query, 0.0, &mut scores).unwrap();
+            assert_probabilities(&scores, &d);
+        }
+        assert_eq!(g.classify(&[3e38, 0.0, 0.0], 0.0, &mut scores).unwrap().class, 0, "far along the mugs");
+        assert_eq!(g.classify(&[0.0, 3e38, 0.0], 0.0, &mut scores).unwrap().class, 1, "far along the chair");
+        g.enroll("lamp", &[0.0, 0.0, 3e38]).unwrap();
+        g.adapt(Head::on_states(&[0.5])).unwrap();
+        assert!(g.head_exponent() > 0);
+        let mut scores = [0.0; 3];
+        for query in [[1.0, 0.0, 0.0], [0.0, 0.9, 0.1], [0.0, 0.0, 1e30], [-3e38, 3e38, -3e38]] {
+            let d = g.classify(&query, 0.0, &mut scores).unwrap();
+            assert_probabilities(&scores, &d);
+        }
+        assert_eq!(g.classify(&[0.0, 0.0, 3e38], 0.0, &mut scores).unwrap().class, 2);
+        // Tiny states underflow to a uniform decision, never to NaN.
+        let mut tiny: Gallery<4, 3, 2> = Gallery::new(3);
+        tiny.enroll("a", &[1e-30, 0.0, 0.0]).unwrap();
+        tiny.enroll("b", &[0.0, 1e-38, 0.0]).unwrap();
+        tiny.adapt(Head::on_states(&[0.3])).unwrap();
+        let mut scores = [0.0; 2];
+        let d = tiny.classify(&[1e-30, 0.0, 0.0], 0.0, &mut scores).unwrap();
+        assert_probabilities(&scores, &d);
+    }
+
+    #[test]
+    fn scaling_by_a_power_of_two_changes_no_bit_of_a_normalised_decision() {
+        // A normalised head sees only directions, and the scaled form is exact: states 2^40
+        // times longer (past the 2^20 where scaling starts) decide bit for bit alike.
+        let rule = Embedding::Normalised { scale: 2.5 };
+        let (mut short, mut long): (Gallery<6, 4, 3>, Gallery<6, 4, 3>) = (Gallery::new(3), Gallery::new(3));
+        let states = [
+            ("mug", [0.9, 0.1, -0.2]),
+            ("chair", [0.1, 0.8, 0.3]),
+            ("mug", [0.7, 0.3, 0.0]),
+            ("lamp", [0.0, -0.2, 0.9]),
+        ];
+        let big = libm::scalbnf(1.0, 40);
+        for (label, x) in states {
+            short.enroll(label, &x).unwrap();
+            long.enroll(label, &x.map(|v| v * big)).unwrap();
+        }
+        for g in [&mut short, &mut long] {
+            g.adapt(Head { step_sizes: &[0.4, 0.2], embedding: rule }).unwrap();
+        }
+        assert_eq!(long.head_exponent(), 0, "the scale, not the states, sets the head's units");
+        let (mut a, mut b) = ([0.0; 3], [0.0; 3]);
+        for q in [[0.5, 0.5, 0.1], [0.0, 0.1, 1.0], [-0.3, 0.2, 0.2]] {
+            let da = short.classify(&q, 0.0, &mut a).unwrap();
+            let db = long.classify(&q.map(|v| v * big), 0.0, &mut b).unwrap();
+            assert_eq!((da, a.map(f32::to_bits)), (db, b.map(f32::to_bits)));
+            // And the short gallery on the long query, and the other way round.
+            assert_eq!(short.classify(&q.map(|v| v * big), 0.0, &mut b).unwrap(), da);
+            assert_eq!(long.classify(&q, 0.0, &mut b).unwrap(), da);
+        }
+        // |x| itself is past f32::MAX here: the factor is the tiny 2.5 / |x|, not 2.5 / inf = 0.
+        let expected = 2.5 / (3e38f64 * core::f64::consts::SQRT_2);
+        assert!((rule.factor(&[3e38, 3e38]) as f64 - expected).abs() < 1e-5 * expected, "no overflow in |x|");
+        assert_eq!(rule.factor(&[3.0, 4.0]), 0.5);
+    }
+
+    #[test]
+    fn step_sizes_and_scales_out_of_range_are_refused() {
+        let mut g = gallery();
+        g.adapt(Head::on_states(&[0.5])).unwrap();
+        let before = g.head_row(0).1;
+        for (steps, index) in [(&[1e38][..], 0), (&[0.1, -1e6], 1), (&[f32::NAN], 0), (&[0.1, 0.1, f32::INFINITY], 2)] {
+            let e = g.adapt(Head::on_states(steps)).unwrap_err();
+            assert_eq!(e, GalleryError::StepSize { index });
+            assert!(std::format!("{e}").contains(&std::format!("step size {index}")), "{e}");
+            assert!(std::format!("{e}").contains("[-100, 100]"), "{e}");
+            assert!(g.is_adapted() && g.head_row(0).1 == before, "a refused head changes nothing");
+        }
+        assert_eq!(check_step_sizes(&[MAX_STEP_SIZE, -MAX_STEP_SIZE, 0.0]), Ok(()));
+        assert_eq!(check_step_sizes(&[100.001]), Err(GalleryError::StepSize { index: 0 }));
+        for scale in [0.0, -1.0, f32::NAN, f32::INFINITY] {
+            let head = Head { step_sizes: &[], embedding: Embedding::Normalised { scale } };
+            assert_eq!(g.adapt(head), Err(GalleryError::EmbeddingScale));
+        }
+        // A NaN or infinite query is refused, not scored.
+        let mut scores = [0.0; 2];
+        assert_eq!(g.classify(&[f32::NAN, 0.0, 0.0], 0.0, &mut scores), Err(GalleryError::NotFinite));
+        assert_eq!(g.classify(&[0.0, f32::NEG_INFINITY, 0.0], 0.0, &mut scores), Err(GalleryError::NotFinite));
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn any_finite_gallery_and_query_give_probabilities(
+            values in proptest::collection::vec(proptest::num::f32::NORMAL | proptest::num::f32::SUBNORMAL | proptest::num::f32::ZERO, 12),
+            normalised in proptest::bool::ANY,
+            steps in proptest::collection::vec(-MAX_STEP_SIZE..=MAX_STEP_SIZE, 0..4),
+        ) {
+            let rule = if normalised { Embedding::Normalised { scale: 7.0 } } else { Embedding::State };
+            let mut g: Gallery<3, 3, 3> = Gallery::new(3);
+            for (i, label) in ["a", "b", "a"].iter().enumerate() {
+                g.enroll(label, &values[3 * i..3 * i + 3]).unwrap();
+            }
+            g.adapt(Head { step_sizes: &steps, embedding: rule }).unwrap();
+            let mut scores = [0.0; 2];
+            let d = g.classify(&values[9..], 0.5, &mut scores).unwrap();
+            assert_probabilities(&scores, &d);
+        }
     }
 
     #[test]

@@ -122,6 +122,15 @@ pub enum WeightsError {
     Dtype(u32),
     #[error("invalid architecture: {0}")]
     Architecture(&'static str),
+    /// A size derived from the header (named) does not fit the device's 32-bit word.
+    #[error("invalid architecture: its {0} overflows 32 bits")]
+    Overflow(&'static str),
+    /// A NaN or infinite value in an f32 tensor of the payload (index within the tensor).
+    #[error("`{tensor}` value {index} is NaN or infinite")]
+    NotFinite { tensor: TensorName, index: usize },
+    /// An int8 dense layer's row scale that is NaN, infinite, 0 or negative.
+    #[error("`{tensor}` row {row} has a scale that is not finite and above 0")]
+    RowScale { tensor: TensorName, row: usize },
     #[error("the file has {found} words, its header implies {expected}")]
     Length { expected: usize, found: usize },
     #[error("the header declares a payload of {declared} words, its architecture implies {implied}")]
@@ -132,6 +141,27 @@ pub enum WeightsError {
     Misaligned,
     #[error("this target is big-endian: load the file word by word instead")]
     BigEndian,
+}
+
+/// A payload tensor, as errors name it (the dotted names of [`TENSOR_ORDER`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TensorName {
+    /// `encoder.{i}.conv.weight`.
+    ConvWeight(usize),
+    /// `encoder.{i}.conv.bias`.
+    ConvBias(usize),
+    /// Any other tensor, by its dotted name (`fusion.weight`, `policy.bias`, ...).
+    Named(&'static str),
+}
+
+impl core::fmt::Display for TensorName {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            TensorName::ConvWeight(i) => write!(f, "encoder.{i}.conv.weight"),
+            TensorName::ConvBias(i) => write!(f, "encoder.{i}.conv.bias"),
+            TensorName::Named(name) => f.write_str(name),
+        }
+    }
 }
 
 /// The perception step's shape: Conv4-style encoder, move embedding, fusion, GRU, policy head.
@@ -180,13 +210,63 @@ pub struct Layout {
     pub payload: usize,
 }
 
-fn mul(a: usize, b: usize) -> Result<usize, WeightsError> {
-    a.checked_mul(b).ok_or(WeightsError::Architecture("sizes overflow"))
+// The layout arithmetic is checked u32, the device's word: the header's fields are u32 words,
+// and every size derived from them (features, buffers, arena, tensor and payload lengths,
+// multiply-adds) must fit one too, whatever the target's usize. A header whose sizes do not is
+// a [`WeightsError::Overflow`] at parse, so a crafted header cannot wrap them on a 32-bit device.
+const _: () = assert!(usize::BITS >= 32, "the weights format needs a usize of at least 32 bits");
+
+/// The value of an `Ok`, or an early return of the error: `?` for a `const fn`.
+macro_rules! tri {
+    ($e:expr) => {
+        match $e {
+            Ok(v) => v,
+            Err(e) => return Err(e),
+        }
+    };
 }
 
-fn add(a: usize, b: usize) -> Result<usize, WeightsError> {
-    a.checked_add(b).ok_or(WeightsError::Architecture("sizes overflow"))
+/// `a * b`, or [`WeightsError::Overflow`] naming `what`.
+const fn mul32(a: u32, b: u32, what: &'static str) -> Result<u32, WeightsError> {
+    match a.checked_mul(b) {
+        Some(v) => Ok(v),
+        None => Err(WeightsError::Overflow(what)),
+    }
 }
+
+/// `a + b`, or [`WeightsError::Overflow`] naming `what`.
+const fn add32(a: u32, b: u32, what: &'static str) -> Result<u32, WeightsError> {
+    match a.checked_add(b) {
+        Some(v) => Ok(v),
+        None => Err(WeightsError::Overflow(what)),
+    }
+}
+
+/// A field as the u32 word the header stores it in.
+const fn word32(v: usize, what: &'static str) -> Result<u32, WeightsError> {
+    if v > u32::MAX as usize {
+        Err(WeightsError::Overflow(what))
+    } else {
+        Ok(v as u32)
+    }
+}
+
+/// An [`Architecture`]'s fields as header words (blocks at most [`MAX_BLOCKS`]).
+#[derive(Clone, Copy)]
+struct Words {
+    image: u32,
+    blocks: u32,
+    filters: u32,
+    moves: u32,
+    move_embedding: u32,
+    fusion: u32,
+    hidden: u32,
+}
+
+const FEATURES: &str = "feature count";
+const BUFFER: &str = "activation buffer size";
+const MACS: &str = "multiply-add count";
+const PAYLOAD: &str = "payload size";
 
 impl Architecture {
     /// The shipped model's: 32 x 32 views, four blocks of 32 filters, 25 moves, embedding 64,
@@ -195,7 +275,9 @@ impl Architecture {
         Architecture { image: 32, blocks: 4, filters: 32, moves: 25, move_embedding: 64, fusion: 256, hidden: 256 };
 
     /// Checks every field against the format's limits: positive, at most [`MAX_DIMENSION`],
-    /// `1..=MAX_BLOCKS` blocks, and S divisible by `2^B`.
+    /// `1..=MAX_BLOCKS` blocks, and S divisible by `2^B`; and every derived size (features,
+    /// fusion input, buffers, arena, multiply-adds) against u32 ([`WeightsError::Overflow`]).
+    /// [`Architecture::layout_for`] adds the tensor and payload sizes.
     pub fn validate(&self) -> Result<(), WeightsError> {
         let dims = [self.image, self.filters, self.moves, self.move_embedding, self.fusion, self.hidden];
         if dims.iter().any(|&d| d == 0 || d > MAX_DIMENSION) {
@@ -207,12 +289,35 @@ impl Architecture {
         if self.image % (1 << self.blocks) != 0 {
             return Err(WeightsError::Architecture("the image side must be divisible by 2^blocks"));
         }
+        self.checked_arena_len()?;
+        self.checked_executed_macs()?;
         Ok(())
     }
 
-    /// Side of block `i`'s input (`S / 2^i`).
+    /// The fields as u32 words; more than [`MAX_BLOCKS`] blocks is refused (the loops over
+    /// blocks stay short on any input).
+    const fn words(&self) -> Result<Words, WeightsError> {
+        if self.blocks > MAX_BLOCKS {
+            return Err(WeightsError::Architecture("blocks must be in 1..=8"));
+        }
+        Ok(Words {
+            image: tri!(word32(self.image, "image side")),
+            blocks: self.blocks as u32,
+            filters: tri!(word32(self.filters, "filter count")),
+            moves: tri!(word32(self.moves, "move count")),
+            move_embedding: tri!(word32(self.move_embedding, "move embedding width")),
+            fusion: tri!(word32(self.fusion, "fusion width")),
+            hidden: tri!(word32(self.hidden, "state size")),
+        })
+    }
+
+    /// Side of block `i`'s input (`S / 2^i`; 0 past the word's bits).
     pub const fn side(&self, block: usize) -> usize {
-        self.image >> block
+        if block >= usize::BITS as usize {
+            0
+        } else {
+            self.image >> block
+        }
     }
 
     /// Input channels of block `i`.
@@ -225,20 +330,120 @@ impl Architecture {
     }
 
     /// Values of block `i`'s stored filter: `9 C_in F` (direct, block 0) or `16 C_in F`
-    /// (Winograd domain, later blocks).
+    /// (Winograd domain, later blocks), in checked u32.
     pub fn conv_weight_len(&self, block: usize) -> Result<usize, WeightsError> {
+        const WHAT: &str = "convolution filter size";
         let taps = if block == 0 { 9 } else { 16 };
-        mul(mul(taps, self.channels_in(block))?, self.filters)
+        let (cin, f) = (word32(self.channels_in(block), WHAT)?, word32(self.filters, WHAT)?);
+        Ok(mul32(mul32(taps, cin, WHAT)?, f, WHAT)? as usize)
+    }
+
+    /// [`Architecture::features`] in checked u32.
+    pub const fn checked_features(&self) -> Result<u32, WeightsError> {
+        let a = tri!(self.words());
+        let side = a.image >> a.blocks;
+        mul32(tri!(mul32(a.filters, side, FEATURES)), side, FEATURES)
+    }
+
+    /// [`Architecture::fusion_input`] in checked u32.
+    pub const fn checked_fusion_input(&self) -> Result<u32, WeightsError> {
+        let a = tri!(self.words());
+        add32(tri!(self.checked_features()), a.move_embedding, "fusion input width")
+    }
+
+    /// [`Architecture::buffers`] in checked u32.
+    pub const fn checked_buffers(&self) -> Result<[u32; 3], WeightsError> {
+        let a = tri!(self.words());
+        let mut len = [0u32; 3];
+        let padded = tri!(add32(a.image, 2, BUFFER));
+        len[0] = tri!(mul32(padded, padded, BUFFER));
+        let mut i = 0;
+        while i < a.blocks {
+            let out = a.image >> (i + 1);
+            let size = if i + 1 == a.blocks {
+                tri!(self.checked_fusion_input())
+            } else {
+                tri!(mul32(tri!(mul32(out, out, BUFFER)), a.filters, BUFFER))
+            };
+            let b = ((i + 1) % 2) as usize;
+            if size > len[b] {
+                len[b] = size;
+            }
+            i += 1;
+        }
+        let dense = tri!(add32(a.fusion, tri!(mul32(7, a.hidden, BUFFER)), BUFFER));
+        let b = ((a.blocks + 1) % 2) as usize;
+        if dense > len[b] {
+            len[b] = dense;
+        }
+        len[2] = if a.blocks > 1 { tri!(mul32(16 * WINOGRAD_TILES as u32 * 2, a.filters, BUFFER)) } else { 0 };
+        Ok(len)
+    }
+
+    /// [`Architecture::arena_len`] in checked u32.
+    pub const fn checked_arena_len(&self) -> Result<u32, WeightsError> {
+        const WHAT: &str = "arena length";
+        let b = tri!(self.checked_buffers());
+        add32(tri!(add32(b[0], b[1], WHAT)), b[2], WHAT)
+    }
+
+    /// [`Architecture::macs`] in checked u32.
+    pub const fn checked_macs(&self) -> Result<u32, WeightsError> {
+        let a = tri!(self.words());
+        let mut total = 0u32;
+        let mut i = 0;
+        while i < a.blocks {
+            let s = a.image >> i;
+            let cin = if i == 0 { 1 } else { a.filters };
+            let block = tri!(mul32(tri!(mul32(tri!(mul32(s, s, MACS)), 9, MACS)), cin, MACS));
+            total = tri!(add32(total, tri!(mul32(block, a.filters, MACS)), MACS));
+            i += 1;
+        }
+        let fusion = tri!(mul32(a.fusion, tri!(self.checked_fusion_input()), MACS));
+        let gates = tri!(mul32(tri!(mul32(3, a.hidden, MACS)), tri!(add32(a.fusion, a.hidden, MACS)), MACS));
+        let policy = tri!(mul32(a.moves, a.hidden, MACS));
+        add32(tri!(add32(tri!(add32(total, fusion, MACS)), gates, MACS)), policy, MACS)
+    }
+
+    /// [`Architecture::executed_macs`] in checked u32.
+    pub const fn checked_executed_macs(&self) -> Result<u32, WeightsError> {
+        let a = tri!(self.words());
+        let macs = tri!(self.checked_macs());
+        let mut saved = 0u32;
+        let mut i = 1;
+        while i < a.blocks {
+            let s = a.image >> i;
+            // `s^2 C_in F (36 - 16) / 4`, as `5 s^2 C_in F`: the same count, and no larger than
+            // the block's `9 s^2 C_in F` already counted in `macs`.
+            let block = tri!(mul32(tri!(mul32(tri!(mul32(s, s, MACS)), a.filters, MACS)), a.filters, MACS));
+            saved = tri!(add32(saved, tri!(mul32(block, 5, MACS)), MACS));
+            i += 1;
+        }
+        match macs.checked_sub(saved) {
+            Some(v) => Ok(v),
+            None => Err(WeightsError::Overflow(MACS)),
+        }
     }
 
     /// Pooled feature values after the last block (`F * (S / 2^B)^2`).
+    ///
+    /// # Panics
+    /// On an architecture [`Architecture::validate`] refuses for a size that overflows u32
+    /// (never on a parsed file's; [`Architecture::checked_features`] returns the error).
     pub const fn features(&self) -> usize {
-        self.filters * self.side(self.blocks) * self.side(self.blocks)
+        match self.checked_features() {
+            Ok(v) => v as usize,
+            Err(_) => panic!("the feature count overflows u32: validate the architecture first"),
+        }
     }
 
-    /// The fusion layer's input width D (features, then the move embedding).
+    /// The fusion layer's input width D (features, then the move embedding). Panics as
+    /// [`Architecture::features`] does ([`Architecture::checked_fusion_input`] does not).
     pub const fn fusion_input(&self) -> usize {
-        self.features() + self.move_embedding
+        match self.checked_fusion_input() {
+            Ok(v) => v as usize,
+            Err(_) => panic!("the fusion input width overflows u32: validate the architecture first"),
+        }
     }
 
     /// Tensor offsets (from the start of the file) and the payload size of an f32 file, with
@@ -247,39 +452,45 @@ impl Architecture {
         self.layout_for(Precision::F32)
     }
 
-    /// [`Architecture::layout`] for a file of `precision`.
+    /// [`Architecture::layout`] for a file of `precision`: [`Architecture::validate`], then every
+    /// tensor's length, offset, the payload and the file in checked u32.
     pub fn layout_for(&self, precision: Precision) -> Result<Layout, WeightsError> {
         self.validate()?;
         let int8 = precision == Precision::Int8Dense;
-        let mut at = HEADER_WORDS;
-        let mut take = |n: usize| -> Result<usize, WeightsError> {
+        let a = self.words()?;
+        let mut at = HEADER_WORDS as u32;
+        let mut take = |n: u32| -> Result<usize, WeightsError> {
             let start = at;
-            at = add(at, n)?;
-            Ok(start)
+            at = add32(at, n, PAYLOAD)?;
+            Ok(start as usize)
         };
-        let (f, h) = (self.filters, self.hidden);
         let mut conv_weight = [0; MAX_BLOCKS];
         let mut conv_bias = [0; MAX_BLOCKS];
         for i in 0..self.blocks {
-            conv_weight[i] = take(self.conv_weight_len(i)?)?;
-            conv_bias[i] = take(f)?;
+            conv_weight[i] = take(self.conv_weight_len(i)? as u32)?;
+            conv_bias[i] = take(a.filters)?;
         }
-        let embedding_weight = take(mul(self.moves, self.move_embedding)?)?;
-        let embedding_bias = take(self.move_embedding)?;
+        let embedding_weight = take(mul32(a.moves, a.move_embedding, "`move_embedding.weight` size")?)?;
+        let embedding_bias = take(a.move_embedding)?;
         // A dense layer: weight, then (int8) row scales, then bias.
-        let mut dense = |rows: usize, cols: usize| -> Result<[usize; 3], WeightsError> {
-            let values = mul(rows, cols)?;
+        let mut dense = |rows: u32, cols: u32, what: &'static str| -> Result<[usize; 3], WeightsError> {
+            let values = mul32(rows, cols, what)?;
             let weight = take(if int8 { values.div_ceil(4) } else { values })?;
             let scale = if int8 { take(rows)? } else { 0 };
             Ok([weight, scale, take(rows)?])
         };
-        let gates = mul(3, h)?;
-        let [fusion_weight, fusion_scale, fusion_bias] = dense(self.fusion, self.fusion_input())?;
-        let [gru_input_weight, gru_input_scale, gru_input_bias] = dense(gates, self.fusion)?;
-        let [gru_hidden_weight, gru_hidden_scale, gru_hidden_bias] = dense(gates, h)?;
-        let [policy_weight, policy_scale, policy_bias] = dense(self.moves, h)?;
-        let activation_scales = if int8 { take(ACTIVATION_SCALES)? } else { 0 };
-        let payload = take(0)? - HEADER_WORDS;
+        let gates = mul32(3, a.hidden, "GRU gate count")?;
+        let [fusion_weight, fusion_scale, fusion_bias] =
+            dense(a.fusion, self.checked_fusion_input()?, "`fusion.weight` size")?;
+        let [gru_input_weight, gru_input_scale, gru_input_bias] = dense(gates, a.fusion, "`gru.input.weight` size")?;
+        let [gru_hidden_weight, gru_hidden_scale, gru_hidden_bias] =
+            dense(gates, a.hidden, "`gru.hidden.weight` size")?;
+        let [policy_weight, policy_scale, policy_bias] = dense(a.moves, a.hidden, "`policy.weight` size")?;
+        let activation_scales = if int8 { take(ACTIVATION_SCALES as u32)? } else { 0 };
+        let end = take(0)? as u32;
+        // The checksum word after the payload must be addressable too.
+        add32(end, 1, "file size")?;
+        let payload = (end - HEADER_WORDS as u32) as usize;
         Ok(Layout {
             precision,
             conv_weight,
@@ -308,9 +519,10 @@ impl Architecture {
         self.file_words_for(Precision::F32)
     }
 
-    /// Words of the whole file of `precision`.
+    /// Words of the whole file of `precision` (at most `u32::MAX`: [`Architecture::layout_for`]
+    /// checks it).
     pub fn file_words_for(&self, precision: Precision) -> Result<usize, WeightsError> {
-        add(add(HEADER_WORDS, self.layout_for(precision)?.payload)?, 1)
+        Ok(HEADER_WORDS + self.layout_for(precision)?.payload + 1)
     }
 
     /// The activation arena's three regions (f32 values): two ping-pong buffers and the
@@ -319,64 +531,47 @@ impl Architecture {
     /// kernel; the Winograd blocks treat the border as zero themselves); the last block writes
     /// the features, followed by the move embedding; the dense layers (fusion, both GRU
     /// projections, the new state) then use the other buffer. The scratch holds the transformed
-    /// inputs and products of [`WINOGRAD_TILES`] tiles.
+    /// inputs and products of [`WINOGRAD_TILES`] tiles. Panics as [`Architecture::features`]
+    /// does ([`Architecture::checked_buffers`] does not).
     pub const fn buffers(&self) -> [usize; 3] {
-        let mut len = [0usize; 3];
-        len[0] = (self.image + 2) * (self.image + 2);
-        let mut i = 0;
-        while i < self.blocks {
-            let out = self.side(i + 1);
-            let size =
-                if i + 1 == self.blocks { self.features() + self.move_embedding } else { out * out * self.filters };
-            let b = (i + 1) % 2;
-            if size > len[b] {
-                len[b] = size;
-            }
-            i += 1;
+        match self.checked_buffers() {
+            Ok([a, b, c]) => [a as usize, b as usize, c as usize],
+            Err(_) => panic!("an activation buffer size overflows u32: validate the architecture first"),
         }
-        let dense = self.fusion + 7 * self.hidden;
-        let b = (self.blocks + 1) % 2;
-        if dense > len[b] {
-            len[b] = dense;
-        }
-        len[2] = if self.blocks > 1 { 16 * WINOGRAD_TILES * 2 * self.filters } else { 0 };
-        len
     }
 
-    /// The activation arena the engine needs, in f32 values ([`Architecture::buffers`] summed).
-    /// Call [`Architecture::validate`] first: on unchecked, absurd dimensions this overflows.
+    /// The activation arena the engine needs, in f32 values ([`Architecture::buffers`] summed),
+    /// a `const fn` to size a `static` arena (where a bad architecture fails the build).
+    ///
+    /// # Panics
+    /// On an architecture whose arena length overflows u32, which [`Architecture::validate`]
+    /// refuses (so never on a parsed file's); [`Architecture::checked_arena_len`] returns the
+    /// error instead.
     pub const fn arena_len(&self) -> usize {
-        let b = self.buffers();
-        b[0] + b[1] + b[2]
+        match self.checked_arena_len() {
+            Ok(v) => v as usize,
+            Err(_) => panic!("the arena length overflows u32: validate the architecture first"),
+        }
     }
 
     /// Multiply-adds of one glimpse as direct convolution and matrix-vector products: the
-    /// count the benchmark's arithmetic floor is taken for.
+    /// count the benchmark's arithmetic floor is taken for. Panics as [`Architecture::features`]
+    /// does ([`Architecture::checked_macs`] does not).
     pub const fn macs(&self) -> usize {
-        let mut total = 0;
-        let mut i = 0;
-        while i < self.blocks {
-            let s = self.side(i);
-            total += s * s * 9 * self.channels_in(i) * self.filters;
-            i += 1;
+        match self.checked_macs() {
+            Ok(v) => v as usize,
+            Err(_) => panic!("the multiply-add count overflows u32: validate the architecture first"),
         }
-        total
-            + self.fusion * self.fusion_input()
-            + 3 * self.hidden * (self.fusion + self.hidden)
-            + self.moves * self.hidden
     }
 
     /// Multiply-adds the engine executes: the Winograd blocks multiply 16 values per 2x2 outputs
-    /// where direct convolution multiplies 36 (the transforms' additions not counted).
+    /// where direct convolution multiplies 36 (the transforms' additions not counted). Panics as
+    /// [`Architecture::features`] does ([`Architecture::checked_executed_macs`] does not).
     pub const fn executed_macs(&self) -> usize {
-        let mut saved = 0;
-        let mut i = 1;
-        while i < self.blocks {
-            let s = self.side(i);
-            saved += s * s * self.channels_in(i) * self.filters * (36 - 16) / 4;
-            i += 1;
+        match self.checked_executed_macs() {
+            Ok(v) => v as usize,
+            Err(_) => panic!("the multiply-add count overflows u32: validate the architecture first"),
         }
-        self.macs() - saved
     }
 }
 
@@ -455,8 +650,8 @@ pub fn crc32_words(words: &[f32]) -> u32 {
 }
 
 /// Reads the header of a file's words: checks magic, version and element type, and returns the
-/// architecture and layout (before the length and checksum checks of
-/// [`super::NativeModel::new`]).
+/// architecture and layout, every size derived from the header checked to fit u32 (before the
+/// length, checksum and value checks of [`super::NativeModel::new`]).
 pub fn read_header(words: &[f32]) -> Result<(Architecture, Layout), WeightsError> {
     if words.len() < HEADER_WORDS + 1 {
         return Err(WeightsError::TooShort(words.len()));
@@ -517,6 +712,72 @@ pub fn check_activation_scales(scales: &[f32]) -> Result<(), WeightsError> {
     } else {
         Err(WeightsError::Architecture("activation scales must be finite and above 0"))
     }
+}
+
+/// Refuses a payload holding a NaN or infinite f32 value ([`WeightsError::NotFinite`]: every
+/// weight and bias of an f32 file; in an int8 file, the convolutions, the move embedding and the
+/// dense biases) or an int8 row scale that is not finite and above 0 ([`WeightsError::RowScale`]),
+/// naming the tensor and the value or row. The int8 codes are bytes, not f32, and need no check.
+/// `words` is the whole file and `layout` its header's ([`read_header`]); a file shorter than
+/// the layout is a [`WeightsError::Length`].
+pub fn check_values(words: &[f32], arch: &Architecture, layout: &Layout) -> Result<(), WeightsError> {
+    let values = |start: usize, len: usize| -> Result<&[f32], WeightsError> {
+        let expected = start.checked_add(len).ok_or(WeightsError::Overflow(PAYLOAD))?;
+        words.get(start..expected).ok_or(WeightsError::Length { expected, found: words.len() })
+    };
+    let finite = |tensor: TensorName, start: usize, len: usize| -> Result<(), WeightsError> {
+        match values(start, len)?.iter().position(|v| !v.is_finite()) {
+            Some(index) => Err(WeightsError::NotFinite { tensor, index }),
+            None => Ok(()),
+        }
+    };
+    let a = arch.words()?;
+    for i in 0..a.blocks as usize {
+        finite(TensorName::ConvWeight(i), layout.conv_weight[i], arch.conv_weight_len(i)?)?;
+        finite(TensorName::ConvBias(i), layout.conv_bias[i], a.filters as usize)?;
+    }
+    let embedding = mul32(a.moves, a.move_embedding, PAYLOAD)?;
+    finite(TensorName::Named("move_embedding.weight"), layout.embedding_weight, embedding as usize)?;
+    finite(TensorName::Named("move_embedding.bias"), layout.embedding_bias, a.move_embedding as usize)?;
+    let gates = mul32(3, a.hidden, PAYLOAD)?;
+    let l = layout;
+    let layers = [
+        (
+            "fusion.weight",
+            "fusion.bias",
+            [l.fusion_weight, l.fusion_scale, l.fusion_bias],
+            a.fusion,
+            arch.checked_fusion_input()?,
+        ),
+        (
+            "gru.input.weight",
+            "gru.input.bias",
+            [l.gru_input_weight, l.gru_input_scale, l.gru_input_bias],
+            gates,
+            a.fusion,
+        ),
+        (
+            "gru.hidden.weight",
+            "gru.hidden.bias",
+            [l.gru_hidden_weight, l.gru_hidden_scale, l.gru_hidden_bias],
+            gates,
+            a.hidden,
+        ),
+        ("policy.weight", "policy.bias", [l.policy_weight, l.policy_scale, l.policy_bias], a.moves, a.hidden),
+    ];
+    for (weight, bias, [w, scale, b], rows, cols) in layers {
+        let tensor = TensorName::Named(weight);
+        match layout.precision {
+            Precision::F32 => finite(tensor, w, mul32(rows, cols, PAYLOAD)? as usize)?,
+            Precision::Int8Dense => {
+                if let Some(row) = values(scale, rows as usize)?.iter().position(|s| !(s.is_finite() && *s > 0.0)) {
+                    return Err(WeightsError::RowScale { tensor, row });
+                }
+            }
+        }
+        finite(TensorName::Named(bias), b, rows as usize)?;
+    }
+    Ok(())
 }
 
 /// Largest int8 weight code (symmetric: -127..=127).
@@ -642,11 +903,73 @@ mod tests {
         let mut arch = Architecture::PAPER;
         arch.filters = usize::MAX;
         assert!(arch.layout().is_err());
+        assert!(arch.checked_arena_len().is_err() && arch.checked_macs().is_err(), "errors, not panics");
         arch = Architecture::PAPER;
         arch.image = 30;
         assert!(arch.validate().is_err());
         arch = Architecture::PAPER;
         arch.blocks = 0;
         assert!(arch.validate().is_err());
+        arch.blocks = usize::MAX;
+        assert_eq!(arch.checked_buffers(), Err(WeightsError::Architecture("blocks must be in 1..=8")), "no long loop");
+        assert_eq!(arch.side(usize::MAX), 0);
+    }
+
+    /// The header words of `arch`, its payload word `payload`, and one more word.
+    fn crafted_header(arch: &Architecture, payload: u32) -> [f32; HEADER_WORDS + 1] {
+        let fields = [arch.image, arch.blocks, arch.filters, arch.moves, arch.move_embedding, arch.fusion, arch.hidden];
+        let mut words = [0f32; HEADER_WORDS + 1];
+        words[0] = f32::from_bits(WEIGHTS_MAGIC);
+        words[1] = f32::from_bits(WEIGHTS_VERSION);
+        words[2] = f32::from_bits(DTYPE_F32);
+        for (w, f) in words[3..10].iter_mut().zip(fields) {
+            *w = f32::from_bits(f as u32);
+        }
+        words[10] = f32::from_bits(payload);
+        words
+    }
+
+    #[test]
+    fn headers_whose_sizes_overflow_32_bits_are_refused_at_parse() {
+        // Every field within the format's limits, but derived sizes past u32 (each of these
+        // wrapped on a 32-bit device before the arithmetic was checked).
+        let features = Architecture { image: 4096, blocks: 1, filters: 4096, ..Architecture::PAPER };
+        assert_eq!(features.checked_features(), Err(WeightsError::Overflow("feature count")));
+        assert_eq!(read_header(&crafted_header(&features, 0)), Err(WeightsError::Overflow("feature count")));
+        let e = std::format!("{}", WeightsError::Overflow("feature count"));
+        assert_eq!(e, "invalid architecture: its feature count overflows 32 bits");
+        // 2048^2 * 4096 values in the first block's output buffer.
+        let buffer = Architecture { image: 4096, blocks: 8, filters: 4096, ..Architecture::PAPER };
+        assert_eq!(buffer.checked_features(), Ok(4096 * 16 * 16), "the features alone fit");
+        assert_eq!(buffer.checked_arena_len(), Err(WeightsError::Overflow("activation buffer size")));
+        assert_eq!(read_header(&crafted_header(&buffer, 0)), Err(WeightsError::Overflow("activation buffer size")));
+        // An arena that fits, but 9 * 2^34 multiply-adds in the second block.
+        let macs = Architecture { image: 64, blocks: 2, filters: 4096, ..Architecture::PAPER };
+        assert!(macs.checked_arena_len().is_ok());
+        assert_eq!(macs.checked_macs(), Err(WeightsError::Overflow("multiply-add count")));
+        assert_eq!(read_header(&crafted_header(&macs, 0)), Err(WeightsError::Overflow("multiply-add count")));
+        let mut file = crafted_header(&macs, 0).to_vec();
+        file.push(0.0);
+        assert!(matches!(super::super::NativeModel::new(file.as_slice()), Err(WeightsError::Overflow(_))));
+        // The checked and the const forms agree where both answer, and the const form sizes a
+        // static arena at compile time.
+        const ARENA: usize = Architecture::PAPER.arena_len();
+        let paper = Architecture::PAPER;
+        assert_eq!(paper.checked_arena_len(), Ok(ARENA as u32));
+        assert_eq!(paper.checked_buffers().map(|b| b.map(|v| v as usize)), Ok(paper.buffers()));
+        assert_eq!(paper.checked_features().map(|v| v as usize), Ok(paper.features()));
+        assert_eq!(paper.checked_fusion_input().map(|v| v as usize), Ok(paper.fusion_input()));
+        assert_eq!(paper.checked_macs().map(|v| v as usize), Ok(paper.macs()));
+        assert_eq!(paper.checked_executed_macs().map(|v| v as usize), Ok(paper.executed_macs()));
+        assert_eq!(paper.executed_macs(), 2_119_936);
+        let (_, layout) = read_header(&crafted_header(&paper, paper.layout().unwrap().payload as u32)).unwrap();
+        assert_eq!(layout.payload, 501_817);
+        assert_eq!(paper.file_words().unwrap(), HEADER_WORDS + 501_817 + 1);
+    }
+
+    #[test]
+    #[should_panic(expected = "validate the architecture first")]
+    fn the_infallible_sizes_panic_rather_than_wrap() {
+        let _ = Architecture { image: 4096, blocks: 1, filters: 4096, ..Architecture::PAPER }.arena_len();
     }
 }

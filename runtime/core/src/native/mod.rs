@@ -56,7 +56,9 @@ pub struct NativeModel<W> {
 }
 
 impl<W: AsRef<[f32]>> NativeModel<W> {
-    /// Checks the header, the length and the CRC-32 of `words` (the whole file).
+    /// Checks the header (its derived sizes in checked u32), the length, the CRC-32 of `words`
+    /// (the whole file) and its values: every f32 weight and bias finite, every int8 row and
+    /// activation scale finite and above 0 ([`format::check_values`]).
     pub fn new(words: W) -> Result<NativeModel<W>, WeightsError> {
         let all = words.as_ref();
         let (arch, layout) = read_header(all)?;
@@ -76,6 +78,7 @@ impl<W: AsRef<[f32]>> NativeModel<W> {
             }
             format::check_activation_scales(&all[layout.activation_scales..][..ACTIVATION_SCALES])?;
         }
+        format::check_values(all, &arch, &layout)?;
         Ok(NativeModel { words, arch, layout })
     }
 
@@ -341,6 +344,57 @@ mod tests {
             Err(EngineError::MoveIndex { index: 5, moves: 5 })
         );
         engine.step(&[0.0; 64], 4, &mut state, &mut logits).unwrap();
+    }
+
+    /// `words` with word `at` set to `value` and the checksum made good again.
+    fn forged(words: &[f32], at: usize, value: f32) -> std::vec::Vec<f32> {
+        let mut out = words.to_vec();
+        out[at] = value;
+        let n = out.len();
+        out[n - 1] = f32::from_bits(crc32_words(&out[..n - 1]));
+        out
+    }
+
+    #[test]
+    fn non_finite_weights_are_refused_naming_the_tensor() {
+        use format::TensorName;
+        let words = file(&SMALL, 4);
+        let layout = SMALL.layout().unwrap();
+        let cases = [
+            (layout.fusion_weight + 3, f32::NAN, TensorName::Named("fusion.weight"), 3),
+            (layout.conv_weight[1] + 7, f32::INFINITY, TensorName::ConvWeight(1), 7),
+            (layout.conv_bias[0], f32::NEG_INFINITY, TensorName::ConvBias(0), 0),
+            (layout.embedding_weight + 9, f32::NAN, TensorName::Named("move_embedding.weight"), 9),
+            (layout.policy_bias + 4, f32::NAN, TensorName::Named("policy.bias"), 4),
+        ];
+        for (at, value, tensor, index) in cases {
+            let e = NativeModel::new(forged(&words, at, value).as_slice()).unwrap_err();
+            assert_eq!(e, WeightsError::NotFinite { tensor, index });
+            assert_eq!(std::format!("{e}"), std::format!("`{tensor}` value {index} is NaN or infinite"));
+        }
+        assert_eq!(std::format!("{}", TensorName::ConvWeight(1)), "encoder.1.conv.weight");
+        // Huge but finite weights load (what they compute is the engine's affair).
+        assert!(NativeModel::new(forged(&words, layout.fusion_weight, 3e38).as_slice()).is_ok());
+    }
+
+    #[test]
+    fn int8_row_scales_must_be_finite_and_positive_and_codes_are_not_floats() {
+        use format::TensorName;
+        let int8 = int8_file(&SMALL, &file(&SMALL, 5), 4.0);
+        let layout = SMALL.layout_for(Precision::Int8Dense).unwrap();
+        NativeModel::new(int8.as_slice()).unwrap();
+        for bad in [f32::NAN, f32::INFINITY, 0.0, -0.5] {
+            let e = NativeModel::new(forged(&int8, layout.gru_hidden_scale + 2, bad).as_slice()).unwrap_err();
+            assert_eq!(e, WeightsError::RowScale { tensor: TensorName::Named("gru.hidden.weight"), row: 2 }, "{bad}");
+            assert!(std::format!("{e}").contains("`gru.hidden.weight` row 2"), "{e}");
+        }
+        // The f32 tensors of an int8 file are checked too.
+        let e = NativeModel::new(forged(&int8, layout.fusion_bias + 1, f32::NAN).as_slice()).unwrap_err();
+        assert_eq!(e, WeightsError::NotFinite { tensor: TensorName::Named("fusion.bias"), index: 1 });
+        // Four int8 codes whose bytes read as a NaN f32 are just codes.
+        let codes = forged(&int8, layout.policy_weight, f32::from_bits(0x7FC0_0001));
+        assert!(codes[layout.policy_weight].is_nan());
+        NativeModel::new(codes.as_slice()).unwrap();
     }
 
     /// The int8 form of `words` with activation scales for inputs up to `range`.
