@@ -245,6 +245,9 @@ pub fn read_encoded_frame(reader: &mut dyn BufRead) -> std::io::Result<Option<Ve
                 match marker {
                     0xD9 => return Ok(Some(frame)),
                     0x01 | 0xD0..=0xD7 => continue,
+                    // A frame cut short and the next one's start: its length would swallow the
+                    // next frame.
+                    0xD8 => return Err(invalid("corrupt JPEG: a new frame (SOI) starts inside this one")),
                     _ => {}
                 }
                 let length = u16::from_be_bytes([read_byte(reader, &mut frame)?, read_byte(reader, &mut frame)?]);
@@ -813,6 +816,42 @@ mod tests {
         assert_eq!(source.start().unwrap().0, grid.pose(2, 0).unwrap());
         let e = source.step(Move::new(1, -1)).unwrap_err();
         assert!(e.to_string().contains("frame 1"), "{e}");
+    }
+
+    /// A JPEG cut mid-scan inside a stream: closed with an EOI, the stream splits it and the
+    /// decoder refuses it, the message naming its frame (as the recognizer names it, by
+    /// `frame_name`); not closed, the next frame's SOI inside its scan is an error of that frame.
+    #[test]
+    fn a_stream_source_names_a_truncated_frame() {
+        use crate::view::{frame_to_view, FrameError};
+        let photo = DynamicImage::ImageRgb8(image::RgbImage::from_fn(64, 48, |x, y| {
+            image::Rgb([(x * 4) as u8, (y * 5) as u8, (x * y) as u8])
+        }));
+        let jpeg = encode(&photo, image::ImageFormat::Jpeg);
+        let sos = jpeg.windows(2).position(|m| m == [0xFF, 0xDA]).unwrap();
+        let cut = [&jpeg[..sos + (jpeg.len() - sos) / 2], &[0xFF, 0xD9][..]].concat();
+        let stream = [jpeg.clone(), cut, jpeg.clone()].concat();
+        let grid = GridSpec::PAPER;
+        let mut source =
+            FrameStreamSource::new("test", Box::new(std::io::Cursor::new(stream)), grid, grid.pose(2, 0).unwrap());
+        let view = |source: &FrameStreamSource, frame: &Frame| {
+            frame_to_view(frame, 32)
+                .map_err(|e| SourceError { source_name: source.frame_name(), message: e.to_string() })
+        };
+        let (_, first) = source.start().unwrap();
+        assert!(view(&source, &first).is_ok());
+        let (_, second) = source.step(Move::new(0, 1)).unwrap();
+        let e = view(&source, &second).unwrap_err().to_string();
+        assert!(e.contains("test frame 1") && e.contains("a truncated JPEG frame"), "{e}");
+        assert!(matches!(frame_to_view(&second, 32), Err(FrameError::Truncated { .. })));
+        let (_, third) = source.step(Move::new(0, 1)).unwrap();
+        assert!(view(&source, &third).is_ok(), "the stream goes on after the bad frame");
+        // Cut and not closed: the next frame's start is found inside the scan.
+        let open = [&jpeg[..sos + (jpeg.len() - sos) / 2], &jpeg[..]].concat();
+        let mut source =
+            FrameStreamSource::new("test", Box::new(std::io::Cursor::new(open)), grid, grid.pose(2, 0).unwrap());
+        let e = source.start().unwrap_err().to_string();
+        assert!(e.contains("test frame 0") && e.contains("SOI"), "{e}");
     }
 
     /// Whether a process whose command line contains `marker` is alive.

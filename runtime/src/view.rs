@@ -19,6 +19,10 @@
 
 use image::DynamicImage;
 
+mod jpeg_check;
+mod png_decode;
+mod pnm_decode;
+
 /// Largest frame side accepted, in pixels.
 pub const MAX_FRAME_SIDE: u32 = 16_384;
 /// Largest frame accepted, in pixels (a 64-megapixel sensor).
@@ -50,6 +54,19 @@ pub enum FrameError {
     RawSize { width: u32, height: u32, found: usize },
     #[error("cannot decode: {0}")]
     Decode(String),
+    /// Encoded data that ends before the frame does: a short PNG image data stream, a JPEG scan
+    /// with fewer MCUs than its header claims or without its EOI, a short PNM raster.
+    #[error("a truncated {format} frame: {detail}")]
+    Truncated { format: &'static str, detail: String },
+    /// Encoded data that breaks its format (a bad CRC or filter, a Huffman code its table lacks).
+    #[error("a corrupt {format} frame: {detail}")]
+    Corrupt { format: &'static str, detail: String },
+    #[error("a corrupt PNG frame: palette index {index} outside its palette of {entries} entries")]
+    PaletteIndex { index: u8, entries: usize },
+    #[error("a corrupt PNM frame: sample {sample} above its maxval {maxval}")]
+    AboveMaxval { sample: u32, maxval: u32 },
+    #[error("{precision}-bit JPEG samples are not supported ({supported})")]
+    Precision { precision: u8, supported: &'static str },
 }
 
 /// Checks a frame's claimed dimensions against the limits.
@@ -82,49 +99,71 @@ pub fn frame_to_view(frame: &Frame, size: u32) -> Result<Vec<u8>, FrameError> {
 }
 
 /// Decodes an encoded frame (PNG, JPEG, PNM) straight to a view; JPEG with DCT scaling.
+///
+/// A frame is refused, with the [`FrameError`] that says why, when its data is truncated or
+/// corrupt (a JPEG is walked scan by scan first: see `view/jpeg_check.rs`), a palette index lies
+/// outside the palette, or a PNM sample above the maxval. Samples of more than 8 bits are scaled
+/// to 8 bits by their precision (16-bit PNG, lossless JPEG of 2 to 16 bits) or maxval (PNM).
+/// What decoding takes is bounded by the frame's declared pixels: rows become gray as they are
+/// decoded and only the centre square is kept; PNG metadata (ICC, text) is never inflated.
 pub fn decode_to_view(bytes: &[u8], size: u32) -> Result<Vec<u8>, FrameError> {
-    if bytes.starts_with(&[0xFF, 0xD8]) {
-        return jpeg_to_view(bytes, size);
+    match bytes {
+        [0xFF, 0xD8, ..] => jpeg_to_view(bytes, size),
+        [0x89, b'P', b'N', b'G', ..] => png_decode::png_to_view(bytes, size),
+        [b'P', b'1'..=b'7', ..] => pnm_decode::pnm_to_view(bytes, size),
+        _ => Err(FrameError::Decode("not a PNG, JPEG or PNM frame".into())),
     }
-    let reader = image::ImageReader::new(std::io::Cursor::new(bytes))
-        .with_guessed_format()
-        .map_err(|e| FrameError::Decode(e.to_string()))?;
-    let (width, height) = reader.into_dimensions().map_err(|e| FrameError::Decode(e.to_string()))?;
-    check_dimensions(width, height)?;
-    let mut reader = image::ImageReader::new(std::io::Cursor::new(bytes))
-        .with_guessed_format()
-        .map_err(|e| FrameError::Decode(e.to_string()))?;
-    let mut limits = image::Limits::default();
-    limits.max_image_width = Some(MAX_FRAME_SIDE);
-    limits.max_image_height = Some(MAX_FRAME_SIDE);
-    limits.max_alloc = Some(MAX_FRAME_PIXELS * 8);
-    reader.limits(limits);
-    let image = reader.decode().map_err(|e| FrameError::Decode(e.to_string()))?;
-    Ok(to_view(&image, size))
 }
 
 fn jpeg_to_view(bytes: &[u8], size: u32) -> Result<Vec<u8>, FrameError> {
+    // The whole structure and every scan's data first: jpeg-decoder would fill a short scan.
+    let frame = jpeg_check::check_jpeg(bytes)?;
+    let lossless = frame.process == jpeg_check::Process::Lossless;
+    match (lossless, frame.precision) {
+        (true, 2..=16) | (false, 8) => {}
+        (true, p) => return Err(FrameError::Precision { precision: p, supported: "lossless frames take 2 to 16" }),
+        (false, p) => return Err(FrameError::Precision { precision: p, supported: "DCT frames take 8" }),
+    }
     let decode = |e: jpeg_decoder::Error| FrameError::Decode(e.to_string());
     let mut decoder = jpeg_decoder::Decoder::new(bytes);
     decoder.read_info().map_err(decode)?;
     let info = decoder.info().ok_or_else(|| FrameError::Decode("no JPEG frame header".into()))?;
     let (width, height) = (info.width as u32, info.height as u32);
     check_dimensions(width, height)?;
+    if (width, height) != (frame.width, frame.height) {
+        return Err(FrameError::Decode("the decoder read other dimensions than the frame header's".into()));
+    }
     decoder.set_max_decoding_buffer_size((MAX_FRAME_PIXELS * 4) as usize);
-    // The smallest DCT scale whose centre square still has `size` pixels a side.
+    // The smallest DCT scale whose centre square still has `size` pixels a side (lossless frames
+    // have no DCT and are decoded whole).
     let side = width.min(height);
     let want = |full: u32| ((full as u64 * size as u64).div_ceil(side as u64)).min(u16::MAX as u64) as u16;
-    let (sw, sh) = decoder.scale(want(width), want(height)).map_err(decode)?;
+    let (sw, sh) = if lossless {
+        (width as u16, height as u16)
+    } else {
+        decoder.scale(want(width), want(height)).map_err(decode)?
+    };
     let pixels = decoder.decode().map_err(decode)?;
     let info = decoder.info().ok_or_else(|| FrameError::Decode("no JPEG frame header".into()))?;
     let (sw, sh) = (sw as u32, sh as u32);
-    let gray: Vec<u8> = match info.pixel_format {
-        jpeg_decoder::PixelFormat::L8 => pixels,
-        jpeg_decoder::PixelFormat::L16 => pixels.chunks_exact(2).map(|p| p[0]).collect(),
-        jpeg_decoder::PixelFormat::RGB24 => pixels.chunks_exact(3).map(|p| luma(p[0], p[1], p[2])).collect(),
-        jpeg_decoder::PixelFormat::CMYK32 => {
+    // Lossless samples of `precision` bits (16-bit native-endian words above 8 bits, bytes at or
+    // below), scaled to 8 bits: round(v * 255 / (2^precision - 1)).
+    let max = (1u32 << frame.precision) - 1;
+    let scale = |v: u32| ((v.min(max) * 255 + max / 2) / max) as u8;
+    let samples: Vec<u8> = if !lossless || frame.precision == 8 {
+        pixels
+    } else if frame.precision > 8 {
+        pixels.chunks_exact(2).map(|b| scale(u16::from_ne_bytes([b[0], b[1]]) as u32)).collect()
+    } else {
+        pixels.iter().map(|&v| scale(v as u32)).collect()
+    };
+    let gray: Vec<u8> = match (info.pixel_format, frame.components) {
+        (jpeg_decoder::PixelFormat::L8 | jpeg_decoder::PixelFormat::L16, 1) => samples,
+        (jpeg_decoder::PixelFormat::RGB24, 3) => samples.chunks_exact(3).map(|p| luma(p[0], p[1], p[2])).collect(),
+        (jpeg_decoder::PixelFormat::CMYK32, _) => {
             return Err(FrameError::Decode("CMYK JPEG frames are not supported".into()));
         }
+        (format, n) => return Err(FrameError::Decode(format!("{n}-component JPEG frames decoded as {format:?}"))),
     };
     if gray.len() as u64 != sw as u64 * sh as u64 {
         return Err(FrameError::Decode("the decoder returned a frame of another size".into()));
@@ -137,6 +176,79 @@ fn jpeg_to_view(bytes: &[u8], size: u32) -> Result<Vec<u8>, FrameError> {
         side: side as f32 * scale,
     };
     Ok(resample(&gray, sw as usize, sh as usize, window, size as usize))
+}
+
+/// The gray of each pixel of a row of 8-bit samples with `channels` values a pixel (gray, gray and
+/// alpha, RGB, RGBA), appended to `out`: gray as is, RGB(A) by [`luma`] (alpha ignored), gray and
+/// alpha by the image crate's `to_luma8`, as [`to_view`] converts whole images.
+fn gray_row8(channels: usize, row: &[u8], out: &mut Vec<u8>) {
+    match channels {
+        1 => out.extend_from_slice(row),
+        3 | 4 => out.extend(row.chunks_exact(channels).map(|p| luma(p[0], p[1], p[2]))),
+        _ => {
+            let n = (row.len() / channels) as u32;
+            let image =
+                DynamicImage::ImageLumaA8(image::ImageBuffer::from_raw(n, 1, row.to_vec()).expect("whole pixels"));
+            out.extend_from_slice(image.to_luma8().as_raw());
+        }
+    }
+}
+
+/// The gray of each pixel of a row of 16-bit samples (gray, gray and alpha, RGB, RGBA), appended
+/// to `out`, by the image crate's `to_luma8` (luma in 16 bits, then `(v + 128) / 257`), as
+/// [`to_view`] converts 16-bit images.
+fn gray_row16(channels: usize, row: &[u16], out: &mut Vec<u8>) {
+    let n = (row.len() / channels) as u32;
+    let raw = row.to_vec();
+    let image = match channels {
+        1 => DynamicImage::ImageLuma16(image::ImageBuffer::from_raw(n, 1, raw).expect("whole pixels")),
+        2 => DynamicImage::ImageLumaA16(image::ImageBuffer::from_raw(n, 1, raw).expect("whole pixels")),
+        3 => DynamicImage::ImageRgb16(image::ImageBuffer::from_raw(n, 1, raw).expect("whole pixels")),
+        _ => DynamicImage::ImageRgba16(image::ImageBuffer::from_raw(n, 1, raw).expect("whole pixels")),
+    };
+    out.extend_from_slice(image.to_luma8().as_raw());
+}
+
+/// The gray centre square of a frame, filled as a decoder delivers rows: a frame decoded this way
+/// takes its square's pixels (one byte each) and a row, never the whole decoded frame.
+struct GraySquare {
+    x0: usize,
+    y0: usize,
+    side: usize,
+    gray: Vec<u8>,
+}
+
+impl GraySquare {
+    fn new(width: u32, height: u32) -> GraySquare {
+        let (x0, y0, side) = centre_square(width, height);
+        let side = side as usize;
+        GraySquare { x0: x0 as usize, y0: y0 as usize, side, gray: Vec::with_capacity(side * side) }
+    }
+
+    /// Whether row `y` is in the square.
+    fn wants(&self, y: usize) -> bool {
+        (self.y0..self.y0 + self.side).contains(&y)
+    }
+
+    /// The pixel columns of the square.
+    fn columns(&self) -> std::ops::Range<usize> {
+        self.x0..self.x0 + self.side
+    }
+
+    /// The square's part of row `y`, given as the gray of the square's columns.
+    fn push(&mut self, y: usize, gray: &[u8]) {
+        if self.wants(y) {
+            self.gray.extend_from_slice(&gray[..self.side]);
+        }
+    }
+
+    fn into_view(self, size: u32) -> Result<Vec<u8>, FrameError> {
+        if self.gray.len() != self.side * self.side {
+            return Err(FrameError::Decode("the decoder delivered fewer rows than the frame has".into()));
+        }
+        let window = Window { x0: 0.0, y0: 0.0, side: self.side as f32 };
+        Ok(resample(&self.gray, self.side, self.side, window, size as usize))
+    }
 }
 
 /// sRGB luma of one pixel, as the image crate's `to_luma8`.
@@ -281,6 +393,9 @@ fn resample_body(pixels: &[u8], stride: usize, rows: usize, window: Window, size
 }
 
 #[cfg(test)]
+mod decoder_tests;
+
+#[cfg(test)]
 mod tests {
     use super::*;
     use image::imageops::FilterType;
@@ -365,7 +480,12 @@ mod tests {
             .unwrap();
         png[16..20].copy_from_slice(&20_000u32.to_be_bytes());
         png[20..24].copy_from_slice(&20_000u32.to_be_bytes());
+        // Its CRC unfixed, it is corrupt; fixed, too large.
         let e = decode_to_view(&png, 32).unwrap_err();
-        assert!(matches!(e, FrameError::TooLarge { .. } | FrameError::Decode(_)), "{e}");
+        assert!(matches!(e, FrameError::Corrupt { .. }), "{e}");
+        let crc = super::decoder_tests::crc32(&png[12..29]);
+        png[29..33].copy_from_slice(&crc.to_be_bytes());
+        let e = decode_to_view(&png, 32).unwrap_err();
+        assert!(matches!(e, FrameError::TooLarge { .. }), "{e}");
     }
 }
