@@ -1,0 +1,128 @@
+#!/usr/bin/env bash
+# The device core (metaview-core) on AArch64: cross-built for aarch64-unknown-linux-gnu with
+# Debian's rustc (rustc-web) and its arm64 standard library, its tests run in release under
+# qemu-aarch64 twice: `-cpu cortex-a53` (NEON without dot products) and `-cpu max` (with them).
+#
+# Installs what it needs from Debian's packages, only where missing (idempotent, root or sudo).
+# Prints one summary line per CPU model and exits non-zero if a run fails.
+#
+# Environment: CARGO_TARGET_DIR (default target/); the cross build goes to its aarch64-cross/
+# folder, so the host build's artefacts, built by another rustc, are never invalidated.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+started=$SECONDS
+
+sudo=()
+if [ "$(id -u)" -ne 0 ]; then sudo=(sudo); fi
+
+# --- Packages -------------------------------------------------------------------------------
+packages=(rustc-web libstd-rust-web-dev:arm64 gcc-aarch64-linux-gnu libc6-dev-arm64-cross qemu-user)
+installed() { [ "$(dpkg-query -W -f='${Status}' "$1" 2>/dev/null)" = "install ok installed" ]; }
+missing=()
+for p in "${packages[@]}"; do installed "$p" || missing+=("$p"); done
+if [ ${#missing[@]} -gt 0 ]; then
+  echo "aarch64: installing ${missing[*]}"
+  if ! dpkg --print-foreign-architectures | grep -qx arm64; then
+    "${sudo[@]}" dpkg --add-architecture arm64
+  fi
+  # A source this machine cannot reach only warns here; the install below says what is missing.
+  "${sudo[@]}" apt-get update -qq || echo "aarch64: apt-get update reported errors (continuing)"
+  DEBIAN_FRONTEND=noninteractive "${sudo[@]}" apt-get install -y -qq --no-install-recommends "${missing[@]}"
+else
+  echo "aarch64: packages present (${packages[*]})"
+fi
+installed_at=$SECONDS
+
+# --- Toolchain ------------------------------------------------------------------------------
+# rustc-web installs its binaries beside Debian's own rustc, under a versioned name: take the
+# one the package ships.
+rustc_web=$(dpkg -L rustc-web | grep -E '^/usr/bin/rustc(-web)?[-.0-9]*$' | head -n1 || true)
+if [ -z "$rustc_web" ] || [ ! -x "$rustc_web" ]; then
+  rustc_web=$(dpkg -L rustc-web | grep -E '/bin/rustc[^/]*$' | head -n1)
+fi
+sysroot=$("$rustc_web" --print sysroot)
+if [ ! -d "$sysroot/lib/rustlib/aarch64-unknown-linux-gnu/lib" ]; then
+  echo "aarch64: $rustc_web has no aarch64 standard library under $sysroot" >&2
+  exit 1
+fi
+# The C library the cross linker links against (libc6-dev-arm64-cross), and qemu's -L root.
+qemu_root=/usr/aarch64-linux-gnu
+echo "aarch64: $("$rustc_web" --version) at $rustc_web (sysroot $sysroot); $(aarch64-linux-gnu-gcc --version | head -n1)"
+
+export RUSTC="$rustc_web"
+export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER=aarch64-linux-gnu-gcc
+# Linked statically: the binaries need no glibc on the device. (Dynamically linked against the
+# cross glibc, 2.36-8cross1 in bookworm, they need GLIBC_2.34 and, under qemu 7.2 here, hang in
+# their first pthread_create, so in every test: libtest runs each test on a thread of its own.)
+export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUSTFLAGS="-C target-feature=+crt-static"
+export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$PWD/target}/aarch64-cross"
+# Debian's rustc may be older than the workspace's rust-version (1.85 against 1.89 in bookworm):
+# cargo's check is skipped for this build only; the compiler still refuses anything it lacks.
+flags=(--ignore-rust-version --locked)
+
+# --- Build ----------------------------------------------------------------------------------
+cargo build -p metaview-core --release --target aarch64-unknown-linux-gnu "${flags[@]}"
+tests_json=$(cargo test -p metaview-core --release --target aarch64-unknown-linux-gnu "${flags[@]}" \
+  --no-run --message-format=json)
+mapfile -t binaries < <(printf '%s\n' "$tests_json" | python3 -c '
+import json, sys
+for line in sys.stdin:
+    if not line.startswith("{"):
+        continue
+    m = json.loads(line)
+    if m.get("reason") == "compiler-artifact" and m.get("profile", {}).get("test") and m.get("executable"):
+        print(m["executable"])
+')
+if [ ${#binaries[@]} -eq 0 ]; then
+  echo "aarch64: no test binary built" >&2
+  exit 1
+fi
+built_at=$SECONDS
+for b in "${binaries[@]}"; do
+  if aarch64-linux-gnu-readelf -l "$b" | grep -q 'INTERP'; then
+    need=$(aarch64-linux-gnu-objdump -T "$b" | grep -o 'GLIBC_[0-9.]*' | sort -uV | tail -n1)
+    echo "aarch64: $(basename "$b"): dynamically linked, needs glibc ${need#GLIBC_}"
+  else
+    echo "aarch64: $(basename "$b"): statically linked (glibc $(dpkg-query -W -f='${Version}' libc6-dev-arm64-cross) inside), needs no glibc"
+  fi
+done
+
+# --- Tests under qemu -----------------------------------------------------------------------
+status=0
+summary=()
+for cpu in cortex-a53 max; do
+  case $cpu in
+    cortex-a53) what="NEON, no dot products" ;;
+    max) what="NEON with dot products" ;;
+  esac
+  passed=0
+  failed=0
+  t0=$SECONDS
+  for b in "${binaries[@]}"; do
+    log="$CARGO_TARGET_DIR/qemu-$cpu-$(basename "$b").log"
+    rc=0
+    timeout 1200 qemu-aarch64 -L "$qemu_root" -cpu "$cpu" "$b" --test-threads 2 >"$log" 2>&1 || rc=$?
+    result=$(grep -E '^test result:' "$log" | tail -n1 || true)
+    p=$(sed -nE 's/.* ([0-9]+) passed.*/\1/p' <<<"$result")
+    f=$(sed -nE 's/.* ([0-9]+) failed.*/\1/p' <<<"$result")
+    passed=$((passed + ${p:-0}))
+    failed=$((failed + ${f:-0}))
+    if [ $rc -ne 0 ] || [ -z "$result" ]; then
+      status=1
+      echo "aarch64: $(basename "$b") under -cpu $cpu failed (exit $rc); the end of $log:" >&2
+      tail -n 40 "$log" >&2
+    fi
+    # What the kernel tests compared on this CPU model (the tests print it).
+    sets=$(grep -E '^kernel sets: portable vs' "$log" | sort -u | head -n1 || true)
+    if [ -z "$sets" ]; then
+      sets=$(timeout 300 qemu-aarch64 -L "$qemu_root" -cpu "$cpu" "$b" --exact native::kernels::tests::kernel_sets_under_test \
+        --nocapture 2>&1 | grep -E '^kernel sets: portable vs' | head -n1 || true)
+    fi
+  done
+  summary+=("aarch64 -cpu $cpu ($what): $passed passed, $failed failed in $((SECONDS - t0)) s; ${sets:-kernel sets: not reported}")
+done
+
+echo
+for line in "${summary[@]}"; do echo "$line"; done
+echo "aarch64: $((SECONDS - started)) s in all (packages $((installed_at - started)) s, build $((built_at - installed_at)) s, qemu $((SECONDS - built_at)) s)"
+exit $status
