@@ -1,14 +1,20 @@
 //! The native engine's kernels. None allocates; each works in the buffers it is given.
 //!
-//! Two implementations of each, chosen once at run time ([`Kernels::detect`]):
-//! - [`Kernels::PORTABLE`]: plain Rust that runs anywhere (a device's NEON included, through the
-//!   compiler's vectorizer);
+//! Several implementations of each, chosen once at run time ([`Kernels::detect`]):
+//! - [`Kernels::PORTABLE`]: plain Rust that runs anywhere (through the compiler's vectorizer);
 //! - AVX2 + FMA (x86-64 only, [`Kernels::avx2_fma`]): intrinsics, used when the CPU and the OS
 //!   support them. Detection uses `cpuid` and `xgetbv` directly, so it works under `no_std`.
+//! - NEON (AArch64 only, [`Kernels::neon`]): intrinsics. NEON is part of every AArch64 target
+//!   that has floating point (the `-softfloat` ones excepted, where this set does not exist), so
+//!   no detection is needed. [`Kernels::neon_dot_unchecked`] also vouches for the dot-product
+//!   instructions (FEAT_DotProd), which the core cannot detect without an OS: the host runtime
+//!   asks `is_aarch64_feature_detected!("dotprod")`, a firmware knows its core. For now the
+//!   dot-product set runs the NEON kernels (the int8 layers take int16 activations, which the
+//!   8-bit dot products do not multiply).
 //!
 //! [`Kernels`] is a token: safe code gets one only from detection (or the portable set), so no
 //! safe call can run instructions the CPU lacks. A firmware that knows its core without asking
-//! uses the `unsafe` [`Kernels::avx2_fma_unchecked`].
+//! uses the `unsafe` [`Kernels::avx2_fma_unchecked`] or [`Kernels::neon_dot_unchecked`].
 //!
 //! Layouts: activations are channels-last (`[y][x][c]`), convolution inputs zero-padded by one
 //! pixel; convolution weights `[ky][kx][c_in][c_out]`; dense weights row-major `[out][in]`.
@@ -24,15 +30,21 @@ enum Set {
     Portable,
     /// x86-64 AVX2 + FMA.
     Avx2Fma,
+    /// AArch64 NEON (Advanced SIMD).
+    Neon,
+    /// AArch64 NEON and the dot-product instructions (FEAT_DotProd).
+    NeonDot,
 }
 
 impl Kernels {
     /// Plain Rust, on any CPU.
     pub const PORTABLE: Kernels = Kernels(Set::Portable);
 
-    /// The fastest implementation this CPU supports.
+    /// The fastest implementation this CPU supports that the core can detect on its own: AVX2 +
+    /// FMA where present on x86-64, NEON on AArch64 (dot products need
+    /// [`Kernels::neon_dot_unchecked`]), else the portable set.
     pub fn detect() -> Kernels {
-        Kernels::avx2_fma().unwrap_or(Kernels::PORTABLE)
+        Kernels::avx2_fma().or(Kernels::neon()).unwrap_or(Kernels::PORTABLE)
     }
 
     /// The AVX2 + FMA kernels, where this CPU and its OS support them.
@@ -56,17 +68,50 @@ impl Kernels {
         Kernels(Set::Avx2Fma)
     }
 
+    /// The NEON kernels, on AArch64 targets that have NEON (all but the `-softfloat` ones; the
+    /// target, not the CPU, decides, so this is known when compiling).
+    pub const fn neon() -> Option<Kernels> {
+        if cfg!(all(target_arch = "aarch64", target_feature = "neon")) {
+            Some(Kernels(Set::Neon))
+        } else {
+            None
+        }
+    }
+
+    /// The NEON kernels with the dot-product instructions, without asking the CPU (the core
+    /// cannot: AArch64 keeps its feature registers from user code unless the OS emulates them).
+    /// The host runtime calls this after `std::arch::is_aarch64_feature_detected!("dotprod")`; a
+    /// firmware, when its core has them (Cortex-A55, A76 and later; not the A53 or A72).
+    ///
+    /// # Safety
+    ///
+    /// The program must run on an AArch64 CPU with FEAT_DotProd (`sdot`/`udot`): kernel calls
+    /// with this token may execute those instructions.
+    pub const unsafe fn neon_dot_unchecked() -> Kernels {
+        Kernels(Set::NeonDot)
+    }
+
     /// Name for reports.
     pub const fn name(self) -> &'static str {
         match self.0 {
             Set::Portable => "portable",
             Set::Avx2Fma => "avx2-fma",
+            Set::Neon => "neon",
+            Set::NeonDot => "neon-dot",
         }
     }
 
     /// Whether these are the AVX2 + FMA kernels (the token vouches for the CPU).
+    #[cfg(target_arch = "x86_64")]
     const fn avx2(self) -> bool {
         matches!(self.0, Set::Avx2Fma)
+    }
+
+    /// Whether these are NEON kernels, with or without dot products. Tokens for them exist on any
+    /// target (through `neon_dot_unchecked`), so the target must have NEON as well.
+    #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+    const fn uses_neon(self) -> bool {
+        matches!(self.0, Set::Neon | Set::NeonDot)
     }
 }
 
@@ -106,6 +151,12 @@ pub fn conv_relu_pool(
         // SAFETY: the token vouches for AVX2 and FMA (detected, or promised by the caller of
         // `avx2_fma_unchecked`); every access is within the lengths asserted above.
         unsafe { x86::conv_relu_pool(input, side, cin, weight, bias, filters, out, pad) };
+        return;
+    }
+    #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+    if kernels.uses_neon() && filters % 16 == 0 {
+        // SAFETY: the target has NEON; every access is within the lengths asserted above.
+        unsafe { neon::conv_relu_pool(input, side, cin, weight, bias, filters, out, pad) };
         return;
     }
     let _ = kernels;
@@ -192,6 +243,12 @@ pub fn winograd_relu_pool(
         // SAFETY: the token vouches for AVX2 and FMA (detected, or promised by the caller of
         // `avx2_fma_unchecked`); every access is within the lengths asserted above.
         unsafe { x86::winograd_relu_pool(input, side, cin, u, bias, filters, out, scratch) };
+        return;
+    }
+    #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+    if kernels.uses_neon() && filters % 16 == 0 && cin % 4 == 0 {
+        // SAFETY: the target has NEON; every access is within the lengths asserted above.
+        unsafe { neon::winograd_relu_pool(input, side, cin, u, bias, filters, out, scratch) };
         return;
     }
     let _ = kernels;
@@ -313,6 +370,12 @@ pub fn dense(kernels: Kernels, weight: &[f32], bias: &[f32], x: &[f32], y: &mut 
         unsafe { x86::dense(weight, bias, x, y, relu) };
         return;
     }
+    #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+    if kernels.uses_neon() && cols % 16 == 0 {
+        // SAFETY: the target has NEON; the lengths are asserted above.
+        unsafe { neon::dense(weight, bias, x, y, relu) };
+        return;
+    }
     let _ = kernels;
     for (r, out) in y.iter_mut().enumerate() {
         let row = &weight[r * cols..][..cols];
@@ -380,6 +443,14 @@ pub fn dense_int8(
             // SAFETY: AVX2 was detected; rows * cols bytes of weights were asserted above, and
             // the chunk lies within the columns.
             unsafe { x86::dense_int8_chunk(weight, cols, c0, chunk, y) };
+            c0 += n;
+            continue;
+        }
+        #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+        if kernels.uses_neon() && n % 16 == 0 {
+            // SAFETY: the target has NEON; rows * cols bytes of weights were asserted above, and
+            // the chunk lies within the columns.
+            unsafe { neon::dense_int8_chunk(weight, cols, c0, chunk, y) };
             c0 += n;
             continue;
         }
@@ -457,6 +528,8 @@ pub fn gru_update(kernels: Kernels, gi: &[f32], gh: &[f32], state: &mut [f32]) {
         unsafe { x86::gru(gi, gh, state) };
         return;
     }
+    // On AArch64 the portable body is already compiled for NEON (part of the target), so the
+    // NEON sets run it as it is.
     let _ = kernels;
     gru_body(gi, gh, state);
 }
@@ -788,18 +861,386 @@ mod x86 {
     }
 }
 
+#[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+mod neon {
+    //! The NEON forms of the AVX2 kernels: 4 lanes a vector instead of 8, 32 registers instead of
+    //! 16, so each keeps as many values in flight with twice the accumulators.
+    use core::arch::aarch64::*;
+
+    /// See [`super::conv_relu_pool`]; `filters % 16 == 0`. Per pooled pixel and 16 output
+    /// channels: the four window positions times four vectors of 4 channels, 16 accumulators.
+    #[allow(clippy::too_many_arguments)]
+    pub unsafe fn conv_relu_pool(
+        input: &[f32],
+        side: usize,
+        cin: usize,
+        weight: &[f32],
+        bias: &[f32],
+        filters: usize,
+        out: &mut [f32],
+        pad: usize,
+    ) {
+        let (os, iw) = (side / 2, side + 2);
+        let ow = os + 2 * pad;
+        let (inp, wp, bp, op) = (input.as_ptr(), weight.as_ptr(), bias.as_ptr(), out.as_mut_ptr());
+        let zero = vdupq_n_f32(0.0);
+        for py in 0..os {
+            for px in 0..os {
+                let mut cb = 0;
+                while cb < filters {
+                    // acc[d][j]: window position d (row-major in the 2x2), channels cb + 4j...
+                    let mut acc = [[zero; 4]; 4];
+                    for ky in 0..3 {
+                        let row0 = inp.add(((2 * py + ky) * iw + 2 * px) * cin);
+                        let row1 = row0.add(iw * cin);
+                        for kx in 0..3 {
+                            let p = [
+                                row0.add(kx * cin),
+                                row0.add((kx + 1) * cin),
+                                row1.add(kx * cin),
+                                row1.add((kx + 1) * cin),
+                            ];
+                            let taps = wp.add((ky * 3 + kx) * cin * filters + cb);
+                            for ci in 0..cin {
+                                let t = taps.add(ci * filters);
+                                let w = [vld1q_f32(t), vld1q_f32(t.add(4)), vld1q_f32(t.add(8)), vld1q_f32(t.add(12))];
+                                for (a, pd) in acc.iter_mut().zip(p) {
+                                    let x = *pd.add(ci);
+                                    for (aj, wj) in a.iter_mut().zip(w) {
+                                        *aj = vfmaq_n_f32(*aj, wj, x);
+                                    }
+                                }
+                            }
+                        }
+                    }
+                    let o = op.add(((py + pad) * ow + px + pad) * filters + cb);
+                    for j in 0..4 {
+                        let m = vmaxq_f32(vmaxq_f32(acc[0][j], acc[1][j]), vmaxq_f32(acc[2][j], acc[3][j]));
+                        let m = vmaxq_f32(vaddq_f32(m, vld1q_f32(bp.add(cb + 4 * j))), zero);
+                        vst1q_f32(o.add(4 * j), m);
+                    }
+                    cb += 16;
+                }
+            }
+        }
+    }
+
+    /// See [`super::winograd_relu_pool`]; `cin % 4 == 0`, `filters % 16 == 0`. Transforms run
+    /// on 4 channels at a time; the products on 4 tiles times 16 output channels (16
+    /// accumulators).
+    #[allow(clippy::too_many_arguments)]
+    pub unsafe fn winograd_relu_pool(
+        input: &[f32],
+        side: usize,
+        cin: usize,
+        u: &[f32],
+        bias: &[f32],
+        filters: usize,
+        out: &mut [f32],
+        scratch: &mut [f32],
+    ) {
+        const T: usize = super::TILES;
+        let os = side / 2;
+        let tiles = os * os;
+        let (inp, up, bp, op) = (input.as_ptr(), u.as_ptr(), bias.as_ptr(), out.as_mut_ptr());
+        let v = scratch.as_mut_ptr();
+        let m = v.add(16 * T * cin);
+        let zero = vdupq_n_f32(0.0);
+        let mut t0 = 0;
+        while t0 < tiles {
+            let nt = T.min(tiles - t0);
+            // V = Bᵀ d B, 4 channels at a time.
+            for t in 0..T {
+                let (py, px) = ((t0 + t) / os, (t0 + t) % os);
+                let mut c = 0;
+                while c < cin {
+                    let mut d = [zero; 16];
+                    if t < nt {
+                        for r in 0..4 {
+                            let y = (2 * py + r).wrapping_sub(1);
+                            if y >= side {
+                                continue;
+                            }
+                            for col in 0..4 {
+                                let x = (2 * px + col).wrapping_sub(1);
+                                if x < side {
+                                    d[4 * r + col] = vld1q_f32(inp.add((y * side + x) * cin + c));
+                                }
+                            }
+                        }
+                    }
+                    let mut tt = [zero; 16];
+                    for k in 0..4 {
+                        tt[k] = vsubq_f32(d[k], d[8 + k]);
+                        tt[4 + k] = vaddq_f32(d[4 + k], d[8 + k]);
+                        tt[8 + k] = vsubq_f32(d[8 + k], d[4 + k]);
+                        tt[12 + k] = vsubq_f32(d[4 + k], d[12 + k]);
+                    }
+                    for r in 0..4 {
+                        let row = [tt[4 * r], tt[4 * r + 1], tt[4 * r + 2], tt[4 * r + 3]];
+                        let vals = [
+                            vsubq_f32(row[0], row[2]),
+                            vaddq_f32(row[1], row[2]),
+                            vsubq_f32(row[2], row[1]),
+                            vsubq_f32(row[1], row[3]),
+                        ];
+                        for (k, value) in vals.iter().enumerate() {
+                            vst1q_f32(v.add(((4 * r + k) * T + t) * cin + c), *value);
+                        }
+                    }
+                    c += 4;
+                }
+            }
+            // M = Σ_c U ⊙ V: per position, 4 tiles x 16 output channels.
+            for xi in 0..16 {
+                let vx = v.add(xi * T * cin);
+                let ux = up.add(xi * cin * filters);
+                let mut cb = 0;
+                while cb < filters {
+                    let mut acc = [[zero; 4]; T];
+                    for c in 0..cin {
+                        let w = ux.add(c * filters + cb);
+                        let w = [vld1q_f32(w), vld1q_f32(w.add(4)), vld1q_f32(w.add(8)), vld1q_f32(w.add(12))];
+                        for (t, a) in acc.iter_mut().enumerate() {
+                            let x = *vx.add(t * cin + c);
+                            for (aj, wj) in a.iter_mut().zip(w) {
+                                *aj = vfmaq_n_f32(*aj, wj, x);
+                            }
+                        }
+                    }
+                    let mx = m.add(xi * T * filters + cb);
+                    for (t, a) in acc.iter().enumerate() {
+                        for (j, aj) in a.iter().enumerate() {
+                            vst1q_f32(mx.add(t * filters + 4 * j), *aj);
+                        }
+                    }
+                    cb += 16;
+                }
+            }
+            // Y = Aᵀ M A, pooled, biased, rectified; 4 output channels at a time.
+            for t in 0..nt {
+                let mut c = 0;
+                while c < filters {
+                    let at = |xi: usize| vld1q_f32(m.add((xi * T + t) * filters + c));
+                    let mut s0 = [zero; 4];
+                    let mut s1 = [zero; 4];
+                    for j in 0..4 {
+                        let (r0, r1, r2, r3) = (at(j), at(4 + j), at(8 + j), at(12 + j));
+                        s0[j] = vaddq_f32(vaddq_f32(r0, r1), r2);
+                        s1[j] = vsubq_f32(vsubq_f32(r1, r2), r3);
+                    }
+                    let y00 = vaddq_f32(vaddq_f32(s0[0], s0[1]), s0[2]);
+                    let y01 = vsubq_f32(vsubq_f32(s0[1], s0[2]), s0[3]);
+                    let y10 = vaddq_f32(vaddq_f32(s1[0], s1[1]), s1[2]);
+                    let y11 = vsubq_f32(vsubq_f32(s1[1], s1[2]), s1[3]);
+                    let y = vmaxq_f32(vmaxq_f32(y00, y01), vmaxq_f32(y10, y11));
+                    let y = vmaxq_f32(vaddq_f32(y, vld1q_f32(bp.add(c))), zero);
+                    vst1q_f32(op.add((t0 + t) * filters + c), y);
+                    c += 4;
+                }
+            }
+            t0 += T;
+        }
+    }
+
+    /// See [`super::dense`]; `x.len() % 16 == 0`. Four rows at a time, four accumulators each.
+    pub unsafe fn dense(weight: &[f32], bias: &[f32], x: &[f32], y: &mut [f32], relu: bool) {
+        let (rows, cols) = (y.len(), x.len());
+        let (wp, xp) = (weight.as_ptr(), x.as_ptr());
+        let finish = |v: f32, r: usize| {
+            let v = v + bias[r];
+            if relu {
+                v.max(0.0)
+            } else {
+                v
+            }
+        };
+        let sum = |a: [float32x4_t; 4]| vaddvq_f32(vaddq_f32(vaddq_f32(a[0], a[1]), vaddq_f32(a[2], a[3])));
+        let zero = vdupq_n_f32(0.0);
+        let mut r = 0;
+        while r + 4 <= rows {
+            let mut acc = [[zero; 4]; 4];
+            let w = [wp.add(r * cols), wp.add((r + 1) * cols), wp.add((r + 2) * cols), wp.add((r + 3) * cols)];
+            let mut c = 0;
+            while c < cols {
+                let xv = [
+                    vld1q_f32(xp.add(c)),
+                    vld1q_f32(xp.add(c + 4)),
+                    vld1q_f32(xp.add(c + 8)),
+                    vld1q_f32(xp.add(c + 12)),
+                ];
+                for (a, wk) in acc.iter_mut().zip(w) {
+                    for (j, (aj, xj)) in a.iter_mut().zip(xv).enumerate() {
+                        *aj = vfmaq_f32(*aj, vld1q_f32(wk.add(c + 4 * j)), xj);
+                    }
+                }
+                c += 16;
+            }
+            for (k, a) in acc.iter().enumerate() {
+                y[r + k] = finish(sum(*a), r + k);
+            }
+            r += 4;
+        }
+        while r < rows {
+            let w = wp.add(r * cols);
+            let mut a = [zero; 4];
+            let mut c = 0;
+            while c < cols {
+                for (j, aj) in a.iter_mut().enumerate() {
+                    *aj = vfmaq_f32(*aj, vld1q_f32(w.add(c + 4 * j)), vld1q_f32(xp.add(c + 4 * j)));
+                }
+                c += 16;
+            }
+            y[r] = finish(sum(a), r);
+            r += 1;
+        }
+    }
+
+    /// One chunk of [`super::dense_int8`]: `y[r] += Σ_j weight[r][c0 + j] * codes[j]`, exact in
+    /// int32; `codes.len() % 16 == 0`, `weight` holds `y.len() * cols` bytes. Four rows at a time:
+    /// 16 weights widened to int16 (`sxtl`), multiplied by the int16 codes and accumulated into
+    /// int32 lanes (`smlal`, `smlal2`).
+    pub unsafe fn dense_int8_chunk(weight: &[i8], cols: usize, c0: usize, codes: &[i16], y: &mut [f32]) {
+        let (rows, n) = (y.len(), codes.len());
+        let (wp, qp) = (weight.as_ptr(), codes.as_ptr());
+        let zero = vdupq_n_s32(0);
+        // acc[0..2] take columns c..c+8, acc[2..4] columns c+8..c+16 (the low and high halves).
+        let step = |acc: &mut [int32x4_t; 4], w: *const i8, q: [int16x8_t; 2]| {
+            let w = vld1q_s8(w);
+            let (lo, hi) = (vmovl_s8(vget_low_s8(w)), vmovl_high_s8(w));
+            acc[0] = vmlal_s16(acc[0], vget_low_s16(lo), vget_low_s16(q[0]));
+            acc[1] = vmlal_high_s16(acc[1], lo, q[0]);
+            acc[2] = vmlal_s16(acc[2], vget_low_s16(hi), vget_low_s16(q[1]));
+            acc[3] = vmlal_high_s16(acc[3], hi, q[1]);
+        };
+        let sum = |a: [int32x4_t; 4]| vaddvq_s32(vaddq_s32(vaddq_s32(a[0], a[1]), vaddq_s32(a[2], a[3])));
+        let mut r = 0;
+        while r + 4 <= rows {
+            let mut acc = [[zero; 4]; 4];
+            let mut c = 0;
+            while c < n {
+                let q = [vld1q_s16(qp.add(c)), vld1q_s16(qp.add(c + 8))];
+                for (k, a) in acc.iter_mut().enumerate() {
+                    step(a, wp.add((r + k) * cols + c0 + c), q);
+                }
+                c += 16;
+            }
+            for (k, a) in acc.iter().enumerate() {
+                y[r + k] += sum(*a) as f32;
+            }
+            r += 4;
+        }
+        while r < rows {
+            let mut a = [zero; 4];
+            let mut c = 0;
+            while c < n {
+                step(&mut a, wp.add(r * cols + c0 + c), [vld1q_s16(qp.add(c)), vld1q_s16(qp.add(c + 8))]);
+                c += 16;
+            }
+            y[r] += sum(a) as f32;
+            r += 1;
+        }
+    }
+}
+
+/// The SIMD sets this machine should run, found by std's detection (not the core's): AVX2 + FMA
+/// on x86-64 where std sees both; NEON on AArch64, and NEON with dot products where std sees
+/// them. With the reason for each, for the reports.
+#[cfg(test)]
+fn simd_sets() -> std::vec::Vec<(Kernels, &'static str)> {
+    #[allow(unused_mut)]
+    let mut sets = std::vec::Vec::new();
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        let k = Kernels::avx2_fma().expect("std sees AVX2 and FMA: the core's detection must too");
+        sets.push((k, "std detected avx2 and fma"));
+    }
+    #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+    {
+        sets.push((Kernels::neon().expect("an AArch64 target with NEON"), "NEON is part of the target"));
+        if std::arch::is_aarch64_feature_detected!("dotprod") {
+            // SAFETY: std detected the dot-product instructions.
+            sets.push((unsafe { Kernels::neon_dot_unchecked() }, "std detected dotprod"));
+        } else {
+            std::eprintln!("kernel sets: no dotprod on this CPU: neon-dot not tested");
+        }
+    }
+    sets
+}
+
+/// The sets that `test` compares with the portable set, each different from it, reported on
+/// stderr (`--nocapture` shows it): every SIMD set this machine should run. Fails where such a
+/// machine's detection would hand out the portable set (a comparison of a set with itself); empty
+/// only where the machine has no SIMD set (the caller then compares nothing with the portable
+/// set, and says so).
+#[cfg(test)]
+pub(crate) fn sets_under_test(test: &str) -> std::vec::Vec<Kernels> {
+    let sets = simd_sets();
+    if !sets.is_empty() {
+        assert_ne!(
+            Kernels::detect(),
+            Kernels::PORTABLE,
+            "{test}: this machine should run {} but detection hands out the portable set",
+            sets[0].0.name()
+        );
+        assert_eq!(Kernels::detect(), sets[0].0, "{test}: detection picks the first SIMD set");
+    }
+    for (k, why) in &sets {
+        assert_ne!(*k, Kernels::PORTABLE, "{test}: the portable set compared with itself");
+        std::eprintln!("kernel sets: {test}: portable vs {} ({why})", k.name());
+    }
+    if sets.is_empty() {
+        std::eprintln!("kernel sets: {test}: portable only, no SIMD set on this machine");
+    }
+    sets.into_iter().map(|(k, _)| k).collect()
+}
+
+/// The portable set, then every set of [`sets_under_test`]: what the tests against the
+/// definitions run.
+#[cfg(test)]
+pub(crate) fn all_sets(test: &str) -> std::vec::Vec<Kernels> {
+    let mut sets = std::vec![Kernels::PORTABLE];
+    sets.extend(sets_under_test(test));
+    sets
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
-    fn only_detection_hands_out_the_avx2_token() {
-        // Safe code has three ways to a token: the portable set, detection, and the checked
-        // constructor; the last two agree with each other and with the CPU.
+    fn only_detection_hands_out_the_simd_tokens() {
+        // Safe code has four ways to a token: the portable set, detection, and the checked
+        // constructors; they agree with each other and with the CPU.
         assert_eq!(Kernels::PORTABLE.name(), "portable");
-        match Kernels::avx2_fma() {
-            Some(k) => assert_eq!((k, k.name()), (Kernels::detect(), "avx2-fma")),
+        let (avx2, neon) = (Kernels::avx2_fma(), Kernels::neon());
+        assert!(avx2.is_none() || neon.is_none(), "one architecture");
+        match avx2.or(neon) {
+            Some(k) => assert_eq!(k, Kernels::detect()),
             None => assert_eq!(Kernels::detect(), Kernels::PORTABLE),
+        }
+        assert_eq!(avx2.map(Kernels::name).unwrap_or("avx2-fma"), "avx2-fma");
+        assert_eq!(neon.map(Kernels::name).unwrap_or("neon"), "neon");
+        assert_eq!(neon.is_some(), cfg!(all(target_arch = "aarch64", target_feature = "neon")));
+        // SAFETY: only named, never run.
+        let dot = unsafe { Kernels::neon_dot_unchecked() };
+        assert_eq!(dot.name(), "neon-dot");
+        assert_ne!(Some(dot), Kernels::neon(), "dot products are a set of their own");
+    }
+
+    /// Says which sets the comparison tests compare on this machine (`--nocapture` shows it;
+    /// `tools/aarch64.sh` prints it per CPU model), failing where it would be the portable set
+    /// with itself on a machine that has SIMD.
+    #[test]
+    fn kernel_sets_under_test() {
+        let sets = sets_under_test("kernel_sets_under_test");
+        let names: std::vec::Vec<&str> = sets.iter().map(|k| k.name()).collect();
+        std::println!(
+            "kernel sets: portable vs {}",
+            if names.is_empty() { "nothing (no SIMD set on this machine)".into() } else { names.join(", ") }
+        );
+        if cfg!(target_arch = "aarch64") {
+            assert!(names.contains(&"neon"), "AArch64 always has NEON: {names:?}");
         }
     }
 
@@ -859,9 +1300,10 @@ mod tests {
     }
 
     #[test]
-    fn both_conv_kernels_match_the_definition() {
+    fn every_conv_kernel_matches_the_definition() {
+        let sets = all_sets("every_conv_kernel_matches_the_definition");
         let mut seed = 7;
-        for (side, cin, f) in [(8, 1, 16), (8, 3, 32), (4, 32, 32), (6, 2, 10)] {
+        for (side, cin, f) in [(8, 1, 16), (8, 3, 32), (4, 32, 32), (6, 2, 10), (6, 5, 48)] {
             let iw = side + 2;
             let mut input = std::vec![0f32; iw * iw * cin];
             for y in 1..=side {
@@ -874,11 +1316,22 @@ mod tests {
             let weight: std::vec::Vec<f32> = (0..9 * cin * f).map(|_| lcg(&mut seed)).collect();
             let bias: std::vec::Vec<f32> = (0..f).map(|_| lcg(&mut seed)).collect();
             let want = reference_conv(&input, side, cin, &weight, &bias, f);
-            for k in [Kernels::PORTABLE, Kernels::detect()] {
+            let mut portable = [std::vec::Vec::new(), std::vec::Vec::new()];
+            for &k in &sets {
                 for pad in [0, 1] {
                     let (os, ow) = (side / 2, side / 2 + 2 * pad);
                     let mut out = std::vec![0f32; ow * ow * f];
                     conv_relu_pool(k, &input, side, cin, &weight, &bias, f, &mut out, pad);
+                    if k == Kernels::PORTABLE {
+                        portable[pad] = out.clone();
+                    }
+                    for (i, (g, p)) in out.iter().zip(&portable[pad]).enumerate() {
+                        assert!(
+                            (g - p).abs() < 1e-5,
+                            "{} vs portable, side {side} cin {cin} f {f} at {i}: {g} vs {p}",
+                            k.name()
+                        );
+                    }
                     for py in 0..os {
                         for px in 0..os {
                             for o in 0..f {
@@ -897,9 +1350,11 @@ mod tests {
     }
 
     #[test]
-    fn both_winograd_kernels_match_the_definition() {
+    fn every_winograd_kernel_matches_the_definition() {
+        let sets = all_sets("every_winograd_kernel_matches_the_definition");
         let mut seed = 11;
-        for (side, cin, f) in [(16, 32, 32), (8, 8, 16), (4, 32, 32), (2, 16, 16), (6, 3, 10)] {
+        for (side, cin, f) in [(16, 32, 32), (8, 8, 16), (4, 32, 32), (2, 16, 16), (6, 3, 10), (6, 4, 16), (10, 12, 48)]
+        {
             let mut padded = std::vec![0f32; (side + 2) * (side + 2) * cin];
             let mut plain = std::vec![0f32; side * side * cin];
             for y in 0..side {
@@ -923,10 +1378,21 @@ mod tests {
                 }
             }
             let want = reference_conv(&padded, side, cin, &weight, &bias, f);
-            for k in [Kernels::PORTABLE, Kernels::detect()] {
+            let mut portable = std::vec::Vec::new();
+            for &k in &sets {
                 let mut out = std::vec![0f32; (side / 2) * (side / 2) * f];
                 let mut scratch = std::vec![0f32; 16 * TILES * (cin + f)];
                 winograd_relu_pool(k, &plain, side, cin, &u, &bias, f, &mut out, &mut scratch);
+                if k == Kernels::PORTABLE {
+                    portable = out.clone();
+                }
+                for (i, (g, p)) in out.iter().zip(&portable).enumerate() {
+                    assert!(
+                        (g - p).abs() < 1e-5,
+                        "{} vs portable, side {side} cin {cin} f {f} at {i}: {g} vs {p}",
+                        k.name()
+                    );
+                }
                 for (i, (g, w)) in out.iter().zip(&want).enumerate() {
                     assert!((g - w).abs() < 1e-4, "{k:?} side {side} cin {cin} f {f} at {i}: {g} vs {w}");
                 }
@@ -935,16 +1401,24 @@ mod tests {
     }
 
     #[test]
-    fn both_dense_kernels_match_the_definition() {
+    fn every_dense_kernel_matches_the_definition() {
+        let sets = all_sets("every_dense_kernel_matches_the_definition");
         let mut seed = 3;
-        for (rows, cols) in [(25, 256), (7, 48), (5, 13)] {
+        for (rows, cols) in [(25, 256), (7, 48), (5, 13), (3, 16), (8, 80)] {
             let w: std::vec::Vec<f32> = (0..rows * cols).map(|_| lcg(&mut seed)).collect();
             let b: std::vec::Vec<f32> = (0..rows).map(|_| lcg(&mut seed)).collect();
             let x: std::vec::Vec<f32> = (0..cols).map(|_| lcg(&mut seed)).collect();
-            for k in [Kernels::PORTABLE, Kernels::detect()] {
+            let mut portable = [std::vec::Vec::new(), std::vec::Vec::new()];
+            for &k in &sets {
                 for relu in [false, true] {
                     let mut y = std::vec![0f32; rows];
                     dense(k, &w, &b, &x, &mut y, relu);
+                    if k == Kernels::PORTABLE {
+                        portable[relu as usize] = y.clone();
+                    }
+                    for (r, (g, p)) in y.iter().zip(&portable[relu as usize]).enumerate() {
+                        assert!((g - p).abs() < 1e-5, "{} vs portable, {rows}x{cols} row {r}: {g} vs {p}", k.name());
+                    }
                     for r in 0..rows {
                         let mut want = b[r] + (0..cols).map(|c| w[r * cols + c] * x[c]).sum::<f32>();
                         if relu {
@@ -958,21 +1432,28 @@ mod tests {
     }
 
     #[test]
-    fn both_int8_dense_kernels_match_the_integer_definition() {
-        // Exact integer arithmetic: the two kernels agree with the definition to f32 rounding,
+    fn every_int8_dense_kernel_matches_the_integer_definition() {
+        let sets = all_sets("every_int8_dense_kernel_matches_the_integer_definition");
+        // Exact integer arithmetic: the kernels agree with the definition to f32 rounding,
         // across chunk boundaries (cols above INT8_CHUNK), odd row counts and saturated inputs.
         let mut seed = 5;
-        for (rows, cols) in [(25, 256), (7, 48), (6, 528), (5, 13)] {
+        for (rows, cols) in [(25, 256), (7, 48), (6, 528), (5, 13), (3, 32)] {
             let w: std::vec::Vec<i8> = (0..rows * cols).map(|_| (lcg(&mut seed) * 254.0) as i8).collect();
             let scales: std::vec::Vec<f32> = (0..rows).map(|_| 0.01 + lcg(&mut seed).abs() * 0.01).collect();
             let b: std::vec::Vec<f32> = (0..rows).map(|_| lcg(&mut seed)).collect();
             let mut x: std::vec::Vec<f32> = (0..cols).map(|_| lcg(&mut seed) * 2.0).collect();
             x[0] = 50.0; // beyond the scale's range: saturates at the largest code
             let x_scale = 1.0 / 16384.0;
-            for k in [Kernels::PORTABLE, Kernels::detect()] {
+            let mut portable = [std::vec::Vec::new(), std::vec::Vec::new()];
+            for &k in &sets {
                 for relu in [false, true] {
                     let mut y = std::vec![0f32; rows];
                     dense_int8(k, &w, &scales, &b, &x, x_scale, &mut y, relu);
+                    if k == Kernels::PORTABLE {
+                        portable[relu as usize] = y.clone();
+                    }
+                    // The same int32 sums, converted and scaled alike: the same bits.
+                    assert_eq!(y, portable[relu as usize], "{} vs portable, {rows}x{cols}", k.name());
                     for r in 0..rows {
                         let sum: i64 =
                             (0..cols).map(|c| w[r * cols + c] as i64 * quantize_i16(x[c], 1.0 / x_scale) as i64).sum();

@@ -295,23 +295,29 @@ mod tests {
         Architecture { image: 8, blocks: 2, filters: 16, moves: 5, move_embedding: 8, fusion: 16, hidden: 16 };
 
     #[test]
-    fn portable_and_detected_kernels_agree() {
+    fn portable_and_simd_kernels_agree() {
         let words = file(&SMALL, 1);
-        let mut engines = [Kernels::PORTABLE, Kernels::detect()].map(|k| {
-            let model = NativeModel::new(words.as_slice()).unwrap();
-            NativeEngine::with_kernels(model, std::vec![0f32; SMALL.arena_len()], k).unwrap()
-        });
         let view: std::vec::Vec<f32> = (0..64).map(|i| (i % 7) as f32 / 7.0).collect();
-        let mut outs = [(std::vec![0.1f32; 16], std::vec![0f32; 5]), (std::vec![0.1f32; 16], std::vec![0f32; 5])];
-        for t in 0..3 {
-            for (engine, (state, logits)) in engines.iter_mut().zip(outs.iter_mut()) {
-                engine.step(&view, t, state, logits).unwrap();
+        let run = |k: Kernels| {
+            let model = NativeModel::new(words.as_slice()).unwrap();
+            let mut engine = NativeEngine::with_kernels(model, std::vec![0f32; SMALL.arena_len()], k).unwrap();
+            let (mut state, mut logits) = (std::vec![0.1f32; 16], std::vec![0f32; 5]);
+            let mut steps = std::vec::Vec::new();
+            for t in 0..3 {
+                engine.step(&view, t, &mut state, &mut logits).unwrap();
+                steps.push((state.clone(), logits.clone()));
             }
-            for (a, b) in outs[0].0.iter().zip(&outs[1].0).chain(outs[0].1.iter().zip(&outs[1].1)) {
-                assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+            steps
+        };
+        let portable = run(Kernels::PORTABLE);
+        assert!(portable[0].0.iter().any(|&v| v != 0.1), "the state moved");
+        for k in kernels::sets_under_test("portable_and_simd_kernels_agree") {
+            for (t, (p, s)) in portable.iter().zip(&run(k)).enumerate() {
+                for (a, b) in p.0.iter().zip(&s.0).chain(p.1.iter().zip(&s.1)) {
+                    assert!((a - b).abs() < 1e-5, "step {t}, portable vs {}: {a} vs {b}", k.name());
+                }
             }
         }
-        assert!(outs[0].0.iter().any(|&v| v != 0.1), "the state moved");
     }
 
     #[test]
@@ -423,24 +429,31 @@ mod tests {
         let model = NativeModel::new(int8.as_slice()).unwrap();
         assert_eq!(model.precision(), Precision::Int8Dense);
         assert!(model.bytes() < words.len() * 4, "smaller than the f32 file");
-        let mut engines = [Kernels::PORTABLE, Kernels::detect()].map(|k| {
-            NativeEngine::with_kernels(
-                NativeModel::new(int8.as_slice()).unwrap(),
-                std::vec![0f32; SMALL.arena_len()],
-                k,
-            )
-            .unwrap()
-        });
+        let mut sets = std::vec![Kernels::PORTABLE];
+        sets.extend(kernels::sets_under_test("int8_engine_follows_the_f32_engine"));
+        let mut engines: std::vec::Vec<_> = sets
+            .iter()
+            .map(|&k| {
+                NativeEngine::with_kernels(
+                    NativeModel::new(int8.as_slice()).unwrap(),
+                    std::vec![0f32; SMALL.arena_len()],
+                    k,
+                )
+                .unwrap()
+            })
+            .collect();
         let mut reference = (std::vec![0f32; 16], std::vec![0f32; 5]);
-        let mut outs = [(std::vec![0f32; 16], std::vec![0f32; 5]), (std::vec![0f32; 16], std::vec![0f32; 5])];
+        let mut outs = std::vec![(std::vec![0f32; 16], std::vec![0f32; 5]); sets.len()];
         for t in 0..3 {
             f32_engine.step(&view, t, &mut reference.0, &mut reference.1).unwrap();
             for (engine, (state, logits)) in engines.iter_mut().zip(outs.iter_mut()) {
                 engine.step(&view, t, state, logits).unwrap();
             }
             let scale = reference.1.iter().fold(0f32, |a, v| a.max(v.abs()));
-            for (a, b) in outs[0].0.iter().zip(&outs[1].0).chain(outs[0].1.iter().zip(&outs[1].1)) {
-                assert!((a - b).abs() < 1e-5, "portable and detected int8 kernels: {a} vs {b}");
+            for (k, out) in sets.iter().zip(&outs).skip(1) {
+                for (a, b) in outs[0].0.iter().zip(&out.0).chain(outs[0].1.iter().zip(&out.1)) {
+                    assert!((a - b).abs() < 1e-5, "portable and {} int8 kernels: {a} vs {b}", k.name());
+                }
             }
             for (a, r) in outs[0].0.iter().zip(&reference.0).chain(outs[0].1.iter().zip(&reference.1)) {
                 assert!((a - r).abs() < 0.02 * scale.max(1.0), "int8 {a} vs f32 {r}");
