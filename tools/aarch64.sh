@@ -56,8 +56,9 @@ export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER=aarch64-linux-gnu-gcc
 # their first pthread_create, so in every test: libtest runs each test on a thread of its own.)
 export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUSTFLAGS="-C target-feature=+crt-static"
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$PWD/target}/aarch64-cross"
-# Debian's rustc may be older than the workspace's rust-version (1.85 against 1.89 in bookworm):
-# cargo's check is skipped for this build only; the compiler still refuses anything it lacks.
+# Debian's rustc may be older than the workspace's rust-version (1.89): bookworm's rustc-web was
+# 1.85 before its 1.96 update. Cargo's check is skipped for this build only; the compiler still
+# refuses anything it lacks. --locked: the workspace's Cargo.lock, as it is.
 flags=(--ignore-rust-version --locked)
 
 # --- Build ----------------------------------------------------------------------------------
