@@ -68,6 +68,28 @@ pub fn remove_stale_temporaries(path: &Path) -> std::io::Result<Vec<PathBuf>> {
     Ok(removed)
 }
 
+/// An exclusive advisory lock on a lock file (`flock` on Linux), held while the value lives and
+/// released when it is dropped or its process dies. The lock file is created if missing and
+/// stays. The gallery's writers ([`crate::gallery_file::GalleryLock`]) and the trainer's run
+/// folders take theirs with it.
+#[derive(Debug)]
+pub struct FileLock {
+    _file: std::fs::File,
+}
+
+impl FileLock {
+    /// Takes the lock of the file at `path` without waiting: `Ok(None)` while another holder has
+    /// it.
+    pub fn try_acquire(path: &Path) -> std::io::Result<Option<FileLock>> {
+        let file = std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(path)?;
+        match file.try_lock() {
+            Ok(()) => Ok(Some(FileLock { _file: file })),
+            Err(std::fs::TryLockError::WouldBlock) => Ok(None),
+            Err(std::fs::TryLockError::Error(e)) => Err(e),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -92,6 +114,16 @@ mod tests {
             left,
             [".g.gallery.abc", ".g.gallery.old.abc123.tmp", ".other.gallery.abc123.tmp", "g.gallery", "g.gallery.lock"]
         );
+    }
+
+    #[test]
+    fn a_file_lock_has_one_holder_at_a_time() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("x.lock");
+        let held = FileLock::try_acquire(&path).unwrap().expect("free");
+        assert!(FileLock::try_acquire(&path).unwrap().is_none(), "held by the first");
+        drop(held);
+        assert!(FileLock::try_acquire(&path).unwrap().is_some(), "released on drop");
     }
 
     #[test]

@@ -13,7 +13,7 @@ use safetensors::tensor::TensorView;
 use safetensors::{Dtype, SafeTensors};
 use sha2::{Digest, Sha256};
 
-use crate::atomic::{remove_stale_temporaries, write_atomically};
+use crate::atomic::{remove_stale_temporaries, write_atomically, FileLock};
 use crate::limits::{read_limited, MAX_GALLERY_BYTES};
 use metaview_core::gallery::{Gallery, GalleryError, Head};
 
@@ -50,7 +50,7 @@ fn checksum(embeddings: &[u8], classes: &[u8]) -> String {
 /// temporary files that writers killed mid-write left beside the gallery. The lock file stays.
 #[derive(Debug)]
 pub struct GalleryLock {
-    _file: std::fs::File,
+    _lock: FileLock,
 }
 
 impl GalleryLock {
@@ -61,15 +61,13 @@ impl GalleryLock {
         name.push(".lock");
         let lock_path = path.with_file_name(name);
         let fail = |message: String| GalleryFileError { path: lock_path.clone(), message };
-        let file = std::fs::OpenOptions::new()
-            .create(true)
-            .truncate(false)
-            .write(true)
-            .open(&lock_path)
-            .map_err(|e| fail(format!("cannot open the gallery's lock: {e}")))?;
         let started = std::time::Instant::now();
         let mut said = false;
-        while !try_lock(&file).map_err(|e| fail(format!("cannot lock: {e}")))? {
+        let lock = loop {
+            let taken = FileLock::try_acquire(&lock_path).map_err(|e| fail(format!("cannot lock: {e}")))?;
+            if let Some(lock) = taken {
+                break lock;
+            }
             if started.elapsed() >= wait {
                 return Err(fail(format!(
                     "another process has been writing the gallery for over {wait:?}; try again when it is done"
@@ -80,22 +78,12 @@ impl GalleryLock {
                 said = true;
             }
             std::thread::sleep(std::time::Duration::from_millis(10));
-        }
+        };
         remove_stale_temporaries(path).map_err(|e| GalleryFileError {
             path: path.to_path_buf(),
             message: format!("cannot remove the temporary files of an interrupted write: {e}"),
         })?;
-        Ok(GalleryLock { _file: file })
-    }
-}
-
-/// An exclusive, non-blocking lock (`flock` on Linux): whether it was taken. Released when the
-/// file is closed, also when the process dies.
-fn try_lock(file: &std::fs::File) -> std::io::Result<bool> {
-    match file.try_lock() {
-        Ok(()) => Ok(true),
-        Err(std::fs::TryLockError::WouldBlock) => Ok(false),
-        Err(std::fs::TryLockError::Error(e)) => Err(e),
+        Ok(GalleryLock { _lock: lock })
     }
 }
 
