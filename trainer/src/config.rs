@@ -10,6 +10,27 @@ use crate::network::ModelConfig;
 use metaview_core::selection::MovePolicy;
 use metaview_runtime::data::episode::TaskShape;
 
+/// Largest configuration file (`--config`, a run folder's `config.toml`), in bytes.
+pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
+/// Most meta-training tasks a run may be configured with (`optim.tasks`, `--tasks`): far above
+/// any run's (the longest are 10^5), far below TOML's integer limit of 2^63 - 1.
+pub const MAX_TASKS: u64 = 1_000_000_000;
+/// Most glimpses per object (`model.glimpses`, `eval --glimpses`).
+pub const MAX_GLIMPSES: usize = 16;
+/// Largest size of the move embedding and of the fused GRU input (`model.move_embedding`,
+/// `model.fusion`), as of the GRU state (`model.hidden`).
+pub const MAX_LAYER_SIZE: usize = 4096;
+/// Most tasks of one evaluation (`optim.validation_tasks`, `eval --tasks`, `eval --choice-tasks`).
+pub const MAX_EVAL_TASKS: u64 = 1_000_000;
+/// Most validations of a run (`optim.tasks / optim.validate_every`, rounded up): every
+/// validation's `metrics.csv` row is also kept in the checkpoint's header, which safetensors
+/// caps at 100 MB (10^5 rows take about 15 MB).
+pub const MAX_VALIDATIONS: u64 = 100_000;
+/// Most tasks of one outer step (`optim.tasks_per_batch`): each holds its graph in memory.
+pub const MAX_TASKS_PER_BATCH: u64 = 1024;
+/// Largest seed (`optim.seed`, `data.split_seed`): TOML integers are signed 64-bit.
+pub const MAX_SEED: u64 = i64::MAX as u64;
+
 /// Where tasks come from.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -145,8 +166,11 @@ pub struct TrainConfig {
 /// A configuration that cannot be used.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("{}: cannot read", path.display())]
-    Io { path: PathBuf, source: std::io::Error },
+    /// The read error is the message, not a source: a chain printed with `{:#}` says it once.
+    #[error("{}: {reason}", path.display())]
+    Io { path: PathBuf, reason: metaview_runtime::limits::ReadError },
+    #[error("{}: not UTF-8 text", .0.display())]
+    NotText(PathBuf),
     #[error("{where_}: {message}")]
     Parse { where_: String, message: String },
     #[error("--set {0}: expected section.field=value")]
@@ -155,15 +179,20 @@ pub enum ConfigError {
     OutOfRange { field: &'static str, message: String },
 }
 
+/// The text of the configuration file at `path`: a regular file (a FIFO is refused, not waited
+/// on) of at most [`MAX_CONFIG_BYTES`].
+fn read_config_text(path: &Path) -> Result<String, ConfigError> {
+    let bytes = metaview_runtime::limits::read_limited(path, MAX_CONFIG_BYTES)
+        .map_err(|reason| ConfigError::Io { path: path.into(), reason })?;
+    String::from_utf8(bytes).map_err(|_| ConfigError::NotText(path.into()))
+}
+
 impl TrainConfig {
     /// Reads `path` (or the defaults when `None`), applies `overrides` (`a.b=value`, the value in
     /// TOML syntax or a bare string) and validates the result.
     pub fn load(path: Option<&Path>, overrides: &[String]) -> Result<TrainConfig, ConfigError> {
         let (text, where_) = match path {
-            Some(p) => (
-                std::fs::read_to_string(p).map_err(|source| ConfigError::Io { path: p.into(), source })?,
-                p.display().to_string(),
-            ),
+            Some(p) => (read_config_text(p)?, p.display().to_string()),
             None => (String::new(), "defaults".to_string()),
         };
         let mut value: toml::Table =
@@ -202,16 +231,16 @@ impl TrainConfig {
             }
         };
         let t = &self.data.task;
-        range(t.way >= 2, "data.task.way", "at least 2")?;
-        range(t.shot >= 1, "data.task.shot", "at least 1")?;
-        range(t.query >= 1, "data.task.query", "at least 1")?;
+        range((2..=64).contains(&t.way), "data.task.way", "2 to 64")?;
+        range((1..=256).contains(&t.shot), "data.task.shot", "1 to 256")?;
+        range((1..=256).contains(&t.query), "data.task.query", "1 to 256")?;
         let m = &self.model;
-        range((1..=16).contains(&m.glimpses), "model.glimpses", "1 to 16")?;
+        range((1..=MAX_GLIMPSES).contains(&m.glimpses), "model.glimpses", "1 to 16")?;
         range(m.filters >= 1 && m.filters <= 512, "model.filters", "1 to 512")?;
         range((1..=8).contains(&m.blocks), "model.blocks", "1 to 8")?;
-        range(m.hidden >= 1 && m.hidden <= 4096, "model.hidden", "1 to 4096")?;
-        range(m.move_embedding >= 1, "model.move_embedding", "at least 1")?;
-        range(m.fusion >= 1, "model.fusion", "at least 1")?;
+        range((1..=MAX_LAYER_SIZE).contains(&m.hidden), "model.hidden", "1 to 4096")?;
+        range((1..=MAX_LAYER_SIZE).contains(&m.move_embedding), "model.move_embedding", "1 to 4096")?;
+        range((1..=MAX_LAYER_SIZE).contains(&m.fusion), "model.fusion", "1 to 4096")?;
         range(self.adaptation.steps <= 20, "adaptation.steps", "0 to 20")?;
         range(self.adaptation.initial_step_size.is_finite(), "adaptation.initial_step_size", "finite")?;
         let a = &self.adaptation;
@@ -237,11 +266,13 @@ impl TrainConfig {
         )?;
         range(!all || self.loss.lookahead == 0.0, "loss.lookahead", "not with the all-parameter variant")?;
         range(a.fine_tune_rate.is_finite() && a.fine_tune_rate > 0.0, "adaptation.fine_tune_rate", "finite, > 0")?;
+        let fine_tune_ok = a.fine_tune_iterations <= crate::head::MAX_FINE_TUNE_ITERATIONS;
+        range(fine_tune_ok, "adaptation.fine_tune_iterations", "0 to 10000")?;
         let l = &self.loss;
         range(l.reinforce.is_finite() && l.reinforce >= 0.0, "loss.reinforce", "finite, >= 0")?;
         range(l.entropy.is_finite() && l.entropy >= 0.0, "loss.entropy", "finite, >= 0")?;
         range(l.lookahead.is_finite() && l.lookahead >= 0.0, "loss.lookahead", "finite, >= 0")?;
-        range(l.lookahead_objects >= 1, "loss.lookahead_objects", "at least 1")?;
+        range((1..=1024).contains(&l.lookahead_objects), "loss.lookahead_objects", "1 to 1024")?;
         let temperature_ok = l.lookahead_temperature.is_finite() && l.lookahead_temperature >= 0.0;
         range(temperature_ok, "loss.lookahead_temperature", "finite, >= 0 (0 = the best move only)")?;
         let regress = l.lookahead_fit == LookaheadFit::Regress;
@@ -251,7 +282,7 @@ impl TrainConfig {
             "> 0 with lookahead_fit = regress",
         )?;
         range(l.unknown.is_finite() && l.unknown >= 0.0, "loss.unknown", "finite, >= 0")?;
-        range(l.unknown_classes >= 1, "loss.unknown_classes", "at least 1")?;
+        range((1..=64).contains(&l.unknown_classes), "loss.unknown_classes", "1 to 64")?;
         let open = l.unknown > 0.0;
         range(
             !open || (self.optim.objective == Objective::Meta && !all),
@@ -268,13 +299,21 @@ impl TrainConfig {
         range(!head_only || l.lookahead > 0.0, "loss.lookahead", "> 0 with optim.objective = policy-head")?;
         let from = !o.init_from.as_os_str().is_empty();
         range(!head_only || from, "optim.init_from", "a trained run to fit the policy head of (policy-head)")?;
-        range(o.tasks >= 1, "optim.tasks", "at least 1")?;
-        range(o.tasks_per_batch >= 1, "optim.tasks_per_batch", "at least 1")?;
+        range((1..=MAX_TASKS).contains(&o.tasks), "optim.tasks", "1 to 10^9")?;
+        range((1..=MAX_TASKS_PER_BATCH).contains(&o.tasks_per_batch), "optim.tasks_per_batch", "1 to 1024")?;
         range(o.learning_rate.is_finite() && o.learning_rate > 0.0, "optim.learning_rate", "finite, > 0")?;
         range(o.weight_decay.is_finite() && o.weight_decay >= 0.0, "optim.weight_decay", "finite, >= 0")?;
         range(o.policy != MovePolicy::Greedy, "optim.policy", "sample, random or largest while training")?;
-        range(o.validate_every >= 1, "optim.validate_every", "at least 1")?;
-        range(o.validation_tasks >= 1, "optim.validation_tasks", "at least 1")?;
+        range((1..=MAX_TASKS).contains(&o.validate_every), "optim.validate_every", "1 to 10^9")?;
+        let validations_ok = o.tasks.div_ceil(o.validate_every.max(1)) <= MAX_VALIDATIONS;
+        range(
+            validations_ok,
+            "optim.validate_every",
+            "at most 100000 validations (optim.tasks / optim.validate_every)",
+        )?;
+        range(o.seed <= MAX_SEED, "optim.seed", "0 to 2^63 - 1")?;
+        range(self.data.split_seed <= MAX_SEED, "data.split_seed", "0 to 2^63 - 1")?;
+        range((1..=MAX_EVAL_TASKS).contains(&o.validation_tasks), "optim.validation_tasks", "1 to 10^6")?;
         range(!self.data.dataset.as_os_str().is_empty(), "data.dataset", "a dataset file is required")?;
         let fractions_ok = self.data.instance_fractions.iter().all(|f| (0.0..1.0).contains(f) && *f > 0.0);
         range(fractions_ok, "data.instance_fractions", "two fractions in (0, 1)")?;
@@ -380,5 +419,76 @@ mod tests {
         std::fs::write(&path, "[optim]\ntasks = -3\n").unwrap();
         let e = TrainConfig::load(Some(&path), &[]).unwrap_err();
         assert!(e.to_string().contains("c.toml"), "{e}");
+    }
+
+    #[test]
+    fn every_size_and_count_has_an_upper_bound() {
+        let d = "data.dataset=x".to_string();
+        for (set, field) in [
+            ("model.fusion=1000000000", "model.fusion"),
+            ("model.move_embedding=1000000000", "model.move_embedding"),
+            ("model.hidden=4097", "model.hidden"),
+            ("model.glimpses=17", "model.glimpses"),
+            ("optim.validation_tasks=1000000000", "optim.validation_tasks"),
+            ("optim.tasks=1000000001", "optim.tasks"),
+            ("optim.tasks=9223372036854775807", "optim.tasks"),
+            ("optim.tasks_per_batch=1025", "optim.tasks_per_batch"),
+            ("optim.validate_every=1000000001", "optim.validate_every"),
+            ("adaptation.fine_tune_iterations=1000000000000", "adaptation.fine_tune_iterations"),
+            ("adaptation.steps=21", "adaptation.steps"),
+            ("loss.lookahead_objects=1025", "loss.lookahead_objects"),
+            ("loss.unknown_classes=65", "loss.unknown_classes"),
+            ("data.task.way=65", "data.task.way"),
+            ("data.task.shot=257", "data.task.shot"),
+            ("data.task.query=257", "data.task.query"),
+        ] {
+            let e = TrainConfig::load(None, &[d.clone(), set.into()]).unwrap_err().to_string();
+            assert!(e.contains(field), "{set}: {e}");
+        }
+        // One validation per task over 10^6 tasks: more rows than a checkpoint's header keeps.
+        let sets = [d.clone(), "optim.tasks=1000000".into(), "optim.validate_every=1".into()];
+        let e = TrainConfig::load(None, &sets).unwrap_err().to_string();
+        assert!(e.contains("optim.validate_every") && e.contains("validations"), "{e}");
+        // The largest accepted values load, and their TOML reads back.
+        let most = [
+            d.clone(),
+            "optim.tasks=1000000000".into(),
+            "optim.validate_every=10000".into(),
+            "adaptation.fine_tune_iterations=10000".into(),
+        ];
+        let c = TrainConfig::load(None, &most).unwrap();
+        assert_eq!(toml::from_str::<TrainConfig>(&c.to_toml()).unwrap(), c);
+        // Values TOML could not write back are refused when a configuration is made in code
+        // (`--tasks`) too.
+        let mut c = TrainConfig::load(None, &[d.clone()]).unwrap();
+        for (field, set) in [
+            ("optim.tasks", (|c: &mut TrainConfig| c.optim.tasks = u64::MAX) as fn(&mut TrainConfig)),
+            ("optim.seed", |c| c.optim.seed = MAX_SEED + 1),
+            ("data.split_seed", |c| c.data.split_seed = u64::MAX),
+        ] {
+            let mut bad = c.clone();
+            set(&mut bad);
+            let e = bad.validate().unwrap_err().to_string();
+            assert!(e.contains(field), "{field}: {e}");
+        }
+        c.optim.seed = MAX_SEED;
+        c.validate().unwrap();
+        assert_eq!(toml::from_str::<TrainConfig>(&c.to_toml()).unwrap(), c);
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn a_fifo_or_an_oversized_file_as_the_config_is_refused_without_waiting() {
+        let dir = tempfile::tempdir().unwrap();
+        let fifo = dir.path().join("config.toml");
+        assert!(std::process::Command::new("mkfifo").arg(&fifo).status().unwrap().success());
+        let e = TrainConfig::load(Some(&fifo), &[]).unwrap_err().to_string();
+        assert!(e.contains("config.toml") && e.contains("not a regular file"), "{e}");
+        let big = dir.path().join("big.toml");
+        std::fs::write(&big, vec![b' '; MAX_CONFIG_BYTES as usize + 1]).unwrap();
+        let e = TrainConfig::load(Some(&big), &[]).unwrap_err().to_string();
+        assert!(e.contains("big.toml") && e.contains("above the limit"), "{e}");
+        let e = TrainConfig::load(Some(&dir.path().join("missing.toml")), &[]).unwrap_err().to_string();
+        assert!(e.contains("missing.toml") && e.contains("cannot read"), "{e}");
     }
 }

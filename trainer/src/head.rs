@@ -154,6 +154,10 @@ pub fn adapt(
     Ok(head)
 }
 
+/// Most gradient steps of a fine-tuned head (`adaptation.fine_tune_iterations`): 30 times the
+/// largest of the tuning grid ([`crate::run::FINE_TUNING_GRID`]), and a few seconds per task.
+pub const MAX_FINE_TUNE_ITERATIONS: usize = 10_000;
+
 /// A fresh head fitted to the support alone, as a many-shot recognizer's replaced last layer:
 /// zero weights and biases, then `iterations` steps of gradient descent at `rate` on the mean
 /// support cross-entropy. The embeddings are detached: nothing flows back.
@@ -164,6 +168,11 @@ pub fn fine_tuned_head(
     iterations: usize,
     rate: f64,
 ) -> Result<LinearHead> {
+    if iterations > MAX_FINE_TUNE_ITERATIONS {
+        candle_core::bail!(
+            "adaptation.fine_tune_iterations: {iterations} is above the limit of {MAX_FINE_TUNE_ITERATIONS}"
+        );
+    }
     let support = support.detach();
     let (h, dtype, device) = (support.dim(1)?, support.dtype(), support.device());
     let mut head = LinearHead::on_states(Tensor::zeros((way, h), dtype, device)?, Tensor::zeros(way, dtype, device)?);
@@ -184,6 +193,16 @@ mod tests {
         let d = Device::Cpu;
         let e = Tensor::randn(0f32, 1.0, (7, 5), &d).unwrap();
         (e, vec![0, 1, 2, 0, 1, 2, 2])
+    }
+
+    #[test]
+    fn fine_tuning_has_an_iteration_limit() {
+        let (e, labels) = data();
+        assert!(fine_tuned_head(&e, &labels, 3, MAX_FINE_TUNE_ITERATIONS + 1, 0.1)
+            .unwrap_err()
+            .to_string()
+            .contains("adaptation.fine_tune_iterations"));
+        assert!(fine_tuned_head(&e, &labels, 3, 2, 0.1).is_ok());
     }
 
     #[test]

@@ -4,10 +4,26 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use candle_core::{Device, Result, Tensor};
+use candle_core::{DType, Device, Result, Tensor};
 use metaview_runtime::atomic::write_atomically;
+use metaview_runtime::limits::{read_limited, ReadError};
 
 use super::{Adam, Learner};
+
+/// Largest checkpoint read, in bytes: a regular file (a FIFO is refused, not waited on) of at
+/// most 8 GiB, twice the weights and Adam moments of the largest configured recurrent core
+/// (`model.hidden` = `model.fusion` = 4096) in F32.
+pub const MAX_CHECKPOINT_BYTES: u64 = 8 << 30;
+
+/// The bytes of the checkpoint at `path`, or `None` when there is no such file; read bounded
+/// ([`MAX_CHECKPOINT_BYTES`]).
+fn read_checkpoint(path: &Path) -> Result<Option<Vec<u8>>> {
+    match read_limited(path, MAX_CHECKPOINT_BYTES) {
+        Ok(bytes) => Ok(Some(bytes)),
+        Err(ReadError::Io(e)) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => candle_core::bail!("{}: {e}", path.display()),
+    }
+}
 
 /// Writes the learner's variables (and optimizer state, when given) to a safetensors file,
 /// atomically.
@@ -38,11 +54,7 @@ pub fn save_checkpoint_with(
 
 /// The header metadata of the checkpoint at `path`, or `None` when there is no such file.
 pub fn checkpoint_metadata(path: &Path) -> Result<Option<HashMap<String, String>>> {
-    let bytes = match std::fs::read(path) {
-        Ok(bytes) => bytes,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-        Err(e) => candle_core::bail!("{}: cannot read: {e}", path.display()),
-    };
+    let Some(bytes) = read_checkpoint(path)? else { return Ok(None) };
     let (_, header) = safetensors::SafeTensors::read_metadata(&bytes)
         .map_err(|e| candle_core::Error::Msg(format!("{}: not a readable checkpoint: {e}", path.display())))?;
     Ok(Some(header.metadata().clone().unwrap_or_default()))
@@ -51,7 +63,10 @@ pub fn checkpoint_metadata(path: &Path) -> Result<Option<HashMap<String, String>
 /// Loads a checkpoint into `learner` (and `adam`, when given). Every variable must be present
 /// with its shape.
 pub fn load_checkpoint(learner: &Learner, adam: Option<&mut Adam>, path: &Path) -> Result<()> {
-    let tensors = candle_core::safetensors::load(path, &Device::Cpu)
+    let Some(bytes) = read_checkpoint(path)? else {
+        candle_core::bail!("{}: cannot read: no such file", path.display())
+    };
+    let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
         .map_err(|e| candle_core::Error::Msg(format!("{}: not a readable checkpoint: {e}", path.display())))?;
     for (name, var) in learner.named_vars() {
         let t = tensors
@@ -65,9 +80,71 @@ pub fn load_checkpoint(learner: &Learner, adam: Option<&mut Adam>, path: &Path) 
     if let Some(adam) = adam {
         let step = tensors
             .get("adam.step")
-            .ok_or_else(|| candle_core::Error::Msg(format!("{}: lacks the optimizer state", path.display())))?
-            .to_vec1::<u32>()?[0] as usize;
-        adam.restore(&tensors, step)?;
+            .ok_or_else(|| candle_core::Error::Msg(format!("{}: lacks the optimizer state", path.display())))?;
+        if step.dtype() != DType::U32 || step.dims() != [1] {
+            candle_core::bail!(
+                "{}: tensor `adam.step` should be U32 [1], is {:?} {:?}",
+                path.display(),
+                step.dtype(),
+                step.dims()
+            );
+        }
+        let step = step.to_vec1::<u32>()?[0] as usize;
+        adam.restore(&tensors, step).map_err(|e| candle_core::Error::Msg(format!("{}: {e}", path.display())))?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::network::ModelConfig;
+
+    fn tiny_learner() -> Learner {
+        let model = ModelConfig { filters: 2, blocks: 1, hidden: 4, move_embedding: 2, fusion: 4, glimpses: 2 };
+        let grid = metaview_core::GridSpec::PAPER;
+        let moves = metaview_core::MoveSet::for_grid(&grid);
+        Learner::new(model, Default::default(), grid, moves, 4, 0).unwrap()
+    }
+
+    /// Rewrites the checkpoint at `path` with `adam.step` replaced by `step`.
+    fn with_step(path: &Path, step: Tensor) {
+        let mut tensors = candle_core::safetensors::load(path, &Device::Cpu).unwrap();
+        tensors.insert("adam.step".into(), step);
+        candle_core::safetensors::save(&tensors, path).unwrap();
+    }
+
+    #[test]
+    fn a_malformed_optimizer_step_is_an_error_naming_the_file() {
+        let learner = tiny_learner();
+        let mut adam = Adam::new(&learner, 1e-3, 0.0).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("latest.safetensors");
+        save_checkpoint(&learner, Some(&adam), &path).unwrap();
+        load_checkpoint(&learner, Some(&mut adam), &path).unwrap();
+        let empty = Tensor::from_vec(Vec::<u32>::new(), 0, &Device::Cpu).unwrap();
+        let two = Tensor::new(&[1u32, 2], &Device::Cpu).unwrap();
+        let float = Tensor::new(&[1f32], &Device::Cpu).unwrap();
+        for bad in [empty, two, float] {
+            with_step(&path, bad);
+            let e = load_checkpoint(&learner, Some(&mut adam), &path).unwrap_err().to_string();
+            assert!(e.contains("latest.safetensors") && e.contains("adam.step"), "{e}");
+        }
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn a_fifo_or_a_folder_is_refused_without_waiting() {
+        let learner = tiny_learner();
+        let dir = tempfile::tempdir().unwrap();
+        let fifo = dir.path().join("best.safetensors");
+        assert!(std::process::Command::new("mkfifo").arg(&fifo).status().unwrap().success());
+        let e = load_checkpoint(&learner, None, &fifo).unwrap_err().to_string();
+        assert!(e.contains("best.safetensors") && e.contains("not a regular file"), "{e}");
+        let e = checkpoint_metadata(&fifo).unwrap_err().to_string();
+        assert!(e.contains("not a regular file"), "{e}");
+        let e = load_checkpoint(&learner, None, dir.path()).unwrap_err().to_string();
+        assert!(e.contains("not a regular file"), "{e}");
+        assert!(checkpoint_metadata(&dir.path().join("missing")).unwrap().is_none());
+    }
 }
