@@ -6,7 +6,7 @@ use clap::{Parser, Subcommand};
 use metaview_core::selection::{MovePolicy, WalkSettings};
 use metaview_runtime::data::split::SplitPart;
 use metaview_trainer::analysis;
-use metaview_trainer::config::{Objective, TrainConfig};
+use metaview_trainer::config::{Objective, TrainConfig, MAX_EVAL_TASKS, MAX_GLIMPSES, MAX_TASKS};
 use metaview_trainer::episode::{TaskMode, TaskShape};
 use metaview_trainer::learner::{HeadRule, Variant};
 use metaview_trainer::run::{self, deploy_policy, evaluate, EvalTasks, TaskData, TrainedRun};
@@ -51,8 +51,13 @@ struct Cli {
     resume: Option<PathBuf>,
     /// With --resume: train on until the run has seen this many tasks in all (its config's
     /// `optim.tasks` is raised to it), the same as a run configured with this count from the start.
-    #[arg(long, requires = "resume", value_name = "N")]
+    #[arg(long, requires = "resume", value_name = "N", value_parser = clap::value_parser!(u64).range(1..=MAX_TASKS))]
     tasks: Option<u64>,
+    /// With --resume: train on even if the run's config.toml differs from the configuration its
+    /// checkpoint was trained with (each change is said on stderr); without it such a resume is
+    /// refused.
+    #[arg(long, requires = "resume")]
+    allow_changed_config: bool,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -84,7 +89,7 @@ struct BenchArgs {
     #[arg(long = "set", value_name = "FIELD=VALUE")]
     overrides: Vec<String>,
     /// Tasks to time (after two warm-up tasks).
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..=MAX_EVAL_TASKS))]
     tasks: u64,
 }
 
@@ -147,7 +152,7 @@ struct EvalArgs {
     support_policy: Option<MovePolicy>,
     /// Greedy policy: nats added to the largest move's log-probability before the argmax (0 = the
     /// plain greedy policy; large = always the largest move).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = parse_prior, allow_negative_numbers = true)]
     largest_move_prior: f64,
     /// Also score every walk on the same tasks (support objects walked by the policy): the
     /// largest-move walk, the best fixed walk in hindsight, two label-knowing oracles per query
@@ -160,10 +165,10 @@ struct EvalArgs {
     #[arg(long, requires = "walk_ceiling", value_parser = parse_part, value_name = "PART")]
     walk_chosen_on: Option<SplitPart>,
     /// With --walk-chosen-on: the number of tasks the walk is chosen on (seed as --seed).
-    #[arg(long, requires = "walk_chosen_on", default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..))]
+    #[arg(long, requires = "walk_chosen_on", default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..=MAX_EVAL_TASKS))]
     choice_tasks: u64,
-    /// Glimpses (default: the run's).
-    #[arg(long)]
+    /// Glimpses, 1 to 16 (default: the run's).
+    #[arg(long, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=MAX_GLIMPSES as u64))]
     glimpses: Option<usize>,
     /// Seed of the test task stream (the same seed gives every method the same tasks).
     #[arg(long, default_value_t = 2024)]
@@ -177,8 +182,8 @@ struct EvalArgs {
 struct TrajectoryArgs {
     #[command(flatten)]
     run: RunArgs,
-    /// Objects drawn, one per class in turn.
-    #[arg(long, default_value_t = 6)]
+    /// Objects drawn, one per class in turn (1 to 256).
+    #[arg(long, default_value_t = 6, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=256))]
     objects: usize,
     /// Seed of the objects and start views.
     #[arg(long, default_value_t = 2024)]
@@ -249,6 +254,14 @@ fn policy_parser() -> impl clap::builder::TypedValueParser<Value = MovePolicy> {
         PossibleValue::new("largest").help("Always the largest move (LargestMultiView)"),
     ])
     .try_map(|name| name.parse::<MovePolicy>())
+}
+
+/// `--largest-move-prior`: finite nats, at most 10^6 either way (far past any log-probability gap).
+fn parse_prior(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(v) if v.is_finite() && v.abs() <= 1e6 => Ok(v),
+        _ => Err("expected a finite number of nats from -1e6 to 1e6".into()),
+    }
 }
 
 fn parse_part(text: &str) -> Result<SplitPart, String> {
@@ -443,7 +456,7 @@ fn main() -> ExitCode {
         Some(Command::Trajectories(args)) => trajectories(args),
         Some(Command::Plot { run }) => metaview_trainer::plot::draw_run_plots(&run).map_err(anyhow::Error::from),
         None => match (&cli.resume, &cli.out) {
-            (Some(dir), _) => run::resume(dir, cli.tasks, !cli.quiet)
+            (Some(dir), _) => run::resume_with(dir, cli.tasks, cli.allow_changed_config, !cli.quiet)
                 .map(|s| eprintln!("done: {} tasks", s.tasks_done))
                 .map_err(anyhow::Error::from),
             (None, Some(dir)) => TrainConfig::load(cli.config.as_deref(), &cli.overrides)

@@ -117,7 +117,12 @@ fn draw(path: &Path, title: &str, y_label: &str, curves: &[Curve], band: Option<
 pub fn draw_run_plots(dir: &Path) -> Result<()> {
     register_font();
     let path = dir.join("metrics.csv");
-    let text = std::fs::read_to_string(&path).map_err(|source| PlotError::Read { path: path.clone(), source })?;
+    let bytes = metaview_runtime::limits::read_limited(&path, crate::run::MAX_METRICS_BYTES)
+        .map_err(|e| PlotError::Read { path: path.clone(), source: e.into() })?;
+    let text = String::from_utf8(bytes).map_err(|e| PlotError::Read {
+        path: path.clone(),
+        source: std::io::Error::new(std::io::ErrorKind::InvalidData, e),
+    })?;
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
     let rows: Vec<Vec<f64>> = lines

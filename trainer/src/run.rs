@@ -8,15 +8,33 @@
 //! replaced atomically, and `latest.safetensors` is the commit point: a run killed at any moment
 //! resumes from it. Task `i` and its sampled moves depend only on the seed and `i`, so a resumed
 //! run repeats an uninterrupted one, bit for bit.
+//!
+//! - A folder holds a run once it has `latest.safetensors`: a start writes `config.toml` and the
+//!   split only once its data, pools and network are ready, and a folder without a checkpoint
+//!   (a start that failed, or was killed before its first validation) is started afresh, never
+//!   resumed.
+//! - `latest.safetensors`'s header also holds the `metrics.csv` rows up to its progress and the
+//!   configuration it was trained with. `metrics.csv` is a copy, rewritten from the checkpoint
+//!   when a run resumes: a kill between the two writes loses no row. A resume whose
+//!   `config.toml` differs from the checkpoint's configuration (but for `optim.tasks`) is refused
+//!   unless the change is allowed ([`resume_with`]).
+//! - A process that starts or resumes a run holds `run.lock` in its folder (an exclusive
+//!   `flock`) for as long as it trains: a second writer gets an error, not a share of the files.
+//! - Every file of the folder is read bounded ([`MAX_METRICS_BYTES`], [`MAX_STATE_BYTES`],
+//!   [`crate::config::MAX_CONFIG_BYTES`], [`crate::learner::MAX_CHECKPOINT_BYTES`]) and only if
+//!   it is a regular file: a FIFO in its place is an error, not a wait.
+//! - Training stops with an error at the first non-finite loss or weight, before anything of
+//!   that step is saved.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use metaview_core::MoveSet;
-use metaview_runtime::atomic::write_atomically;
+use metaview_runtime::atomic::{remove_stale_temporaries, write_atomically, FileLock};
 use metaview_runtime::data::dataset::ViewGridDataset;
 use metaview_runtime::data::split::{ClassSplit, InstanceSplit, SplitPart};
+use metaview_runtime::limits::{read_limited, ReadError};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
@@ -68,6 +86,25 @@ pub enum RunError {
     Part { part: &'static str, dataset: PathBuf, source: PoolError },
     #[error("{}: already holds a run; use --resume to continue it", .0.display())]
     Exists(PathBuf),
+    /// A file of the run folder that could not be read (not a regular file, too large, ...).
+    #[error("{}: {reason}", path.display())]
+    Read { path: PathBuf, reason: ReadError },
+    #[error("{}: another metaview-train process is training this run; wait for it to finish", .0.display())]
+    Locked(PathBuf),
+    #[error(
+        "{}: no checkpoint (latest.safetensors) to resume from: the run stopped before its first validation; start it again with --out",
+        .0.display()
+    )]
+    NoCheckpoint(PathBuf),
+    #[error(
+        "{}: differs from the configuration the checkpoint was trained with: {changes}; give --allow-changed-config to train on with it",
+        path.display()
+    )]
+    ChangedConfig { path: PathBuf, changes: String },
+    #[error(
+        "training stopped at task {task}: {what} is not finite (NaN or infinite); nothing of this step was saved (is optim.learning_rate too large?)"
+    )]
+    NonFinite { task: u64, what: String },
     #[error("{}: --tasks {tasks} is fewer than the {done} tasks the run has trained", dir.display())]
     FewerTasks { dir: PathBuf, tasks: u64, done: u64 },
     #[error("{}: --tasks", dir.display())]
@@ -78,6 +115,26 @@ pub enum RunError {
 
 /// The run module's results.
 pub type Result<T, E = RunError> = std::result::Result<T, E>;
+
+/// Largest `metrics.csv` read, in bytes: [`crate::config::MAX_VALIDATIONS`] rows of about 150
+/// bytes, four times over.
+pub const MAX_METRICS_BYTES: u64 = 64 << 20;
+/// Largest `state.json` read, in bytes (it holds three numbers).
+pub const MAX_STATE_BYTES: u64 = 64 << 10;
+
+/// The run folder's files that are replaced by atomic writes: a writer that holds the folder's
+/// lock removes the temporary files that a killed writer left of them.
+const RUN_FILES: [&str; 9] = [
+    "config.toml",
+    "split.json",
+    "instances.json",
+    "metrics.csv",
+    "accuracy.png",
+    "entropy.png",
+    "latest.safetensors",
+    "best.safetensors",
+    "state.json",
+];
 
 /// Seed offset of the validation task stream (disjoint from training's).
 const VALIDATION_STREAM: u64 = 0x7661_6c69_6461_7465;
@@ -375,28 +432,69 @@ fn write_text(path: &Path, text: &str) -> Result<()> {
     })
 }
 
-/// Reads `metrics.csv` rows (as text) up to `tasks`.
-fn metrics_rows_until(dir: &Path, tasks: u64) -> Vec<String> {
-    let Ok(text) = std::fs::read_to_string(dir.join("metrics.csv")) else { return Vec::new() };
-    text.lines()
+/// The text of a run folder's file at `path`, read bounded (`limit`); `None` when it does not
+/// exist.
+fn read_run_text(path: &Path, limit: u64) -> Result<Option<String>> {
+    match read_limited(path, limit) {
+        Ok(bytes) => String::from_utf8(bytes).map(Some).map_err(|e| RunError::Read {
+            path: path.to_path_buf(),
+            reason: ReadError::Io(std::io::Error::new(std::io::ErrorKind::InvalidData, e)),
+        }),
+        Err(ReadError::Io(e)) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(reason) => Err(RunError::Read { path: path.to_path_buf(), reason }),
+    }
+}
+
+/// Reads `metrics.csv` rows (as text) up to `tasks`: for checkpoints saved before they carried
+/// their rows.
+fn metrics_rows_until(dir: &Path, tasks: u64) -> Result<Vec<String>> {
+    let Some(text) = read_run_text(&dir.join("metrics.csv"), MAX_METRICS_BYTES)? else { return Ok(Vec::new()) };
+    Ok(text
+        .lines()
         .skip(1)
         .filter(|l| l.split(',').next().and_then(|t| t.parse::<u64>().ok()).is_some_and(|t| t <= tasks))
         .map(str::to_string)
-        .collect()
+        .collect())
 }
 
-/// Starts a run in `dir` (which must not hold a run yet).
-pub fn start(config: TrainConfig, dir: &Path, progress: bool) -> Result<RunState> {
-    if saved_run_state(dir)?.is_some() {
-        return Err(RunError::Exists(dir.to_path_buf()));
+/// The exclusive lock of the run folder `dir` (`dir/run.lock`), held while the value lives;
+/// taking it removes what writes killed mid-way left beside the run's files.
+pub struct RunLock {
+    _lock: FileLock,
+}
+
+impl RunLock {
+    /// Takes the lock of `dir` (an existing folder) without waiting: an error names the lock
+    /// file when another process holds it.
+    pub fn acquire(dir: &Path) -> Result<RunLock> {
+        let path = dir.join("run.lock");
+        let lock = FileLock::try_acquire(&path)
+            .map_err(|source| RunError::File { path: path.clone(), action: "lock", source })?
+            .ok_or_else(|| RunError::Locked(path.clone()))?;
+        for name in RUN_FILES {
+            remove_stale_temporaries(&dir.join(name)).map_err(|source| RunError::File {
+                path: dir.to_path_buf(),
+                action: "remove the temporary files of an interrupted write in",
+                source,
+            })?;
+        }
+        Ok(RunLock { _lock: lock })
     }
+}
+
+/// Starts a run in `dir` (which must not hold a run yet: no `latest.safetensors`; what a failed
+/// start left there is replaced).
+pub fn start(config: TrainConfig, dir: &Path, progress: bool) -> Result<RunState> {
     std::fs::create_dir_all(dir).map_err(|source| RunError::File {
         path: dir.to_path_buf(),
         action: "create",
         source,
     })?;
-    write_text(&dir.join("config.toml"), &config.to_toml())?;
-    train(dir, &config, progress)
+    let _lock = RunLock::acquire(dir)?;
+    if saved_checkpoint(dir)?.is_some() {
+        return Err(RunError::Exists(dir.to_path_buf()));
+    }
+    train(dir, &config, None, progress)
 }
 
 /// Continues the run in `dir` from its last checkpoint, up to its configured task count, or,
@@ -405,10 +503,33 @@ pub fn start(config: TrainConfig, dir: &Path, progress: bool) -> Result<RunState
 /// index and not on the total, an extended run equals a run configured with the larger count
 /// from the start (when the first count was a multiple of `optim.tasks_per_batch`).
 pub fn resume(dir: &Path, extend_to: Option<u64>, progress: bool) -> Result<RunState> {
+    resume_with(dir, extend_to, false, progress)
+}
+
+/// [`resume`], and when `allow_changed_config`, also with a `config.toml` that differs from the
+/// configuration the checkpoint was trained with (each change is said on stderr); otherwise
+/// such a resume is refused. `optim.tasks` may always change.
+pub fn resume_with(dir: &Path, extend_to: Option<u64>, allow_changed_config: bool, progress: bool) -> Result<RunState> {
+    let _lock = match RunLock::acquire(dir) {
+        Err(RunError::File { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => {
+            return Err(RunError::NoCheckpoint(dir.to_path_buf()))
+        }
+        other => other?,
+    };
+    let saved = saved_checkpoint(dir)?.ok_or_else(|| RunError::NoCheckpoint(dir.to_path_buf()))?;
     let config_path = dir.join("config.toml");
     let mut config = TrainConfig::load(Some(&config_path), &[])?;
+    if let Some(trained) = &saved.config {
+        let changes = config_changes(trained, &config);
+        if !changes.is_empty() && !allow_changed_config {
+            return Err(RunError::ChangedConfig { path: config_path, changes: changes.join(", ") });
+        }
+        for change in &changes {
+            eprintln!("warning: {}: resuming with a changed configuration: {change}", config_path.display());
+        }
+    }
     if let Some(tasks) = extend_to {
-        let done = saved_run_state(dir)?.map_or(0, |state| state.tasks_done);
+        let done = saved.state.tasks_done;
         if tasks < done {
             return Err(RunError::FewerTasks { dir: dir.to_path_buf(), tasks, done });
         }
@@ -416,30 +537,91 @@ pub fn resume(dir: &Path, extend_to: Option<u64>, progress: bool) -> Result<RunS
         config.validate().map_err(|source| RunError::Tasks { dir: dir.to_path_buf(), source })?;
         write_text(&config_path, &config.to_toml())?;
     }
-    train(dir, &config, progress)
+    train(dir, &config, Some(saved), progress)
+}
+
+/// The fields in which `now` differs from `trained` (`optim.tasks` aside), as
+/// `field: old -> new`, in field order.
+fn config_changes(trained: &TrainConfig, now: &TrainConfig) -> Vec<String> {
+    fn flatten(prefix: &str, table: &toml::Table, out: &mut std::collections::BTreeMap<String, String>) {
+        for (key, value) in table {
+            let name = if prefix.is_empty() { key.clone() } else { format!("{prefix}.{key}") };
+            match value {
+                toml::Value::Table(t) => flatten(&name, t, out),
+                v => {
+                    out.insert(name, v.to_string());
+                }
+            }
+        }
+    }
+    let fields = |c: &TrainConfig| {
+        let mut out = std::collections::BTreeMap::new();
+        if let Ok(table) = toml::Table::try_from(c) {
+            flatten("", &table, &mut out);
+        }
+        out
+    };
+    let (before, after) = (fields(trained), fields(now));
+    let names: std::collections::BTreeSet<&String> = before.keys().chain(after.keys()).collect();
+    let shown = |v: Option<&String>| v.cloned().unwrap_or_else(|| "(default)".into());
+    names
+        .into_iter()
+        .filter(|n| n.as_str() != "optim.tasks" && before.get(*n) != after.get(*n))
+        .map(|n| format!("{n}: {} -> {}", shown(before.get(n)), shown(after.get(n))))
+        .collect()
 }
 
 /// The header entry of `latest.safetensors` that holds the run state: the weights, the optimizer
 /// and the progress they belong to change in one atomic write, so a run killed at any moment
 /// resumes from a consistent checkpoint. `state.json` is a readable copy, written after it.
 const RUN_STATE_ENTRY: &str = "run_state";
+/// The header entry of `latest.safetensors` with the `metrics.csv` rows (without the header
+/// line, one per line) up to its progress: they commit with the checkpoint.
+const METRICS_ENTRY: &str = "metrics";
+/// The header entry of `latest.safetensors` with the configuration (TOML) it was trained with.
+const CONFIG_ENTRY: &str = "config";
 
-/// The run state saved in `dir`, or `None` when the run has not saved one yet: from the latest
-/// checkpoint, or from `state.json` for runs saved before the checkpoint carried it.
-fn saved_run_state(dir: &Path) -> Result<Option<RunState>> {
+/// What `latest.safetensors` records beside the weights.
+pub struct SavedCheckpoint {
+    pub state: RunState,
+    /// The `metrics.csv` rows up to `state` (`None` for checkpoints saved before they carried
+    /// them).
+    pub metrics: Option<Vec<String>>,
+    /// The configuration the weights were trained with (`None` for older checkpoints).
+    pub config: Option<TrainConfig>,
+}
+
+/// What the latest checkpoint of `dir` records, or `None` when the folder has none (it holds no
+/// run yet). The progress comes from the checkpoint, or from `state.json` for runs saved before
+/// the checkpoint carried it.
+fn saved_checkpoint(dir: &Path) -> Result<Option<SavedCheckpoint>> {
     let latest = dir.join("latest.safetensors");
-    if let Some(text) = checkpoint_metadata(&latest)?.and_then(|mut m| m.remove(RUN_STATE_ENTRY)) {
-        let state =
-            serde_json::from_str(&text).map_err(|source| RunError::CorruptState { path: latest.clone(), source })?;
-        return Ok(Some(state));
-    }
-    let path = dir.join("state.json");
-    match std::fs::read_to_string(&path) {
-        Ok(text) => Ok(Some(
-            serde_json::from_str(&text).map_err(|source| RunError::CorruptState { path: path.clone(), source })?,
-        )),
-        Err(_) => Ok(None),
-    }
+    let Some(mut meta) = checkpoint_metadata(&latest)? else { return Ok(None) };
+    let state = match meta.remove(RUN_STATE_ENTRY) {
+        Some(text) => {
+            serde_json::from_str(&text).map_err(|source| RunError::CorruptState { path: latest.clone(), source })?
+        }
+        None => {
+            let path = dir.join("state.json");
+            let text = read_run_text(&path, MAX_STATE_BYTES)?.ok_or_else(|| RunError::Read {
+                path: path.clone(),
+                reason: ReadError::Io(std::io::Error::new(
+                    std::io::ErrorKind::NotFound,
+                    "missing, and latest.safetensors holds no run state",
+                )),
+            })?;
+            serde_json::from_str(&text).map_err(|source| RunError::CorruptState { path: path.clone(), source })?
+        }
+    };
+    let metrics = meta.remove(METRICS_ENTRY).map(|text| text.lines().map(str::to_string).collect());
+    let config =
+        meta.remove(CONFIG_ENTRY).map(|text| toml::from_str::<TrainConfig>(&text)).transpose().map_err(|e| {
+            RunError::Config(ConfigError::Parse {
+                where_: format!("{} (its config)", latest.display()),
+                message: e.to_string(),
+            })
+        })?;
+    Ok(Some(SavedCheckpoint { state, metrics, config }))
 }
 
 /// What one meta-batch produced: per task, in task order, its gradients and statistics, and the
@@ -526,12 +708,14 @@ pub fn train_batch(
     Ok(outcome)
 }
 
-fn train(dir: &Path, config: &TrainConfig, progress: bool) -> Result<RunState> {
+/// Trains the run in `dir` (whose lock the caller holds): from `saved`, the folder's latest
+/// checkpoint, or afresh, writing `config.toml` and the split once everything the run needs is
+/// ready.
+fn train(dir: &Path, config: &TrainConfig, saved: Option<SavedCheckpoint>, progress: bool) -> Result<RunState> {
     if config.adaptation.second_order() {
         crate::learner::keep_gradient_graphs();
     }
     let data = TaskData::open(config)?;
-    data.partition.save(&data.dataset, dir)?;
     let shape = config.data.task;
     let train_pool = data.pool(SplitPart::MetaTrain, shape)?;
     let val_pool = data.pool(SplitPart::MetaVal, shape)?;
@@ -548,20 +732,33 @@ fn train(dir: &Path, config: &TrainConfig, progress: bool) -> Result<RunState> {
     };
     let mut adam = Adam::new(&learner, config.optim.learning_rate, config.optim.weight_decay)?;
     let state_path = dir.join("state.json");
-    let mut state: RunState = match saved_run_state(dir)? {
-        Some(state) => {
+    let metrics_path = dir.join("metrics.csv");
+    let write_metrics =
+        |rows: &[String]| write_text(&metrics_path, &format!("{METRICS_HEADER}\n{}\n", rows.join("\n")));
+    let (mut state, mut rows) = match saved {
+        Some(saved) => {
             load_checkpoint(&learner, Some(&mut adam), &dir.join("latest.safetensors"))?;
-            state
+            let rows = match saved.metrics {
+                Some(rows) => rows,
+                None => metrics_rows_until(dir, saved.state.tasks_done)?,
+            };
+            // The copy catches up with the checkpoint (a kill may have come between the two).
+            if !rows.is_empty() {
+                write_metrics(&rows)?;
+            }
+            (saved.state, rows)
         }
         None => {
             if !config.optim.init_from.as_os_str().is_empty() {
                 load_checkpoint(&learner, None, &config.optim.init_from.join("best.safetensors"))
                     .map_err(RunError::InitFrom)?;
             }
-            RunState::default()
+            // The run can begin: what describes it goes into the folder.
+            write_text(&dir.join("config.toml"), &config.to_toml())?;
+            (RunState::default(), Vec::new())
         }
     };
-    let mut rows = metrics_rows_until(dir, state.tasks_done);
+    data.partition.save(&data.dataset, dir)?;
     let o = &config.optim;
     let bar = if progress { indicatif::ProgressBar::new(o.tasks) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(
@@ -577,11 +774,19 @@ fn train(dir: &Path, config: &TrainConfig, progress: bool) -> Result<RunState> {
         let batch = o.tasks_per_batch.min(o.tasks - state.tasks_done);
         let outcome =
             train_batch(&learner, &data.dataset, &train_pool, config, many_shot.as_ref(), state.tasks_done, batch)?;
-        for stats in &outcome.stats {
+        for (j, stats) in outcome.stats.iter().enumerate() {
+            if !stats.loss.is_finite() {
+                let what = format!("its loss ({})", stats.loss);
+                return Err(RunError::NonFinite { task: state.tasks_done + j as u64 + 1, what });
+            }
             interval.0.add(stats);
             interval.1 += 1;
         }
         adam.step(&outcome.grads)?;
+        if let Some(name) = learner.first_non_finite_var()? {
+            let what = format!("weight `{name}` after the outer step of its batch");
+            return Err(RunError::NonFinite { task: state.tasks_done + batch, what });
+        }
         let before = state.tasks_done;
         state.tasks_done += batch;
         bar.set_position(state.tasks_done);
@@ -623,9 +828,13 @@ fn train(dir: &Path, config: &TrainConfig, progress: bool) -> Result<RunState> {
                 state.best_at_tasks = state.tasks_done;
                 save_checkpoint(&learner, None, &dir.join("best.safetensors"))?;
             }
-            let progress = HashMap::from([(RUN_STATE_ENTRY.to_string(), serde_json::to_string(&state)?)]);
+            let progress = HashMap::from([
+                (RUN_STATE_ENTRY.to_string(), serde_json::to_string(&state)?),
+                (METRICS_ENTRY.to_string(), rows.join("\n")),
+                (CONFIG_ENTRY.to_string(), config.to_toml()),
+            ]);
             save_checkpoint_with(&learner, Some(&adam), Some(progress), &dir.join("latest.safetensors"))?;
-            write_text(&dir.join("metrics.csv"), &format!("{METRICS_HEADER}\n{}\n", rows.join("\n")))?;
+            write_metrics(&rows)?;
             crate::plot::draw_run_plots(dir)?;
             write_text(&state_path, &serde_json::to_string_pretty(&state)?)?;
         }

@@ -53,7 +53,7 @@ fn a_run_killed_at_random_moments_resumes_to_the_same_weights() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let full_run = began.elapsed();
 
-    // Kill, then resume (or start again, if the kill came before the run folder had its config),
+    // Kill, then resume (or start again, if the kill came before the run's first checkpoint),
     // until one attempt finishes by itself; in fresh folders until 8 kills have landed in all
     // (how many land in one folder depends on the machine's speed).
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
@@ -62,7 +62,7 @@ fn a_run_killed_at_random_moments_resumes_to_the_same_weights() {
         let killed = dir.path().join(format!("killed-{round}"));
         let mut finished = false;
         for _ in 0..40 {
-            let mut c = if killed.join("config.toml").exists() {
+            let mut c = if killed.join("latest.safetensors").exists() {
                 let mut c = train();
                 c.arg("--resume").arg(&killed);
                 c

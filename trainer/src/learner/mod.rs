@@ -565,4 +565,18 @@ impl Learner {
         vars.sort_by(|a, b| a.0.cmp(&b.0));
         vars
     }
+
+    /// The name of the first variable (in name order) with a NaN or infinite value, if any: a
+    /// value `x` is finite exactly when `x - x` is 0, and the sum of those is 0 exactly when
+    /// every one is.
+    pub fn first_non_finite_var(&self) -> Result<Option<String>> {
+        for (name, var) in self.named_vars() {
+            let t = var.as_tensor();
+            let zero = (t - t)?.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+            if zero != 0.0 {
+                return Ok(Some(name));
+            }
+        }
+        Ok(None)
+    }
 }
