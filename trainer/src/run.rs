@@ -92,7 +92,7 @@ pub enum RunError {
     #[error("{}: another metaview-train process is training this run; wait for it to finish", .0.display())]
     Locked(PathBuf),
     #[error(
-        "{}: no checkpoint (latest.safetensors) to resume from: the run stopped before its first validation; start it again with --out",
+        "{}: no checkpoint (latest.safetensors) to resume from (a run that failed or stopped before its first validation has none); start it with --out",
         .0.display()
     )]
     NoCheckpoint(PathBuf),
