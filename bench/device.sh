@@ -21,7 +21,7 @@ if [ ! -x runs/ort-venv/bin/python ] || ! runs/ort-venv/bin/python -c 'import on
 fi
 for round in 1 2 3 4 5; do
   "$out/fma_peak" > "$out/peak-$round.txt"
-  target/release/metaview-runtime bench --json --repeat 400 --model "$model" > "$out/bench-$round.json"
+  target/release/metaview-runtime bench --json --tract --repeat 400 --model "$model" > "$out/bench-$round.json"
   runs/ort-venv/bin/python bench/ort_glimpse.py "$model/perception.onnx" > "$out/ort-$round.json"
   echo "round $round: peak $(cat "$out/peak-$round.txt") GFLOP/s" >&2
 done

@@ -22,7 +22,7 @@ use metaview_core::native::format::{quantize_file, ACTIVATION_SCALES};
 use metaview_core::native::kernels::INT16_MAX_CODE;
 use metaview_core::native::{Architecture, Precision};
 use metaview_core::selection::MovePolicy;
-use metaview_runtime::atomic::write_atomically;
+use metaview_runtime::atomic::FolderWrite;
 use metaview_runtime::data::dataset::ViewGridDataset;
 use metaview_runtime::data::episode::{TaskPool, TaskShape};
 use metaview_runtime::data::split::{ClassSplit, SplitPart};
@@ -114,13 +114,32 @@ pub enum ExportError {
 
 type Result<T, E = ExportError> = std::result::Result<T, E>;
 
-/// A write of a model file, its error naming the file.
-fn write_file(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
-    write_atomically(path, bytes).map_err(|source| ExportError::File {
-        path: path.to_path_buf(),
+/// Writes the model folder `dir` anew, whole: `files` (name, bytes) replace or add to its
+/// files, the model files named in `fresh` that `files` does not hold are left out, and every
+/// other file (a README) is kept. The new version is written in a temporary folder beside
+/// `dir`, loaded there as the runtime loads it (the manifest's ranges, the checksums, the
+/// weights), and only then swapped in with one rename: on any error, or a kill, `dir` is as it
+/// was.
+fn write_folder(dir: &std::path::Path, fresh: &[&str], files: &[(&str, &[u8])]) -> Result<()> {
+    let folder = FolderWrite::begin(dir, fresh).map_err(|source| ExportError::File {
+        path: dir.to_path_buf(),
         action: "write",
         source,
-    })
+    })?;
+    for (name, bytes) in files {
+        folder.write(name, bytes).map_err(|source| ExportError::File {
+            path: dir.join(name),
+            action: "write",
+            source,
+        })?;
+    }
+    ModelBundle::load(folder.path())?;
+    folder.commit().map_err(|source| ExportError::File { path: dir.to_path_buf(), action: "replace", source })
+}
+
+/// The manifest as written: pretty JSON and a newline.
+fn manifest_bytes(manifest: &Manifest) -> Result<Vec<u8>> {
+    Ok((serde_json::to_string_pretty(manifest)? + "\n").into_bytes())
 }
 
 /// What to export and how to check it.
@@ -290,17 +309,15 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
             tolerance: options.tolerance,
         });
     }
-    std::fs::create_dir_all(&options.out).map_err(|source| ExportError::File {
-        path: options.out.clone(),
-        action: "create",
-        source,
-    })?;
-    let write = |name: &str, bytes: &[u8]| write_file(&options.out.join(name), bytes);
-    write(PERCEPTION_FILE, &perception)?;
-    write(WEIGHTS_FILE, &weights_bytes)?;
-    write(ADAPTATION_FILE, &adaptation)?;
-    write(MANIFEST_FILE, (serde_json::to_string_pretty(&manifest)? + "\n").as_bytes())?;
-    ModelBundle::load(&options.out)?;
+    let manifest_file = manifest_bytes(&manifest)?;
+    let model_files = [PERCEPTION_FILE, WEIGHTS_FILE, INT8_WEIGHTS_FILE, ADAPTATION_FILE, MANIFEST_FILE];
+    let files: [(&str, &[u8]); 4] = [
+        (PERCEPTION_FILE, &perception),
+        (WEIGHTS_FILE, &weights_bytes),
+        (ADAPTATION_FILE, &adaptation),
+        (MANIFEST_FILE, &manifest_file),
+    ];
+    write_folder(&options.out, &model_files, &files)?;
     Ok((manifest, differences))
 }
 
@@ -403,8 +420,7 @@ pub fn calibrate_unknown(
         which: "calibrated",
         error,
     })?;
-    write_file(&dir.join(MANIFEST_FILE), (serde_json::to_string_pretty(&manifest)? + "\n").as_bytes())?;
-    ModelBundle::load(dir)?;
+    write_folder(dir, &[MANIFEST_FILE], &[(MANIFEST_FILE, &manifest_bytes(&manifest)?)])?;
     Ok(manifest)
 }
 
@@ -454,14 +470,10 @@ fn largest_difference(
     Ok(worst)
 }
 
-/// Writes the weights file `name` of the model folder `dir`, then its new `manifest`, each
-/// atomically, and checks that the folder loads.
+/// Gives the model folder `dir` the weights file `name` and its new `manifest`, together
+/// ([`write_folder`]).
 fn write_with_manifest(dir: &std::path::Path, name: &str, bytes: &[u8], manifest: &Manifest) -> Result<()> {
-    let write = |name: &str, bytes: &[u8]| write_file(&dir.join(name), bytes);
-    write(name, bytes)?;
-    write(MANIFEST_FILE, (serde_json::to_string_pretty(manifest)? + "\n").as_bytes())?;
-    ModelBundle::load(dir)?;
-    Ok(())
+    write_folder(dir, &[name, MANIFEST_FILE], &[(name, bytes), (MANIFEST_FILE, &manifest_bytes(manifest)?)])
 }
 
 /// Gives the model folder `dir` (of any readable format version) the native weights file made

@@ -9,6 +9,7 @@ use metaview_export::{
 use metaview_runtime::data::dataset::ViewGridDataset;
 use metaview_runtime::data::episode::TaskShape;
 use metaview_runtime::data::split::{ClassSplit, SplitPart};
+use metaview_runtime::process::data_out;
 use metaview_trainer::config::TrainConfig;
 
 /// Export a trained MetaView run as a model folder for the runtime: `perception.onnx` (one
@@ -42,29 +43,29 @@ struct Cli {
     calibration_views: u32,
     /// With --add-int8: the largest allowed absolute difference of any output against the f32
     /// engine.
-    #[arg(long, default_value_t = 0.05)]
+    #[arg(long, default_value_t = 0.05, value_parser = tolerance)]
     int8_tolerance: f32,
     /// Dataset of real views for the verification (default: the run's).
     #[arg(long)]
     dataset: Option<PathBuf>,
     /// Glimpse steps compared in the verification against candle.
-    #[arg(long, default_value_t = 256)]
+    #[arg(long, default_value_t = 256, value_parser = sample_count)]
     samples: usize,
     /// Glimpse steps compared between the native engine and tract.
-    #[arg(long, default_value_t = 1024)]
+    #[arg(long, default_value_t = 1024, value_parser = sample_count)]
     native_samples: usize,
     /// Largest allowed absolute difference of any output value.
-    #[arg(long, default_value_t = 1e-4)]
+    #[arg(long, default_value_t = 1e-4, value_parser = tolerance)]
     tolerance: f32,
     /// Softmax confidence below which the runtime answers "unknown" (0 = never).
-    #[arg(long, default_value_t = 0.0, conflicts_with = "calibrate_unknown")]
+    #[arg(long, default_value_t = 0.0, conflicts_with = "calibrate_unknown", value_parser = unknown_below)]
     unknown_below: f32,
     /// Calibrate the "unknown" threshold instead: the lowest confidence at which at most RATE
     /// (say 0.1) of objects in no gallery are accepted, measured on open-set tasks of
     /// --calibration-part of the dataset (the run's, or --dataset) split by the run's split (or
     /// --split). With --model DIR, calibrates an existing model folder: its id changes with its
     /// manifest, so galleries enrolled with it must be enrolled again.
-    #[arg(long, value_name = "RATE")]
+    #[arg(long, value_name = "RATE", value_parser = false_accept_rate)]
     calibrate_unknown: Option<f64>,
     /// With --calibrate-unknown: the model folder to calibrate (then --dataset and --split are
     /// needed).
@@ -84,6 +85,38 @@ struct Cli {
 }
 
 /// Calibrates `dir`'s threshold on `dataset` split by `split` and says what it measured.
+/// A verification's glimpse steps: 1 to 1,000,000 (0 would verify nothing).
+fn sample_count(text: &str) -> Result<usize, String> {
+    match text.parse::<usize>() {
+        Ok(n) if (1..=1_000_000).contains(&n) => Ok(n),
+        _ => Err(format!("`{text}`: a count of glimpse steps from 1 to 1000000")),
+    }
+}
+
+/// A largest allowed difference: finite, above 0, at most 1.
+fn tolerance(text: &str) -> Result<f32, String> {
+    match text.parse::<f32>() {
+        Ok(v) if v > 0.0 && v <= 1.0 => Ok(v),
+        _ => Err(format!("`{text}`: a tolerance must be above 0 and at most 1")),
+    }
+}
+
+/// A confidence threshold: from 0 (never "unknown") to below 1.
+fn unknown_below(text: &str) -> Result<f32, String> {
+    match text.parse::<f32>() {
+        Ok(v) if (0.0..1.0).contains(&v) => Ok(v),
+        _ => Err(format!("`{text}`: a confidence threshold must be at least 0 and below 1")),
+    }
+}
+
+/// A false-accept rate: above 0 and below 1.
+fn false_accept_rate(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(v) if v > 0.0 && v < 1.0 => Ok(v),
+        _ => Err(format!("`{text}`: a false-accept rate must be above 0 and below 1")),
+    }
+}
+
 fn calibrate(cli: &Cli, rate: f64, dir: &Path, dataset: &Path, split: &Path) -> anyhow::Result<()> {
     let dataset = std::sync::Arc::new(ViewGridDataset::open(dataset)?);
     let split = ClassSplit::load(split)?;
@@ -97,7 +130,7 @@ fn calibrate(cli: &Cli, rate: f64, dir: &Path, dataset: &Path, split: &Path) -> 
     };
     let manifest = calibrate_unknown(dir, dataset, &split, &options)?;
     if let Some(c) = &manifest.unknown_calibration {
-        println!(
+        data_out().line(format_args!(
             "{}: unknown_below {:.4} on {} {} tasks ({} unknown classes each): false accepts {:.2} % (target {:.2} %), \
              known accuracy {:.2} % (closed set {:.2} %), AUROC {:.3}",
             dir.display(),
@@ -110,94 +143,80 @@ fn calibrate(cli: &Cli, rate: f64, dir: &Path, dataset: &Path, split: &Path) -> 
             100.0 * c.known_accuracy,
             100.0 * c.closed_accuracy,
             c.auroc
-        );
+        ))?;
     }
     Ok(())
 }
 
-fn fail(e: impl Into<anyhow::Error>) -> ExitCode {
-    let e: anyhow::Error = e.into();
-    eprintln!("error: {e:#}");
-    ExitCode::from(2)
+fn main() -> ExitCode {
+    metaview_runtime::process::install();
+    let cli = Cli::parse();
+    metaview_runtime::process::exit_code(run(&cli))
 }
 
-fn main() -> ExitCode {
-    let cli = Cli::parse();
+fn run(cli: &Cli) -> anyhow::Result<()> {
+    if cli.calibration_part == SplitPart::MetaTest && (cli.add_int8.is_some() || cli.calibrate_unknown.is_some()) {
+        anyhow::bail!("--calibration-part meta-test: calibrating on the test classes would leak them into the model's figures; use meta-val or meta-train");
+    }
     if let (Some(rate), Some(dir), Some(dataset), Some(split)) =
         (cli.calibrate_unknown, &cli.model, &cli.dataset, &cli.split)
     {
-        return match calibrate(&cli, rate, dir, dataset, split) {
-            Ok(()) => ExitCode::SUCCESS,
-            Err(e) => fail(e),
-        };
+        return calibrate(cli, rate, dir, dataset, split);
     }
+    let mut out = data_out();
     if let (Some(dir), Some(dataset), Some(split)) = (&cli.add_int8, &cli.dataset, &cli.split) {
-        let run = || -> anyhow::Result<()> {
-            let dataset = ViewGridDataset::open(dataset)?;
-            let split = ClassSplit::load(split)?;
-            let options = Int8Options {
-                part: cli.calibration_part,
-                views: cli.calibration_views as usize,
-                seed: 11,
-                samples: cli.native_samples,
-                tolerance: cli.int8_tolerance,
-            };
-            let manifest = add_int8(dir, &dataset, &split, &options)?;
-            let q = manifest.int8.as_ref().context("the new manifest has no `int8` section")?;
-            println!(
-                "{}: {} ({} bytes) calibrated on {} {} views, verified against the f32 engine on {} glimpse steps: max abs diff {:.2e}",
-                dir.display(),
-                q.file,
-                q.weights_bytes,
-                q.calibration_views,
-                q.calibration_part,
-                q.samples,
-                q.max_abs_diff_f32
-            );
-            Ok(())
+        let dataset = ViewGridDataset::open(dataset)?;
+        let split = ClassSplit::load(split)?;
+        let options = Int8Options {
+            part: cli.calibration_part,
+            views: cli.calibration_views as usize,
+            seed: 11,
+            samples: cli.native_samples,
+            tolerance: cli.int8_tolerance,
         };
-        return match run() {
-            Ok(()) => ExitCode::SUCCESS,
-            Err(e) => fail(e),
-        };
+        let manifest = add_int8(dir, &dataset, &split, &options)?;
+        let q = manifest.int8.as_ref().context("the new manifest has no `int8` section")?;
+        out.line(format_args!(
+            "{}: {} ({} bytes) calibrated on {} {} views, verified against the f32 engine on {} glimpse steps: max abs diff {:.2e}",
+            dir.display(),
+            q.file,
+            q.weights_bytes,
+            q.calibration_views,
+            q.calibration_part,
+            q.samples,
+            q.max_abs_diff_f32
+        ))?;
+        return Ok(());
     }
     if let (Some(dir), Some(dataset)) = (&cli.add_weights, &cli.dataset) {
-        let dataset = match ViewGridDataset::open(dataset) {
-            Ok(d) => d,
-            Err(e) => return fail(e),
-        };
-        return match add_weights(dir, &dataset, cli.native_samples, cli.tolerance) {
-            Ok(manifest) => match &manifest.native {
-                Some(native) => {
-                    println!(
-                        "{}: {} ({} bytes, arena {} bytes) verified against tract on {} glimpse steps: max abs diff {:.2e}",
-                        dir.display(),
-                        native.file,
-                        native.weights_bytes,
-                        native.arena_bytes,
-                        native.samples,
-                        native.max_abs_diff_tract
-                    );
-                    ExitCode::SUCCESS
-                }
-                None => fail(anyhow::anyhow!("{}: the new manifest has no `native` section", dir.display())),
-            },
-            Err(e) => fail(e),
-        };
+        let dataset = ViewGridDataset::open(dataset)?;
+        let manifest = add_weights(dir, &dataset, cli.native_samples, cli.tolerance)?;
+        let native = manifest
+            .native
+            .as_ref()
+            .with_context(|| format!("{}: the new manifest has no `native` section", dir.display()))?;
+        out.line(format_args!(
+            "{}: {} ({} bytes, arena {} bytes) verified against tract on {} glimpse steps: max abs diff {:.2e}",
+            dir.display(),
+            native.file,
+            native.weights_bytes,
+            native.arena_bytes,
+            native.samples,
+            native.max_abs_diff_tract
+        ))?;
+        return Ok(());
     }
-    let command = std::env::args()
+    let command = std::env::args_os()
         .enumerate()
-        .map(|(i, a)| if i == 0 { "metaview-export".to_string() } else { a })
+        .map(|(i, a)| if i == 0 { "metaview-export".to_string() } else { a.to_string_lossy().into_owned() })
         .collect::<Vec<_>>()
         .join(" ");
-    let (Some(run), Some(out)) = (cli.checkpoint.clone(), cli.out.clone()) else {
-        return fail(anyhow::anyhow!(
-            "--checkpoint RUN and --out DIR are both needed (or --add-weights DIR --dataset FILE)"
-        ));
+    let (Some(run), Some(out_dir)) = (cli.checkpoint.clone(), cli.out.clone()) else {
+        anyhow::bail!("--checkpoint RUN and --out DIR are both needed (or --add-weights DIR --dataset FILE)");
     };
     let options = ExportOptions {
         run,
-        out,
+        out: out_dir,
         dataset: cli.dataset.clone(),
         samples: cli.samples,
         native_samples: cli.native_samples,
@@ -205,45 +224,35 @@ fn main() -> ExitCode {
         unknown_below: cli.unknown_below,
         command,
     };
-    match export_run(&options) {
-        Ok((manifest, d)) => {
-            let v = &manifest.verification;
-            println!(
-                "{}: verified on {} glimpse steps: max abs diff tract {:.2e}, candle-onnx {:.2e} (tolerance {:.0e})",
-                options.out.display(),
-                v.samples,
-                v.max_abs_diff_tract,
-                v.max_abs_diff_candle_onnx,
-                v.tolerance
-            );
-            if let Some(n) = &manifest.native {
-                println!(
-                    "native engine against tract on {} glimpse steps: max abs diff {:.2e}",
-                    n.samples, n.max_abs_diff_tract
-                );
-            }
-            eprintln!(
-                "glimpse step, batch 1, same run: candle {:.0} us, tract {:.0} us ({:.2}x candle), candle-onnx {:.0} us",
-                d.candle_us,
-                d.tract_us,
-                d.candle_us / d.tract_us,
-                d.candle_onnx_us
-            );
-            let Some(rate) = cli.calibrate_unknown else { return ExitCode::SUCCESS };
-            let run_dataset = || -> anyhow::Result<PathBuf> {
-                let config = TrainConfig::load(Some(&options.run.join("config.toml")), &[])?;
-                Ok(config.data.dataset)
-            };
-            let dataset = match cli.dataset.clone().map_or_else(run_dataset, Ok) {
-                Ok(d) => d,
-                Err(e) => return fail(e),
-            };
-            let split = cli.split.clone().unwrap_or_else(|| options.run.join("split.json"));
-            match calibrate(&cli, rate, &options.out, &dataset, &split) {
-                Ok(()) => ExitCode::SUCCESS,
-                Err(e) => fail(e),
-            }
-        }
-        Err(e) => fail(e),
+    let (manifest, d) = export_run(&options)?;
+    let v = &manifest.verification;
+    out.line(format_args!(
+        "{}: verified on {} glimpse steps: max abs diff tract {:.2e}, candle-onnx {:.2e} (tolerance {:.0e})",
+        options.out.display(),
+        v.samples,
+        v.max_abs_diff_tract,
+        v.max_abs_diff_candle_onnx,
+        v.tolerance
+    ))?;
+    if let Some(n) = &manifest.native {
+        out.line(format_args!(
+            "native engine against tract on {} glimpse steps: max abs diff {:.2e}",
+            n.samples, n.max_abs_diff_tract
+        ))?;
     }
+    eprintln!(
+        "glimpse step, batch 1, same run: candle {:.0} us, tract {:.0} us ({:.2}x candle), candle-onnx {:.0} us",
+        d.candle_us,
+        d.tract_us,
+        d.candle_us / d.tract_us,
+        d.candle_onnx_us
+    );
+    let Some(rate) = cli.calibrate_unknown else { return Ok(()) };
+    let dataset = match cli.dataset.clone() {
+        Some(d) => d,
+        None => TrainConfig::load(Some(&options.run.join("config.toml")), &[])?.data.dataset,
+    };
+    let split = cli.split.clone().unwrap_or_else(|| options.run.join("split.json"));
+    drop(out);
+    calibrate(cli, rate, &options.out, &dataset, &split)
 }

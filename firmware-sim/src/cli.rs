@@ -11,6 +11,7 @@ use metaview_core::GridSpec;
 use metaview_runtime::atomic::write_atomically;
 use metaview_runtime::data::dataset::ViewGridDataset;
 use metaview_runtime::data::split::ClassSplit;
+use metaview_runtime::process::data_out;
 
 use crate::augment::Augmentation;
 use crate::catalog::{render_catalog, BulkRender, Catalog};
@@ -343,9 +344,9 @@ fn device(args: DeviceArgs, heap: &metaview_runtime::heap::CountingAllocator) ->
     };
     let report = run_device(&bundle, &dataset, &pool, &options, heap)?;
     if args.json {
-        println!("{}", serde_json::to_string(&report)?);
+        data_out().line(format_args!("{}", serde_json::to_string(&report)?))?;
     } else {
-        println!(
+        data_out().line(format_args!(
             "{} tasks, {} recognitions: {:.2} +- {:.2} % | latency p50 {:.3} ms, p95 {:.3} ms (capture {} ms a frame) | \
              compute p50 {:.3} ms | heap {} allocations ({:.2} per glimpse), peak {} bytes | arena {} bytes, weights {} bytes ({})",
             report.episodes,
@@ -362,7 +363,7 @@ fn device(args: DeviceArgs, heap: &metaview_runtime::heap::CountingAllocator) ->
             report.arena_bytes,
             report.weights_bytes,
             report.kernels
-        );
+        ))?;
     }
     Ok(())
 }
@@ -501,7 +502,10 @@ fn render(args: RenderArgs) -> Result<()> {
     if dataset.is_empty() {
         bail!("no mesh could be rendered");
     }
-    dataset.provenance("command", std::env::args().collect::<Vec<_>>().join(" "));
+    dataset.provenance(
+        "command",
+        std::env::args_os().map(|a| a.to_string_lossy().into_owned()).collect::<Vec<_>>().join(" "),
+    );
     dataset.write(&args.out)?;
     eprintln!(
         "rendered {} objects ({} views) in {seconds:.1} s, skipped {}",
@@ -509,7 +513,7 @@ fn render(args: RenderArgs) -> Result<()> {
         dataset.len() * args.grid.view_count(),
         rendered.skipped.len()
     );
-    println!("{}", args.out.display());
+    data_out().line(format_args!("{}", args.out.display()))?;
     Ok(())
 }
 
@@ -520,10 +524,13 @@ fn import(args: ImportArgs) -> Result<()> {
     let mut dataset = match args.layout {
         Layout::Coil => crate::coil::import_coil(&args.dir, &args.grid, args.size, args.one_class.as_deref())?,
     };
-    dataset.provenance("command", std::env::args().collect::<Vec<_>>().join(" "));
+    dataset.provenance(
+        "command",
+        std::env::args_os().map(|a| a.to_string_lossy().into_owned()).collect::<Vec<_>>().join(" "),
+    );
     dataset.write(&args.out)?;
     eprintln!("imported {} objects on a {} grid", dataset.len(), args.grid);
-    println!("{}", args.out.display());
+    data_out().line(format_args!("{}", args.out.display()))?;
     Ok(())
 }
 
@@ -553,7 +560,7 @@ fn sheet(args: SheetArgs) -> Result<()> {
         let record = &dataset.objects()[o];
         eprintln!("object {o}: {} ({})", record.name, dataset.classes()[record.class as usize]);
     }
-    println!("{}", args.out.display());
+    data_out().line(format_args!("{}", args.out.display()))?;
     Ok(())
 }
 
@@ -561,16 +568,16 @@ fn info(path: &Path) -> Result<()> {
     let started = Instant::now();
     let dataset = open_dataset(path)?;
     let seconds = started.elapsed().as_secs_f64();
-    println!("dataset   {}", path.display());
-    println!("grid      {}", dataset.grid());
-    println!("size      {0}x{0}", dataset.image_size());
-    println!("objects   {}", dataset.len());
-    println!("classes   {}", dataset.classes().len());
+    data_out().line(format_args!("dataset   {}", path.display()))?;
+    data_out().line(format_args!("grid      {}", dataset.grid()))?;
+    data_out().line(format_args!("size      {0}x{0}", dataset.image_size()))?;
+    data_out().line(format_args!("objects   {}", dataset.len()))?;
+    data_out().line(format_args!("classes   {}", dataset.classes().len()))?;
     for (c, name) in dataset.classes().iter().enumerate() {
-        println!("  {name:<28} {:>5}", dataset.objects_of_class(c).len());
+        data_out().line(format_args!("  {name:<28} {:>5}", dataset.objects_of_class(c).len()))?;
     }
     for (key, value) in dataset.provenance() {
-        println!("{key:<9} {value}");
+        data_out().line(format_args!("{key:<9} {value}"))?;
     }
     if dataset.has_visibility() {
         let poses: Vec<_> = dataset.grid().poses().collect();
@@ -579,7 +586,7 @@ fn info(path: &Path) -> Result<()> {
             .flat_map(|o| poses.iter().map(move |&p| (o, p)))
             .filter(|&(o, p)| dataset.hidden(o, p) == Some(true))
             .count();
-        println!("hidden    {hidden} of {views} views show less than half of their object");
+        data_out().line(format_args!("hidden    {hidden} of {views} views show less than half of their object"))?;
     }
     eprintln!("opened and verified in {:.3} s", seconds);
     Ok(())
@@ -591,7 +598,7 @@ fn split(args: SplitArgs) -> Result<()> {
         ClassSplit::seeded(dataset.classes(), args.train as usize, args.val as usize, args.test as usize, args.seed)
             .with_context(|| format!("{}", args.dataset.display()))?;
     split.save(&args.out)?;
-    println!("{}", args.out.display());
+    data_out().line(format_args!("{}", args.out.display()))?;
     Ok(())
 }
 
@@ -616,7 +623,7 @@ fn bench(args: BenchArgs) -> Result<()> {
         args.mesh.iter().cloned().map(MeshSource::File).collect()
     };
     let grid = GridSpec::PAPER;
-    println!("{:<48} {:>9} {:>4} {:>12} {:>8}", "mesh", "triangles", "ss", "us/view", "ratio");
+    data_out().line(format_args!("{:<48} {:>9} {:>4} {:>12} {:>8}", "mesh", "triangles", "ss", "us/view", "ratio"))?;
     for source in &sources {
         let mut mesh = source.load()?;
         mesh.prepare(Alignment::None)?;
@@ -627,14 +634,14 @@ fn bench(args: BenchArgs) -> Result<()> {
                 std::hint::black_box(render_grid(&mesh, &grid, &options));
             }) / grid.view_count() as f64;
             let base = *baseline.get_or_insert(seconds);
-            println!(
+            data_out().line(format_args!(
                 "{:<48} {:>9} {:>4} {:>12.1} {:>8.2}",
                 source.describe(),
                 mesh.triangles.len(),
                 ss,
                 seconds * 1e6,
                 seconds / base
-            );
+            ))?;
         }
     }
     if let Some(path) = &args.dataset {
@@ -643,13 +650,13 @@ fn bench(args: BenchArgs) -> Result<()> {
         });
         let dataset = open_dataset(path)?;
         let bytes = std::fs::metadata(path)?.len();
-        println!(
+        data_out().line(format_args!(
             "open+verify {} ({} objects, {:.1} MB): {:.1} ms",
             path.display(),
             dataset.len(),
             bytes as f64 / 1e6,
             seconds * 1e3
-        );
+        ))?;
     }
     Ok(())
 }

@@ -230,3 +230,34 @@ fn the_firmware_loop_runs_the_shipped_model_without_a_heap() {
     assert_eq!(out.status.code(), Some(2));
     assert!(stderr(&out).contains("--capture-ms"), "{}", stderr(&out));
 }
+
+#[test]
+fn a_huge_thread_count_a_closed_stdout_and_a_non_utf8_path_are_handled() {
+    use std::os::unix::ffi::OsStrExt;
+    let dir = tempfile::tempdir().unwrap();
+    // RAYON_NUM_THREADS far above what can start: one error line, exit 2, nothing written.
+    let data = dir.path().join("p.safetensors");
+    let render = |out: &std::ffi::OsStr| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_metaview-sim"));
+        c.args(["render", "--procedural", "--instances", "1", "--size", "8", "--out"]).arg(out);
+        c
+    };
+    let o = render(data.as_os_str()).env("RAYON_NUM_THREADS", "100000").output().unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert_eq!(stderr(&o).lines().count(), 1, "{}", stderr(&o));
+    assert!(stderr(&o).starts_with("error: RAYON_NUM_THREADS=\"100000\""), "{}", stderr(&o));
+    assert!(!data.exists());
+    // A non-UTF-8 output path works.
+    let odd = dir.path().join(std::ffi::OsStr::from_bytes(b"p\xff.safetensors"));
+    let o = render(odd.as_os_str()).output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(ViewGridDataset::open(&odd).is_ok());
+    // `info` into a closed pipe: exit 0, no panic.
+    let mut c = Command::new(env!("CARGO_BIN_EXE_metaview-sim"));
+    c.arg("info").arg("--dataset").arg(&odd).stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped());
+    let mut child = c.spawn().unwrap();
+    drop(child.stdout.take());
+    let o = child.wait_with_output().unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(!stderr(&o).contains("panicked"), "{}", stderr(&o));
+}

@@ -4,7 +4,8 @@
 //!
 //! 1. **Files**: [`limits`] (the size limits every input is checked against before anything is
 //!    allocated, and the bounded file read), [`atomic`] (atomic file writes, used by every file this
-//!    project writes), [`heap`] (the counting allocator).
+//!    project writes), [`heap`] (the counting allocator), [`process`] (signals, started programs,
+//!    temporary files, stdout as the data channel and the one `error:` line, for every binary).
 //! 2. **Data**: [`data`]: the packed view-grid dataset format that the simulator writes and the
 //!    trainer and runtime read, class and instance splits, and N-way K-shot tasks sampled as a pure
 //!    function of a seed (the trainer and the runtime's `eval` draw the same ones).
@@ -36,6 +37,8 @@ pub mod limits;
 pub mod model_folder;
 #[cfg(feature = "std")]
 pub mod open_set;
+#[cfg(feature = "std")]
+pub mod process;
 #[cfg(feature = "std")]
 pub mod recognizer;
 #[cfg(feature = "std")]

@@ -22,6 +22,11 @@ pub const MAX_ADAPTATION_STEPS: usize = 64;
 pub const MAX_GALLERY_BYTES: u64 = 16 << 20;
 /// Largest class split or instance split file, in bytes.
 pub const MAX_SPLIT_BYTES: u64 = 16 << 20;
+/// Largest view-grid dataset file, in bytes. A dataset is read whole into memory the process
+/// owns (not mapped: a file truncated or rewritten under a map would kill the reader with
+/// SIGBUS): the simulator's largest render (8 GiB of views) and 1 GiB for its header, labels
+/// and visibility. The 64 x 64 pixel render of all 2,024 INFOMR meshes is 250 MB.
+pub const MAX_DATASET_BYTES: u64 = 9 << 30;
 /// Largest encoded frame read from a file, in bytes.
 pub const MAX_ENCODED_FRAME_BYTES: u64 = 256 << 20;
 /// Largest frame of a stream of encoded frames (stdin), in bytes.
@@ -86,12 +91,21 @@ pub fn check_regular_file(path: &Path, limit: u64) -> Result<u64, ReadError> {
 }
 
 /// Reads the regular file at `path`, of at most `limit` bytes. A FIFO, a device or a folder is
-/// refused before it is opened (so a FIFO cannot block the reader), and a file that grows past
-/// the limit while being read is refused too. Errors are about `path` (the caller names it).
+/// refused: it is opened without blocking (a FIFO with no writer cannot hang the reader) and
+/// checked on the open file, so nothing can be swapped in between the check and the read. A
+/// file that grows past the limit while being read is refused too. Errors are about `path`
+/// (the caller names it).
 pub fn read_limited(path: &Path, limit: u64) -> Result<Vec<u8>, ReadError> {
-    let len = check_regular_file(path, limit)?;
-    let file = std::fs::File::open(path)?;
-    let mut bytes = Vec::with_capacity(len as usize);
+    use std::os::unix::fs::OpenOptionsExt;
+    let file = std::fs::OpenOptions::new().read(true).custom_flags(libc::O_NONBLOCK).open(path)?;
+    let meta = file.metadata()?;
+    if !meta.is_file() {
+        return Err(ReadError::NotRegular);
+    }
+    if meta.len() > limit {
+        return Err(ReadError::TooLarge { found: meta.len(), limit });
+    }
+    let mut bytes = Vec::with_capacity(meta.len() as usize);
     file.take(limit + 1).read_to_end(&mut bytes)?;
     if bytes.len() as u64 > limit {
         return Err(ReadError::Grew { limit });

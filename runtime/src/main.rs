@@ -1,4 +1,3 @@
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::Arc;
@@ -9,7 +8,7 @@ use clap::{Parser, Subcommand};
 use metaview_core::gallery::Head;
 use metaview_core::selection::MovePolicy;
 use metaview_core::{GridSpec, Pose};
-use metaview_runtime::atomic::write_atomically;
+use metaview_runtime::atomic::{check_writable, write_atomically};
 use metaview_runtime::data::dataset::ViewGridDataset;
 use metaview_runtime::data::episode::{TaskMode, TaskPool, TaskShape};
 use metaview_runtime::data::split::{ClassSplit, SplitPart};
@@ -17,9 +16,10 @@ use metaview_runtime::engine::{load_engine, EngineKind, PerceptionEngine};
 use metaview_runtime::gallery_file::{load_gallery, save_gallery, GalleryLock, HostGallery};
 use metaview_runtime::heap::CountingAllocator;
 use metaview_runtime::model_folder::ModelBundle;
+use metaview_runtime::process::{self, data_out, DataOut, StdoutError};
 use metaview_runtime::recognizer::{evaluate_open_set, observe, policy_name, Glimpse, Observation};
-use metaview_runtime::source::open_source;
-use metaview_runtime::trace::draw_trace;
+use metaview_runtime::source::{open_source, RigSource, ViewSource};
+use metaview_runtime::trace::{draw_trace, trace_png};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
@@ -122,7 +122,8 @@ enum Command {
         /// Human-readable output instead of JSON lines.
         #[arg(long)]
         pretty: bool,
-        /// Draw the view grid with the views seen, numbered in order, as a PNG.
+        /// Draw the view grid with the views seen, numbered in order, as a PNG. `-` writes the
+        /// PNG to stdout; the JSON lines (or --pretty text) then go to stderr.
         #[arg(long)]
         trace: Option<PathBuf>,
     },
@@ -149,6 +150,11 @@ enum Command {
         /// One JSON object on stdout instead of a table.
         #[arg(long)]
         json: bool,
+        /// Also time tract's glimpse (`tract_glimpse_us`, `tract_over_native`). Without it tract
+        /// runs only where it is the chosen engine (--engine tract, or a model with no native
+        /// weights).
+        #[arg(long)]
+        tract: bool,
         /// Only run this many glimpses of --engine and exit (for instruction counts under
         /// `valgrind --tool=callgrind`, see bench/device.sh).
         #[arg(long, hide = true, value_name = "N")]
@@ -290,9 +296,19 @@ impl Runtime {
         timeout: Duration,
         policy: MovePolicy,
         rng: &mut ChaCha8Rng,
+        report: impl FnMut(usize, &Glimpse),
+    ) -> Result<Observation> {
+        let source = open_source(spec, self.bundle.grid, common_start, timeout)?;
+        self.look_at(source, policy, rng, report)
+    }
+
+    fn look_at(
+        &mut self,
+        mut source: Box<dyn ViewSource>,
+        policy: MovePolicy,
+        rng: &mut ChaCha8Rng,
         mut report: impl FnMut(usize, &Glimpse),
     ) -> Result<Observation> {
-        let mut source = open_source(spec, self.bundle.grid, common_start, timeout)?;
         let mut step = 0;
         let seen = observe(&self.bundle, self.engine.as_mut(), source.as_mut(), policy, rng, |g| {
             report(step, g);
@@ -312,18 +328,26 @@ fn enroll(common: Common, objects: Vec<String>, gallery_path: PathBuf, add: bool
     let (id, hidden) = (rt.bundle.id.clone(), rt.bundle.manifest.hidden);
     let (step_sizes, embedding) = (rt.bundle.step_sizes.clone(), rt.bundle.embedding);
     let load = || load_gallery(&gallery_path, &id, hidden, Head { step_sizes: &step_sizes, embedding });
-    if add {
-        // Fail before the camera moves if the gallery cannot be extended at all.
-        load()?;
-    }
-    let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let mut out = std::io::stdout().lock();
-    let mut seen = Vec::with_capacity(objects.len());
+    // Everything that can be refused is refused before the camera moves: the gallery's path
+    // (a folder, a device node, a folder that takes no file), the labels and the capacity (a
+    // dry run of the enrolment), and with --add the gallery itself.
+    check_writable(&gallery_path).with_context(|| format!("--gallery {}", gallery_path.display()))?;
+    let mut specs = Vec::with_capacity(objects.len());
+    let mut dry_run = if add { load()? } else { Box::new(HostGallery::new(hidden)) };
     for spec in &objects {
         let (name, source) =
             spec.split_once('=').with_context(|| format!("--object `{spec}`: expected NAME=SOURCE"))?;
+        dry_run.enroll(name, &vec![0.0; hidden]).with_context(|| format!("--object `{spec}`"))?;
+        specs.push((name, source));
+    }
+    drop(dry_run);
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut out = data_out();
+    let mut seen = Vec::with_capacity(objects.len());
+    for (name, source) in specs {
         let observation = rt.look(source, start, timeout, MovePolicy::Greedy, &mut rng, |step, g| {
-            let _ = writeln!(out, "{}", glimpse_line(Some(name), step, g));
+            // Data for whoever reads; a closed stdout does not stop the enrolment.
+            let _ = out.line(glimpse_line(Some(name), step, g));
         })?;
         eprintln!("looked at `{name}` through {source}");
         seen.push((name, observation.embedding));
@@ -338,8 +362,16 @@ fn enroll(common: Common, objects: Vec<String>, gallery_path: PathBuf, add: bool
     }
     gallery.adapt(rt.bundle.head())?;
     save_gallery(&gallery, &rt.bundle.id, &gallery_path)?;
+    // The commit is said on stderr too, so a closed or failing stdout can neither hide it nor
+    // turn it into a failure (a retry would enrol the same shots twice).
     let labels: Vec<&str> = gallery.labels().iter().map(|l| l.as_str()).collect();
-    writeln!(out, "{}", json!({"event": "gallery", "file": gallery_path, "objects": gallery.len(), "labels": labels}))?;
+    eprintln!("saved {}: {} objects, labels {}", gallery_path.display(), gallery.len(), labels.join(", "));
+    let line =
+        json!({"event": "gallery", "file": gallery_path.to_string_lossy(), "objects": gallery.len(), "labels": labels});
+    match out.line(line) {
+        Ok(()) | Err(StdoutError::Closed) => {}
+        Err(e) => eprintln!("note: the gallery is saved; {e}"),
+    }
     Ok(())
 }
 
@@ -357,26 +389,43 @@ fn recognize(
     if gallery.is_empty() {
         bail!("{}: the gallery is empty; enroll objects first", gallery_path.display());
     }
+    // `--trace -` streams the PNG on stdout; the events then go to stderr.
+    let trace_to_stdout = trace.as_deref() == Some(Path::new("-"));
+    if let Some(path) = trace.as_ref().filter(|_| !trace_to_stdout) {
+        check_writable(path).with_context(|| format!("--trace {}", path.display()))?;
+    }
     let clock = Instant::now();
     let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let mut out = std::io::stdout().lock();
-    let mut frames = Vec::new();
+    let mut out = data_out();
+    let say = |out: &mut DataOut, text: String| -> Result<(), StdoutError> {
+        if trace_to_stdout {
+            eprintln!("{text}");
+            Ok(())
+        } else {
+            out.line(text)
+        }
+    };
+    let mut closed = None;
     let seen = rt.look(&source, start, Duration::from_secs_f64(common.rig_timeout), policy, &mut rng, |step, g| {
-        if pretty {
+        let text = if pretty {
             let moved = g.moved.map(|m| format!("after move ({:+}, {:+}) ", m.0, m.1)).unwrap_or_default();
-            let _ = writeln!(
-                out,
+            format!(
                 "glimpse {}: {moved}at elevation {} deg, azimuth {} deg ({:.1} ms network)",
                 step + 1,
                 g.elevation_deg,
                 g.azimuth_deg,
                 g.network_ms
-            );
+            )
         } else {
-            let _ = writeln!(out, "{}", glimpse_line(None, step, g));
+            glimpse_line(None, step, g).to_string()
+        };
+        if let Err(e) = say(&mut out, text) {
+            closed.get_or_insert(e);
         }
-        frames.push(g.pose);
     })?;
+    if let Some(e) = closed {
+        return Err(e.into());
+    }
     let mut scores = vec![0f32; gallery.labels().len()];
     let threshold = rt.bundle.manifest.unknown_below;
     let decision = gallery.classify(&seen.embedding, threshold, &mut scores)?;
@@ -384,20 +433,24 @@ fn recognize(
     let total_ms = clock.elapsed().as_secs_f64() * 1e3;
     if pretty {
         let answer = if decision.known { label.to_string() } else { format!("unknown (closest: {label})") };
-        writeln!(out, "=> {answer}, confidence {:.1}% ({total_ms:.1} ms in all)", 100.0 * decision.confidence)?;
+        say(
+            &mut out,
+            format!("=> {answer}, confidence {:.1}% ({total_ms:.1} ms in all)", 100.0 * decision.confidence),
+        )?;
     } else {
         let all: serde_json::Map<String, serde_json::Value> =
             gallery.labels().iter().zip(&scores).map(|(l, &p)| (l.to_string(), json!(p))).collect();
-        writeln!(
-            out,
-            "{}",
-            json!({"event": "decision", "label": if decision.known { Some(label) } else { None }, "closest": label,
-            "confidence": decision.confidence, "known": decision.known, "scores": all, "total_ms": round_ms(total_ms)})
-        )?;
+        let line = json!({"event": "decision", "label": if decision.known { Some(label) } else { None }, "closest": label,
+            "confidence": decision.confidence, "known": decision.known, "scores": all, "total_ms": round_ms(total_ms)});
+        say(&mut out, line.to_string())?;
     }
-    if let Some(path) = trace {
-        draw_trace(&rt.bundle.grid, &seen, &path)?;
-        eprintln!("trace written to {}", path.display());
+    match trace {
+        Some(_) if trace_to_stdout => out.bytes(&trace_png(&rt.bundle.grid, &seen)?)?,
+        Some(path) => {
+            draw_trace(&rt.bundle.grid, &seen, &path).with_context(|| format!("--trace {}", path.display()))?;
+            eprintln!("trace written to {}", path.display());
+        }
+        None => {}
     }
     Ok(())
 }
@@ -407,9 +460,10 @@ fn gallery_action(action: GalleryAction) -> Result<()> {
         GalleryAction::List { model, gallery } => {
             let bundle = ModelBundle::load(&model)?;
             let g = load_gallery(&gallery, &bundle.id, bundle.manifest.hidden, bundle.head())?;
+            let mut out = data_out();
             for (c, label) in g.labels().iter().enumerate() {
                 let n = g.objects().iter().filter(|o| o.class == c).count();
-                println!("{label}\t{n}");
+                out.line(format_args!("{label}\t{n}"))?;
             }
         }
         GalleryAction::Remove { model, gallery, name } => {
@@ -431,6 +485,9 @@ fn gallery_action(action: GalleryAction) -> Result<()> {
 }
 
 fn eval(args: EvalArgs) -> Result<()> {
+    if let Some(path) = &args.roc {
+        check_writable(path).with_context(|| format!("--roc {}", path.display()))?;
+    }
     let mut rt = Runtime::load(&args.model, args.engine)?;
     let dataset = Arc::new(ViewGridDataset::open(&args.dataset)?);
     if *dataset.grid() != rt.bundle.grid {
@@ -482,8 +539,9 @@ fn eval(args: EvalArgs) -> Result<()> {
         for (far, accepted) in scores.roc() {
             csv.push_str(&format!("{far:.6},{accepted:.6}\n"));
         }
-        write_atomically(path, csv.as_bytes()).with_context(|| format!("{}: cannot write", path.display()))?;
+        write_atomically(path, csv.as_bytes()).with_context(|| format!("--roc {}", path.display()))?;
     }
+    let mut out = data_out();
     if args.json {
         let mut value = serde_json::to_value(&result)?;
         value["engine"] = json!(rt.kind);
@@ -494,9 +552,9 @@ fn eval(args: EvalArgs) -> Result<()> {
             value["compare"] = json!({"engine": kind, "accuracy": other.accuracy, "ci95": other.ci95,
                                       "difference": result.accuracy - other.accuracy});
         }
-        println!("{}", serde_json::to_string(&value)?);
+        out.line(format_args!("{}", serde_json::to_string(&value)?))?;
     } else {
-        println!(
+        out.line(format_args!(
             "{:?} {}-way {}-shot, policy {}, {:?} engine: {:.2} +- {:.2} % over {} tasks ({:.3} ms per glimpse, {:.1} s)",
             args.mode,
             args.way,
@@ -508,18 +566,18 @@ fn eval(args: EvalArgs) -> Result<()> {
             result.tasks,
             result.network_ms_per_glimpse,
             clock.elapsed().as_secs_f64()
-        );
+        ))?;
         if let Some((kind, other)) = &compared {
-            println!(
+            out.line(format_args!(
                 "the same tasks, {kind:?} engine: {:.2} +- {:.2} %; {:?} minus {kind:?}: {:+.2} points",
                 100.0 * other.accuracy,
                 100.0 * other.ci95,
                 rt.kind,
                 100.0 * (result.accuracy - other.accuracy)
-            );
+            ))?;
         }
         if let Some(r) = &open_set {
-            println!(
+            out.line(format_args!(
                 "open set, {} unknown classes per task ({} known, {} unknown queries): AUROC {:.3} \
                  (by nearest-support cosine instead: {:.3}); at unknown_below {}: known accuracy {:.2} %, false accepts {:.2} %; \
                  at 10 % false accepts (threshold {:.4}): known accuracy {:.2} % (closed set {:.2} %)",
@@ -534,7 +592,7 @@ fn eval(args: EvalArgs) -> Result<()> {
                 r.threshold_at_10pct,
                 100.0 * r.known_accuracy_at_10pct,
                 100.0 * r.closed_accuracy
-            );
+            ))?;
         }
     }
     Ok(())
@@ -551,7 +609,8 @@ fn demo(model: PathBuf, sim: Option<PathBuf>, queries: u32, seed: u64) -> Result
     let mut rt = Runtime::load(&model, EngineArg { engine: None })?;
     let grid = rt.bundle.grid;
     let m = &rt.bundle.manifest;
-    println!(
+    let mut out = data_out();
+    out.line(format_args!(
         "model {}: {} glimpses on a {} grid, {} moves, trained by `{}`, run by the {:?} engine",
         model.display(),
         m.glimpses,
@@ -559,7 +618,7 @@ fn demo(model: PathBuf, sim: Option<PathBuf>, queries: u32, seed: u64) -> Result
         rt.bundle.moves.len(),
         m.producer.run,
         rt.kind
-    );
+    ))?;
     let classes = ["bottle", "chair", "lamp", "mug", "table"];
     let timeout = Duration::from_secs(30);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -567,27 +626,29 @@ fn demo(model: PathBuf, sim: Option<PathBuf>, queries: u32, seed: u64) -> Result
         use rand::Rng;
         grid.pose_at(rng.random_range(0..grid.view_count())).expect("index below count")
     };
-    let rig = |class: &str, instance: u32, start: Pose| {
-        format!(
-            "rig:'{}' rig --procedural {class}:{instance} --start {},{}",
-            sim.display(),
-            start.elevation,
-            start.azimuth
-        )
+    // The simulator's rig, started with an argument vector: no shell sees the path.
+    let rig = |class: &str, instance: u32, start: Pose| -> Result<Box<dyn ViewSource>> {
+        let args = [
+            "rig".into(),
+            "--procedural".into(),
+            format!("{class}:{instance}").into(),
+            "--start".into(),
+            format!("{},{}", start.elevation, start.azimuth).into(),
+        ];
+        Ok(Box::new(RigSource::spawn_program(&sim, &args, grid, timeout)?))
     };
     let describe = |g: &Glimpse| format!("({:+.0},{:.0})", g.elevation_deg, g.azimuth_deg);
     let mut gallery = Box::new(HostGallery::new(m.hidden));
-    println!("\nenrolling one object of each class through the simulated turntable rig:");
+    out.line(format_args!("\nenrolling one object of each class through the simulated turntable rig:"))?;
     for class in classes {
         let start = start_of(&mut rng);
         let mut path = Vec::new();
-        let seen = rt
-            .look(&rig(class, 0, start), start, timeout, MovePolicy::Greedy, &mut rng, |_, g| path.push(describe(g)))?;
+        let seen = rt.look_at(rig(class, 0, start)?, MovePolicy::Greedy, &mut rng, |_, g| path.push(describe(g)))?;
         gallery.enroll(class, &seen.embedding)?;
-        println!("  {class:<7} views (elevation, azimuth) {}", path.join(" -> "));
+        out.line(format_args!("  {class:<7} views (elevation, azimuth) {}", path.join(" -> ")))?;
     }
     gallery.adapt(rt.bundle.head())?;
-    println!("\nrecognizing {queries} new objects of each class from random start views:");
+    out.line(format_args!("\nrecognizing {queries} new objects of each class from random start views:"))?;
     let mut correct = 0;
     let mut total = 0;
     let mut scores = vec![0f32; classes.len()];
@@ -597,27 +658,25 @@ fn demo(model: PathBuf, sim: Option<PathBuf>, queries: u32, seed: u64) -> Result
             let mut path = Vec::new();
             let clock = Instant::now();
             let seen =
-                rt.look(&rig(class, instance, start), start, timeout, MovePolicy::Greedy, &mut rng, |_, g| {
-                    path.push(describe(g))
-                })?;
+                rt.look_at(rig(class, instance, start)?, MovePolicy::Greedy, &mut rng, |_, g| path.push(describe(g)))?;
             let d = gallery.classify(&seen.embedding, 0.0, &mut scores)?;
             let answer = gallery.labels()[d.class].as_str();
             correct += usize::from(answer == class);
             total += 1;
-            println!(
+            out.line(format_args!(
                 "  {class:<7} #{instance}: {} => {answer} ({:.0}%) {} [{:.0} ms]",
                 path.join(" -> "),
                 100.0 * d.confidence,
                 if answer == class { "right" } else { "wrong" },
                 clock.elapsed().as_secs_f64() * 1e3
-            );
+            ))?;
         }
     }
-    println!(
+    out.line(format_args!(
         "\n{correct} of {total} recognized ({:.0}%; chance {:.0}%)",
         100.0 * correct as f64 / total as f64,
         100.0 / classes.len() as f64
-    );
+    ))?;
     Ok(())
 }
 
@@ -630,37 +689,40 @@ fn bench_glimpses(model: PathBuf, engine: EngineArg, n: u32) -> Result<()> {
     for i in 0..n as usize {
         rt.engine.step(&view, i % m, &mut state, &mut logits)?;
     }
-    println!(
+    let mut out = data_out();
+    out.line(format_args!(
         "{} glimpses ({:?} engine): {:.1} us each",
         n,
         rt.kind,
         clock.elapsed().as_secs_f64() * 1e6 / n.max(1) as f64
-    );
+    ))?;
     Ok(())
 }
 
-fn bench(model: PathBuf, repeat: usize, engine: EngineArg, as_json: bool) -> Result<()> {
+fn bench(model: PathBuf, repeat: usize, engine: EngineArg, as_json: bool, tract: bool) -> Result<()> {
     let bundle = ModelBundle::load(&model)?;
     engine.note_fallback(&bundle);
-    let report = bench::run(&bundle, repeat, engine.engine, &HEAP)?;
+    let report = bench::run(&bundle, repeat, engine.engine, tract, &HEAP)?;
+    let mut out = data_out();
     if as_json {
-        println!("{}", serde_json::to_string(&report)?);
+        out.line(format_args!("{}", serde_json::to_string(&report)?))?;
         return Ok(());
     }
-    println!("| measurement | median | p10 | p90 |");
-    println!("|---|---:|---:|---:|");
+    out.line(format_args!("| measurement | median | p10 | p90 |"))?;
+    out.line(format_args!("|---|---:|---:|---:|"))?;
     let fields = report.as_object().context("the benchmark report is not a JSON object")?;
     for (key, value) in fields {
         if key.ends_with("_p10") || key.ends_with("_p90") {
             continue;
         }
         let spread = |q: &str| fields.get(&format!("{key}_{q}")).map(|v| v.to_string()).unwrap_or_default();
-        println!("| {key} | {value} | {} | {} |", spread("p10"), spread("p90"));
+        out.line(format_args!("| {key} | {value} | {} | {} |", spread("p10"), spread("p90")))?;
     }
     Ok(())
 }
 
 fn main() -> ExitCode {
+    process::install();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Enroll { common, objects, gallery, add } => enroll(common, objects, gallery, add),
@@ -670,16 +732,10 @@ fn main() -> ExitCode {
         Command::Gallery { action } => gallery_action(action),
         Command::Eval(args) => eval(args),
         Command::Demo { model, sim, queries, seed } => demo(model, sim, queries, seed),
-        Command::Bench { model, repeat, engine, json, glimpses_only } => match glimpses_only {
+        Command::Bench { model, repeat, engine, json, tract, glimpses_only } => match glimpses_only {
             Some(n) => bench_glimpses(model, engine, n),
-            None => bench(model, repeat as usize, engine, json),
+            None => bench(model, repeat as usize, engine, json, tract),
         },
     };
-    match result {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            ExitCode::from(2)
-        }
-    }
+    process::exit_code(result)
 }

@@ -65,6 +65,9 @@ pub enum ObserveError {
     Source(#[from] SourceError),
     #[error("perception: {0}")]
     Engine(#[from] EngineError),
+    /// An engine failure with the backend's own reason.
+    #[error("perception: {0}")]
+    EngineFailed(String),
     #[error(transparent)]
     Gallery(#[from] GalleryError),
     #[error("{0}")]
@@ -134,6 +137,9 @@ impl<E: PerceptionEngine + ?Sized> PerceptionEngine for Timed<'_, E> {
         self.network.set(clock.elapsed());
         result
     }
+    fn failure(&self) -> Option<&str> {
+        self.engine.failure()
+    }
 }
 
 /// Looks at the object in front of `source` for the model's T glimpses (one for
@@ -185,6 +191,10 @@ pub fn observe(
     match walked {
         Ok(_) => Ok(Observation { embedding: state, glimpses: record, views: camera.views }),
         Err(WalkError::Camera(e)) => Err(e.into()),
+        Err(WalkError::Engine(e @ EngineError::Backend(_))) => match timed.failure() {
+            Some(reason) => Err(ObserveError::EngineFailed(format!("{e}: {reason}"))),
+            None => Err(e.into()),
+        },
         Err(WalkError::Engine(e)) => Err(e.into()),
         Err(e @ (WalkError::Glimpses(_) | WalkError::OffGrid | WalkError::Policy(_))) => {
             Err(ObserveError::Walk(e.to_string()))

@@ -486,18 +486,51 @@ pub struct RigSource {
     frames: usize,
     /// The pose the driver reported last.
     pose: Option<Pose>,
+    /// Registers the driver's process group with the signal thread while the session lasts
+    /// (dropped after [`Drop::drop`] has ended the group).
+    _group: Option<crate::process::GroupGuard>,
 }
 
 impl RigSource {
-    /// Starts `command` with `sh -c` and checks its greeting.
+    /// Starts `command` with `sh -c` (the `rig:COMMAND` source: a shell command by design) and
+    /// checks its greeting.
     pub fn spawn(command: &str, grid: GridSpec, timeout: Duration) -> Result<RigSource, SourceError> {
-        let fail = |message: String| SourceError { source_name: format!("rig `{command}`"), message };
         let mut driver = Command::new("sh");
-        driver.arg("-c").arg(command).stdin(Stdio::piped()).stdout(Stdio::piped()).stderr(Stdio::inherit());
+        driver.arg("-c").arg(command);
+        Self::start(driver, command.to_string(), grid, timeout)
+    }
+
+    /// Starts the driver `program` with the arguments `args`, with no shell between (so any
+    /// bytes in them are passed as they are), and checks its greeting.
+    pub fn spawn_program(
+        program: &std::path::Path,
+        args: &[std::ffi::OsString],
+        grid: GridSpec,
+        timeout: Duration,
+    ) -> Result<RigSource, SourceError> {
+        let mut driver = Command::new(program);
+        driver.args(args);
+        let name = std::iter::once(program.as_os_str())
+            .chain(args.iter().map(|a| a.as_os_str()))
+            .map(|a| a.to_string_lossy())
+            .collect::<Vec<_>>()
+            .join(" ");
+        Self::start(driver, name, grid, timeout)
+    }
+
+    fn start(
+        mut driver: Command,
+        command: String,
+        grid: GridSpec,
+        timeout: Duration,
+    ) -> Result<RigSource, SourceError> {
+        let fail = |message: String| SourceError { source_name: format!("rig `{command}`"), message };
+        driver.stdin(Stdio::piped()).stdout(Stdio::piped()).stderr(Stdio::inherit());
         // The driver and everything it starts get a process group of their own, ended as one.
         #[cfg(unix)]
         std::os::unix::process::CommandExt::process_group(&mut driver, 0);
         let mut child = driver.spawn().map_err(|e| fail(format!("cannot start: {e}")))?;
+        let group = i32::try_from(child.id()).ok().map(crate::process::guard_process_group);
         let stdout = child.stdout.take().expect("piped");
         let stdin = child.stdin.take();
         let (greeting_tx, greeting_rx) = std::sync::mpsc::channel();
@@ -516,8 +549,17 @@ impl RigSource {
                 }
             }
         });
-        let rig =
-            RigSource { command: command.to_string(), child, stdin, answers, grid, timeout, frames: 0, pose: None };
+        let rig = RigSource {
+            command: command.clone(),
+            child,
+            stdin,
+            answers,
+            grid,
+            timeout,
+            frames: 0,
+            pose: None,
+            _group: group,
+        };
         let greeting = match greeting_rx.recv_timeout(timeout) {
             Ok(Ok(Some(line))) => line,
             Ok(Ok(None)) | Err(RecvTimeoutError::Disconnected) => {

@@ -110,21 +110,36 @@ pub fn compose(rows: &[Vec<GrayImage>]) -> GrayImage {
     canvas
 }
 
-/// Writes `image` as PNG to `path` atomically.
-pub fn save_png(image: &GrayImage, path: &Path) -> std::io::Result<()> {
+/// `image` encoded as PNG.
+pub fn png_bytes(image: &GrayImage) -> std::io::Result<Vec<u8>> {
     let mut bytes = std::io::Cursor::new(Vec::new());
     image::DynamicImage::ImageLuma8(image.clone())
         .write_to(&mut bytes, image::ImageFormat::Png)
         .map_err(std::io::Error::other)?;
-    write_atomically(path, bytes.get_ref())
+    Ok(bytes.into_inner())
+}
+
+/// Writes `image` as PNG to `path` atomically.
+pub fn save_png(image: &GrayImage, path: &Path) -> std::io::Result<()> {
+    write_atomically(path, &png_bytes(image)?)
 }
 
 /// The `--trace` picture of one recognition: the views seen, numbered.
-pub fn draw_trace(grid: &GridSpec, seen: &Observation, path: &Path) -> std::io::Result<()> {
+fn trace_image(grid: &GridSpec, seen: &Observation) -> GrayImage {
     let size = seen.views.first().map_or(32, |v| (v.len() as f64).sqrt() as u32);
     let poses: Vec<Pose> = seen.glimpses.iter().map(|g| Pose { elevation: g.pose.0, azimuth: g.pose.1 }).collect();
     let view_of = |p: Pose| poses.iter().position(|&q| q == p).map(|i| seen.views[i].as_slice());
-    save_png(&walk_panel(grid, size, view_of, &poses), path)
+    walk_panel(grid, size, view_of, &poses)
+}
+
+/// The `--trace` picture as PNG bytes (for `--trace -`).
+pub fn trace_png(grid: &GridSpec, seen: &Observation) -> std::io::Result<Vec<u8>> {
+    png_bytes(&trace_image(grid, seen))
+}
+
+/// Writes the `--trace` picture to `path` atomically.
+pub fn draw_trace(grid: &GridSpec, seen: &Observation, path: &Path) -> std::io::Result<()> {
+    save_png(&trace_image(grid, seen), path)
 }
 
 #[cfg(test)]

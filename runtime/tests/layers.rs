@@ -11,6 +11,7 @@ const LAYERS: &[(&str, u8)] = &[
     ("limits", 1),
     ("atomic", 1),
     ("heap", 1),
+    ("process", 1),
     ("data", 2),
     ("view", 3),
     ("model_folder", 3),

@@ -5,6 +5,7 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use metaview_core::selection::{MovePolicy, WalkSettings};
 use metaview_runtime::data::split::SplitPart;
+use metaview_runtime::process::{self, data_out, DataOut, StdoutError};
 use metaview_trainer::analysis;
 use metaview_trainer::config::{Objective, TrainConfig, MAX_EVAL_TASKS, MAX_GLIMPSES, MAX_TASKS};
 use metaview_trainer::episode::{TaskMode, TaskShape};
@@ -349,7 +350,7 @@ fn eval(args: EvalArgs) -> Result<()> {
         args.walk_ceiling.then(|| analysis::evaluate_walks(&learner, &on(policy), choice.as_ref())).transpose()?;
     if args.json {
         let mut out = serde_json::json!({
-            "run": args.run.checkpoint, "dataset": config.data.dataset, "part": args.run.part.key(),
+            "run": args.run.checkpoint.to_string_lossy(), "dataset": config.data.dataset.to_string_lossy(), "part": args.run.part.key(),
             "shape": shape, "policy": policy.name(), "glimpses": glimpses, "seed": args.seed, "evaluation": e,
             "fine_tuning_on_meta_val": fine_tuning, "support_policy": args.support_policy.map(MovePolicy::name),
             "largest_move_prior": args.largest_move_prior,
@@ -365,10 +366,11 @@ fn eval(args: EvalArgs) -> Result<()> {
         if let Some(part) = args.walk_chosen_on {
             out["walk_chosen_on"] = serde_json::json!(part.key());
         }
-        println!("{out}");
+        data_out().line(out)?;
     } else {
-        let row = |policy: MovePolicy, e: &run::Evaluation| {
-            println!(
+        let mut out = data_out();
+        let row = |out: &mut DataOut, policy: MovePolicy, e: &run::Evaluation| -> Result<(), StdoutError> {
+            out.line(format_args!(
                 "{:<32} {:?} {}-way {}-shot T={} {:?}: {:.2} +- {:.2} % over {} tasks; distinct moves per step {:?}",
                 args.run.checkpoint.display(),
                 shape.mode,
@@ -380,18 +382,23 @@ fn eval(args: EvalArgs) -> Result<()> {
                 100.0 * e.ci95,
                 e.tasks,
                 e.distinct_moves_per_step
-            );
+            ))?;
             if let Some(hidden) = e.hidden_glimpses_per_walk {
-                println!("  hidden glimpses per query walk: {hidden:.3}");
+                out.line(format_args!("  hidden glimpses per query walk: {hidden:.3}"))?;
             }
+            Ok(())
         };
-        row(policy, &e);
+        row(&mut out, policy, &e)?;
         if let (Some((other, o)), Some((mean, ci95))) = (&versus, difference) {
-            row(*other, o);
-            println!("paired difference, {policy:?} - {other:?}: {:+.2} +- {:.2} points", 100.0 * mean, 100.0 * ci95);
+            row(&mut out, *other, o)?;
+            out.line(format_args!(
+                "paired difference, {policy:?} - {other:?}: {:+.2} +- {:.2} points",
+                100.0 * mean,
+                100.0 * ci95
+            ))?;
         }
         if let Some(c) = &ceiling {
-            analysis::print_walk_ceiling(c, policy, args.walk_chosen_on);
+            out.bytes(analysis::walk_ceiling_report(c, policy, args.walk_chosen_on).as_bytes())?;
         }
     }
     Ok(())
@@ -427,7 +434,7 @@ fn bench(args: BenchArgs) -> Result<()> {
     }
     let n = (batches * batch) as f64;
     let t = config.data.task;
-    println!(
+    data_out().line(format_args!(
         "{}-way {}-shot, {} queries per class, T={}, filters {}, hidden {}, {} tasks per batch on {} threads: \
          forward {:.1} ms, backward {:.1} ms per task (on its thread), optimizer {:.1} ms per batch; {:.2} tasks/s",
         t.way,
@@ -442,11 +449,15 @@ fn bench(args: BenchArgs) -> Result<()> {
         1e3 * backward / n,
         1e3 * step / batches as f64,
         n / wall
-    );
+    ))?;
     Ok(())
 }
 
 fn main() -> ExitCode {
+    process::install();
+    if let Err(e) = process::check_thread_counts() {
+        return process::exit_code(Err(anyhow::Error::from(e)));
+    }
     keep_freed_memory();
     metaview_trainer::parallel::use_task_threads_from_env();
     let cli = Cli::parse();
@@ -471,11 +482,5 @@ fn main() -> ExitCode {
             (None, None) => Err(anyhow::anyhow!("give --out RUN to train or --resume RUN to continue")),
         },
     };
-    match result {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            ExitCode::from(2)
-        }
-    }
+    process::exit_code(result)
 }

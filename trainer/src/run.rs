@@ -463,14 +463,29 @@ pub struct RunLock {
     _lock: FileLock,
 }
 
+/// How long [`RunLock::acquire`] waits for another holder.
+pub const RUN_LOCK_WAIT: std::time::Duration = std::time::Duration::from_secs(2);
+
 impl RunLock {
-    /// Takes the lock of `dir` (an existing folder) without waiting: an error names the lock
-    /// file when another process holds it.
+    /// Takes the lock of `dir` (an existing folder), waiting at most [`RUN_LOCK_WAIT`]: an error
+    /// names the lock file when another process holds it. (The short wait covers a lock that a
+    /// program being started holds for an instant: a forked child shares its parent's open
+    /// files until it runs its program.)
     pub fn acquire(dir: &Path) -> Result<RunLock> {
         let path = dir.join("run.lock");
-        let lock = FileLock::try_acquire(&path)
-            .map_err(|source| RunError::File { path: path.clone(), action: "lock", source })?
-            .ok_or_else(|| RunError::Locked(path.clone()))?;
+        let until = std::time::Instant::now() + RUN_LOCK_WAIT;
+        let lock = loop {
+            let taken = FileLock::try_acquire(&path).map_err(|source| RunError::File {
+                path: path.clone(),
+                action: "lock",
+                source,
+            })?;
+            match taken {
+                Some(lock) => break lock,
+                None if std::time::Instant::now() < until => std::thread::sleep(std::time::Duration::from_millis(20)),
+                None => return Err(RunError::Locked(path.clone())),
+            }
+        };
         for name in RUN_FILES {
             remove_stale_temporaries(&dir.join(name)).map_err(|source| RunError::File {
                 path: dir.to_path_buf(),

@@ -29,6 +29,11 @@ pub trait PerceptionEngine {
     /// replaced by the new state; `logits`: `[M]`, filled with the policy's move logits.
     fn step(&mut self, view: &[f32], previous: usize, state: &mut [f32], logits: &mut [f32])
         -> Result<(), EngineError>;
+    /// Why the last [`EngineError::Backend`] happened, where the engine keeps a reason (the
+    /// host's tract engine does; [`EngineError`] itself is `Copy` and cannot carry one).
+    fn failure(&self) -> Option<&str> {
+        None
+    }
 }
 
 impl<E: PerceptionEngine + ?Sized> PerceptionEngine for &mut E {
@@ -46,6 +51,9 @@ impl<E: PerceptionEngine + ?Sized> PerceptionEngine for &mut E {
         logits: &mut [f32],
     ) -> Result<(), EngineError> {
         (**self).step(view, previous, state, logits)
+    }
+    fn failure(&self) -> Option<&str> {
+        (**self).failure()
     }
 }
 

@@ -129,7 +129,13 @@ fn allocations_per_call(heap: &CountingAllocator, calls: usize, mut f: impl FnMu
 }
 
 /// Runs the benchmark and returns its JSON object (and the rows of its table).
-pub fn run(bundle: &ModelBundle, repeat: usize, kind: Option<EngineKind>, heap: &CountingAllocator) -> Result<Value> {
+pub fn run(
+    bundle: &ModelBundle,
+    repeat: usize,
+    kind: Option<EngineKind>,
+    with_tract: bool,
+    heap: &CountingAllocator,
+) -> Result<Value> {
     let (h, s) = (bundle.manifest.hidden, bundle.manifest.image.size);
     let mut out = Map::new();
     let mut put = |key: &str, value: Value| {
@@ -193,7 +199,11 @@ pub fn run(bundle: &ModelBundle, repeat: usize, kind: Option<EngineKind>, heap: 
         let portable = native_engine_of(bundle, Precision::Int8Dense, Some(Kernels::PORTABLE))?;
         engines.push(("native_int8_portable", Box::new(portable)));
     }
-    engines.push(("tract", Box::new(TractEngine::new(bundle)?)));
+    // tract only where asked, or where it is the engine that runs the model.
+    let chosen = kind.unwrap_or(if bundle.weights.is_some() { EngineKind::Native } else { EngineKind::Tract });
+    if with_tract || chosen == EngineKind::Tract {
+        engines.push(("tract", Box::new(TractEngine::new(bundle)?)));
+    }
     let mut glimpse = std::collections::HashMap::new();
     for (name, engine) in engines.iter_mut() {
         let mut state = init.clone();
@@ -223,7 +233,7 @@ pub fn run(bundle: &ModelBundle, repeat: usize, kind: Option<EngineKind>, heap: 
     }
 
     // Enrolment and recognition compute (views in memory), with the chosen engine.
-    let kind = kind.unwrap_or(if bundle.weights.is_some() { EngineKind::Native } else { EngineKind::Tract });
+    let kind = chosen;
     put("engine", json!(kind));
     let make = |kind: EngineKind| -> Result<Box<dyn PerceptionEngine>> { Ok(load_engine(bundle, Some(kind))?.0) };
     let mut engine = make(kind)?;

@@ -260,11 +260,12 @@ fn content_sha256(views: &[u8], labels: &[u8], visibility: Option<&[u8]>) -> Str
     hasher.finalize().iter().map(|b| format!("{b:02x}")).collect()
 }
 
-/// A dataset file, memory-mapped and checked.
+/// A dataset file, read whole into memory this process owns, and checked.
 #[derive(Debug)]
 pub struct ViewGridDataset {
     path: PathBuf,
-    map: memmap2::Mmap,
+    /// The file's bytes (owned, never mapped: see [`crate::limits::MAX_DATASET_BYTES`]).
+    map: Vec<u8>,
     views_offset: usize,
     grid: GridSpec,
     image_size: usize,
@@ -277,16 +278,15 @@ pub struct ViewGridDataset {
 }
 
 impl ViewGridDataset {
-    /// Maps and validates the dataset at `path`: container, format and version, shapes, metadata,
+    /// Reads and validates the dataset at `path`: container, format and version, shapes, metadata,
     /// labels and checksum. Any problem is an error naming the file.
     pub fn open(path: &Path) -> Result<ViewGridDataset, DatasetError> {
         let err = |kind| DatasetError { path: path.to_path_buf(), kind };
-        // A FIFO or a device would block or never end: only regular files are mapped.
-        crate::limits::check_regular_file(path, u64::MAX).map_err(|e| err(DatasetErrorKind::Io(e.into())))?;
-        let file = std::fs::File::open(path).map_err(|e| err(DatasetErrorKind::Io(e)))?;
-        // SAFETY: the map is read-only; a file truncated or rewritten under us by another process
-        // is outside this crate's contract (datasets are replaced by rename, never in place).
-        let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| err(DatasetErrorKind::Io(e)))?;
+        // A FIFO or a device would block or never end: only regular files are read. A file
+        // truncated or rewritten while it is read gives a short or changed copy, which the
+        // checks below refuse; once read, the copy is this process's own.
+        let map = crate::limits::read_limited(path, crate::limits::MAX_DATASET_BYTES)
+            .map_err(|e| err(DatasetErrorKind::Io(e.into())))?;
         let parsed = Parsed::read(&map).map_err(err)?;
         Ok(ViewGridDataset {
             path: path.to_path_buf(),

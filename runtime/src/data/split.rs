@@ -62,6 +62,9 @@ pub enum SplitError {
     UnknownClass { class: String, part: &'static str, dataset: PathBuf },
     #[error("cannot split {classes} classes into {train} + {val} + {test}")]
     NotEnoughClasses { classes: usize, train: usize, val: usize, test: usize },
+    /// A split file whose content is refused: the file, then why.
+    #[error("{}: {problem}", path.display())]
+    Content { path: PathBuf, problem: Box<SplitError> },
 }
 
 /// Disjoint class lists for meta-training, meta-validation and meta-testing.
@@ -115,7 +118,7 @@ impl ClassSplit {
             read_limited(path, MAX_SPLIT_BYTES).map_err(|e| SplitError::Io { path: path.into(), source: e.into() })?;
         let split: ClassSplit =
             serde_json::from_slice(&text).map_err(|source| SplitError::Json { path: path.into(), source })?;
-        split.validate()?;
+        split.validate().map_err(|e| SplitError::Content { path: path.into(), problem: Box::new(e) })?;
         Ok(split)
     }
 
@@ -236,7 +239,9 @@ mod tests {
         a.save(&path).unwrap();
         assert_eq!(ClassSplit::load(&path).unwrap(), a);
         std::fs::write(&path, r#"{"meta_train":["a","b"],"meta_val":["c"],"meta_test":["a"]}"#).unwrap();
-        assert!(matches!(ClassSplit::load(&path), Err(SplitError::Overlap { .. })));
+        let e = ClassSplit::load(&path).unwrap_err();
+        assert!(matches!(&e, SplitError::Content { problem, .. } if matches!(**problem, SplitError::Overlap { .. })));
+        assert!(e.to_string().starts_with(&format!("{}: class `", path.display())), "{e}");
         std::fs::write(&path, r#"{"meta_train":["a"],"meta_val":["c"],"meta_tset":["d"]}"#).unwrap();
         let e = ClassSplit::load(&path).unwrap_err();
         assert!(e.to_string().contains("split.json"), "{e}");

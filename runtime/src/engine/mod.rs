@@ -80,6 +80,8 @@ pub fn load_engine(
 }
 
 #[cfg(feature = "tract")]
+pub mod graph_check;
+#[cfg(feature = "tract")]
 mod tract;
 #[cfg(feature = "tract")]
 pub use tract::TractEngine;

@@ -28,8 +28,17 @@ fn fail(context: &str) -> impl FnOnce(TractError) -> EngineLoadError + '_ {
 }
 
 impl TractEngine {
-    /// Loads, types and optimizes the bundle's graph for batch 1.
+    /// Loads, types and optimizes the bundle's graph for batch 1: first checked against the
+    /// allow-list ([`super::graph_check`]), its inferred shapes checked before it is optimised,
+    /// and a panic inside tract caught as an error (a second line behind the checks).
     pub fn new(bundle: &ModelBundle) -> Result<TractEngine, EngineLoadError> {
+        super::graph_check::check_graph(&bundle.perception)
+            .map_err(|e| EngineLoadError(format!("perception.onnx is refused: {e}")))?;
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| Self::load(bundle)))
+            .unwrap_or_else(|_| Err(EngineLoadError("perception.onnx: tract failed on this graph (a panic)".into())))
+    }
+
+    fn load(bundle: &ModelBundle) -> Result<TractEngine, EngineLoadError> {
         let s = bundle.manifest.image.size;
         let (h, m) = (bundle.manifest.hidden, bundle.moves.len());
         let model = tract_onnx::onnx()
@@ -57,8 +66,11 @@ impl TractEngine {
             .with_input_fact(0, f32::fact([1, 1, s, s]).into())
             .and_then(|model| model.with_input_fact(1, f32::fact([1, m]).into()))
             .and_then(|model| model.with_input_fact(2, f32::fact([1, h]).into()))
-            .and_then(|model| model.into_optimized())
+            .and_then(|model| model.into_typed())
             .map_err(fail("perception.onnx does not fit the manifest's shapes"))?;
+        super::graph_check::check_facts(&model)
+            .map_err(|e| EngineLoadError(format!("perception.onnx is refused: {e}")))?;
+        let model = model.into_optimized().map_err(fail("perception.onnx cannot be optimised"))?;
         let plan = Arc::new(model.into_runnable().map_err(fail("plan"))?);
         let state = TypedSimpleState::new(plan).map_err(fail("state"))?;
         Ok(TractEngine { state, image_size: s, hidden: h, moves: m, one_hot: vec![0.0; m], last_error: None })
@@ -66,6 +78,10 @@ impl TractEngine {
 }
 
 impl PerceptionEngine for TractEngine {
+    fn failure(&self) -> Option<&str> {
+        self.last_error.as_deref()
+    }
+
     fn hidden(&self) -> usize {
         self.hidden
     }
@@ -102,7 +118,9 @@ impl PerceptionEngine for TractEngine {
             let outputs = this.state.run(inputs)?;
             Ok((outputs[0].as_slice::<f32>()?.to_vec(), outputs[1].as_slice::<f32>()?.to_vec()))
         };
-        match run(self) {
+        let ran = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run(self)))
+            .unwrap_or_else(|_| Err(TractError::msg("tract panicked")));
+        match ran {
             Ok((next, policy)) if next.len() == state.len() && policy.len() == logits.len() => {
                 state.copy_from_slice(&next);
                 logits.copy_from_slice(&policy);

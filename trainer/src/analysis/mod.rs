@@ -1,7 +1,7 @@
 //! The research analyses of walk choice: every walk of a task's objects scored ([`walks`]), what
 //! walk choice could give a run's recognizer over many tasks ([`evaluate_walks`]: fixed walks,
 //! oracles that know the label, rules that have seen every view), a fixed walk chosen on other
-//! tasks ([`choose_matched_walk`]), and the report of it all ([`print_walk_ceiling`]).
+//! tasks ([`choose_matched_walk`]), and the report of it all ([`walk_ceiling_report`]).
 //!
 //! Diagnostics only: training, [`crate::run::evaluate`] and checkpoints do not depend on this
 //! module.
@@ -325,45 +325,69 @@ pub fn evaluate_walks(learner: &Learner, on: &EvalTasks, chosen: Option<&Matched
     })
 }
 
-/// Prints the walk-ceiling report of `c` (the `eval` subcommand's `--walk-ceiling`), `policy`
+/// The walk-ceiling report of `c` (the `eval` subcommand's `--walk-ceiling`), `policy`
 /// the evaluated policy and `walk_chosen_on` the split part a fixed walk was chosen on, if any.
-pub fn print_walk_ceiling(c: &WalkCeiling, policy: MovePolicy, walk_chosen_on: Option<SplitPart>) {
+pub fn walk_ceiling_report(c: &WalkCeiling, policy: MovePolicy, walk_chosen_on: Option<SplitPart>) -> String {
+    use std::fmt::Write;
+    let mut text = String::new();
     let pct = |(mean, ci95): (f64, f64)| format!("{:.2} +- {:.2} %", 100.0 * mean, 100.0 * ci95);
-    println!("walks, support by {policy:?}: largest-move walk {}", pct(c.largest_walk));
-    println!("  best fixed walk in hindsight {:?}: {}", c.best_fixed_walk_moves, pct(c.best_fixed_walk));
-    println!("  oracle, per query the walk rating the true class highest: {}", pct(c.oracle_best_walk));
-    println!("  oracle, per query right if any walk is: {}", pct(c.oracle_any_walk));
-    println!("  per query the most confident walk (no label, every view seen): {}", pct(c.most_confident_walk));
-    println!("  per query the class most walks predict (no label, every view seen): {}", pct(c.majority_vote));
-    println!("  best fixed walk chosen on the other half of the tasks: {}", pct(c.best_fixed_walk_cross_fitted));
-    println!(
+    let _ = writeln!(text, "walks, support by {policy:?}: largest-move walk {}", pct(c.largest_walk));
+    let _ = writeln!(text, "  best fixed walk in hindsight {:?}: {}", c.best_fixed_walk_moves, pct(c.best_fixed_walk));
+    let _ = writeln!(text, "  oracle, per query the walk rating the true class highest: {}", pct(c.oracle_best_walk));
+    let _ = writeln!(text, "  oracle, per query right if any walk is: {}", pct(c.oracle_any_walk));
+    let _ = writeln!(
+        text,
+        "  per query the most confident walk (no label, every view seen): {}",
+        pct(c.most_confident_walk)
+    );
+    let _ = writeln!(
+        text,
+        "  per query the class most walks predict (no label, every view seen): {}",
+        pct(c.majority_vote)
+    );
+    let _ = writeln!(
+        text,
+        "  best fixed walk chosen on the other half of the tasks: {}",
+        pct(c.best_fixed_walk_cross_fitted)
+    );
+    let _ = writeln!(
+        text,
         "  best walk per start elevation in hindsight {:?}: {}",
         c.best_walk_per_start_elevation_moves,
         pct(c.best_walk_per_start_elevation)
     );
-    println!(
+    let _ = writeln!(
+        text,
         "  best walk per start elevation chosen on the other half: {}",
         pct(c.best_walk_per_start_elevation_cross_fitted)
     );
-    println!("  per task the walk best on the other half of its queries: {}", pct(c.best_walk_per_task_cross_fitted));
-    println!(
+    let _ = writeln!(
+        text,
+        "  per task the walk best on the other half of its queries: {}",
+        pct(c.best_walk_per_task_cross_fitted)
+    );
+    let _ = writeln!(
+        text,
         "support walks, queries by {policy:?}: best fixed in hindsight {:?}: {}; chosen on the other half: {}",
         c.best_fixed_support_walk_moves,
         pct(c.best_fixed_support_walk),
         pct(c.best_fixed_support_walk_cross_fitted)
     );
-    println!(
+    let _ = writeln!(
+        text,
         "  each support object enrolled with its mean state over every walk: {}",
         pct(c.support_pooled_over_every_walk)
     );
-    println!(
+    let _ = writeln!(
+        text,
         "support and queries on one fixed walk: best in hindsight {:?}: {}; chosen on the other half: {}",
         c.best_fixed_matched_walk_moves,
         pct(c.best_fixed_matched_walk),
         pct(c.best_fixed_matched_walk_cross_fitted)
     );
     let (mean, ci95) = c.policy_minus_best_fixed_matched_walk;
-    println!(
+    let _ =
+        writeln!(text,
         "  {policy:?} (support and queries): {}; paired difference to the cross-fitted walk: {:+.2} +- {:.2} points",
         pct(c.policy),
         100.0 * mean,
@@ -371,7 +395,7 @@ pub fn print_walk_ceiling(c: &WalkCeiling, policy: MovePolicy, walk_chosen_on: O
     );
     if let (Some(part), Some(w)) = (walk_chosen_on, &c.chosen_matched_walk) {
         let (mean, ci95) = w.policy_minus_walk;
-        println!(
+        let _ = writeln!(text,
             "  the fixed walk chosen on {} tasks of {} {:?} ({} there): {}; paired difference to it: {:+.2} +- {:.2} points",
             w.choice.choice_tasks,
             part.key(),
@@ -382,12 +406,14 @@ pub fn print_walk_ceiling(c: &WalkCeiling, policy: MovePolicy, walk_chosen_on: O
             100.0 * ci95
         );
     }
-    println!("  per query a random walk: {}", pct(c.random_walk));
+    let _ = writeln!(text, "  per query a random walk: {}", pct(c.random_walk));
     if let (Some(least), Some(h)) = (c.least_hidden_walk, &c.hidden_glimpses) {
-        println!("  per query a random walk among those with the fewest hidden glimpses: {}", pct(least));
-        println!(
+        let _ = writeln!(text, "  per query a random walk among those with the fewest hidden glimpses: {}", pct(least));
+        let _ = writeln!(
+            text,
             "  hidden glimpses per query walk: largest {:.3}, best fixed {:.3}, random {:.3}, fewest {:.3}",
             h.largest_walk, h.best_fixed_walk, h.random_walk, h.least_hidden_walk
         );
     }
+    text
 }
