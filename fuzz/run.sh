@@ -9,7 +9,7 @@ seconds="${1:?usage: run.sh SECONDS [TARGET...]}"
 shift
 targets=("$@")
 if [ ${#targets[@]} -eq 0 ]; then
-    targets=(model_folder gallery dataset mesh frames rig_protocol split_json native_weights)
+    targets=(model_folder gallery dataset mesh frames rig_protocol split_json native_weights onnx_graph)
 fi
 nice="${NICE:-nice -n 10}"
 ./seed.sh

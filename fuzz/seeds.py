@@ -110,6 +110,11 @@ def model_seeds():
     for k in range(4):
         spec = bytes(rng.randrange(256) for _ in range(8))
         put("native_weights", f"built-{k}", b"\x01" + spec + bytes(rng.randrange(256) for _ in range(256)))
+    # The tract loader: patches of the shipped graph (1.9 MB, above the seeds' 1 MiB: the target
+    # patches it in place) at its first bytes and its middle.
+    g = (models / "perception.onnx").read_bytes()
+    put("onnx_graph", "patch-head", b"\x01" + struct.pack("<I", 0) + g[:64])
+    put("onnx_graph", "patch-middle", b"\x01" + struct.pack("<I", len(g) // 2) + g[len(g) // 2:len(g) // 2 + 64])
 
 
 # ---------------------------------------------------------------------------------------------
