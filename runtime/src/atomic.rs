@@ -238,7 +238,7 @@ impl FolderWrite {
     /// removed. Where the file system cannot exchange, the old folder is renamed aside first:
     /// a kill between the two renames leaves it beside `dest` as `.NAME.<random>.old`.
     pub fn commit(mut self) -> std::io::Result<()> {
-        let tmp = self.tmp.take().expect("committed once");
+        let tmp = self.tmp.take().ok_or_else(|| Error::other("this new folder version was already committed"))?;
         let parent = folder_of(&self.dest).to_path_buf();
         if let Ok(folder) = std::fs::File::open(tmp.path()) {
             let _ = folder.sync_all();

@@ -181,32 +181,38 @@ fn jpeg_to_view(bytes: &[u8], size: u32) -> Result<Vec<u8>, FrameError> {
 /// The gray of each pixel of a row of 8-bit samples with `channels` values a pixel (gray, gray and
 /// alpha, RGB, RGBA), appended to `out`: gray as is, RGB(A) by [`luma`] (alpha ignored), gray and
 /// alpha by the image crate's `to_luma8`, as [`to_view`] converts whole images.
-fn gray_row8(channels: usize, row: &[u8], out: &mut Vec<u8>) {
+fn gray_row8(channels: usize, row: &[u8], out: &mut Vec<u8>) -> Result<(), FrameError> {
     match channels {
         1 => out.extend_from_slice(row),
         3 | 4 => out.extend(row.chunks_exact(channels).map(|p| luma(p[0], p[1], p[2]))),
         _ => {
             let n = (row.len() / channels) as u32;
-            let image =
-                DynamicImage::ImageLumaA8(image::ImageBuffer::from_raw(n, 1, row.to_vec()).expect("whole pixels"));
+            let image = DynamicImage::ImageLumaA8(image::ImageBuffer::from_raw(n, 1, row.to_vec()).ok_or_else(ragged)?);
             out.extend_from_slice(image.to_luma8().as_raw());
         }
     }
+    Ok(())
+}
+
+/// A row whose samples do not make whole pixels.
+fn ragged() -> FrameError {
+    FrameError::Decode("a row of samples that are not whole pixels".into())
 }
 
 /// The gray of each pixel of a row of 16-bit samples (gray, gray and alpha, RGB, RGBA), appended
 /// to `out`, by the image crate's `to_luma8` (luma in 16 bits, then `(v + 128) / 257`), as
 /// [`to_view`] converts 16-bit images.
-fn gray_row16(channels: usize, row: &[u16], out: &mut Vec<u8>) {
+fn gray_row16(channels: usize, row: &[u16], out: &mut Vec<u8>) -> Result<(), FrameError> {
     let n = (row.len() / channels) as u32;
     let raw = row.to_vec();
     let image = match channels {
-        1 => DynamicImage::ImageLuma16(image::ImageBuffer::from_raw(n, 1, raw).expect("whole pixels")),
-        2 => DynamicImage::ImageLumaA16(image::ImageBuffer::from_raw(n, 1, raw).expect("whole pixels")),
-        3 => DynamicImage::ImageRgb16(image::ImageBuffer::from_raw(n, 1, raw).expect("whole pixels")),
-        _ => DynamicImage::ImageRgba16(image::ImageBuffer::from_raw(n, 1, raw).expect("whole pixels")),
+        1 => DynamicImage::ImageLuma16(image::ImageBuffer::from_raw(n, 1, raw).ok_or_else(ragged)?),
+        2 => DynamicImage::ImageLumaA16(image::ImageBuffer::from_raw(n, 1, raw).ok_or_else(ragged)?),
+        3 => DynamicImage::ImageRgb16(image::ImageBuffer::from_raw(n, 1, raw).ok_or_else(ragged)?),
+        _ => DynamicImage::ImageRgba16(image::ImageBuffer::from_raw(n, 1, raw).ok_or_else(ragged)?),
     };
     out.extend_from_slice(image.to_luma8().as_raw());
+    Ok(())
 }
 
 /// The gray centre square of a frame, filled as a decoder delivers rows: a frame decoded this way

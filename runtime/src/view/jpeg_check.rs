@@ -395,6 +395,11 @@ fn parse_sof(marker: u8, s: &[u8]) -> Result<FrameState, FrameError> {
     Ok(FrameState { precision, width, height, components, process, hmax, vmax })
 }
 
+/// A scan that names a Huffman table no DHT defined (refused at the scan's start as well).
+fn undefined_table() -> Walk {
+    Walk::Bad("a scan uses a Huffman table that was not defined".into())
+}
+
 fn parse_dht(mut s: &[u8], dc: &mut [Option<Huffman>; 4], ac: &mut [Option<Huffman>; 4]) -> Result<(), FrameError> {
     while !s.is_empty() {
         if s.len() < 17 {
@@ -404,7 +409,8 @@ fn parse_dht(mut s: &[u8], dc: &mut [Option<Huffman>; 4], ac: &mut [Option<Huffm
         if class > 1 || id > 3 {
             return Err(corrupt("a Huffman table of an unknown class or number"));
         }
-        let counts: [u8; 16] = s[1..17].try_into().expect("16 bytes");
+        let counts: [u8; 16] =
+            s.get(1..17).and_then(|c| c.try_into().ok()).ok_or_else(|| corrupt("a short Huffman table"))?;
         let total: usize = counts.iter().map(|&c| c as usize).sum();
         let values = s.get(17..17 + total).ok_or_else(|| corrupt("a short Huffman table"))?.to_vec();
         let table = Huffman::new(&counts, values)?;
@@ -504,7 +510,7 @@ fn walk_scan(
             for u in 0..units {
                 match f.process {
                     Process::Lossless => {
-                        let s = sym(bits, dc[d].as_ref().expect("checked"))? as u32;
+                        let s = sym(bits, dc[d].as_ref().ok_or_else(undefined_table)?)? as u32;
                         if s > 16 {
                             return Err(Walk::Bad(format!("a difference category of {s}")));
                         }
@@ -513,12 +519,12 @@ fn walk_scan(
                         }
                     }
                     Process::Sequential => {
-                        let s = sym(bits, dc[d].as_ref().expect("checked"))? as u32;
+                        let s = sym(bits, dc[d].as_ref().ok_or_else(undefined_table)?)? as u32;
                         if s > 16 {
                             return Err(Walk::Bad(format!("a DC category of {s}")));
                         }
                         bits.bits(s).map_err(short)?;
-                        let table = ac[a].as_ref().expect("checked");
+                        let table = ac[a].as_ref().ok_or_else(undefined_table)?;
                         let mut k = 1;
                         while k < 64 {
                             let rs = sym(bits, table)?;
@@ -540,7 +546,7 @@ fn walk_scan(
                     }
                     Process::Progressive if scan.ss == 0 => {
                         if scan.ah == 0 {
-                            let s = sym(bits, dc[d].as_ref().expect("checked"))? as u32;
+                            let s = sym(bits, dc[d].as_ref().ok_or_else(undefined_table)?)? as u32;
                             if s > 16 {
                                 return Err(Walk::Bad(format!("a DC category of {s}")));
                             }
@@ -553,7 +559,7 @@ fn walk_scan(
                         // Non-interleaved: one block an MCU, row-major over the component.
                         let _ = u;
                         let nonzero = &mut history.nonzero[c][mcu];
-                        let table = ac[a].as_ref().expect("checked");
+                        let table = ac[a].as_ref().ok_or_else(undefined_table)?;
                         let (ss, se) = (scan.ss, scan.se);
                         if scan.ah == 0 {
                             if eobrun > 0 {

@@ -121,9 +121,9 @@ pub(super) fn png_to_view(bytes: &[u8], size: u32) -> Result<Vec<u8>, FrameError
             samples16.extend(
                 data[from * channels * 2..to * channels * 2].chunks_exact(2).map(|b| u16::from_be_bytes([b[0], b[1]])),
             );
-            gray_row16(channels, &samples16, &mut gray);
+            gray_row16(channels, &samples16, &mut gray)?;
         } else {
-            gray_row8(channels, &data[from * channels..to * channels], &mut gray);
+            gray_row8(channels, &data[from * channels..to * channels], &mut gray)?;
         }
         match pass_info {
             Some(info) => ::png::expand_interlaced_row(&mut whole, w, &gray, info, 8),

@@ -224,13 +224,13 @@ pub(super) fn pnm_to_view(bytes: &[u8], size: u32) -> Result<Vec<u8>, FrameError
             row16.extend(
                 part.iter().map(|&v| if maxval == target { v as u16 } else { (v as f32 * factor).round() as u16 }),
             );
-            gray_row16(channels, &row16, &mut gray);
+            gray_row16(channels, &row16, &mut gray)?;
         } else {
             row8.clear();
             row8.extend(
                 part.iter().map(|&v| if maxval == target { v as u8 } else { (v as f32 * factor).round() as u8 }),
             );
-            gray_row8(channels, &row8, &mut gray);
+            gray_row8(channels, &row8, &mut gray)?;
         }
         square.push(y, &gray);
     }
