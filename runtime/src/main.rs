@@ -159,6 +159,10 @@ enum Command {
         /// `valgrind --tool=callgrind`, see bench/device.sh).
         #[arg(long, hide = true, value_name = "N")]
         glimpses_only: Option<u32>,
+        /// Only convert the benchmark's 640 x 480 JPEG frame to a view this many times and exit
+        /// (instruction counts of the frame path under callgrind).
+        #[arg(long, hide = true, value_name = "N", conflicts_with = "glimpses_only")]
+        jpeg_frames_only: Option<u32>,
     },
     /// Enroll procedural objects through the simulated rig (`metaview-sim rig`) and recognize
     /// new objects of their classes, printing what happens.
@@ -699,6 +703,19 @@ fn bench_glimpses(model: PathBuf, engine: EngineArg, n: u32) -> Result<()> {
     Ok(())
 }
 
+fn bench_jpeg_frames(model: PathBuf, n: u32) -> Result<()> {
+    let size = ModelBundle::load(&model)?.manifest.image.size as u32;
+    let jpeg = bench::encoded_test_frame(image::ImageFormat::Jpeg)?;
+    let clock = Instant::now();
+    for _ in 0..n {
+        std::hint::black_box(metaview_runtime::view::decode_to_view(&jpeg, size)?);
+    }
+    let each = clock.elapsed().as_secs_f64() * 1e6 / n.max(1) as f64;
+    data_out()
+        .line(format_args!("{n} JPEG frames of {} bytes to {size} x {size} views: {each:.1} us each", jpeg.len()))?;
+    Ok(())
+}
+
 fn bench(model: PathBuf, repeat: usize, engine: EngineArg, as_json: bool, tract: bool) -> Result<()> {
     let bundle = ModelBundle::load(&model)?;
     engine.note_fallback(&bundle);
@@ -732,10 +749,13 @@ fn main() -> ExitCode {
         Command::Gallery { action } => gallery_action(action),
         Command::Eval(args) => eval(args),
         Command::Demo { model, sim, queries, seed } => demo(model, sim, queries, seed),
-        Command::Bench { model, repeat, engine, json, tract, glimpses_only } => match glimpses_only {
-            Some(n) => bench_glimpses(model, engine, n),
-            None => bench(model, repeat as usize, engine, json, tract),
-        },
+        Command::Bench { model, repeat, engine, json, tract, glimpses_only, jpeg_frames_only } => {
+            match (glimpses_only, jpeg_frames_only) {
+                (Some(n), _) => bench_glimpses(model, engine, n),
+                (None, Some(n)) => bench_jpeg_frames(model, n),
+                (None, None) => bench(model, repeat as usize, engine, json, tract),
+            }
+        }
     };
     process::exit_code(result)
 }

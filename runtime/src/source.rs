@@ -583,12 +583,16 @@ impl RigSource {
         let command = self.command.clone();
         let fail = |message: String| SourceError { source_name: format!("rig `{command}` frame {number}"), message };
         let stdin = self.stdin.as_mut().ok_or_else(|| fail("closed".into()))?;
-        stdin.write_all(line.as_bytes()).and_then(|_| stdin.flush()).map_err(|e| fail(format!("cannot send: {e}")))?;
-        let (e, a, bytes) = match self.answers.recv_timeout(self.timeout) {
+        stdin.write_all(line.as_bytes()).and_then(|_| stdin.flush()).map_err(|e| match e.kind() {
+            std::io::ErrorKind::BrokenPipe => fail(CLOSED_INPUT.into()),
+            _ => fail(format!("cannot send: {e}")),
+        })?;
+        let (e, a, bytes) = match self.answer() {
             Ok(Ok(frame)) => frame,
             Ok(Err(e)) => return Err(fail(e.to_string())),
-            Err(RecvTimeoutError::Timeout) => return Err(fail(format!("no answer within {:?}", self.timeout))),
-            Err(RecvTimeoutError::Disconnected) => return Err(fail("the driver exited".into())),
+            Err(Waited::Timeout) => return Err(fail(format!("no answer within {:?}", self.timeout))),
+            Err(Waited::InputClosed) => return Err(fail(CLOSED_INPUT.into())),
+            Err(Waited::Exited) => return Err(fail("the driver exited".into())),
         };
         let pose = self.grid.pose(e, a).map_err(|err| fail(format!("reported pose ({e}, {a}): {err}")))?;
         if let (Some(mv), Some(from)) = (mv, self.pose) {
@@ -604,6 +608,51 @@ impl RigSource {
         self.frames += 1;
         Ok((pose, Frame::Encoded(bytes)))
     }
+
+    /// The driver's next answer, waited for at most the timeout. The wait is cut into slices;
+    /// between them the request pipe is polled, so a driver that closed its input (and so will
+    /// never read the request) is told apart from a slow one at once, not after the timeout.
+    fn answer(&self) -> Result<Result<RigFrame, RigProtocolError>, Waited> {
+        let deadline = std::time::Instant::now() + self.timeout;
+        loop {
+            let left = deadline.saturating_duration_since(std::time::Instant::now());
+            match self.answers.recv_timeout(left.min(Duration::from_millis(20))) {
+                Ok(answer) => return Ok(answer),
+                Err(RecvTimeoutError::Disconnected) => return Err(Waited::Exited),
+                Err(RecvTimeoutError::Timeout) if left.is_zero() => return Err(Waited::Timeout),
+                Err(RecvTimeoutError::Timeout) => {}
+            }
+            if self.stdin.as_ref().is_some_and(input_closed) {
+                // An answer may have been written just before the driver closed its input.
+                return self.answers.try_recv().map_err(|_| Waited::InputClosed);
+            }
+        }
+    }
+}
+
+/// What [`RigSource::answer`] waited for in vain.
+enum Waited {
+    Timeout,
+    InputClosed,
+    Exited,
+}
+
+const CLOSED_INPUT: &str = "the driver closed its input (stdin) without answering";
+
+/// Whether the reading end of the driver's input pipe is closed: `poll` reports `POLLERR` on a
+/// pipe's writing end once no process holds the reading end.
+#[cfg(unix)]
+fn input_closed(stdin: &ChildStdin) -> bool {
+    use std::os::fd::AsRawFd;
+    let mut fd = libc::pollfd { fd: stdin.as_raw_fd(), events: libc::POLLOUT, revents: 0 };
+    // SAFETY: poll(2) on one valid pollfd that lives across the call, with a zero timeout.
+    let n = unsafe { libc::poll(&mut fd, 1, 0) };
+    n == 1 && fd.revents & libc::POLLERR != 0
+}
+
+#[cfg(not(unix))]
+fn input_closed(_stdin: &ChildStdin) -> bool {
+    false
 }
 
 /// A rig driver's frame: elevation index, azimuth index, encoded image bytes.

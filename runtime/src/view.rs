@@ -179,17 +179,17 @@ fn jpeg_to_view(bytes: &[u8], size: u32) -> Result<Vec<u8>, FrameError> {
 }
 
 /// The gray of each pixel of a row of 8-bit samples with `channels` values a pixel (gray, gray and
-/// alpha, RGB, RGBA), appended to `out`: gray as is, RGB(A) by [`luma`] (alpha ignored), gray and
-/// alpha by the image crate's `to_luma8`, as [`to_view`] converts whole images.
+/// alpha, RGB, RGBA), appended to `out`, as the image crate's `to_luma8` converts whole images
+/// for [`to_view`]: gray as is (alpha dropped), RGB(A) by [`luma`]. Nothing is allocated beyond
+/// `out`'s growth.
 fn gray_row8(channels: usize, row: &[u8], out: &mut Vec<u8>) -> Result<(), FrameError> {
+    if !(1..=4).contains(&channels) || row.len() % channels != 0 {
+        return Err(ragged());
+    }
     match channels {
         1 => out.extend_from_slice(row),
-        3 | 4 => out.extend(row.chunks_exact(channels).map(|p| luma(p[0], p[1], p[2]))),
-        _ => {
-            let n = (row.len() / channels) as u32;
-            let image = DynamicImage::ImageLumaA8(image::ImageBuffer::from_raw(n, 1, row.to_vec()).ok_or_else(ragged)?);
-            out.extend_from_slice(image.to_luma8().as_raw());
-        }
+        2 => out.extend(row.chunks_exact(2).map(|p| p[0])),
+        _ => out.extend(row.chunks_exact(channels).map(|p| luma(p[0], p[1], p[2]))),
     }
     Ok(())
 }
@@ -200,18 +200,21 @@ fn ragged() -> FrameError {
 }
 
 /// The gray of each pixel of a row of 16-bit samples (gray, gray and alpha, RGB, RGBA), appended
-/// to `out`, by the image crate's `to_luma8` (luma in 16 bits, then `(v + 128) / 257`), as
-/// [`to_view`] converts 16-bit images.
+/// to `out`: luma in 16 bits with [`luma`]'s integer weights, then `(v + 128) / 257`. Gray is
+/// exactly the image crate's `to_luma8`; for colour the image crate (0.25) takes luma in f32, so
+/// the two may differ by one gray level. Nothing is allocated beyond `out`'s growth.
 fn gray_row16(channels: usize, row: &[u16], out: &mut Vec<u8>) -> Result<(), FrameError> {
-    let n = (row.len() / channels) as u32;
-    let raw = row.to_vec();
-    let image = match channels {
-        1 => DynamicImage::ImageLuma16(image::ImageBuffer::from_raw(n, 1, raw).ok_or_else(ragged)?),
-        2 => DynamicImage::ImageLumaA16(image::ImageBuffer::from_raw(n, 1, raw).ok_or_else(ragged)?),
-        3 => DynamicImage::ImageRgb16(image::ImageBuffer::from_raw(n, 1, raw).ok_or_else(ragged)?),
-        _ => DynamicImage::ImageRgba16(image::ImageBuffer::from_raw(n, 1, raw).ok_or_else(ragged)?),
-    };
-    out.extend_from_slice(image.to_luma8().as_raw());
+    if !(1..=4).contains(&channels) || row.len() % channels != 0 {
+        return Err(ragged());
+    }
+    let to8 = |v: u32| ((v + 128) / 257) as u8;
+    match channels {
+        1 | 2 => out.extend(row.chunks_exact(channels).map(|p| to8(p[0] as u32))),
+        _ => out.extend(
+            row.chunks_exact(channels)
+                .map(|p| to8((2126 * p[0] as u32 + 7152 * p[1] as u32 + 722 * p[2] as u32) / 10000)),
+        ),
+    }
     Ok(())
 }
 
@@ -489,7 +492,7 @@ mod tests {
         // Its CRC unfixed, it is corrupt; fixed, too large.
         let e = decode_to_view(&png, 32).unwrap_err();
         assert!(matches!(e, FrameError::Corrupt { .. }), "{e}");
-        let crc = super::decoder_tests::crc32(&png[12..29]);
+        let crc = super::decoder_tests::png_file::crc32(&png[12..29]);
         png[29..33].copy_from_slice(&crc.to_be_bytes());
         let e = decode_to_view(&png, 32).unwrap_err();
         assert!(matches!(e, FrameError::TooLarge { .. }), "{e}");

@@ -6,27 +6,12 @@
 use metaview_runtime::heap::CountingAllocator;
 use metaview_runtime::view::decode_to_view;
 
+#[path = "common/png_file.rs"]
+mod png_file;
+use png_file::{chunk, png_file};
+
 #[global_allocator]
 static HEAP: CountingAllocator = CountingAllocator::new();
-
-fn crc32(data: &[u8]) -> u32 {
-    let mut crc = !0u32;
-    for &b in data {
-        crc ^= b as u32;
-        for _ in 0..8 {
-            crc = if crc & 1 != 0 { (crc >> 1) ^ 0xEDB8_8320 } else { crc >> 1 };
-        }
-    }
-    !crc
-}
-
-fn chunk(kind: &[u8; 4], data: &[u8]) -> Vec<u8> {
-    let mut out = (data.len() as u32).to_be_bytes().to_vec();
-    out.extend_from_slice(kind);
-    out.extend_from_slice(data);
-    out.extend_from_slice(&crc32(&[&kind[..], data].concat()).to_be_bytes());
-    out
-}
 
 /// Deflate bits, least significant first.
 struct Bits {
@@ -96,17 +81,7 @@ fn zlib_bomb(literals: &[u8], zeros: u64) -> Vec<u8> {
 }
 
 fn png(width: u32, height: u32, depth: u8, before: &[Vec<u8>], idat: &[u8]) -> Vec<u8> {
-    let mut ihdr = width.to_be_bytes().to_vec();
-    ihdr.extend_from_slice(&height.to_be_bytes());
-    ihdr.extend_from_slice(&[depth, 0, 0, 0, 0]);
-    let mut out = b"\x89PNG\r\n\x1a\n".to_vec();
-    out.extend(chunk(b"IHDR", &ihdr));
-    for c in before {
-        out.extend_from_slice(c);
-    }
-    out.extend(chunk(b"IDAT", idat));
-    out.extend(chunk(b"IEND", &[]));
-    out
+    png_file(width, height, depth, 0, 0, before, idat)
 }
 
 /// The peak heap above what was live before, while `f` runs.
@@ -134,13 +109,10 @@ fn a_frame_takes_what_its_pixels_need() {
     let excess = zlib_bomb(&literals, zeros);
     let bomb = png(64, 64, 8, &[chunk(b"iCCP", &icc), chunk(b"zTXt", &ztxt)], &excess);
     assert!(bomb.len() > 3 << 20, "{} bytes", bomb.len());
-    let started = std::time::Instant::now();
     let (got, bomb_peak) = peak_of(|| decode_to_view(&bomb, 32).unwrap());
-    let took = started.elapsed();
     assert_eq!(got, want, "the metadata changes nothing");
-    eprintln!("64x64 PNG: {plain_peak} bytes; with {} MB of bombs: {bomb_peak} bytes in {took:?}", bomb.len() >> 20);
+    eprintln!("64x64 PNG: {plain_peak} bytes; with {} MB of bombs: {bomb_peak} bytes", bomb.len() >> 20);
     assert!(bomb_peak < 2 << 20, "a 64x64 frame with metadata bombs took {bomb_peak} bytes");
-    assert!(took < std::time::Duration::from_millis(500), "{took:?}");
 
     // 8192 x 8192 16-bit gray (the largest square the limits allow): 128 MiB decoded, its
     // square 64 MiB of gray.

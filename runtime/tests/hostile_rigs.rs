@@ -107,6 +107,18 @@ fn hostile_drivers_are_one_clear_error_within_the_timeout() {
             "sleep 312.1",
         ),
         (
+            "closes its input after greeting but stays alive",
+            format!("{greet}; exec <&-; sleep 312.3"),
+            "closed its input (stdin) without answering",
+            "sleep 312.3",
+        ),
+        (
+            "reads a request, then closes its input and stays alive",
+            format!("{greet}; read l; exec <&-; sleep 312.4"),
+            "closed its input (stdin) without answering",
+            "sleep 312.4",
+        ),
+        (
             "reports the same pose after every move",
             format!("{greet}; while read l; do echo 'FRAME 2 0 1037'; {PGM}; done; sleep 312.2"),
             "after MOVE",

@@ -119,6 +119,14 @@ fn test_frame() -> image::RgbImage {
     })
 }
 
+/// The benchmark's 640 x 480 test frame, encoded as `format` (the image crate's encoder at its
+/// defaults: JPEG quality 75, about 33 KB).
+pub fn encoded_test_frame(format: image::ImageFormat) -> Result<Vec<u8>> {
+    let mut bytes = std::io::Cursor::new(Vec::new());
+    image::DynamicImage::ImageRgb8(test_frame()).write_to(&mut bytes, format)?;
+    Ok(bytes.into_inner())
+}
+
 fn allocations_per_call(heap: &CountingAllocator, calls: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
     f()?;
     let before = heap.stats();
@@ -152,15 +160,13 @@ pub fn run(
     };
 
     // Frames to views.
-    let frame = test_frame();
-    let mut png = std::io::Cursor::new(Vec::new());
-    image::DynamicImage::ImageRgb8(frame.clone()).write_to(&mut png, image::ImageFormat::Png)?;
-    let mut jpeg = std::io::Cursor::new(Vec::new());
-    image::DynamicImage::ImageRgb8(frame.clone()).write_to(&mut jpeg, image::ImageFormat::Jpeg)?;
-    let raw =
-        Frame::Gray { width: 640, height: 480, pixels: image::DynamicImage::ImageRgb8(frame).to_luma8().into_raw() };
+    let (png, jpeg) = (encoded_test_frame(image::ImageFormat::Png)?, encoded_test_frame(image::ImageFormat::Jpeg)?);
+    let raw = Frame::Gray {
+        width: 640,
+        height: 480,
+        pixels: image::DynamicImage::ImageRgb8(test_frame()).to_luma8().into_raw(),
+    };
     let size = s as u32;
-    let (png, jpeg) = (png.into_inner(), jpeg.into_inner());
     let t = time_us(repeat, || {
         std::hint::black_box(decode_to_view(&jpeg, size)?);
         Ok(())

@@ -5,6 +5,10 @@
 use super::*;
 use image::{ImageFormat, Luma, LumaA, Rgb, Rgba};
 
+#[path = "../../tests/common/png_file.rs"]
+pub(crate) mod png_file;
+use png_file::{chunk, png_file, zlib_stored};
+
 /// The decoding as it was before the decoders checked what they read: JPEG by jpeg-decoder with
 /// DCT scaling, everything else by the image crate and [`to_view`].
 fn before(bytes: &[u8], size: u32) -> Vec<u8> {
@@ -41,72 +45,6 @@ fn encode(image: &DynamicImage, format: ImageFormat) -> Vec<u8> {
 
 fn pattern(x: u32, y: u32, k: u32) -> u32 {
     (x * 7 + y * 13 + k * 101 + (x ^ y) * 3) % 65536
-}
-
-/// CRC-32 of PNG chunks.
-pub(crate) fn crc32(data: &[u8]) -> u32 {
-    let mut crc = !0u32;
-    for &b in data {
-        crc ^= b as u32;
-        for _ in 0..8 {
-            crc = if crc & 1 != 0 { (crc >> 1) ^ 0xEDB8_8320 } else { crc >> 1 };
-        }
-    }
-    !crc
-}
-
-pub(crate) fn chunk(kind: &[u8; 4], data: &[u8]) -> Vec<u8> {
-    let mut out = (data.len() as u32).to_be_bytes().to_vec();
-    out.extend_from_slice(kind);
-    out.extend_from_slice(data);
-    out.extend_from_slice(&crc32(&[&kind[..], data].concat()).to_be_bytes());
-    out
-}
-
-fn adler32(data: &[u8]) -> u32 {
-    let (mut a, mut b) = (1u32, 0u32);
-    for &x in data {
-        a = (a + x as u32) % 65521;
-        b = (b + a) % 65521;
-    }
-    (b << 16) | a
-}
-
-/// A zlib stream of stored (uncompressed) blocks.
-fn zlib_stored(data: &[u8]) -> Vec<u8> {
-    let mut out = vec![0x78, 0x01];
-    let blocks: Vec<&[u8]> = if data.is_empty() { vec![&[][..]] } else { data.chunks(65535).collect() };
-    for (i, block) in blocks.iter().enumerate() {
-        out.push((i + 1 == blocks.len()) as u8);
-        out.extend_from_slice(&(block.len() as u16).to_le_bytes());
-        out.extend_from_slice(&(!(block.len() as u16)).to_le_bytes());
-        out.extend_from_slice(block);
-    }
-    out.extend_from_slice(&adler32(data).to_be_bytes());
-    out
-}
-
-/// A PNG of the given header fields, extra chunks before the image data, and image data.
-pub(crate) fn png_file(
-    width: u32,
-    height: u32,
-    depth: u8,
-    color: u8,
-    interlace: u8,
-    before: &[Vec<u8>],
-    idat: &[u8],
-) -> Vec<u8> {
-    let mut ihdr = width.to_be_bytes().to_vec();
-    ihdr.extend_from_slice(&height.to_be_bytes());
-    ihdr.extend_from_slice(&[depth, color, 0, 0, interlace]);
-    let mut out = b"\x89PNG\r\n\x1a\n".to_vec();
-    out.extend(chunk(b"IHDR", &ihdr));
-    for c in before {
-        out.extend_from_slice(c);
-    }
-    out.extend(chunk(b"IDAT", idat));
-    out.extend(chunk(b"IEND", &[]));
-    out
 }
 
 #[test]
@@ -212,7 +150,17 @@ fn valid_frames_of_every_kind_decode_as_before() {
     for (name, bytes) in &frames {
         for size in [8u32, 17, 32, 64] {
             let now = decode_to_view(bytes, size).unwrap_or_else(|e| panic!("{name} at {size}: {e}"));
-            assert_eq!(now, before(bytes, size), "{name} at {size}");
+            let was = before(bytes, size);
+            // 16-bit colour: the image crate (0.25) takes luma in f32, through its colour-space
+            // cast; the decoders take it in integers with the 8-bit weights, then round to 8
+            // bits. The two may differ by one gray level, never more.
+            if ["Rgb16", "Rgba16", "P6 maxval 4095"].iter().any(|k| name.contains(k)) {
+                assert_eq!(now.len(), was.len(), "{name} at {size}");
+                let worst = now.iter().zip(&was).map(|(&a, &b)| a.abs_diff(b)).max().unwrap_or(0);
+                assert!(worst <= 1, "{name} at {size}: {worst} gray levels from the image crate's");
+            } else {
+                assert_eq!(now, was, "{name} at {size}");
+            }
         }
     }
     // Known pixels: a 16-bit gray PNG and a maxval-65535 PGM scale by (v + 128) / 257.

@@ -100,6 +100,7 @@ struct Bits<'a> {
 }
 
 impl<'a> Bits<'a> {
+    #[inline(always)]
     fn fill(&mut self) {
         while self.n <= 56 && !self.end {
             let Some(&b) = self.data.get(self.pos) else {
@@ -121,6 +122,7 @@ impl<'a> Bits<'a> {
         }
     }
 
+    #[inline(always)]
     fn peek16(&mut self) -> u32 {
         if self.n < 16 {
             self.fill();
@@ -128,15 +130,19 @@ impl<'a> Bits<'a> {
         (self.acc >> 48) as u32
     }
 
+    #[inline(always)]
     fn consume(&mut self, k: u32) -> Result<(), ()> {
         if k > self.n {
             return Err(());
         }
-        self.acc = if k == 64 { 0 } else { self.acc << k };
+        // Codes and extra bits are at most 16 bits, so the shift is in range.
+        debug_assert!(k <= 16);
+        self.acc <<= k;
         self.n -= k;
         Ok(())
     }
 
+    #[inline(always)]
     fn bits(&mut self, k: u32) -> Result<u32, ()> {
         if k == 0 {
             return Ok(0);
@@ -154,29 +160,32 @@ impl<'a> Bits<'a> {
 
     /// One Huffman-coded symbol; `Err(true)` for data that ends early, `Err(false)` for a code
     /// the table does not have.
+    #[inline(always)]
     fn symbol(&mut self, table: &Huffman) -> Result<u8, bool> {
         let peek = self.peek16();
         let entry = table.lookup[(peek >> (16 - LOOKUP_BITS)) as usize];
-        let (len, symbol) = if entry != 0 {
-            ((entry >> 8) as u32, entry as u8)
-        } else {
-            let mut found = None;
-            for len in LOOKUP_BITS + 1..=16 {
-                let code = (peek >> (16 - len)) as i32;
-                if code <= table.maxcode[len as usize] {
-                    let i = table.valptr[len as usize] + (code - table.mincode[len as usize]) as usize;
-                    found = Some((len, *table.values.get(i).ok_or(false)?));
-                    break;
-                }
+        if entry != 0 {
+            // A code of at most 9 bits: one lookup.
+            self.consume((entry >> 8) as u32).map_err(|_| true)?;
+            return Ok(entry as u8);
+        }
+        self.long_symbol(table, peek)
+    }
+
+    /// A code of 10 to 16 bits, by the canonical ranges.
+    #[cold]
+    #[inline(never)]
+    fn long_symbol(&mut self, table: &Huffman, peek: u32) -> Result<u8, bool> {
+        for len in LOOKUP_BITS + 1..=16 {
+            let code = (peek >> (16 - len)) as i32;
+            if code <= table.maxcode[len as usize] {
+                let i = table.valptr[len as usize] + (code - table.mincode[len as usize]) as usize;
+                let symbol = *table.values.get(i).ok_or(false)?;
+                self.consume(len).map_err(|_| true)?;
+                return Ok(symbol);
             }
-            match found {
-                Some(f) => f,
-                None if self.n < 16 => return Err(true),
-                None => return Err(false),
-            }
-        };
-        self.consume(len).map_err(|_| true)?;
-        Ok(symbol)
+        }
+        Err(self.n < 16)
     }
 
     /// Drops what is left of the data and moves to the next marker: `(marker, position after
