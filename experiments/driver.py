@@ -325,7 +325,7 @@ class Driver:
             if done > tasks:
                 return None, f"{folder}: has trained {done} tasks, more than {tasks}; left as it is"
             return [binary, "--resume", folder, "--tasks", str(tasks), "--quiet"], f"{folder}: resumes ({done} done)"
-        dataset = self.dataset_path(run["dataset"]) if "dataset" in run else ctx["dataset"]
+        dataset = self.dataset_path(expand(run["dataset"], env)) if "dataset" in run else ctx["dataset"]
         sets = []
         if "refit" in run:  # refit_policy_head
             base = expand(run["refit"], env)

@@ -1,0 +1,53 @@
+#!/usr/bin/env python3
+"""The seeds-and-splits table of screen rows (the recognizer issue, item 1), from the driver's results.
+
+    python3 experiments/seed_table.py b-32px-64f c-48px-32f a-32px-32f
+
+For each row: meta-validation accuracy (1,000 tasks, 95 % interval) of seed 0 (its capacity_screen
+run), seeds 1 and 2 (recipe_seeds), the mean and sample standard deviation over the seeds, the
+seeded class splits 1 and 2 (seed 0), and the mean over the canonical split and the two others.
+A result not there yet is a dash, and a mean over fewer than all of its runs says how many it has.
+Rows are chosen on these means (meta-validation), never on meta-test.
+"""
+import json
+import statistics
+import sys
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def accuracy(label):
+    path = RESULTS / f"{label}.json"
+    if not path.is_file():
+        return None
+    e = json.loads(path.read_text())["evaluation"]
+    return 100 * e["accuracy"], 100 * e["ci95"]
+
+
+def cell(r):
+    return "—" if r is None else f"{r[0]:.2f} ± {r[1]:.2f}"
+
+
+def summary(values, of):
+    got = [v[0] for v in values if v is not None]
+    if not got:
+        return "—"
+    spread = f" ± {statistics.stdev(got):.2f}" if len(got) > 1 else ""
+    return f"{statistics.mean(got):.2f}{spread}" + ("" if len(got) == of else f" ({len(got)} of {of})")
+
+
+def main(rows):
+    print("| row | seed 0 | seed 1 | seed 2 | seeds: mean ± sd | split 1 | split 2 | splits: mean ± sd |")
+    print("|---|---|---|---|---|---|---|---|")
+    for row in rows:
+        seeds = [accuracy(f"screen-{row}-meta-val")] + [accuracy(f"seeds-{row}-seed{s}-meta-val") for s in (1, 2)]
+        splits = [seeds[0]] + [accuracy(f"seeds-{row}-split{s}-meta-val") for s in (1, 2)]
+        print(f"| {row} | " + " | ".join(cell(r) for r in seeds) + f" | {summary(seeds, 3)} | "
+              + " | ".join(cell(r) for r in splits[1:]) + f" | {summary(splits, 3)} |")
+
+
+if __name__ == "__main__":
+    if len(sys.argv) < 2:
+        sys.exit("usage: seed_table.py ROW... (the screen run's name after \"screen-\", say b-32px-64f)")
+    main(sys.argv[1:])
