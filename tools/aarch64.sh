@@ -2,6 +2,8 @@
 # The device core (metaview-core) on AArch64: cross-built for aarch64-unknown-linux-gnu with
 # Debian's rustc (rustc-web) and its arm64 standard library, its tests run in release under
 # qemu-aarch64 twice: `-cpu cortex-a53` (NEON without dot products) and `-cpu max` (with them).
+# The device binary (`metaview-device`, no tract) is cross-built too and runs eight glimpses of
+# the shipped model under each CPU model.
 #
 # Installs what it needs from Debian's packages, only where missing (idempotent, root or sudo).
 # Prints one summary line per CPU model and exits non-zero if a run fails.
@@ -78,7 +80,6 @@ if [ ${#binaries[@]} -eq 0 ]; then
   echo "aarch64: no test binary built" >&2
   exit 1
 fi
-built_at=$SECONDS
 for b in "${binaries[@]}"; do
   if aarch64-linux-gnu-readelf -l "$b" | grep -q 'INTERP'; then
     need=$(aarch64-linux-gnu-objdump -T "$b" | grep -o 'GLIBC_[0-9.]*' | sort -uV | tail -n1)
@@ -87,6 +88,14 @@ for b in "${binaries[@]}"; do
     echo "aarch64: $(basename "$b"): statically linked (glibc $(dpkg-query -W -f='${Version}' libc6-dev-arm64-cross) inside), needs no glibc"
   fi
 done
+
+# The device binary (native engines, no tract), built the same way, and its size.
+cargo build -p metaview-runtime --release --target aarch64-unknown-linux-gnu "${flags[@]}" \
+  --no-default-features --features device --bin metaview-device
+device_bin="$CARGO_TARGET_DIR/aarch64-unknown-linux-gnu/release/metaview-device"
+aarch64-linux-gnu-strip -o "$CARGO_TARGET_DIR/metaview-device.stripped" "$device_bin"
+echo "aarch64: metaview-device $(stat -c %s "$CARGO_TARGET_DIR/metaview-device.stripped") bytes stripped"
+built_at=$SECONDS
 
 # --- Tests under qemu -----------------------------------------------------------------------
 status=0
@@ -120,7 +129,10 @@ for cpu in cortex-a53 max; do
         --nocapture 2>&1 | grep -E '^kernel sets: portable vs' | head -n1 || true)
     fi
   done
-  summary+=("aarch64 -cpu $cpu ($what): $passed passed, $failed failed in $((SECONDS - t0)) s; ${sets:-kernel sets: not reported}")
+  # The device binary on the shipped model: a few glimpses on the kernels this CPU model has.
+  device=$(timeout 300 qemu-aarch64 -L "$qemu_root" -cpu "$cpu" "$device_bin" bench --model models/default \
+    --glimpses-only 8 2>&1) || { status=1; echo "aarch64: metaview-device under -cpu $cpu failed: $device" >&2; }
+  summary+=("aarch64 -cpu $cpu ($what): $passed passed, $failed failed in $((SECONDS - t0)) s; ${sets:-kernel sets: not reported}; metaview-device: $device")
 done
 
 echo

@@ -326,7 +326,7 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
 fn with_weights(mut bundle: ModelBundle, bytes: Vec<u8>) -> Result<(ModelBundle, NativeSpec)> {
     let words = check_weights(&bytes, &bundle.manifest, bundle.moves.len(), Precision::F32)?;
     let engine = {
-        bundle.weights = Some(words);
+        bundle.weights = Some(words.into());
         native_engine(&bundle, None)?
     };
     let arch = *engine.model().architecture();
@@ -576,7 +576,8 @@ pub fn add_int8(
     let mut words = vec![0f32; arch.file_words_for(Precision::Int8Dense)?];
     quantize_file(&f32_words, scales, &mut words)?;
     let bytes: Vec<u8> = words.iter().flat_map(|w| w.to_bits().to_le_bytes()).collect();
-    bundle.int8_weights = Some(check_weights(&bytes, &bundle.manifest, bundle.moves.len(), Precision::Int8Dense)?);
+    bundle.int8_weights =
+        Some(check_weights(&bytes, &bundle.manifest, bundle.moves.len(), Precision::Int8Dense)?.into());
     // Verification: the same glimpse steps through both engines.
     let mut f32_engine = native_engine(&bundle, None)?;
     let mut int8_engine = native_engine_of(&bundle, Precision::Int8Dense, None)?;

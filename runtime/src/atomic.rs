@@ -119,7 +119,12 @@ fn failed(doing: Option<&str>, folder: &Path, e: Error) -> Error {
 pub fn check_writable(path: &Path) -> std::io::Result<()> {
     let dest = resolve(path)?;
     let dir = folder_of(&dest.file);
-    temporary_beside(&dest.file)?.close().map_err(|e| failed(Some("cannot remove a test file"), dir, e))
+    // The probe is made without the destination's lock, so a writer that holds it may already
+    // have removed it as a stale temporary: the folder took the file, which is all this checks.
+    match temporary_beside(&dest.file)?.close() {
+        Err(e) if e.kind() != ErrorKind::NotFound => Err(failed(Some("cannot remove a test file"), dir, e)),
+        _ => Ok(()),
+    }
 }
 
 /// A new temporary file `.NAME.<random>.tmp` beside `file`, removed when dropped.
@@ -304,7 +309,11 @@ pub fn remove_stale_temporaries(path: &Path) -> std::io::Result<Vec<PathBuf>> {
         let name = entry.file_name();
         let name = name.to_string_lossy();
         if ours(&name) && entry.file_type()?.is_file() {
-            std::fs::remove_file(entry.path())?;
+            // Gone already: another process's probe (`check_writable`), removed by its owner.
+            match std::fs::remove_file(entry.path()) {
+                Err(e) if e.kind() == ErrorKind::NotFound => continue,
+                other => other?,
+            }
             removed.push(entry.path());
         }
     }

@@ -27,6 +27,16 @@ pub const MAX_EMBEDDING: usize = 512;
 /// [`MAX_EMBEDDING`] values, 64 labels.
 pub type HostGallery = Gallery<256, MAX_EMBEDDING, 64>;
 
+/// An empty [`HostGallery`] of `dim`-value embeddings, built in place on the heap. The gallery is
+/// about 770 KB: `Box::new(HostGallery::new(dim))` builds it on the stack first, and that stack
+/// stays resident for the life of the process.
+pub fn new_gallery(dim: usize) -> Box<HostGallery> {
+    let mut slot = Box::<HostGallery>::new_uninit();
+    slot.write(HostGallery::new(dim));
+    // SAFETY: the slot was written just above.
+    unsafe { slot.assume_init() }
+}
+
 /// A gallery file that cannot be read or written.
 #[derive(Debug, thiserror::Error)]
 #[error("{}: {message}", path.display())]
@@ -207,7 +217,7 @@ pub fn load_gallery(
         embeddings.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
     let class_of: Vec<usize> =
         classes.data().chunks_exact(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]) as usize).collect();
-    let mut gallery = Box::new(HostGallery::new(dim));
+    let mut gallery = new_gallery(dim);
     for (i, &c) in class_of.iter().enumerate() {
         let label =
             labels.get(c).ok_or_else(|| fail(format!("object {i} has class {c} of {} labels", labels.len())))?;

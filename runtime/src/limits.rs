@@ -96,6 +96,17 @@ pub fn check_regular_file(path: &Path, limit: u64) -> Result<u64, ReadError> {
 /// file that grows past the limit while being read is refused too. Errors are about `path`
 /// (the caller names it).
 pub fn read_limited(path: &Path, limit: u64) -> Result<Vec<u8>, ReadError> {
+    let (file, len) = open_limited(path, limit)?;
+    let mut bytes = Vec::with_capacity(len as usize);
+    file.take(limit + 1).read_to_end(&mut bytes)?;
+    if bytes.len() as u64 > limit {
+        return Err(ReadError::Grew { limit });
+    }
+    Ok(bytes)
+}
+
+/// The regular file at `path` opened as [`read_limited`] opens it, with its length.
+fn open_limited(path: &Path, limit: u64) -> Result<(std::fs::File, u64), ReadError> {
     use std::os::unix::fs::OpenOptionsExt;
     let file = std::fs::OpenOptions::new().read(true).custom_flags(libc::O_NONBLOCK).open(path)?;
     let meta = file.metadata()?;
@@ -105,17 +116,82 @@ pub fn read_limited(path: &Path, limit: u64) -> Result<Vec<u8>, ReadError> {
     if meta.len() > limit {
         return Err(ReadError::TooLarge { found: meta.len(), limit });
     }
-    let mut bytes = Vec::with_capacity(meta.len() as usize);
-    file.take(limit + 1).read_to_end(&mut bytes)?;
-    if bytes.len() as u64 > limit {
-        return Err(ReadError::Grew { limit });
+    Ok((file, meta.len()))
+}
+
+/// Streams the regular file at `path` (checked as [`read_limited`] checks it) through `chunk`,
+/// 64 KiB at a time, keeping none of it: for files that are only hashed. Returns the bytes read.
+pub fn read_limited_chunks(path: &Path, limit: u64, mut chunk: impl FnMut(&[u8])) -> Result<u64, ReadError> {
+    let (mut file, _) = open_limited(path, limit)?;
+    let mut buffer = [0u8; 64 << 10];
+    let mut total = 0u64;
+    loop {
+        let n = match file.read(&mut buffer) {
+            Ok(0) => return Ok(total),
+            Ok(n) => n,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+            Err(e) => return Err(e.into()),
+        };
+        total += n as u64;
+        if total > limit {
+            return Err(ReadError::Grew { limit });
+        }
+        chunk(&buffer[..n]);
     }
-    Ok(bytes)
+}
+
+/// Reads the regular file at `path` (checked as [`read_limited`] checks it) straight into 32-bit
+/// little-endian words, with no byte copy beside them: the words and the file's length in bytes
+/// (a length that is not a multiple of 4 leaves the last word's high bytes zero; the caller
+/// refuses it). `bytes` sees the file's bytes as read, before they become words (to hash them).
+pub fn read_limited_words(path: &Path, limit: u64, bytes: impl FnOnce(&[u8])) -> Result<(Vec<f32>, usize), ReadError> {
+    let (mut file, len) = open_limited(path, limit)?;
+    let mut words = vec![0f32; (len as usize).div_ceil(4)];
+    // SAFETY: the byte view covers exactly the words' memory, u8 has no alignment, and every bit
+    // pattern is a valid f32, so writing any bytes through it is sound.
+    let view = unsafe { std::slice::from_raw_parts_mut(words.as_mut_ptr().cast::<u8>(), words.len() * 4) };
+    let mut filled = 0;
+    while filled < len as usize {
+        match file.read(&mut view[filled..len as usize]) {
+            Ok(0) => break, // it shrank: the checksum will say so
+            Ok(n) => filled += n,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e.into()),
+        }
+    }
+    if filled == len as usize && file.read(&mut [0u8; 1])? != 0 {
+        return Err(ReadError::Grew { limit: len });
+    }
+    bytes(&view[..filled]);
+    for w in words.iter_mut() {
+        *w = f32::from_bits(u32::from_le(w.to_bits()));
+    }
+    Ok((words, filled))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn words_and_chunks_read_what_the_bytes_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("w");
+        let bytes: Vec<u8> = (0..200_003u32).map(|i| (i * 7 % 251) as u8).collect();
+        std::fs::write(&path, &bytes).unwrap();
+        let mut seen = Vec::new();
+        let (words, len) = read_limited_words(&path, 1 << 20, |b| seen = b.to_vec()).unwrap();
+        assert_eq!((len, seen.as_slice()), (bytes.len(), bytes.as_slice()));
+        let mut padded = bytes.clone();
+        padded.resize(words.len() * 4, 0);
+        let want: Vec<u32> = padded.chunks_exact(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        assert_eq!(words.iter().map(|w| w.to_bits()).collect::<Vec<_>>(), want);
+        let mut streamed = Vec::new();
+        assert_eq!(read_limited_chunks(&path, 1 << 20, |c| streamed.extend_from_slice(c)).unwrap(), bytes.len() as u64);
+        assert_eq!(streamed, bytes);
+        assert!(read_limited_words(&path, 1000, |_| {}).unwrap_err().to_string().contains("above the limit"));
+        assert!(read_limited_chunks(dir.path(), 1000, |_| {}).unwrap_err().to_string().contains("not a regular file"));
+    }
 
     #[test]
     fn reads_small_regular_files_and_refuses_the_rest() {

@@ -28,7 +28,8 @@ use sha2::{Digest, Sha256};
 
 use crate::gallery_file::MAX_EMBEDDING;
 use crate::limits::{
-    read_limited, MAX_ADAPTATION_STEPS, MAX_MANIFEST_BYTES, MAX_MODEL_FILES, MAX_MODEL_FILE_BYTES, MAX_VIEW_SIDE,
+    read_limited, read_limited_chunks, read_limited_words, MAX_ADAPTATION_STEPS, MAX_MANIFEST_BYTES, MAX_MODEL_FILES,
+    MAX_MODEL_FILE_BYTES, MAX_VIEW_SIDE,
 };
 use metaview_core::gallery::{check_step_sizes, Embedding, GalleryError, Head, MAX_STEP_SIZE};
 use metaview_core::geometry::{GridError, GridSpec, MoveSet};
@@ -350,6 +351,43 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
     Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
 }
 
+/// A weights file's words, checked, shared by the bundle and the engines that run them (an engine
+/// takes a handle, not a copy).
+#[derive(Clone, Debug)]
+pub struct Words(std::sync::Arc<Vec<f32>>);
+
+impl From<Vec<f32>> for Words {
+    fn from(words: Vec<f32>) -> Words {
+        Words(std::sync::Arc::new(words))
+    }
+}
+
+impl AsRef<[f32]> for Words {
+    fn as_ref(&self) -> &[f32] {
+        &self.0
+    }
+}
+
+impl std::ops::Deref for Words {
+    type Target = [f32];
+    fn deref(&self) -> &[f32] {
+        &self.0
+    }
+}
+
+/// Which weights files [`ModelBundle::load_keeping`] keeps as words. Every file is hashed against
+/// the manifest either way; a weights file that is not kept is not checked further and its
+/// `ModelBundle` field is `None`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum KeepWeights {
+    /// Both (the f32 and the int8 file, where the folder has them).
+    All,
+    /// The file of this precision only: what one native engine needs.
+    Only(Precision),
+    /// Neither (a gallery edit, or the tract engine).
+    Neither,
+}
+
 /// A loaded, checked model folder (the ONNX graph is loaded by an engine).
 #[derive(Clone, Debug)]
 pub struct ModelBundle {
@@ -361,20 +399,28 @@ pub struct ModelBundle {
     pub step_sizes: Vec<f32>,
     /// The head's embedding rule (`adaptation.embedding`, with the file's scale).
     pub embedding: Embedding,
-    /// The ONNX graph's bytes.
+    /// The ONNX graph's bytes (with feature `tract`; without it the graph is hashed against the
+    /// manifest as it is read, and not kept).
+    #[cfg(feature = "tract")]
     pub perception: Vec<u8>,
     /// The native weights file as words (checked: header, length, CRC-32, and that it is the
     /// manifest's architecture), when the folder has one.
-    pub weights: Option<Vec<f32>>,
+    pub weights: Option<Words>,
     /// The int8 weights file as words, checked the same way, when the folder has one.
-    pub int8_weights: Option<Vec<f32>>,
+    pub int8_weights: Option<Words>,
     /// SHA-256 of the manifest: identifies the model (galleries record it).
     pub id: String,
 }
 
 impl ModelBundle {
-    /// Reads and checks `dir`: format and version, checksums, sizes.
+    /// Reads and checks `dir`: format and version, checksums, sizes, and both weights files.
     pub fn load(dir: &Path) -> Result<ModelBundle, ModelError> {
+        Self::load_keeping(dir, KeepWeights::All)
+    }
+
+    /// [`ModelBundle::load`], keeping only the weights `keep` names (a device holds one copy of
+    /// the weights its engine runs, and nothing else of the folder).
+    pub fn load_keeping(dir: &Path, keep: KeepWeights) -> Result<ModelBundle, ModelError> {
         let manifest_path = dir.join(MANIFEST_FILE);
         let err = |path: &Path, kind: ModelErrorKind| ModelError { path: path.to_path_buf(), kind };
         let text = read_limited(&manifest_path, MAX_MANIFEST_BYTES)
@@ -434,16 +480,35 @@ impl ModelBundle {
                 return Err(invalid(format!("`files` lacks {name}")));
             }
         }
+        // Every file is hashed against the manifest as it is read. Weights files are read straight
+        // into words, and without tract the graph is not kept: a device holds one copy of its
+        // weights and nothing else of the folder.
+        let kept = |precision: Precision| keep == KeepWeights::All || keep == KeepWeights::Only(precision);
+        let f32_file = manifest.native.as_ref().map(|n| n.file.as_str()).filter(|_| kept(Precision::F32));
+        let int8_file = manifest.int8.as_ref().map(|q| q.file.as_str()).filter(|_| kept(Precision::Int8Dense));
+        let weight_file = |name: &str| f32_file == Some(name) || int8_file == Some(name);
+        let unkept_weights =
+            |name: &str| manifest.native.iter().any(|n| n.file == name) || manifest.int8.iter().any(|q| q.file == name);
         let mut contents = BTreeMap::new();
+        let mut words = BTreeMap::new();
         for (name, expected) in &manifest.files {
             let path = dir.join(name);
-            let bytes =
-                read_limited(&path, MAX_MODEL_FILE_BYTES).map_err(|m| err(&path, ModelErrorKind::Unreadable(m)))?;
-            let actual = sha256_hex(&bytes);
+            let unreadable = |m| err(&path, ModelErrorKind::Unreadable(m));
+            let mut hasher = Sha256::new();
+            if weight_file(name) {
+                let read = read_limited_words(&path, MAX_MODEL_FILE_BYTES, |b| hasher.update(b)).map_err(unreadable)?;
+                words.insert(name.clone(), read);
+            } else if unkept_weights(name) || (name == PERCEPTION_FILE && !cfg!(feature = "tract")) {
+                read_limited_chunks(&path, MAX_MODEL_FILE_BYTES, |b| hasher.update(b)).map_err(unreadable)?;
+            } else {
+                let bytes = read_limited(&path, MAX_MODEL_FILE_BYTES).map_err(unreadable)?;
+                hasher.update(&bytes);
+                contents.insert(name.clone(), bytes);
+            }
+            let actual: String = hasher.finalize().iter().map(|b| format!("{b:02x}")).collect();
             if &actual != expected {
                 return Err(err(&path, ModelErrorKind::Checksum { expected: expected.clone(), actual }));
             }
-            contents.insert(name.clone(), bytes);
         }
         let adaptation_path = dir.join(ADAPTATION_FILE);
         let (step_sizes, embedding) = read_adaptation(&contents[ADAPTATION_FILE], normalised)
@@ -457,13 +522,18 @@ impl ModelBundle {
                 }),
             ));
         }
-        let load_weights = |file: &String, precision: Precision| -> Result<Vec<f32>, ModelError> {
+        let mut load_weights = |file: &str, precision: Precision| -> Result<Words, ModelError> {
             let path = dir.join(file);
-            check_weights(&contents[file], &manifest, moves.len(), precision)
+            // Each weights file is read once: one file named for both precisions is refused.
+            let (w, len) =
+                words.remove(file).ok_or_else(|| invalid(format!("the f32 and the int8 weights are both `{file}`")))?;
+            check_words(w, len, &manifest, moves.len(), precision)
+                .map(Words::from)
                 .map_err(|m| err(&path, ModelErrorKind::Weights(m)))
         };
-        let weights = manifest.native.as_ref().map(|n| load_weights(&n.file, Precision::F32)).transpose()?;
-        let int8_weights = manifest.int8.as_ref().map(|q| load_weights(&q.file, Precision::Int8Dense)).transpose()?;
+        let weights = f32_file.map(|f| load_weights(f, Precision::F32)).transpose()?;
+        let int8_weights = int8_file.map(|f| load_weights(f, Precision::Int8Dense)).transpose()?;
+        #[cfg(feature = "tract")]
         let perception = contents.remove(PERCEPTION_FILE).expect("checked above");
         Ok(ModelBundle {
             dir: dir.to_path_buf(),
@@ -473,6 +543,7 @@ impl ModelBundle {
             moves,
             step_sizes,
             embedding,
+            #[cfg(feature = "tract")]
             perception,
             weights,
             int8_weights,
@@ -550,10 +621,28 @@ pub fn check_weights(
     moves: usize,
     precision: Precision,
 ) -> Result<Vec<f32>, WeightsFileError> {
-    if bytes.len() % 4 != 0 {
-        return Err(WeightsFileError::NotWords(bytes.len()));
+    let words: Vec<f32> = bytes
+        .chunks(4)
+        .map(|c| {
+            let mut w = [0u8; 4];
+            w[..c.len()].copy_from_slice(c);
+            f32::from_le_bytes(w)
+        })
+        .collect();
+    check_words(words, bytes.len(), manifest, moves, precision)
+}
+
+/// [`check_weights`] of a file already read as words ([`read_limited_words`]) of `len` bytes.
+fn check_words(
+    words: Vec<f32>,
+    len: usize,
+    manifest: &Manifest,
+    moves: usize,
+    precision: Precision,
+) -> Result<Vec<f32>, WeightsFileError> {
+    if len % 4 != 0 {
+        return Err(WeightsFileError::NotWords(len));
     }
-    let words: Vec<f32> = bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
     let model = NativeModel::new(words.as_slice()).map_err(WeightsFileError::Format)?;
     if model.precision() != precision {
         return Err(WeightsFileError::Precision { found: model.precision().name(), expected: precision.name() });

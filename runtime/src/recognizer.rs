@@ -11,7 +11,7 @@ use serde::Serialize;
 use crate::data::dataset::ViewGridDataset;
 use crate::data::episode::{mean_ci95, move_rng, PoolError, TaskPool};
 use crate::engine::{EngineError, PerceptionEngine};
-use crate::gallery_file::HostGallery;
+use crate::gallery_file::{new_gallery, HostGallery};
 use crate::model_folder::ModelBundle;
 use crate::open_set::{nearest_support_cosine, OpenSetScores};
 use crate::source::{DatasetSource, SourceError, ViewSource};
@@ -259,7 +259,7 @@ pub fn evaluate_open_set(
     let mut open_set = OpenSetScores::default();
     let mut network = Duration::ZERO;
     let mut glimpses = 0usize;
-    let mut gallery = Box::new(HostGallery::new(engine.hidden()));
+    let mut gallery = new_gallery(engine.hidden());
     for i in 0..tasks {
         let task = pool.sample(seed, i);
         let unknown = match unknown_classes {

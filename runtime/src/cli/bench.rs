@@ -10,9 +10,9 @@ use metaview_core::native::Precision;
 use metaview_core::selection::{MovePolicy, WalkSettings};
 use metaview_core::walk::{walk, Camera};
 use metaview_core::{Move, Pose};
-use metaview_runtime::engine::{
-    load_engine, native_engine, native_engine_of, EngineKind, PerceptionEngine, TractEngine,
-};
+#[cfg(feature = "tract")]
+use metaview_runtime::engine::TractEngine;
+use metaview_runtime::engine::{load_engine, native_engine, native_engine_of, EngineKind, PerceptionEngine};
 use metaview_runtime::gallery_file::HostGallery;
 use metaview_runtime::heap::CountingAllocator;
 use metaview_runtime::model_folder::ModelBundle;
@@ -208,7 +208,13 @@ pub fn run(
     // tract only where asked, or where it is the engine that runs the model.
     let chosen = kind.unwrap_or(if bundle.weights.is_some() { EngineKind::Native } else { EngineKind::Tract });
     if with_tract || chosen == EngineKind::Tract {
+        #[cfg(feature = "tract")]
         engines.push(("tract", Box::new(TractEngine::new(bundle)?)));
+        #[cfg(not(feature = "tract"))]
+        anyhow::bail!(
+            "{}: the model has no native weights file, and this build has no tract engine",
+            bundle.dir.display()
+        );
     }
     let mut glimpse = std::collections::HashMap::new();
     for (name, engine) in engines.iter_mut() {

@@ -7,7 +7,7 @@
 //!   and optimized once, its execution state kept between glimpses: the reference, and the engine
 //!   of model folders exported before the weights file existed.
 
-use crate::model_folder::ModelBundle;
+use crate::model_folder::{ModelBundle, Words};
 use metaview_core::native::{Kernels, NativeEngine, NativeModel, Precision};
 pub use metaview_core::perception::{EngineError, PerceptionEngine};
 
@@ -17,8 +17,7 @@ pub use metaview_core::perception::{EngineError, PerceptionEngine};
 pub struct EngineLoadError(pub String);
 
 /// Which engine runs the glimpses.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
-#[cfg_attr(feature = "tract", derive(clap::ValueEnum))]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum EngineKind {
     /// The native engine of the device core (needs the model's `perception.weights`).
@@ -26,11 +25,12 @@ pub enum EngineKind {
     /// The native engine with int8 dense layers (needs the model's `perception.int8.weights`).
     NativeInt8,
     /// tract-onnx on `perception.onnx`.
+    #[cfg_attr(not(feature = "tract"), value(skip))]
     Tract,
 }
 
-/// The native engine over owned words and an owned arena.
-pub type HostNativeEngine = NativeEngine<Vec<f32>, Vec<f32>>;
+/// The native engine over the bundle's words (shared, not copied) and an arena of its own.
+pub type HostNativeEngine = NativeEngine<Words, Vec<f32>>;
 
 /// The native engine for `bundle`, with `kernels` (default: the fastest this CPU has).
 pub fn native_engine(bundle: &ModelBundle, kernels: Option<Kernels>) -> Result<HostNativeEngine, EngineLoadError> {
@@ -65,8 +65,8 @@ pub fn native_engine_of(
 }
 
 /// The engine `kind` asks for; `None` means native where the model has weights, else tract
-/// (the kind chosen is returned too).
-#[cfg(feature = "tract")]
+/// (the kind chosen is returned too). Without feature `tract` (the device binary) a model that
+/// needs tract is refused by name.
 pub fn load_engine(
     bundle: &ModelBundle,
     kind: Option<EngineKind>,
@@ -75,7 +75,17 @@ pub fn load_engine(
     Ok(match kind {
         EngineKind::Native => (Box::new(native_engine(bundle, None)?), kind),
         EngineKind::NativeInt8 => (Box::new(native_engine_of(bundle, Precision::Int8Dense, None)?), kind),
+        #[cfg(feature = "tract")]
         EngineKind::Tract => (Box::new(TractEngine::new(bundle)?), kind),
+        #[cfg(not(feature = "tract"))]
+        EngineKind::Tract => {
+            return Err(EngineLoadError(format!(
+                "{}: the model has no native weights file, and this build has no tract engine \
+                 (add one with `metaview-export --add-weights {}`)",
+                bundle.dir.display(),
+                bundle.dir.display()
+            )))
+        }
     })
 }
 
