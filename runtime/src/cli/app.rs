@@ -721,9 +721,10 @@ fn bench_glimpses(model: PathBuf, engine: EngineArg, n: u32) -> Result<()> {
     }
     let mut out = data_out();
     out.line(format_args!(
-        "{} glimpses ({:?} engine): {:.1} us each",
+        "{} glimpses ({:?} engine, {} kernels): {:.1} us each",
         n,
         rt.kind,
+        metaview_runtime::engine::host_kernels().name(),
         clock.elapsed().as_secs_f64() * 1e6 / n.max(1) as f64
     ))?;
     Ok(())

@@ -12,7 +12,9 @@ use metaview_core::walk::{walk, Camera};
 use metaview_core::{Move, Pose};
 #[cfg(feature = "tract")]
 use metaview_runtime::engine::TractEngine;
-use metaview_runtime::engine::{load_engine, native_engine, native_engine_of, EngineKind, PerceptionEngine};
+use metaview_runtime::engine::{
+    host_kernels, load_engine, native_engine, native_engine_of, EngineKind, PerceptionEngine,
+};
 use metaview_runtime::gallery_file::HostGallery;
 use metaview_runtime::heap::CountingAllocator;
 use metaview_runtime::model_folder::ModelBundle;
@@ -151,7 +153,7 @@ pub fn run(
     };
     put("model", json!(bundle.dir.display().to_string()));
     put("repeat", json!(repeat));
-    put("kernels", json!(Kernels::detect().name()));
+    put("kernels", json!(host_kernels().name()));
     put("threads_available", json!(std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)));
     let timed = |key: &str, t: Timing, put: &mut dyn FnMut(&str, Value)| {
         put(key, json!(round(t.median)));

@@ -32,7 +32,20 @@ pub enum EngineKind {
 /// The native engine over the bundle's words (shared, not copied) and an arena of its own.
 pub type HostNativeEngine = NativeEngine<Words, Vec<f32>>;
 
-/// The native engine for `bundle`, with `kernels` (default: the fastest this CPU has).
+/// The fastest kernels this host's CPU has: the core's own detection (AVX2 + FMA, NEON), and on
+/// AArch64 the dot-product set where the OS reports FEAT_DotProd (the core cannot ask).
+pub fn host_kernels() -> Kernels {
+    #[cfg(target_arch = "aarch64")]
+    {
+        if std::arch::is_aarch64_feature_detected!("dotprod") {
+            // SAFETY: the OS reports FEAT_DotProd on this CPU, which is what the token needs.
+            return unsafe { Kernels::neon_dot_unchecked() };
+        }
+    }
+    Kernels::detect()
+}
+
+/// The native engine for `bundle`, with `kernels` (default: [`host_kernels`]).
 pub fn native_engine(bundle: &ModelBundle, kernels: Option<Kernels>) -> Result<HostNativeEngine, EngineLoadError> {
     native_engine_of(bundle, Precision::F32, kernels)
 }
@@ -60,7 +73,7 @@ pub fn native_engine_of(
     };
     let model = NativeModel::new(words).map_err(|e| EngineLoadError(format!("{}: {e}", bundle.dir.display())))?;
     let arena = vec![0f32; model.architecture().arena_len()];
-    NativeEngine::with_kernels(model, arena, kernels.unwrap_or_else(Kernels::detect))
+    NativeEngine::with_kernels(model, arena, kernels.unwrap_or_else(host_kernels))
         .map_err(|e| EngineLoadError(format!("{}: {e}", bundle.dir.display())))
 }
 
