@@ -54,6 +54,14 @@ def row_facts(run):
     manifest = json.loads((model / "manifest.json").read_text())
     rows = (folder / "metrics.csv").read_text().split("\n")
     last = [r for r in rows[1:] if r.strip()][-1].split(",")
+    # `seconds` counts from the start of the process that trained the row: a resumed run starts
+    # again from 0, so the training time is summed over the segments.
+    seconds, before = 0.0, 0.0
+    for r in rows[1:]:
+        if r.strip():
+            t = float(r.split(",")[1])
+            seconds += t - before if t > before else t
+            before = t
     result = ROOT / "experiments/results" / f"{run}-meta-val.json"
     evaluation = json.loads(result.read_text())["evaluation"] if result.is_file() else None
     # A run still training has no result yet: its best checkpoint's validation so far is shown.
@@ -68,7 +76,7 @@ def row_facts(run):
         "meta_val": 100 * evaluation["accuracy"] if evaluation else None,
         "meta_val_ci95": 100 * evaluation["ci95"] if evaluation else None,
         "training": None if evaluation else {"tasks_done": int(last[0]), "best_val": 100 * best[1], "best_at": best[0]},
-        "tasks_per_s": int(last[0]) / float(last[1]),
+        "tasks_per_s": int(last[0]) / seconds,
         "arena_bytes": manifest["native"]["arena_bytes"],
         "weights_bytes": manifest["native"]["weights_bytes"],
     }
