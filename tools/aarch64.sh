@@ -2,8 +2,10 @@
 # The device core (metaview-core) on AArch64: cross-built for aarch64-unknown-linux-gnu with
 # Debian's rustc (rustc-web) and its arm64 standard library, its tests run in release under
 # qemu-aarch64 twice: `-cpu cortex-a53` (NEON without dot products) and `-cpu max` (with them).
-# The device binary (`metaview-device`, no tract) is cross-built too and runs eight glimpses of
-# the shipped model under each CPU model.
+# The core's tests include the native engine against tract's outputs recorded on x86-64 (1,024
+# real glimpses, every kernel set the CPU model has, no allocation). The device binary
+# (`metaview-device`, no tract) is cross-built too and runs eight glimpses of the shipped model
+# under each CPU model.
 #
 # Installs what it needs from Debian's packages, only where missing (idempotent, root or sudo).
 # Prints one summary line per CPU model and exits non-zero if a run fails.
@@ -107,11 +109,12 @@ for cpu in cortex-a53 max; do
   esac
   passed=0
   failed=0
+  sets=""
   t0=$SECONDS
   for b in "${binaries[@]}"; do
     log="$CARGO_TARGET_DIR/qemu-$cpu-$(basename "$b").log"
     rc=0
-    timeout 1200 qemu-aarch64 -L "$qemu_root" -cpu "$cpu" "$b" --test-threads 2 >"$log" 2>&1 || rc=$?
+    timeout 1200 qemu-aarch64 -L "$qemu_root" -cpu "$cpu" "$b" --test-threads 2 --nocapture >"$log" 2>&1 || rc=$?
     result=$(grep -E '^test result:' "$log" | tail -n1 || true)
     p=$(sed -nE 's/.* ([0-9]+) passed.*/\1/p' <<<"$result")
     f=$(sed -nE 's/.* ([0-9]+) failed.*/\1/p' <<<"$result")
@@ -122,12 +125,11 @@ for cpu in cortex-a53 max; do
       echo "aarch64: $(basename "$b") under -cpu $cpu failed (exit $rc); the end of $log:" >&2
       tail -n 40 "$log" >&2
     fi
-    # What the kernel tests compared on this CPU model (the tests print it).
-    sets=$(grep -E '^kernel sets: portable vs' "$log" | sort -u | head -n1 || true)
-    if [ -z "$sets" ]; then
-      sets=$(timeout 300 qemu-aarch64 -L "$qemu_root" -cpu "$cpu" "$b" --exact native::kernels::tests::kernel_sets_under_test \
-        --nocapture 2>&1 | grep -E '^kernel sets: portable vs' | head -n1 || true)
-    fi
+    # What the kernel tests compared on this CPU model (the library's tests print it).
+    found=$(grep -E '^kernel sets: portable vs' "$log" | sort -u | head -n1 || true)
+    if [ -n "$found" ]; then sets=$found; fi
+    # The native engine against tract's recorded outputs (tests/tract_fixture.rs prints a line per kernel set).
+    grep -E '^tract fixture, ' "$log" | sed "s/^/aarch64 -cpu $cpu: /" || true
   done
   # The device binary on the shipped model: a few glimpses on the kernels this CPU model has.
   device=$(timeout 300 qemu-aarch64 -L "$qemu_root" -cpu "$cpu" "$device_bin" bench --model models/default \
