@@ -174,7 +174,7 @@ fn use_bundle(bundle: &ModelBundle) {
     assert_eq!(bundle.step_sizes.len(), bundle.manifest.adaptation.steps);
     assert_eq!(bundle.weights.is_some(), bundle.manifest.native.is_some());
     if let Some(words) = &bundle.weights {
-        let model = NativeModel::new(words.as_slice()).expect("load checked the weights");
+        let model = NativeModel::new(&words[..]).expect("load checked the weights");
         let arch = *model.architecture();
         assert_eq!((arch.image, arch.hidden, arch.moves), (size, bundle.manifest.hidden, bundle.moves.len()));
         let mut engine = NativeEngine::with_kernels(model, vec![0f32; arch.arena_len()], Kernels::detect())
