@@ -23,12 +23,13 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use libfuzzer_sys::fuzz_target;
-use metaview_core::perception::PerceptionEngine;
 use metaview_core::native::format::{crc32_words, header_words};
 use metaview_core::native::Precision;
 use metaview_core::native::{Architecture, Kernels, NativeEngine, NativeModel};
+use metaview_core::perception::PerceptionEngine;
 use metaview_runtime::model_folder::{
-    check_weights, sha256_hex, Manifest, ModelBundle, ADAPTATION_FILE, MANIFEST_FILE, PERCEPTION_FILE, WEIGHTS_FILE,
+    check_weights, sha256_hex, Manifest, ModelBundle, ADAPTATION_FILE, INT8_WEIGHTS_FILE, MANIFEST_FILE,
+    PERCEPTION_FILE, WEIGHTS_FILE,
 };
 
 const STAND_IN: &[u8] = b"fuzz stand-in for perception.onnx (ModelBundle::load only hashes it)";
@@ -76,6 +77,10 @@ fn setup() -> &'static Setup {
         let real_onnx = value["files"][PERCEPTION_FILE].as_str().unwrap().to_string();
         let stand_in = sha256_hex(STAND_IN);
         value["files"][PERCEPTION_FILE] = stand_in.clone().into();
+        // The bases are f32 folders (the int8 file's format is fuzzed by `native_weights`): the
+        // shipped manifest's int8 section and file go.
+        value.as_object_mut().unwrap().remove("int8");
+        value["files"].as_object_mut().unwrap().remove(INT8_WEIGHTS_FILE);
         let default_text = serde_json::to_vec_pretty(&value).unwrap();
 
         // The tiny model: the default manifest with 8 x 8 views and state 1.
