@@ -348,7 +348,12 @@ pub enum ModelErrorKind {
 
 /// Hex SHA-256 of a byte string.
 pub fn sha256_hex(bytes: &[u8]) -> String {
-    Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+    hex(&Sha256::digest(bytes))
+}
+
+/// Lower-case hex of a digest.
+fn hex(digest: &[u8]) -> String {
+    digest.iter().map(|b| format!("{b:02x}")).collect()
 }
 
 /// A weights file's words, checked, shared by the bundle and the engines that run them (an engine
@@ -505,7 +510,7 @@ impl ModelBundle {
                 hasher.update(&bytes);
                 contents.insert(name.clone(), bytes);
             }
-            let actual: String = hasher.finalize().iter().map(|b| format!("{b:02x}")).collect();
+            let actual = hex(&hasher.finalize());
             if &actual != expected {
                 return Err(err(&path, ModelErrorKind::Checksum { expected: expected.clone(), actual }));
             }
