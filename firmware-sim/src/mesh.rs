@@ -250,10 +250,10 @@ fn io_error(path: &Path, e: std::io::Error) -> MeshError {
 
 fn load_obj(path: &Path) -> Result<Mesh, MeshError> {
     let options = tobj::LoadOptions { triangulate: true, single_index: true, ..Default::default() };
-    let file = std::fs::File::open(path).map_err(|e| io_error(path, e))?;
-    let mut reader = std::io::BufReader::new(file);
+    let bytes = std::fs::read(path).map_err(|e| io_error(path, e))?;
+    check_obj_indices(&bytes).map_err(|(line, problem)| MeshError { path: path.into(), line: Some(line), problem })?;
     // Materials are irrelevant to grayscale shading; never read .mtl files.
-    let (models, _) = tobj::load_obj_buf(&mut reader, &options, |_| Err(tobj::LoadError::OpenFileFailed))
+    let (models, _) = tobj::load_obj_buf(&mut bytes.as_slice(), &options, |_| Err(tobj::LoadError::OpenFileFailed))
         .map_err(|e| MeshError { path: path.into(), line: None, problem: format!("invalid OBJ: {e}") })?;
     let mut mesh = Mesh { positions: Vec::new(), triangles: Vec::new() };
     for model in models {
@@ -263,6 +263,58 @@ fn load_obj(path: &Path) -> Result<Mesh, MeshError> {
         mesh.triangles.extend(m.indices.chunks_exact(3).map(|c| [base + c[0], base + c[1], base + c[2]]));
     }
     Ok(mesh)
+}
+
+/// Every face (`f`) and line (`l`) index of an OBJ refers to an element of its kind (`v`, `vt`
+/// or `vn`): a positive index at most the file's count of that kind, a negative (relative) one at
+/// most the count before its line. tobj turns any other index, 0 or a relative one past the
+/// start included, into a huge `usize` and multiplies it unchecked (found by the `mesh` fuzz
+/// target: `f 1/0/1`), so such a file is refused here, with its line (1-based), before tobj
+/// sees it.
+fn check_obj_indices(bytes: &[u8]) -> Result<(), (usize, String)> {
+    // Lines that are not UTF-8, and indices that are not integers, are left to tobj (it refuses them).
+    let lines = || bytes.split(|&b| b == b'\n').map(|l| std::str::from_utf8(l).unwrap_or(""));
+    let kind_of = |word: Option<&str>| match word {
+        Some("v") => Some(0),
+        Some("vt") => Some(1),
+        Some("vn") => Some(2),
+        _ => None,
+    };
+    let mut totals = [0i64; 3];
+    for line in lines() {
+        if let Some(kind) = kind_of(line.split_whitespace().next()) {
+            totals[kind] += 1;
+        }
+    }
+    let mut before = [0i64; 3];
+    for (number, line) in lines().enumerate() {
+        let mut words = line.split_whitespace();
+        let first = words.next();
+        if let Some(kind) = kind_of(first) {
+            before[kind] += 1;
+            continue;
+        }
+        if !matches!(first, Some("f") | Some("l")) {
+            continue;
+        }
+        for word in words {
+            for (kind, part) in word.split('/').enumerate().filter(|(k, p)| *k < 3 && !p.is_empty()) {
+                let Ok(index) = part.parse::<i64>() else { continue };
+                let ok = if index > 0 { index <= totals[kind] } else { index < 0 && index >= -before[kind] };
+                if !ok {
+                    let what = ["vertex", "texture coordinate", "normal"][kind];
+                    return Err((
+                        number + 1,
+                        format!(
+                            "invalid OBJ: {what} index {index} refers to none of its {} (at most {} back)",
+                            totals[kind], before[kind]
+                        ),
+                    ));
+                }
+            }
+        }
+    }
+    Ok(())
 }
 
 fn load_stl(path: &Path) -> Result<Mesh, MeshError> {
@@ -381,6 +433,22 @@ mod tests {
     }
 
     const SQUARE: &str = "OFF\n# a unit square\n4 1 0\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n4 0 1 2 3\n";
+
+    #[test]
+    fn obj_indices_that_refer_to_nothing_are_refused_with_their_line() {
+        let good = b"f 1 2 3\nv 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nf -3/-1 -2/1 -1/1\n";
+        assert_eq!(check_obj_indices(good), Ok(()), "forward and relative references");
+        for (obj, line, needle) in [
+            (&b"v 0 0 0\nvt 0 0\nf 1/0/1 1/1 1/1\n"[..], 3, "texture coordinate index 0"),
+            (b"v 0 0 0\nf 1 -2 1\n", 2, "vertex index -2"),
+            (b"v 0 0 0\nvn 0 0 1\nf 1//9223372036854775807 1//1 1//1\n", 3, "normal index 9223372036854775807"),
+            (b"v 0 0 0\nf 2 1 1\n", 2, "vertex index 2"),
+        ] {
+            let (at, problem) = check_obj_indices(obj).unwrap_err();
+            assert_eq!(at, line, "{problem}");
+            assert!(problem.contains(needle), "{problem}");
+        }
+    }
 
     #[test]
     fn parses_off_with_polygons_and_comments() {

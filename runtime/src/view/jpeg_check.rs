@@ -68,6 +68,10 @@ impl Huffman {
                 valptr[len as usize] = k;
                 mincode[len as usize] = code as i32;
                 for _ in 0..n {
+                    // A code of `len` bits is below 2^len: checked before it indexes the lookup.
+                    if code >= 1 << len {
+                        return Err(corrupt("a Huffman table with more codes than its lengths allow"));
+                    }
                     if len <= LOOKUP_BITS {
                         let shift = LOOKUP_BITS - len;
                         for fill in 0..1u32 << shift {
@@ -78,9 +82,6 @@ impl Huffman {
                     k += 1;
                 }
                 maxcode[len as usize] = code as i32 - 1;
-            }
-            if code > 1 << len {
-                return Err(corrupt("a Huffman table with more codes than its lengths allow"));
             }
             code <<= 1;
         }
