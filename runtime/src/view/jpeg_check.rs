@@ -658,3 +658,24 @@ fn walk_scan(
     // The scan ends at a marker: the loop of `check_jpeg` looks for it from here.
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_huffman_table_with_more_codes_than_its_lengths_allow_is_refused() {
+        // Three codes of one bit (two fit): the third would index past the 9-bit lookup.
+        let mut counts = [0u8; 16];
+        counts[0] = 3;
+        assert!(Huffman::new(&counts, vec![0, 1, 2]).is_err());
+        // Two of one bit and one of two bits (0, 1 and then 100... does not fit either).
+        counts[0] = 2;
+        counts[1] = 1;
+        assert!(Huffman::new(&counts, vec![0, 1, 2]).is_err());
+        // One of one bit, two of two bits: 0, 10, 11, a full table.
+        counts[0] = 1;
+        counts[1] = 2;
+        assert!(Huffman::new(&counts, vec![0, 1, 2]).is_ok());
+    }
+}
