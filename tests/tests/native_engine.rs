@@ -129,57 +129,6 @@ fn fixture_path() -> std::path::PathBuf {
     std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(FIXTURE)
 }
 
-/// Writes [`FIXTURE`]: 256 walks of 4 glimpses of real INFOMR views (`METAVIEW_FIXTURE_DATASET`,
-/// a 32-pixel view-grid dataset such as `runs/infomr-pca.safetensors`), each walk from a random
-/// state, with random previous moves, through tract on the shipped model. Run by hand after the
-/// shipped model changes:
-/// `METAVIEW_FIXTURE_DATASET=runs/infomr-pca.safetensors cargo test --workspace --test native_engine -- --ignored write_the_tract_fixture`
-#[test]
-#[ignore]
-fn write_the_tract_fixture() {
-    let dataset = ViewGridDataset::open(std::path::Path::new(
-        &std::env::var("METAVIEW_FIXTURE_DATASET").expect("METAVIEW_FIXTURE_DATASET names a 32-pixel dataset"),
-    ))
-    .unwrap();
-    let bundle = ModelBundle::load(&metaview_tests::shipped_model()).unwrap();
-    let mut tract = TractEngine::new(&bundle).unwrap();
-    let (h, m, side) = (bundle.manifest.hidden, bundle.moves.len(), bundle.manifest.image.size);
-    assert_eq!(dataset.image_size(), side);
-    let weights = std::fs::read(metaview_tests::shipped_model().join("perception.weights")).unwrap();
-    let words: Vec<f32> = weights.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-    let mut out = Vec::new();
-    let put = |out: &mut Vec<u8>, v: u32| out.extend_from_slice(&v.to_le_bytes());
-    out.extend_from_slice(b"MVTG");
-    for v in [1, metaview_core::native::format::crc32_words(&words), 256, 4, side as u32, h as u32, m as u32] {
-        put(&mut out, v);
-    }
-    for v in [bundle.manifest.image.scale, bundle.manifest.image.offset] {
-        put(&mut out, v.to_bits());
-    }
-    let mut rng = ChaCha8Rng::seed_from_u64(1024);
-    for _ in 0..256 {
-        let object = rng.random_range(0..dataset.len());
-        let mut state: Vec<f32> = (0..h).map(|_| rng.random_range(-1.0f32..1.0)).collect();
-        for v in &state {
-            put(&mut out, v.to_bits());
-        }
-        for _ in 0..4 {
-            let pose = dataset.grid().pose_at(rng.random_range(0..dataset.grid().view_count())).unwrap();
-            let pixels = dataset.view(object, pose);
-            let previous = rng.random_range(0..m);
-            let mut logits = vec![0f32; m];
-            tract.step(&bundle.normalize(pixels), previous, &mut state, &mut logits).unwrap();
-            out.extend_from_slice(pixels);
-            put(&mut out, previous as u32);
-            for v in state.iter().chain(&logits) {
-                put(&mut out, v.to_bits());
-            }
-        }
-    }
-    metaview_runtime::atomic::write_atomically(&fixture_path(), &out).unwrap();
-    eprintln!("{}: {} bytes", FIXTURE, out.len());
-}
-
 /// The committed fixture is what tract gives today for the shipped model (so the core's test
 /// against it checks the native engine against tract): every output within 1e-5 of a replay.
 #[test]
@@ -194,7 +143,7 @@ fn the_committed_tract_fixture_replays_on_tract() {
     assert_eq!(
         word(8),
         metaview_core::native::format::crc32_words(&words),
-        "the fixture is for another shipped model: rewrite it (write_the_tract_fixture)"
+        "the fixture is for another shipped model: rewrite it (cargo run -p metaview-tests --example write_tract_fixture)"
     );
     let (walks, steps, side, h, m) =
         (word(12) as usize, word(16) as usize, word(20) as usize, word(24) as usize, word(28) as usize);

@@ -1,7 +1,7 @@
 //! The native engine against tract's outputs, on whatever CPU this runs on (x86-64 here, AArch64
 //! under qemu in `tools/aarch64.sh`, with and without dot products): 1,024 glimpses of real INFOMR
 //! views through the shipped model, recorded from tract on x86-64 (`tests/tests/native_engine.rs`,
-//! `write_the_tract_fixture`; `the_committed_tract_fixture_replays_on_tract` keeps it current).
+//! `cargo run -p metaview-tests --example write_tract_fixture`; `the_committed_tract_fixture_replays_on_tract` keeps it current).
 //! Every output of every glimpse within 1e-4 for every kernel set this CPU has, and no heap
 //! allocation in any glimpse.
 //!
