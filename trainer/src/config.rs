@@ -80,6 +80,12 @@ pub enum Objective {
     /// deployment-mode rollouts with moves by `optim.policy`, the look-ahead term as the whole
     /// loss. The recognizer, and so the teacher's scores, do not change while the head learns.
     PolicyHead,
+    /// Multi-view contrastive pretraining: every object of a training task walked twice, from two
+    /// start poses, by `optim.policy` moves, the [`crate::learner::multi_view_contrastive`] term
+    /// of the two final states the whole loss (`loss.contrastive_temperature`). The other walks'
+    /// objects are the negatives, so no label is used. Episodic training then starts from the run
+    /// (`optim.init_from`).
+    Contrastive,
 }
 
 /// The optimisation schedule.
@@ -294,6 +300,15 @@ impl TrainConfig {
             "loss.unknown",
             "the unknown-object term needs category tasks (unknown objects are of further classes)",
         )?;
+        let temperature_ok = l.contrastive_temperature.is_finite() && l.contrastive_temperature >= 0.01;
+        range(temperature_ok, "loss.contrastive_temperature", "finite, >= 0.01")?;
+        range(l.contrastive.is_finite() && l.contrastive >= 0.0, "loss.contrastive", "finite, >= 0")?;
+        let pretraining = self.optim.objective == Objective::Contrastive;
+        range(
+            (l.contrastive == 0.0 && !pretraining) || (!all && !open && l.lookahead == 0.0),
+            if pretraining { "optim.objective" } else { "loss.contrastive" },
+            "the contrastive term goes with the heads variant, without the unknown-object and look-ahead terms",
+        )?;
         let o = &self.optim;
         let head_only = o.objective == Objective::PolicyHead;
         range(!head_only || l.lookahead > 0.0, "loss.lookahead", "> 0 with optim.objective = policy-head")?;
@@ -346,6 +361,27 @@ mod tests {
     }
 
     #[test]
+    fn the_contrastive_term_is_written_only_when_on_and_refused_beside_the_other_terms() {
+        assert!(!TrainConfig::default().to_toml().contains("contrastive"), "old configs keep their bytes");
+        let data = "data.dataset=\"d\"".to_string();
+        let on = TrainConfig::load(None, &[data.clone(), "loss.contrastive=0.5".into()]).unwrap();
+        let text = on.to_toml();
+        assert!(text.contains("contrastive = 0.5") && !text.contains("contrastive_temperature"), "{text}");
+        let pretraining = ["optim.objective=\"contrastive\"".to_string(), "loss.contrastive_temperature=0.2".into()];
+        let c = TrainConfig::load(None, &[&[data.clone()][..], &pretraining].concat()).unwrap();
+        assert_eq!(c.optim.objective, Objective::Contrastive);
+        for (bad, field) in [
+            (vec!["loss.contrastive=1".to_string(), "loss.unknown=0.5".into()], "loss.contrastive"),
+            (vec![pretraining[0].clone(), "loss.lookahead=1".into()], "optim.objective"),
+            (vec!["loss.contrastive_temperature=0".to_string()], "loss.contrastive_temperature"),
+            (vec!["loss.contrastive=-1".to_string()], "loss.contrastive"),
+        ] {
+            let e = TrainConfig::load(None, &[&[data.clone()][..], &bad].concat()).unwrap_err();
+            assert!(e.to_string().contains(field), "{bad:?}: {e}");
+        }
+    }
+
+    #[test]
     fn defaults_are_the_papers_and_overrides_apply() {
         let c =
             TrainConfig::load(None, &["data.dataset=x.safetensors".into(), "optim.learning_rate=0.01".into()]).unwrap();
@@ -363,6 +399,8 @@ mod tests {
                 lookahead_objects: 5,
                 unknown: 0.0,
                 unknown_classes: 1,
+                contrastive: 0.0,
+                contrastive_temperature: 0.1,
             }
         );
         assert_eq!(c.optim.tasks_per_batch, 2);

@@ -692,6 +692,8 @@ pub fn train_batch(
         let started = Instant::now();
         let (loss, stats) = if o.objective == Objective::PolicyHead {
             local.policy_head_loss(dataset, &task, &walk, config.loss, &mut rng)?
+        } else if o.objective == Objective::Contrastive {
+            local.contrastive_loss(dataset, &task, &walk, config.loss.contrastive_temperature, &mut rng)?
         } else {
             let unknown = if config.loss.unknown > 0.0 {
                 pool.sample_unknown(o.seed, index, &task, config.loss.unknown_classes)
@@ -736,7 +738,7 @@ fn train(dir: &Path, config: &TrainConfig, saved: Option<SavedCheckpoint>, progr
     let val_pool = data.pool(SplitPart::MetaVal, shape)?;
     let mut learner = learner_for(config, &data.dataset)?;
     let many_shot = match config.optim.objective {
-        Objective::Meta | Objective::PolicyHead => None,
+        Objective::Meta | Objective::PolicyHead | Objective::Contrastive => None,
         Objective::ManyShot => {
             let labels = data.many_shot_labels(config.data.task.mode)?;
             let count = labels.values().max().map_or(0, |&l| l + 1);

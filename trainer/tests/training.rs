@@ -171,6 +171,8 @@ fn whole_loss_gradient_check(sets: &[&str], only: Option<&str>) {
         lookahead_objects: 3,
         unknown: 0.4,
         unknown_classes: 1,
+        contrastive: 0.3,
+        contrastive_temperature: 0.5,
     };
     for (task, (analytic, numeric)) in
         directional_derivatives(&learner, &data.dataset, &pool, weights, true, only).into_iter().enumerate()
@@ -1047,4 +1049,55 @@ fn policy_head_objective_trains_the_policy_head_alone() {
     let last: Vec<f64> = metrics.lines().last().unwrap().split(',').map(|v| v.parse().unwrap()).collect();
     let variance = last[header.iter().position(|&h| h == "lookahead_variance").unwrap()];
     assert!(variance > 0.0, "the teacher's scores spread over the moves");
+}
+
+/// Contrastive pretraining (`optim.objective = "contrastive"`) shapes every layer the final state
+/// depends on but not the policy head (its moves take no part in the term), its validation
+/// accuracy is a few-shot one of the prototype head, and episodic training starts from it.
+#[test]
+fn contrastive_pretraining_trains_the_recognizer_and_episodic_training_starts_from_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = procedural(dir.path(), 4);
+    let pre = dir.path().join("pre");
+    let extra =
+        ["optim.tasks=4", "optim.validate_every=2", "optim.objective=\"contrastive\"", "optim.policy=\"random\""];
+    run::start(tiny_config(&dataset, &extra), &pre, false).unwrap();
+    let cpu = candle_core::Device::Cpu;
+    let config = tiny_config(&dataset, &extra);
+    let data = TaskData::open(&config).unwrap();
+    let init = run::learner_for(&config, &data.dataset).unwrap();
+    let after = candle_core::safetensors::load(pre.join("latest.safetensors"), &cpu).unwrap();
+    let mut changed = Vec::new();
+    for (name, var) in init.named_vars() {
+        if name.ends_with("running_mean") || name.ends_with("running_var") {
+            continue;
+        }
+        let diff =
+            (var.as_tensor() - &after[&name]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        if diff > 0.0 {
+            changed.push(name);
+        }
+    }
+    for layer in ["encoder.", "fusion.", "gru.", "move_embedding."] {
+        assert!(changed.iter().any(|n| n.starts_with(layer)), "{layer}: {changed:?}");
+    }
+    assert!(!changed.iter().any(|n| n.starts_with("policy.") || n.starts_with("adapt.")), "{changed:?}");
+    let metrics = std::fs::read_to_string(pre.join("metrics.csv")).unwrap();
+    let header: Vec<&str> = metrics.lines().next().unwrap().split(',').collect();
+    for line in metrics.lines().skip(1) {
+        let row: Vec<f64> = line.split(',').map(|v| v.parse().unwrap()).collect();
+        let at = |h: &str| row[header.iter().position(|&x| x == h).unwrap()];
+        assert!(at("loss").is_finite() && at("loss") > 0.0, "{line}");
+        assert!((0.0..=1.0).contains(&at("train_accuracy")), "{line}");
+        assert!(at("val_accuracy") > 0.0 && at("val_accuracy") <= 1.0, "{line}");
+    }
+    let episodic = dir.path().join("episodic");
+    let init_from = format!("optim.init_from=\"{}\"", pre.display());
+    run::start(
+        tiny_config(&dataset, &["optim.tasks=2", "optim.validate_every=2", "loss.contrastive=0.5", &init_from]),
+        &episodic,
+        false,
+    )
+    .unwrap();
+    assert!(episodic.join("best.safetensors").exists());
 }

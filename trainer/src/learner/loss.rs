@@ -90,6 +90,28 @@ pub struct LossWeights {
     pub unknown: f64,
     /// Further classes per training task whose objects the unknown-object term sees.
     pub unknown_classes: usize,
+    /// Weight of the multi-view contrastive term beside the episodic loss (not in the paper;
+    /// 0 = off): every query object is walked a second time from another start pose, and
+    /// [`multi_view_contrastive`] pulls its two final states together and away from the task's
+    /// other objects. With `optim.objective = "contrastive"` the term is the whole loss (the
+    /// pretraining stage) whatever this weight.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub contrastive: f64,
+    /// The contrastive term's temperature (SupCon's 0.1).
+    #[serde(skip_serializing_if = "is_default_contrastive_temperature")]
+    pub contrastive_temperature: f64,
+}
+
+/// The contrastive temperature a configuration gets when it names none.
+pub const DEFAULT_CONTRASTIVE_TEMPERATURE: f64 = 0.1;
+
+// A configuration without the contrastive term keeps its bytes (and so its hashes).
+fn is_zero(weight: &f64) -> bool {
+    *weight == 0.0
+}
+
+fn is_default_contrastive_temperature(t: &f64) -> bool {
+    *t == DEFAULT_CONTRASTIVE_TEMPERATURE
 }
 
 impl Default for LossWeights {
@@ -106,6 +128,8 @@ impl Default for LossWeights {
             lookahead_objects: 5,
             unknown: 0.0,
             unknown_classes: 1,
+            contrastive: 0.0,
+            contrastive_temperature: DEFAULT_CONTRASTIVE_TEMPERATURE,
         }
     }
 }
@@ -176,6 +200,33 @@ pub fn unknown_loss(logits: &Tensor) -> Result<Tensor> {
     candle_nn::ops::log_softmax(logits, D::Minus1)?.mean(D::Minus1)?.mean_all()?.neg()? - way.ln()
 }
 
+/// The multi-view contrastive loss (SimCLR's NT-Xent) of two walks of the same `M` objects:
+/// `first` and `second` are their final states `[M, H]`, row `i` of both the same object. Over
+/// the `2M` L2-normalised states, each one's positive is the other walk of its object and its
+/// negatives are the other `2M - 2` states, so every other object of the batch. Returns the mean
+/// over the `2M` states of `-log softmax_j(cos(z_i, z_j) / temperature)` at the positive (`j != i`),
+/// and the fraction of states whose most similar other state is their positive.
+pub fn multi_view_contrastive(first: &Tensor, second: &Tensor, temperature: f64) -> Result<(Tensor, f64)> {
+    let m = first.dim(0)?;
+    if m < 2 || second.dims() != first.dims() {
+        candle_core::bail!("the contrastive term needs two walks of the same 2 or more objects");
+    }
+    let z = Tensor::cat(&[first, second], 0)?;
+    let norm = (z.sqr()?.sum_keepdim(D::Minus1)? + 1e-12)?.sqrt()?;
+    let z = z.broadcast_div(&norm)?;
+    let similarity = (z.matmul(&z.t()?)? * (1.0 / temperature))?;
+    // A state is never its own candidate: its diagonal entry is pushed far below the others.
+    let eye: Vec<f32> = (0..4 * m * m).map(|k| if k / (2 * m) == k % (2 * m) { 1e9 } else { 0.0 }).collect();
+    let eye = Tensor::from_vec(eye, (2 * m, 2 * m), z.device())?.to_dtype(z.dtype())?;
+    let similarity = (similarity - eye)?;
+    let positives: Vec<usize> = (0..2 * m).map(|i| (i + m) % (2 * m)).collect();
+    let log_p = candle_nn::ops::log_softmax(&similarity, D::Minus1)?;
+    let loss = crate::network::pick(&log_p, &positives)?.sum_all()?.affine(-1.0 / (2 * m) as f64, 0.0)?;
+    let nearest: Vec<u32> = similarity.argmax(D::Minus1)?.to_vec1()?;
+    let found = nearest.iter().zip(&positives).filter(|(&n, &p)| n as usize == p).count();
+    Ok((loss, found as f64 / (2 * m) as f64))
+}
+
 /// `values[i] - mean of the others`, the leave-one-out baseline (zeros for a single value).
 fn leave_one_out(values: &[f32]) -> Vec<f32> {
     let n = values.len();
@@ -234,6 +285,29 @@ impl TaskStats {
 mod tests {
     use super::*;
     use candle_core::Device;
+
+    #[test]
+    fn the_contrastive_term_is_small_when_the_walks_agree_and_ln_of_the_candidates_when_all_alike() {
+        let d = Device::Cpu;
+        // Three objects with orthogonal states, both walks alike: each positive is the one
+        // candidate at similarity 1 / t, the 4 others at 0.
+        let a = Tensor::new(&[[1.0f64, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 3.0]], &d).unwrap();
+        let (loss, found) = multi_view_contrastive(&a, &a, 0.1).unwrap();
+        let expected = -(10f64 - (10f64.exp() + 4.0).ln());
+        let got = loss.to_scalar::<f64>().unwrap();
+        assert!((got - expected).abs() < 1e-9, "{got} vs {expected}");
+        assert_eq!(found, 1.0);
+        // Every state the same direction: all 5 candidates alike, ln 5, whatever the scale.
+        let same = Tensor::new(&[[1.0f64, 1.0], [2.0, 2.0], [3.0, 3.0]], &d).unwrap();
+        let got = multi_view_contrastive(&same, &same.affine(0.5, 0.0).unwrap(), 0.1).unwrap().0;
+        assert!((got.to_scalar::<f64>().unwrap() - 5f64.ln()).abs() < 1e-9);
+        // Swapped walks: each state's positive is now another object's state.
+        let b = Tensor::new(&[[0.0f64, 2.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 3.0]], &d).unwrap();
+        let (worse, found) = multi_view_contrastive(&a, &b, 0.1).unwrap();
+        assert!(worse.to_scalar::<f64>().unwrap() > 5.0);
+        assert!((found - 2.0 / 6.0).abs() < 1e-12, "only the third object's walks agree: {found}");
+        assert!(multi_view_contrastive(&a.narrow(0, 0, 1).unwrap(), &a.narrow(0, 0, 1).unwrap(), 0.1).is_err());
+    }
 
     #[test]
     fn unknown_loss_is_zero_at_uniform_and_the_cross_entropy_to_uniform_otherwise() {

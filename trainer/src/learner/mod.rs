@@ -61,6 +61,20 @@ fn look_at(
     net.rollout(dataset, &objects, &starts, walk, train, rng)
 }
 
+/// `items` again, each from a start pose drawn uniformly among the grid's other views.
+pub fn second_starts(items: &[TaskItem], grid: &GridSpec, rng: &mut ChaCha8Rng) -> Vec<TaskItem> {
+    let views = grid.view_count();
+    items
+        .iter()
+        .map(|item| {
+            let first = grid.view_index(item.start);
+            let k = rng.random_range(0..views - 1);
+            let index = if k >= first { k + 1 } else { k };
+            TaskItem { start: grid.pose_at(index).expect("index below view_count"), ..*item }
+        })
+        .collect()
+}
+
 /// How the head adapts to a task.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -511,10 +525,58 @@ impl Learner {
             loss = (loss + (&term * weights.unknown)?)?;
             stats.unknown = term.to_dtype(DType::F64)?.to_scalar::<f64>()?;
         }
+        if weights.contrastive > 0.0 {
+            let (term, _) = self.second_walk_term(
+                dataset,
+                &task.query,
+                &rollout.embedding,
+                walk,
+                weights.contrastive_temperature,
+                rng,
+            )?;
+            loss = (loss + (&term * weights.contrastive)?)?;
+        }
         stats.lookahead = lookahead.to_dtype(DType::F64)?.to_scalar::<f64>()?;
         stats.lookahead_variance = variance;
         stats.loss = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
         Ok((loss, stats))
+    }
+
+    /// The pretraining loss of `optim.objective = "contrastive"`: every object of `task` (support
+    /// and queries alike, their labels unused) walked twice in training mode, from its start pose
+    /// and from [`second_starts`], and the [`multi_view_contrastive`] term of the two final states.
+    /// The stats' loss is the term, their accuracy the fraction of walks whose nearest other walk
+    /// is of their own object.
+    pub fn contrastive_loss(
+        &self,
+        dataset: &ViewGridDataset,
+        task: &Episode,
+        walk: &WalkSettings,
+        temperature: f64,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(Tensor, TaskStats)> {
+        let items: Vec<TaskItem> = task.support.iter().chain(&task.query).copied().collect();
+        let first = look_at(&self.net, dataset, &items.iter().collect::<Vec<_>>(), walk, true, rng)?;
+        let (loss, accuracy) = self.second_walk_term(dataset, &items, &first.embedding, walk, temperature, rng)?;
+        let stats =
+            TaskStats { loss: loss.to_dtype(DType::F64)?.to_scalar::<f64>()?, accuracy, ..TaskStats::default() };
+        Ok((loss, stats))
+    }
+
+    /// The [`multi_view_contrastive`] term of `items`, whose first walks ended in `first`
+    /// (`[M, H]`), against a second walk of each from another start pose.
+    fn second_walk_term(
+        &self,
+        dataset: &ViewGridDataset,
+        items: &[TaskItem],
+        first: &Tensor,
+        walk: &WalkSettings,
+        temperature: f64,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(Tensor, f64)> {
+        let again = second_starts(items, &self.net.grid, rng);
+        let second = look_at(&self.net, dataset, &again.iter().collect::<Vec<_>>(), walk, true, rng)?;
+        multi_view_contrastive(first, &second.embedding, temperature)
     }
 
     /// The training loss of `optim.objective = "policy-head"`: the look-ahead term alone, on a
