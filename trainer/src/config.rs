@@ -114,6 +114,10 @@ pub struct OptimConfig {
     /// Start from the best weights of this run folder instead of the seeded initialisation (for
     /// example a many-shot run: its extra classifier is ignored); empty: none.
     pub init_from: PathBuf,
+    /// The many-shot run (its best weights and classifier) whose logits a many-shot student
+    /// fits with `loss.distill`; empty: none.
+    #[serde(skip_serializing_if = "path_is_empty")]
+    pub teacher: PathBuf,
     /// Validate (and checkpoint) every this many tasks.
     pub validate_every: u64,
     /// Meta-validation tasks per validation.
@@ -130,12 +134,18 @@ impl Default for OptimConfig {
             seed: 0,
             objective: Objective::Meta,
             init_from: PathBuf::new(),
+            teacher: PathBuf::new(),
             policy: MovePolicy::Sample,
             no_revisit: true,
             validate_every: 1_000,
             validation_tasks: 200,
         }
     }
+}
+
+// A configuration without a teacher keeps its bytes (and so its hashes).
+fn path_is_empty(path: &PathBuf) -> bool {
+    path.as_os_str().is_empty()
 }
 
 /// `optim.policy` in the TOML: the core's [`MovePolicy`] by its name, one of `sample`, `greedy`,
@@ -309,6 +319,15 @@ impl TrainConfig {
             if pretraining { "optim.objective" } else { "loss.contrastive" },
             "the contrastive term goes with the heads variant, without the unknown-object and look-ahead terms",
         )?;
+        let distill_ok = l.distill_temperature.is_finite() && l.distill_temperature >= 0.1;
+        range(distill_ok, "loss.distill_temperature", "finite, >= 0.1")?;
+        range(l.distill.is_finite() && l.distill >= 0.0, "loss.distill", "finite, >= 0")?;
+        let taught = !self.optim.teacher.as_os_str().is_empty();
+        range(
+            (l.distill > 0.0) == taught && (!taught || self.optim.objective == Objective::ManyShot),
+            "optim.teacher",
+            "self-distillation needs a many-shot student (optim.objective = many-shot), a teacher and loss.distill > 0 together",
+        )?;
         let o = &self.optim;
         let head_only = o.objective == Objective::PolicyHead;
         range(!head_only || l.lookahead > 0.0, "loss.lookahead", "> 0 with optim.objective = policy-head")?;
@@ -362,7 +381,12 @@ mod tests {
 
     #[test]
     fn the_contrastive_term_is_written_only_when_on_and_refused_beside_the_other_terms() {
-        assert!(!TrainConfig::default().to_toml().contains("contrastive"), "old configs keep their bytes");
+        let old = TrainConfig::default().to_toml();
+        assert!(!old.contains("contrastive") && !old.contains("distill") && !old.contains("teacher"), "{old}");
+        let student = ["optim.objective=\"many-shot\"", "optim.teacher=\"t\"", "loss.distill=1"];
+        let mut sets = vec!["data.dataset=\"d\"".to_string()];
+        sets.extend(student.map(String::from));
+        assert!(TrainConfig::load(None, &sets).unwrap().to_toml().contains("teacher = \"t\""));
         let data = "data.dataset=\"d\"".to_string();
         let on = TrainConfig::load(None, &[data.clone(), "loss.contrastive=0.5".into()]).unwrap();
         let text = on.to_toml();
@@ -375,6 +399,10 @@ mod tests {
             (vec![pretraining[0].clone(), "loss.lookahead=1".into()], "optim.objective"),
             (vec!["loss.contrastive_temperature=0".to_string()], "loss.contrastive_temperature"),
             (vec!["loss.contrastive=-1".to_string()], "loss.contrastive"),
+            (vec!["loss.distill=1".to_string()], "optim.teacher"),
+            (vec!["optim.teacher=\"t\"".to_string(), "loss.distill=1".into()], "optim.teacher"),
+            (vec!["optim.objective=\"many-shot\"".to_string(), "optim.teacher=\"t\"".into()], "optim.teacher"),
+            (vec!["loss.distill_temperature=0".to_string()], "loss.distill_temperature"),
         ] {
             let e = TrainConfig::load(None, &[&[data.clone()][..], &bad].concat()).unwrap_err();
             assert!(e.to_string().contains(field), "{bad:?}: {e}");
@@ -401,6 +429,8 @@ mod tests {
                 unknown_classes: 1,
                 contrastive: 0.0,
                 contrastive_temperature: 0.1,
+                distill: 0.0,
+                distill_temperature: 4.0,
             }
         );
         assert_eq!(c.optim.tasks_per_batch, 2);

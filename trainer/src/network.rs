@@ -524,6 +524,41 @@ impl MetaViewNet {
     }
 }
 
+impl MetaViewNet {
+    /// The final states `[B, H]` of `objects` walked along given `paths` (poses in order, one
+    /// more than `moves`) by the given `moves` (move indices), as a [`Rollout`] made them: how a
+    /// teacher network sees exactly what its student saw.
+    pub fn follow(
+        &self,
+        dataset: &ViewGridDataset,
+        objects: &[usize],
+        paths: &[Vec<Pose>],
+        moves: &[Vec<usize>],
+        train: bool,
+    ) -> Result<Tensor> {
+        let device = Device::Cpu;
+        let b = objects.len();
+        let glimpses = paths.first().map_or(0, Vec::len);
+        let same_length = paths.iter().all(|p| p.len() == glimpses) && moves.iter().all(|m| m.len() + 1 == glimpses);
+        if paths.len() != b || moves.len() != b || glimpses == 0 || !same_length {
+            candle_core::bail!(
+                "follow: {b} objects, {} paths and {} move lists that do not match",
+                paths.len(),
+                moves.len()
+            );
+        }
+        let mut state = Tensor::zeros((b, self.config.hidden), self.dtype, &device)?;
+        for t in 0..glimpses {
+            let poses: Vec<Pose> = paths.iter().map(|p| p[t]).collect();
+            let previous: Vec<usize> =
+                moves.iter().map(|m| if t == 0 { self.moves.null_index() } else { m[t - 1] }).collect();
+            let views = self.gather_views(dataset, objects, &poses, &device)?;
+            state = self.step(&views, &self.one_hot(&previous, &device)?, &state, train)?.0;
+        }
+        Ok(state)
+    }
+}
+
 /// `values[i, indices[i]]` of every row of `values [B, M]`, as `[B]`: the sum of each row times
 /// a one-hot row, whose backward candle can differentiate again (the backward of candle 0.11's
 /// `gather` is a scatter-add whose own backward fails a shape check, which second-order MAML

@@ -111,6 +111,8 @@ pub enum RunError {
     Tasks { dir: PathBuf, source: ConfigError },
     #[error("optim.init_from")]
     InitFrom(#[source] candle_core::Error),
+    #[error("optim.teacher {}: {why}", dir.display())]
+    Teacher { dir: PathBuf, why: String },
 }
 
 /// The run module's results.
@@ -725,6 +727,20 @@ pub fn train_batch(
     Ok(outcome)
 }
 
+/// The self-distillation teacher in the run folder `dir`: a many-shot run on the same split
+/// whose classifier has the student's `labels`, with its best weights.
+fn load_teacher(dir: &Path, data: &TaskData, labels: usize) -> Result<Learner> {
+    let config = TrainConfig::load(Some(&dir.join("config.toml")), &[])?;
+    let bad = |why: String| RunError::Teacher { dir: dir.to_path_buf(), why };
+    if config.optim.objective != Objective::ManyShot {
+        return Err(bad("not a many-shot run (optim.objective)".into()));
+    }
+    let mut teacher = learner_for(&config, &data.dataset)?;
+    teacher.add_classifier(labels)?;
+    load_checkpoint(&teacher, None, &dir.join("best.safetensors")).map_err(|e| bad(e.to_string()))?;
+    Ok(teacher)
+}
+
 /// Trains the run in `dir` (whose lock the caller holds): from `saved`, the folder's latest
 /// checkpoint, or afresh, writing `config.toml` and the split once everything the run needs is
 /// ready.
@@ -744,6 +760,9 @@ fn train(dir: &Path, config: &TrainConfig, saved: Option<SavedCheckpoint>, progr
             let count = labels.values().max().map_or(0, |&l| l + 1);
             learner.add_classifier(count)?;
             learner.head_rule = fine_tuning_rule(config);
+            if !config.optim.teacher.as_os_str().is_empty() {
+                learner.teacher = Some(std::sync::Arc::new(load_teacher(&config.optim.teacher, &data, count)?));
+            }
             Some((labels, count))
         }
     };

@@ -173,6 +173,8 @@ fn whole_loss_gradient_check(sets: &[&str], only: Option<&str>) {
         unknown_classes: 1,
         contrastive: 0.3,
         contrastive_temperature: 0.5,
+        distill: 0.0,
+        distill_temperature: 4.0,
     };
     for (task, (analytic, numeric)) in
         directional_derivatives(&learner, &data.dataset, &pool, weights, true, only).into_iter().enumerate()
@@ -1100,4 +1102,67 @@ fn contrastive_pretraining_trains_the_recognizer_and_episodic_training_starts_fr
     )
     .unwrap();
     assert!(episodic.join("best.safetensors").exists());
+}
+
+/// Self-distillation: a many-shot student taught by a many-shot run (`optim.teacher`,
+/// `loss.distill`) trains to other weights than the same student untaught, and a teacher that is
+/// not a many-shot run is refused by name.
+#[test]
+fn a_many_shot_student_learns_from_its_teacher() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = procedural(dir.path(), 4);
+    let many_shot =
+        ["optim.tasks=6", "optim.validate_every=6", "optim.objective=\"many-shot\"", "optim.policy=\"random\""];
+    let teacher = dir.path().join("teacher");
+    run::start(tiny_config(&dataset, &[&many_shot[..], &["optim.seed=3"]].concat()), &teacher, false).unwrap();
+    let taught = format!("optim.teacher=\"{}\"", teacher.display());
+    let student = dir.path().join("student");
+    run::start(
+        tiny_config(&dataset, &[&many_shot[..], &[taught.as_str(), "loss.distill=2"]].concat()),
+        &student,
+        false,
+    )
+    .unwrap();
+    let alone = dir.path().join("alone");
+    run::start(tiny_config(&dataset, &many_shot), &alone, false).unwrap();
+    let cpu = candle_core::Device::Cpu;
+    let weights = |d: &Path| candle_core::safetensors::load(d.join("latest.safetensors"), &cpu).unwrap();
+    let (a, b) = (weights(&student), weights(&alone));
+    // Adam's first step is the sign of the gradient, alike for both; the later ones differ.
+    let diff = (&a["classifier.weight"] - &b["classifier.weight"]).unwrap().abs().unwrap().max_all().unwrap();
+    assert!(diff.to_scalar::<f32>().unwrap() > 1e-6, "the teacher's term changed nothing");
+
+    let meta = dir.path().join("meta");
+    run::start(tiny_config(&dataset, &["optim.tasks=2", "optim.validate_every=2"]), &meta, false).unwrap();
+    let wrong = format!("optim.teacher=\"{}\"", meta.display());
+    let e = run::start(
+        tiny_config(&dataset, &[&many_shot[..], &[wrong.as_str(), "loss.distill=1"]].concat()),
+        &dir.path().join("refused"),
+        false,
+    )
+    .err()
+    .expect("a meta-learning run is no many-shot teacher");
+    assert!(e.to_string().contains("optim.teacher") && e.to_string().contains("many-shot"), "{e}");
+}
+
+/// A network that follows a rollout's paths and moves ends in the rollout's own states: what
+/// the self-distillation teacher relies on to see what its student saw.
+#[test]
+fn following_a_rollouts_paths_repeats_its_states() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, pool, learner) = tiny_f64_learner(dir.path(), &[]);
+    let task = pool.sample(2, 0);
+    let objects: Vec<usize> = task.query.iter().map(|i| i.object).collect();
+    let starts: Vec<_> = task.query.iter().map(|i| i.start).collect();
+    let glimpses = learner.net.config.glimpses;
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let rollout = learner
+        .net
+        .rollout(&data.dataset, &objects, &starts, &walk(MovePolicy::Sample, glimpses), false, &mut rng)
+        .unwrap();
+    assert!(rollout.moves.iter().any(|m| m.iter().any(|&k| k != rollout.moves[0][0])), "the walks differ");
+    let followed = learner.net.follow(&data.dataset, &objects, &rollout.paths, &rollout.moves, false).unwrap();
+    assert_eq!(max_abs_diff(&followed, &rollout.embedding), 0.0);
+    let short: Vec<Vec<usize>> = rollout.moves.iter().map(|m| m[1..].to_vec()).collect();
+    assert!(learner.net.follow(&data.dataset, &objects, &rollout.paths, &short, false).is_err());
 }

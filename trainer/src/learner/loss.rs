@@ -100,6 +100,22 @@ pub struct LossWeights {
     /// The contrastive term's temperature (SupCon's 0.1).
     #[serde(skip_serializing_if = "is_default_contrastive_temperature")]
     pub contrastive_temperature: f64,
+    /// Weight of the self-distillation term of a many-shot run (not in the paper; 0 = off; Tian
+    /// et al. 2020): the teacher (`optim.teacher`, a trained many-shot run) walks every object
+    /// along the student's own path, and [`distillation_loss`] fits the student's classifier to
+    /// the teacher's softened class probabilities, beside the student's cross-entropy.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub distill: f64,
+    /// The distillation temperature (Tian et al.'s 4).
+    #[serde(skip_serializing_if = "is_default_distill_temperature")]
+    pub distill_temperature: f64,
+}
+
+/// The distillation temperature a configuration gets when it names none.
+pub const DEFAULT_DISTILL_TEMPERATURE: f64 = 4.0;
+
+fn is_default_distill_temperature(t: &f64) -> bool {
+    *t == DEFAULT_DISTILL_TEMPERATURE
 }
 
 /// The contrastive temperature a configuration gets when it names none.
@@ -130,6 +146,8 @@ impl Default for LossWeights {
             unknown_classes: 1,
             contrastive: 0.0,
             contrastive_temperature: DEFAULT_CONTRASTIVE_TEMPERATURE,
+            distill: 0.0,
+            distill_temperature: DEFAULT_DISTILL_TEMPERATURE,
         }
     }
 }
@@ -227,6 +245,21 @@ pub fn multi_view_contrastive(first: &Tensor, second: &Tensor, temperature: f64)
     Ok((loss, found as f64 / (2 * m) as f64))
 }
 
+/// The distillation term of a student's logits `[B, C]` against a teacher's (a constant: no
+/// gradient reaches the teacher): `T^2` times the mean over rows of
+/// `KL(softmax(teacher / T) || softmax(student / T))` (Hinton et al. 2015; the `T^2` keeps its
+/// gradient's scale as the temperature changes).
+pub fn distillation_loss(student: &Tensor, teacher: &Tensor, temperature: f64) -> Result<Tensor> {
+    if student.dims() != teacher.dims() {
+        candle_core::bail!("distillation: student logits {:?}, teacher {:?}", student.dims(), teacher.dims());
+    }
+    let rows = student.dim(0)? as f64;
+    let t_log_p = candle_nn::ops::log_softmax(&(teacher.detach() / temperature)?, D::Minus1)?;
+    let s_log_p = candle_nn::ops::log_softmax(&(student / temperature)?, D::Minus1)?;
+    let kl = (t_log_p.exp()? * (&t_log_p - s_log_p)?)?.sum_all()?;
+    kl.affine(temperature * temperature / rows, 0.0)
+}
+
 /// `values[i] - mean of the others`, the leave-one-out baseline (zeros for a single value).
 fn leave_one_out(values: &[f32]) -> Vec<f32> {
     let n = values.len();
@@ -307,6 +340,22 @@ mod tests {
         assert!(worse.to_scalar::<f64>().unwrap() > 5.0);
         assert!((found - 2.0 / 6.0).abs() < 1e-12, "only the third object's walks agree: {found}");
         assert!(multi_view_contrastive(&a.narrow(0, 0, 1).unwrap(), &a.narrow(0, 0, 1).unwrap(), 0.1).is_err());
+    }
+
+    #[test]
+    fn the_distillation_term_is_zero_for_a_copy_of_the_teacher_and_the_scaled_kl_otherwise() {
+        let d = Device::Cpu;
+        let teacher = Tensor::new(&[[2.0f64, 0.0, -1.0], [0.5, 0.5, 3.0]], &d).unwrap();
+        let same = distillation_loss(&teacher, &teacher, 4.0).unwrap().to_scalar::<f64>().unwrap();
+        assert!(same.abs() < 1e-12, "{same}");
+        // One row, two classes, T = 2: teacher (ln 3, 0) / 2 against a uniform student.
+        let t = Tensor::new(&[[2.0 * 3f64.ln(), 0.0]], &d).unwrap();
+        let s = Tensor::new(&[[1.0f64, 1.0]], &d).unwrap();
+        let p = [0.75f64, 0.25];
+        let kl: f64 = p.iter().map(|p| p * (p / 0.5).ln()).sum();
+        let got = distillation_loss(&s, &t, 2.0).unwrap().to_scalar::<f64>().unwrap();
+        assert!((got - 4.0 * kl).abs() < 1e-12, "{got} vs {}", 4.0 * kl);
+        assert!(distillation_loss(&s, &teacher, 2.0).is_err());
     }
 
     #[test]

@@ -242,6 +242,9 @@ pub struct Learner {
     pub classifier: Option<crate::head::LinearHead>,
     /// The paper's all-parameter variant, when set: every task adapts all weights.
     pub all_parameters: Option<AllParameterStep>,
+    /// The many-shot teacher of self-distillation (`optim.teacher`, with its classifier), when
+    /// set and `loss.distill > 0`: its logits along the student's paths are the term's target.
+    pub teacher: Option<std::sync::Arc<Learner>>,
     /// Deployment mode only: the support objects' move policy when it differs from the queries'
     /// (a diagnostic: do walks that differ between support and query hurt?); `None` = the
     /// queries' policy.
@@ -294,6 +297,7 @@ impl Learner {
             support_policy: None,
             classifier: None,
             all_parameters: None,
+            teacher: None,
         };
         learner.initialize(seed)?;
         Ok(learner)
@@ -524,6 +528,15 @@ impl Learner {
         if let Some(term) = unknown_term {
             loss = (loss + (&term * weights.unknown)?)?;
             stats.unknown = term.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        }
+        if let (Some(teacher), true) = (&self.teacher, weights.distill > 0.0) {
+            let classifier = teacher.classifier.as_ref().ok_or_else(|| {
+                candle_core::Error::Msg("the teacher of self-distillation has no many-shot classifier".into())
+            })?;
+            let objects: Vec<usize> = task.query.iter().map(|i| i.object).collect();
+            let states = teacher.net.follow(dataset, &objects, &rollout.paths, &rollout.moves, false)?;
+            let term = distillation_loss(&logits, &classifier.logits(&states)?.detach(), weights.distill_temperature)?;
+            loss = (loss + (&term * weights.distill)?)?;
         }
         if weights.contrastive > 0.0 {
             let (term, _) = self.second_walk_term(
