@@ -18,6 +18,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 
 use candle_core::{Device, Tensor};
+use metaview_core::gallery::OpenSetScore;
 use metaview_core::native::format::{quantize_file, ACTIVATION_SCALES};
 use metaview_core::native::kernels::INT16_MAX_CODE;
 use metaview_core::native::{Architecture, Precision};
@@ -253,6 +254,7 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
             embedding: embedding_name(embedding).into(),
         },
         unknown_below: options.unknown_below,
+        unknown_score: OpenSetScore::Confidence,
         unknown_calibration: None,
         onnx_opset: onnx::OPSET,
         onnx_ir_version: onnx::IR_VERSION,
@@ -357,6 +359,8 @@ fn sample(dataset: &ViewGridDataset, bundle: &ModelBundle, rng: &mut ChaCha8Rng)
 pub struct CalibrationOptions {
     /// The false-accept rate to hold, in (0, 1).
     pub false_accept_rate: f64,
+    /// The open-set score the threshold applies to (the manifest's `unknown_score`).
+    pub score: OpenSetScore,
     /// Tasks, their stream's seed, their shape, unknown classes per task, and the split part.
     pub tasks: u64,
     pub seed: u64,
@@ -365,7 +369,8 @@ pub struct CalibrationOptions {
     pub part: SplitPart,
 }
 
-/// Sets the `unknown_below` of the model folder `dir` to the lowest threshold at which at most
+/// Sets the `unknown_below` of the model folder `dir` (and its `unknown_score` to
+/// `options.score`) to the lowest threshold of that score at which at most
 /// `options.false_accept_rate` of unknown queries are accepted, on open-set tasks of the split
 /// part (meta-validation, normally: never the tasks a result is reported on), run through the
 /// runtime with the folder's default engine; records how in `unknown_calibration` and rewrites
@@ -395,11 +400,12 @@ pub fn calibrate_unknown(
         MovePolicy::Greedy,
         options.unknown_classes,
     )?;
-    let threshold = scores.threshold_for(rate);
-    let report = scores.report(options.unknown_classes, threshold);
+    let rule = scores.rule_for(options.score, rate);
+    let report = scores.report(options.unknown_classes, rule);
     let mut manifest = bundle.manifest.clone();
     manifest.format_version = MODEL_FORMAT_VERSION;
-    manifest.unknown_below = threshold;
+    manifest.unknown_below = rule.below;
+    manifest.unknown_score = rule.score;
     manifest.unknown_calibration = Some(UnknownCalibration {
         target_false_accept_rate: rate,
         dataset: dataset.path().file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),

@@ -3,6 +3,7 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Parser;
+use metaview_core::gallery::OpenSetScore;
 use metaview_export::{
     add_int8, add_weights, calibrate_unknown, export_run, CalibrationOptions, ExportOptions, Int8Options,
 };
@@ -67,6 +68,11 @@ struct Cli {
     /// manifest, so galleries enrolled with it must be enrolled again.
     #[arg(long, value_name = "RATE", value_parser = false_accept_rate)]
     calibrate_unknown: Option<f64>,
+    /// With --calibrate-unknown: the open-set score the threshold applies to, `confidence` (the
+    /// chosen label's softmax probability) or `support-cosine` (the nearest enrolled object's
+    /// cosine similarity).
+    #[arg(long, default_value = "confidence", requires = "calibrate_unknown", value_parser = open_set_score)]
+    unknown_score: OpenSetScore,
     /// With --calibrate-unknown: the model folder to calibrate (then --dataset and --split are
     /// needed).
     #[arg(long, value_name = "DIR", requires_all = ["calibrate_unknown", "dataset", "split"], conflicts_with_all = ["checkpoint", "out", "add_weights"])]
@@ -109,6 +115,11 @@ fn unknown_below(text: &str) -> Result<f32, String> {
     }
 }
 
+/// An open-set score by its name.
+fn open_set_score(text: &str) -> Result<OpenSetScore, String> {
+    OpenSetScore::from_name(text).ok_or_else(|| format!("`{text}`: the scores are confidence and support-cosine"))
+}
+
 /// A false-accept rate: above 0 and below 1.
 fn false_accept_rate(text: &str) -> Result<f64, String> {
     match text.parse::<f64>() {
@@ -122,6 +133,7 @@ fn calibrate(cli: &Cli, rate: f64, dir: &Path, dataset: &Path, split: &Path) -> 
     let split = ClassSplit::load(split)?;
     let options = CalibrationOptions {
         false_accept_rate: rate,
+        score: cli.unknown_score,
         tasks: cli.calibration_tasks,
         seed: 7,
         shape: TaskShape::default(),
@@ -131,10 +143,11 @@ fn calibrate(cli: &Cli, rate: f64, dir: &Path, dataset: &Path, split: &Path) -> 
     let manifest = calibrate_unknown(dir, dataset, &split, &options)?;
     if let Some(c) = &manifest.unknown_calibration {
         data_out().line(format_args!(
-            "{}: unknown_below {:.4} on {} {} tasks ({} unknown classes each): false accepts {:.2} % (target {:.2} %), \
+            "{}: unknown_below {:.4} of {} on {} {} tasks ({} unknown classes each): false accepts {:.2} % (target {:.2} %), \
              known accuracy {:.2} % (closed set {:.2} %), AUROC {:.3}",
             dir.display(),
             manifest.unknown_below,
+            manifest.unknown_score.name(),
             c.tasks,
             c.part,
             c.unknown_classes,

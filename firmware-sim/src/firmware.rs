@@ -319,7 +319,11 @@ pub fn run_device(
                         break 'tasks;
                     }
                 }
-                let decision = match gallery.classify(&buffers.state, 0.0, &mut scores[..gallery.labels().len()]) {
+                let decision = match gallery.classify(
+                    &buffers.state,
+                    bundle.manifest.unknown_rule(),
+                    &mut scores[..gallery.labels().len()],
+                ) {
                     Ok(d) => d,
                     Err(e) => {
                         outcome = Err(LoopError::Gallery(e));

@@ -202,7 +202,7 @@ fuzz_target!(|data: &[u8]| {
     let mut scores = vec![0f32; classes];
     if !gallery.is_empty() {
         for o in gallery.objects().to_vec() {
-            let _ = gallery.classify(&o.embedding[..dim], 0.5, &mut scores);
+            let _ = gallery.classify(&o.embedding[..dim], metaview_core::gallery::UnknownRule::confidence(0.5), &mut scores);
         }
     }
     // Saving and loading again gives the same objects.

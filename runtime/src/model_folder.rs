@@ -31,14 +31,16 @@ use crate::limits::{
     read_limited, read_limited_chunks, read_limited_words, MAX_ADAPTATION_STEPS, MAX_MANIFEST_BYTES, MAX_MODEL_FILES,
     MAX_MODEL_FILE_BYTES, MAX_VIEW_SIDE,
 };
-use metaview_core::gallery::{check_step_sizes, Embedding, GalleryError, Head, MAX_STEP_SIZE};
+use metaview_core::gallery::{
+    check_step_sizes, Embedding, GalleryError, Head, OpenSetScore, UnknownRule, MAX_STEP_SIZE,
+};
 use metaview_core::geometry::{GridError, GridSpec, MoveSet};
 use metaview_core::native::{NativeModel, Precision, WeightsError};
 use metaview_core::walk::MAX_GLIMPSES;
 
 /// The model format version this build writes (3: the `unknown_calibration` section; 4: the
-/// `int8` section; 5: `adaptation.embedding`).
-pub const MODEL_FORMAT_VERSION: u32 = 5;
+/// `int8` section; 5: `adaptation.embedding`; 6: `unknown_score`).
+pub const MODEL_FORMAT_VERSION: u32 = 6;
 /// The oldest model format version this build reads.
 pub const MODEL_FORMAT_OLDEST: u32 = 1;
 /// The manifest's `format` value.
@@ -175,6 +177,25 @@ pub struct Int8Spec {
     pub max_abs_diff_f32: f32,
 }
 
+fn is_confidence(score: &OpenSetScore) -> bool {
+    *score == OpenSetScore::Confidence
+}
+
+/// `unknown_score` in the manifest: the core's [`OpenSetScore`] by its name.
+mod score_name {
+    use metaview_core::gallery::OpenSetScore;
+
+    pub fn serialize<S: serde::Serializer>(score: &OpenSetScore, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(score.name())
+    }
+
+    pub fn deserialize<'de, D: serde::Deserializer<'de>>(d: D) -> Result<OpenSetScore, D::Error> {
+        let name = <String as serde::Deserialize>::deserialize(d)?;
+        OpenSetScore::from_name(&name)
+            .ok_or_else(|| serde::de::Error::unknown_variant(&name, &["confidence", "support-cosine"]))
+    }
+}
+
 /// How `unknown_below` was calibrated (`metaview-export --calibrate-unknown RATE`): open-set tasks
 /// of a split part ([`crate::open_set`]), and what the threshold gave on them.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -218,8 +239,12 @@ pub struct Manifest {
     /// Size H of the state, which is the embedding.
     pub hidden: usize,
     pub adaptation: AdaptationSpec,
-    /// A decision with softmax confidence below this is reported as unknown.
+    /// A decision whose `unknown_score` is below this is reported as unknown.
     pub unknown_below: f32,
+    /// The open-set score `unknown_below` applies to: `confidence` (absent: before format
+    /// version 6) or `support-cosine`.
+    #[serde(default, skip_serializing_if = "is_confidence", with = "score_name")]
+    pub unknown_score: OpenSetScore,
     /// How `unknown_below` was chosen (format version 3; absent when it was set by hand).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub unknown_calibration: Option<UnknownCalibration>,
@@ -266,8 +291,14 @@ impl Manifest {
         if !(self.image.scale.is_finite() && self.image.scale != 0.0 && self.image.offset.is_finite()) {
             return Err(ManifestError::ImageScale);
         }
-        if !(0.0..=1.0).contains(&self.unknown_below) {
-            return Err(ManifestError::UnknownBelow(self.unknown_below));
+        let (low, high) = self.unknown_score.range();
+        if !(low..=high).contains(&self.unknown_below) {
+            return Err(ManifestError::UnknownBelow {
+                score: self.unknown_score.name(),
+                value: self.unknown_below,
+                low,
+                high,
+            });
         }
         if self.files.len() > MAX_MODEL_FILES {
             return Err(ManifestError::TooManyFiles(self.files.len()));
@@ -279,6 +310,11 @@ impl Manifest {
             }
         }
         Ok(())
+    }
+
+    /// When a decision is known: `unknown_score` at least `unknown_below`.
+    pub fn unknown_rule(&self) -> UnknownRule {
+        UnknownRule { score: self.unknown_score, below: self.unknown_below }
     }
 
     pub fn grid(&self) -> Result<GridSpec, ManifestError> {
@@ -304,8 +340,8 @@ pub enum ManifestError {
     Unsupported { field: &'static str, value: String, only: &'static str },
     #[error("image.scale must be finite and non-zero, image.offset finite")]
     ImageScale,
-    #[error("unknown_below {0} is not in [0, 1]")]
-    UnknownBelow(f32),
+    #[error("unknown_below {value} is not in [{low}, {high}], the range of its score ({score})")]
+    UnknownBelow { score: &'static str, value: f32, low: f32, high: f32 },
     #[error("`files` lists {0} files, above the limit of {MAX_MODEL_FILES}")]
     TooManyFiles(usize),
     /// The name, escaped.

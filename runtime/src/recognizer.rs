@@ -13,10 +13,10 @@ use crate::data::episode::{mean_ci95, move_rng, PoolError, TaskPool};
 use crate::engine::{EngineError, PerceptionEngine};
 use crate::gallery_file::{new_gallery, HostGallery};
 use crate::model_folder::ModelBundle;
-use crate::open_set::{nearest_support_cosine, OpenSetScores};
+use crate::open_set::OpenSetScores;
 use crate::source::{DatasetSource, SourceError, ViewSource};
 use crate::view::{frame_to_view, Frame};
-use metaview_core::gallery::GalleryError;
+use metaview_core::gallery::{GalleryError, UnknownRule};
 use metaview_core::geometry::{Move, Pose};
 use metaview_core::selection::{MovePolicy, WalkSettings};
 use metaview_core::walk::{walk, Camera, WalkError};
@@ -202,12 +202,6 @@ pub fn observe(
     }
 }
 
-/// The enrolled embeddings of `gallery`.
-fn supports(gallery: &HostGallery) -> impl Iterator<Item = &[f32]> {
-    let dim = gallery.dim();
-    gallery.objects().iter().map(move |o| &o.embedding[..dim])
-}
-
 fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
@@ -284,18 +278,14 @@ pub fn evaluate_open_set(
         let mut correct = 0usize;
         for item in &task.query {
             let seen = look(item.object, item.start, &mut rng)?;
-            let decision = gallery.classify(&seen.embedding, 0.0, &mut scores)?;
+            let decision = gallery.classify(&seen.embedding, UnknownRule::ACCEPT_ALL, &mut scores)?;
             let right = gallery.labels()[decision.class].as_str() == format!("label {}", item.label);
             correct += right as usize;
-            open_set.known.push((decision.confidence, right));
-            if unknown_classes > 0 {
-                open_set.known_cosine.push(nearest_support_cosine(&seen.embedding, supports(&gallery)));
-            }
+            open_set.known.push((decision, right));
         }
         for item in &unknown {
             let seen = look(item.object, item.start, &mut rng)?;
-            open_set.unknown.push(gallery.classify(&seen.embedding, 0.0, &mut scores)?.confidence);
-            open_set.unknown_cosine.push(nearest_support_cosine(&seen.embedding, supports(&gallery)));
+            open_set.unknown.push(gallery.classify(&seen.embedding, UnknownRule::ACCEPT_ALL, &mut scores)?);
         }
         accuracies.push(correct as f64 / task.query.len() as f64);
     }

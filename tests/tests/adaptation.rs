@@ -49,7 +49,13 @@ fn gallery_adaptation_equals_the_trainers_head() {
         let reference: Vec<Vec<f32>> = exp.broadcast_div(&exp.sum_keepdim(1).unwrap()).unwrap().to_vec2().unwrap();
         let mut scores = vec![0f32; way];
         for (i, r) in reference.iter().enumerate() {
-            gallery.classify(&queries[i * dim..(i + 1) * dim], 0.0, &mut scores).unwrap();
+            gallery
+                .classify(
+                    &queries[i * dim..(i + 1) * dim],
+                    metaview_core::gallery::UnknownRule::ACCEPT_ALL,
+                    &mut scores,
+                )
+                .unwrap();
             for (p, e) in scores.iter().zip(r) {
                 assert!((p - e).abs() < 1e-5, "{rule:?}: {scores:?} against {r:?}");
             }

@@ -172,7 +172,7 @@ fn enroll_and_recognize_through_the_simulated_rig() {
         let object = dataset.objects_of_class(class)[1];
         let mut rig = rig_for(object);
         let seen = observe(&bundle, &mut engine, &mut rig, MovePolicy::Greedy, &mut rng, |_| {}).unwrap();
-        let d = loaded.classify(&seen.embedding, 0.0, &mut scores).unwrap();
+        let d = loaded.classify(&seen.embedding, metaview_core::gallery::UnknownRule::ACCEPT_ALL, &mut scores).unwrap();
         assert!(d.class < test_classes.len() && (0.0..=1.0).contains(&d.confidence));
         assert!((scores.iter().sum::<f32>() - 1.0).abs() < 1e-4);
     }

@@ -77,7 +77,7 @@ fn glimpses_walks_and_decisions_allocate_nothing() {
         gallery.enroll(&name, &state).unwrap();
     }
     gallery.adapt(bundle.head()).unwrap();
-    let decision = gallery.classify(&state, 0.0, &mut scores).unwrap();
+    let decision = gallery.classify(&state, metaview_core::gallery::UnknownRule::ACCEPT_ALL, &mut scores).unwrap();
     let walks = HEAP.stats().since(&before);
     assert_eq!(walks.allocations, 0, "5 walks, adaptation and a decision allocated {} times", walks.allocations);
     assert!(decision.confidence > 0.0);

@@ -1,10 +1,12 @@
 //! Open set on the shipped model and procedural renders (every clone runs it): the calibrated
-//! threshold lands in the manifest, holds its false-accept rate on the calibration tasks, and
-//! `recognize` answers "unknown" exactly when a decision's confidence is below it.
+//! threshold of either open-set score lands in the manifest, holds its false-accept rate on the
+//! calibration tasks, and `recognize` answers "unknown" exactly when a decision's score is below
+//! it.
 
 use std::process::Command;
 use std::sync::Arc;
 
+use metaview_core::gallery::OpenSetScore;
 use metaview_export::{calibrate_unknown, CalibrationOptions};
 use metaview_runtime::data::dataset::ViewGridDataset;
 use metaview_runtime::data::episode::{TaskMode, TaskShape};
@@ -21,7 +23,18 @@ fn copy_of_shipped_model() -> tempfile::TempDir {
 }
 
 #[test]
-fn the_calibrated_threshold_is_in_the_manifest_and_honoured_by_recognize() {
+fn the_calibrated_confidence_threshold_is_in_the_manifest_and_honoured_by_recognize() {
+    calibrated_threshold_is_honoured(OpenSetScore::Confidence, "confidence");
+}
+
+#[test]
+fn the_calibrated_support_cosine_threshold_is_in_the_manifest_and_honoured_by_recognize() {
+    calibrated_threshold_is_honoured(OpenSetScore::SupportCosine, "support_cosine");
+}
+
+/// Calibrates a copy of the shipped model by `score` (its `recognize` JSON field `field`) and
+/// recognises objects of enrolled and unenrolled classes with it.
+fn calibrated_threshold_is_honoured(score: OpenSetScore, field: &str) {
     let data = tempfile::tempdir().unwrap();
     let dataset_path = metaview_tests::procedural_dataset_at(data.path(), 4, 32);
     let dataset = Arc::new(ViewGridDataset::open(&dataset_path).unwrap());
@@ -36,6 +49,7 @@ fn the_calibrated_threshold_is_in_the_manifest_and_honoured_by_recognize() {
     let model = copy_of_shipped_model();
     let options = CalibrationOptions {
         false_accept_rate: 0.2,
+        score,
         tasks: 40,
         seed: 7,
         shape: TaskShape { mode: TaskMode::Category, way: 2, shot: 1, query: 2 },
@@ -44,12 +58,14 @@ fn the_calibrated_threshold_is_in_the_manifest_and_honoured_by_recognize() {
     };
     let manifest = calibrate_unknown(model.path(), dataset.clone(), &split, &options).unwrap();
     let calibration = manifest.unknown_calibration.clone().expect("the manifest records the calibration");
-    assert!(manifest.unknown_below > 0.0 && manifest.unknown_below <= 1.0, "{}", manifest.unknown_below);
+    let (low, high) = score.range();
+    assert!(manifest.unknown_below > low && manifest.unknown_below <= high, "{}", manifest.unknown_below);
+    assert_eq!(manifest.unknown_score, score);
     assert!(calibration.false_accept_rate <= 0.2, "{calibration:?}");
     assert_eq!((calibration.tasks, calibration.unknown_classes), (40, 1));
     // The folder loads with it, and that is the threshold the runtime uses.
     let bundle = ModelBundle::load(model.path()).unwrap();
-    assert_eq!(bundle.manifest.unknown_below, manifest.unknown_below);
+    assert_eq!(bundle.manifest.unknown_rule(), manifest.unknown_rule());
     assert_eq!(bundle.manifest.format_version, metaview_runtime::model_folder::MODEL_FORMAT_VERSION);
 
     // Enrol a chair and a lamp; recognise objects of all three classes: the answer is a label
@@ -87,8 +103,8 @@ fn the_calibrated_threshold_is_in_the_manifest_and_honoured_by_recognize() {
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
         let last: serde_json::Value =
             serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().last().unwrap()).unwrap();
-        let confidence = last["confidence"].as_f64().unwrap() as f32;
-        let known = confidence >= manifest.unknown_below;
+        let value = last[field].as_f64().unwrap() as f32;
+        let known = value >= manifest.unknown_below;
         assert_eq!(last["known"], known, "{class} {k}: {last}");
         assert_eq!(last["label"].is_null(), !known, "{class} {k}: {last}");
         assert!(["chair", "lamp"].contains(&last["closest"].as_str().unwrap()), "{last}");
@@ -98,7 +114,7 @@ fn the_calibrated_threshold_is_in_the_manifest_and_honoured_by_recognize() {
             answers.1 += 1;
         }
     }
-    eprintln!("threshold {:.4}: {} answered, {} unknown", manifest.unknown_below, answers.0, answers.1);
+    eprintln!("{field} threshold {:.4}: {} answered, {} unknown", manifest.unknown_below, answers.0, answers.1);
 }
 
 /// The shipped model carries a calibrated threshold: `unknown_below` above chance confidence for

@@ -206,6 +206,58 @@ pub struct Enrolled<const DIM: usize> {
     pub embedding: [f32; DIM],
 }
 
+/// The score an open-set decision is judged by: a decision is *known* when its score reaches
+/// the threshold ([`UnknownRule`]), otherwise the object is reported as unknown.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum OpenSetScore {
+    /// The softmax probability of the chosen label: how the labels compare with one another.
+    #[default]
+    Confidence,
+    /// The largest cosine similarity between the embedding and any enrolled object's: how near
+    /// the object is to anything enrolled at all.
+    SupportCosine,
+}
+
+impl OpenSetScore {
+    /// Its name in manifests and on the command line.
+    pub const fn name(self) -> &'static str {
+        match self {
+            OpenSetScore::Confidence => "confidence",
+            OpenSetScore::SupportCosine => "support-cosine",
+        }
+    }
+
+    /// The score named `name` ([`OpenSetScore::name`]).
+    pub fn from_name(name: &str) -> Option<OpenSetScore> {
+        [OpenSetScore::Confidence, OpenSetScore::SupportCosine].into_iter().find(|s| s.name() == name)
+    }
+
+    /// The closed range its values lie in (a threshold outside it is meaningless).
+    pub const fn range(self) -> (f32, f32) {
+        match self {
+            OpenSetScore::Confidence => (0.0, 1.0),
+            OpenSetScore::SupportCosine => (-1.0, 1.0),
+        }
+    }
+}
+
+/// When a decision is known: its [`OpenSetScore`] at least `below`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct UnknownRule {
+    pub score: OpenSetScore,
+    pub below: f32,
+}
+
+impl UnknownRule {
+    /// Every decision known (a confidence is never below 0).
+    pub const ACCEPT_ALL: UnknownRule = UnknownRule { score: OpenSetScore::Confidence, below: 0.0 };
+
+    /// Known by confidence at `threshold`.
+    pub const fn confidence(threshold: f32) -> UnknownRule {
+        UnknownRule { score: OpenSetScore::Confidence, below: threshold }
+    }
+}
+
 /// The classifier's answer for one embedding.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Decision {
@@ -213,8 +265,39 @@ pub struct Decision {
     pub class: usize,
     /// Its softmax probability.
     pub confidence: f32,
-    /// `confidence >= threshold`.
+    /// The largest cosine similarity to an enrolled object's embedding, in `[-1, 1]` (-1 for an
+    /// embedding or supports of all zeros).
+    pub support_cosine: f32,
+    /// The rule's score at least its threshold.
     pub known: bool,
+}
+
+impl Decision {
+    /// The decision's value of `score`.
+    pub const fn score(&self, score: OpenSetScore) -> f32 {
+        match score {
+            OpenSetScore::Confidence => self.confidence,
+            OpenSetScore::SupportCosine => self.support_cosine,
+        }
+    }
+}
+
+/// The cosine similarity of `a` and `b` (equal lengths), each scaled by a power of two first so
+/// that no sum of squares overflows; -1 when either is all zeros.
+fn cosine(a: &[f32], b: &[f32]) -> f32 {
+    let shift = |x: &[f32]| exponent_of(x.iter().fold(0f32, |m, v| m.max(v.abs())));
+    let (sa, sb) = (shift(a), shift(b));
+    let (mut dot, mut na, mut nb) = (0f32, 0f32, 0f32);
+    for (&x, &y) in a.iter().zip(b) {
+        let (x, y) = (scaled(x, -sa), scaled(y, -sb));
+        dot += x * y;
+        na += x * x;
+        nb += y * y;
+    }
+    if na == 0.0 || nb == 0.0 {
+        return -1.0;
+    }
+    (dot / (libm::sqrtf(na) * libm::sqrtf(nb))).clamp(-1.0, 1.0)
 }
 
 /// Enrolled objects, their labels and the adapted linear head.
@@ -483,9 +566,9 @@ impl<const OBJECTS: usize, const DIM: usize, const CLASSES: usize> Gallery<OBJEC
     }
 
     /// Classifies `embedding`: softmax probabilities into `scores` (one per label) and the
-    /// decision, "known" when the confidence reaches `threshold`. Any finite embedding gives
+    /// decision, "known" when `rule`'s score reaches its threshold. Any finite embedding gives
     /// finite scores that sum to 1 (a NaN or infinite one is [`GalleryError::NotFinite`]).
-    pub fn classify(&self, embedding: &[f32], threshold: f32, scores: &mut [f32]) -> Result<Decision, GalleryError> {
+    pub fn classify(&self, embedding: &[f32], rule: UnknownRule, scores: &mut [f32]) -> Result<Decision, GalleryError> {
         if !self.adapted {
             return Err(GalleryError::NotAdapted);
         }
@@ -506,7 +589,11 @@ impl<const OBJECTS: usize, const DIM: usize, const CLASSES: usize> Gallery<OBJEC
         self.softmax_into(embedding, seen, seen.exp + k - t, 2 * k - t, t, scores)?;
         let class = scores.iter().enumerate().fold(0, |best, (i, &p)| if p > scores[best] { i } else { best });
         let confidence = scores[class];
-        Ok(Decision { class, confidence, known: confidence >= threshold })
+        let support_cosine =
+            self.objects.iter().map(|o| cosine(embedding, &o.embedding[..self.dim])).fold(-1.0, f32::max);
+        let mut decision = Decision { class, confidence, support_cosine, known: false };
+        decision.known = decision.score(rule.score) >= rule.below;
+        Ok(decision)
     }
 }
 
@@ -525,16 +612,30 @@ mod tests {
     #[test]
     fn prototypes_classify_by_nearest_mean() {
         let mut g = gallery();
-        assert_eq!(g.classify(&[1.0, 0.0, 0.0], 0.0, &mut [0.0; 2]), Err(GalleryError::NotAdapted));
+        assert_eq!(g.classify(&[1.0, 0.0, 0.0], UnknownRule::ACCEPT_ALL, &mut [0.0; 2]), Err(GalleryError::NotAdapted));
         g.adapt(Head::on_states(&[])).unwrap();
         let (w, b) = g.head_row(0);
         assert!((w[0] - 1.8).abs() < 1e-6 && (w[1] - 0.2).abs() < 1e-6, "2 * mean of the mugs");
         assert!((b + 0.82).abs() < 1e-6, "-|mean|^2 = -(0.81 + 0.01)");
         let mut scores = [0.0; 2];
-        let d = g.classify(&[0.1, 0.9, 0.0], 0.0, &mut scores).unwrap();
+        let d = g.classify(&[0.1, 0.9, 0.0], UnknownRule::ACCEPT_ALL, &mut scores).unwrap();
         assert_eq!(d.class, 1);
         assert!((scores.iter().sum::<f32>() - 1.0).abs() < 1e-6);
-        assert!(!g.classify(&[0.1, 0.9, 0.0], 0.999, &mut scores).unwrap().known);
+        assert!(!g.classify(&[0.1, 0.9, 0.0], UnknownRule::confidence(0.999), &mut scores).unwrap().known);
+        // The chair's own direction, scaled: cosine 1 to the chair, whatever its confidence.
+        let near = g.classify(&[0.0, 3.0, 0.0], UnknownRule::ACCEPT_ALL, &mut scores).unwrap();
+        assert!((near.support_cosine - 1.0).abs() < 1e-6, "{near:?}");
+        let rule = UnknownRule { score: OpenSetScore::SupportCosine, below: 0.5 };
+        assert!(g.classify(&[0.0, 3.0, 0.0], rule, &mut scores).unwrap().known);
+        // Orthogonal to every enrolled object: cosine 0, unknown at 0.5.
+        let far = g.classify(&[0.0, 0.0, 1.0], rule, &mut scores).unwrap();
+        assert!(far.support_cosine.abs() < 1e-6 && !far.known, "{far:?}");
+        // Huge values neither overflow nor change the cosine.
+        let huge = g.classify(&[0.0, 3e38, 0.0], UnknownRule::ACCEPT_ALL, &mut scores).unwrap();
+        assert!((huge.support_cosine - 1.0).abs() < 1e-6, "{huge:?}");
+        assert_eq!(OpenSetScore::from_name("support-cosine"), Some(OpenSetScore::SupportCosine));
+        assert_eq!(OpenSetScore::from_name(OpenSetScore::Confidence.name()), Some(OpenSetScore::Confidence));
+        assert_eq!(OpenSetScore::from_name("energy"), None);
     }
 
     #[test]
@@ -547,7 +648,7 @@ mod tests {
                 .to_vec()
                 .iter()
                 .map(|o| {
-                    g.classify(&o.embedding[..3], 0.0, &mut scores).unwrap();
+                    g.classify(&o.embedding[..3], UnknownRule::ACCEPT_ALL, &mut scores).unwrap();
                     -libm::logf(scores[o.class])
                 })
                 .sum::<f32>()
@@ -570,15 +671,15 @@ mod tests {
         g.adapt(Head { step_sizes: &[0.3], embedding: rule }).unwrap();
         // Lengths do not matter, directions do: a long and a short state decide alike.
         let (mut short, mut long) = ([0.0; 2], [0.0; 2]);
-        let a = g.classify(&[0.1, 0.3, 0.05], 0.0, &mut short).unwrap();
-        let b = g.classify(&[10.0, 30.0, 5.0], 0.0, &mut long).unwrap();
+        let a = g.classify(&[0.1, 0.3, 0.05], UnknownRule::ACCEPT_ALL, &mut short).unwrap();
+        let b = g.classify(&[10.0, 30.0, 5.0], UnknownRule::ACCEPT_ALL, &mut long).unwrap();
         assert_eq!(a.class, b.class);
         assert!(
             (a.confidence - b.confidence).abs() < 1e-6 && short.iter().zip(&long).all(|(x, y)| (x - y).abs() < 1e-6)
         );
         // On the state itself the long one is far from both prototypes and decides otherwise.
         g.adapt(Head::on_states(&[0.3])).unwrap();
-        let c = g.classify(&[10.0, 30.0, 5.0], 0.0, &mut long).unwrap();
+        let c = g.classify(&[10.0, 30.0, 5.0], UnknownRule::ACCEPT_ALL, &mut long).unwrap();
         assert!((c.confidence - a.confidence).abs() > 0.01);
     }
 
@@ -626,13 +727,21 @@ mod tests {
                     g.adapt(Head { step_sizes: steps, embedding: rule }).unwrap();
                     let mut scores = [0.0; 3];
                     for query in [[amp, 0.0, 0.0], [-amp, amp, amp], [1.0, 0.0, 0.0], [0.0; 3], [1e-30, -1e-30, 0.0]] {
-                        let d = g.classify(&query, 0.5, &mut scores).unwrap();
+                        let d = g.classify(&query, UnknownRule::confidence(0.5), &mut scores).unwrap();
                         assert_probabilities(&scores, &d);
                     }
                     if steps.is_empty() {
                         // The prototypes still decide by direction and distance.
-                        assert_eq!(g.classify(&[amp, amp * 0.1, 0.0], 0.0, &mut scores).unwrap().class, 0, "{rule:?}");
-                        assert_eq!(g.classify(&[-amp, -amp, amp], 0.0, &mut scores).unwrap().class, 2, "{rule:?}");
+                        assert_eq!(
+                            g.classify(&[amp, amp * 0.1, 0.0], UnknownRule::ACCEPT_ALL, &mut scores).unwrap().class,
+                            0,
+                            "{rule:?}"
+                        );
+                        assert_eq!(
+                            g.classify(&[-amp, -amp, amp], UnknownRule::ACCEPT_ALL, &mut scores).unwrap().class,
+                            2,
+                            "{rule:?}"
+                        );
                     }
                 }
             }
@@ -642,27 +751,35 @@ mod tests {
         g.adapt(Head::on_states(&[0.5])).unwrap();
         let mut scores = [0.0; 2];
         for query in [[3e38, 0.0, 0.0], [1e30, -3e38, 1.0], [f32::MAX, f32::MAX, f32::MAX]] {
-            let d = g.classify(&query, 0.0, &mut scores).unwrap();
+            let d = g.classify(&query, UnknownRule::ACCEPT_ALL, &mut scores).unwrap();
             assert_probabilities(&scores, &d);
         }
-        assert_eq!(g.classify(&[3e38, 0.0, 0.0], 0.0, &mut scores).unwrap().class, 0, "far along the mugs");
-        assert_eq!(g.classify(&[0.0, 3e38, 0.0], 0.0, &mut scores).unwrap().class, 1, "far along the chair");
+        assert_eq!(
+            g.classify(&[3e38, 0.0, 0.0], UnknownRule::ACCEPT_ALL, &mut scores).unwrap().class,
+            0,
+            "far along the mugs"
+        );
+        assert_eq!(
+            g.classify(&[0.0, 3e38, 0.0], UnknownRule::ACCEPT_ALL, &mut scores).unwrap().class,
+            1,
+            "far along the chair"
+        );
         g.enroll("lamp", &[0.0, 0.0, 3e38]).unwrap();
         g.adapt(Head::on_states(&[0.5])).unwrap();
         assert!(g.head_exponent() > 0);
         let mut scores = [0.0; 3];
         for query in [[1.0, 0.0, 0.0], [0.0, 0.9, 0.1], [0.0, 0.0, 1e30], [-3e38, 3e38, -3e38]] {
-            let d = g.classify(&query, 0.0, &mut scores).unwrap();
+            let d = g.classify(&query, UnknownRule::ACCEPT_ALL, &mut scores).unwrap();
             assert_probabilities(&scores, &d);
         }
-        assert_eq!(g.classify(&[0.0, 0.0, 3e38], 0.0, &mut scores).unwrap().class, 2);
+        assert_eq!(g.classify(&[0.0, 0.0, 3e38], UnknownRule::ACCEPT_ALL, &mut scores).unwrap().class, 2);
         // Tiny states underflow to a uniform decision, never to NaN.
         let mut tiny: Gallery<4, 3, 2> = Gallery::new(3);
         tiny.enroll("a", &[1e-30, 0.0, 0.0]).unwrap();
         tiny.enroll("b", &[0.0, 1e-38, 0.0]).unwrap();
         tiny.adapt(Head::on_states(&[0.3])).unwrap();
         let mut scores = [0.0; 2];
-        let d = tiny.classify(&[1e-30, 0.0, 0.0], 0.0, &mut scores).unwrap();
+        let d = tiny.classify(&[1e-30, 0.0, 0.0], UnknownRule::ACCEPT_ALL, &mut scores).unwrap();
         assert_probabilities(&scores, &d);
     }
 
@@ -689,12 +806,12 @@ mod tests {
         assert_eq!(long.head_exponent(), 0, "the scale, not the states, sets the head's units");
         let (mut a, mut b) = ([0.0; 3], [0.0; 3]);
         for q in [[0.5, 0.5, 0.1], [0.0, 0.1, 1.0], [-0.3, 0.2, 0.2]] {
-            let da = short.classify(&q, 0.0, &mut a).unwrap();
-            let db = long.classify(&q.map(|v| v * big), 0.0, &mut b).unwrap();
+            let da = short.classify(&q, UnknownRule::ACCEPT_ALL, &mut a).unwrap();
+            let db = long.classify(&q.map(|v| v * big), UnknownRule::ACCEPT_ALL, &mut b).unwrap();
             assert_eq!((da, a.map(f32::to_bits)), (db, b.map(f32::to_bits)));
             // And the short gallery on the long query, and the other way round.
-            assert_eq!(short.classify(&q.map(|v| v * big), 0.0, &mut b).unwrap(), da);
-            assert_eq!(long.classify(&q, 0.0, &mut b).unwrap(), da);
+            assert_eq!(short.classify(&q.map(|v| v * big), UnknownRule::ACCEPT_ALL, &mut b).unwrap(), da);
+            assert_eq!(long.classify(&q, UnknownRule::ACCEPT_ALL, &mut b).unwrap(), da);
         }
         // |x| itself is past f32::MAX here: the factor is the tiny 2.5 / |x|, not 2.5 / inf = 0.
         let expected = 2.5 / (3e38f64 * core::f64::consts::SQRT_2);
@@ -722,8 +839,14 @@ mod tests {
         }
         // A NaN or infinite query is refused, not scored.
         let mut scores = [0.0; 2];
-        assert_eq!(g.classify(&[f32::NAN, 0.0, 0.0], 0.0, &mut scores), Err(GalleryError::NotFinite));
-        assert_eq!(g.classify(&[0.0, f32::NEG_INFINITY, 0.0], 0.0, &mut scores), Err(GalleryError::NotFinite));
+        assert_eq!(
+            g.classify(&[f32::NAN, 0.0, 0.0], UnknownRule::ACCEPT_ALL, &mut scores),
+            Err(GalleryError::NotFinite)
+        );
+        assert_eq!(
+            g.classify(&[0.0, f32::NEG_INFINITY, 0.0], UnknownRule::ACCEPT_ALL, &mut scores),
+            Err(GalleryError::NotFinite)
+        );
     }
 
     proptest::proptest! {
@@ -740,7 +863,7 @@ mod tests {
             }
             g.adapt(Head { step_sizes: &steps, embedding: rule }).unwrap();
             let mut scores = [0.0; 2];
-            let d = g.classify(&values[9..], 0.5, &mut scores).unwrap();
+            let d = g.classify(&values[9..], UnknownRule::confidence(0.5), &mut scores).unwrap();
             assert_probabilities(&scores, &d);
         }
     }
@@ -753,6 +876,6 @@ mod tests {
         assert_eq!(g.remove("mug"), 0);
         assert_eq!(g.labels().iter().map(|l| l.as_str()).collect::<std::vec::Vec<_>>(), ["chair", "lamp"]);
         g.adapt(Head::on_states(&[0.1])).unwrap();
-        assert_eq!(g.classify(&[0.0, 0.0, 1.0], 0.0, &mut [0.0; 2]).unwrap().class, 1);
+        assert_eq!(g.classify(&[0.0, 0.0, 1.0], UnknownRule::ACCEPT_ALL, &mut [0.0; 2]).unwrap().class, 1);
     }
 }

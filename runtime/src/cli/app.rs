@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
-use metaview_core::gallery::Head;
+use metaview_core::gallery::{Head, UnknownRule};
 use metaview_core::native::Precision;
 use metaview_core::selection::MovePolicy;
 use metaview_core::{GridSpec, Pose};
@@ -247,9 +247,10 @@ struct EvalArgs {
     #[arg(long)]
     json: bool,
     /// Open set: after each task's queries, recognise `query` objects of each of K further
-    /// classes of the part, which are in no gallery, and report how well the confidence tells
-    /// them apart (AUROC), and the known accuracy and false-accept rate at the model's
-    /// `unknown_below` and at a 10 % false-accept rate. The closed-set accuracy is unchanged.
+    /// classes of the part, which are in no gallery, and report how well the model's open-set
+    /// score (its `unknown_score`) tells them apart (AUROC; each score's AUROC beside it), and the
+    /// known accuracy and false-accept rate at the model's `unknown_below` and at a 10 %
+    /// false-accept rate. The closed-set accuracy is unchanged.
     #[arg(long, value_name = "K", value_parser = clap::value_parser!(u32).range(1..=64))]
     open_set: Option<u32>,
     /// With --open-set: write the ROC curve (false-accept rate, known queries accepted) as CSV.
@@ -454,21 +455,25 @@ fn recognize(
         return Err(e.into());
     }
     let mut scores = vec![0f32; gallery.labels().len()];
-    let threshold = rt.bundle.manifest.unknown_below;
-    let decision = gallery.classify(&seen.embedding, threshold, &mut scores)?;
+    let decision = gallery.classify(&seen.embedding, rt.bundle.manifest.unknown_rule(), &mut scores)?;
     let label = gallery.labels()[decision.class].as_str();
     let total_ms = clock.elapsed().as_secs_f64() * 1e3;
     if pretty {
         let answer = if decision.known { label.to_string() } else { format!("unknown (closest: {label})") };
         say(
             &mut out,
-            format!("=> {answer}, confidence {:.1}% ({total_ms:.1} ms in all)", 100.0 * decision.confidence),
+            format!(
+                "=> {answer}, confidence {:.1}%, nearest enrolled cosine {:.3} ({total_ms:.1} ms in all)",
+                100.0 * decision.confidence,
+                decision.support_cosine
+            ),
         )?;
     } else {
         let all: serde_json::Map<String, serde_json::Value> =
             gallery.labels().iter().zip(&scores).map(|(l, &p)| (l.to_string(), json!(p))).collect();
         let line = json!({"event": "decision", "label": if decision.known { Some(label) } else { None }, "closest": label,
-            "confidence": decision.confidence, "known": decision.known, "scores": all, "total_ms": round_ms(total_ms)});
+            "confidence": decision.confidence, "support_cosine": decision.support_cosine, "known": decision.known,
+            "scores": all, "total_ms": round_ms(total_ms)});
         say(&mut out, line.to_string())?;
     }
     match trace {
@@ -545,7 +550,7 @@ fn eval(args: EvalArgs) -> Result<()> {
         args.policy,
         unknown_classes,
     )?;
-    let open_set = args.open_set.map(|_| scores.report(unknown_classes, rt.bundle.manifest.unknown_below));
+    let open_set = args.open_set.map(|_| scores.report(unknown_classes, rt.bundle.manifest.unknown_rule()));
     let compared = match args.compare_with {
         None => None,
         Some(kind) => {
@@ -565,7 +570,7 @@ fn eval(args: EvalArgs) -> Result<()> {
     };
     if let Some(path) = &args.roc {
         let mut csv = String::from("false_accept_rate,known_accepted\n");
-        for (far, accepted) in scores.roc() {
+        for (far, accepted) in scores.roc(rt.bundle.manifest.unknown_score) {
             csv.push_str(&format!("{far:.6},{accepted:.6}\n"));
         }
         write_atomically(path, csv.as_bytes()).with_context(|| format!("--roc {}", path.display()))?;
@@ -607,13 +612,15 @@ fn eval(args: EvalArgs) -> Result<()> {
         }
         if let Some(r) = &open_set {
             out.line(format_args!(
-                "open set, {} unknown classes per task ({} known, {} unknown queries): AUROC {:.3} \
-                 (by nearest-support cosine instead: {:.3}); at unknown_below {}: known accuracy {:.2} %, false accepts {:.2} %; \
+                "open set, {} unknown classes per task ({} known, {} unknown queries): AUROC {:.3} by {} \
+                 (by confidence {:.3}, by nearest-support cosine {:.3}); at unknown_below {}: known accuracy {:.2} %, false accepts {:.2} %; \
                  at 10 % false accepts (threshold {:.4}): known accuracy {:.2} % (closed set {:.2} %)",
                 r.unknown_classes,
                 r.known_queries,
                 r.unknown_queries,
                 r.auroc,
+                r.score,
+                r.auroc_confidence,
                 r.auroc_nearest_support_cosine,
                 r.threshold,
                 100.0 * r.known_accuracy,
@@ -689,7 +696,7 @@ fn demo(model: PathBuf, sim: Option<PathBuf>, queries: u32, seed: u64) -> Result
             let clock = Instant::now();
             let seen =
                 rt.look_at(rig(class, instance, start)?, MovePolicy::Greedy, &mut rng, |_, g| path.push(describe(g)))?;
-            let d = gallery.classify(&seen.embedding, 0.0, &mut scores)?;
+            let d = gallery.classify(&seen.embedding, UnknownRule::ACCEPT_ALL, &mut scores)?;
             let answer = gallery.labels()[d.class].as_str();
             correct += usize::from(answer == class);
             total += 1;

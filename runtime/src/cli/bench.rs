@@ -5,6 +5,7 @@
 use std::time::Instant;
 
 use anyhow::{Context, Result};
+use metaview_core::gallery::UnknownRule;
 use metaview_core::native::Kernels;
 use metaview_core::native::Precision;
 use metaview_core::selection::{MovePolicy, WalkSettings};
@@ -279,7 +280,7 @@ pub fn run(
     let mut scores = vec![0f32; 5];
     let t = time_us(repeat, || {
         look(bundle, engine.as_mut(), &objects[9], start, &mut scratch)?;
-        gallery.classify(&scratch.state, bundle.manifest.unknown_below, &mut scores)?;
+        gallery.classify(&scratch.state, bundle.manifest.unknown_rule(), &mut scores)?;
         Ok(())
     })?;
     timed("recognize_t3_compute_us", t, &mut put);
@@ -312,7 +313,7 @@ pub fn run(
                         let clock = Instant::now();
                         for i in 0..recognitions {
                             look(bundle, engine.as_mut(), &objects[(i + w) % 64], start, &mut scratch)?;
-                            gallery.classify(&scratch.state, 0.0, &mut scores)?;
+                            gallery.classify(&scratch.state, UnknownRule::ACCEPT_ALL, &mut scores)?;
                         }
                         Ok(clock.elapsed().as_secs_f64())
                     })
