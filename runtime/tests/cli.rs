@@ -357,3 +357,22 @@ fn numbers_out_of_range_are_refused_by_name_not_panics() {
     c.args(["eval", "--tasks", "1", "--model"]).arg(&model).arg("--dataset").arg(&dataset);
     fails_with(&mut c, "its views are 16 x 16 pixels, the model's are 32 x 32");
 }
+
+/// The hidden instruction-count mode runs the glimpses on the kernels it is asked for and says
+/// which (bench/aarch64-counts.sh relies on both), and refuses the flag without the mode.
+#[test]
+fn glimpses_only_runs_the_portable_kernels_when_asked() {
+    for (extra, engine) in [(&[][..], "Native"), (&["--engine", "native-int8"][..], "NativeInt8")] {
+        let out = runtime()
+            .args(["bench", "--glimpses-only", "2", "--portable-kernels", "--model"])
+            .arg(shipped_model())
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(text.starts_with(&format!("2 glimpses ({engine} engine, portable kernels)")), "{text}");
+    }
+    let out = runtime().args(["bench", "--portable-kernels", "--model"]).arg(shipped_model()).output().unwrap();
+    assert_eq!(out.status.code(), Some(2), "{}", String::from_utf8_lossy(&out.stderr));
+}

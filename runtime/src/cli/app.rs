@@ -6,8 +6,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
-use metaview_core::gallery::{Head, UnknownRule};
-use metaview_core::native::Precision;
+use metaview_core::gallery::Head;
+use metaview_core::native::{Kernels, Precision};
 use metaview_core::selection::MovePolicy;
 use metaview_core::{GridSpec, Pose};
 use metaview_runtime::atomic::check_writable;
@@ -19,7 +19,7 @@ use metaview_runtime::data::dataset::ViewGridDataset;
 use metaview_runtime::data::episode::{TaskMode, TaskPool, TaskShape};
 #[cfg(feature = "tract")]
 use metaview_runtime::data::split::{ClassSplit, SplitPart};
-use metaview_runtime::engine::{load_engine, EngineKind, PerceptionEngine};
+use metaview_runtime::engine::{load_engine, native_engine_of, EngineKind, PerceptionEngine};
 use metaview_runtime::gallery_file::{load_gallery, new_gallery, save_gallery, GalleryLock};
 use metaview_runtime::heap::CountingAllocator;
 use metaview_runtime::model_folder::{KeepWeights, ModelBundle};
@@ -170,6 +170,10 @@ enum Command {
         /// `valgrind --tool=callgrind`, see bench/device.sh).
         #[arg(long, hide = true, value_name = "N")]
         glimpses_only: Option<u32>,
+        /// With --glimpses-only: the native engine on the portable kernels, not the host's
+        /// fastest (their instruction counts beside the SIMD ones, bench/aarch64-counts.sh).
+        #[arg(long, hide = true, requires = "glimpses_only")]
+        portable_kernels: bool,
         /// Only convert the benchmark's 640 x 480 JPEG frame to a view this many times and exit
         /// (instruction counts of the frame path under callgrind).
         #[arg(long, hide = true, value_name = "N", conflicts_with = "glimpses_only")]
@@ -696,7 +700,7 @@ fn demo(model: PathBuf, sim: Option<PathBuf>, queries: u32, seed: u64) -> Result
             let clock = Instant::now();
             let seen =
                 rt.look_at(rig(class, instance, start)?, MovePolicy::Greedy, &mut rng, |_, g| path.push(describe(g)))?;
-            let d = gallery.classify(&seen.embedding, UnknownRule::ACCEPT_ALL, &mut scores)?;
+            let d = gallery.classify(&seen.embedding, metaview_core::gallery::UnknownRule::ACCEPT_ALL, &mut scores)?;
             let answer = gallery.labels()[d.class].as_str();
             correct += usize::from(answer == class);
             total += 1;
@@ -717,8 +721,17 @@ fn demo(model: PathBuf, sim: Option<PathBuf>, queries: u32, seed: u64) -> Result
     Ok(())
 }
 
-fn bench_glimpses(model: PathBuf, engine: EngineArg, n: u32) -> Result<()> {
+fn bench_glimpses(model: PathBuf, engine: EngineArg, n: u32, portable: bool) -> Result<()> {
     let mut rt = Runtime::load(&model, engine)?;
+    let kernels = if portable { Kernels::PORTABLE } else { metaview_runtime::engine::host_kernels() };
+    if portable {
+        rt.engine = match rt.kind {
+            EngineKind::Native => Box::new(native_engine_of(&rt.bundle, Precision::F32, Some(kernels))?),
+            EngineKind::NativeInt8 => Box::new(native_engine_of(&rt.bundle, Precision::Int8Dense, Some(kernels))?),
+            #[allow(unreachable_patterns)]
+            _ => anyhow::bail!("--portable-kernels: only the native engines have kernels to choose"),
+        };
+    }
     let (h, m, s) = (rt.bundle.manifest.hidden, rt.bundle.moves.len(), rt.bundle.manifest.image.size);
     let view: Vec<f32> = (0..s * s).map(|i| (i % 13) as f32 / 13.0).collect();
     let (mut state, mut logits) = (vec![0.1f32; h], vec![0f32; m]);
@@ -731,7 +744,7 @@ fn bench_glimpses(model: PathBuf, engine: EngineArg, n: u32) -> Result<()> {
         "{} glimpses ({:?} engine, {} kernels): {:.1} us each",
         n,
         rt.kind,
-        metaview_runtime::engine::host_kernels().name(),
+        kernels.name(),
         clock.elapsed().as_secs_f64() * 1e6 / n.max(1) as f64
     ))?;
     Ok(())
@@ -793,12 +806,13 @@ pub fn main() -> ExitCode {
             #[cfg(feature = "tract")]
             tract,
             glimpses_only,
+            portable_kernels,
             jpeg_frames_only,
         } => {
             #[cfg(not(feature = "tract"))]
             let tract = false;
             match (glimpses_only, jpeg_frames_only) {
-                (Some(n), _) => bench_glimpses(model, engine, n),
+                (Some(n), _) => bench_glimpses(model, engine, n, portable_kernels),
                 (None, Some(n)) => bench_jpeg_frames(model, n),
                 (None, None) => bench(model, repeat as usize, engine, json, tract),
             }
