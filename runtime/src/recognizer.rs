@@ -11,7 +11,7 @@ use serde::Serialize;
 use crate::data::dataset::ViewGridDataset;
 use crate::data::episode::{mean_ci95, move_rng, PoolError, TaskPool};
 use crate::engine::{EngineError, PerceptionEngine};
-use crate::gallery_file::{new_gallery, HostGallery};
+use crate::gallery_file::new_gallery;
 use crate::model_folder::ModelBundle;
 use crate::open_set::OpenSetScores;
 use crate::source::{DatasetSource, SourceError, ViewSource};
@@ -261,7 +261,7 @@ pub fn evaluate_open_set(
             k => pool.sample_unknown(seed, i, &task, k)?,
         };
         let mut rng = move_rng(seed, i);
-        *gallery = HostGallery::new(engine.hidden());
+        gallery.clear();
         let mut look = |object: usize, start: Pose, rng: &mut ChaCha8Rng| {
             let mut source = DatasetSource::new(dataset.clone(), object, start);
             observe(bundle, engine, &mut source, policy, rng, |g| {
