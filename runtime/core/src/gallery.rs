@@ -282,22 +282,29 @@ impl Decision {
     }
 }
 
-/// The cosine similarity of `a` and `b` (equal lengths), each scaled by a power of two first so
-/// that no sum of squares overflows; -1 when either is all zeros.
-fn cosine(a: &[f32], b: &[f32]) -> f32 {
-    let shift = |x: &[f32]| exponent_of(x.iter().fold(0f32, |m, v| m.max(v.abs())));
-    let (sa, sb) = (shift(a), shift(b));
-    let (mut dot, mut na, mut nb) = (0f32, 0f32, 0f32);
-    for (&x, &y) in a.iter().zip(b) {
-        let (x, y) = (scaled(x, -sa), scaled(y, -sb));
-        dot += x * y;
-        na += x * x;
-        nb += y * y;
-    }
-    if na == 0.0 || nb == 0.0 {
+/// The largest cosine similarity between `x` and any of `supports` (each its first `x.len()`
+/// values), -1 when there is none or either side is all zeros. Every vector is scaled by a power
+/// of two first, `x` by `2^-x_shift` (its [`Seen::shift`]), so that no sum of squares overflows;
+/// `x`'s norm is taken once.
+fn nearest_cosine<'a>(x: &[f32], x_shift: i32, supports: impl Iterator<Item = &'a [f32]>) -> f32 {
+    let nx = x.iter().map(|&v| scaled(v, -x_shift)).map(|v| v * v).sum::<f32>();
+    if nx == 0.0 {
         return -1.0;
     }
-    (dot / (libm::sqrtf(na) * libm::sqrtf(nb))).clamp(-1.0, 1.0)
+    let nx = libm::sqrtf(nx);
+    supports.fold(-1.0, |best, s| {
+        let shift = exponent_of(s.iter().fold(0f32, |m, v| m.max(v.abs())));
+        let (mut dot, mut ns) = (0f32, 0f32);
+        for (&a, &b) in x.iter().zip(s) {
+            let (a, b) = (scaled(a, -x_shift), scaled(b, -shift));
+            dot += a * b;
+            ns += b * b;
+        }
+        if ns == 0.0 {
+            return best;
+        }
+        best.max((dot / (nx * libm::sqrtf(ns))).clamp(-1.0, 1.0))
+    })
 }
 
 /// Enrolled objects, their labels and the adapted linear head.
@@ -590,7 +597,7 @@ impl<const OBJECTS: usize, const DIM: usize, const CLASSES: usize> Gallery<OBJEC
         let class = scores.iter().enumerate().fold(0, |best, (i, &p)| if p > scores[best] { i } else { best });
         let confidence = scores[class];
         let support_cosine =
-            self.objects.iter().map(|o| cosine(embedding, &o.embedding[..self.dim])).fold(-1.0, f32::max);
+            nearest_cosine(embedding, seen.shift, self.objects.iter().map(|o| &o.embedding[..self.dim]));
         let mut decision = Decision { class, confidence, support_cosine, known: false };
         decision.known = decision.score(rule.score) >= rule.below;
         Ok(decision)

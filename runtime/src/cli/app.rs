@@ -19,7 +19,7 @@ use metaview_runtime::data::dataset::ViewGridDataset;
 use metaview_runtime::data::episode::{TaskMode, TaskPool, TaskShape};
 #[cfg(feature = "tract")]
 use metaview_runtime::data::split::{ClassSplit, SplitPart};
-use metaview_runtime::engine::{load_engine, native_engine_of, EngineKind, PerceptionEngine};
+use metaview_runtime::engine::{load_engine_with, EngineKind, PerceptionEngine};
 use metaview_runtime::gallery_file::{load_gallery, new_gallery, save_gallery, GalleryLock};
 use metaview_runtime::heap::CountingAllocator;
 use metaview_runtime::model_folder::{KeepWeights, ModelBundle};
@@ -305,18 +305,25 @@ struct Runtime {
 
 impl Runtime {
     fn load(model: &Path, requested: EngineArg) -> Result<Runtime> {
+        Self::load_on(model, requested, None)
+    }
+
+    /// [`Runtime::load`] with the native engines on `kernels` (default: the host's).
+    fn load_on(model: &Path, requested: EngineArg, kernels: Option<Kernels>) -> Result<Runtime> {
         // Only the weights the engine runs are kept (the default engine is native with f32).
         let keep = match requested.engine {
             None | Some(EngineKind::Native) => KeepWeights::Only(Precision::F32),
             Some(EngineKind::NativeInt8) => KeepWeights::Only(Precision::Int8Dense),
             Some(EngineKind::Tract) => KeepWeights::Neither,
         };
-        Self::load_keeping(model, requested, keep)
+        Self::load_with(model, requested, keep, kernels)
     }
 
-    fn load_keeping(model: &Path, requested: EngineArg, keep: KeepWeights) -> Result<Runtime> {
+    /// The model keeping the weights `keep` says, its engine the one `requested`, the native
+    /// engines on `kernels` (default: the host's).
+    fn load_with(model: &Path, requested: EngineArg, keep: KeepWeights, kernels: Option<Kernels>) -> Result<Runtime> {
         let bundle = ModelBundle::load_keeping(model, keep)?;
-        let (engine, kind) = load_engine(&bundle, requested.engine)?;
+        let (engine, kind) = load_engine_with(&bundle, requested.engine, kernels)?;
         requested.note_fallback(&bundle);
         Ok(Runtime { bundle, engine, kind })
     }
@@ -526,7 +533,7 @@ fn eval(args: EvalArgs) -> Result<()> {
         check_writable(path).with_context(|| format!("--roc {}", path.display()))?;
     }
     // --compare-with runs a second engine on the same bundle: every weights file is kept.
-    let mut rt = Runtime::load_keeping(&args.model, args.engine, KeepWeights::All)?;
+    let mut rt = Runtime::load_with(&args.model, args.engine, KeepWeights::All, None)?;
     let dataset = Arc::new(ViewGridDataset::open(&args.dataset)?);
     if *dataset.grid() != rt.bundle.grid {
         bail!("{}: grid {} is not the model's {}", args.dataset.display(), dataset.grid(), rt.bundle.grid);
@@ -558,7 +565,7 @@ fn eval(args: EvalArgs) -> Result<()> {
     let compared = match args.compare_with {
         None => None,
         Some(kind) => {
-            let (mut engine, _) = load_engine(&rt.bundle, Some(kind))?;
+            let (mut engine, _) = load_engine_with(&rt.bundle, Some(kind), None)?;
             let (other, _) = evaluate_open_set(
                 &rt.bundle,
                 engine.as_mut(),
@@ -722,15 +729,10 @@ fn demo(model: PathBuf, sim: Option<PathBuf>, queries: u32, seed: u64) -> Result
 }
 
 fn bench_glimpses(model: PathBuf, engine: EngineArg, n: u32, portable: bool) -> Result<()> {
-    let mut rt = Runtime::load(&model, engine)?;
     let kernels = if portable { Kernels::PORTABLE } else { metaview_runtime::engine::host_kernels() };
-    if portable {
-        rt.engine = match rt.kind {
-            EngineKind::Native => Box::new(native_engine_of(&rt.bundle, Precision::F32, Some(kernels))?),
-            EngineKind::NativeInt8 => Box::new(native_engine_of(&rt.bundle, Precision::Int8Dense, Some(kernels))?),
-            #[allow(unreachable_patterns)]
-            _ => anyhow::bail!("--portable-kernels: only the native engines have kernels to choose"),
-        };
+    let mut rt = Runtime::load_on(&model, engine, Some(kernels))?;
+    if portable && rt.kind == EngineKind::Tract {
+        bail!("--portable-kernels: only the native engines have kernels to choose");
     }
     let (h, m, s) = (rt.bundle.manifest.hidden, rt.bundle.moves.len(), rt.bundle.manifest.image.size);
     let view: Vec<f32> = (0..s * s).map(|i| (i % 13) as f32 / 13.0).collect();

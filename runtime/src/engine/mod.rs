@@ -84,10 +84,19 @@ pub fn load_engine(
     bundle: &ModelBundle,
     kind: Option<EngineKind>,
 ) -> Result<(Box<dyn PerceptionEngine>, EngineKind), EngineLoadError> {
+    load_engine_with(bundle, kind, None)
+}
+
+/// [`load_engine`] with the native engines on `kernels` (default: [`host_kernels`]).
+pub fn load_engine_with(
+    bundle: &ModelBundle,
+    kind: Option<EngineKind>,
+    kernels: Option<Kernels>,
+) -> Result<(Box<dyn PerceptionEngine>, EngineKind), EngineLoadError> {
     let kind = kind.unwrap_or(if bundle.weights.is_some() { EngineKind::Native } else { EngineKind::Tract });
     Ok(match kind {
-        EngineKind::Native => (Box::new(native_engine(bundle, None)?), kind),
-        EngineKind::NativeInt8 => (Box::new(native_engine_of(bundle, Precision::Int8Dense, None)?), kind),
+        EngineKind::Native => (Box::new(native_engine(bundle, kernels)?), kind),
+        EngineKind::NativeInt8 => (Box::new(native_engine_of(bundle, Precision::Int8Dense, kernels)?), kind),
         #[cfg(feature = "tract")]
         EngineKind::Tract => (Box::new(TractEngine::new(bundle)?), kind),
         #[cfg(not(feature = "tract"))]
