@@ -164,6 +164,7 @@ class Driver:
         self.revision = None
         self.top = None
         self.caller_threads = os.environ.get("RAYON_NUM_THREADS")
+        self.only = {}  # --only NAME=V1,V2: the foreach values to run
 
     def out(self, line, depth=0):
         print("  " * depth + line, flush=True)
@@ -265,6 +266,8 @@ class Driver:
             if "threads" in step:
                 self.set_threads(ctx, step["threads"], depth)
             for b in bindings(step.get("foreach")):
+                if any(k in b and b[k] not in vals for k, vals in self.only.items()):
+                    continue
                 self.step(step, kinds[0] if kinds else None, env | b, ctx, depth)
 
     def step(self, step, kind, env, ctx, depth):
@@ -477,6 +480,9 @@ def main():
     ap.add_argument("--tasks", type=int, help="the task budget (default: the experiment's `tasks`)")
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                     help="an experiment parameter (`--list` shows them)")
+    ap.add_argument("--only", action="append", default=[], metavar="NAME=V1,V2",
+                    help="run only the foreach repetitions whose NAME is one of these values (one core "
+                         "per driver: `--only seed=0` beside `--only seed=1,2`)")
     ap.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     ap.add_argument("--list", action="store_true", help="list the experiments")
     ap.add_argument("--config", default=str(RUNS_TOML), help=argparse.SUPPRESS)
@@ -501,6 +507,11 @@ def main():
             ap.error(f"--param {p!r}: want NAME=VALUE")
         params[k] = v
     driver = Driver(config, args.dry_run)
+    for o in args.only:
+        k, sep, v = o.partition("=")
+        if not sep or not v:
+            ap.error(f"--only {o!r}: want NAME=VALUE[,VALUE...]")
+        driver.only[k] = set(v.split(","))
     driver.top = args.experiment
     os.chdir(ROOT)
     try:

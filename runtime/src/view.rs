@@ -218,20 +218,22 @@ fn gray_row16(channels: usize, row: &[u16], out: &mut Vec<u8>) -> Result<(), Fra
     Ok(())
 }
 
-/// The gray centre square of a frame, filled as a decoder delivers rows: a frame decoded this way
-/// takes its square's pixels (one byte each) and a row, never the whole decoded frame.
+/// The gray centre square of a frame, resampled as a decoder delivers rows: a frame decoded this
+/// way takes a row and the resampler's vertical pass (`side` floats per view row), never the
+/// square's pixels nor the whole decoded frame.
 struct GraySquare {
     x0: usize,
     y0: usize,
     side: usize,
-    gray: Vec<u8>,
+    rows: Resampler,
 }
 
 impl GraySquare {
-    fn new(width: u32, height: u32) -> GraySquare {
+    fn new(width: u32, height: u32, size: u32) -> GraySquare {
         let (x0, y0, side) = centre_square(width, height);
-        let side = side as usize;
-        GraySquare { x0: x0 as usize, y0: y0 as usize, side, gray: Vec::with_capacity(side * side) }
+        let window = Window { x0: 0.0, y0: 0.0, side: side as f32 };
+        let rows = Resampler::new(side as usize, side as usize, window, size as usize);
+        GraySquare { x0: x0 as usize, y0: y0 as usize, side: side as usize, rows }
     }
 
     /// Whether row `y` is in the square.
@@ -247,16 +249,14 @@ impl GraySquare {
     /// The square's part of row `y`, given as the gray of the square's columns.
     fn push(&mut self, y: usize, gray: &[u8]) {
         if self.wants(y) {
-            self.gray.extend_from_slice(&gray[..self.side]);
+            self.rows.push_row(&gray[..self.side]);
         }
     }
 
-    fn into_view(self, size: u32) -> Result<Vec<u8>, FrameError> {
-        if self.gray.len() != self.side * self.side {
-            return Err(FrameError::Decode("the decoder delivered fewer rows than the frame has".into()));
-        }
-        let window = Window { x0: 0.0, y0: 0.0, side: self.side as f32 };
-        Ok(resample(&self.gray, self.side, self.side, window, size as usize))
+    fn into_view(self) -> Result<Vec<u8>, FrameError> {
+        self.rows
+            .finish()
+            .ok_or_else(|| FrameError::Decode("the decoder delivered fewer rows than the frame has".into()))
     }
 }
 
@@ -346,59 +346,155 @@ fn taps(o: usize, n: usize, start: f32, len: f32, lo: usize, hi: usize, weights:
 /// Resamples the `window` of a gray frame (`stride` pixels a row, `rows` rows) to `size x size`
 /// with the triangle filter: vertical pass into floats over the window's columns, then the
 /// horizontal pass, rounded to the nearest level. Samples never leave the window's pixels (as
-/// when the square is cut out first). Compiled for AVX2 as well, used where the CPU has it.
+/// when the square is cut out first).
 fn resample(pixels: &[u8], stride: usize, rows: usize, window: Window, size: usize) -> Vec<u8> {
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-        // SAFETY: the CPU has AVX2 and FMA; the body is safe code.
-        return unsafe { resample_avx2(pixels, stride, rows, window, size) };
+    let mut resampler = Resampler::new(stride, rows, window, size);
+    let (x_lo, cols) = (resampler.x_lo, resampler.cols);
+    for y in resampler.y_lo..resampler.y_hi {
+        resampler.push_row(&pixels[y * stride + x_lo..][..cols]);
     }
-    resample_body(pixels, stride, rows, window, size)
+    resampler.finish().expect("every row of the window was pushed")
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn resample_avx2(pixels: &[u8], stride: usize, rows: usize, window: Window, size: usize) -> Vec<u8> {
-    resample_body(pixels, stride, rows, window, size)
+/// The triangle resample of [`resample`], fed one row of the window at a time (rows `y_lo` to
+/// `y_hi`, each the window's columns `x_lo..x_lo + cols`): every row is added into the view rows
+/// whose taps cover it as it arrives, in the order [`resample`] adds them, so the view is the
+/// same to the bit. It holds `cols` floats per view row and the vertical taps, not the rows. The
+/// row loop is compiled for AVX2 as well, used where the CPU has it.
+struct Resampler {
+    size: usize,
+    window: Window,
+    x_lo: usize,
+    x_hi: usize,
+    cols: usize,
+    y_lo: usize,
+    y_hi: usize,
+    /// The next row's index.
+    next: usize,
+    /// Per view row: its first input row and where its weights start in `weights` (one more
+    /// entry ends the last).
+    top: Vec<usize>,
+    start: Vec<usize>,
+    weights: Vec<f32>,
+    /// The first view row whose taps have not all arrived.
+    open: usize,
+    /// `cols` floats per view row; or the view itself when the window is the view (`copy`).
+    column: Vec<f32>,
+    copy: Option<Vec<u8>>,
+    avx2: bool,
 }
 
-#[inline(always)]
-fn resample_body(pixels: &[u8], stride: usize, rows: usize, window: Window, size: usize) -> Vec<u8> {
-    let x_lo = (window.x0.floor() as usize).min(stride - 1);
-    let x_hi = ((window.x0 + window.side).ceil() as usize).clamp(x_lo + 1, stride);
-    let y_lo = (window.y0.floor() as usize).min(rows - 1);
-    let y_hi = ((window.y0 + window.side).ceil() as usize).clamp(y_lo + 1, rows);
-    let cols = x_hi - x_lo;
-    if window.side == size as f32 && window.x0.fract() == 0.0 && window.y0.fract() == 0.0 {
-        // Nothing to resample: the square itself.
-        let mut out = Vec::with_capacity(size * size);
-        for y in y_lo..y_lo + size {
-            out.extend_from_slice(&pixels[y * stride + x_lo..][..size]);
+impl Resampler {
+    fn new(stride: usize, rows: usize, window: Window, size: usize) -> Resampler {
+        let x_lo = (window.x0.floor() as usize).min(stride - 1);
+        let x_hi = ((window.x0 + window.side).ceil() as usize).clamp(x_lo + 1, stride);
+        let y_lo = (window.y0.floor() as usize).min(rows - 1);
+        let y_hi = ((window.y0 + window.side).ceil() as usize).clamp(y_lo + 1, rows);
+        let cols = x_hi - x_lo;
+        #[cfg(target_arch = "x86_64")]
+        let avx2 = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
+        #[cfg(not(target_arch = "x86_64"))]
+        let avx2 = false;
+        let mut r = Resampler {
+            size,
+            window,
+            x_lo,
+            x_hi,
+            cols,
+            y_lo,
+            y_hi,
+            next: y_lo,
+            top: Vec::new(),
+            start: Vec::new(),
+            weights: Vec::new(),
+            open: 0,
+            column: Vec::new(),
+            copy: None,
+            avx2,
+        };
+        if window.side == size as f32 && window.x0.fract() == 0.0 && window.y0.fract() == 0.0 {
+            // Nothing to resample: the square itself.
+            r.y_hi = y_lo + size;
+            r.copy = Some(Vec::with_capacity(size * size));
+            return r;
         }
-        return out;
+        let mut w = Vec::new();
+        for oy in 0..size {
+            r.top.push(taps(oy, size, window.y0, window.side, y_lo, y_hi, &mut w));
+            r.start.push(r.weights.len());
+            r.weights.extend_from_slice(&w);
+        }
+        r.start.push(r.weights.len());
+        r.column = vec![0f32; cols * size];
+        r
     }
-    let mut weights = Vec::new();
-    let mut column = vec![0f32; cols * size];
-    for oy in 0..size {
-        let top = taps(oy, size, window.y0, window.side, y_lo, y_hi, &mut weights);
-        let acc = &mut column[oy * cols..(oy + 1) * cols];
-        for (k, &w) in weights.iter().enumerate() {
-            let row = &pixels[(top + k) * stride + x_lo..][..cols];
+
+    /// The next row of the window: its `cols` pixels.
+    fn push_row(&mut self, row: &[u8]) {
+        let y = self.next;
+        if y >= self.y_hi {
+            return;
+        }
+        self.next += 1;
+        if let Some(out) = &mut self.copy {
+            out.extend_from_slice(&row[..self.size]);
+            return;
+        }
+        #[cfg(target_arch = "x86_64")]
+        if self.avx2 {
+            // SAFETY: the CPU has AVX2 and FMA; the body is safe code.
+            return unsafe { self.add_row_avx2(y, row) };
+        }
+        self.add_row(y, row)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn add_row_avx2(&mut self, y: usize, row: &[u8]) {
+        self.add_row(y, row)
+    }
+
+    #[inline(always)]
+    fn add_row(&mut self, y: usize, row: &[u8]) {
+        let cols = self.cols;
+        let row = &row[..cols];
+        while self.open < self.size && self.top[self.open] + (self.start[self.open + 1] - self.start[self.open]) <= y {
+            self.open += 1;
+        }
+        for oy in self.open..self.size {
+            let top = self.top[oy];
+            if top > y {
+                break;
+            }
+            let Some(&w) = self.weights[self.start[oy]..self.start[oy + 1]].get(y - top) else { continue };
+            let acc = &mut self.column[oy * cols..(oy + 1) * cols];
             for (a, &p) in acc.iter_mut().zip(row) {
                 *a += w * p as f32;
             }
         }
     }
-    let mut out = vec![0u8; size * size];
-    for ox in 0..size {
-        let left = taps(ox, size, window.x0, window.side, x_lo, x_hi, &mut weights) - x_lo;
-        for oy in 0..size {
-            let row = &column[oy * cols + left..][..weights.len()];
-            let v: f32 = row.iter().zip(&weights).map(|(p, w)| p * w).sum();
-            out[oy * size + ox] = v.clamp(0.0, 255.0).round() as u8;
+
+    /// The view, once every row of the window has been pushed (`None` before).
+    fn finish(self) -> Option<Vec<u8>> {
+        if self.next != self.y_hi {
+            return None;
         }
+        if let Some(out) = self.copy {
+            return Some(out);
+        }
+        let (size, cols) = (self.size, self.cols);
+        let mut weights = Vec::new();
+        let mut out = vec![0u8; size * size];
+        for ox in 0..size {
+            let left = taps(ox, size, self.window.x0, self.window.side, self.x_lo, self.x_hi, &mut weights) - self.x_lo;
+            for oy in 0..size {
+                let row = &self.column[oy * cols + left..][..weights.len()];
+                let v: f32 = row.iter().zip(&weights).map(|(p, w)| p * w).sum();
+                out[oy * size + ox] = v.clamp(0.0, 255.0).round() as u8;
+            }
+        }
+        Some(out)
     }
-    out
 }
 
 #[cfg(test)]
@@ -446,6 +542,29 @@ mod tests {
     fn keeps_an_already_sized_image() {
         let img = image::GrayImage::from_fn(8, 8, |x, y| image::Luma([(x * 8 + y) as u8]));
         assert_eq!(to_view(&DynamicImage::ImageLuma8(img.clone()), 8), img.into_raw());
+    }
+
+    /// The row-fed resample that the decoders use is the whole-frame one to the bit: up- and
+    /// down-scaling, the identity, landscape and portrait frames, and a square fed past its end.
+    #[test]
+    fn rows_fed_one_at_a_time_give_the_whole_frame_view() {
+        for (w, h, size) in [(640u32, 480u32, 32u32), (481, 300, 48), (32, 32, 32), (33, 70, 64), (5, 9, 3)] {
+            let pixels: Vec<u8> = (0..w * h).map(|i| ((i * 37 + i / w * 11) % 256) as u8).collect();
+            let whole = gray_to_view(&pixels, w, h, size);
+            let mut square = GraySquare::new(w, h, size);
+            let columns = square.columns();
+            for y in 0..h as usize {
+                let row = &pixels[y * w as usize..][..w as usize];
+                square.push(y, &row[columns.clone()]);
+            }
+            assert_eq!(square.into_view().unwrap(), whole, "{w} x {h} to {size}");
+            // A square short of its last row is refused.
+            let mut short = GraySquare::new(w, h, size);
+            for y in 0..short.y0 + short.side - 1 {
+                short.push(y, &pixels[y * w as usize..][..w as usize][columns.clone()]);
+            }
+            assert!(short.into_view().is_err(), "{w} x {h} to {size}, one row short");
+        }
     }
 
     #[test]

@@ -71,7 +71,7 @@ pub(super) fn png_to_view(bytes: &[u8], size: u32) -> Result<Vec<u8>, FrameError
     };
     let bits = depth as usize;
     let (w, h) = (width as usize, height as usize);
-    let mut square = GraySquare::new(width, height);
+    let mut square = GraySquare::new(width, height, size);
     // Interlaced frames are assembled in a whole-frame gray buffer (one byte a pixel).
     let mut whole = if interlaced { vec![0u8; w * h] } else { Vec::new() };
     let mut gray = Vec::with_capacity(w);
@@ -136,7 +136,7 @@ pub(super) fn png_to_view(bytes: &[u8], size: u32) -> Result<Vec<u8>, FrameError
         let window = Window { x0: x0 as f32, y0: y0 as f32, side: side as f32 };
         return Ok(super::resample(&whole, w, h, window, size as usize));
     }
-    square.into_view(size)
+    square.into_view()
 }
 
 /// The pixel count of each row of the seven Adam7 passes of a `width x height` frame, in the

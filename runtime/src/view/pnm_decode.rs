@@ -176,7 +176,7 @@ pub(super) fn pnm_to_view(bytes: &[u8], size: u32) -> Result<Vec<u8>, FrameError
     let target = if sixteen { 65535u32 } else { 255 };
     let factor = target as f32 / maxval as f32;
     let mut ascii = Ascii { bytes: raster, pos: 0, bitmap: header.bitmap };
-    let mut square = GraySquare::new(width, height);
+    let mut square = GraySquare::new(width, height, size);
     let columns = square.columns();
     let mut samples = vec![0u32; w * channels];
     let (mut row8, mut row16, mut gray) = (Vec::new(), Vec::new(), Vec::with_capacity(w));
@@ -234,5 +234,5 @@ pub(super) fn pnm_to_view(bytes: &[u8], size: u32) -> Result<Vec<u8>, FrameError
         }
         square.push(y, &gray);
     }
-    square.into_view(size)
+    square.into_view()
 }
