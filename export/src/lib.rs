@@ -77,8 +77,8 @@ pub enum ExportError {
     #[error("{}: cannot {action}", path.display())]
     File { path: PathBuf, action: &'static str, source: std::io::Error },
     #[error(
-        "{}: the runtime's adaptation step is the deployable variant's (heads only, meta-learned), \
-         so only runs with optim.objective = meta and adaptation.variant = heads export",
+        "{}: the runtime's adaptation step is the deployable variant's (heads only, prototype), \
+         so only runs with optim.objective = meta or contrastive and adaptation.variant = heads export",
         .0.display()
     )]
     NotDeployable(PathBuf),
@@ -215,11 +215,18 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
     let dataset = ViewGridDataset::open(&dataset_path)?;
     let trained = TrainedRun::load(&options.run, &dataset)?;
     let c = &trained.config;
-    if c.optim.objective != metaview_trainer::config::Objective::Meta
+    use metaview_trainer::config::Objective;
+    if !matches!(c.optim.objective, Objective::Meta | Objective::Contrastive)
         || c.adaptation.variant != metaview_trainer::learner::Variant::Heads
     {
         return Err(ExportError::NotDeployable(options.run.clone()));
     }
+    // The moves the recognizer was trained with; a contrastive run never trains its policy head,
+    // so its walks are random whatever moved it.
+    let policy = match metaview_trainer::run::deploy_policy(c.optim.policy) {
+        p if c.optim.objective == Objective::Contrastive && p.uses_policy_head() => MovePolicy::Random,
+        p => p,
+    };
     let learner = &trained.learner;
     let net = &learner.net;
     let step_sizes: Vec<f32> = learner.step_sizes.to_dtype(candle_core::DType::F32)?.to_vec1()?;
@@ -255,6 +262,7 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
         },
         unknown_below: options.unknown_below,
         unknown_score: OpenSetScore::Confidence,
+        policy,
         unknown_calibration: None,
         onnx_opset: onnx::OPSET,
         onnx_ir_version: onnx::IR_VERSION,
@@ -397,7 +405,7 @@ pub fn calibrate_unknown(
         &pool,
         options.tasks,
         options.seed,
-        MovePolicy::Greedy,
+        bundle.manifest.policy,
         options.unknown_classes,
     )?;
     let rule = scores.rule_for(options.score, rate);

@@ -17,7 +17,7 @@ use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
 use std::time::{Duration, Instant};
 
 use metaview_core::gallery::GalleryError;
-use metaview_core::selection::{MovePolicy, WalkSettings};
+use metaview_core::selection::WalkSettings;
 use metaview_core::walk::{walk, Camera, WalkError};
 use metaview_core::{Move, Pose};
 use metaview_runtime::data::dataset::ViewGridDataset;
@@ -26,6 +26,8 @@ use metaview_runtime::engine::{native_engine, PerceptionEngine};
 use metaview_runtime::gallery_file::HostGallery;
 use metaview_runtime::heap::{CountingAllocator, HeapStats};
 use metaview_runtime::model_folder::ModelBundle;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 /// What to run.
@@ -178,11 +180,13 @@ fn camera_core(
     }
 }
 
-/// The glimpse loop's buffers.
+/// The glimpse loop's buffers, and the random moves' generator (a model whose `policy` is
+/// random).
 struct Buffers {
     view: Vec<f32>,
     state: Vec<f32>,
     logits: Vec<f32>,
+    moves: ChaCha8Rng,
 }
 
 /// One walk over `object` from `pose`; returns its glimpse count.
@@ -199,13 +203,13 @@ fn look(
     let walked = walk(
         &bundle.grid,
         &bundle.moves,
-        &WalkSettings::new(MovePolicy::Greedy, bundle.manifest.glimpses),
+        &WalkSettings::new(bundle.manifest.policy, bundle.manifest.glimpses),
         engine,
         camera,
         &mut buffers.view,
         &mut buffers.state,
         &mut buffers.logits,
-        |_| 0,
+        |n| buffers.moves.random_range(0..n),
         |_| {},
     );
     match walked {
@@ -251,7 +255,12 @@ pub fn run_device(
 
     // Everything the loop uses, allocated up front.
     let mut gallery = Box::new(HostGallery::new(h));
-    let mut buffers = Buffers { view: vec![0f32; s * s], state: vec![0f32; h], logits: vec![0f32; m] };
+    let mut buffers = Buffers {
+        view: vec![0f32; s * s],
+        state: vec![0f32; h],
+        logits: vec![0f32; m],
+        moves: ChaCha8Rng::seed_from_u64(options.seed),
+    };
     let mut scores = vec![0f32; pool_way(&tasks)];
     let mut latencies = Vec::with_capacity(recognitions);
     let mut computes = Vec::with_capacity(recognitions);

@@ -36,11 +36,12 @@ use metaview_core::gallery::{
 };
 use metaview_core::geometry::{GridError, GridSpec, MoveSet};
 use metaview_core::native::{NativeModel, Precision, WeightsError};
+use metaview_core::selection::MovePolicy;
 use metaview_core::walk::MAX_GLIMPSES;
 
 /// The model format version this build writes (3: the `unknown_calibration` section; 4: the
-/// `int8` section; 5: `adaptation.embedding`; 6: `unknown_score`).
-pub const MODEL_FORMAT_VERSION: u32 = 6;
+/// `int8` section; 5: `adaptation.embedding`; 6: `unknown_score`; 7: `policy`).
+pub const MODEL_FORMAT_VERSION: u32 = 7;
 /// The oldest model format version this build reads.
 pub const MODEL_FORMAT_OLDEST: u32 = 1;
 /// The manifest's `format` value.
@@ -196,6 +197,35 @@ mod score_name {
     }
 }
 
+fn is_greedy(policy: &MovePolicy) -> bool {
+    *policy == MovePolicy::Greedy
+}
+
+fn greedy() -> MovePolicy {
+    MovePolicy::Greedy
+}
+
+/// `policy` in the manifest, by the runtime's names (`metaview` for the learned policy, greedy;
+/// `random`, `largest`, `one-view`); the trainer's sampling is no model's own.
+mod policy_name {
+    use metaview_core::selection::MovePolicy;
+
+    pub fn serialize<S: serde::Serializer>(policy: &MovePolicy, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(match policy {
+            MovePolicy::Greedy | MovePolicy::Sample => "metaview",
+            other => other.name(),
+        })
+    }
+
+    pub fn deserialize<'de, D: serde::Deserializer<'de>>(d: D) -> Result<MovePolicy, D::Error> {
+        let name = <String as serde::Deserialize>::deserialize(d)?;
+        match name.parse::<MovePolicy>() {
+            Ok(p) if p != MovePolicy::Sample && (p != MovePolicy::Greedy || name == "metaview") => Ok(p),
+            _ => Err(serde::de::Error::unknown_variant(&name, &["metaview", "random", "largest", "one-view"])),
+        }
+    }
+}
+
 /// How `unknown_below` was calibrated (`metaview-export --calibrate-unknown RATE`): open-set tasks
 /// of a split part ([`crate::open_set`]), and what the threshold gave on them.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -245,6 +275,12 @@ pub struct Manifest {
     /// version 6) or `support-cosine`.
     #[serde(default, skip_serializing_if = "is_confidence", with = "score_name")]
     pub unknown_score: OpenSetScore,
+    /// The moves the recognizer was trained with, and so the default of `--policy`: `metaview`
+    /// (absent: the learned policy, greedy), or from format version 7 `random`, `largest` or
+    /// `one-view` (a recognizer trained on those walks, its policy head never trained; a
+    /// contrastive run's is `random`).
+    #[serde(default = "greedy", skip_serializing_if = "is_greedy", with = "policy_name")]
+    pub policy: MovePolicy,
     /// How `unknown_below` was chosen (format version 3; absent when it was set by hand).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub unknown_calibration: Option<UnknownCalibration>,
@@ -312,6 +348,18 @@ impl Manifest {
         Ok(())
     }
 
+    /// The moves a walk takes: `asked` (a `--policy`), or the model's own. A policy head that
+    /// was never trained (`policy` = random) is refused.
+    pub fn walk_policy(&self, asked: Option<MovePolicy>) -> Result<MovePolicy, ManifestError> {
+        match asked {
+            None => Ok(self.policy),
+            Some(p) if p.uses_policy_head() && !self.policy.uses_policy_head() => {
+                Err(ManifestError::UntrainedPolicy(self.policy.name()))
+            }
+            Some(p) => Ok(p),
+        }
+    }
+
     /// When a decision is known: `unknown_score` at least `unknown_below`.
     pub fn unknown_rule(&self) -> UnknownRule {
         UnknownRule { score: self.unknown_score, below: self.unknown_below }
@@ -351,6 +399,10 @@ pub enum ManifestError {
     Grid(GridError),
     #[error("`moves` does not list the move set of `move_radius` in index order")]
     Moves,
+    #[error(
+        "the model's policy head was never trained (its manifest's `policy` is {0}): use --policy random, largest or one-view"
+    )]
+    UntrainedPolicy(&'static str),
 }
 
 /// A model folder that cannot be used.
@@ -782,6 +834,38 @@ mod tests {
         for bad in [0.0, -1.0, f32::NAN, f32::INFINITY] {
             let e = read_adaptation(&adaptation_file(&[0.1], Embedding::Normalised { scale: bad }), true).unwrap_err();
             assert!(e.to_string().contains("finite and positive"), "{bad}: {e}");
+        }
+    }
+
+    /// `policy`: absent is the learned policy (and is not written back); the deployable names
+    /// parse; the trainer's `sample`, `greedy` (a config name, not a manifest's) and others are
+    /// refused; a policy head the model never trained is refused by `walk_policy`.
+    #[test]
+    fn the_manifest_policy_is_the_walks_default() {
+        let shipped = shipped_manifest();
+        assert_eq!(shipped.policy, MovePolicy::Greedy);
+        assert!(!serde_json::to_string(&shipped).unwrap().contains("\"policy\""));
+        let mut value = serde_json::to_value(&shipped).unwrap();
+        for (name, policy) in [
+            ("metaview", Some(MovePolicy::Greedy)),
+            ("random", Some(MovePolicy::Random)),
+            ("largest", Some(MovePolicy::Largest)),
+            ("one-view", Some(MovePolicy::OneView)),
+            ("sample", None),
+            ("greedy", None),
+            ("walk", None),
+        ] {
+            value["policy"] = serde_json::json!(name);
+            let parsed = serde_json::from_value::<Manifest>(value.clone());
+            assert_eq!(parsed.as_ref().ok().map(|m| m.policy), policy, "{name}");
+            if let Ok(m) = parsed {
+                let back = serde_json::to_value(&m).unwrap();
+                assert_eq!(back.get("policy").is_some(), name != "metaview", "{name}");
+                assert_eq!(m.walk_policy(None).unwrap(), m.policy);
+                assert_eq!(m.walk_policy(Some(MovePolicy::Random)).unwrap(), MovePolicy::Random);
+                let head = m.walk_policy(Some(MovePolicy::Greedy));
+                assert_eq!(head.is_ok(), name == "metaview", "{name}");
+            }
         }
     }
 

@@ -251,24 +251,23 @@ fn the_runtime_binary_enrolls_and_recognizes_through_the_rig() {
 
 /// The runtime (exported ONNX, tract) and the trainer (candle) score the same `part` tasks alike.
 fn runtime_agrees_with_the_trainer(f: &Fixture, part: SplitPart) {
+    runtime_agrees_with_the_trainer_on(f, part, MovePolicy::Greedy)
+}
+
+fn runtime_agrees_with_the_trainer_on(f: &Fixture, part: SplitPart, policy: MovePolicy) {
     let config = TrainConfig::load(Some(&f.run.join("config.toml")), &[]).unwrap();
     let data = TaskData::open(&config).unwrap();
     let trained = TrainedRun::load(&f.run, &data.dataset).unwrap();
     let pool: TaskPool = data.pool(part, config.data.task).unwrap();
     let (tasks, seed) = (200, 11);
     let glimpses = config.model.glimpses;
-    let on = run::EvalTasks {
-        dataset: &data.dataset,
-        pool: &pool,
-        tasks,
-        seed,
-        walk: WalkSettings::new(MovePolicy::Greedy, glimpses),
-    };
+    let on =
+        run::EvalTasks { dataset: &data.dataset, pool: &pool, tasks, seed, walk: WalkSettings::new(policy, glimpses) };
     let reference = trainer_evaluate(&trained.learner, &on).unwrap();
     let bundle = ModelBundle::load(&f.model).unwrap();
     let mut engine = TractEngine::new(&bundle).unwrap();
     let dataset = Arc::new(ViewGridDataset::open(&f.dataset).unwrap());
-    let runtime = runtime_evaluate(&bundle, &mut engine, dataset, &pool, tasks, seed, MovePolicy::Greedy).unwrap();
+    let runtime = runtime_evaluate(&bundle, &mut engine, dataset, &pool, tasks, seed, policy).unwrap();
     assert_eq!(runtime.tasks as u64, tasks);
     eprintln!("runtime {:.4} vs trainer {:.4} over {tasks} tasks", runtime.accuracy, reference.accuracy);
     assert!(
@@ -289,6 +288,59 @@ fn runtime_accuracy_equals_the_trainers_on_the_same_tasks() {
 #[test]
 fn runtime_accuracy_equals_the_trainers_on_procedural_objects() {
     runtime_agrees_with_the_trainer(procedural_fixture(), SplitPart::MetaVal);
+}
+
+/// A contrastive run (random walks, its policy head never trained) exports a model whose manifest
+/// says `policy = random`: the runtime walks it randomly unless told otherwise, refuses the
+/// learned policy with one error line, and scores the trainer's tasks as the trainer does. A
+/// meta run's model keeps the learned policy, and its manifest has no `policy` field.
+#[test]
+fn a_contrastive_run_exports_a_model_that_walks_randomly() {
+    let f = procedural_model(&["optim.objective=contrastive", "optim.policy=random"]);
+    let bundle = ModelBundle::load(&f.model).unwrap();
+    assert_eq!(bundle.manifest.policy, MovePolicy::Random);
+    assert_eq!(bundle.manifest.walk_policy(None).unwrap(), MovePolicy::Random);
+    assert_eq!(bundle.manifest.walk_policy(Some(MovePolicy::Largest)).unwrap(), MovePolicy::Largest);
+    let e = bundle.manifest.walk_policy(Some(MovePolicy::Greedy)).unwrap_err();
+    assert!(e.to_string().contains("never trained"), "{e}");
+    runtime_agrees_with_the_trainer_on(&f, SplitPart::MetaVal, MovePolicy::Random);
+
+    let runtime = metaview_tests::workspace_binary("metaview-runtime");
+    let dir = tempfile::tempdir().unwrap();
+    let gallery = dir.path().join("gallery.safetensors");
+    let object = |k: usize| format!("dataset:{}#{k}", f.dataset.display());
+    let out = Command::new(&runtime)
+        .args(["enroll", "--model"])
+        .arg(&f.model)
+        .arg("--gallery")
+        .arg(&gallery)
+        .args(["--object", &format!("a={}", object(0)), "--object", &format!("b={}", object(1))])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let recognize = |policy: Option<&str>| {
+        let mut c = Command::new(&runtime);
+        c.args(["recognize", "--model"]).arg(&f.model).arg("--gallery").arg(&gallery);
+        c.args(["--source", &object(2)]);
+        if let Some(p) = policy {
+            c.args(["--policy", p]);
+        }
+        c.output().unwrap()
+    };
+    let out = recognize(None);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let refused = recognize(Some("metaview"));
+    assert_eq!(refused.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        stderr.starts_with("error:") && stderr.contains("never trained") && stderr.lines().count() == 1,
+        "{stderr}"
+    );
+
+    let meta = ModelBundle::load(&procedural_fixture().model).unwrap();
+    assert_eq!(meta.manifest.policy, MovePolicy::Greedy);
+    let text = std::fs::read_to_string(procedural_fixture().model.join("manifest.json")).unwrap();
+    assert!(!text.contains("\"policy\""), "a learned policy is the manifest's default, not written");
 }
 
 /// And with the normalised head: the exported folder carries its rule and learned scale, and the

@@ -125,9 +125,10 @@ enum Command {
         /// grid:DIR, dataset:FILE#OBJECT, rig:COMMAND or - (encoded frames on stdin).
         #[arg(long)]
         source: String,
-        /// How to choose moves.
-        #[arg(long, default_value = "metaview", value_parser = policy_parser())]
-        policy: MovePolicy,
+        /// How to choose moves (default: the model's own, its manifest's `policy`: metaview, or
+        /// random for a recognizer trained on random walks).
+        #[arg(long, value_parser = policy_parser())]
+        policy: Option<MovePolicy>,
         /// Human-readable output instead of JSON lines.
         #[arg(long)]
         pretty: bool,
@@ -243,8 +244,9 @@ struct EvalArgs {
     /// Tasks (1 to 1,000,000).
     #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
     tasks: u64,
-    #[arg(long, default_value = "metaview", value_parser = policy_parser())]
-    policy: MovePolicy,
+    /// How to choose moves (default: the model's own, its manifest's `policy`).
+    #[arg(long, value_parser = policy_parser())]
+    policy: Option<MovePolicy>,
     /// Seed of the task stream (the trainer's `eval --seed` gives the same tasks).
     #[arg(long, default_value_t = 2024)]
     seed: u64,
@@ -384,7 +386,7 @@ fn enroll(common: Common, objects: Vec<String>, gallery_path: PathBuf, add: bool
     let mut out = data_out();
     let mut seen = Vec::with_capacity(objects.len());
     for (name, source) in specs {
-        let observation = rt.look(source, start, timeout, MovePolicy::Greedy, &mut rng, |step, g| {
+        let observation = rt.look(source, start, timeout, rt.bundle.manifest.policy, &mut rng, |step, g| {
             // Data for whoever reads; a closed stdout does not stop the enrolment.
             let _ = out.line(glimpse_line(Some(name), step, g));
         })?;
@@ -414,15 +416,21 @@ fn enroll(common: Common, objects: Vec<String>, gallery_path: PathBuf, add: bool
     Ok(())
 }
 
+/// The moves of `--policy`, or the model's own; a policy head the model never trained is refused.
+fn walk_policy(rt: &Runtime, asked: Option<MovePolicy>) -> Result<MovePolicy> {
+    rt.bundle.manifest.walk_policy(asked).with_context(|| format!("--policy, model {}", rt.bundle.dir.display()))
+}
+
 fn recognize(
     common: Common,
     gallery_path: PathBuf,
     source: String,
-    policy: MovePolicy,
+    policy: Option<MovePolicy>,
     pretty: bool,
     trace: Option<PathBuf>,
 ) -> Result<()> {
     let mut rt = Runtime::load(&common.model, common.engine)?;
+    let policy = walk_policy(&rt, policy)?;
     let start = start_pose(&rt.bundle.grid, common.start)?;
     let gallery = load_gallery(&gallery_path, &rt.bundle.id, rt.bundle.manifest.hidden, rt.bundle.head())?;
     if gallery.is_empty() {
@@ -534,6 +542,7 @@ fn eval(args: EvalArgs) -> Result<()> {
     }
     // --compare-with runs a second engine on the same bundle: every weights file is kept.
     let mut rt = Runtime::load_with(&args.model, args.engine, KeepWeights::All, None)?;
+    let policy = walk_policy(&rt, args.policy)?;
     let dataset = Arc::new(ViewGridDataset::open(&args.dataset)?);
     if *dataset.grid() != rt.bundle.grid {
         bail!("{}: grid {} is not the model's {}", args.dataset.display(), dataset.grid(), rt.bundle.grid);
@@ -558,7 +567,7 @@ fn eval(args: EvalArgs) -> Result<()> {
         &pool,
         args.tasks,
         args.seed,
-        args.policy,
+        policy,
         unknown_classes,
     )?;
     let open_set = args.open_set.map(|_| scores.report(unknown_classes, rt.bundle.manifest.unknown_rule()));
@@ -573,7 +582,7 @@ fn eval(args: EvalArgs) -> Result<()> {
                 &pool,
                 args.tasks,
                 args.seed,
-                args.policy,
+                policy,
                 0,
             )?;
             Some((kind, other))
@@ -604,7 +613,7 @@ fn eval(args: EvalArgs) -> Result<()> {
             args.mode,
             args.way,
             args.shot,
-            policy_name(args.policy),
+            policy_name(policy),
             rt.kind,
             100.0 * result.accuracy,
             100.0 * result.ci95,
@@ -657,6 +666,7 @@ fn demo(model: PathBuf, sim: Option<PathBuf>, queries: u32, seed: u64) -> Result
     let mut rt = Runtime::load(&model, EngineArg { engine: None })?;
     let grid = rt.bundle.grid;
     let m = &rt.bundle.manifest;
+    let policy = m.policy;
     let mut out = data_out();
     out.line(format_args!(
         "model {}: {} glimpses on a {} grid, {} moves, trained by `{}`, run by the {:?} engine",
@@ -691,7 +701,7 @@ fn demo(model: PathBuf, sim: Option<PathBuf>, queries: u32, seed: u64) -> Result
     for class in classes {
         let start = start_of(&mut rng);
         let mut path = Vec::new();
-        let seen = rt.look_at(rig(class, 0, start)?, MovePolicy::Greedy, &mut rng, |_, g| path.push(describe(g)))?;
+        let seen = rt.look_at(rig(class, 0, start)?, policy, &mut rng, |_, g| path.push(describe(g)))?;
         gallery.enroll(class, &seen.embedding)?;
         out.line(format_args!("  {class:<7} views (elevation, azimuth) {}", path.join(" -> ")))?;
     }
@@ -705,8 +715,7 @@ fn demo(model: PathBuf, sim: Option<PathBuf>, queries: u32, seed: u64) -> Result
             let start = start_of(&mut rng);
             let mut path = Vec::new();
             let clock = Instant::now();
-            let seen =
-                rt.look_at(rig(class, instance, start)?, MovePolicy::Greedy, &mut rng, |_, g| path.push(describe(g)))?;
+            let seen = rt.look_at(rig(class, instance, start)?, policy, &mut rng, |_, g| path.push(describe(g)))?;
             let d = gallery.classify(&seen.embedding, metaview_core::gallery::UnknownRule::ACCEPT_ALL, &mut scores)?;
             let answer = gallery.labels()[d.class].as_str();
             correct += usize::from(answer == class);
