@@ -199,7 +199,13 @@ pub fn run(
     let mut engines: Vec<(&str, Box<dyn PerceptionEngine>)> = Vec::new();
     if bundle.weights.is_some() {
         let native = native_engine(bundle, None)?;
-        put("flops_per_glimpse", json!(2 * native.model().architecture().macs()));
+        let arch = native.model().architecture();
+        put("flops_per_glimpse", json!(2 * arch.macs()));
+        // The floors' inputs (bench/floors.sh): what the engine multiplies, and what the dense
+        // layers stream.
+        put("executed_flops_per_glimpse", json!(2 * arch.executed_macs()));
+        put("dense_f32_weight_bytes_per_glimpse", json!(4 * arch.dense_macs()));
+        put("dense_int8_weight_bytes_per_glimpse", json!(arch.dense_macs()));
         engines.push(("native", Box::new(native)));
         engines.push(("native_portable", Box::new(native_engine(bundle, Some(Kernels::PORTABLE))?)));
     }

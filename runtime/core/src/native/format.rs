@@ -399,10 +399,16 @@ impl Architecture {
             total = tri!(add32(total, tri!(mul32(block, a.filters, MACS)), MACS));
             i += 1;
         }
+        add32(total, tri!(self.checked_dense_macs()), MACS)
+    }
+
+    /// [`Architecture::dense_macs`] in checked u32.
+    pub const fn checked_dense_macs(&self) -> Result<u32, WeightsError> {
+        let a = tri!(self.words());
         let fusion = tri!(mul32(a.fusion, tri!(self.checked_fusion_input()), MACS));
         let gates = tri!(mul32(tri!(mul32(3, a.hidden, MACS)), tri!(add32(a.fusion, a.hidden, MACS)), MACS));
         let policy = tri!(mul32(a.moves, a.hidden, MACS));
-        add32(tri!(add32(tri!(add32(total, fusion, MACS)), gates, MACS)), policy, MACS)
+        add32(tri!(add32(fusion, gates, MACS)), policy, MACS)
     }
 
     /// [`Architecture::executed_macs`] in checked u32.
@@ -551,6 +557,17 @@ impl Architecture {
         match self.checked_arena_len() {
             Ok(v) => v as usize,
             Err(_) => panic!("the arena length overflows u32: validate the architecture first"),
+        }
+    }
+
+    /// Multiply-adds of the dense layers (fusion, the GRU's two gate products, policy) of one
+    /// glimpse, which is also their weight count: each weight is read once a glimpse, so this
+    /// is what they stream (4 bytes a weight in f32, 1 in int8). Panics as
+    /// [`Architecture::features`] does ([`Architecture::checked_dense_macs`] does not).
+    pub const fn dense_macs(&self) -> usize {
+        match self.checked_dense_macs() {
+            Ok(v) => v as usize,
+            Err(_) => panic!("the multiply-add count overflows u32: validate the architecture first"),
         }
     }
 
@@ -962,6 +979,10 @@ mod tests {
         assert_eq!(paper.checked_macs().map(|v| v as usize), Ok(paper.macs()));
         assert_eq!(paper.checked_executed_macs().map(|v| v as usize), Ok(paper.executed_macs()));
         assert_eq!(paper.executed_macs(), 2_119_936);
+        // The dense layers' weights (fusion 192 x 256, the GRU's 768 x 256 twice, policy 25 x 256).
+        assert_eq!(paper.checked_dense_macs().map(|v| v as usize), Ok(paper.dense_macs()));
+        assert_eq!(paper.dense_macs(), 192 * 256 + 2 * 768 * 256 + 25 * 256);
+        assert!(paper.dense_macs() < paper.executed_macs());
         let (_, layout) = read_header(&crafted_header(&paper, paper.layout().unwrap().payload as u32)).unwrap();
         assert_eq!(layout.payload, 501_817);
         assert_eq!(paper.file_words().unwrap(), HEADER_WORDS + 501_817 + 1);
