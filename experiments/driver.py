@@ -28,6 +28,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 RUNS_TOML = ROOT / "experiments" / "runs.toml"
+# Trained runs whose weights are committed (a session's runs/ does not outlive it): see its README.
+CHECKPOINTS = ROOT / "experiments" / "checkpoints"
 RESULTS = "experiments/results"
 
 STEP_KINDS = ("train", "eval", "last_checkpoint", "snapshot", "command", "include", "stop", "do", "export",
@@ -281,8 +283,13 @@ class Driver:
                     return
             elif self.dry:
                 test = shell_test(*cond[1:])
-            elif not file_test(*cond[1:]):
-                return
+            else:
+                # A test of a committed run's file (runs/NAME/...) sees it restored.
+                parts = Path(cond[2]).parts
+                if len(parts) > 1 and parts[0] == "runs":
+                    self.restore(parts[1], depth)
+                if not file_test(*cond[1:]):
+                    return
         if kind == "stop":
             self.out(f"{test} && exit 0" if test else "exit 0", depth)
             if test is None:
@@ -327,6 +334,8 @@ class Driver:
             done = int(found[-1]) if found and found[-1] else 0
             if done > tasks:
                 return None, f"{folder}: has trained {done} tasks, more than {tasks}; left as it is"
+            if done == tasks and not (ROOT / folder / "latest.safetensors").is_file():
+                return None, f"{folder}: trained ({done} tasks; restored from {CHECKPOINTS.name}/)"
             return [binary, "--resume", folder, "--tasks", str(tasks), "--quiet"], f"{folder}: resumes ({done} done)"
         dataset = self.dataset_path(expand(run["dataset"], env)) if "dataset" in run else ctx["dataset"]
         sets = []
@@ -353,6 +362,7 @@ class Driver:
         side_by_side = len(group) > 1
         procs = []
         for run in group:
+            self.restore(expand(run["run"], env), depth)
             argv, note = self.train_argv(run, env, ctx)
             if argv is None:
                 self.out(f"# {note}", depth)
@@ -367,6 +377,15 @@ class Driver:
         failed = [shlex.join(a) for a, p in procs if p.wait() != 0]
         if failed:
             raise RuntimeError("training failed:\n  " + "\n  ".join(failed))
+
+    def restore(self, name, depth):
+        """A run absent from runs/ whose trained weights are committed (experiments/checkpoints/NAME:
+        best.safetensors, config.toml, split.json, state.json, metrics.csv) is copied there, and so
+        is not trained again."""
+        kept = CHECKPOINTS / name
+        if (ROOT / "runs" / name).exists() or not (kept / "best.safetensors").is_file():
+            return
+        self.copy_files(str(kept.relative_to(ROOT)), f"runs/{name}", sorted(f.name for f in kept.iterdir()), depth)
 
     # -- last_checkpoint, snapshot_run
 
@@ -421,6 +440,7 @@ class Driver:
             keep = e.get("keep_existing", False)
             if keep:
                 tests.append(("empty" if keep == "nonempty" else "missing", out))
+            self.restore(run, depth)
             argv = [self.settings["train"], "eval", "--checkpoint", f"runs/{run}",
                     "--tasks", str(self.settings["eval_tasks"]), "--seed", str(self.settings["eval_seed"]),
                     "--json"] + [expand(f, env) for f in e.get("flags", [])]
