@@ -482,6 +482,23 @@ impl Resampler {
         if let Some(out) = self.copy {
             return Some(out);
         }
+        #[cfg(target_arch = "x86_64")]
+        if self.avx2 {
+            // SAFETY: the CPU has AVX2 and FMA; the body is safe code.
+            return Some(unsafe { self.horizontal_avx2() });
+        }
+        Some(self.horizontal())
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn horizontal_avx2(&self) -> Vec<u8> {
+        self.horizontal()
+    }
+
+    /// The horizontal pass over the vertical pass's rows, rounded to the nearest level.
+    #[inline(always)]
+    fn horizontal(&self) -> Vec<u8> {
         let (size, cols) = (self.size, self.cols);
         let mut weights = Vec::new();
         let mut out = vec![0u8; size * size];
@@ -493,7 +510,7 @@ impl Resampler {
                 out[oy * size + ox] = v.clamp(0.0, 255.0).round() as u8;
             }
         }
-        Some(out)
+        out
     }
 }
 
