@@ -115,8 +115,8 @@ enum Command {
         #[arg(long)]
         add: bool,
     },
-    /// T glimpses of the object in front of a source, greedy moves, then its label. JSON lines
-    /// on stdout: each glimpse, then the decision.
+    /// T glimpses of the object in front of a source, moved by the model's policy, then its
+    /// label. JSON lines on stdout: each glimpse, then the decision.
     Recognize {
         #[command(flatten)]
         common: Common,
