@@ -130,7 +130,9 @@ fn fixture_path() -> std::path::PathBuf {
 }
 
 /// The committed fixture is what tract gives today for the shipped model (so the core's test
-/// against it checks the native engine against tract): every output within 1e-5 of a replay.
+/// against it checks the native engine against tract): every output within the export's
+/// tolerance of a replay. Tract chooses its kernels by CPU, so a replay on another x86 is not
+/// bit-identical: a fixture written on an Intel Xeon replays within 1.5e-5 on an AMD EPYC.
 #[test]
 fn the_committed_tract_fixture_replays_on_tract() {
     let bytes = std::fs::read(fixture_path()).expect("the committed fixture");
@@ -171,5 +173,5 @@ fn the_committed_tract_fixture_replays_on_tract() {
         }
     }
     assert_eq!(at, bytes.len(), "the fixture's length");
-    assert!(worst <= 1e-5, "tract today vs the fixture: {worst:e}");
+    assert!(worst <= TOLERANCE, "tract today vs the fixture: {worst:e}");
 }
