@@ -267,6 +267,10 @@ class Driver:
                 raise ConfigError(f"{ctx['name']}: bad step {step}")
             if "threads" in step:
                 self.set_threads(ctx, step["threads"], depth)
+            # --only NAME=...: a step repeated over other names only is skipped; one without a
+            # foreach (a dataset, a shared file) runs.
+            if self.only and step.get("foreach") and not set(self.only) & set(step["foreach"]):
+                continue
             for b in bindings(step.get("foreach")):
                 if any(k in b and b[k] not in vals for k, vals in self.only.items()):
                     continue
@@ -501,8 +505,9 @@ def main():
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                     help="an experiment parameter (`--list` shows them)")
     ap.add_argument("--only", action="append", default=[], metavar="NAME=V1,V2",
-                    help="run only the foreach repetitions whose NAME is one of these values (one core "
-                         "per driver: `--only seed=0` beside `--only seed=1,2`)")
+                    help="run only the foreach repetitions whose NAME is one of these values, and skip the "
+                         "steps repeated over other names (one core per driver: `--only seed=0` beside "
+                         "`--only seed=1,2`)")
     ap.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     ap.add_argument("--list", action="store_true", help="list the experiments")
     ap.add_argument("--config", default=str(RUNS_TOML), help=argparse.SUPPRESS)
