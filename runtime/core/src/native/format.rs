@@ -6,7 +6,7 @@
 //! |---|---|
 //! | 0 | magic `MVWT` ([`WEIGHTS_MAGIC`]) |
 //! | 1 | format version ([`WEIGHTS_VERSION`]) |
-//! | 2 | element type ([`Precision`]): 0 = f32, 1 = int8 dense layers |
+//! | 2 | element type ([`Precision`]): 0 = f32, 1 = int8 dense layers, 2 = int8 convolutions and dense layers |
 //! | 3..=9 | the [`Architecture`]: image side S, blocks B, filters F, moves M, move embedding E, fusion U, hidden H |
 //! | 10 | payload word count P |
 //! | 11..11+P | the payload, tensors in [`TENSOR_ORDER`], f32 |
@@ -36,6 +36,16 @@
 //! real views), multiplies in int32, and dequantises per row. Convolutions and the move
 //! embedding stay f32: on CPUs without int8 dot products, the f32 Winograd blocks multiply no
 //! slower than int8 would, while the dense layers are bound by the bytes of their weights.
+//!
+//! **Element type 2, int8 convolutions and dense layers** ([`Precision::Int8Conv`]), for CPUs
+//! with int8 dot products (AArch64's `sdot`): as element type 1, but every block after the
+//! first stores its convolution as int8, symmetric, one scale per output channel: the
+//! `9 C_in F` bytes in the dot-product order `[9][C_in / 4][F][4]` (tap `ky * 3 + kx`, a group of
+//! four input channels, the output channel, the channel within the group; packed four to a word),
+//! then the `[F]` f32 scales, then the f32 bias. Block 0 (one input channel) stays f32. The
+//! payload ends with the three dense activation scales, then one int8 activation scale per block
+//! after the first (its input, calibrated at export; the codes are `x / scale` rounded, at most
+//! 127). `F` must be a multiple of 4.
 
 /// `MVWT`, little-endian.
 pub const WEIGHTS_MAGIC: u32 = u32::from_le_bytes(*b"MVWT");
@@ -45,6 +55,8 @@ pub const WEIGHTS_VERSION: u32 = 1;
 pub const DTYPE_F32: u32 = 0;
 /// Element type code of int8 dense layers ([`Precision::Int8Dense`]).
 pub const DTYPE_INT8_DENSE: u32 = 1;
+/// Element type code of int8 convolutions and dense layers ([`Precision::Int8Conv`]).
+pub const DTYPE_INT8_CONV: u32 = 2;
 /// Activation scales at the end of an int8 payload (fusion input, GRU input, state).
 pub const ACTIVATION_SCALES: usize = 3;
 
@@ -55,6 +67,9 @@ pub enum Precision {
     F32,
     /// Dense weights int8 with per-row scales, int16 activations (see the module docs).
     Int8Dense,
+    /// As [`Precision::Int8Dense`], and the convolutions after block 0 int8 with per-channel
+    /// scales and int8 activations, for the dot-product kernels (see the module docs).
+    Int8Conv,
 }
 
 impl Precision {
@@ -63,6 +78,7 @@ impl Precision {
         match self {
             Precision::F32 => DTYPE_F32,
             Precision::Int8Dense => DTYPE_INT8_DENSE,
+            Precision::Int8Conv => DTYPE_INT8_CONV,
         }
     }
 
@@ -71,6 +87,7 @@ impl Precision {
         match code {
             DTYPE_F32 => Ok(Precision::F32),
             DTYPE_INT8_DENSE => Ok(Precision::Int8Dense),
+            DTYPE_INT8_CONV => Ok(Precision::Int8Conv),
             other => Err(WeightsError::Dtype(other)),
         }
     }
@@ -80,7 +97,18 @@ impl Precision {
         match self {
             Precision::F32 => "f32",
             Precision::Int8Dense => "int8",
+            Precision::Int8Conv => "int8-conv",
         }
+    }
+
+    /// Whether the dense layers are int8 (element types 1 and 2).
+    pub const fn int8_dense(self) -> bool {
+        matches!(self, Precision::Int8Dense | Precision::Int8Conv)
+    }
+
+    /// Whether block `block`'s convolution is int8 (element type 2, blocks after the first).
+    pub const fn int8_conv(self, block: usize) -> bool {
+        matches!(self, Precision::Int8Conv) && block > 0
     }
 }
 /// Words before the payload.
@@ -118,7 +146,9 @@ pub enum WeightsError {
     Magic,
     #[error("weights format version {0} is not supported (this build reads version {WEIGHTS_VERSION})")]
     Version(u32),
-    #[error("element type {0} is not supported (0 = f32, 1 = int8 dense layers)")]
+    #[error(
+        "element type {0} is not supported (0 = f32, 1 = int8 dense layers, 2 = int8 convolutions and dense layers)"
+    )]
     Dtype(u32),
     #[error("invalid architecture: {0}")]
     Architecture(&'static str),
@@ -190,6 +220,9 @@ pub struct Layout {
     pub precision: Precision,
     pub conv_weight: [usize; MAX_BLOCKS],
     pub conv_bias: [usize; MAX_BLOCKS],
+    /// Per-output-channel scales of the int8 convolutions ([`Precision::Int8Conv`], blocks
+    /// after the first; 0 otherwise).
+    pub conv_scale: [usize; MAX_BLOCKS],
     pub embedding_weight: usize,
     pub embedding_bias: usize,
     pub fusion_weight: usize,
@@ -204,7 +237,8 @@ pub struct Layout {
     pub gru_input_scale: usize,
     pub gru_hidden_scale: usize,
     pub policy_scale: usize,
-    /// The [`ACTIVATION_SCALES`] activation scales (int8 files; 0 in f32 files).
+    /// The [`ACTIVATION_SCALES`] activation scales (int8 files; 0 in f32 files), followed in
+    /// [`Precision::Int8Conv`] files by one per block after the first.
     pub activation_scales: usize,
     /// Payload words.
     pub payload: usize,
@@ -376,7 +410,15 @@ impl Architecture {
         if dense > len[b] {
             len[b] = dense;
         }
-        len[2] = if a.blocks > 1 { tri!(mul32(16 * WINOGRAD_TILES as u32 * 2, a.filters, BUFFER)) } else { 0 };
+        if a.blocks > 1 {
+            len[2] = tri!(mul32(16 * WINOGRAD_TILES as u32 * 2, a.filters, BUFFER));
+            // Or block 1's input as padded int8 codes ([`Precision::Int8Conv`]), four a word.
+            let padded = tri!(add32(a.image >> 1, 2, BUFFER));
+            let codes = tri!(mul32(tri!(mul32(padded, padded, BUFFER)), a.filters, BUFFER)).div_ceil(4);
+            if codes > len[2] {
+                len[2] = codes;
+            }
+        }
         Ok(len)
     }
 
@@ -462,7 +504,10 @@ impl Architecture {
     /// tensor's length, offset, the payload and the file in checked u32.
     pub fn layout_for(&self, precision: Precision) -> Result<Layout, WeightsError> {
         self.validate()?;
-        let int8 = precision == Precision::Int8Dense;
+        let int8 = precision.int8_dense();
+        if precision == Precision::Int8Conv && self.blocks > 1 && self.filters % 4 != 0 {
+            return Err(WeightsError::Architecture("int8 convolutions need a multiple of 4 filters"));
+        }
         let a = self.words()?;
         let mut at = HEADER_WORDS as u32;
         let mut take = |n: u32| -> Result<usize, WeightsError> {
@@ -472,8 +517,14 @@ impl Architecture {
         };
         let mut conv_weight = [0; MAX_BLOCKS];
         let mut conv_bias = [0; MAX_BLOCKS];
+        let mut conv_scale = [0; MAX_BLOCKS];
         for i in 0..self.blocks {
-            conv_weight[i] = take(self.conv_weight_len(i)? as u32)?;
+            if precision.int8_conv(i) {
+                conv_weight[i] = take((self.conv_weight_len(i)? as u32 / 16 * 9).div_ceil(4))?;
+                conv_scale[i] = take(a.filters)?;
+            } else {
+                conv_weight[i] = take(self.conv_weight_len(i)? as u32)?;
+            }
             conv_bias[i] = take(a.filters)?;
         }
         let embedding_weight = take(mul32(a.moves, a.move_embedding, "`move_embedding.weight` size")?)?;
@@ -492,7 +543,7 @@ impl Architecture {
         let [gru_hidden_weight, gru_hidden_scale, gru_hidden_bias] =
             dense(gates, a.hidden, "`gru.hidden.weight` size")?;
         let [policy_weight, policy_scale, policy_bias] = dense(a.moves, a.hidden, "`policy.weight` size")?;
-        let activation_scales = if int8 { take(ACTIVATION_SCALES as u32)? } else { 0 };
+        let activation_scales = if int8 { take(self.activation_scale_count(precision) as u32)? } else { 0 };
         let end = take(0)? as u32;
         // The checksum word after the payload must be addressable too.
         add32(end, 1, "file size")?;
@@ -501,6 +552,7 @@ impl Architecture {
             precision,
             conv_weight,
             conv_bias,
+            conv_scale,
             embedding_weight,
             embedding_bias,
             fusion_weight,
@@ -520,6 +572,17 @@ impl Architecture {
         })
     }
 
+    /// Activation scales at the end of a `precision` payload: none in f32, the
+    /// [`ACTIVATION_SCALES`] of the dense layers in int8, and one more per block after the first
+    /// with int8 convolutions.
+    pub const fn activation_scale_count(&self, precision: Precision) -> usize {
+        match precision {
+            Precision::F32 => 0,
+            Precision::Int8Dense => ACTIVATION_SCALES,
+            Precision::Int8Conv => ACTIVATION_SCALES + self.blocks.saturating_sub(1),
+        }
+    }
+
     /// Words of the whole f32 file: header, payload, checksum.
     pub fn file_words(&self) -> Result<usize, WeightsError> {
         self.file_words_for(Precision::F32)
@@ -537,7 +600,8 @@ impl Architecture {
     /// kernel; the Winograd blocks treat the border as zero themselves); the last block writes
     /// the features, followed by the move embedding; the dense layers (fusion, both GRU
     /// projections, the new state) then use the other buffer. The scratch holds the transformed
-    /// inputs and products of [`WINOGRAD_TILES`] tiles. Panics as [`Architecture::features`]
+    /// inputs and products of [`WINOGRAD_TILES`] tiles, or (int8 convolutions) a block's input as
+    /// zero-padded int8 codes, whichever is larger. Panics as [`Architecture::features`]
     /// does ([`Architecture::checked_buffers`] does not).
     pub const fn buffers(&self) -> [usize; 3] {
         match self.checked_buffers() {
@@ -610,6 +674,26 @@ pub fn winograd_filter(g: &[f32; 9]) -> [f32; 16] {
         }
     }
     u
+}
+
+/// The 3x3 filter whose Winograd transform is `u` ([`winograd_filter`] inverted): `g = L U Lᵀ`
+/// with `L = [[1, 0, 0, 0], [0, 1, -1, 0], [0, 0, 0, 1]]`, a left inverse of `G` (`L G = I`), in
+/// f64 and rounded once.
+pub fn winograd_filter_inverse(u: &[f32; 16]) -> [f32; 9] {
+    const L: [[f64; 4]; 3] = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, -1.0, 0.0], [0.0, 0.0, 0.0, 1.0]];
+    let mut lu = [[0f64; 4]; 3];
+    for (r, row) in L.iter().enumerate() {
+        for c in 0..4 {
+            lu[r][c] = (0..4).map(|k| row[k] * u[k * 4 + c] as f64).sum();
+        }
+    }
+    let mut g = [0f32; 9];
+    for r in 0..3 {
+        for c in 0..3 {
+            g[r * 3 + c] = (0..4).map(|k| lu[r][k] * L[c][k]).sum::<f64>() as f32;
+        }
+    }
+    g
 }
 
 /// The CRC-32 (IEEE 802.3, reflected, as zlib's) table.
@@ -750,7 +834,14 @@ pub fn check_values(words: &[f32], arch: &Architecture, layout: &Layout) -> Resu
     };
     let a = arch.words()?;
     for i in 0..a.blocks as usize {
-        finite(TensorName::ConvWeight(i), layout.conv_weight[i], arch.conv_weight_len(i)?)?;
+        if layout.precision.int8_conv(i) {
+            let scales = values(layout.conv_scale[i], a.filters as usize)?;
+            if let Some(row) = scales.iter().position(|s| !(s.is_finite() && *s > 0.0)) {
+                return Err(WeightsError::RowScale { tensor: TensorName::ConvWeight(i), row });
+            }
+        } else {
+            finite(TensorName::ConvWeight(i), layout.conv_weight[i], arch.conv_weight_len(i)?)?;
+        }
         finite(TensorName::ConvBias(i), layout.conv_bias[i], a.filters as usize)?;
     }
     let embedding = mul32(a.moves, a.move_embedding, PAYLOAD)?;
@@ -786,7 +877,7 @@ pub fn check_values(words: &[f32], arch: &Architecture, layout: &Layout) -> Resu
         let tensor = TensorName::Named(weight);
         match layout.precision {
             Precision::F32 => finite(tensor, w, mul32(rows, cols, PAYLOAD)? as usize)?,
-            Precision::Int8Dense => {
+            Precision::Int8Dense | Precision::Int8Conv => {
                 if let Some(row) = values(scale, rows as usize)?.iter().position(|s| !(s.is_finite() && *s > 0.0)) {
                     return Err(WeightsError::RowScale { tensor, row });
                 }
@@ -810,22 +901,84 @@ pub fn quantize_file(
     activation_scales: [f32; ACTIVATION_SCALES],
     out: &mut [f32],
 ) -> Result<(), WeightsError> {
+    quantize_file_as(file, Precision::Int8Dense, &activation_scales, out)
+}
+
+/// `code` (int8) into byte `at` of the words from `start` on (little-endian, as the engine reads
+/// them); the word must have been zeroed.
+fn put_code(out: &mut [f32], start: usize, at: usize, code: i8) {
+    let word = &mut out[start + at / 4];
+    *word = f32::from_bits(word.to_bits() | ((code as u8 as u32) << (8 * (at % 4))));
+}
+
+/// `w / scale` rounded half away from zero to an int8 weight code.
+fn weight_code(w: f32, scale: f32) -> i8 {
+    let v = (w / scale).clamp(-INT8_MAX_CODE, INT8_MAX_CODE);
+    (if v >= 0.0 { v + 0.5 } else { v - 0.5 }) as i8
+}
+
+/// As [`quantize_file`], into a file of `precision` (an int8 one): for
+/// [`Precision::Int8Conv`], `activation_scales` also holds one scale per block after the first
+/// ([`Architecture::activation_scale_count`] in all), and each such block's filters, taken back
+/// from the Winograd domain ([`winograd_filter_inverse`]), become int8 codes with one scale per
+/// output channel (its largest `|w|` / 127, 1 for an all-zero channel). No allocation.
+pub fn quantize_file_as(
+    file: &[f32],
+    precision: Precision,
+    activation_scales: &[f32],
+    out: &mut [f32],
+) -> Result<(), WeightsError> {
     let model = super::NativeModel::new(file)?;
-    if model.precision() != Precision::F32 {
+    if model.precision() != Precision::F32 || !precision.int8_dense() {
         return Err(WeightsError::Dtype(model.precision().code()));
     }
-    check_activation_scales(&activation_scales)?;
     let (arch, from) = (model.arch, model.layout);
-    let to = arch.layout_for(Precision::Int8Dense)?;
+    let to = arch.layout_for(precision)?;
+    let count = arch.activation_scale_count(precision);
+    if activation_scales.len() != count {
+        return Err(WeightsError::Architecture("the activation scales do not match the file's blocks"));
+    }
+    check_activation_scales(activation_scales)?;
     let words = HEADER_WORDS + to.payload + 1;
     if out.len() != words {
         return Err(WeightsError::Length { expected: words, found: out.len() });
     }
-    for (o, w) in out.iter_mut().zip(header_words_for(&arch, Precision::Int8Dense)?) {
+    for (o, w) in out.iter_mut().zip(header_words_for(&arch, precision)?) {
         *o = f32::from_bits(w);
     }
-    // The convolutions and the move embedding: the same words at the same offsets.
-    out[HEADER_WORDS..from.fusion_weight].copy_from_slice(&file[HEADER_WORDS..from.fusion_weight]);
+    let f = arch.filters;
+    for i in 0..arch.blocks {
+        out[to.conv_bias[i]..to.conv_bias[i] + f].copy_from_slice(&file[from.conv_bias[i]..from.conv_bias[i] + f]);
+        let len = arch.conv_weight_len(i)?;
+        if !precision.int8_conv(i) {
+            out[to.conv_weight[i]..to.conv_weight[i] + len].copy_from_slice(&file[from.conv_weight[i]..][..len]);
+            continue;
+        }
+        let (cin, groups, u) = (arch.channels_in(i), arch.channels_in(i) / 4, &file[from.conv_weight[i]..][..len]);
+        // Filter (c, o) of the `[16][cin][F]` Winograd-domain tensor, in the spatial domain.
+        let spatial = |c: usize, o: usize| {
+            let mut t = [0f32; 16];
+            for (p, v) in t.iter_mut().enumerate() {
+                *v = u[(p * cin + c) * f + o];
+            }
+            winograd_filter_inverse(&t)
+        };
+        out[to.conv_weight[i]..to.conv_weight[i] + (9 * cin * f).div_ceil(4)].fill(0.0);
+        for o in 0..f {
+            let largest = (0..cin).flat_map(|c| spatial(c, o)).fold(0f32, |a, w| a.max(w.abs()));
+            let scale = if largest > 0.0 { largest / INT8_MAX_CODE } else { 1.0 };
+            for c in 0..cin {
+                for (t, &w) in spatial(c, o).iter().enumerate() {
+                    put_code(out, to.conv_weight[i], ((t * groups + c / 4) * f + o) * 4 + c % 4, weight_code(w, scale));
+                }
+            }
+            out[to.conv_scale[i] + o] = scale;
+        }
+    }
+    // The move embedding (weight, then bias, adjacent in both).
+    let embedding = from.fusion_weight - from.embedding_weight;
+    out[to.embedding_weight..to.embedding_weight + embedding]
+        .copy_from_slice(&file[from.embedding_weight..from.fusion_weight]);
     let (h, u, m) = (arch.hidden, arch.fusion, arch.moves);
     let layers = [
         (
@@ -864,17 +1017,13 @@ pub fn quantize_file(
             let largest = row.iter().fold(0f32, |a, w| a.max(w.abs()));
             let scale = if largest > 0.0 { largest / INT8_MAX_CODE } else { 1.0 };
             for (c, &w) in row.iter().enumerate() {
-                let v = (w / scale).clamp(-INT8_MAX_CODE, INT8_MAX_CODE);
-                let code = (if v >= 0.0 { v + 0.5 } else { v - 0.5 }) as i8;
-                let at = r * cols + c;
-                let word = &mut out[q_weight + at / 4];
-                *word = f32::from_bits(word.to_bits() | ((code as u8 as u32) << (8 * (at % 4))));
+                put_code(out, q_weight, r * cols + c, weight_code(w, scale));
             }
             out[q_scale + r] = scale;
         }
         out[q_bias..q_bias + rows].copy_from_slice(&file[bias..bias + rows]);
     }
-    out[to.activation_scales..to.activation_scales + ACTIVATION_SCALES].copy_from_slice(&activation_scales);
+    out[to.activation_scales..to.activation_scales + count].copy_from_slice(activation_scales);
     out[words - 1] = f32::from_bits(crc32_words(&out[..words - 1]));
     Ok(())
 }

@@ -468,6 +468,122 @@ pub fn dense_int8(
     }
 }
 
+/// Largest int8 activation code of the int8 convolutions (symmetric: -127..=127; their inputs
+/// are ReLU outputs, so 0..=127 in use).
+pub const INT8_ACTIVATION_MAX_CODE: f32 = 127.0;
+
+/// `x / scale` rounded half away from zero to an int8 code, saturating at ±127 (NaN to 0).
+#[inline(always)]
+pub fn quantize_i8(x: f32, inverse_scale: f32) -> i8 {
+    let v = (x * inverse_scale).clamp(-INT8_ACTIVATION_MAX_CODE, INT8_ACTIVATION_MAX_CODE);
+    (if v >= 0.0 { v + 0.5 } else { v - 0.5 }) as i8
+}
+
+/// Quantises a block's input `[side][side][c]` (f32, no border) to int8 codes of step
+/// `1 / inverse_scale` ([`quantize_i8`]) into `codes`, `[side + 2][side + 2][c]` with a zero
+/// border: the input of [`conv_int8_relu_pool`].
+pub fn quantize_padded_i8(input: &[f32], side: usize, c: usize, inverse_scale: f32, codes: &mut [i8]) {
+    let w = side + 2;
+    assert!(input.len() >= side * side * c && codes.len() >= w * w * c, "int8 padded input");
+    codes[..w * c].fill(0);
+    codes[(w - 1) * w * c..w * w * c].fill(0);
+    for y in 0..side {
+        let row = &mut codes[(y + 1) * w * c..(y + 2) * w * c];
+        row[..c].fill(0);
+        row[(w - 1) * c..].fill(0);
+        for (q, &v) in row[c..(w - 1) * c].iter_mut().zip(&input[y * side * c..(y + 1) * side * c]) {
+            *q = quantize_i8(v, inverse_scale);
+        }
+    }
+}
+
+/// Fused conv3x3 (stride 1, pad 1) + bias + ReLU + max-pool 2x2 with int8 weights and int8
+/// activations, summed exactly in int32:
+///
+/// - `codes`: `[side + 2][side + 2][cin]` int8, zero border ([`quantize_padded_i8`], step
+///   `x_scale`); `cin % 4 == 0`;
+/// - `weight`: `[9][cin / 4][filters][4]` int8 (tap `ky * 3 + kx`, a group of four input
+///   channels, the output channel, the channel within the group: the operand order of the
+///   AArch64 dot-product instructions), `w ≈ scales[o] * q`; `bias`: `[filters]` f32;
+/// - `out`: `[side/2][side/2][filters]` f32.
+///
+/// Each pooled value is `max(0, max(window sums) * (scales[o] * x_scale) + bias[o])` (the scale
+/// is above 0, so the max commutes with it). Every kernel set gives the same bits.
+#[allow(clippy::too_many_arguments)]
+pub fn conv_int8_relu_pool(
+    kernels: Kernels,
+    codes: &[i8],
+    side: usize,
+    cin: usize,
+    weight: &[i8],
+    scales: &[f32],
+    x_scale: f32,
+    bias: &[f32],
+    filters: usize,
+    out: &mut [f32],
+) {
+    let os = pooled(side);
+    assert!(cin % 4 == 0, "int8 convolutions take groups of four input channels");
+    assert!(codes.len() >= (side + 2) * (side + 2) * cin, "int8 convolution input buffer");
+    assert!(weight.len() >= 9 * cin * filters && scales.len() >= filters && bias.len() >= filters, "int8 weights");
+    assert!(out.len() >= os * os * filters, "int8 convolution output buffer");
+    #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+    if matches!(kernels.0, Set::NeonDot) && filters % 16 == 0 && cin % 16 == 0 {
+        // SAFETY: the token vouches for the dot-product instructions (`neon_dot_unchecked`);
+        // every access is within the lengths asserted above.
+        unsafe { neon_dot::conv_int8_relu_pool(codes, side, cin, weight, scales, x_scale, bias, filters, out) };
+        return;
+    }
+    let _ = kernels;
+    conv_int8_portable(codes, side, cin, weight, scales, x_scale, bias, filters, out);
+}
+
+#[allow(clippy::too_many_arguments)]
+fn conv_int8_portable(
+    codes: &[i8],
+    side: usize,
+    cin: usize,
+    weight: &[i8],
+    scales: &[f32],
+    x_scale: f32,
+    bias: &[f32],
+    filters: usize,
+    out: &mut [f32],
+) {
+    const LANES: usize = 16;
+    let (os, iw, groups) = (pooled(side), side + 2, cin / 4);
+    for py in 0..os {
+        for px in 0..os {
+            let mut cb = 0;
+            while cb < filters {
+                let width = LANES.min(filters - cb);
+                let mut acc = [[0i32; LANES]; 4];
+                for t in 0..9 {
+                    let (ky, kx) = (t / 3, t % 3);
+                    for (d, a) in acc.iter_mut().enumerate() {
+                        let (y, x) = (2 * py + d / 2 + ky, 2 * px + d % 2 + kx);
+                        let pixel = &codes[(y * iw + x) * cin..][..cin];
+                        for g in 0..groups {
+                            let w = &weight[((t * groups + g) * filters + cb) * 4..][..width * 4];
+                            let p = &pixel[4 * g..4 * g + 4];
+                            for j in 0..width {
+                                let w = &w[4 * j..4 * j + 4];
+                                a[j] += (0..4).map(|k| w[k] as i32 * p[k] as i32).sum::<i32>();
+                            }
+                        }
+                    }
+                }
+                let o = &mut out[(py * os + px) * filters + cb..][..width];
+                for j in 0..width {
+                    let m = acc[0][j].max(acc[1][j]).max(acc[2][j]).max(acc[3][j]);
+                    o[j] = (m as f32 * (scales[cb + j] * x_scale) + bias[cb + j]).max(0.0);
+                }
+                cb += width;
+            }
+        }
+    }
+}
+
 /// `e^x` to about 2 ulp over the f32 range (Cephes' polynomial), branch-free so that it
 /// vectorizes; inputs are clamped to `[-87.3, 88.3]`.
 #[inline(always)]
@@ -1143,6 +1259,101 @@ mod neon {
     }
 }
 
+#[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+mod neon_dot {
+    //! The kernels that use the dot-product instructions (FEAT_DotProd), written as inline
+    //! assembly: their intrinsics are not stable in the Rust this project builds with.
+    use core::arch::aarch64::*;
+
+    /// `acc[i] += Σ_k w[4i + k] * a[4L + k]` (`sdot` by element): four output channels' sums of
+    /// a group of four input channels, the group picked from `a` by `L`.
+    #[inline(always)]
+    unsafe fn sdot_lane<const L: i32>(acc: int32x4_t, w: int8x16_t, a: int8x16_t) -> int32x4_t {
+        let mut acc = acc;
+        core::arch::asm!(
+            ".arch_extension dotprod",
+            "sdot {acc:v}.4s, {w:v}.16b, {a:v}.4b[{l}]",
+            acc = inout(vreg) acc,
+            w = in(vreg) w,
+            a = in(vreg) a,
+            l = const L,
+            options(pure, nomem, nostack, preserves_flags)
+        );
+        acc
+    }
+
+    /// See [`super::conv_int8_relu_pool`]; `filters % 16 == 0`, `cin % 16 == 0`. Per pooled
+    /// pixel and 16 output channels: the four window positions times four vectors of 4 channels,
+    /// 16 int32 accumulators; per tap and 16 input channels, one 16-byte load of each position's
+    /// codes and 16 of weights feed 64 dot products (1,024 multiply-adds).
+    #[allow(clippy::too_many_arguments)]
+    pub unsafe fn conv_int8_relu_pool(
+        codes: &[i8],
+        side: usize,
+        cin: usize,
+        weight: &[i8],
+        scales: &[f32],
+        x_scale: f32,
+        bias: &[f32],
+        filters: usize,
+        out: &mut [f32],
+    ) {
+        let (os, iw, groups) = (side / 2, side + 2, cin / 4);
+        let (cp, wp, sp, bp, op) = (codes.as_ptr(), weight.as_ptr(), scales.as_ptr(), bias.as_ptr(), out.as_mut_ptr());
+        let (zero, fzero, xs) = (vdupq_n_s32(0), vdupq_n_f32(0.0), vdupq_n_f32(x_scale));
+        for py in 0..os {
+            for px in 0..os {
+                let mut cb = 0;
+                while cb < filters {
+                    let mut acc = [[zero; 4]; 4];
+                    for t in 0..9 {
+                        let (ky, kx) = (t / 3, t % 3);
+                        let row0 = cp.add(((2 * py + ky) * iw + 2 * px + kx) * cin);
+                        let row1 = row0.add(iw * cin);
+                        let p = [row0, row0.add(cin), row1, row1.add(cin)];
+                        let taps = wp.add((t * groups * filters + cb) * 4);
+                        let mut c = 0;
+                        while c < cin {
+                            let a = [
+                                vld1q_s8(p[0].add(c)),
+                                vld1q_s8(p[1].add(c)),
+                                vld1q_s8(p[2].add(c)),
+                                vld1q_s8(p[3].add(c)),
+                            ];
+                            macro_rules! group {
+                                ($g:literal) => {
+                                    let w = taps.add((c / 4 + $g) * filters * 4);
+                                    for (q, wq) in
+                                        [vld1q_s8(w), vld1q_s8(w.add(16)), vld1q_s8(w.add(32)), vld1q_s8(w.add(48))]
+                                            .into_iter()
+                                            .enumerate()
+                                    {
+                                        for d in 0..4 {
+                                            acc[d][q] = sdot_lane::<$g>(acc[d][q], wq, a[d]);
+                                        }
+                                    }
+                                };
+                            }
+                            group!(0);
+                            group!(1);
+                            group!(2);
+                            group!(3);
+                            c += 16;
+                        }
+                    }
+                    for q in 0..4 {
+                        let m = vmaxq_s32(vmaxq_s32(acc[0][q], acc[1][q]), vmaxq_s32(acc[2][q], acc[3][q]));
+                        let s = vmulq_f32(vld1q_f32(sp.add(cb + 4 * q)), xs);
+                        let v = vaddq_f32(vmulq_f32(vcvtq_f32_s32(m), s), vld1q_f32(bp.add(cb + 4 * q)));
+                        vst1q_f32(op.add((py * os + px) * filters + cb + 4 * q), vmaxq_f32(v, fzero));
+                    }
+                    cb += 16;
+                }
+            }
+        }
+    }
+}
+
 /// The SIMD sets this machine should run, found by std's detection (not the core's): AVX2 + FMA
 /// on x86-64 where std sees both; NEON on AArch64, and NEON with dot products where std sees
 /// them. With the reason for each, for the reports.
@@ -1429,6 +1640,66 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn every_int8_conv_kernel_matches_the_integer_definition() {
+        let sets = all_sets("every_int8_conv_kernel_matches_the_integer_definition");
+        // Exact integer sums: every set gives the portable set's bits, and both the definition's
+        // value (f64) to f32 rounding; shapes that the dot-product kernel takes (16 | cin, 16 |
+        // filters) and ones it leaves to the portable kernel; saturated input codes.
+        let mut seed = 11;
+        for (side, cin, filters) in [(8, 32, 32), (4, 16, 48), (4, 64, 64), (2, 4, 8), (6, 12, 20)] {
+            let input: std::vec::Vec<f32> = (0..side * side * cin).map(|_| lcg(&mut seed).abs() * 3.0).collect();
+            let x_scale = 2.0 / 127.0; // inputs above 2 saturate at code 127
+            let mut codes = std::vec![1i8; (side + 2) * (side + 2) * cin];
+            quantize_padded_i8(&input, side, cin, 1.0 / x_scale, &mut codes);
+            let w: std::vec::Vec<i8> = (0..9 * cin * filters).map(|_| (lcg(&mut seed) * 254.0) as i8).collect();
+            let scales: std::vec::Vec<f32> = (0..filters).map(|_| 0.001 + lcg(&mut seed).abs() * 0.01).collect();
+            let b: std::vec::Vec<f32> = (0..filters).map(|_| lcg(&mut seed) * 0.5).collect();
+            let os = side / 2;
+            let (iw, groups) = (side + 2, cin / 4);
+            let code = |y: usize, x: usize, c: usize| codes[(y * iw + x) * cin + c] as i64;
+            let mut portable = std::vec::Vec::new();
+            for &k in &sets {
+                let mut out = std::vec![f32::NAN; os * os * filters];
+                conv_int8_relu_pool(k, &codes, side, cin, &w, &scales, x_scale, &b, filters, &mut out);
+                if k == Kernels::PORTABLE {
+                    portable = out.clone();
+                }
+                assert_eq!(out, portable, "{} vs portable, {side}x{side}x{cin} -> {filters}", k.name());
+                for py in 0..os {
+                    for px in 0..os {
+                        for o in 0..filters {
+                            let mut best = i64::MIN;
+                            for d in 0..4 {
+                                let (y, x) = (2 * py + d / 2, 2 * px + d % 2);
+                                let mut sum = 0i64;
+                                for t in 0..9 {
+                                    for c in 0..cin {
+                                        let q = w[((t * groups + c / 4) * filters + o) * 4 + c % 4] as i64;
+                                        sum += q * code(y + t / 3, x + t % 3, c);
+                                    }
+                                }
+                                best = best.max(sum);
+                            }
+                            let want = (best as f64 * scales[o] as f64 * x_scale as f64 + b[o] as f64).max(0.0);
+                            let got = out[(py * os + px) * filters + o] as f64;
+                            assert!(
+                                (got - want).abs() < 1e-5 * (1.0 + want.abs()),
+                                "{k:?} ({py},{px},{o}): {got} vs {want}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+        // The border is zero whatever the buffer held, and codes saturate and round as int16's do.
+        let mut codes = [9i8; 16];
+        quantize_padded_i8(&[1.0, 300.0, -300.0, 0.5], 2, 1, 1.0, &mut codes);
+        assert_eq!(codes, [0, 0, 0, 0, 0, 1, 127, 0, 0, -127, 1, 0, 0, 0, 0, 0]);
+        assert_eq!(quantize_i8(f32::NAN, 1.0), 0);
+        assert_eq!(quantize_i8(-2.5, 1.0), -3);
     }
 
     #[test]

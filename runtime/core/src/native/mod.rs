@@ -71,12 +71,13 @@ impl<W: AsRef<[f32]>> NativeModel<W> {
         if stored != computed {
             return Err(WeightsError::Checksum { stored, computed });
         }
-        if layout.precision == Precision::Int8Dense {
+        if layout.precision.int8_dense() {
             // The int8 bytes are read in place, in the file's (little-endian) byte order.
             if cfg!(target_endian = "big") {
                 return Err(WeightsError::BigEndian);
             }
-            format::check_activation_scales(&all[layout.activation_scales..][..ACTIVATION_SCALES])?;
+            let count = arch.activation_scale_count(layout.precision);
+            format::check_activation_scales(&all[layout.activation_scales..][..count])?;
         }
         format::check_values(all, &arch, &layout)?;
         Ok(NativeModel { words, arch, layout })
@@ -109,11 +110,12 @@ impl<W: AsRef<[f32]>> NativeModel<W> {
         unsafe { core::slice::from_raw_parts(words.as_ptr().cast::<i8>(), len) }
     }
 
-    /// The activation scale `i` (0: fusion input, 1: GRU input, 2: state); 0 in f32 files.
+    /// The activation scale `i` (0: fusion input, 1: GRU input, 2: state; in
+    /// [`Precision::Int8Conv`] files `2 + b` is block `b`'s input, `b >= 1`); 0 in f32 files.
     pub fn activation_scale(&self, i: usize) -> f32 {
         match self.layout.precision {
             Precision::F32 => 0.0,
-            Precision::Int8Dense => self.words.as_ref()[self.layout.activation_scales + i],
+            Precision::Int8Dense | Precision::Int8Conv => self.words.as_ref()[self.layout.activation_scales + i],
         }
     }
 
@@ -124,7 +126,7 @@ impl<W: AsRef<[f32]>> NativeModel<W> {
         let (rows, cols) = (y.len(), x.len());
         match self.layout.precision {
             Precision::F32 => kernels::dense(k, self.tensor(weight, rows * cols), self.tensor(bias, rows), x, y, relu),
-            Precision::Int8Dense => kernels::dense_int8(
+            Precision::Int8Dense | Precision::Int8Conv => kernels::dense_int8(
                 k,
                 self.int8s(weight, rows * cols),
                 self.tensor(scale, rows),
@@ -143,6 +145,12 @@ impl<W: AsRef<[f32]>> NativeModel<W> {
 /// export calibrates the int16 activation scales on them).
 pub type ActivationRanges = [f32; ACTIVATION_SCALES];
 
+/// The largest value of each convolution block's input seen since
+/// [`NativeEngine::observe_activations`] (index `b` for block `b`; 0 for block 0, whose input
+/// is the view): the export calibrates the int8 activation scales of [`Precision::Int8Conv`]
+/// files on them.
+pub type ConvInputRanges = [f32; format::MAX_BLOCKS];
+
 fn track(range: &mut f32, values: &[f32]) {
     for v in values {
         *range = range.max(v.abs());
@@ -155,6 +163,7 @@ pub struct NativeEngine<W, A> {
     arena: A,
     kernels: Kernels,
     ranges: Option<ActivationRanges>,
+    conv_ranges: Option<ConvInputRanges>,
 }
 
 impl<W: AsRef<[f32]>, A: AsMut<[f32]>> NativeEngine<W, A> {
@@ -172,17 +181,24 @@ impl<W: AsRef<[f32]>, A: AsMut<[f32]>> NativeEngine<W, A> {
         if found < need {
             return Err(EngineError::Shape { buffer: "arena", expected: need, found });
         }
-        Ok(NativeEngine { model, arena, kernels, ranges: None })
+        Ok(NativeEngine { model, arena, kernels, ranges: None, conv_ranges: None })
     }
 
     /// From now on, track the dense layers' input ranges ([`ActivationRanges`]), from zero.
     pub fn observe_activations(&mut self) {
         self.ranges = Some([0.0; ACTIVATION_SCALES]);
+        self.conv_ranges = Some([0.0; format::MAX_BLOCKS]);
     }
 
     /// The ranges tracked since [`NativeEngine::observe_activations`] (`None` if never called).
     pub fn activation_ranges(&self) -> Option<ActivationRanges> {
         self.ranges
+    }
+
+    /// The convolution blocks' input ranges tracked since
+    /// [`NativeEngine::observe_activations`] (`None` if never called).
+    pub fn conv_input_ranges(&self) -> Option<ConvInputRanges> {
+        self.conv_ranges
     }
 
     pub fn model(&self) -> &NativeModel<W> {
@@ -228,14 +244,25 @@ impl<W: AsRef<[f32]>, A: AsMut<[f32]>> PerceptionEngine for NativeEngine<W, A> {
         }
         for i in 0..arch.blocks {
             let (side, cin) = (arch.side(i), arch.channels_in(i));
-            let weight = model.tensor(layout.conv_weight[i], arch.conv_weight_len(i).unwrap_or(0));
+            let f32_len = if layout.precision.int8_conv(i) { 0 } else { arch.conv_weight_len(i).unwrap_or(0) };
+            let weight = model.tensor(layout.conv_weight[i], f32_len);
             let bias = model.tensor(layout.conv_bias[i], f);
             let [a, b] = &mut buffers;
             let (src, dst) = if i % 2 == 0 { (&**a, &mut **b) } else { (&**b, &mut **a) };
             let out_side = arch.side(i + 1);
             let dst = &mut dst[..out_side * out_side * f];
+            if let Some(r) = self.conv_ranges.as_mut().filter(|_| i > 0) {
+                track(&mut r[i], &src[..side * side * cin]);
+            }
             if i == 0 {
                 kernels::conv_relu_pool(k, src, side, cin, weight, bias, f, dst, 0);
+            } else if layout.precision.int8_conv(i) {
+                let x_scale = model.activation_scale(2 + i);
+                let codes = int8_scratch(scratch, (side + 2) * (side + 2) * cin);
+                kernels::quantize_padded_i8(src, side, cin, 1.0 / x_scale, codes);
+                let weight = model.int8s(layout.conv_weight[i], 9 * cin * f);
+                let scales = model.tensor(layout.conv_scale[i], f);
+                kernels::conv_int8_relu_pool(k, codes, side, cin, weight, scales, x_scale, bias, f, dst);
             } else {
                 kernels::winograd_relu_pool(k, src, side, cin, weight, bias, f, dst, scratch);
             }
@@ -271,6 +298,15 @@ impl<W: AsRef<[f32]>, A: AsMut<[f32]>> PerceptionEngine for NativeEngine<W, A> {
         model.dense(k, [l.policy_weight, l.policy_scale, l.policy_bias], 2, state, logits, false);
         Ok(())
     }
+}
+
+/// The first `len` bytes of the f32 scratch as int8 (the padded codes of an int8 block's input;
+/// [`Architecture::buffers`] sizes the scratch for them).
+fn int8_scratch(scratch: &mut [f32], len: usize) -> &mut [i8] {
+    assert!(len <= scratch.len() * 4, "int8 scratch");
+    // SAFETY: the bytes lie within `scratch`, which stays mutably borrowed for the result's
+    // lifetime; i8 has alignment 1 and every bit pattern is a valid i8 (and an f32).
+    unsafe { core::slice::from_raw_parts_mut(scratch.as_mut_ptr().cast::<i8>(), len) }
 }
 
 #[cfg(test)]
@@ -401,6 +437,111 @@ mod tests {
         let codes = forged(&int8, layout.policy_weight, f32::from_bits(0x7FC0_0001));
         assert!(codes[layout.policy_weight].is_nan());
         NativeModel::new(codes.as_slice()).unwrap();
+    }
+
+    /// `words` (an f32 file of `arch`) whose later blocks hold real Winograd-domain filters: the
+    /// transforms of random 3x3 filters, as the export writes them (a random `[16]` vector is no
+    /// filter's transform, and the int8 form takes the filters back from the transforms).
+    fn with_winograd_filters(arch: &Architecture, words: &[f32], seed: u32) -> std::vec::Vec<f32> {
+        let (layout, f) = (arch.layout().unwrap(), arch.filters);
+        let mut out = words.to_vec();
+        let mut s = seed;
+        for i in 1..arch.blocks {
+            let cin = arch.channels_in(i);
+            for c in 0..cin {
+                for o in 0..f {
+                    let mut g = [0f32; 9];
+                    for v in &mut g {
+                        s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                        *v = ((s >> 8) as f32 / (1u32 << 24) as f32 - 0.5) * 0.4;
+                    }
+                    for (p, u) in format::winograd_filter(&g).iter().enumerate() {
+                        out[layout.conv_weight[i] + (p * cin + c) * f + o] = *u;
+                    }
+                }
+            }
+        }
+        let n = out.len();
+        out[n - 1] = f32::from_bits(crc32_words(&out[..n - 1]));
+        out
+    }
+
+    #[test]
+    fn int8_conv_engine_follows_the_f32_engine() {
+        use format::TensorName;
+        const MID: Architecture =
+            Architecture { image: 16, blocks: 3, filters: 16, moves: 5, move_embedding: 8, fusion: 16, hidden: 16 };
+        let g: [f32; 9] = [0.3, -0.2, 0.1, 0.05, 0.9, -0.4, 0.0, 0.25, -0.7];
+        for (a, b) in format::winograd_filter_inverse(&format::winograd_filter(&g)).iter().zip(&g) {
+            assert!((a - b).abs() < 1e-6, "the inverse transform: {a} vs {b}");
+        }
+        let words = with_winograd_filters(&MID, &file(&MID, 7), 8);
+        let views: std::vec::Vec<std::vec::Vec<f32>> =
+            (0..3).map(|v| (0..256).map(|i| (((i * 7 + v * 13) % 17) as f32 / 17.0)).collect()).collect();
+        // Calibrate as the export does, on the views to come.
+        let mut f32_engine =
+            NativeEngine::new(NativeModel::new(words.as_slice()).unwrap(), std::vec![0f32; MID.arena_len()]).unwrap();
+        f32_engine.observe_activations();
+        let (mut state, mut logits) = (std::vec![0f32; 16], std::vec![0f32; 5]);
+        for (t, view) in views.iter().enumerate() {
+            f32_engine.step(view, t, &mut state, &mut logits).unwrap();
+        }
+        let (ranges, conv) = (f32_engine.activation_ranges().unwrap(), f32_engine.conv_input_ranges().unwrap());
+        assert!(conv[0] == 0.0 && conv[1] > 0.0 && conv[2] > 0.0, "block inputs tracked: {conv:?}");
+        let scales = [ranges[0] / 16384.0, ranges[1] / 16384.0, 1.0 / 32767.0, conv[1] / 127.0, conv[2] / 127.0];
+        let mut int8 = std::vec![0f32; MID.file_words_for(Precision::Int8Conv).unwrap()];
+        format::quantize_file_as(&words, Precision::Int8Conv, &scales, &mut int8).unwrap();
+        assert!(int8.len() < MID.file_words_for(Precision::Int8Dense).unwrap(), "int8 filters are smaller");
+        let model = NativeModel::new(int8.as_slice()).unwrap();
+        assert_eq!((model.precision(), model.precision().name()), (Precision::Int8Conv, "int8-conv"));
+        assert_eq!(model.activation_scale(4), scales[4]);
+
+        let mut sets = std::vec![Kernels::PORTABLE];
+        sets.extend(kernels::sets_under_test("int8_conv_engine_follows_the_f32_engine"));
+        let run = |k: Kernels| {
+            let model = NativeModel::new(int8.as_slice()).unwrap();
+            let mut engine = NativeEngine::with_kernels(model, std::vec![0f32; MID.arena_len()], k).unwrap();
+            let (mut state, mut logits) = (std::vec![0f32; 16], std::vec![0f32; 5]);
+            let mut steps = std::vec::Vec::new();
+            for (t, view) in views.iter().enumerate() {
+                engine.step(view, t, &mut state, &mut logits).unwrap();
+                steps.push((state.clone(), logits.clone()));
+            }
+            steps
+        };
+        let portable = run(Kernels::PORTABLE);
+        let mut reference = (std::vec![0f32; 16], std::vec![0f32; 5]);
+        let mut f32_engine =
+            NativeEngine::new(NativeModel::new(words.as_slice()).unwrap(), std::vec![0f32; MID.arena_len()]).unwrap();
+        for (t, view) in views.iter().enumerate() {
+            f32_engine.step(view, t, &mut reference.0, &mut reference.1).unwrap();
+            let (p, r) = (&portable[t], &reference);
+            let scale = r.1.iter().chain(&r.0).fold(0f32, |a, v| a.max(v.abs())).max(1.0);
+            for (a, b) in p.0.iter().zip(&r.0).chain(p.1.iter().zip(&r.1)) {
+                assert!((a - b).abs() < 0.03 * scale, "step {t}: int8-conv {a} vs f32 {b}");
+            }
+            assert_ne!(p.1, r.1, "the int8 path really ran");
+        }
+        for &k in &sets[1..] {
+            for (t, (p, s)) in portable.iter().zip(&run(k)).enumerate() {
+                for (a, b) in p.0.iter().zip(&s.0).chain(p.1.iter().zip(&s.1)) {
+                    assert!((a - b).abs() < 1e-5, "step {t}, portable vs {}: {a} vs {b}", k.name());
+                }
+            }
+        }
+
+        // Refusals: a zero channel scale names the block; the wrong number of activation scales;
+        // filters that are no multiple of 4.
+        let layout = MID.layout_for(Precision::Int8Conv).unwrap();
+        let e = NativeModel::new(forged(&int8, layout.conv_scale[2] + 3, 0.0).as_slice()).unwrap_err();
+        assert_eq!(e, WeightsError::RowScale { tensor: TensorName::ConvWeight(2), row: 3 });
+        let e = NativeModel::new(forged(&int8, layout.activation_scales + 4, -1.0).as_slice()).unwrap_err();
+        assert!(matches!(e, WeightsError::Architecture(_)), "{e}");
+        assert!(format::quantize_file_as(&words, Precision::Int8Conv, &scales[..3], &mut int8).is_err());
+        assert!(format::quantize_file_as(&words, Precision::F32, &[], &mut int8).is_err());
+        let odd = Architecture { filters: 6, ..MID };
+        assert!(odd.layout_for(Precision::Int8Conv).is_err());
+        assert!(odd.layout_for(Precision::Int8Dense).is_ok());
     }
 
     /// The int8 form of `words` with activation scales for inputs up to `range`.
