@@ -9,7 +9,8 @@
 # GLIMPSES and divided by GLIMPSES, per symbol and per instruction class; the classes give a
 # throughput bound for a Cortex-A72 (a prediction, labelled so: bench/aarch64_classes.py).
 #
-# Usage: bench/aarch64-counts.sh [MODEL] [GLIMPSES]   (default models/default, 2)
+# Usage: bench/aarch64-counts.sh [MODEL] [GLIMPSES]   (default models/default, 2). The int8 lines
+# run the model's int8 file, whichever element type it is (1: dense layers; 2: convolutions too).
 # For every kernel set and precision a CPU model has (portable and NEON on -cpu cortex-a53, the
 # dot-product set on -cpu max), prints a line of totals and the symbols above 1 % of them.
 # Deterministic: the same build gives the same counts. Not a time: see docs/BENCHMARKS.md for how
@@ -60,7 +61,7 @@ report() {
 
 report "f32, portable kernels" cortex-a53 --portable-kernels
 report "f32, NEON" cortex-a53
-report "int8 dense, portable kernels" cortex-a53 --engine native-int8 --portable-kernels
-report "int8 dense, NEON" cortex-a53 --engine native-int8
+report "int8, portable kernels" cortex-a53 --engine native-int8 --portable-kernels
+report "int8, NEON" cortex-a53 --engine native-int8
 report "f32, NEON (dot-product set)" max
-report "int8 dense, NEON dot-product set" max --engine native-int8
+report "int8, NEON dot-product set" max --engine native-int8

@@ -19,8 +19,8 @@ use std::path::PathBuf;
 
 use candle_core::{Device, Tensor};
 use metaview_core::gallery::OpenSetScore;
-use metaview_core::native::format::{quantize_file, ACTIVATION_SCALES};
-use metaview_core::native::kernels::INT16_MAX_CODE;
+use metaview_core::native::format::{quantize_file_as, ACTIVATION_SCALES};
+use metaview_core::native::kernels::{INT16_MAX_CODE, INT8_ACTIVATION_MAX_CODE};
 use metaview_core::native::{Architecture, Precision};
 use metaview_core::selection::MovePolicy;
 use metaview_runtime::atomic::FolderWrite;
@@ -529,6 +529,9 @@ pub struct Int8Options {
     /// Glimpse steps compared against the f32 engine, and the largest difference allowed.
     pub samples: usize,
     pub tolerance: f32,
+    /// Element type 2 ([`Precision::Int8Conv`]): the convolutions after block 0 int8 too, for
+    /// CPUs with int8 dot products; else element type 1 (dense layers only).
+    pub convolutions: bool,
 }
 
 /// Headroom of the fusion and GRU inputs' int16 range over the largest value calibration saw:
@@ -537,7 +540,8 @@ pub struct Int8Options {
 pub const INT8_ACTIVATION_HEADROOM: f32 = 2.0;
 
 /// Gives the model folder `dir` (which must have the f32 native weights) `perception.int8.weights`:
-/// its dense layers quantised to int8 per output row ([`quantize_file`]), their inputs' int16
+/// its dense layers quantised to int8 per output row (`quantize_file`; with
+/// `options.convolutions` the later blocks' convolutions per output channel too, `quantize_file_as`), their inputs' int16
 /// scales calibrated on `options.views` real views of the split part (the f32 engine's largest
 /// fusion and GRU inputs, times [`INT8_ACTIVATION_HEADROOM`]; the state's scale is fixed by the
 /// GRU's range, |h| < 1). Verified against the f32 engine on `options.samples` glimpse steps,
@@ -586,12 +590,24 @@ pub fn add_int8(
         ranges[1] * INT8_ACTIVATION_HEADROOM / INT16_MAX_CODE,
         1.0 / INT16_MAX_CODE,
     ];
+    // Element type 2: each later block's input as int8 codes of its calibrated range (ReLU
+    // outputs, so the 127 positive codes cover 0..range; larger inputs saturate). Clipping
+    // below the range was tried on the shipped model and is worse: at 0.7 and 0.5 of it the
+    // largest difference from f32 grows from 0.20 to 0.22 and 0.52.
+    let precision = if options.convolutions { Precision::Int8Conv } else { Precision::Int8Dense };
+    let conv_ranges: Vec<f32> = match precision {
+        Precision::Int8Conv => engine.conv_input_ranges().expect("observed above")[1..arch.blocks].to_vec(),
+        _ => Vec::new(),
+    };
+    if !conv_ranges.iter().all(|r| r.is_finite() && *r > 0.0) {
+        return Err(ExportError::NoActivation(format!("block inputs {conv_ranges:?}")));
+    }
+    let conv_scales: Vec<f32> = conv_ranges.iter().map(|r| r / INT8_ACTIVATION_MAX_CODE).collect();
     let f32_words = bundle.weights.clone().expect("the f32 engine loaded");
-    let mut words = vec![0f32; arch.file_words_for(Precision::Int8Dense)?];
-    quantize_file(&f32_words, scales, &mut words)?;
+    let mut words = vec![0f32; arch.file_words_for(precision)?];
+    quantize_file_as(&f32_words, precision, &[&scales[..], &conv_scales].concat(), &mut words)?;
     let bytes: Vec<u8> = words.iter().flat_map(|w| w.to_bits().to_le_bytes()).collect();
-    bundle.int8_weights =
-        Some(check_weights(&bytes, &bundle.manifest, bundle.moves.len(), Precision::Int8Dense)?.into());
+    bundle.int8_weights = Some(check_weights(&bytes, &bundle.manifest, bundle.moves.len(), precision)?.into());
     // Verification: the same glimpse steps through both engines.
     let mut f32_engine = native_engine(&bundle, None)?;
     let mut int8_engine = native_engine_of(&bundle, Precision::Int8Dense, None)?;
@@ -605,15 +621,28 @@ pub fn add_int8(
     manifest.int8 = Some(Int8Spec {
         file: INT8_WEIGHTS_FILE.to_string(),
         weights_bytes: bytes.len(),
-        weights: "int8 dense layers (fusion, GRU, policy), symmetric, one scale per output row; convolutions f32"
-            .into(),
-        activations: "int16 inputs of the dense layers, symmetric, one scale per layer input".into(),
+        weights: match precision {
+            Precision::Int8Conv => "int8 dense layers (fusion, GRU, policy), symmetric, one scale per output row; \
+                 int8 convolutions after block 0, symmetric, one scale per output channel; block 0 f32"
+                .into(),
+            _ => {
+                "int8 dense layers (fusion, GRU, policy), symmetric, one scale per output row; convolutions f32".into()
+            }
+        },
+        activations: match precision {
+            Precision::Int8Conv => "int16 inputs of the dense layers, symmetric, one scale per layer input; \
+                 int8 inputs of the convolutions after block 0, one scale per block"
+                .into(),
+            _ => "int16 inputs of the dense layers, symmetric, one scale per layer input".into(),
+        },
         activation_scales: scales,
         calibration_dataset: dataset.path().file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
         calibration_part: options.part.key().to_string(),
         calibration_views: options.views,
         calibration_seed: options.seed,
         calibration_ranges: ranges,
+        conv_activation_scales: conv_scales,
+        conv_calibration_ranges: conv_ranges,
         samples: options.samples,
         max_abs_diff_f32: worst,
     });

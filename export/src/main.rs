@@ -39,13 +39,19 @@ struct Cli {
     /// changes with its manifest.
     #[arg(long, value_name = "DIR", conflicts_with_all = ["checkpoint", "out", "add_weights", "model"], requires_all = ["dataset", "split"])]
     add_int8: Option<PathBuf>,
+    /// With --add-int8: quantise the convolutions after block 0 as well (int8 filters, one scale
+    /// per output channel, int8 inputs calibrated per block: weights element type 2), for CPUs
+    /// with int8 dot products (AArch64 `sdot`; elsewhere they run the portable kernel).
+    #[arg(long, requires = "add_int8")]
+    int8_convolutions: bool,
     /// With --add-int8: calibration views.
     #[arg(long, default_value_t = 4096, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
     calibration_views: u32,
     /// With --add-int8: the largest allowed absolute difference of any output against the f32
-    /// engine.
-    #[arg(long, default_value_t = 0.05, value_parser = tolerance)]
-    int8_tolerance: f32,
+    /// engine [default: 0.05, with --int8-convolutions 0.3 (the shipped model: 0.20, and +0.01
+    /// points on 1,000 meta-test tasks)].
+    #[arg(long, value_parser = tolerance)]
+    int8_tolerance: Option<f32>,
     /// Dataset of real views for the verification (default: the run's).
     #[arg(long)]
     dataset: Option<PathBuf>,
@@ -185,7 +191,8 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
             views: cli.calibration_views as usize,
             seed: 11,
             samples: cli.native_samples,
-            tolerance: cli.int8_tolerance,
+            tolerance: cli.int8_tolerance.unwrap_or(if cli.int8_convolutions { 0.3 } else { 0.05 }),
+            convolutions: cli.int8_convolutions,
         };
         let manifest = add_int8(dir, &dataset, &split, &options)?;
         let q = manifest.int8.as_ref().context("the new manifest has no `int8` section")?;

@@ -156,7 +156,8 @@ pub struct NativeSpec {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Int8Spec {
-    /// The weights file (listed in `files`; element type 1, int8 dense layers).
+    /// The weights file (listed in `files`; element type 1, int8 dense layers, or 2, int8
+    /// convolutions and dense layers: `metaview-export --add-int8 --int8-convolutions`).
     pub file: String,
     pub weights_bytes: usize,
     /// What is quantised, in words: the weights' and the activations' schemes.
@@ -172,6 +173,12 @@ pub struct Int8Spec {
     pub calibration_views: usize,
     pub calibration_seed: u64,
     pub calibration_ranges: [f32; 3],
+    /// Element type 2 only: the int8 activation scale of each block after the first (its
+    /// input), as in the file, and the largest input of each seen in calibration.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub conv_activation_scales: Vec<f32>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub conv_calibration_ranges: Vec<f32>,
     /// Glimpse steps compared against the f32 native engine (real views, random states and
     /// moves), and the largest absolute difference of any output.
     pub samples: usize,
@@ -737,7 +744,9 @@ fn check_words(
         return Err(WeightsFileError::NotWords(len));
     }
     let model = NativeModel::new(words.as_slice()).map_err(WeightsFileError::Format)?;
-    if model.precision() != precision {
+    // The int8 slot takes either int8 form (dense layers only, or convolutions too).
+    let fits = model.precision() == precision || (precision.int8_dense() && model.precision().int8_dense());
+    if !fits {
         return Err(WeightsFileError::Precision { found: model.precision().name(), expected: precision.name() });
     }
     let arch = model.architecture();

@@ -80,6 +80,17 @@ fn eval_gives_the_same_accuracy_on_both_engines_over_1000_tasks() {
 
 #[test]
 fn int8_export_is_calibrated_checked_and_close_to_f32() {
+    int8_export_check(false);
+}
+
+/// The same for the int8 convolutions (weights element type 2): on x86 they run the portable
+/// kernel, whose results every kernel set repeats bit for bit (the core's tests, under qemu too).
+#[test]
+fn int8_convolutions_export_is_calibrated_checked_and_close_to_f32() {
+    int8_export_check(true);
+}
+
+fn int8_export_check(convolutions: bool) {
     let dir = tempfile::tempdir().unwrap();
     let model = dir.path().join("model");
     std::fs::create_dir(&model).unwrap();
@@ -90,13 +101,22 @@ fn int8_export_is_calibrated_checked_and_close_to_f32() {
     let path = metaview_tests::procedural_dataset_at(dir.path(), 8, 32);
     let dataset = Arc::new(ViewGridDataset::open(&path).unwrap());
     let split = ClassSplit::load(&metaview_tests::procedural_split(&path)).unwrap();
-    let options = Int8Options { part: SplitPart::MetaTrain, views: 600, seed: 3, samples: 256, tolerance: 0.05 };
+    // The export's default tolerances (`metaview-export --int8-tolerance`).
+    let tolerance = if convolutions { 0.3 } else { 0.05 };
+    let options =
+        Int8Options { part: SplitPart::MetaTrain, views: 600, seed: 3, samples: 256, tolerance, convolutions };
     let manifest = add_int8(&model, &dataset, &split, &options).unwrap();
     let q = manifest.int8.as_ref().expect("an int8 section");
     assert_eq!((q.calibration_views, q.samples, q.calibration_part.as_str()), (600, 256, "meta_train"));
-    assert!(q.max_abs_diff_f32 > 0.0 && q.max_abs_diff_f32 <= 0.05, "{}", q.max_abs_diff_f32);
+    assert!(q.max_abs_diff_f32 > 0.0 && q.max_abs_diff_f32 <= tolerance, "{}", q.max_abs_diff_f32);
     assert!(q.calibration_ranges.iter().all(|&r| r > 0.0), "{:?}", q.calibration_ranges);
     assert!(q.weights_bytes * 2 < manifest.native.as_ref().unwrap().weights_bytes, "int8 is under half the f32 file");
+    // One int8 scale per block after the first, each its calibrated range's 127th.
+    let blocks = if convolutions { 3 } else { 0 };
+    assert_eq!((q.conv_activation_scales.len(), q.conv_calibration_ranges.len()), (blocks, blocks));
+    for (s, r) in q.conv_activation_scales.iter().zip(&q.conv_calibration_ranges) {
+        assert!(*r > 0.0 && (s * 127.0 - r).abs() <= 1e-6 * r, "{s} {r}");
+    }
 
     // Loaded as the runtime loads it; the same tasks through both precisions.
     let bundle = ModelBundle::load(&model).unwrap();
@@ -105,6 +125,8 @@ fn int8_export_is_calibrated_checked_and_close_to_f32() {
     let pool = TaskPool::new(&dataset, &classes, shape).unwrap();
     let mut f32_engine = native_engine(&bundle, None).unwrap();
     let mut int8_engine = native_engine_of(&bundle, Precision::Int8Dense, None).unwrap();
+    let want = if convolutions { Precision::Int8Conv } else { Precision::Int8Dense };
+    assert_eq!(int8_engine.model().precision(), want);
     let a = evaluate(&bundle, &mut f32_engine, dataset.clone(), &pool, 300, 2024, MovePolicy::Greedy).unwrap();
     let b = evaluate(&bundle, &mut int8_engine, dataset, &pool, 300, 2024, MovePolicy::Greedy).unwrap();
     assert!(a.accuracy > 0.3, "{}", a.accuracy);

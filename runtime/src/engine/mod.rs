@@ -64,7 +64,7 @@ pub fn native_engine_of(
                  use --engine tract, or add one with `metaview-export --add-weights {dir}`"
             ))
         })?,
-        Precision::Int8Dense => bundle.int8_weights.clone().ok_or_else(|| {
+        Precision::Int8Dense | Precision::Int8Conv => bundle.int8_weights.clone().ok_or_else(|| {
             EngineLoadError(format!(
                 "{dir}: the model has no int8 weights file: add one with \
                  `metaview-export --add-int8 {dir} --dataset FILE --split FILE`"
