@@ -72,7 +72,7 @@ pub fn native_engine_of(
         })?,
     };
     let model = NativeModel::new(words).map_err(|e| EngineLoadError(format!("{}: {e}", bundle.dir.display())))?;
-    let arena = vec![0f32; model.architecture().arena_len()];
+    let arena = vec![0f32; model.arena_len()];
     NativeEngine::with_kernels(model, arena, kernels.unwrap_or_else(host_kernels))
         .map_err(|e| EngineLoadError(format!("{}: {e}", bundle.dir.display())))
 }

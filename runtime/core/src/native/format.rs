@@ -387,6 +387,11 @@ impl Architecture {
 
     /// [`Architecture::buffers`] in checked u32.
     pub const fn checked_buffers(&self) -> Result<[u32; 3], WeightsError> {
+        self.checked_buffers_for(Precision::F32)
+    }
+
+    /// [`Architecture::buffers_for`] in checked u32.
+    pub const fn checked_buffers_for(&self, precision: Precision) -> Result<[u32; 3], WeightsError> {
         let a = tri!(self.words());
         let mut len = [0u32; 3];
         let padded = tri!(add32(a.image, 2, BUFFER));
@@ -412,11 +417,13 @@ impl Architecture {
         }
         if a.blocks > 1 {
             len[2] = tri!(mul32(16 * WINOGRAD_TILES as u32 * 2, a.filters, BUFFER));
-            // Or block 1's input as padded int8 codes ([`Precision::Int8Conv`]), four a word.
-            let padded = tri!(add32(a.image >> 1, 2, BUFFER));
-            let codes = tri!(mul32(tri!(mul32(padded, padded, BUFFER)), a.filters, BUFFER)).div_ceil(4);
-            if codes > len[2] {
-                len[2] = codes;
+            if matches!(precision, Precision::Int8Conv) {
+                // Or block 1's input (the largest) as zero-padded int8 codes, four a word.
+                let padded = tri!(add32(a.image >> 1, 2, BUFFER));
+                let codes = tri!(mul32(tri!(mul32(padded, padded, BUFFER)), a.filters, BUFFER)).div_ceil(4);
+                if codes > len[2] {
+                    len[2] = codes;
+                }
             }
         }
         Ok(len)
@@ -424,8 +431,13 @@ impl Architecture {
 
     /// [`Architecture::arena_len`] in checked u32.
     pub const fn checked_arena_len(&self) -> Result<u32, WeightsError> {
+        self.checked_arena_len_for(Precision::F32)
+    }
+
+    /// [`Architecture::arena_len_for`] in checked u32.
+    pub const fn checked_arena_len_for(&self, precision: Precision) -> Result<u32, WeightsError> {
         const WHAT: &str = "arena length";
-        let b = tri!(self.checked_buffers());
+        let b = tri!(self.checked_buffers_for(precision));
         add32(tri!(add32(b[0], b[1], WHAT)), b[2], WHAT)
     }
 
@@ -508,6 +520,7 @@ impl Architecture {
         if precision == Precision::Int8Conv && self.blocks > 1 && self.filters % 4 != 0 {
             return Err(WeightsError::Architecture("int8 convolutions need a multiple of 4 filters"));
         }
+        self.checked_arena_len_for(precision)?;
         let a = self.words()?;
         let mut at = HEADER_WORDS as u32;
         let mut take = |n: u32| -> Result<usize, WeightsError> {
@@ -600,11 +613,17 @@ impl Architecture {
     /// kernel; the Winograd blocks treat the border as zero themselves); the last block writes
     /// the features, followed by the move embedding; the dense layers (fusion, both GRU
     /// projections, the new state) then use the other buffer. The scratch holds the transformed
-    /// inputs and products of [`WINOGRAD_TILES`] tiles, or (int8 convolutions) a block's input as
-    /// zero-padded int8 codes, whichever is larger. Panics as [`Architecture::features`]
+    /// inputs and products of [`WINOGRAD_TILES`] tiles. Panics as [`Architecture::features`]
     /// does ([`Architecture::checked_buffers`] does not).
     pub const fn buffers(&self) -> [usize; 3] {
-        match self.checked_buffers() {
+        self.buffers_for(Precision::F32)
+    }
+
+    /// [`Architecture::buffers`] for a file of `precision`: for [`Precision::Int8Conv`], the
+    /// scratch also holds a block's input as zero-padded int8 codes (block 1's, the largest),
+    /// where that is larger than the Winograd scratch (views above 32 px at 32 filters).
+    pub const fn buffers_for(&self, precision: Precision) -> [usize; 3] {
+        match self.checked_buffers_for(precision) {
             Ok([a, b, c]) => [a as usize, b as usize, c as usize],
             Err(_) => panic!("an activation buffer size overflows u32: validate the architecture first"),
         }
@@ -618,7 +637,12 @@ impl Architecture {
     /// refuses (so never on a parsed file's); [`Architecture::checked_arena_len`] returns the
     /// error instead.
     pub const fn arena_len(&self) -> usize {
-        match self.checked_arena_len() {
+        self.arena_len_for(Precision::F32)
+    }
+
+    /// [`Architecture::arena_len`] for a file of `precision` ([`Architecture::buffers_for`]).
+    pub const fn arena_len_for(&self, precision: Precision) -> usize {
+        match self.checked_arena_len_for(precision) {
             Ok(v) => v as usize,
             Err(_) => panic!("the arena length overflows u32: validate the architecture first"),
         }

@@ -92,6 +92,12 @@ impl<W: AsRef<[f32]>> NativeModel<W> {
         &self.arch
     }
 
+    /// Activation arena values the engine needs for this file
+    /// ([`Architecture::arena_len_for`] its precision).
+    pub fn arena_len(&self) -> usize {
+        self.arch.arena_len_for(self.layout.precision)
+    }
+
     /// Bytes of the weights file.
     pub fn bytes(&self) -> usize {
         self.words.as_ref().len() * 4
@@ -167,7 +173,7 @@ pub struct NativeEngine<W, A> {
 }
 
 impl<W: AsRef<[f32]>, A: AsMut<[f32]>> NativeEngine<W, A> {
-    /// An engine on `model` with the arena `arena` (at least [`Architecture::arena_len`] values)
+    /// An engine on `model` with the arena `arena` (at least [`NativeModel::arena_len`] values)
     /// and the fastest kernels this CPU has.
     pub fn new(model: NativeModel<W>, arena: A) -> Result<Self, EngineError> {
         Self::with_kernels(model, arena, Kernels::detect())
@@ -176,7 +182,7 @@ impl<W: AsRef<[f32]>, A: AsMut<[f32]>> NativeEngine<W, A> {
     /// As [`NativeEngine::new`] with the kernels chosen by the caller (a [`Kernels`] token: the
     /// portable set, or one that detection vouched for).
     pub fn with_kernels(model: NativeModel<W>, mut arena: A, kernels: Kernels) -> Result<Self, EngineError> {
-        let need = model.arch.arena_len();
+        let need = model.arena_len();
         let found = arena.as_mut().len();
         if found < need {
             return Err(EngineError::Shape { buffer: "arena", expected: need, found });
@@ -230,8 +236,8 @@ impl<W: AsRef<[f32]>, A: AsMut<[f32]>> PerceptionEngine for NativeEngine<W, A> {
         let (s, f, h, e, u) = (arch.image, arch.filters, arch.hidden, arch.move_embedding, arch.fusion);
         check_step_buffers(s * s, h, arch.moves, view, previous, state, logits)?;
         let (model, layout, k) = (&self.model, &self.model.layout, self.kernels);
-        let [len0, len1, _] = arch.buffers();
-        let arena = &mut self.arena.as_mut()[..arch.arena_len()];
+        let [len0, len1, _] = arch.buffers_for(layout.precision);
+        let arena = &mut self.arena.as_mut()[..model.arena_len()];
         let (first, rest) = arena.split_at_mut(len0);
         let (second, scratch) = rest.split_at_mut(len1);
         let mut buffers = [first, second];
@@ -479,8 +485,11 @@ mod tests {
         let views: std::vec::Vec<std::vec::Vec<f32>> =
             (0..3).map(|v| (0..256).map(|i| (((i * 7 + v * 13) % 17) as f32 / 17.0)).collect()).collect();
         // Calibrate as the export does, on the views to come.
-        let mut f32_engine =
-            NativeEngine::new(NativeModel::new(words.as_slice()).unwrap(), std::vec![0f32; MID.arena_len()]).unwrap();
+        let mut f32_engine = NativeEngine::new(
+            NativeModel::new(words.as_slice()).unwrap(),
+            std::vec![0f32; MID.arena_len_for(Precision::Int8Conv)],
+        )
+        .unwrap();
         f32_engine.observe_activations();
         let (mut state, mut logits) = (std::vec![0f32; 16], std::vec![0f32; 5]);
         for (t, view) in views.iter().enumerate() {
@@ -500,7 +509,8 @@ mod tests {
         sets.extend(kernels::sets_under_test("int8_conv_engine_follows_the_f32_engine"));
         let run = |k: Kernels| {
             let model = NativeModel::new(int8.as_slice()).unwrap();
-            let mut engine = NativeEngine::with_kernels(model, std::vec![0f32; MID.arena_len()], k).unwrap();
+            let mut engine =
+                NativeEngine::with_kernels(model, std::vec![0f32; MID.arena_len_for(Precision::Int8Conv)], k).unwrap();
             let (mut state, mut logits) = (std::vec![0f32; 16], std::vec![0f32; 5]);
             let mut steps = std::vec::Vec::new();
             for (t, view) in views.iter().enumerate() {
@@ -511,8 +521,11 @@ mod tests {
         };
         let portable = run(Kernels::PORTABLE);
         let mut reference = (std::vec![0f32; 16], std::vec![0f32; 5]);
-        let mut f32_engine =
-            NativeEngine::new(NativeModel::new(words.as_slice()).unwrap(), std::vec![0f32; MID.arena_len()]).unwrap();
+        let mut f32_engine = NativeEngine::new(
+            NativeModel::new(words.as_slice()).unwrap(),
+            std::vec![0f32; MID.arena_len_for(Precision::Int8Conv)],
+        )
+        .unwrap();
         for (t, view) in views.iter().enumerate() {
             f32_engine.step(view, t, &mut reference.0, &mut reference.1).unwrap();
             let (p, r) = (&portable[t], &reference);
@@ -539,6 +552,11 @@ mod tests {
         assert!(matches!(e, WeightsError::Architecture(_)), "{e}");
         assert!(format::quantize_file_as(&words, Precision::Int8Conv, &scales[..3], &mut int8).is_err());
         assert!(format::quantize_file_as(&words, Precision::F32, &[], &mut int8).is_err());
+        // The scratch holds block 1's padded codes where they outgrow the Winograd scratch.
+        let paper = Architecture::PAPER;
+        assert_eq!(paper.arena_len_for(Precision::Int8Conv), paper.arena_len());
+        let wide = Architecture { image: 64, ..paper };
+        assert_eq!(wide.arena_len_for(Precision::Int8Conv) - wide.arena_len(), 34 * 34 * 32 / 4 - 128 * 32);
         let odd = Architecture { filters: 6, ..MID };
         assert!(odd.layout_for(Precision::Int8Conv).is_err());
         assert!(odd.layout_for(Precision::Int8Dense).is_ok());
