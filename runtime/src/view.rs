@@ -381,6 +381,8 @@ struct Resampler {
     /// `cols` floats per view row; or the view itself when the window is the view (`copy`).
     column: Vec<f32>,
     copy: Option<Vec<u8>>,
+    /// Whether the AVX2 + FMA row kernels run (x86-64 only; elsewhere never read).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     avx2: bool,
 }
 
