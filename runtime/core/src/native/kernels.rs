@@ -497,8 +497,21 @@ pub fn quantize_padded_i8(input: &[f32], side: usize, c: usize, inverse_scale: f
     }
 }
 
+/// The operands of one int8 convolution block ([`conv_int8_relu_pool`]).
+#[derive(Clone, Copy, Debug)]
+pub struct Int8Block<'a> {
+    pub codes: &'a [i8],
+    pub side: usize,
+    pub cin: usize,
+    pub weight: &'a [i8],
+    pub scales: &'a [f32],
+    pub x_scale: f32,
+    pub bias: &'a [f32],
+    pub filters: usize,
+}
+
 /// Fused conv3x3 (stride 1, pad 1) + bias + ReLU + max-pool 2x2 with int8 weights and int8
-/// activations, summed exactly in int32:
+/// activations, summed exactly in int32 ([`Int8Block`]'s fields):
 ///
 /// - `codes`: `[side + 2][side + 2][cin]` int8, zero border ([`quantize_padded_i8`], step
 ///   `x_scale`); `cin % 4 == 0`;
@@ -509,19 +522,8 @@ pub fn quantize_padded_i8(input: &[f32], side: usize, c: usize, inverse_scale: f
 ///
 /// Each pooled value is `max(0, max(window sums) * (scales[o] * x_scale) + bias[o])` (the scale
 /// is above 0, so the max commutes with it). Every kernel set gives the same bits.
-#[allow(clippy::too_many_arguments)]
-pub fn conv_int8_relu_pool(
-    kernels: Kernels,
-    codes: &[i8],
-    side: usize,
-    cin: usize,
-    weight: &[i8],
-    scales: &[f32],
-    x_scale: f32,
-    bias: &[f32],
-    filters: usize,
-    out: &mut [f32],
-) {
+pub fn conv_int8_relu_pool(kernels: Kernels, block: Int8Block, out: &mut [f32]) {
+    let Int8Block { codes, side, cin, weight, scales, bias, filters, .. } = block;
     let os = pooled(side);
     assert!(cin % 4 == 0, "int8 convolutions take groups of four input channels");
     assert!(codes.len() >= (side + 2) * (side + 2) * cin, "int8 convolution input buffer");
@@ -531,25 +533,15 @@ pub fn conv_int8_relu_pool(
     if matches!(kernels.0, Set::NeonDot) && filters % 16 == 0 && cin % 16 == 0 {
         // SAFETY: the token vouches for the dot-product instructions (`neon_dot_unchecked`);
         // every access is within the lengths asserted above.
-        unsafe { neon_dot::conv_int8_relu_pool(codes, side, cin, weight, scales, x_scale, bias, filters, out) };
+        unsafe { neon_dot::conv_int8_relu_pool(block, out) };
         return;
     }
     let _ = kernels;
-    conv_int8_portable(codes, side, cin, weight, scales, x_scale, bias, filters, out);
+    conv_int8_portable(block, out);
 }
 
-#[allow(clippy::too_many_arguments)]
-fn conv_int8_portable(
-    codes: &[i8],
-    side: usize,
-    cin: usize,
-    weight: &[i8],
-    scales: &[f32],
-    x_scale: f32,
-    bias: &[f32],
-    filters: usize,
-    out: &mut [f32],
-) {
+fn conv_int8_portable(block: Int8Block, out: &mut [f32]) {
+    let Int8Block { codes, side, cin, weight, scales, x_scale, bias, filters } = block;
     const LANES: usize = 16;
     let (os, iw, groups) = (pooled(side), side + 2, cin / 4);
     for py in 0..os {
@@ -1286,18 +1278,8 @@ mod neon_dot {
     /// pixel and 16 output channels: the four window positions times four vectors of 4 channels,
     /// 16 int32 accumulators; per tap and 16 input channels, one 16-byte load of each position's
     /// codes and 16 of weights feed 64 dot products (1,024 multiply-adds).
-    #[allow(clippy::too_many_arguments)]
-    pub unsafe fn conv_int8_relu_pool(
-        codes: &[i8],
-        side: usize,
-        cin: usize,
-        weight: &[i8],
-        scales: &[f32],
-        x_scale: f32,
-        bias: &[f32],
-        filters: usize,
-        out: &mut [f32],
-    ) {
+    pub unsafe fn conv_int8_relu_pool(block: super::Int8Block, out: &mut [f32]) {
+        let super::Int8Block { codes, side, cin, weight, scales, x_scale, bias, filters } = block;
         let (os, iw, groups) = (side / 2, side + 2, cin / 4);
         let (cp, wp, sp, bp, op) = (codes.as_ptr(), weight.as_ptr(), scales.as_ptr(), bias.as_ptr(), out.as_mut_ptr());
         let (zero, fzero, xs) = (vdupq_n_s32(0), vdupq_n_f32(0.0), vdupq_n_f32(x_scale));
@@ -1663,7 +1645,9 @@ mod tests {
             let mut portable = std::vec::Vec::new();
             for &k in &sets {
                 let mut out = std::vec![f32::NAN; os * os * filters];
-                conv_int8_relu_pool(k, &codes, side, cin, &w, &scales, x_scale, &b, filters, &mut out);
+                let block =
+                    Int8Block { codes: &codes, side, cin, weight: &w, scales: &scales, x_scale, bias: &b, filters };
+                conv_int8_relu_pool(k, block, &mut out);
                 if k == Kernels::PORTABLE {
                     portable = out.clone();
                 }

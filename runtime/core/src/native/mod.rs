@@ -268,7 +268,8 @@ impl<W: AsRef<[f32]>, A: AsMut<[f32]>> PerceptionEngine for NativeEngine<W, A> {
                 kernels::quantize_padded_i8(src, side, cin, 1.0 / x_scale, codes);
                 let weight = model.int8s(layout.conv_weight[i], 9 * cin * f);
                 let scales = model.tensor(layout.conv_scale[i], f);
-                kernels::conv_int8_relu_pool(k, codes, side, cin, weight, scales, x_scale, bias, f, dst);
+                let block = kernels::Int8Block { codes, side, cin, weight, scales, x_scale, bias, filters: f };
+                kernels::conv_int8_relu_pool(k, block, dst);
             } else {
                 kernels::winograd_relu_pool(k, src, side, cin, weight, bias, f, dst, scratch);
             }
