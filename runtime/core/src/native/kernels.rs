@@ -8,9 +8,10 @@
 //!   that has floating point (the `-softfloat` ones excepted, where this set does not exist), so
 //!   no detection is needed. [`Kernels::neon_dot_unchecked`] also vouches for the dot-product
 //!   instructions (FEAT_DotProd), which the core cannot detect without an OS: the host runtime
-//!   asks `is_aarch64_feature_detected!("dotprod")`, a firmware knows its core. For now the
-//!   dot-product set runs the NEON kernels (the int8 layers take int16 activations, which the
-//!   8-bit dot products do not multiply).
+//!   asks `is_aarch64_feature_detected!("dotprod")`, a firmware knows its core. The dot-product
+//!   set adds the int8 convolutions ([`conv_int8_relu_pool`], weights element type 2) on
+//!   `sdot`; for the rest it runs the NEON kernels (the int8 dense layers take int16
+//!   activations, which the 8-bit dot products do not multiply).
 //!
 //! [`Kernels`] is a token: safe code gets one only from detection (or the portable set), so no
 //! safe call can run instructions the CPU lacks. A firmware that knows its core without asking
