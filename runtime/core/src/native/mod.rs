@@ -484,7 +484,7 @@ mod tests {
         }
         let words = with_winograd_filters(&MID, &file(&MID, 7), 8);
         let views: std::vec::Vec<std::vec::Vec<f32>> =
-            (0..3).map(|v| (0..256).map(|i| (((i * 7 + v * 13) % 17) as f32 / 17.0)).collect()).collect();
+            (0..3).map(|v| (0..256).map(|i| ((i * 7 + v * 13) % 17) as f32 / 17.0).collect()).collect();
         // Calibrate as the export does, on the views to come.
         let mut f32_engine = NativeEngine::new(
             NativeModel::new(words.as_slice()).unwrap(),
