@@ -201,17 +201,21 @@ class Driver:
                 subprocess.run(self.settings["build"], cwd=ROOT, check=True)
         names = ["pca"] + ([exp["dataset"]] if exp.get("dataset", "pca") != "pca" else [])
         for name in names:
-            ds = self.datasets[name]
-            env = self.base_env() | {"path": self.dataset_path(name)}
-            argv = [expand(a, env) for a in ds["render"]]
-            line = f"[ -f {shlex.quote(env['path'])} ] || {shlex.join(argv)}"
-            if "threads" in ds:  # COIL's import runs with RAYON_NUM_THREADS=1
-                line = f"[ -f {shlex.quote(env['path'])} ] || RAYON_NUM_THREADS={ds['threads']} {shlex.join(argv)}"
-            self.out(line, depth)
-            if not self.dry and not (ROOT / env["path"]).is_file():
-                subprocess.run(argv, cwd=ROOT, check=True, env=self.env_for(ds.get("threads", threads)))
+            self.render(name, depth, threads)
         world = exp.get("dataset", "pca")
         return self.dataset_path(world if self.datasets[world].get("world", True) else "pca")
+
+    def render(self, name, depth, threads=None):
+        """Renders the dataset `name` unless its file is there."""
+        ds = self.datasets[name]
+        env = self.base_env() | {"path": self.dataset_path(name)}
+        argv = [expand(a, env) for a in ds["render"]]
+        line = f"[ -f {shlex.quote(env['path'])} ] || {shlex.join(argv)}"
+        if "threads" in ds:  # COIL's import runs with RAYON_NUM_THREADS=1
+            line = f"[ -f {shlex.quote(env['path'])} ] || RAYON_NUM_THREADS={ds['threads']} {shlex.join(argv)}"
+        self.out(line, depth)
+        if not self.dry and not (ROOT / env["path"]).is_file():
+            subprocess.run(argv, cwd=ROOT, check=True, env=self.env_for(ds.get("threads", threads)))
 
     # -- steps
 
@@ -341,7 +345,12 @@ class Driver:
             if done == tasks and not (ROOT / folder / "latest.safetensors").is_file():
                 return None, f"{folder}: trained ({done} tasks; restored from {CHECKPOINTS.name}/)"
             return [binary, "--resume", folder, "--tasks", str(tasks), "--quiet"], f"{folder}: resumes ({done} done)"
-        dataset = self.dataset_path(expand(run["dataset"], env)) if "dataset" in run else ctx["dataset"]
+        if "dataset" in run:
+            # A run's own dataset (a parameter, such as recipe_seeds' views) is rendered first.
+            self.render(expand(run["dataset"], env), 1)
+            dataset = self.dataset_path(expand(run["dataset"], env))
+        else:
+            dataset = ctx["dataset"]
         sets = []
         if "refit" in run:  # refit_policy_head
             base = expand(run["refit"], env)
