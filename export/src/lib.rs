@@ -529,8 +529,8 @@ pub struct Int8Options {
     /// Glimpse steps compared against the f32 engine, and the largest difference allowed.
     pub samples: usize,
     pub tolerance: f32,
-    /// Element type 2 ([`Precision::Int8Conv`]): the convolutions after block 0 int8 too, for
-    /// CPUs with int8 dot products; else element type 1 (dense layers only).
+    /// Element type 2 ([`Precision::Int8Conv`]): the convolutions int8 too, for CPUs with int8
+    /// dot products; else element type 1 (dense layers only).
     pub convolutions: bool,
 }
 
@@ -541,7 +541,7 @@ pub const INT8_ACTIVATION_HEADROOM: f32 = 2.0;
 
 /// Gives the model folder `dir` (which must have the f32 native weights) `perception.int8.weights`:
 /// its dense layers quantised to int8 per output row (`quantize_file`; with
-/// `options.convolutions` the later blocks' convolutions per output channel too, `quantize_file_as`), their inputs' int16
+/// `options.convolutions` every block's convolution per output channel too, `quantize_file_as`), their inputs' int16
 /// scales calibrated on `options.views` real views of the split part (the f32 engine's largest
 /// fusion and GRU inputs, times [`INT8_ACTIVATION_HEADROOM`]; the state's scale is fixed by the
 /// GRU's range, |h| < 1). Verified against the f32 engine on `options.samples` glimpse steps,
@@ -590,13 +590,14 @@ pub fn add_int8(
         ranges[1] * INT8_ACTIVATION_HEADROOM / INT16_MAX_CODE,
         1.0 / INT16_MAX_CODE,
     ];
-    // Element type 2: each later block's input as int8 codes of its calibrated range (ReLU
-    // outputs, so the 127 positive codes cover 0..range; larger inputs saturate). Clipping
+    // Element type 2: each block's input as int8 codes of its calibrated range (the view's
+    // pixels and the later blocks' ReLU outputs are at least 0, so the 127 positive codes cover
+    // 0..range; larger inputs saturate). Clipping
     // below the range was tried on the shipped model and is worse: at 0.7 and 0.5 of it the
     // largest difference from f32 grows from 0.20 to 0.22 and 0.52.
     let precision = if options.convolutions { Precision::Int8Conv } else { Precision::Int8Dense };
     let conv_ranges: Vec<f32> = match precision {
-        Precision::Int8Conv => engine.conv_input_ranges().expect("observed above")[1..arch.blocks].to_vec(),
+        Precision::Int8Conv => engine.conv_input_ranges().expect("observed above")[..arch.blocks].to_vec(),
         _ => Vec::new(),
     };
     if !conv_ranges.iter().all(|r| r.is_finite() && *r > 0.0) {
@@ -623,7 +624,7 @@ pub fn add_int8(
         weights_bytes: bytes.len(),
         weights: match precision {
             Precision::Int8Conv => "int8 dense layers (fusion, GRU, policy), symmetric, one scale per output row; \
-                 int8 convolutions after block 0, symmetric, one scale per output channel; block 0 f32"
+                 int8 convolutions, symmetric, one scale per output channel"
                 .into(),
             _ => {
                 "int8 dense layers (fusion, GRU, policy), symmetric, one scale per output row; convolutions f32".into()
@@ -631,7 +632,7 @@ pub fn add_int8(
         },
         activations: match precision {
             Precision::Int8Conv => "int16 inputs of the dense layers, symmetric, one scale per layer input; \
-                 int8 inputs of the convolutions after block 0, one scale per block"
+                 int8 inputs of the convolutions (the view for block 0), one scale per block"
                 .into(),
             _ => "int16 inputs of the dense layers, symmetric, one scale per layer input".into(),
         },

@@ -39,8 +39,8 @@ struct Cli {
     /// changes with its manifest.
     #[arg(long, value_name = "DIR", conflicts_with_all = ["checkpoint", "out", "add_weights", "model"], requires_all = ["dataset", "split"])]
     add_int8: Option<PathBuf>,
-    /// With --add-int8: quantise the convolutions after block 0 as well (int8 filters, one scale
-    /// per output channel, int8 inputs calibrated per block: weights element type 2), for CPUs
+    /// With --add-int8: quantise the convolutions as well (int8 filters, one scale per output
+    /// channel, int8 inputs calibrated per block: weights element type 2), for CPUs
     /// with int8 dot products (AArch64 `sdot`; elsewhere they run the portable kernel).
     #[arg(long, requires = "add_int8")]
     int8_convolutions: bool,

@@ -173,8 +173,8 @@ pub struct Int8Spec {
     pub calibration_views: usize,
     pub calibration_seed: u64,
     pub calibration_ranges: [f32; 3],
-    /// Element type 2 only: the int8 activation scale of each block after the first (its
-    /// input), as in the file, and the largest input of each seen in calibration.
+    /// Element type 2 only: the int8 activation scale of each block (its input; the view for
+    /// block 0), as in the file, and the largest input of each seen in calibration.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub conv_activation_scales: Vec<f32>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]

@@ -111,8 +111,8 @@ fn int8_export_check(convolutions: bool) {
     assert!(q.max_abs_diff_f32 > 0.0 && q.max_abs_diff_f32 <= tolerance, "{}", q.max_abs_diff_f32);
     assert!(q.calibration_ranges.iter().all(|&r| r > 0.0), "{:?}", q.calibration_ranges);
     assert!(q.weights_bytes * 2 < manifest.native.as_ref().unwrap().weights_bytes, "int8 is under half the f32 file");
-    // One int8 scale per block after the first, each its calibrated range's 127th.
-    let blocks = if convolutions { 3 } else { 0 };
+    // One int8 scale per block, each its calibrated range's 127th.
+    let blocks = if convolutions { 4 } else { 0 };
     assert_eq!((q.conv_activation_scales.len(), q.conv_calibration_ranges.len()), (blocks, blocks));
     for (s, r) in q.conv_activation_scales.iter().zip(&q.conv_calibration_ranges) {
         assert!(*r > 0.0 && (s * 127.0 - r).abs() <= 1e-6 * r, "{s} {r}");

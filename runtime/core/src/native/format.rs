@@ -38,14 +38,18 @@
 //! slower than int8 would, while the dense layers are bound by the bytes of their weights.
 //!
 //! **Element type 2, int8 convolutions and dense layers** ([`Precision::Int8Conv`]), for CPUs
-//! with int8 dot products (AArch64's `sdot`): as element type 1, but every block after the
-//! first stores its convolution as int8, symmetric, one scale per output channel: the
-//! `9 C_in F` bytes in the dot-product order `[9][C_in / 4][F][4]` (tap `ky * 3 + kx`, a group of
-//! four input channels, the output channel, the channel within the group; packed four to a word),
-//! then the `[F]` f32 scales, then the f32 bias. Block 0 (one input channel) stays f32. The
-//! payload ends with the three dense activation scales, then one int8 activation scale per block
-//! after the first (its input, calibrated at export; the codes are `x / scale` rounded, at most
-//! 127). `F` must be a multiple of 4.
+//! with int8 dot products (AArch64's `sdot`): as element type 1, but every block stores its
+//! convolution as int8, symmetric, one scale per output channel, in the dot-product instructions'
+//! operand order (packed four to a word), then the `[F]` f32 scales, then the f32 bias:
+//! - block 0 (one input channel): `[3][F][4]`, 12 F bytes (kernel row `ky`, the output channel,
+//!   `kx` 0..=2 and a fourth code that must be 0: each row's three taps are one group of four);
+//! - every later block: the `9 C_in F` bytes as `[9][C_in / 4][F][4]` (tap `ky * 3 + kx`, a group
+//!   of four input channels, the output channel, the channel within the group).
+//!
+//! The payload ends with the three dense activation scales, then one int8 activation scale per
+//! block (its input, the view for block 0, calibrated at export; the codes are `x / scale`
+//! rounded, at most 127 in magnitude). `F` must be a multiple of 4 where there is a block after
+//! the first.
 
 /// `MVWT`, little-endian.
 pub const WEIGHTS_MAGIC: u32 = u32::from_le_bytes(*b"MVWT");
@@ -106,13 +110,16 @@ impl Precision {
         matches!(self, Precision::Int8Dense | Precision::Int8Conv)
     }
 
-    /// Whether block `block`'s convolution is int8 (element type 2, blocks after the first).
-    pub const fn int8_conv(self, block: usize) -> bool {
-        matches!(self, Precision::Int8Conv) && block > 0
+    /// Whether the convolutions are int8 (element type 2, every block).
+    pub const fn int8_conv(self) -> bool {
+        matches!(self, Precision::Int8Conv)
     }
 }
 /// Words before the payload.
 pub const HEADER_WORDS: usize = 11;
+/// Bytes after the view's padded int8 codes that block 0's int8 kernel may read (the fourth,
+/// zero-weighted tap of a kernel row at the last column): the scratch holds them.
+pub const VIEW_CODE_SLACK: usize = 4;
 /// Winograd F(2x2, 3x3) tiles transformed and multiplied together (the scratch is sized for
 /// this many).
 pub const WINOGRAD_TILES: usize = 4;
@@ -167,6 +174,9 @@ pub enum WeightsError {
     Payload { declared: usize, implied: usize },
     #[error("checksum mismatch: stored {stored:#010x}, computed {computed:#010x} (corrupt file?)")]
     Checksum { stored: u32, computed: u32 },
+    /// A nonzero code where block 0's int8 filters hold the fourth, unused tap of a kernel row.
+    #[error("`{tensor}` code {index} is a kernel row's unused fourth tap and must be 0")]
+    PadCode { tensor: TensorName, index: usize },
     #[error("the bytes are not 4-byte aligned, or their length is not a multiple of 4")]
     Misaligned,
     #[error("this target is big-endian: load the file word by word instead")]
@@ -220,8 +230,8 @@ pub struct Layout {
     pub precision: Precision,
     pub conv_weight: [usize; MAX_BLOCKS],
     pub conv_bias: [usize; MAX_BLOCKS],
-    /// Per-output-channel scales of the int8 convolutions ([`Precision::Int8Conv`], blocks
-    /// after the first; 0 otherwise).
+    /// Per-output-channel scales of the int8 convolutions ([`Precision::Int8Conv`]; 0
+    /// otherwise).
     pub conv_scale: [usize; MAX_BLOCKS],
     pub embedding_weight: usize,
     pub embedding_bias: usize,
@@ -238,7 +248,7 @@ pub struct Layout {
     pub gru_hidden_scale: usize,
     pub policy_scale: usize,
     /// The [`ACTIVATION_SCALES`] activation scales (int8 files; 0 in f32 files), followed in
-    /// [`Precision::Int8Conv`] files by one per block after the first.
+    /// [`Precision::Int8Conv`] files by one per block.
     pub activation_scales: usize,
     /// Payload words.
     pub payload: usize,
@@ -372,6 +382,15 @@ impl Architecture {
         Ok(mul32(mul32(taps, cin, WHAT)?, f, WHAT)? as usize)
     }
 
+    /// Bytes of block `block`'s int8 filters in a [`Precision::Int8Conv`] file: `12 F` for block
+    /// 0 (`[3][F][4]`), `9 C_in F` for the others (`[9][C_in / 4][F][4]`).
+    pub fn int8_conv_weight_bytes(&self, block: usize) -> Result<usize, WeightsError> {
+        const WHAT: &str = "convolution filter size";
+        let (taps, cin, f) =
+            (if block == 0 { 12 } else { 9 }, word32(self.channels_in(block), WHAT)?, word32(self.filters, WHAT)?);
+        Ok(mul32(mul32(taps, cin, WHAT)?, f, WHAT)? as usize)
+    }
+
     /// [`Architecture::features`] in checked u32.
     pub const fn checked_features(&self) -> Result<u32, WeightsError> {
         let a = tri!(self.words());
@@ -418,12 +437,22 @@ impl Architecture {
         if a.blocks > 1 {
             len[2] = tri!(mul32(16 * WINOGRAD_TILES as u32 * 2, a.filters, BUFFER));
             if matches!(precision, Precision::Int8Conv) {
-                // Or block 1's input (the largest) as zero-padded int8 codes, four a word.
+                // Or block 1's input (the largest after the view) as zero-padded int8 codes,
+                // four a word.
                 let padded = tri!(add32(a.image >> 1, 2, BUFFER));
                 let codes = tri!(mul32(tri!(mul32(padded, padded, BUFFER)), a.filters, BUFFER)).div_ceil(4);
                 if codes > len[2] {
                     len[2] = codes;
                 }
+            }
+        }
+        if matches!(precision, Precision::Int8Conv) {
+            // Or the view as zero-padded int8 codes, and the 4 bytes past them that block 0's
+            // kernel reads (times a zero code).
+            let padded = tri!(add32(a.image, 2, BUFFER));
+            let codes = tri!(add32(tri!(mul32(padded, padded, BUFFER)), VIEW_CODE_SLACK as u32, BUFFER)).div_ceil(4);
+            if codes > len[2] {
+                len[2] = codes;
             }
         }
         Ok(len)
@@ -532,8 +561,8 @@ impl Architecture {
         let mut conv_bias = [0; MAX_BLOCKS];
         let mut conv_scale = [0; MAX_BLOCKS];
         for i in 0..self.blocks {
-            if precision.int8_conv(i) {
-                conv_weight[i] = take((self.conv_weight_len(i)? as u32 / 16 * 9).div_ceil(4))?;
+            if precision.int8_conv() {
+                conv_weight[i] = take((self.int8_conv_weight_bytes(i)? as u32).div_ceil(4))?;
                 conv_scale[i] = take(a.filters)?;
             } else {
                 conv_weight[i] = take(self.conv_weight_len(i)? as u32)?;
@@ -586,13 +615,13 @@ impl Architecture {
     }
 
     /// Activation scales at the end of a `precision` payload: none in f32, the
-    /// [`ACTIVATION_SCALES`] of the dense layers in int8, and one more per block after the first
+    /// [`ACTIVATION_SCALES`] of the dense layers in int8, and one more per block (its input)
     /// with int8 convolutions.
     pub const fn activation_scale_count(&self, precision: Precision) -> usize {
         match precision {
             Precision::F32 => 0,
             Precision::Int8Dense => ACTIVATION_SCALES,
-            Precision::Int8Conv => ACTIVATION_SCALES + self.blocks.saturating_sub(1),
+            Precision::Int8Conv => ACTIVATION_SCALES + self.blocks,
         }
     }
 
@@ -858,10 +887,20 @@ pub fn check_values(words: &[f32], arch: &Architecture, layout: &Layout) -> Resu
     };
     let a = arch.words()?;
     for i in 0..a.blocks as usize {
-        if layout.precision.int8_conv(i) {
+        if layout.precision.int8_conv() {
             let scales = values(layout.conv_scale[i], a.filters as usize)?;
             if let Some(row) = scales.iter().position(|s| !(s.is_finite() && *s > 0.0)) {
                 return Err(WeightsError::RowScale { tensor: TensorName::ConvWeight(i), row });
+            }
+            if i == 0 {
+                // Block 0's `[3][F][4]` codes: the fourth of each group multiplies the code past
+                // a kernel row, so it must be 0.
+                let bytes = arch.int8_conv_weight_bytes(0)?;
+                for (w, &word) in values(layout.conv_weight[0], bytes / 4)?.iter().enumerate() {
+                    if word.to_bits() >> 24 != 0 {
+                        return Err(WeightsError::PadCode { tensor: TensorName::ConvWeight(0), index: 4 * w + 3 });
+                    }
+                }
             }
         } else {
             finite(TensorName::ConvWeight(i), layout.conv_weight[i], arch.conv_weight_len(i)?)?;
@@ -942,10 +981,11 @@ fn weight_code(w: f32, scale: f32) -> i8 {
 }
 
 /// As [`quantize_file`], into a file of `precision` (an int8 one): for
-/// [`Precision::Int8Conv`], `activation_scales` also holds one scale per block after the first
-/// ([`Architecture::activation_scale_count`] in all), and each such block's filters, taken back
-/// from the Winograd domain ([`winograd_filter_inverse`]), become int8 codes with one scale per
-/// output channel (its largest `|w|` / 127, 1 for an all-zero channel). No allocation.
+/// [`Precision::Int8Conv`], `activation_scales` also holds one scale per block
+/// ([`Architecture::activation_scale_count`] in all), and each block's filters (the later ones
+/// taken back from the Winograd domain, [`winograd_filter_inverse`]) become int8 codes with one
+/// scale per output channel (its largest `|w|` / 127, 1 for an all-zero channel). No
+/// allocation.
 pub fn quantize_file_as(
     file: &[f32],
     precision: Precision,
@@ -974,11 +1014,24 @@ pub fn quantize_file_as(
     for i in 0..arch.blocks {
         out[to.conv_bias[i]..to.conv_bias[i] + f].copy_from_slice(&file[from.conv_bias[i]..from.conv_bias[i] + f]);
         let len = arch.conv_weight_len(i)?;
-        if !precision.int8_conv(i) {
+        if !precision.int8_conv() {
             out[to.conv_weight[i]..to.conv_weight[i] + len].copy_from_slice(&file[from.conv_weight[i]..][..len]);
             continue;
         }
         let (cin, groups, u) = (arch.channels_in(i), arch.channels_in(i) / 4, &file[from.conv_weight[i]..][..len]);
+        out[to.conv_weight[i]..to.conv_weight[i] + arch.int8_conv_weight_bytes(i)?.div_ceil(4)].fill(0.0);
+        let channel_scale = |largest: f32| if largest > 0.0 { largest / INT8_MAX_CODE } else { 1.0 };
+        if i == 0 {
+            // `[3][3][1][F]` f32 into `[3][F][4]` codes, the fourth of each group 0.
+            for o in 0..f {
+                let scale = channel_scale((0..9).fold(0f32, |a, t| a.max(u[t * f + o].abs())));
+                for t in 0..9 {
+                    put_code(out, to.conv_weight[0], ((t / 3) * f + o) * 4 + t % 3, weight_code(u[t * f + o], scale));
+                }
+                out[to.conv_scale[0] + o] = scale;
+            }
+            continue;
+        }
         // Filter (c, o) of the `[16][cin][F]` Winograd-domain tensor, in the spatial domain.
         let spatial = |c: usize, o: usize| {
             let mut t = [0f32; 16];
@@ -987,10 +1040,8 @@ pub fn quantize_file_as(
             }
             winograd_filter_inverse(&t)
         };
-        out[to.conv_weight[i]..to.conv_weight[i] + (9 * cin * f).div_ceil(4)].fill(0.0);
         for o in 0..f {
-            let largest = (0..cin).flat_map(|c| spatial(c, o)).fold(0f32, |a, w| a.max(w.abs()));
-            let scale = if largest > 0.0 { largest / INT8_MAX_CODE } else { 1.0 };
+            let scale = channel_scale((0..cin).flat_map(|c| spatial(c, o)).fold(0f32, |a, w| a.max(w.abs())));
             for c in 0..cin {
                 for (t, &w) in spatial(c, o).iter().enumerate() {
                     put_code(out, to.conv_weight[i], ((t * groups + c / 4) * f + o) * 4 + c % 4, weight_code(w, scale));

@@ -9,9 +9,9 @@
 //!   no detection is needed. [`Kernels::neon_dot_unchecked`] also vouches for the dot-product
 //!   instructions (FEAT_DotProd), which the core cannot detect without an OS: the host runtime
 //!   asks `is_aarch64_feature_detected!("dotprod")`, a firmware knows its core. The dot-product
-//!   set adds the int8 convolutions ([`conv_int8_relu_pool`], weights element type 2) on
-//!   `sdot`; for the rest it runs the NEON kernels (the int8 dense layers take int16
-//!   activations, which the 8-bit dot products do not multiply).
+//!   set adds the int8 convolutions ([`conv_int8_relu_pool`], weights element type 2) and the
+//!   int8 dense layers ([`dense_int8`]: each int16 activation split into two bytes) on `sdot`;
+//!   for the rest it runs the NEON kernels.
 //!
 //! [`Kernels`] is a token: safe code gets one only from detection (or the portable set), so no
 //! safe call can run instructions the CPU lacks. A firmware that knows its core without asking
@@ -448,6 +448,14 @@ pub fn dense_int8(
             continue;
         }
         #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+        if matches!(kernels.0, Set::NeonDot) && n % 16 == 0 {
+            // SAFETY: the token vouches for the dot-product instructions; rows * cols bytes of
+            // weights were asserted above, and the chunk lies within the columns.
+            unsafe { neon_dot::dense_int8_chunk(weight, cols, c0, chunk, y) };
+            c0 += n;
+            continue;
+        }
+        #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
         if kernels.uses_neon() && n % 16 == 0 {
             // SAFETY: the target has NEON; rows * cols bytes of weights were asserted above, and
             // the chunk lies within the columns.
@@ -572,6 +580,55 @@ fn conv_int8_portable(block: Int8Block, out: &mut [f32]) {
                     o[j] = (m as f32 * (scales[cb + j] * x_scale) + bias[cb + j]).max(0.0);
                 }
                 cb += width;
+            }
+        }
+    }
+}
+
+/// Block 0's fused conv3x3 (stride 1, pad 1) + bias + ReLU + max-pool 2x2 with int8 weights and
+/// activations, one input channel ([`Int8Block`] with `cin == 1`):
+///
+/// - `codes`: `[side + 2][side + 2]` int8, zero border ([`quantize_padded_i8`] of the view,
+///   step `x_scale`), then at least [`super::format::VIEW_CODE_SLACK`] more bytes (any value);
+/// - `weight`: `[3][filters][4]` int8: kernel row `ky`, the output channel, then `kx` 0..=2 and
+///   a fourth code multiplied by the code right of the row's three (0 in a checked file, which
+///   makes the product 0); `w ≈ scales[o] * q`; `bias`: `[filters]` f32;
+/// - `out`: `[side/2][side/2][filters]` f32.
+///
+/// Each kernel row's four codes are one group of a dot product, so the dot-product kernel takes
+/// three `sdot`s a window position and 4 output channels. The pooled values are as
+/// [`conv_int8_relu_pool`]'s; every kernel set gives the same bits.
+pub fn conv0_int8_relu_pool(kernels: Kernels, block: Int8Block, out: &mut [f32]) {
+    let Int8Block { codes, side, cin, weight, scales, bias, filters, .. } = block;
+    let os = pooled(side);
+    assert!(cin == 1, "block 0 takes one input channel");
+    assert!(codes.len() >= (side + 2) * (side + 2) + super::format::VIEW_CODE_SLACK, "int8 view codes");
+    assert!(weight.len() >= 12 * filters && scales.len() >= filters && bias.len() >= filters, "int8 weights");
+    assert!(out.len() >= os * os * filters, "int8 convolution output buffer");
+    #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+    if matches!(kernels.0, Set::NeonDot) && filters % 16 == 0 {
+        // SAFETY: the token vouches for the dot-product instructions (`neon_dot_unchecked`);
+        // every access is within the lengths asserted above.
+        unsafe { neon_dot::conv0_int8_relu_pool(block, out) };
+        return;
+    }
+    let _ = kernels;
+    let Int8Block { x_scale, .. } = block;
+    let iw = side + 2;
+    for py in 0..os {
+        for px in 0..os {
+            for o in 0..filters {
+                let mut best = i32::MIN;
+                for d in 0..4 {
+                    let at = (2 * py + d / 2) * iw + 2 * px + d % 2;
+                    let mut sum = 0i32;
+                    for ky in 0..3 {
+                        let (w, c) = (&weight[(ky * filters + o) * 4..][..4], &codes[at + ky * iw..][..4]);
+                        sum += (0..4).map(|k| w[k] as i32 * c[k] as i32).sum::<i32>();
+                    }
+                    best = best.max(sum);
+                }
+                out[(py * os + px) * filters + o] = (best as f32 * (scales[o] * x_scale) + bias[o]).max(0.0);
             }
         }
     }
@@ -1275,6 +1332,140 @@ mod neon_dot {
         acc
     }
 
+    /// `acc[i] += Σ_k w[4i + k] * a[4i + k]` (`sdot`, vector form).
+    #[inline(always)]
+    unsafe fn sdot(acc: int32x4_t, w: int8x16_t, a: int8x16_t) -> int32x4_t {
+        let mut acc = acc;
+        core::arch::asm!(
+            ".arch_extension dotprod",
+            "sdot {acc:v}.4s, {w:v}.16b, {a:v}.16b",
+            acc = inout(vreg) acc,
+            w = in(vreg) w,
+            a = in(vreg) a,
+            options(pure, nomem, nostack, preserves_flags)
+        );
+        acc
+    }
+
+    /// One chunk of [`super::dense_int8`] on the 8-bit dot products, exact as the other sets:
+    /// `y[r] += Σ_j weight[r][c0 + j] * codes[j]`; `codes.len() % 16 == 0` and at most
+    /// [`super::INT8_CHUNK`], `weight` holds `y.len() * cols` bytes.
+    ///
+    /// Each int16 code splits into bytes, `x = 256 h + l` with `h = x >> 8` in -128..=127 and
+    /// `l = x & 255`; `l` is unsigned, which `sdot` does not take, so it enters as `l - 128` and
+    /// the `128 Σ w` it leaves out comes from a third dot product with ones:
+    /// `Σ w x = 256 Σ w h + Σ w (l - 128) + 128 Σ w`. Every part, and their sum, stays below
+    /// 2^31 for a chunk of 256 columns. Four rows at a time: per 16 columns, 2 loads of the split
+    /// codes, 4 of weights and 12 dot products (192 multiply-adds).
+    pub unsafe fn dense_int8_chunk(weight: &[i8], cols: usize, c0: usize, codes: &[i16], y: &mut [f32]) {
+        let (rows, n) = (y.len(), codes.len());
+        debug_assert!(n % 16 == 0 && n <= super::INT8_CHUNK);
+        let (mut high, mut low) = ([0i8; super::INT8_CHUNK], [0i8; super::INT8_CHUNK]);
+        let bias = vdupq_n_s8(-128);
+        let mut c = 0;
+        while c < n {
+            let a = vreinterpretq_s8_s16(vld1q_s16(codes.as_ptr().add(c)));
+            let b = vreinterpretq_s8_s16(vld1q_s16(codes.as_ptr().add(c + 8)));
+            // Little-endian halves: the odd bytes are the high ones.
+            vst1q_s8(high.as_mut_ptr().add(c), vuzp2q_s8(a, b));
+            vst1q_s8(low.as_mut_ptr().add(c), veorq_s8(vuzp1q_s8(a, b), bias));
+            c += 16;
+        }
+        let (wp, hp, lp) = (weight.as_ptr(), high.as_ptr(), low.as_ptr());
+        let (zero, ones) = (vdupq_n_s32(0), vdupq_n_s8(1));
+        let finish = |[h, l, w]: [int32x4_t; 3]| 256 * vaddvq_s32(h) + vaddvq_s32(l) + 128 * vaddvq_s32(w);
+        let mut r = 0;
+        while r + 4 <= rows {
+            let mut acc = [[zero; 3]; 4];
+            let mut c = 0;
+            while c < n {
+                let (h, l) = (vld1q_s8(hp.add(c)), vld1q_s8(lp.add(c)));
+                for (k, a) in acc.iter_mut().enumerate() {
+                    let w = vld1q_s8(wp.add((r + k) * cols + c0 + c));
+                    *a = [sdot(a[0], w, h), sdot(a[1], w, l), sdot(a[2], w, ones)];
+                }
+                c += 16;
+            }
+            for (k, a) in acc.into_iter().enumerate() {
+                y[r + k] += finish(a) as f32;
+            }
+            r += 4;
+        }
+        while r < rows {
+            let mut a = [zero; 3];
+            let mut c = 0;
+            while c < n {
+                let w = vld1q_s8(wp.add(r * cols + c0 + c));
+                a = [sdot(a[0], w, vld1q_s8(hp.add(c))), sdot(a[1], w, vld1q_s8(lp.add(c))), sdot(a[2], w, ones)];
+                c += 16;
+            }
+            y[r] += finish(a) as f32;
+            r += 1;
+        }
+    }
+
+    /// 16 output channels' pooled values from the int32 sums of the four window positions
+    /// (`acc[d][q]`: position `d`, channels `4q..4q + 4`): `max(0, max_d * (scale * x_scale) +
+    /// bias)`, as the portable kernels compute them.
+    #[inline(always)]
+    unsafe fn store_pooled(
+        acc: &[[int32x4_t; 4]; 4],
+        scales: *const f32,
+        bias: *const f32,
+        xs: float32x4_t,
+        out: *mut f32,
+    ) {
+        for q in 0..4 {
+            let m = vmaxq_s32(vmaxq_s32(acc[0][q], acc[1][q]), vmaxq_s32(acc[2][q], acc[3][q]));
+            let s = vmulq_f32(vld1q_f32(scales.add(4 * q)), xs);
+            let v = vaddq_f32(vmulq_f32(vcvtq_f32_s32(m), s), vld1q_f32(bias.add(4 * q)));
+            vst1q_f32(out.add(4 * q), vmaxq_f32(v, vdupq_n_f32(0.0)));
+        }
+    }
+
+    /// See [`super::conv0_int8_relu_pool`]; `filters % 16 == 0`. Per pooled pixel: each window
+    /// position's three kernel rows of four codes gathered into one vector (a group a row), then
+    /// per 16 output channels 12 loads of weights and 48 dot products (the 4 positions, 4
+    /// vectors of channels, 3 rows).
+    pub unsafe fn conv0_int8_relu_pool(block: super::Int8Block, out: &mut [f32]) {
+        let super::Int8Block { codes, side, weight, scales, x_scale, bias, filters, .. } = block;
+        let (os, iw) = (side / 2, side + 2);
+        let (cp, wp, sp, bp, op) = (codes.as_ptr(), weight.as_ptr(), scales.as_ptr(), bias.as_ptr(), out.as_mut_ptr());
+        let (zero, xs) = (vdupq_n_s32(0), vdupq_n_f32(x_scale));
+        let row = |p: *const i8| core::ptr::read_unaligned(p.cast::<u32>());
+        for py in 0..os {
+            for px in 0..os {
+                let mut a = [vdupq_n_s8(0); 4];
+                for (d, a) in a.iter_mut().enumerate() {
+                    let p = cp.add((2 * py + d / 2) * iw + 2 * px + d % 2);
+                    let v = vsetq_lane_u32::<0>(row(p), vdupq_n_u32(0));
+                    let v = vsetq_lane_u32::<1>(row(p.add(iw)), v);
+                    *a = vreinterpretq_s8_u32(vsetq_lane_u32::<2>(row(p.add(2 * iw)), v));
+                }
+                let mut cb = 0;
+                while cb < filters {
+                    let mut acc = [[zero; 4]; 4];
+                    macro_rules! kernel_row {
+                        ($ky:literal) => {
+                            let w = wp.add(($ky * filters + cb) * 4);
+                            for q in 0..4 {
+                                let wq = vld1q_s8(w.add(16 * q));
+                                for d in 0..4 {
+                                    acc[d][q] = sdot_lane::<$ky>(acc[d][q], wq, a[d]);
+                                }
+                            }
+                        };
+                    }
+                    kernel_row!(0);
+                    kernel_row!(1);
+                    kernel_row!(2);
+                    store_pooled(&acc, sp.add(cb), bp.add(cb), xs, op.add((py * os + px) * filters + cb));
+                    cb += 16;
+                }
+            }
+        }
+    }
+
     /// See [`super::conv_int8_relu_pool`]; `filters % 16 == 0`, `cin % 16 == 0`. Per pooled
     /// pixel and 16 output channels: the four window positions times four vectors of 4 channels,
     /// 16 int32 accumulators; per tap and 16 input channels, one 16-byte load of each position's
@@ -1283,7 +1474,7 @@ mod neon_dot {
         let super::Int8Block { codes, side, cin, weight, scales, x_scale, bias, filters } = block;
         let (os, iw, groups) = (side / 2, side + 2, cin / 4);
         let (cp, wp, sp, bp, op) = (codes.as_ptr(), weight.as_ptr(), scales.as_ptr(), bias.as_ptr(), out.as_mut_ptr());
-        let (zero, fzero, xs) = (vdupq_n_s32(0), vdupq_n_f32(0.0), vdupq_n_f32(x_scale));
+        let (zero, xs) = (vdupq_n_s32(0), vdupq_n_f32(x_scale));
         for py in 0..os {
             for px in 0..os {
                 let mut cb = 0;
@@ -1324,12 +1515,7 @@ mod neon_dot {
                             c += 16;
                         }
                     }
-                    for q in 0..4 {
-                        let m = vmaxq_s32(vmaxq_s32(acc[0][q], acc[1][q]), vmaxq_s32(acc[2][q], acc[3][q]));
-                        let s = vmulq_f32(vld1q_f32(sp.add(cb + 4 * q)), xs);
-                        let v = vaddq_f32(vmulq_f32(vcvtq_f32_s32(m), s), vld1q_f32(bp.add(cb + 4 * q)));
-                        vst1q_f32(op.add((py * os + px) * filters + cb + 4 * q), vmaxq_f32(v, fzero));
-                    }
+                    store_pooled(&acc, sp.add(cb), bp.add(cb), xs, op.add((py * os + px) * filters + cb));
                     cb += 16;
                 }
             }
@@ -1688,6 +1874,64 @@ mod tests {
     }
 
     #[test]
+    fn every_block0_int8_kernel_matches_the_integer_definition() {
+        let sets = all_sets("every_block0_int8_kernel_matches_the_integer_definition");
+        // One input channel, each kernel row a group of four codes whose fourth weight is 0: the
+        // integer definition over the 9 taps, every set the portable set's bits, and the slack
+        // past the codes (any value) never counts.
+        let mut seed = 17;
+        for (side, filters) in [(8, 32), (4, 16), (6, 20), (32, 32)] {
+            let view: std::vec::Vec<f32> = (0..side * side).map(|_| lcg(&mut seed).abs() * 1.2).collect();
+            let x_scale = 1.0 / 127.0; // pixels above 1 saturate
+            let padded = (side + 2) * (side + 2);
+            let mut codes = std::vec![0i8; padded + super::super::format::VIEW_CODE_SLACK];
+            quantize_padded_i8(&view, side, 1, 1.0 / x_scale, &mut codes);
+            codes[padded..].fill(-99);
+            let mut w: std::vec::Vec<i8> = (0..12 * filters).map(|_| (lcg(&mut seed) * 254.0) as i8).collect();
+            for g in 0..3 * filters {
+                w[4 * g + 3] = 0;
+            }
+            let scales: std::vec::Vec<f32> = (0..filters).map(|_| 0.001 + lcg(&mut seed).abs() * 0.01).collect();
+            let b: std::vec::Vec<f32> = (0..filters).map(|_| lcg(&mut seed) * 0.5).collect();
+            let (os, iw) = (side / 2, side + 2);
+            let mut portable = std::vec::Vec::new();
+            for &k in &sets {
+                let mut out = std::vec![f32::NAN; os * os * filters];
+                let block =
+                    Int8Block { codes: &codes, side, cin: 1, weight: &w, scales: &scales, x_scale, bias: &b, filters };
+                conv0_int8_relu_pool(k, block, &mut out);
+                if k == Kernels::PORTABLE {
+                    portable = out.clone();
+                }
+                assert_eq!(out, portable, "{} vs portable, {side}x{side} -> {filters}", k.name());
+                for py in 0..os {
+                    for px in 0..os {
+                        for o in 0..filters {
+                            let mut best = i64::MIN;
+                            for d in 0..4 {
+                                let (y, x) = (2 * py + d / 2, 2 * px + d % 2);
+                                let sum: i64 = (0..9)
+                                    .map(|t| {
+                                        let q = w[((t / 3) * filters + o) * 4 + t % 3] as i64;
+                                        q * codes[(y + t / 3) * iw + x + t % 3] as i64
+                                    })
+                                    .sum();
+                                best = best.max(sum);
+                            }
+                            let want = (best as f64 * scales[o] as f64 * x_scale as f64 + b[o] as f64).max(0.0);
+                            let got = out[(py * os + px) * filters + o] as f64;
+                            assert!(
+                                (got - want).abs() < 1e-5 * (1.0 + want.abs()),
+                                "{k:?} ({py},{px},{o}): {got} vs {want}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
     fn every_int8_dense_kernel_matches_the_integer_definition() {
         let sets = all_sets("every_int8_dense_kernel_matches_the_integer_definition");
         // Exact integer arithmetic: the kernels agree with the definition to f32 rounding,
@@ -1699,6 +1943,7 @@ mod tests {
             let b: std::vec::Vec<f32> = (0..rows).map(|_| lcg(&mut seed)).collect();
             let mut x: std::vec::Vec<f32> = (0..cols).map(|_| lcg(&mut seed) * 2.0).collect();
             x[0] = 50.0; // beyond the scale's range: saturates at the largest code
+            x[1] = -50.0; // and the smallest (the byte split's extremes)
             let x_scale = 1.0 / 16384.0;
             let mut portable = [std::vec::Vec::new(), std::vec::Vec::new()];
             for &k in &sets {

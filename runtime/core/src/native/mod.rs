@@ -117,7 +117,8 @@ impl<W: AsRef<[f32]>> NativeModel<W> {
     }
 
     /// The activation scale `i` (0: fusion input, 1: GRU input, 2: state; in
-    /// [`Precision::Int8Conv`] files `2 + b` is block `b`'s input, `b >= 1`); 0 in f32 files.
+    /// [`Precision::Int8Conv`] files `3 + b` is block `b`'s input, the view for block 0); 0 in
+    /// f32 files.
     pub fn activation_scale(&self, i: usize) -> f32 {
         match self.layout.precision {
             Precision::F32 => 0.0,
@@ -151,10 +152,10 @@ impl<W: AsRef<[f32]>> NativeModel<W> {
 /// export calibrates the int16 activation scales on them).
 pub type ActivationRanges = [f32; ACTIVATION_SCALES];
 
-/// The largest value of each convolution block's input seen since
-/// [`NativeEngine::observe_activations`] (index `b` for block `b`; 0 for block 0, whose input
-/// is the view): the export calibrates the int8 activation scales of [`Precision::Int8Conv`]
-/// files on them.
+/// The largest absolute value of each convolution block's input seen since
+/// [`NativeEngine::observe_activations`] (index `b` for block `b`; block 0's input is the
+/// view): the export calibrates the int8 activation scales of [`Precision::Int8Conv`] files on
+/// them.
 pub type ConvInputRanges = [f32; format::MAX_BLOCKS];
 
 fn track(range: &mut f32, values: &[f32]) {
@@ -242,15 +243,21 @@ impl<W: AsRef<[f32]>, A: AsMut<[f32]>> PerceptionEngine for NativeEngine<W, A> {
         let (second, scratch) = rest.split_at_mut(len1);
         let mut buffers = [first, second];
 
-        // The view, zero-padded, one channel.
-        let input = &mut buffers[0][..(s + 2) * (s + 2)];
-        input.fill(0.0);
-        for (y, row) in view.chunks_exact(s).enumerate() {
-            input[(y + 1) * (s + 2) + 1..][..s].copy_from_slice(row);
+        // The view, zero-padded, one channel (as f32 for the f32 kernel; block 0's int8 kernel
+        // quantises it itself).
+        if !layout.precision.int8_conv() {
+            let input = &mut buffers[0][..(s + 2) * (s + 2)];
+            input.fill(0.0);
+            for (y, row) in view.chunks_exact(s).enumerate() {
+                input[(y + 1) * (s + 2) + 1..][..s].copy_from_slice(row);
+            }
+        }
+        if let Some(r) = self.conv_ranges.as_mut() {
+            track(&mut r[0], view);
         }
         for i in 0..arch.blocks {
             let (side, cin) = (arch.side(i), arch.channels_in(i));
-            let f32_len = if layout.precision.int8_conv(i) { 0 } else { arch.conv_weight_len(i).unwrap_or(0) };
+            let f32_len = if layout.precision.int8_conv() { 0 } else { arch.conv_weight_len(i).unwrap_or(0) };
             let weight = model.tensor(layout.conv_weight[i], f32_len);
             let bias = model.tensor(layout.conv_bias[i], f);
             let [a, b] = &mut buffers;
@@ -260,16 +267,25 @@ impl<W: AsRef<[f32]>, A: AsMut<[f32]>> PerceptionEngine for NativeEngine<W, A> {
             if let Some(r) = self.conv_ranges.as_mut().filter(|_| i > 0) {
                 track(&mut r[i], &src[..side * side * cin]);
             }
-            if i == 0 {
-                kernels::conv_relu_pool(k, src, side, cin, weight, bias, f, dst, 0);
-            } else if layout.precision.int8_conv(i) {
-                let x_scale = model.activation_scale(2 + i);
-                let codes = int8_scratch(scratch, (side + 2) * (side + 2) * cin);
-                kernels::quantize_padded_i8(src, side, cin, 1.0 / x_scale, codes);
-                let weight = model.int8s(layout.conv_weight[i], 9 * cin * f);
+            if layout.precision.int8_conv() {
+                let x_scale = model.activation_scale(ACTIVATION_SCALES + i);
+                let padded = (side + 2) * (side + 2) * cin;
+                let weight = model.int8s(layout.conv_weight[i], arch.int8_conv_weight_bytes(i).unwrap_or(0));
                 let scales = model.tensor(layout.conv_scale[i], f);
-                let block = kernels::Int8Block { codes, side, cin, weight, scales, x_scale, bias, filters: f };
-                kernels::conv_int8_relu_pool(k, block, dst);
+                if i == 0 {
+                    let codes = int8_scratch(scratch, padded + format::VIEW_CODE_SLACK);
+                    kernels::quantize_padded_i8(view, side, 1, 1.0 / x_scale, codes);
+                    codes[padded..].fill(0);
+                    let block = kernels::Int8Block { codes, side, cin, weight, scales, x_scale, bias, filters: f };
+                    kernels::conv0_int8_relu_pool(k, block, dst);
+                } else {
+                    let codes = int8_scratch(scratch, padded);
+                    kernels::quantize_padded_i8(src, side, cin, 1.0 / x_scale, codes);
+                    let block = kernels::Int8Block { codes, side, cin, weight, scales, x_scale, bias, filters: f };
+                    kernels::conv_int8_relu_pool(k, block, dst);
+                }
+            } else if i == 0 {
+                kernels::conv_relu_pool(k, src, side, cin, weight, bias, f, dst, 0);
             } else {
                 kernels::winograd_relu_pool(k, src, side, cin, weight, bias, f, dst, scratch);
             }
@@ -497,14 +513,21 @@ mod tests {
             f32_engine.step(view, t, &mut state, &mut logits).unwrap();
         }
         let (ranges, conv) = (f32_engine.activation_ranges().unwrap(), f32_engine.conv_input_ranges().unwrap());
-        assert!(conv[0] == 0.0 && conv[1] > 0.0 && conv[2] > 0.0, "block inputs tracked: {conv:?}");
-        let scales = [ranges[0] / 16384.0, ranges[1] / 16384.0, 1.0 / 32767.0, conv[1] / 127.0, conv[2] / 127.0];
+        assert!(conv[..3].iter().all(|&r| r > 0.0) && conv[3] == 0.0, "block inputs tracked: {conv:?}");
+        let scales = [
+            ranges[0] / 16384.0,
+            ranges[1] / 16384.0,
+            1.0 / 32767.0,
+            conv[0] / 127.0,
+            conv[1] / 127.0,
+            conv[2] / 127.0,
+        ];
         let mut int8 = std::vec![0f32; MID.file_words_for(Precision::Int8Conv).unwrap()];
         format::quantize_file_as(&words, Precision::Int8Conv, &scales, &mut int8).unwrap();
         assert!(int8.len() < MID.file_words_for(Precision::Int8Dense).unwrap(), "int8 filters are smaller");
         let model = NativeModel::new(int8.as_slice()).unwrap();
         assert_eq!((model.precision(), model.precision().name()), (Precision::Int8Conv, "int8-conv"));
-        assert_eq!(model.activation_scale(4), scales[4]);
+        assert_eq!(model.activation_scale(5), scales[5]);
 
         let mut sets = std::vec![Kernels::PORTABLE];
         sets.extend(kernels::sets_under_test("int8_conv_engine_follows_the_f32_engine"));
@@ -549,8 +572,12 @@ mod tests {
         let layout = MID.layout_for(Precision::Int8Conv).unwrap();
         let e = NativeModel::new(forged(&int8, layout.conv_scale[2] + 3, 0.0).as_slice()).unwrap_err();
         assert_eq!(e, WeightsError::RowScale { tensor: TensorName::ConvWeight(2), row: 3 });
-        let e = NativeModel::new(forged(&int8, layout.activation_scales + 4, -1.0).as_slice()).unwrap_err();
+        let e = NativeModel::new(forged(&int8, layout.activation_scales + 5, -1.0).as_slice()).unwrap_err();
         assert!(matches!(e, WeightsError::Architecture(_)), "{e}");
+        // Block 0's unused fourth tap of a kernel row must be a zero code.
+        let pad = f32::from_bits(int8[layout.conv_weight[0] + 5].to_bits() | 0x0100_0000);
+        let e = NativeModel::new(forged(&int8, layout.conv_weight[0] + 5, pad).as_slice()).unwrap_err();
+        assert_eq!(e, WeightsError::PadCode { tensor: TensorName::ConvWeight(0), index: 23 });
         assert!(format::quantize_file_as(&words, Precision::Int8Conv, &scales[..3], &mut int8).is_err());
         assert!(format::quantize_file_as(&words, Precision::F32, &[], &mut int8).is_err());
         // The scratch holds block 1's padded codes where they outgrow the Winograd scratch.
