@@ -490,8 +490,16 @@ pub fn quantize_i8(x: f32, inverse_scale: f32) -> i8 {
 
 /// Quantises a block's input `[side][side][c]` (f32, no border) to int8 codes of step
 /// `1 / inverse_scale` ([`quantize_i8`]) into `codes`, `[side + 2][side + 2][c]` with a zero
-/// border: the input of [`conv_int8_relu_pool`].
-pub fn quantize_padded_i8(input: &[f32], side: usize, c: usize, inverse_scale: f32, codes: &mut [i8]) {
+/// border: the input of [`conv_int8_relu_pool`] and [`conv0_int8_relu_pool`]. The NEON sets
+/// quantise 16 values at a time (rows of `side * c % 16 == 0` values), with the same bits.
+pub fn quantize_padded_i8(
+    kernels: Kernels,
+    input: &[f32],
+    side: usize,
+    c: usize,
+    inverse_scale: f32,
+    codes: &mut [i8],
+) {
     let w = side + 2;
     assert!(input.len() >= side * side * c && codes.len() >= w * w * c, "int8 padded input");
     codes[..w * c].fill(0);
@@ -500,7 +508,15 @@ pub fn quantize_padded_i8(input: &[f32], side: usize, c: usize, inverse_scale: f
         let row = &mut codes[(y + 1) * w * c..(y + 2) * w * c];
         row[..c].fill(0);
         row[(w - 1) * c..].fill(0);
-        for (q, &v) in row[c..(w - 1) * c].iter_mut().zip(&input[y * side * c..(y + 1) * side * c]) {
+        let (row, values) = (&mut row[c..(w - 1) * c], &input[y * side * c..(y + 1) * side * c]);
+        #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+        if kernels.uses_neon() && values.len() % 16 == 0 {
+            // SAFETY: the target has NEON; `row` and `values` have the same length.
+            unsafe { neon::quantize_i8_row(values, inverse_scale, row) };
+            continue;
+        }
+        let _ = kernels;
+        for (q, &v) in row.iter_mut().zip(values) {
             *q = quantize_i8(v, inverse_scale);
         }
     }
@@ -1262,6 +1278,29 @@ mod neon {
         }
     }
 
+    /// [`super::quantize_i8`] of 16 values at a time, step for step (clamp, add 0.5 with the
+    /// value's sign, truncate), so the codes are the portable set's; `values.len() % 16 == 0`,
+    /// `codes` as long.
+    pub unsafe fn quantize_i8_row(values: &[f32], inverse_scale: f32, codes: &mut [i8]) {
+        let max = super::INT8_ACTIVATION_MAX_CODE;
+        let (inv, high, low, half) =
+            (vdupq_n_f32(inverse_scale), vdupq_n_f32(max), vdupq_n_f32(-max), vdupq_n_f32(0.5));
+        let sign = vdupq_n_u32(0x8000_0000);
+        let code = |p: *const f32| {
+            let v = vminq_f32(vmaxq_f32(vmulq_f32(vld1q_f32(p), inv), low), high);
+            // v ± 0.5 then truncation: `copysign(0.5, v)` is 0.5 for v >= 0 (and -0.5 for -0.0,
+            // whose truncated sum is 0 either way); NaN stays NaN and converts to 0, as `as i8`.
+            vcvtq_s32_f32(vaddq_f32(v, vbslq_f32(sign, v, half)))
+        };
+        let (vp, cp) = (values.as_ptr(), codes.as_mut_ptr());
+        let mut i = 0;
+        while i < values.len() {
+            let a = vcombine_s16(vmovn_s32(code(vp.add(i))), vmovn_s32(code(vp.add(i + 4))));
+            let b = vcombine_s16(vmovn_s32(code(vp.add(i + 8))), vmovn_s32(code(vp.add(i + 12))));
+            vst1q_s8(cp.add(i), vcombine_s8(vmovn_s16(a), vmovn_s16(b)));
+            i += 16;
+        }
+    }
     /// One chunk of [`super::dense_int8`]: `y[r] += Σ_j weight[r][c0 + j] * codes[j]`, exact in
     /// int32; `codes.len() % 16 == 0`, `weight` holds `y.len() * cols` bytes. Four rows at a time:
     /// 16 weights widened to int16 (`sxtl`), multiplied by the int16 codes and accumulated into
@@ -1822,7 +1861,7 @@ mod tests {
             let input: std::vec::Vec<f32> = (0..side * side * cin).map(|_| lcg(&mut seed).abs() * 3.0).collect();
             let x_scale = 2.0 / 127.0; // inputs above 2 saturate at code 127
             let mut codes = std::vec![1i8; (side + 2) * (side + 2) * cin];
-            quantize_padded_i8(&input, side, cin, 1.0 / x_scale, &mut codes);
+            quantize_padded_i8(Kernels::PORTABLE, &input, side, cin, 1.0 / x_scale, &mut codes);
             let w: std::vec::Vec<i8> = (0..9 * cin * filters).map(|_| (lcg(&mut seed) * 254.0) as i8).collect();
             let scales: std::vec::Vec<f32> = (0..filters).map(|_| 0.001 + lcg(&mut seed).abs() * 0.01).collect();
             let b: std::vec::Vec<f32> = (0..filters).map(|_| lcg(&mut seed) * 0.5).collect();
@@ -1867,8 +1906,26 @@ mod tests {
         }
         // The border is zero whatever the buffer held, and codes saturate and round as int16's do.
         let mut codes = [9i8; 16];
-        quantize_padded_i8(&[1.0, 300.0, -300.0, 0.5], 2, 1, 1.0, &mut codes);
+        quantize_padded_i8(Kernels::PORTABLE, &[1.0, 300.0, -300.0, 0.5], 2, 1, 1.0, &mut codes);
         assert_eq!(codes, [0, 0, 0, 0, 0, 1, 127, 0, 0, -127, 1, 0, 0, 0, 0, 0]);
+        // Every set quantises alike, the edge cases included: the largest value below 0.5 (whose
+        // sum with 0.5 rounds up to 1 in f32), halves, -0.0, saturation, NaN, infinities.
+        let mut specials = std::vec![0.49999997f32, -0.49999997, 0.5, -0.5, 1.5, -2.5, -0.0, 126.5, 127.5, 1e9, -1e9];
+        specials.extend([f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 3.0e-39, 64.25]);
+        let mut seed = 23;
+        let (side, c) = (4, 16);
+        let mut input: std::vec::Vec<f32> = (0..side * side * c).map(|_| lcg(&mut seed) * 200.0).collect();
+        input[..specials.len()].copy_from_slice(&specials);
+        let mut portable = std::vec![0i8; (side + 2) * (side + 2) * c];
+        quantize_padded_i8(Kernels::PORTABLE, &input, side, c, 1.0, &mut portable);
+        for (i, &v) in specials.iter().enumerate() {
+            assert_eq!(portable[(side + 2 + 1) * c + i], quantize_i8(v, 1.0), "{v}");
+        }
+        for k in sets_under_test("quantize_padded_i8") {
+            let mut codes = std::vec![5i8; portable.len()];
+            quantize_padded_i8(k, &input, side, c, 1.0, &mut codes);
+            assert_eq!(codes, portable, "{} vs portable", k.name());
+        }
         assert_eq!(quantize_i8(f32::NAN, 1.0), 0);
         assert_eq!(quantize_i8(-2.5, 1.0), -3);
     }
@@ -1885,7 +1942,7 @@ mod tests {
             let x_scale = 1.0 / 127.0; // pixels above 1 saturate
             let padded = (side + 2) * (side + 2);
             let mut codes = std::vec![0i8; padded + super::super::format::VIEW_CODE_SLACK];
-            quantize_padded_i8(&view, side, 1, 1.0 / x_scale, &mut codes);
+            quantize_padded_i8(Kernels::PORTABLE, &view, side, 1, 1.0 / x_scale, &mut codes);
             codes[padded..].fill(-99);
             let mut w: std::vec::Vec<i8> = (0..12 * filters).map(|_| (lcg(&mut seed) * 254.0) as i8).collect();
             for g in 0..3 * filters {

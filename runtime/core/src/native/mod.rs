@@ -274,13 +274,13 @@ impl<W: AsRef<[f32]>, A: AsMut<[f32]>> PerceptionEngine for NativeEngine<W, A> {
                 let scales = model.tensor(layout.conv_scale[i], f);
                 if i == 0 {
                     let codes = int8_scratch(scratch, padded + format::VIEW_CODE_SLACK);
-                    kernels::quantize_padded_i8(view, side, 1, 1.0 / x_scale, codes);
+                    kernels::quantize_padded_i8(k, view, side, 1, 1.0 / x_scale, codes);
                     codes[padded..].fill(0);
                     let block = kernels::Int8Block { codes, side, cin, weight, scales, x_scale, bias, filters: f };
                     kernels::conv0_int8_relu_pool(k, block, dst);
                 } else {
                     let codes = int8_scratch(scratch, padded);
-                    kernels::quantize_padded_i8(src, side, cin, 1.0 / x_scale, codes);
+                    kernels::quantize_padded_i8(k, src, side, cin, 1.0 / x_scale, codes);
                     let block = kernels::Int8Block { codes, side, cin, weight, scales, x_scale, bias, filters: f };
                     kernels::conv_int8_relu_pool(k, block, dst);
                 }
