@@ -9,7 +9,8 @@
 # GLIMPSES and divided by GLIMPSES, per symbol and per instruction class; the classes give a
 # throughput bound for a Cortex-A72 (a prediction, labelled so: bench/aarch64_classes.py).
 #
-# Usage: bench/aarch64-counts.sh [MODEL] [GLIMPSES]   (default models/default, 2). The int8 lines
+# Usage: bench/aarch64-counts.sh [MODEL] [GLIMPSES] [LINE]   (default models/default, 2, every
+# line; LINE is a substring of the labels below, e.g. "dot-product", to count only those). The int8 lines
 # run the model's int8 file, whichever element type it is (1: dense layers; 2: convolutions too).
 # For every kernel set and precision a CPU model has (portable and NEON on -cpu cortex-a53, the
 # dot-product set on -cpu max), prints a line of totals and the symbols above 1 % of them.
@@ -19,6 +20,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 model=${1:-models/default}
 glimpses=${2:-2}
+only=${3:-}
 
 source tools/aarch64-env.sh
 cargo build -p metaview-runtime --release --target aarch64-unknown-linux-gnu "${flags[@]}" \
@@ -53,6 +55,7 @@ count() {
 report() {
   local label=$1 cpu=$2
   shift 2
+  if [ -n "$only" ] && [[ "$label" != *"$only"* ]]; then return; fi
   local base full
   base=$(count "$cpu" 0 "$@")
   full=$(count "$cpu" "$glimpses" "$@")

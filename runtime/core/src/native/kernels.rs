@@ -1394,8 +1394,8 @@ mod neon_dot {
     /// `l = x & 255`; `l` is unsigned, which `sdot` does not take, so it enters as `l - 128` and
     /// the `128 Σ w` it leaves out comes from a third dot product with ones:
     /// `Σ w x = 256 Σ w h + Σ w (l - 128) + 128 Σ w`. Every part, and their sum, stays below
-    /// 2^31 for a chunk of 256 columns. Four rows at a time: per 16 columns, 2 loads of the split
-    /// codes, 4 of weights and 12 dot products (192 multiply-adds).
+    /// 2^31 for a chunk of 256 columns. Eight rows at a time: per 16 columns, 2 loads of the
+    /// split codes, 8 of weights and 24 dot products (384 multiply-adds).
     pub unsafe fn dense_int8_chunk(weight: &[i8], cols: usize, c0: usize, codes: &[i16], y: &mut [f32]) {
         let (rows, n) = (y.len(), codes.len());
         debug_assert!(n % 16 == 0 && n <= super::INT8_CHUNK);
@@ -1411,11 +1411,11 @@ mod neon_dot {
             c += 16;
         }
         let (wp, hp, lp) = (weight.as_ptr(), high.as_ptr(), low.as_ptr());
-        let (zero, ones) = (vdupq_n_s32(0), vdupq_n_s8(1));
-        let finish = |[h, l, w]: [int32x4_t; 3]| 256 * vaddvq_s32(h) + vaddvq_s32(l) + 128 * vaddvq_s32(w);
-        let mut r = 0;
-        while r + 4 <= rows {
-            let mut acc = [[zero; 3]; 4];
+        let ones = vdupq_n_s8(1);
+        // `R` rows from row `r` (R a multiple of 4): 3 R int32 accumulators; then, per 4 rows,
+        // their lanes summed pairwise into one vector of 4 row sums per part, combined, converted
+        // and added to `y` 4 at a time (each lane as the scalar `y[r] += sum as f32`).
+        let rows_at = |r: usize, y: &mut [f32], acc: &mut [[int32x4_t; 3]]| {
             let mut c = 0;
             while c < n {
                 let (h, l) = (vld1q_s8(hp.add(c)), vld1q_s8(lp.add(c)));
@@ -1425,9 +1425,22 @@ mod neon_dot {
                 }
                 c += 16;
             }
-            for (k, a) in acc.into_iter().enumerate() {
-                y[r + k] += finish(a) as f32;
+            for (g, four) in acc.chunks_exact(4).enumerate() {
+                let part =
+                    |i: usize| vpaddq_s32(vpaddq_s32(four[0][i], four[1][i]), vpaddq_s32(four[2][i], four[3][i]));
+                let sum = vaddq_s32(vaddq_s32(vshlq_n_s32::<8>(part(0)), part(1)), vshlq_n_s32::<7>(part(2)));
+                let out = y.as_mut_ptr().add(r + 4 * g);
+                vst1q_f32(out, vaddq_f32(vld1q_f32(out), vcvtq_f32_s32(sum)));
             }
+        };
+        let zero = vdupq_n_s32(0);
+        let mut r = 0;
+        while r + 8 <= rows {
+            rows_at(r, y, &mut [[zero; 3]; 8]);
+            r += 8;
+        }
+        if r + 4 <= rows {
+            rows_at(r, y, &mut [[zero; 3]; 4]);
             r += 4;
         }
         while r < rows {
@@ -1438,7 +1451,7 @@ mod neon_dot {
                 a = [sdot(a[0], w, vld1q_s8(hp.add(c))), sdot(a[1], w, vld1q_s8(lp.add(c))), sdot(a[2], w, ones)];
                 c += 16;
             }
-            y[r] += finish(a) as f32;
+            y[r] += (256 * vaddvq_s32(a[0]) + vaddvq_s32(a[1]) + 128 * vaddvq_s32(a[2])) as f32;
             r += 1;
         }
     }
