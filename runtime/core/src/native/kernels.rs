@@ -481,11 +481,11 @@ pub fn dense_int8(
 /// are ReLU outputs, so 0..=127 in use).
 pub const INT8_ACTIVATION_MAX_CODE: f32 = 127.0;
 
-/// `x / scale` rounded half away from zero to an int8 code, saturating at ±127 (NaN to 0).
+/// `x * inverse_scale` rounded to the nearest integer, halves away from zero (exactly: IEEE
+/// roundTiesToAway, AArch64's `fcvtas`), saturating at ±127 (NaN to 0).
 #[inline(always)]
 pub fn quantize_i8(x: f32, inverse_scale: f32) -> i8 {
-    let v = (x * inverse_scale).clamp(-INT8_ACTIVATION_MAX_CODE, INT8_ACTIVATION_MAX_CODE);
-    (if v >= 0.0 { v + 0.5 } else { v - 0.5 }) as i8
+    libm::roundf(x * inverse_scale).clamp(-INT8_ACTIVATION_MAX_CODE, INT8_ACTIVATION_MAX_CODE) as i8
 }
 
 /// Quantises a block's input `[side][side][c]` (f32, no border) to int8 codes of step
@@ -1278,29 +1278,23 @@ mod neon {
         }
     }
 
-    /// [`super::quantize_i8`] of 16 values at a time, step for step (clamp, add 0.5 with the
-    /// value's sign, truncate), so the codes are the portable set's; `values.len() % 16 == 0`,
+    /// [`super::quantize_i8`] of 16 values at a time, with the same codes: `fcvtas` rounds halves
+    /// away from zero (and NaN to 0) as `roundf` does, and the saturating narrowings (`sqxtn`)
+    /// then `smax` clamp to -127..=127 as the float clamp does; `values.len() % 16 == 0`,
     /// `codes` as long.
     pub unsafe fn quantize_i8_row(values: &[f32], inverse_scale: f32, codes: &mut [i8]) {
-        let max = super::INT8_ACTIVATION_MAX_CODE;
-        let (inv, high, low, half) =
-            (vdupq_n_f32(inverse_scale), vdupq_n_f32(max), vdupq_n_f32(-max), vdupq_n_f32(0.5));
-        let sign = vdupq_n_u32(0x8000_0000);
-        let code = |p: *const f32| {
-            let v = vminq_f32(vmaxq_f32(vmulq_f32(vld1q_f32(p), inv), low), high);
-            // v ± 0.5 then truncation: `copysign(0.5, v)` is 0.5 for v >= 0 (and -0.5 for -0.0,
-            // whose truncated sum is 0 either way); NaN stays NaN and converts to 0, as `as i8`.
-            vcvtq_s32_f32(vaddq_f32(v, vbslq_f32(sign, v, half)))
-        };
+        let (inv, low) = (vdupq_n_f32(inverse_scale), vdupq_n_s8(-(super::INT8_ACTIVATION_MAX_CODE as i8)));
+        let code = |p: *const f32| vcvtaq_s32_f32(vmulq_f32(vld1q_f32(p), inv));
         let (vp, cp) = (values.as_ptr(), codes.as_mut_ptr());
         let mut i = 0;
         while i < values.len() {
-            let a = vcombine_s16(vmovn_s32(code(vp.add(i))), vmovn_s32(code(vp.add(i + 4))));
-            let b = vcombine_s16(vmovn_s32(code(vp.add(i + 8))), vmovn_s32(code(vp.add(i + 12))));
-            vst1q_s8(cp.add(i), vcombine_s8(vmovn_s16(a), vmovn_s16(b)));
+            let a = vqmovn_high_s32(vqmovn_s32(code(vp.add(i))), code(vp.add(i + 4)));
+            let b = vqmovn_high_s32(vqmovn_s32(code(vp.add(i + 8))), code(vp.add(i + 12)));
+            vst1q_s8(cp.add(i), vmaxq_s8(vqmovn_high_s16(vqmovn_s16(a), b), low));
             i += 16;
         }
     }
+
     /// One chunk of [`super::dense_int8`]: `y[r] += Σ_j weight[r][c0 + j] * codes[j]`, exact in
     /// int32; `codes.len() % 16 == 0`, `weight` holds `y.len() * cols` bytes. Four rows at a time:
     /// 16 weights widened to int16 (`sxtl`), multiplied by the int16 codes and accumulated into
@@ -1922,7 +1916,8 @@ mod tests {
         quantize_padded_i8(Kernels::PORTABLE, &[1.0, 300.0, -300.0, 0.5], 2, 1, 1.0, &mut codes);
         assert_eq!(codes, [0, 0, 0, 0, 0, 1, 127, 0, 0, -127, 1, 0, 0, 0, 0, 0]);
         // Every set quantises alike, the edge cases included: the largest value below 0.5 (whose
-        // sum with 0.5 rounds up to 1 in f32), halves, -0.0, saturation, NaN, infinities.
+        // sum with 0.5 rounds up to 1 in f32: it must give 0), halves, -0.0, saturation, NaN,
+        // infinities.
         let mut specials = std::vec![0.49999997f32, -0.49999997, 0.5, -0.5, 1.5, -2.5, -0.0, 126.5, 127.5, 1e9, -1e9];
         specials.extend([f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 3.0e-39, 64.25]);
         let mut seed = 23;
@@ -1931,8 +1926,9 @@ mod tests {
         input[..specials.len()].copy_from_slice(&specials);
         let mut portable = std::vec![0i8; (side + 2) * (side + 2) * c];
         quantize_padded_i8(Kernels::PORTABLE, &input, side, c, 1.0, &mut portable);
-        for (i, &v) in specials.iter().enumerate() {
-            assert_eq!(portable[(side + 2 + 1) * c + i], quantize_i8(v, 1.0), "{v}");
+        let want = [0, 0, 1, -1, 2, -3, 0, 127, 127, 127, -127, 0, 127, -127, 0, 64];
+        for (i, (&v, &q)) in specials.iter().zip(&want).enumerate() {
+            assert_eq!((portable[(side + 2 + 1) * c + i], quantize_i8(v, 1.0)), (q, q), "{v}");
         }
         for k in sets_under_test("quantize_padded_i8") {
             let mut codes = std::vec![5i8; portable.len()];
