@@ -1857,6 +1857,32 @@ mod tests {
         }
     }
 
+    /// Checks the pooled outputs of an int8 convolution (`[os][os][filters]`) against the integer
+    /// definition: `sum(y, x, o)` is the exact sum of output channel `o` at window position
+    /// `(y, x)`, each pooled value `max(0, max of its window * scale * x_scale + bias)`.
+    #[allow(clippy::too_many_arguments)]
+    fn check_int8_pooled(
+        k: Kernels,
+        out: &[f32],
+        os: usize,
+        filters: usize,
+        scales: &[f32],
+        x_scale: f32,
+        b: &[f32],
+        sum: impl Fn(usize, usize, usize) -> i64,
+    ) {
+        for py in 0..os {
+            for px in 0..os {
+                for o in 0..filters {
+                    let best = (0..4).map(|d| sum(2 * py + d / 2, 2 * px + d % 2, o)).max().unwrap();
+                    let want = (best as f64 * scales[o] as f64 * x_scale as f64 + b[o] as f64).max(0.0);
+                    let got = out[(py * os + px) * filters + o] as f64;
+                    assert!((got - want).abs() < 1e-5 * (1.0 + want.abs()), "{k:?} ({py},{px},{o}): {got} vs {want}");
+                }
+            }
+        }
+    }
+
     #[test]
     fn every_int8_conv_kernel_matches_the_integer_definition() {
         let sets = all_sets("every_int8_conv_kernel_matches_the_integer_definition");
@@ -1885,30 +1911,13 @@ mod tests {
                     portable = out.clone();
                 }
                 assert_eq!(out, portable, "{} vs portable, {side}x{side}x{cin} -> {filters}", k.name());
-                for py in 0..os {
-                    for px in 0..os {
-                        for o in 0..filters {
-                            let mut best = i64::MIN;
-                            for d in 0..4 {
-                                let (y, x) = (2 * py + d / 2, 2 * px + d % 2);
-                                let mut sum = 0i64;
-                                for t in 0..9 {
-                                    for c in 0..cin {
-                                        let q = w[((t * groups + c / 4) * filters + o) * 4 + c % 4] as i64;
-                                        sum += q * code(y + t / 3, x + t % 3, c);
-                                    }
-                                }
-                                best = best.max(sum);
-                            }
-                            let want = (best as f64 * scales[o] as f64 * x_scale as f64 + b[o] as f64).max(0.0);
-                            let got = out[(py * os + px) * filters + o] as f64;
-                            assert!(
-                                (got - want).abs() < 1e-5 * (1.0 + want.abs()),
-                                "{k:?} ({py},{px},{o}): {got} vs {want}"
-                            );
-                        }
-                    }
-                }
+                check_int8_pooled(k, &out, os, filters, &scales, x_scale, &b, |y, x, o| {
+                    let tap = |t: usize, c: usize| w[((t * groups + c / 4) * filters + o) * 4 + c % 4] as i64;
+                    (0..9)
+                        .flat_map(|t| (0..cin).map(move |c| (t, c)))
+                        .map(|(t, c)| tap(t, c) * code(y + t / 3, x + t % 3, c))
+                        .sum()
+                });
             }
         }
         // The border is zero whatever the buffer held, and codes saturate and round as int16's do.
@@ -1970,29 +1979,10 @@ mod tests {
                     portable = out.clone();
                 }
                 assert_eq!(out, portable, "{} vs portable, {side}x{side} -> {filters}", k.name());
-                for py in 0..os {
-                    for px in 0..os {
-                        for o in 0..filters {
-                            let mut best = i64::MIN;
-                            for d in 0..4 {
-                                let (y, x) = (2 * py + d / 2, 2 * px + d % 2);
-                                let sum: i64 = (0..9)
-                                    .map(|t| {
-                                        let q = w[((t / 3) * filters + o) * 4 + t % 3] as i64;
-                                        q * codes[(y + t / 3) * iw + x + t % 3] as i64
-                                    })
-                                    .sum();
-                                best = best.max(sum);
-                            }
-                            let want = (best as f64 * scales[o] as f64 * x_scale as f64 + b[o] as f64).max(0.0);
-                            let got = out[(py * os + px) * filters + o] as f64;
-                            assert!(
-                                (got - want).abs() < 1e-5 * (1.0 + want.abs()),
-                                "{k:?} ({py},{px},{o}): {got} vs {want}"
-                            );
-                        }
-                    }
-                }
+                check_int8_pooled(k, &out, os, filters, &scales, x_scale, &b, |y, x, o| {
+                    let tap = |t: usize| w[((t / 3) * filters + o) * 4 + t % 3] as i64;
+                    (0..9).map(|t| tap(t) * codes[(y + t / 3) * iw + x + t % 3] as i64).sum()
+                });
             }
         }
     }
