@@ -2,8 +2,12 @@
 //! file in read-only memory (here `include_bytes!`, on a board a flash section), the activations
 //! in a `static` arena sized at compile time, no heap. The core's README shows this file.
 //!
-//! `cargo run -p metaview-core --example one_glimpse` (CI runs it).
+//! `cargo run -p metaview-core --example one_glimpse` (CI runs it). With `-- --int8-portable` it
+//! runs the int8 weights on the portable kernels, as the bare-metal Cortex-M7 build does
+//! (`firmware-m7/`, `tools/cortex-m7.sh`), and prints the same line: the two must agree bit for
+//! bit (the outputs' CRC-32).
 
+use metaview_core::native::format::crc32_words;
 use metaview_core::native::{Arena, Kernels, NativeEngine, NativeModel, PAPER_ARENA};
 use metaview_core::perception::PerceptionEngine;
 use metaview_core::selection::argmax_allowed;
@@ -14,41 +18,49 @@ use metaview_core::{GridSpec, MoveSet};
 struct Aligned<const N: usize>([u8; N]);
 static WEIGHTS: Aligned<{ include_bytes!("../../../models/default/perception.weights").len() }> =
     Aligned(*include_bytes!("../../../models/default/perception.weights"));
+/// The same model's int8 weights (element type 1), for `--int8-portable`.
+static INT8_WEIGHTS: Aligned<{ include_bytes!("../../../models/default/perception.int8.weights").len() }> =
+    Aligned(*include_bytes!("../../../models/default/perception.int8.weights"));
 
 /// The activation arena: `Architecture::PAPER.arena_len()` values, computed by a `const fn`.
 static mut ARENA: Arena<PAPER_ARENA> = Arena::new();
 
 fn main() -> Result<(), Box<dyn core::error::Error>> {
-    // SAFETY: `WEIGHTS` is 4-byte aligned, its length is a multiple of 4 (checked below by
-    // `NativeModel::new`, which also checks the header, the length and the CRC-32), every bit
+    let int8_portable = std::env::args().any(|a| a == "--int8-portable");
+    let bytes: &'static [u8] = if int8_portable { &INT8_WEIGHTS.0 } else { &WEIGHTS.0 };
+    // SAFETY: both files are 4-byte aligned statics, their lengths multiples of 4 (checked below
+    // by `NativeModel::new`, which also checks the header, the length and the CRC-32), every bit
     // pattern is a valid f32, and the words are read-only for the program's life.
-    let words: &'static [f32] =
-        unsafe { core::slice::from_raw_parts(WEIGHTS.0.as_ptr().cast::<f32>(), WEIGHTS.0.len() / 4) };
+    let words: &'static [f32] = unsafe { core::slice::from_raw_parts(bytes.as_ptr().cast::<f32>(), bytes.len() / 4) };
     // SAFETY: the only reference to the arena, taken once, before any other use.
     let arena: &'static mut Arena<PAPER_ARENA> = unsafe { &mut *core::ptr::addr_of_mut!(ARENA) };
 
     let model = NativeModel::new(words)?;
+    let precision = model.precision().name();
     // On a board the firmware picks the kernels it was built for; `detect` asks this CPU.
-    let mut engine = NativeEngine::with_kernels(model, arena, Kernels::detect())?;
+    let kernels = if int8_portable { Kernels::PORTABLE } else { Kernels::detect() };
+    let mut engine = NativeEngine::with_kernels(model, arena, kernels)?;
 
     // The first glimpse of an object: a view (here mid-gray), the null move, a zero state.
     let grid = GridSpec::PAPER;
     let moves = MoveSet::for_grid(&grid);
     let view = [0.5f32; 32 * 32];
-    let mut state = [0f32; 256];
-    let mut logits = [0f32; 25];
-    engine.step(&view, moves.null_index(), &mut state, &mut logits)?;
+    let mut outputs = [0f32; 256 + 25];
+    let (state, logits) = outputs.split_at_mut(256);
+    engine.step(&view, moves.null_index(), state, logits)?;
 
     // The best move by the core's one tie rule (a firmware would walk on with `walk`).
-    let best = argmax_allowed(&logits, |_| true).unwrap_or(moves.null_index());
+    let best = argmax_allowed(logits, |_| true).unwrap_or(moves.null_index());
     println!(
-        "one glimpse on {} kernels: state[0..4] = {:?}, next move {} of {}",
+        "one glimpse, {} weights on {} kernels: state[0..4] = {:?}, next move {} of {}, outputs crc32 {:#010x}",
+        precision,
         engine.kernels().name(),
-        &state[..4],
+        &outputs[..4],
         best,
-        engine.move_count()
+        engine.move_count(),
+        crc32_words(&outputs)
     );
-    if !state.iter().chain(&logits).all(|v| v.is_finite()) {
+    if !outputs.iter().all(|v| v.is_finite()) {
         return Err("the glimpse gave a non-finite output".into());
     }
     Ok(())
