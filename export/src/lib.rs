@@ -590,9 +590,10 @@ pub fn add_int8(
         ranges[1] * INT8_ACTIVATION_HEADROOM / INT16_MAX_CODE,
         1.0 / INT16_MAX_CODE,
     ];
-    // Element type 2: each block's input as int8 codes of its calibrated range (the view's
-    // pixels and the later blocks' ReLU outputs are at least 0, so the 127 positive codes cover
-    // 0..range; larger inputs saturate). Clipping
+    // Element type 2: each block's input as int8 codes of its calibrated range, the largest
+    // |value| seen (the later blocks' inputs are ReLU outputs, the view's pixels are at least 0
+    // for the shipped normalisation, so mostly the 127 positive codes are in use; larger inputs
+    // saturate). Clipping
     // below the range was tried on the shipped model and is worse: at 0.7 and 0.5 of it the
     // largest difference from f32 grows from 0.20 to 0.22 and 0.52.
     let precision = if options.convolutions { Precision::Int8Conv } else { Precision::Int8Dense };

@@ -649,8 +649,9 @@ impl Architecture {
     }
 
     /// [`Architecture::buffers`] for a file of `precision`: for [`Precision::Int8Conv`], the
-    /// scratch also holds a block's input as zero-padded int8 codes (block 1's, the largest),
-    /// where that is larger than the Winograd scratch (views above 32 px at 32 filters).
+    /// scratch also holds a block's input as zero-padded int8 codes (block 1's, the largest
+    /// after the view, and the view's with [`VIEW_CODE_SLACK`] bytes), where that is larger than
+    /// the Winograd scratch (views above 32 px at 32 filters).
     pub const fn buffers_for(&self, precision: Precision) -> [usize; 3] {
         match self.checked_buffers_for(precision) {
             Ok([a, b, c]) => [a as usize, b as usize, c as usize],

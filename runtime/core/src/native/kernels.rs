@@ -121,6 +121,19 @@ const fn pooled(side: usize) -> usize {
     side / 2
 }
 
+const SIZE_OVERFLOW: &str = "a kernel buffer size overflows usize";
+
+/// The product of `factors`, panicking on overflow: a buffer check whose size wrapped would pass
+/// with too small a buffer, and the SIMD kernels then read past it.
+fn size(factors: &[usize]) -> usize {
+    factors.iter().try_fold(1usize, |a, &f| a.checked_mul(f)).expect(SIZE_OVERFLOW)
+}
+
+/// `a + b`, panicking on overflow (see [`size`]).
+fn plus(a: usize, b: usize) -> usize {
+    a.checked_add(b).expect(SIZE_OVERFLOW)
+}
+
 /// Fused conv3x3 (stride 1, pad 1) + bias + ReLU + max-pool 2x2 (stride 2).
 ///
 /// - `input`: `[side + 2][side + 2][cin]`, zero border;
@@ -143,10 +156,10 @@ pub fn conv_relu_pool(
     pad: usize,
 ) {
     let os = pooled(side);
-    let ow = os + 2 * pad;
-    assert!(input.len() >= (side + 2) * (side + 2) * cin, "conv input buffer");
-    assert!(weight.len() >= 9 * cin * filters && bias.len() >= filters, "conv weights");
-    assert!(out.len() >= ow * ow * filters, "conv output buffer");
+    let ow = plus(os, size(&[2, pad]));
+    assert!(input.len() >= size(&[plus(side, 2), side + 2, cin]), "conv input buffer");
+    assert!(weight.len() >= size(&[9, cin, filters]) && bias.len() >= filters, "conv weights");
+    assert!(out.len() >= size(&[ow, ow, filters]), "conv output buffer");
     #[cfg(target_arch = "x86_64")]
     if kernels.avx2() && filters % 16 == 0 {
         // SAFETY: the token vouches for AVX2 and FMA (detected, or promised by the caller of
@@ -235,10 +248,10 @@ pub fn winograd_relu_pool(
     scratch: &mut [f32],
 ) {
     let os = pooled(side);
-    assert!(input.len() >= side * side * cin, "winograd input buffer");
-    assert!(u.len() >= 16 * cin * filters && bias.len() >= filters, "winograd weights");
-    assert!(out.len() >= os * os * filters, "winograd output buffer");
-    assert!(scratch.len() >= 16 * TILES * (cin + filters), "winograd scratch");
+    assert!(input.len() >= size(&[side, side, cin]), "winograd input buffer");
+    assert!(u.len() >= size(&[16, cin, filters]) && bias.len() >= filters, "winograd weights");
+    assert!(out.len() >= size(&[os, os, filters]), "winograd output buffer");
+    assert!(scratch.len() >= size(&[16, TILES, plus(cin, filters)]), "winograd scratch");
     #[cfg(target_arch = "x86_64")]
     if kernels.avx2() && filters % 16 == 0 && cin % 8 == 0 {
         // SAFETY: the token vouches for AVX2 and FMA (detected, or promised by the caller of
@@ -363,7 +376,7 @@ fn winograd_portable(
 /// `y = W x + b` (then `max(0, y)` with `relu`), `W` row-major `[y.len()][x.len()]`.
 pub fn dense(kernels: Kernels, weight: &[f32], bias: &[f32], x: &[f32], y: &mut [f32], relu: bool) {
     let (rows, cols) = (y.len(), x.len());
-    assert!(weight.len() >= rows * cols && bias.len() >= rows, "dense weights");
+    assert!(weight.len() >= size(&[rows, cols]) && bias.len() >= rows, "dense weights");
     #[cfg(target_arch = "x86_64")]
     if kernels.avx2() && cols % 16 == 0 {
         // SAFETY: the token vouches for AVX2 and FMA (detected, or promised by the caller of
@@ -428,7 +441,7 @@ pub fn dense_int8(
     relu: bool,
 ) {
     let (rows, cols) = (y.len(), x.len());
-    assert!(weight.len() >= rows * cols && scales.len() >= rows && bias.len() >= rows, "int8 dense weights");
+    assert!(weight.len() >= size(&[rows, cols]) && scales.len() >= rows && bias.len() >= rows, "int8 dense weights");
     let inverse = 1.0 / x_scale;
     let mut codes = [0i16; INT8_CHUNK];
     y.fill(0.0);
@@ -500,8 +513,8 @@ pub fn quantize_padded_i8(
     inverse_scale: f32,
     codes: &mut [i8],
 ) {
-    let w = side + 2;
-    assert!(input.len() >= side * side * c && codes.len() >= w * w * c, "int8 padded input");
+    let w = plus(side, 2);
+    assert!(input.len() >= size(&[side, side, c]) && codes.len() >= size(&[w, w, c]), "int8 padded input");
     codes[..w * c].fill(0);
     codes[(w - 1) * w * c..w * w * c].fill(0);
     for y in 0..side {
@@ -551,9 +564,10 @@ pub fn conv_int8_relu_pool(kernels: Kernels, block: Int8Block, out: &mut [f32]) 
     let Int8Block { codes, side, cin, weight, scales, bias, filters, .. } = block;
     let os = pooled(side);
     assert!(cin % 4 == 0, "int8 convolutions take groups of four input channels");
-    assert!(codes.len() >= (side + 2) * (side + 2) * cin, "int8 convolution input buffer");
-    assert!(weight.len() >= 9 * cin * filters && scales.len() >= filters && bias.len() >= filters, "int8 weights");
-    assert!(out.len() >= os * os * filters, "int8 convolution output buffer");
+    assert!(codes.len() >= size(&[plus(side, 2), side + 2, cin]), "int8 convolution input buffer");
+    let weights = size(&[9, cin, filters]);
+    assert!(weight.len() >= weights && scales.len() >= filters && bias.len() >= filters, "int8 weights");
+    assert!(out.len() >= size(&[os, os, filters]), "int8 convolution output buffer");
     #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
     if matches!(kernels.0, Set::NeonDot) && filters % 16 == 0 && cin % 16 == 0 {
         // SAFETY: the token vouches for the dot-product instructions (`neon_dot_unchecked`);
@@ -618,9 +632,11 @@ pub fn conv0_int8_relu_pool(kernels: Kernels, block: Int8Block, out: &mut [f32])
     let Int8Block { codes, side, cin, weight, scales, bias, filters, .. } = block;
     let os = pooled(side);
     assert!(cin == 1, "block 0 takes one input channel");
-    assert!(codes.len() >= (side + 2) * (side + 2) + super::format::VIEW_CODE_SLACK, "int8 view codes");
-    assert!(weight.len() >= 12 * filters && scales.len() >= filters && bias.len() >= filters, "int8 weights");
-    assert!(out.len() >= os * os * filters, "int8 convolution output buffer");
+    let view = plus(size(&[plus(side, 2), side + 2]), super::format::VIEW_CODE_SLACK);
+    assert!(codes.len() >= view, "int8 view codes");
+    let weights = size(&[12, filters]);
+    assert!(weight.len() >= weights && scales.len() >= filters && bias.len() >= filters, "int8 weights");
+    assert!(out.len() >= size(&[os, os, filters]), "int8 convolution output buffer");
     #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
     if matches!(kernels.0, Set::NeonDot) && filters % 16 == 0 {
         // SAFETY: the token vouches for the dot-product instructions (`neon_dot_unchecked`);
@@ -701,7 +717,7 @@ fn gru_body(gi: &[f32], gh: &[f32], state: &mut [f32]) {
 /// `n = tanh(gi_n + r * gh_n)`, `h' = n + z (h - n)`, written over `state` `[H]`.
 pub fn gru_update(kernels: Kernels, gi: &[f32], gh: &[f32], state: &mut [f32]) {
     let h = state.len();
-    assert!(gi.len() >= 3 * h && gh.len() >= 3 * h, "GRU gate buffers");
+    assert!(gi.len() >= size(&[3, h]) && gh.len() >= 3 * h, "GRU gate buffers");
     let (gi, gh) = (&gi[..3 * h], &gh[..3 * h]);
     #[cfg(target_arch = "x86_64")]
     if kernels.avx2() {
@@ -1465,7 +1481,8 @@ mod neon_dot {
             let m = vmaxq_s32(vmaxq_s32(acc[0][q], acc[1][q]), vmaxq_s32(acc[2][q], acc[3][q]));
             let s = vmulq_f32(vld1q_f32(scales.add(4 * q)), xs);
             let v = vaddq_f32(vmulq_f32(vcvtq_f32_s32(m), s), vld1q_f32(bias.add(4 * q)));
-            vst1q_f32(out.add(4 * q), vmaxq_f32(v, vdupq_n_f32(0.0)));
+            // `fmaxnm`: max(NaN, 0) is 0, as the portable `f32::max` gives.
+            vst1q_f32(out.add(4 * q), vmaxnmq_f32(v, vdupq_n_f32(0.0)));
         }
     }
 
@@ -1920,7 +1937,7 @@ mod tests {
                 });
             }
         }
-        // The border is zero whatever the buffer held, and codes saturate and round as int16's do.
+        // The border is zero whatever the buffer held, and codes saturate at ±127.
         let mut codes = [9i8; 16];
         quantize_padded_i8(Kernels::PORTABLE, &[1.0, 300.0, -300.0, 0.5], 2, 1, 1.0, &mut codes);
         assert_eq!(codes, [0, 0, 0, 0, 0, 1, 127, 0, 0, -127, 1, 0, 0, 0, 0, 0]);
@@ -1985,6 +2002,18 @@ mod tests {
                 });
             }
         }
+    }
+
+    #[test]
+    #[should_panic(expected = "overflows")]
+    fn kernel_buffer_checks_do_not_wrap() {
+        // (2^60)^2 wraps to 0 in usize: a wrapped check would pass these buffers, and the
+        // dot-product kernel would read 2^60 bytes past them.
+        let (codes, w, scales, b) = ([0i8; 64], [0i8; 192], [1f32; 16], [0f32; 16]);
+        let side = (1usize << 60) - 2;
+        let block =
+            Int8Block { codes: &codes, side, cin: 1, weight: &w, scales: &scales, x_scale: 1.0, bias: &b, filters: 16 };
+        conv0_int8_relu_pool(Kernels::detect(), block, &mut [0f32; 16]);
     }
 
     #[test]
