@@ -3,8 +3,9 @@
 
     python3 experiments/seed_table.py b-32px-64f c-48px-32f a-32px-32f
 
-For each row: meta-validation accuracy (1,000 tasks, 95 % interval) of seed 0 (its capacity_screen
-run), seeds 1 and 2 (recipe_seeds), the mean and sample standard deviation over the seeds, the
+For each row: meta-validation accuracy (1,000 tasks, 95 % interval) of seed 0 (recipe_seeds'
+seeds-ROW-seed0 where it exists, else the row's capacity_screen run, of the same config), seeds 1
+and 2 (recipe_seeds), the mean and sample standard deviation over the seeds, the
 seeded class splits 1 and 2 (seed 0), and the mean over the canonical split and the two others.
 A result not there yet is a dash, and a mean over fewer than all of its runs says how many it has.
 Rows are chosen on these means (meta-validation), never on meta-test.
@@ -41,7 +42,8 @@ def main(rows):
     print("| row | seed 0 | seed 1 | seed 2 | seeds: mean ± sd | split 1 | split 2 | splits: mean ± sd |")
     print("|---|---|---|---|---|---|---|---|")
     for row in rows:
-        seeds = [accuracy(f"screen-{row}-meta-val")] + [accuracy(f"seeds-{row}-seed{s}-meta-val") for s in (1, 2)]
+        seed0 = accuracy(f"seeds-{row}-seed0-meta-val") or accuracy(f"screen-{row}-meta-val")
+        seeds = [seed0] + [accuracy(f"seeds-{row}-seed{s}-meta-val") for s in (1, 2)]
         splits = [seeds[0]] + [accuracy(f"seeds-{row}-split{s}-meta-val") for s in (1, 2)]
         print(f"| {row} | " + " | ".join(cell(r) for r in seeds) + f" | {summary(seeds, 3)} | "
               + " | ".join(cell(r) for r in splits[1:]) + f" | {summary(splits, 3)} |")
