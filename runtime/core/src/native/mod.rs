@@ -272,16 +272,15 @@ impl<W: AsRef<[f32]>, A: AsMut<[f32]>> PerceptionEngine for NativeEngine<W, A> {
                 let padded = (side + 2) * (side + 2) * cin;
                 let weight = model.int8s(layout.conv_weight[i], arch.int8_conv_weight_bytes(i).unwrap_or(0));
                 let scales = model.tensor(layout.conv_scale[i], f);
+                // Block 0 quantises the view itself, into codes with the slack its kernel reads.
+                let (input, slack) = if i == 0 { (view, format::VIEW_CODE_SLACK) } else { (&src[..], 0) };
+                let codes = int8_scratch(scratch, padded + slack);
+                kernels::quantize_padded_i8(k, input, side, cin, 1.0 / x_scale, codes);
+                codes[padded..].fill(0);
+                let block = kernels::Int8Block { codes, side, cin, weight, scales, x_scale, bias, filters: f };
                 if i == 0 {
-                    let codes = int8_scratch(scratch, padded + format::VIEW_CODE_SLACK);
-                    kernels::quantize_padded_i8(k, view, side, 1, 1.0 / x_scale, codes);
-                    codes[padded..].fill(0);
-                    let block = kernels::Int8Block { codes, side, cin, weight, scales, x_scale, bias, filters: f };
                     kernels::conv0_int8_relu_pool(k, block, dst);
                 } else {
-                    let codes = int8_scratch(scratch, padded);
-                    kernels::quantize_padded_i8(k, src, side, cin, 1.0 / x_scale, codes);
-                    let block = kernels::Int8Block { codes, side, cin, weight, scales, x_scale, bias, filters: f };
                     kernels::conv_int8_relu_pool(k, block, dst);
                 }
             } else if i == 0 {
