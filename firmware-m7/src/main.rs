@@ -12,11 +12,12 @@
 
 use cortex_m_rt::entry;
 use cortex_m_semihosting::{debug, hprintln};
-use metaview_core::native::format::crc32_words;
 use metaview_core::native::{Arena, Kernels, NativeEngine, NativeModel, PAPER_ARENA};
-use metaview_core::perception::PerceptionEngine;
-use metaview_core::selection::argmax_allowed;
-use metaview_core::{GridSpec, MoveSet};
+
+/// The host example's glimpse and report line, shared so that the two compare bit for bit.
+#[path = "../../runtime/core/examples/shared/first_glimpse.rs"]
+mod shared;
+use shared::first_glimpse;
 
 /// The int8 weights file, 4-byte aligned so that it can be read as `f32` words in place.
 #[repr(C, align(4))]
@@ -48,26 +49,10 @@ fn glimpse() -> Result<(), &'static str> {
     // SAFETY: the only reference to the arena, taken once, before any other use.
     let arena: &'static mut Arena<PAPER_ARENA> = unsafe { &mut *core::ptr::addr_of_mut!(ARENA) };
     let model = NativeModel::new(words).map_err(|_| "the weights file does not check")?;
-    let precision = model.precision().name();
     let mut engine =
         NativeEngine::with_kernels(model, arena, Kernels::PORTABLE).map_err(|_| "the arena is too small")?;
-
-    // The host example's glimpse: a mid-gray view, the null move, a zero state.
-    let moves = MoveSet::for_grid(&GridSpec::PAPER);
-    let view = [0.5f32; 32 * 32];
-    let mut outputs = [0f32; 256 + 25];
-    let (state, logits) = outputs.split_at_mut(256);
-    engine.step(&view, moves.null_index(), state, logits).map_err(|_| "the glimpse failed")?;
-    let best = argmax_allowed(logits, |_| true).unwrap_or(moves.null_index());
-    hprintln!(
-        "one glimpse, {} weights on {} kernels: state[0..4] = {:?}, next move {} of {}, outputs crc32 {:#010x}",
-        precision,
-        engine.kernels().name(),
-        &outputs[..4],
-        best,
-        engine.move_count(),
-        crc32_words(&outputs)
-    );
+    let glimpse = first_glimpse(&mut engine).map_err(|_| "the glimpse failed")?;
+    hprintln!("{}", glimpse);
     Ok(())
 }
 

@@ -7,11 +7,11 @@
 //! (`firmware-m7/`, `tools/cortex-m7.sh`), and prints the same line: the two must agree bit for
 //! bit (the outputs' CRC-32).
 
-use metaview_core::native::format::crc32_words;
 use metaview_core::native::{Arena, Kernels, NativeEngine, NativeModel, PAPER_ARENA};
-use metaview_core::perception::PerceptionEngine;
-use metaview_core::selection::argmax_allowed;
-use metaview_core::{GridSpec, MoveSet};
+
+#[path = "shared/first_glimpse.rs"]
+mod shared;
+use shared::first_glimpse;
 
 /// The weights file, 4-byte aligned so that it can be read as `f32` words in place.
 #[repr(C, align(4))]
@@ -36,31 +36,13 @@ fn main() -> Result<(), Box<dyn core::error::Error>> {
     let arena: &'static mut Arena<PAPER_ARENA> = unsafe { &mut *core::ptr::addr_of_mut!(ARENA) };
 
     let model = NativeModel::new(words)?;
-    let precision = model.precision().name();
     // On a board the firmware picks the kernels it was built for; `detect` asks this CPU.
     let kernels = if int8_portable { Kernels::PORTABLE } else { Kernels::detect() };
     let mut engine = NativeEngine::with_kernels(model, arena, kernels)?;
 
-    // The first glimpse of an object: a view (here mid-gray), the null move, a zero state.
-    let grid = GridSpec::PAPER;
-    let moves = MoveSet::for_grid(&grid);
-    let view = [0.5f32; 32 * 32];
-    let mut outputs = [0f32; 256 + 25];
-    let (state, logits) = outputs.split_at_mut(256);
-    engine.step(&view, moves.null_index(), state, logits)?;
-
-    // The best move by the core's one tie rule (a firmware would walk on with `walk`).
-    let best = argmax_allowed(logits, |_| true).unwrap_or(moves.null_index());
-    println!(
-        "one glimpse, {} weights on {} kernels: state[0..4] = {:?}, next move {} of {}, outputs crc32 {:#010x}",
-        precision,
-        engine.kernels().name(),
-        &outputs[..4],
-        best,
-        engine.move_count(),
-        crc32_words(&outputs)
-    );
-    if !outputs.iter().all(|v| v.is_finite()) {
+    let glimpse = first_glimpse(&mut engine)?;
+    println!("{glimpse}");
+    if !glimpse.outputs.iter().all(|v| v.is_finite()) {
         return Err("the glimpse gave a non-finite output".into());
     }
     Ok(())
