@@ -18,7 +18,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 
 use candle_core::{Device, Tensor};
-use metaview_core::gallery::OpenSetScore;
+use metaview_core::gallery::{Embedding, OpenSetScore};
 use metaview_core::native::format::{quantize_file_as, ACTIVATION_SCALES};
 use metaview_core::native::kernels::{INT16_MAX_CODE, INT8_ACTIVATION_MAX_CODE};
 use metaview_core::native::{Architecture, Precision};
@@ -29,12 +29,12 @@ use metaview_runtime::data::episode::{TaskPool, TaskShape};
 use metaview_runtime::data::split::{ClassSplit, SplitPart};
 use metaview_runtime::engine::{load_engine, native_engine, native_engine_of, PerceptionEngine, TractEngine};
 use metaview_runtime::model_folder::{
-    adaptation_file, check_weights, embedding_name, sha256_hex, AdaptationSpec, ImageSpec, Int8Spec, Manifest,
-    ModelBundle, NativeSpec, Producer, UnknownCalibration, Verification, ADAPTATION_FILE, INPUT_PREVIOUS_MOVE,
-    INPUT_STATE, INPUT_VIEW, INT8_WEIGHTS_FILE, MANIFEST_FILE, MODEL_FORMAT, MODEL_FORMAT_VERSION, OUTPUT_POLICY,
-    OUTPUT_STATE, PERCEPTION_FILE, WEIGHTS_FILE,
+    adaptation_file, check_weights, embedding_name, sha256_hex, Adaptation, AdaptationSpec, ImageSpec, Int8Spec,
+    Manifest, ModelBundle, NativeSpec, Producer, UnknownCalibration, Verification, ADAPTATION_FILE,
+    INPUT_PREVIOUS_MOVE, INPUT_STATE, INPUT_VIEW, INT8_WEIGHTS_FILE, MANIFEST_FILE, MODEL_FORMAT, MODEL_FORMAT_VERSION,
+    OUTPUT_POLICY, OUTPUT_STATE, PERCEPTION_FILE, WEIGHTS_FILE,
 };
-use metaview_runtime::recognizer::evaluate_open_set;
+use metaview_runtime::recognizer::{evaluate_open_set, mean_state};
 use metaview_trainer::run::TrainedRun;
 use prost::Message;
 use rand::{Rng, SeedableRng};
@@ -111,6 +111,13 @@ pub enum ExportError {
     MissingOutput(String),
     #[error("a verification of 0 glimpse steps verifies nothing: give at least one (--samples, --native-samples)")]
     NoVerifiedSteps,
+    #[error("the centring tasks' states do not vary (root mean square spread {0}): no direction to normalise")]
+    StatesDoNotVary(f32),
+    #[error(
+        "{}: its \"unknown\" threshold is of the confidence, which a centred head changes: centre it first, then calibrate",
+        .0.display()
+    )]
+    ConfidenceThreshold(PathBuf),
 }
 
 type Result<T, E = ExportError> = std::result::Result<T, E>;
@@ -234,7 +241,7 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
     let graph = onnx::perception_graph(net, &revision)?;
     let perception = graph.encode_to_vec();
     let embedding = learner.head_input.embedding()?;
-    let adaptation = adaptation_file(&step_sizes, embedding);
+    let adaptation = adaptation_file(&Adaptation::new(&step_sizes, embedding));
     let arch = weights::architecture(&graph, net.image_size)?;
     let weights_bytes = weights::weights_file(&graph, &arch)?;
 
@@ -259,6 +266,7 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
             head_init: "prototype".into(),
             steps: step_sizes.len(),
             embedding: embedding_name(embedding).into(),
+            centred: false,
         },
         unknown_below: options.unknown_below,
         unknown_score: OpenSetScore::Confidence,
@@ -289,8 +297,7 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
         dir: options.out.clone(),
         grid: net.grid,
         moves: net.moves,
-        step_sizes,
-        embedding,
+        adaptation: Adaptation::new(&step_sizes, embedding),
         id: String::new(),
         manifest: manifest.clone(),
         perception: perception.clone(),
@@ -436,6 +443,63 @@ pub fn calibrate_unknown(
     })?;
     write_folder(dir, &[MANIFEST_FILE], &[(MANIFEST_FILE, &manifest_bytes(&manifest)?)])?;
     Ok(manifest)
+}
+
+/// The tasks a centre is the mean state of.
+#[derive(Clone, Debug)]
+pub struct CentreOptions {
+    /// Tasks, their stream's seed, their shape, and the split part (meta-training, normally: the
+    /// classes the network was trained on).
+    pub tasks: u64,
+    pub seed: u64,
+    pub shape: TaskShape,
+    pub part: SplitPart,
+}
+
+/// Gives the model folder `dir` a centred head (SimpleShot's centring, Wang et al. 2019): the
+/// mean of the states its walks end in over `options`' tasks ([`mean_state`], through the
+/// folder's default engine and policy) is subtracted from every state before the head sees it,
+/// and the head is normalised: to the root mean square length of the centred states when it saw
+/// the state itself (so its step sizes act at the lengths they were trained at), keeping its
+/// scale when it was normalised already. Rewrites the adaptation file and the manifest (format
+/// version 8), together and atomically; returns the new manifest and the centre's spread. The
+/// model's id changes, so galleries enrolled before must be enrolled again (their states are
+/// kept as they were walked, and stay valid to enroll anew).
+pub fn centre_head(
+    dir: &std::path::Path,
+    dataset: std::sync::Arc<ViewGridDataset>,
+    split: &ClassSplit,
+    options: &CentreOptions,
+) -> Result<(Manifest, f32)> {
+    let bundle = ModelBundle::load(dir)?;
+    if bundle.manifest.unknown_score == OpenSetScore::Confidence && bundle.manifest.unknown_below > 0.0 {
+        return Err(ExportError::ConfidenceThreshold(dir.to_path_buf()));
+    }
+    let (mut engine, _) = load_engine(&bundle, None)?;
+    let classes = split.class_indices(&dataset, options.part)?;
+    let pool = TaskPool::new(&dataset, &classes, options.shape).map_err(ExportError::CalibrationTasks)?;
+    let (centre, spread) =
+        mean_state(&bundle, engine.as_mut(), dataset, &pool, options.tasks, options.seed, bundle.manifest.policy)?;
+    if !(spread.is_finite() && spread > 0.0) {
+        return Err(ExportError::StatesDoNotVary(spread));
+    }
+    let embedding = match bundle.adaptation.embedding {
+        Embedding::State => Embedding::Normalised { scale: spread },
+        normalised => normalised,
+    };
+    let adaptation = Adaptation { embedding, centre, ..bundle.adaptation.clone() };
+    let adaptation_bytes = adaptation_file(&adaptation);
+    let mut manifest = bundle.manifest.clone();
+    manifest.format_version = MODEL_FORMAT_VERSION;
+    manifest.adaptation.embedding = embedding_name(embedding).into();
+    manifest.adaptation.centred = true;
+    manifest.files.insert(ADAPTATION_FILE.to_string(), sha256_hex(&adaptation_bytes));
+    write_folder(
+        dir,
+        &[ADAPTATION_FILE, MANIFEST_FILE],
+        &[(ADAPTATION_FILE, &adaptation_bytes), (MANIFEST_FILE, &manifest_bytes(&manifest)?)],
+    )?;
+    Ok((manifest, spread))
 }
 
 /// Runs `samples` glimpse steps (real views of `dataset`, random states and previous moves,

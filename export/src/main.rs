@@ -5,7 +5,8 @@ use anyhow::Context;
 use clap::Parser;
 use metaview_core::gallery::OpenSetScore;
 use metaview_export::{
-    add_int8, add_weights, calibrate_unknown, export_run, CalibrationOptions, ExportOptions, Int8Options,
+    add_int8, add_weights, calibrate_unknown, centre_head, export_run, CalibrationOptions, CentreOptions,
+    ExportOptions, Int8Options,
 };
 use metaview_runtime::data::dataset::ViewGridDataset;
 use metaview_runtime::data::episode::TaskShape;
@@ -22,7 +23,7 @@ use metaview_trainer::config::TrainConfig;
 #[command(name = "metaview-export", version)]
 struct Cli {
     /// The trainer's run folder (its config.toml and best.safetensors).
-    #[arg(long, required_unless_present_any = ["add_weights", "add_int8", "model"], requires = "out")]
+    #[arg(long, required_unless_present_any = ["add_weights", "add_int8", "model", "centre"], requires = "out")]
     checkpoint: Option<PathBuf>,
     /// The model folder to write.
     #[arg(long)]
@@ -44,6 +45,22 @@ struct Cli {
     /// with int8 dot products (AArch64 `sdot`; elsewhere they run the portable kernel).
     #[arg(long, requires = "add_int8")]
     int8_convolutions: bool,
+    /// Instead of exporting a run: give the model folder DIR a centred head (SimpleShot's
+    /// centring). The mean state of its walks over --centre-tasks tasks of --centre-part of
+    /// --dataset split by --split is subtracted from every state before the head sees it, and the
+    /// head is normalised (to the centred states' root mean square length, unless it was
+    /// normalised already). The open-set score `support-cosine` stays of the states as walked, so
+    /// its threshold holds; a confidence threshold would not, and is refused. The model's id
+    /// changes with its manifest.
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["checkpoint", "out", "add_weights", "add_int8", "model"], requires_all = ["dataset", "split"])]
+    centre: Option<PathBuf>,
+    /// With --centre: the split part whose tasks the mean is taken over (meta-train: the
+    /// classes the network learned; never meta-test).
+    #[arg(long, default_value = "meta-train", value_parser = SplitPart::parse)]
+    centre_part: SplitPart,
+    /// With --centre: tasks (5-way 1-shot, 5 queries per label: 30 walks each).
+    #[arg(long, default_value_t = 300, value_parser = clap::value_parser!(u64).range(1..=100_000))]
+    centre_tasks: u64,
     /// With --add-int8: calibration views.
     #[arg(long, default_value_t = 4096, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
     calibration_views: u32,
@@ -181,6 +198,25 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
         (cli.calibrate_unknown, &cli.model, &cli.dataset, &cli.split)
     {
         return calibrate(cli, rate, dir, dataset, split);
+    }
+    if let (Some(dir), Some(dataset), Some(split)) = (&cli.centre, &cli.dataset, &cli.split) {
+        if cli.centre_part == SplitPart::MetaTest {
+            anyhow::bail!("--centre-part meta-test: a centre of the test classes would leak them into the model's figures; use meta-train");
+        }
+        let dataset = std::sync::Arc::new(ViewGridDataset::open(dataset)?);
+        let split = ClassSplit::load(split)?;
+        let options =
+            CentreOptions { tasks: cli.centre_tasks, seed: 13, shape: TaskShape::default(), part: cli.centre_part };
+        let (manifest, spread) = centre_head(dir, dataset, &split, &options)?;
+        data_out().line(format_args!(
+            "{}: centred on the mean state of {} {} tasks (root mean square spread {:.4}), head `{}`",
+            dir.display(),
+            options.tasks,
+            options.part.key(),
+            spread,
+            manifest.adaptation.embedding
+        ))?;
+        return Ok(());
     }
     let mut out = data_out();
     if let (Some(dir), Some(dataset), Some(split)) = (&cli.add_int8, &cli.dataset, &cli.split) {

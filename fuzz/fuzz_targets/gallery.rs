@@ -192,7 +192,7 @@ fuzz_target!(|data: &[u8]| {
     let head = if mode & 2 == 0 {
         Head::on_states(&steps)
     } else {
-        Head { step_sizes: &steps, embedding: Embedding::Normalised { scale: 3.0 } }
+        Head::new(&steps, Embedding::Normalised { scale: 3.0 })
     };
     let path = common::write_scratch("fuzz.gallery", &file);
     let Ok(mut gallery) = load_gallery(&path, MODEL, dim, head) else { return };

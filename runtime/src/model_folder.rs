@@ -9,9 +9,10 @@
 //!
 //! `perception.onnx` is one glimpse: inputs `view [1, 1, S, S]` (pixels scaled by
 //! `image.scale`), `previous_move [1, M]` (one-hot), `state [1, H]`; outputs `next_state [1, H]`,
-//! `policy_logits [1, M]`. `adaptation.safetensors` holds `adapt.step_sizes [k]` and, for a
+//! `policy_logits [1, M]`. `adaptation.safetensors` holds `adapt.step_sizes [k]`; for a
 //! normalised head (`adaptation.embedding = "normalised"`, format version 5),
-//! `adapt.embedding_scale [1]`.
+//! `adapt.embedding_scale [1]`; and for a centred head (`adaptation.centred`, format version 8),
+//! `adapt.embedding_centre [H]`, the mean state subtracted before the head sees a state.
 //!
 //! From format version 4 a folder may also hold `perception.int8.weights` (the `int8` section):
 //! the native engine's weights with int8 dense layers, calibrated at export
@@ -32,7 +33,7 @@ use crate::limits::{
     MAX_MODEL_FILE_BYTES, MAX_VIEW_SIDE,
 };
 use metaview_core::gallery::{
-    check_step_sizes, Embedding, GalleryError, Head, OpenSetScore, UnknownRule, MAX_STEP_SIZE,
+    check_step_sizes, Embedding, GalleryError, Head, OpenSetScore, UnknownRule, MAX_CENTRE, MAX_STEP_SIZE,
 };
 use metaview_core::geometry::{GridError, GridSpec, MoveSet};
 use metaview_core::native::{NativeModel, Precision, WeightsError};
@@ -40,8 +41,9 @@ use metaview_core::selection::MovePolicy;
 use metaview_core::walk::MAX_GLIMPSES;
 
 /// The model format version this build writes (3: the `unknown_calibration` section; 4: the
-/// `int8` section; 5: `adaptation.embedding`; 6: `unknown_score`; 7: `policy`).
-pub const MODEL_FORMAT_VERSION: u32 = 7;
+/// `int8` section; 5: `adaptation.embedding`; 6: `unknown_score`; 7: `policy`; 8:
+/// `adaptation.centred`).
+pub const MODEL_FORMAT_VERSION: u32 = 8;
 /// The oldest model format version this build reads.
 pub const MODEL_FORMAT_OLDEST: u32 = 1;
 /// The manifest's `format` value.
@@ -61,6 +63,8 @@ pub const OUTPUT_POLICY: &str = "policy_logits";
 pub const STEP_SIZES_TENSOR: &str = "adapt.step_sizes";
 /// The adaptation file's scale of a normalised head.
 pub const EMBEDDING_SCALE_TENSOR: &str = "adapt.embedding_scale";
+/// The adaptation file's centre of a centred head.
+pub const EMBEDDING_CENTRE_TENSOR: &str = "adapt.embedding_centre";
 /// `adaptation.embedding` values.
 pub const EMBEDDING_STATE: &str = "state";
 pub const EMBEDDING_NORMALISED: &str = "normalised";
@@ -96,6 +100,10 @@ pub struct AdaptationSpec {
     /// `adapt.embedding_scale`).
     #[serde(default = "state_embedding")]
     pub embedding: String,
+    /// Whether the mean meta-training state (`adapt.embedding_centre`) is subtracted from every
+    /// state before the head sees it (format version 8; absent is false and is not written).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub centred: bool,
 }
 
 fn state_embedding() -> String {
@@ -495,10 +503,8 @@ pub struct ModelBundle {
     pub manifest: Manifest,
     pub grid: GridSpec,
     pub moves: MoveSet,
-    /// `[k]` meta-learned step sizes.
-    pub step_sizes: Vec<f32>,
-    /// The head's embedding rule (`adaptation.embedding`, with the file's scale).
-    pub embedding: Embedding,
+    /// The head's recipe (`adaptation.safetensors`: step sizes, embedding rule, centre).
+    pub adaptation: Adaptation,
     /// The ONNX graph's bytes (with feature `tract`; without it the graph is hashed against the
     /// manifest as it is read, and not kept).
     #[cfg(feature = "tract")]
@@ -575,6 +581,9 @@ impl ModelBundle {
                 )))
             }
         };
+        if found < 8 && manifest.adaptation.centred {
+            return Err(invalid(format!("a version {found} manifest has no centred head")));
+        }
         for name in [PERCEPTION_FILE, ADAPTATION_FILE] {
             if !manifest.files.contains_key(name) {
                 return Err(invalid(format!("`files` lacks {name}")));
@@ -611,13 +620,14 @@ impl ModelBundle {
             }
         }
         let adaptation_path = dir.join(ADAPTATION_FILE);
-        let (step_sizes, embedding) = read_adaptation(&contents[ADAPTATION_FILE], normalised)
+        let centre_len = manifest.adaptation.centred.then_some(manifest.hidden);
+        let adaptation = read_adaptation(&contents[ADAPTATION_FILE], normalised, centre_len)
             .map_err(|m| err(&adaptation_path, ModelErrorKind::Adaptation(m)))?;
-        if step_sizes.len() != manifest.adaptation.steps {
+        if adaptation.step_sizes.len() != manifest.adaptation.steps {
             return Err(err(
                 &adaptation_path,
                 ModelErrorKind::Adaptation(AdaptationFileError::Steps {
-                    found: step_sizes.len(),
+                    found: adaptation.step_sizes.len(),
                     steps: manifest.adaptation.steps,
                 }),
             ));
@@ -641,8 +651,7 @@ impl ModelBundle {
             manifest,
             grid,
             moves,
-            step_sizes,
-            embedding,
+            adaptation,
             #[cfg(feature = "tract")]
             perception,
             weights,
@@ -652,7 +661,7 @@ impl ModelBundle {
 
     /// The head's recipe for [`metaview_core::gallery::Gallery::adapt`].
     pub fn head(&self) -> Head<'_> {
-        Head { step_sizes: &self.step_sizes, embedding: self.embedding }
+        self.adaptation.head()
     }
 
     /// A frame's pixels (`size x size` bytes) as network input values.
@@ -711,6 +720,14 @@ pub enum AdaptationFileError {
     Scale(f32),
     #[error("{found} step sizes, the manifest says {steps} steps")]
     Steps { found: usize, steps: usize },
+    #[error("has `{EMBEDDING_CENTRE_TENSOR}`, but the manifest's head is not centred")]
+    UnexpectedCentre,
+    #[error("lacks `{EMBEDDING_CENTRE_TENSOR}`, which a centred head needs")]
+    MissingCentre,
+    #[error("`{EMBEDDING_CENTRE_TENSOR}` must be F32 [{hidden}] (the state's size), found {dtype:?} {shape:?}")]
+    CentreShape { dtype: safetensors::Dtype, shape: Vec<usize>, hidden: usize },
+    #[error("centre value {index} is {value}: every value must be finite and at most {MAX_CENTRE} in magnitude")]
+    CentreValue { index: usize, value: f32 },
 }
 
 /// A weights file's bytes as words, checked, and checked against the manifest's shapes and the
@@ -759,16 +776,46 @@ fn check_words(
     Ok(words)
 }
 
-/// The step sizes and the embedding rule of an adaptation file: `adapt.step_sizes` (F32 `[k]`,
-/// each finite and in `[-MAX_STEP_SIZE, MAX_STEP_SIZE]`, the core's range) and, when
-/// `normalised`, `adapt.embedding_scale` (F32 `[1]`, finite and positive).
-fn read_adaptation(bytes: &[u8], normalised: bool) -> Result<(Vec<f32>, Embedding), AdaptationFileError> {
+/// What an adaptation file holds: the head's recipe, owned.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Adaptation {
+    /// `[k]` meta-learned step sizes.
+    pub step_sizes: Vec<f32>,
+    /// The embedding rule, with its scale.
+    pub embedding: Embedding,
+    /// The centre `[H]`, empty for none.
+    pub centre: Vec<f32>,
+}
+
+impl Adaptation {
+    /// An uncentred head.
+    pub fn new(step_sizes: &[f32], embedding: Embedding) -> Adaptation {
+        Adaptation { step_sizes: step_sizes.to_vec(), embedding, centre: Vec::new() }
+    }
+
+    /// The recipe for [`metaview_core::gallery::Gallery::adapt`].
+    pub fn head(&self) -> Head<'_> {
+        Head::new(&self.step_sizes, self.embedding).centred(&self.centre)
+    }
+}
+
+/// The F32 values of `t`, little-endian.
+fn f32_values(t: &safetensors::tensor::TensorView<'_>) -> Vec<f32> {
+    t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+}
+
+/// The recipe of an adaptation file: `adapt.step_sizes` (F32 `[k]`, each finite and in
+/// `[-MAX_STEP_SIZE, MAX_STEP_SIZE]`, the core's range); when `normalised`,
+/// `adapt.embedding_scale` (F32 `[1]`, finite and positive); when `centre` is `Some(H)`,
+/// `adapt.embedding_centre` (F32 `[H]`, each value finite and at most [`MAX_CENTRE`] in
+/// magnitude, the core's range). A tensor the manifest does not call for is refused.
+fn read_adaptation(bytes: &[u8], normalised: bool, centre: Option<usize>) -> Result<Adaptation, AdaptationFileError> {
     let tensors = safetensors::SafeTensors::deserialize(bytes).map_err(AdaptationFileError::Container)?;
     let t = tensors.tensor(STEP_SIZES_TENSOR).map_err(|_| AdaptationFileError::Lacks(STEP_SIZES_TENSOR))?;
     if t.dtype() != safetensors::Dtype::F32 || t.shape().len() != 1 {
         return Err(AdaptationFileError::StepSizesShape { dtype: t.dtype(), shape: t.shape().to_vec() });
     }
-    let steps: Vec<f32> = t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    let steps = f32_values(&t);
     if let Err(GalleryError::StepSize { index }) = check_step_sizes(&steps) {
         return Err(AdaptationFileError::StepSize { index, value: steps[index] });
     }
@@ -791,23 +838,44 @@ fn read_adaptation(bytes: &[u8], normalised: bool) -> Result<(Vec<f32>, Embeddin
             Embedding::Normalised { scale }
         }
     };
-    Ok((steps, embedding))
+    let centre = match (centre, tensors.tensor(EMBEDDING_CENTRE_TENSOR).ok()) {
+        (None, None) => Vec::new(),
+        (None, Some(_)) => return Err(AdaptationFileError::UnexpectedCentre),
+        (Some(_), None) => return Err(AdaptationFileError::MissingCentre),
+        (Some(hidden), Some(t)) => {
+            if t.dtype() != safetensors::Dtype::F32 || t.shape() != [hidden] {
+                return Err(AdaptationFileError::CentreShape { dtype: t.dtype(), shape: t.shape().to_vec(), hidden });
+            }
+            let values = f32_values(&t);
+            if let Some(index) = values.iter().position(|v| !(v.is_finite() && v.abs() <= MAX_CENTRE)) {
+                return Err(AdaptationFileError::CentreValue { index, value: values[index] });
+            }
+            values
+        }
+    };
+    Ok(Adaptation { step_sizes: steps, embedding, centre })
 }
 
-/// Serialises the step sizes and, for a normalised head, its scale as the adaptation file.
-pub fn adaptation_file(step_sizes: &[f32], embedding: Embedding) -> Vec<u8> {
-    let bytes: Vec<u8> = step_sizes.iter().flat_map(|v| v.to_le_bytes()).collect();
-    let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![step_sizes.len()], &bytes)
-        .expect("shape matches the data");
-    let scale_bytes = match embedding {
+/// Serialises a head's recipe as the adaptation file: the step sizes, a normalised head's
+/// scale, a centred head's centre.
+pub fn adaptation_file(adaptation: &Adaptation) -> Vec<u8> {
+    let bytes = |v: &[f32]| -> Vec<u8> { v.iter().flat_map(|x| x.to_le_bytes()).collect() };
+    let steps = bytes(&adaptation.step_sizes);
+    let scale = match adaptation.embedding {
         Embedding::State => None,
-        Embedding::Normalised { scale } => Some(scale.to_le_bytes()),
+        Embedding::Normalised { scale } => Some(bytes(&[scale])),
     };
-    let mut views = vec![(STEP_SIZES_TENSOR, view)];
-    if let Some(b) = &scale_bytes {
-        let scale =
-            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![1], b).expect("shape matches the data");
-        views.push((EMBEDDING_SCALE_TENSOR, scale));
+    let centre = (!adaptation.centre.is_empty()).then(|| bytes(&adaptation.centre));
+    fn view(data: &[u8]) -> safetensors::tensor::TensorView<'_> {
+        safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![data.len() / 4], data)
+            .expect("shape matches the data")
+    }
+    let mut views = vec![(STEP_SIZES_TENSOR, view(&steps))];
+    if let Some(b) = &scale {
+        views.push((EMBEDDING_SCALE_TENSOR, view(b)));
+    }
+    if let Some(b) = &centre {
+        views.push((EMBEDDING_CENTRE_TENSOR, view(b)));
     }
     let metadata = Some(std::collections::HashMap::from([("format".to_string(), "metaview-adaptation".to_string())]));
     safetensors::serialize(views, metadata).expect("serialising in memory cannot fail")
@@ -825,9 +893,13 @@ mod tests {
     #[test]
     fn non_finite_step_sizes_are_refused() {
         let state = Embedding::State;
-        assert_eq!(read_adaptation(&adaptation_file(&[0.1, 0.2], state), false).unwrap(), (vec![0.1, 0.2], state));
+        let file = |steps: &[f32], rule| adaptation_file(&Adaptation::new(steps, rule));
+        assert_eq!(
+            read_adaptation(&file(&[0.1, 0.2], state), false, None).unwrap(),
+            Adaptation::new(&[0.1, 0.2], state)
+        );
         for bad in [f32::NAN, f32::INFINITY, 1e38, -1e6] {
-            let e = read_adaptation(&adaptation_file(&[0.1, bad], state), false).unwrap_err();
+            let e = read_adaptation(&file(&[0.1, bad], state), false, None).unwrap_err();
             assert!(e.to_string().contains("step size 1") && e.to_string().contains("[-100, 100]"), "{e}");
         }
     }
@@ -835,14 +907,35 @@ mod tests {
     #[test]
     fn a_normalised_head_needs_a_positive_scale_and_nothing_else_has_one() {
         let rule = Embedding::Normalised { scale: 3.5 };
-        assert_eq!(read_adaptation(&adaptation_file(&[0.1], rule), true).unwrap(), (vec![0.1], rule));
-        let e = read_adaptation(&adaptation_file(&[0.1], Embedding::State), true).unwrap_err();
+        let file = |steps: &[f32], rule| adaptation_file(&Adaptation::new(steps, rule));
+        assert_eq!(read_adaptation(&file(&[0.1], rule), true, None).unwrap(), Adaptation::new(&[0.1], rule));
+        let e = read_adaptation(&file(&[0.1], Embedding::State), true, None).unwrap_err();
         assert!(e.to_string().contains("lacks `adapt.embedding_scale`"), "{e}");
-        let e = read_adaptation(&adaptation_file(&[0.1], rule), false).unwrap_err();
+        let e = read_adaptation(&file(&[0.1], rule), false, None).unwrap_err();
         assert!(e.to_string().contains("sees the state itself"), "{e}");
         for bad in [0.0, -1.0, f32::NAN, f32::INFINITY] {
-            let e = read_adaptation(&adaptation_file(&[0.1], Embedding::Normalised { scale: bad }), true).unwrap_err();
+            let e = read_adaptation(&file(&[0.1], Embedding::Normalised { scale: bad }), true, None).unwrap_err();
             assert!(e.to_string().contains("finite and positive"), "{bad}: {e}");
+        }
+    }
+
+    /// A centred head's centre: read back as written, of the state's size, finite and in the
+    /// core's range, present exactly when the manifest says so.
+    #[test]
+    fn a_centred_head_needs_a_centre_of_the_state_size_and_nothing_else_has_one() {
+        let rule = Embedding::Normalised { scale: 1.0 };
+        let centred = |centre: &[f32]| Adaptation { centre: centre.to_vec(), ..Adaptation::new(&[0.1], rule) };
+        let good = centred(&[0.5, -0.25, 1.0]);
+        assert_eq!(read_adaptation(&adaptation_file(&good), true, Some(3)).unwrap(), good);
+        let e = read_adaptation(&adaptation_file(&good), true, None).unwrap_err();
+        assert!(e.to_string().contains("is not centred"), "{e}");
+        let e = read_adaptation(&adaptation_file(&Adaptation::new(&[0.1], rule)), true, Some(3)).unwrap_err();
+        assert!(e.to_string().contains("lacks `adapt.embedding_centre`"), "{e}");
+        let e = read_adaptation(&adaptation_file(&good), true, Some(4)).unwrap_err();
+        assert!(e.to_string().contains("F32 [4]"), "{e}");
+        for bad in [f32::NAN, f32::INFINITY, -2e6] {
+            let e = read_adaptation(&adaptation_file(&centred(&[0.5, bad, 1.0])), true, Some(3)).unwrap_err();
+            assert!(e.to_string().contains("centre value 1"), "{bad}: {e}");
         }
     }
 

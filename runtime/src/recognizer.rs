@@ -206,6 +206,56 @@ fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
 
+/// Looks at `object` of `dataset` from `start` ([`observe`] through a [`DatasetSource`]).
+#[allow(clippy::too_many_arguments)]
+fn look_at(
+    bundle: &ModelBundle,
+    engine: &mut dyn PerceptionEngine,
+    dataset: &std::sync::Arc<ViewGridDataset>,
+    object: usize,
+    start: Pose,
+    policy: MovePolicy,
+    rng: &mut ChaCha8Rng,
+    on_glimpse: impl FnMut(&Glimpse),
+) -> Result<Observation, ObserveError> {
+    let mut source = DatasetSource::new(dataset.clone(), object, start);
+    observe(bundle, engine, &mut source, policy, rng, on_glimpse)
+}
+
+/// The mean of the states a walk ends in, over every support and query object of tasks
+/// `0..tasks` of `pool`'s stream `seed` (the walks [`evaluate`] makes of them), and the root mean
+/// square length of the states less that mean. The centre of a centred head
+/// ([`metaview_core::gallery::Head::centre`]) is this mean over meta-training tasks.
+pub fn mean_state(
+    bundle: &ModelBundle,
+    engine: &mut dyn PerceptionEngine,
+    dataset: std::sync::Arc<ViewGridDataset>,
+    pool: &TaskPool,
+    tasks: u64,
+    seed: u64,
+    policy: MovePolicy,
+) -> Result<(Vec<f32>, f32), ObserveError> {
+    let hidden = engine.hidden();
+    let (mut sum, mut squares, mut count) = (vec![0f64; hidden], 0f64, 0usize);
+    for i in 0..tasks {
+        let task = pool.sample(seed, i);
+        let mut rng = move_rng(seed, i);
+        for item in task.support.iter().chain(&task.query) {
+            let seen = look_at(bundle, engine, &dataset, item.object, item.start, policy, &mut rng, |_| {})?;
+            for (s, &v) in sum.iter_mut().zip(&seen.embedding) {
+                *s += v as f64;
+            }
+            squares += seen.embedding.iter().map(|&v| v as f64 * v as f64).sum::<f64>();
+            count += 1;
+        }
+    }
+    let n = count.max(1) as f64;
+    let mean: Vec<f64> = sum.iter().map(|s| s / n).collect();
+    // E|x - mean|^2 = E|x|^2 - |mean|^2 (at least 0 against rounding).
+    let spread = (squares / n - mean.iter().map(|m| m * m).sum::<f64>()).max(0.0).sqrt();
+    Ok((mean.iter().map(|&m| m as f32).collect(), spread as f32))
+}
+
 /// Accuracy of whole enroll/recognize episodes.
 #[derive(Clone, Debug, Serialize)]
 pub struct RuntimeEvaluation {
@@ -263,8 +313,7 @@ pub fn evaluate_open_set(
         let mut rng = move_rng(seed, i);
         gallery.clear();
         let mut look = |object: usize, start: Pose, rng: &mut ChaCha8Rng| {
-            let mut source = DatasetSource::new(dataset.clone(), object, start);
-            observe(bundle, engine, &mut source, policy, rng, |g| {
+            look_at(bundle, engine, &dataset, object, start, policy, rng, |g| {
                 network += Duration::from_secs_f64(g.network_ms / 1e3);
                 glimpses += 1;
             })

@@ -28,7 +28,7 @@ fn gallery_adaptation_equals_the_trainers_head() {
         for (i, &l) in labels.iter().enumerate() {
             gallery.enroll(&format!("class {l}"), &embeddings[i * dim..(i + 1) * dim]).unwrap();
         }
-        gallery.adapt(Head { step_sizes: steps, embedding: *rule }).unwrap();
+        gallery.adapt(Head::new(steps, *rule)).unwrap();
         let mut worst = 0f32;
         for c in 0..way {
             let (w, b) = gallery.head_row(c);

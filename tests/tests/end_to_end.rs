@@ -354,7 +354,7 @@ fn runtime_accuracy_equals_the_trainers_with_a_normalised_head() {
     let data = TaskData::open(&config).unwrap();
     let trained = TrainedRun::load(&f.run, &data.dataset).unwrap();
     let learned = trained.learner.head_input.embedding().unwrap();
-    assert_eq!(bundle.embedding, learned);
+    assert_eq!(bundle.adaptation.embedding, learned);
     assert!(learned != metaview_core::gallery::Embedding::Normalised { scale: 3.0 }, "the scale was trained");
     runtime_agrees_with_the_trainer(f, SplitPart::MetaVal);
 }

@@ -9,9 +9,12 @@
 //!
 //! What the head sees of a state is the model's [`Embedding`] rule: the state itself, or the
 //! state scaled to a meta-learned length (a normalised prototype head: its logits are the scaled
-//! cosine similarity to each class direction, up to a term common to all classes). Objects are
-//! stored as enrolled (the state); the rule is applied by [`Gallery::adapt`] and
-//! [`Gallery::classify`], so a gallery file stays the same whatever the rule.
+//! cosine similarity to each class direction, up to a term common to all classes). A head may
+//! also have a *centre* ([`Head::centre`], SimpleShot's centring): the mean state of the
+//! meta-training objects, subtracted from every state before the rule, so that a normalised head
+//! compares the directions in which objects differ rather than the one they share. Objects are
+//! stored as enrolled (the state); the centre and the rule are applied by [`Gallery::adapt`] and
+//! [`Gallery::classify`], so a gallery file stays the same whatever the head.
 //!
 //! Capacities are const generics: `OBJECTS` support objects, embeddings of at most `DIM` values,
 //! `CLASSES` labels. Exceeding one is a [`GalleryError`] naming it, never a panic.
@@ -62,6 +65,12 @@ pub enum GalleryError {
     /// A normalised embedding's scale that is NaN, infinite, 0 or negative.
     #[error("the normalised embedding's scale is not finite and above 0")]
     EmbeddingScale,
+    /// A centre whose length is not the gallery's embedding size.
+    #[error("a centre of {got} values for embeddings of {expected}")]
+    CentreSize { got: usize, expected: usize },
+    /// A centre value that is NaN, infinite or larger in magnitude than [`MAX_CENTRE`].
+    #[error("centre value {index} is not finite or exceeds {MAX_CENTRE} in magnitude")]
+    CentreValue { index: usize },
     /// A head value or a logit overflowed. Finite embeddings with step sizes in range do not
     /// get here (the scaled form bounds every value); it guards what the bound does not cover.
     #[error("a head value or score is not finite (step sizes too large for these embeddings?)")]
@@ -174,29 +183,65 @@ impl Embedding {
     }
 }
 
-/// The adapted head's recipe: the closed-form step sizes and the embedding rule.
+/// The largest magnitude of a centre value: a centre is a mean state, and the GRU's states lie
+/// in `[-1, 1]`; the bound keeps `x - centre` finite for every finite `x` (it rounds to at most
+/// `f32::MAX`, whose half ulp is 2^103).
+pub const MAX_CENTRE: f32 = 1_048_576.0;
+
+/// The adapted head's recipe: the closed-form step sizes, the centre and the embedding rule.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Head<'a> {
     pub step_sizes: &'a [f32],
     pub embedding: Embedding,
+    /// Subtracted from every state before `embedding` sees it: one value per state value, or
+    /// empty for none.
+    pub centre: &'a [f32],
 }
 
 impl<'a> Head<'a> {
     /// The prototype head on the state itself, with `step_sizes`.
     pub const fn on_states(step_sizes: &'a [f32]) -> Self {
-        Head { step_sizes, embedding: Embedding::State }
+        Head { step_sizes, embedding: Embedding::State, centre: &[] }
+    }
+
+    /// The prototype head of `step_sizes` on the states seen through `embedding`, uncentred.
+    pub const fn new(step_sizes: &'a [f32], embedding: Embedding) -> Self {
+        Head { step_sizes, embedding, centre: &[] }
+    }
+
+    /// The same head with `centre` subtracted from every state first.
+    pub const fn centred(self, centre: &'a [f32]) -> Self {
+        Head { centre, ..self }
     }
 
     /// Checks the recipe: every step size finite and in `[-MAX_STEP_SIZE, MAX_STEP_SIZE]`
     /// ([`GalleryError::StepSize`]), a normalised scale finite and above 0
-    /// ([`GalleryError::EmbeddingScale`]). [`Gallery::adapt`] calls it first.
+    /// ([`GalleryError::EmbeddingScale`]), every centre value finite and at most
+    /// [`MAX_CENTRE`] in magnitude ([`GalleryError::CentreValue`]). [`Gallery::adapt`] calls it
+    /// first (and checks the centre's length against the gallery's).
     pub fn validate(&self) -> Result<(), GalleryError> {
         check_step_sizes(self.step_sizes)?;
+        if let Some(index) = self.centre.iter().position(|c| !(c.is_finite() && c.abs() <= MAX_CENTRE)) {
+            return Err(GalleryError::CentreValue { index });
+        }
         match self.embedding {
             Embedding::Normalised { scale } if !(scale.is_finite() && scale > 0.0) => Err(GalleryError::EmbeddingScale),
             _ => Ok(()),
         }
     }
+}
+
+/// `x - centre` into `buffer`, or `x` itself for an empty centre (`centre`, when not empty, has
+/// `x.len()` values).
+fn centred<'b>(x: &'b [f32], centre: &[f32], buffer: &'b mut [f32]) -> &'b [f32] {
+    if centre.is_empty() {
+        return x;
+    }
+    let out = &mut buffer[..x.len()];
+    for ((o, &v), &c) in out.iter_mut().zip(x).zip(centre) {
+        *o = v - c;
+    }
+    out
 }
 
 /// One support object: its class (index into the labels) and embedding (first `dim` values).
@@ -319,6 +364,9 @@ pub struct Gallery<const OBJECTS: usize, const DIM: usize, const CLASSES: usize>
     gradient_bias: [f32; CLASSES],
     /// The rule of the last adaptation (what `classify` applies).
     embedding: Embedding,
+    /// The centre of the last adaptation (its first `dim` values), when `centred`.
+    centre: [f32; DIM],
+    centred: bool,
     /// The head's scale `k`: the true weights are `2^k weight`, the true biases `2^(2k) bias`
     /// (0 unless an embedding exceeds 2^20).
     exponent: i32,
@@ -337,6 +385,8 @@ impl<const OBJECTS: usize, const DIM: usize, const CLASSES: usize> Gallery<OBJEC
             gradient_weight: [[0.0; DIM]; CLASSES],
             gradient_bias: [0.0; CLASSES],
             embedding: Embedding::State,
+            centre: [0.0; DIM],
+            centred: false,
             exponent: 0,
             adapted: false,
         }
@@ -448,10 +498,26 @@ impl<const OBJECTS: usize, const DIM: usize, const CLASSES: usize> Gallery<OBJEC
             return Err(GalleryError::Empty);
         }
         head.validate()?;
+        let d = self.dim;
+        if !head.centre.is_empty() && head.centre.len() != d {
+            return Err(GalleryError::CentreSize { got: head.centre.len(), expected: d });
+        }
         self.adapted = false;
-        let (d, classes) = (self.dim, self.labels.len());
+        let classes = self.labels.len();
         self.embedding = head.embedding;
-        let k = self.objects.iter().map(|o| head.embedding.seen(&o.embedding[..d]).exp).max().unwrap_or(0);
+        self.centred = !head.centre.is_empty();
+        self.centre[..d].fill(0.0);
+        if self.centred {
+            self.centre[..d].copy_from_slice(head.centre);
+        }
+        let centre = head.centre;
+        let mut buffer = [0.0f32; DIM];
+        let k = self
+            .objects
+            .iter()
+            .map(|o| head.embedding.seen(centred(&o.embedding[..d], centre, &mut buffer)).exp)
+            .max()
+            .unwrap_or(0);
         self.exponent = k;
         let mut counts = [0usize; CLASSES];
         for row in self.weight[..classes].iter_mut() {
@@ -459,9 +525,10 @@ impl<const OBJECTS: usize, const DIM: usize, const CLASSES: usize> Gallery<OBJEC
         }
         for o in &self.objects {
             counts[o.class] += 1;
-            let seen = head.embedding.seen(&o.embedding[..d]);
+            let e = centred(&o.embedding[..d], centre, &mut buffer);
+            let seen = head.embedding.seen(e);
             let (f, to_head) = (seen.factor, seen.exp - k);
-            for (w, e) in self.weight[o.class][..d].iter_mut().zip(&o.embedding[..d]) {
+            for (w, e) in self.weight[o.class][..d].iter_mut().zip(e) {
                 *w += scaled(f * scaled(*e, -seen.shift), to_head);
             }
         }
@@ -483,7 +550,7 @@ impl<const OBJECTS: usize, const DIM: usize, const CLASSES: usize> Gallery<OBJEC
             }
             self.gradient_bias[..classes].fill(0.0);
             for o in &self.objects {
-                let e = &o.embedding[..d];
+                let e = centred(&o.embedding[..d], centre, &mut buffer);
                 let seen = head.embedding.seen(e);
                 let to_head = seen.exp - k;
                 self.softmax_into(e, seen, to_head, 0, 2 * k, &mut probabilities[..classes])?;
@@ -591,13 +658,18 @@ impl<const OBJECTS: usize, const DIM: usize, const CLASSES: usize> Gallery<OBJEC
         }
         // True logits: 2^(exp + k) factor (w . x 2^-shift) + 2^2k bias; factor out the larger
         // power of two, so that neither term overflows.
-        let (seen, k) = (self.embedding.seen(embedding), self.exponent);
+        let mut buffer = [0.0f32; DIM];
+        let centre: &[f32] = if self.centred { &self.centre[..self.dim] } else { &[] };
+        let x = centred(embedding, centre, &mut buffer);
+        let (seen, k) = (self.embedding.seen(x), self.exponent);
         let t = (seen.exp + k).max(2 * k);
-        self.softmax_into(embedding, seen, seen.exp + k - t, 2 * k - t, t, scores)?;
+        self.softmax_into(x, seen, seen.exp + k - t, 2 * k - t, t, scores)?;
         let class = scores.iter().enumerate().fold(0, |best, (i, &p)| if p > scores[best] { i } else { best });
         let confidence = scores[class];
-        let support_cosine =
-            nearest_cosine(embedding, seen.shift, self.objects.iter().map(|o| &o.embedding[..self.dim]));
+        // The open-set score is of the states as enrolled, centre or none (its threshold is
+        // calibrated on them).
+        let shift = exponent_of(embedding.iter().fold(0f32, |m, v| m.max(v.abs())));
+        let support_cosine = nearest_cosine(embedding, shift, self.objects.iter().map(|o| &o.embedding[..self.dim]));
         let mut decision = Decision { class, confidence, support_cosine, known: false };
         decision.known = decision.score(rule.score) >= rule.below;
         Ok(decision)
@@ -671,11 +743,11 @@ mod tests {
         assert_eq!(rule.factor(&[0.0, 0.0]), 2.0 / NORM_FLOOR, "a zero state divides by the floor");
         assert_eq!(Embedding::State.factor(&[3.0, 4.0]), 1.0);
         let mut g = gallery();
-        g.adapt(Head { step_sizes: &[], embedding: rule }).unwrap();
+        g.adapt(Head::new(&[], rule)).unwrap();
         assert_eq!(g.embedding(), rule);
         let (w, b) = g.head_row(1);
         assert!((w[1] - 4.0).abs() < 1e-6 && (b + 4.0).abs() < 1e-6, "2 * the chair of length 2, -|2|^2");
-        g.adapt(Head { step_sizes: &[0.3], embedding: rule }).unwrap();
+        g.adapt(Head::new(&[0.3], rule)).unwrap();
         // Lengths do not matter, directions do: a long and a short state decide alike.
         let (mut short, mut long) = ([0.0; 2], [0.0; 2]);
         let a = g.classify(&[0.1, 0.3, 0.05], UnknownRule::ACCEPT_ALL, &mut short).unwrap();
@@ -688,6 +760,71 @@ mod tests {
         g.adapt(Head::on_states(&[0.3])).unwrap();
         let c = g.classify(&[10.0, 30.0, 5.0], UnknownRule::ACCEPT_ALL, &mut long).unwrap();
         assert!((c.confidence - a.confidence).abs() > 0.01);
+    }
+
+    /// A centred head is the uncentred head of the centred states, bit for bit, while the
+    /// open-set score stays of the states as enrolled; a centre of the wrong length or out of
+    /// range is refused and changes nothing.
+    #[test]
+    fn a_centred_head_is_the_head_of_the_centred_states() {
+        let centre = [0.6, 0.3, -0.2];
+        let rule = Embedding::Normalised { scale: 2.0 };
+        let objects: [(&str, [f32; 3]); 4] = [
+            ("mug", [1.0, 0.1, 0.0]),
+            ("chair", [0.2, 1.0, 0.1]),
+            ("mug", [0.9, 0.3, -0.1]),
+            ("lamp", [0.5, 0.4, 0.9]),
+        ];
+        let (mut centred, mut plain) = (Gallery::<6, 4, 3>::new(3), Gallery::<6, 4, 3>::new(3));
+        for (label, x) in &objects {
+            centred.enroll(label, x).unwrap();
+            let shifted: std::vec::Vec<f32> = x.iter().zip(&centre).map(|(v, c)| v - c).collect();
+            plain.enroll(label, &shifted).unwrap();
+        }
+        centred.adapt(Head::new(&[0.3, 0.2], rule).centred(&centre)).unwrap();
+        plain.adapt(Head::new(&[0.3, 0.2], rule)).unwrap();
+        for c in 0..3 {
+            assert_eq!(centred.head_row(c), plain.head_row(c), "class {c}");
+        }
+        let query = [0.7, 0.2, 0.05];
+        let shifted: std::vec::Vec<f32> = query.iter().zip(&centre).map(|(v, c)| v - c).collect();
+        let (mut a, mut b) = ([0.0; 3], [0.0; 3]);
+        let da = centred.classify(&query, UnknownRule::ACCEPT_ALL, &mut a).unwrap();
+        let db = plain.classify(&shifted, UnknownRule::ACCEPT_ALL, &mut b).unwrap();
+        assert_eq!((a, da.class, da.confidence), (b, db.class, db.confidence));
+        // The nearest support's cosine is of the states as enrolled, centre or none.
+        let mut raw = Gallery::<6, 4, 3>::new(3);
+        for (label, x) in &objects {
+            raw.enroll(label, x).unwrap();
+        }
+        raw.adapt(Head::new(&[0.3, 0.2], rule)).unwrap();
+        let dr = raw.classify(&query, UnknownRule::ACCEPT_ALL, &mut b).unwrap();
+        assert_eq!(da.support_cosine, dr.support_cosine);
+        assert_ne!(da.support_cosine, db.support_cosine, "the centred states' cosine differs");
+        // Refusals: the centre's length, a non-finite or too large value; the head stays.
+        let before = centred.head_row(0).0.to_vec();
+        for (bad, error) in [
+            (&[0.1, 0.2][..], GalleryError::CentreSize { got: 2, expected: 3 }),
+            (&[0.1, f32::NAN, 0.0][..], GalleryError::CentreValue { index: 1 }),
+            (&[0.1, 0.0, -2e6][..], GalleryError::CentreValue { index: 2 }),
+            (&[f32::INFINITY, 0.0, 0.0][..], GalleryError::CentreValue { index: 0 }),
+        ] {
+            assert_eq!(centred.adapt(Head::new(&[0.3], rule).centred(bad)), Err(error));
+            assert!(centred.is_adapted() && centred.head_row(0).0 == &before[..], "{error:?} changed the head");
+        }
+        // The largest states less the largest centre stay finite, and so does everything after.
+        let mut huge = Gallery::<6, 4, 3>::new(3);
+        huge.enroll("a", &[f32::MAX, 0.0, -f32::MAX]).unwrap();
+        huge.enroll("b", &[-f32::MAX, f32::MAX, 1.0]).unwrap();
+        let edge = [MAX_CENTRE, -MAX_CENTRE, MAX_CENTRE];
+        for rule in [Embedding::State, rule] {
+            huge.adapt(Head::new(&[0.5], rule).centred(&edge)).unwrap();
+            let mut p = [0.0; 2];
+            let d = huge.classify(&[f32::MAX, -f32::MAX, 0.0], UnknownRule::ACCEPT_ALL, &mut p).unwrap();
+            assert!(
+                p.iter().all(|v| v.is_finite()) && (p[0] + p[1] - 1.0).abs() < 1e-5 && d.support_cosine.is_finite()
+            );
+        }
     }
 
     #[test]
@@ -731,7 +868,7 @@ mod tests {
                     g.enroll("chair", &[0.0, amp, -amp]).unwrap();
                     g.enroll("mug", &[amp, amp * 0.25, 0.0]).unwrap();
                     g.enroll("lamp", &[-amp, -amp, amp]).unwrap();
-                    g.adapt(Head { step_sizes: steps, embedding: rule }).unwrap();
+                    g.adapt(Head::new(steps, rule)).unwrap();
                     let mut scores = [0.0; 3];
                     for query in [[amp, 0.0, 0.0], [-amp, amp, amp], [1.0, 0.0, 0.0], [0.0; 3], [1e-30, -1e-30, 0.0]] {
                         let d = g.classify(&query, UnknownRule::confidence(0.5), &mut scores).unwrap();
@@ -808,7 +945,7 @@ mod tests {
             long.enroll(label, &x.map(|v| v * big)).unwrap();
         }
         for g in [&mut short, &mut long] {
-            g.adapt(Head { step_sizes: &[0.4, 0.2], embedding: rule }).unwrap();
+            g.adapt(Head::new(&[0.4, 0.2], rule)).unwrap();
         }
         assert_eq!(long.head_exponent(), 0, "the scale, not the states, sets the head's units");
         let (mut a, mut b) = ([0.0; 3], [0.0; 3]);
@@ -841,7 +978,7 @@ mod tests {
         assert_eq!(check_step_sizes(&[MAX_STEP_SIZE, -MAX_STEP_SIZE, 0.0]), Ok(()));
         assert_eq!(check_step_sizes(&[100.001]), Err(GalleryError::StepSize { index: 0 }));
         for scale in [0.0, -1.0, f32::NAN, f32::INFINITY] {
-            let head = Head { step_sizes: &[], embedding: Embedding::Normalised { scale } };
+            let head = Head::new(&[], Embedding::Normalised { scale });
             assert_eq!(g.adapt(head), Err(GalleryError::EmbeddingScale));
         }
         // A NaN or infinite query is refused, not scored.
@@ -868,7 +1005,7 @@ mod tests {
             for (i, label) in ["a", "b", "a"].iter().enumerate() {
                 g.enroll(label, &values[3 * i..3 * i + 3]).unwrap();
             }
-            g.adapt(Head { step_sizes: &steps, embedding: rule }).unwrap();
+            g.adapt(Head::new(&steps, rule)).unwrap();
             let mut scores = [0.0; 2];
             let d = g.classify(&values[9..], UnknownRule::confidence(0.5), &mut scores).unwrap();
             assert_probabilities(&scores, &d);

@@ -6,7 +6,6 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
-use metaview_core::gallery::Head;
 use metaview_core::native::{Kernels, Precision};
 use metaview_core::selection::MovePolicy;
 use metaview_core::{GridSpec, Pose};
@@ -367,8 +366,8 @@ fn enroll(common: Common, objects: Vec<String>, gallery_path: PathBuf, add: bool
     let start = start_pose(&rt.bundle.grid, common.start)?;
     let timeout = Duration::from_secs_f64(common.rig_timeout);
     let (id, hidden) = (rt.bundle.id.clone(), rt.bundle.manifest.hidden);
-    let (step_sizes, embedding) = (rt.bundle.step_sizes.clone(), rt.bundle.embedding);
-    let load = || load_gallery(&gallery_path, &id, hidden, Head { step_sizes: &step_sizes, embedding });
+    let adaptation = rt.bundle.adaptation.clone();
+    let load = || load_gallery(&gallery_path, &id, hidden, adaptation.head());
     // Everything that can be refused is refused before the camera moves: the gallery's path
     // (a folder, a device node, a folder that takes no file), the labels and the capacity (a
     // dry run of the enrolment), and with --add the gallery itself.
