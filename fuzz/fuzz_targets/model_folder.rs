@@ -176,7 +176,7 @@ fn use_bundle(bundle: &ModelBundle) {
     let pixels: Vec<u8> = (0..size * size).map(|i| i as u8).collect();
     let values = bundle.normalize(&pixels);
     assert_eq!(values.len(), pixels.len());
-    assert_eq!(bundle.step_sizes.len(), bundle.manifest.adaptation.steps);
+    assert_eq!(bundle.adaptation.step_sizes.len(), bundle.manifest.adaptation.steps);
     assert_eq!(bundle.weights.is_some(), bundle.manifest.native.is_some());
     if let Some(words) = &bundle.weights {
         let model = NativeModel::new(&words[..]).expect("load checked the weights");
