@@ -2,13 +2,16 @@
 """The seeds-and-splits table of screen rows (the recognizer issue, item 1), from the driver's results.
 
     python3 experiments/seed_table.py b-32px-64f c-48px-32f a-32px-32f
+    python3 experiments/seed_table.py --test c-48px-32f b-32px-64f a-32px-32f
 
 For each row: meta-validation accuracy (1,000 tasks, 95 % interval) of seed 0 (recipe_seeds'
 seeds-ROW-seed0 where it exists, else the row's capacity_screen run, of the same config), seeds 1
 and 2 (recipe_seeds), the mean and sample standard deviation over the seeds, the
 seeded class splits 1 and 2 (seed 0), and the mean over the canonical split and the two others.
 A result not there yet is a dash, and a mean over fewer than all of its runs says how many it has.
-Rows are chosen on these means (meta-validation), never on meta-test.
+Rows are chosen on these means (meta-validation), never on meta-test. With --test: the finalists'
+meta-test accuracy (finalists_test) of each canonical-split seed beside its meta-validation, and
+the means over seeds of both.
 """
 import json
 import statistics
@@ -49,7 +52,20 @@ def main(rows):
               + " | ".join(cell(r) for r in splits[1:]) + f" | {summary(splits, 3)} |")
 
 
+def test_table(rows):
+    print("| row | seed 0 | seed 1 | seed 2 | meta-test: mean ± sd | meta-validation of the same seeds: mean ± sd |")
+    print("|---|---|---|---|---|---|")
+    for row in rows:
+        tests = [accuracy(f"seeds-{row}-seed{s}-meta-test") for s in (0, 1, 2)]
+        vals = [accuracy(f"seeds-{row}-seed{s}-meta-val") for s in (0, 1, 2)]
+        vals = [v if t is not None else None for v, t in zip(vals, tests)]
+        print(f"| {row} | " + " | ".join(cell(r) for r in tests) + f" | {summary(tests, 3)} | {summary(vals, 3)} |")
+
+
 if __name__ == "__main__":
-    if len(sys.argv) < 2:
-        sys.exit("usage: seed_table.py ROW... (the screen run's name after \"screen-\", say b-32px-64f)")
-    main(sys.argv[1:])
+    args = sys.argv[1:]
+    test = "--test" in args
+    rows = [a for a in args if a != "--test"]
+    if not rows:
+        sys.exit("usage: seed_table.py [--test] ROW... (the screen run's name after \"screen-\", say b-32px-64f)")
+    (test_table if test else main)(rows)
