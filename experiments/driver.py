@@ -106,13 +106,27 @@ def parse_condition(cond, env):
             a, b = (s.strip().strip("'\"") for s in text.split(op, 1))
             return ("value", (a == b) == (op == " == "))
     word, _, path = text.partition(" ")
-    if word in ("exists", "missing", "nonempty", "empty") and path.strip():
+    if word in ("exists", "missing", "nonempty", "empty", "trained") and path.strip():
         return ("file", word, path.strip())
     raise ConfigError(f"bad condition {cond!r}")
 
 
+def run_trained(folder):
+    """Whether the run folder has finished its training: its state.json's tasks_done at least its
+    config's optim.tasks (a run still training, or stopped, has a best checkpoint that is not
+    its last word)."""
+    try:
+        done = json.loads((folder / "state.json").read_text())["tasks_done"]
+        tasks = tomllib.loads((folder / "config.toml").read_text())["optim"]["tasks"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+    return isinstance(done, int) and isinstance(tasks, int) and done >= tasks
+
+
 def file_test(word, path):
     p = ROOT / path
+    if word == "trained":
+        return run_trained(p)
     return {"exists": p.exists(), "missing": not p.exists(),
             "nonempty": p.is_file() and p.stat().st_size > 0,
             "empty": not (p.is_file() and p.stat().st_size > 0)}[word]
@@ -120,6 +134,8 @@ def file_test(word, path):
 
 def shell_test(word, path):
     q = shlex.quote(path)
+    if word == "trained":
+        return f"python3 experiments/driver.py --trained {q}"
     return {"exists": f"[ -e {q} ]", "missing": f"[ ! -e {q} ]",
             "nonempty": f"[ -s {q} ]", "empty": f"[ ! -s {q} ]"}[word]
 
@@ -519,8 +535,12 @@ def main():
                          "`--only seed=1,2`)")
     ap.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     ap.add_argument("--list", action="store_true", help="list the experiments")
+    ap.add_argument("--trained", metavar="RUN_FOLDER",
+                    help="exit 0 when the run folder has finished its training (the `trained` condition), else 1")
     ap.add_argument("--config", default=str(RUNS_TOML), help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.trained:
+        sys.exit(0 if run_trained(ROOT / args.trained) else 1)
     with open(args.config, "rb") as f:
         config = tomllib.load(f)
     if args.list:
