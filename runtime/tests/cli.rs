@@ -51,7 +51,14 @@ fn damaged_models_are_refused_by_name() {
     value["format_version"] = 9.into();
     std::fs::write(&manifest, serde_json::to_string_pretty(&value).unwrap()).unwrap();
     fails_with(&mut recognize(model.path()), "format version 9");
+    // A state size the files do not have: the centre is the first file of that size read.
     std::fs::write(&manifest, text.replacen("\"hidden\": 256", "\"hidden\": 128", 1)).unwrap();
+    fails_with(
+        runtime().arg("demo").arg("--model").arg(model.path()),
+        "adaptation.safetensors: not a readable adaptation file: `adapt.embedding_centre` must be F32 [128]",
+    );
+    // A view size the weights do not have.
+    std::fs::write(&manifest, text.replacen("\"size\": 32", "\"size\": 48", 1)).unwrap();
     fails_with(runtime().arg("demo").arg("--model").arg(model.path()), "perception.weights: not a usable weights file");
 
     // A corrupt weights file (its checksum patched to match) is named by its own CRC-32.
@@ -69,13 +76,22 @@ fn damaged_models_are_refused_by_name() {
 }
 
 /// The shipped model as a version 1 folder: no weights files, no `native`, `int8` or
-/// `unknown_calibration` section (the threshold itself is version 1's).
+/// `unknown_calibration` section (the threshold itself is version 1's), and its head on the state
+/// itself (no scale, no centre: version 1 had neither).
 fn version_1_copy() -> tempfile::TempDir {
+    use metaview_core::gallery::Embedding;
+    use metaview_runtime::model_folder::{adaptation_file, sha256_hex, Adaptation, ModelBundle};
     let model = model_copy();
     let manifest = model.path().join("manifest.json");
     let mut value: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&manifest).unwrap()).unwrap();
     value["format_version"] = 1.into();
     value.as_object_mut().unwrap().remove("unknown_calibration");
+    let steps = ModelBundle::load(&shipped_model()).unwrap().adaptation.step_sizes;
+    let adaptation = adaptation_file(&Adaptation::new(&steps, Embedding::State));
+    std::fs::write(model.path().join("adaptation.safetensors"), &adaptation).unwrap();
+    value["files"]["adaptation.safetensors"] = sha256_hex(&adaptation).into();
+    value["adaptation"]["embedding"] = "state".into();
+    value["adaptation"].as_object_mut().unwrap().remove("centred");
     for (section, file) in [("native", "perception.weights"), ("int8", "perception.int8.weights")] {
         value.as_object_mut().unwrap().remove(section);
         value["files"].as_object_mut().unwrap().remove(file);

@@ -358,3 +358,74 @@ fn runtime_accuracy_equals_the_trainers_with_a_normalised_head() {
     assert!(learned != metaview_core::gallery::Embedding::Normalised { scale: 3.0 }, "the scale was trained");
     runtime_agrees_with_the_trainer(f, SplitPart::MetaVal);
 }
+
+/// `metaview-export --centre` (`centre_head`): the folder's head is centred on exactly the mean
+/// state of its walks over meta-training tasks, normalised to their spread, in format version 8;
+/// centring again changes nothing; the centred model evaluates through the runtime; and a model
+/// whose threshold is of the confidence, which centring would change, is refused.
+#[test]
+fn a_centred_head_is_centred_on_the_mean_meta_training_state() {
+    use metaview_core::gallery::Embedding;
+    use metaview_export::{centre_head, CentreOptions, ExportError};
+    use metaview_runtime::data::episode::TaskShape;
+    use metaview_runtime::engine::native_engine;
+    use metaview_runtime::recognizer::mean_state;
+
+    let f = procedural_fixture();
+    let copy = |to: &std::path::Path| {
+        for entry in std::fs::read_dir(&f.model).unwrap() {
+            let entry = entry.unwrap();
+            std::fs::copy(entry.path(), to.join(entry.file_name())).unwrap();
+        }
+    };
+    let dir = tempfile::tempdir().unwrap();
+    copy(dir.path());
+    let dataset = Arc::new(ViewGridDataset::open(&f.dataset).unwrap());
+    let split = ClassSplit::load(&f.split).unwrap();
+    let shape = TaskShape { way: 2, shot: 1, query: 3, ..TaskShape::default() };
+    let options = CentreOptions { tasks: 6, seed: 13, shape, part: SplitPart::MetaTrain };
+
+    // The mean state, computed on the uncentred folder as the export computes it.
+    let plain = ModelBundle::load(dir.path()).unwrap();
+    assert_eq!(plain.adaptation.embedding, Embedding::State);
+    let classes = split.class_indices(&dataset, SplitPart::MetaTrain).unwrap();
+    let pool = TaskPool::new(&dataset, &classes, shape).unwrap();
+    let mut engine = native_engine(&plain, None).unwrap();
+    let (mean, spread) = mean_state(&plain, &mut engine, dataset.clone(), &pool, 6, 13, plain.manifest.policy).unwrap();
+
+    let (manifest, reported) = centre_head(dir.path(), dataset.clone(), &split, &options).unwrap();
+    assert_eq!((manifest.format_version, manifest.adaptation.centred), (8, true));
+    assert_eq!(manifest.adaptation.embedding, "normalised");
+    let centred = ModelBundle::load(dir.path()).unwrap();
+    assert_eq!(centred.adaptation.centre, mean);
+    assert_eq!(centred.adaptation.centre.len(), centred.manifest.hidden);
+    assert_eq!((reported, centred.adaptation.embedding), (spread, Embedding::Normalised { scale: spread }));
+    assert!(spread > 0.0 && spread.is_finite());
+    assert_eq!(centred.adaptation.step_sizes, plain.adaptation.step_sizes);
+    assert_eq!(centred.head().centre, &mean[..]);
+
+    // Idempotent: the walks do not depend on the head, so the same centre and scale come back.
+    let before = std::fs::read(dir.path().join("adaptation.safetensors")).unwrap();
+    centre_head(dir.path(), dataset.clone(), &split, &options).unwrap();
+    assert_eq!(std::fs::read(dir.path().join("adaptation.safetensors")).unwrap(), before);
+
+    // The centred model runs whole tasks through the runtime.
+    let mut engine = native_engine(&centred, None).unwrap();
+    let val_pool = TaskPool::new(&dataset, &split.class_indices(&dataset, SplitPart::MetaVal).unwrap(), shape).unwrap();
+    let report =
+        runtime_evaluate(&centred, &mut engine, dataset.clone(), &val_pool, 20, 11, MovePolicy::Greedy).unwrap();
+    assert!((0.0..=1.0).contains(&report.accuracy), "{report:?}");
+
+    // A confidence threshold is refused, and the folder is left as it was.
+    let other = tempfile::tempdir().unwrap();
+    copy(other.path());
+    let path = other.path().join("manifest.json");
+    let mut value: serde_json::Value = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    assert!(value.get("unknown_score").is_none(), "the confidence, which the manifest leaves unsaid");
+    value["unknown_below"] = 0.5.into();
+    let text = serde_json::to_string_pretty(&value).unwrap();
+    std::fs::write(&path, &text).unwrap();
+    let error = centre_head(other.path(), dataset, &split, &options).unwrap_err();
+    assert!(matches!(error, ExportError::ConfidenceThreshold(_)), "{error}");
+    assert_eq!(std::fs::read_to_string(&path).unwrap(), text);
+}
