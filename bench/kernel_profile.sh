@@ -18,6 +18,6 @@ for mode in f32 int8; do
   echo "$line"
   perf report -i "$out/$mode.data" --no-children --sort symbol --stdio 2> /dev/null |
     awk -v us="$us" '/^ +[0-9.]+%/ { share = $1; sub(/%/, "", share); if (share + 0 >= 0.5) {
-      name = $3; for (i = 4; i <= NF; i++) name = name " " $i;
+      name = $3; for (i = 4; i <= NF; i++) if ($i != "-") name = name " " $i;
       printf "  %6.2f %%  %7.2f us  %s\n", share, share * us / 100, name } }'
 done
