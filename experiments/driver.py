@@ -38,7 +38,7 @@ STEP_KEYS = set(STEP_KINDS) | {"when", "foreach", "threads", "params"}
 RUN_KEYS = {"run", "tasks", "set", "refit", "dataset"}
 EVAL_KEYS = {"label", "run", "flags", "keep_existing", "when"}
 EXPORT_KEYS = {"run", "model", "flags"}
-RUNTIME_EVAL_KEYS = {"label", "model", "flags"}
+RUNTIME_EVAL_KEYS = {"label", "model", "flags", "dataset"}
 EXPERIMENT_KEYS = {"description", "tasks", "dataset", "threads", "params", "vars", "lists", "steps"}
 
 
@@ -495,7 +495,9 @@ class Driver:
             model = expand(e["model"], env)
             model = model if "/" in model else f"runs/{model}"  # a run's export, or a path such as models/default
             out = f"{RESULTS}/{expand(e['label'], env)}.json"
-            argv = [self.settings["runtime"], "eval", "--model", model, "--dataset", self.dataset_path("pca"),
+            # The views of the model's size: the pca renders unless the entry names another dataset.
+            dataset = self.dataset_path(expand(e.get("dataset", "pca"), env))
+            argv = [self.settings["runtime"], "eval", "--model", model, "--dataset", dataset,
                     "--split", expand(self.settings["split"], env), "--tasks", str(self.settings["eval_tasks"]),
                     "--seed", str(self.settings["eval_seed"]), "--json"] + [expand(f, env) for f in e.get("flags", [])]
             self.out(f"{shlex.join(argv)} > {out}  # stamped (manifest hash), via .partial", depth)
