@@ -369,6 +369,21 @@ fn sample(dataset: &ViewGridDataset, bundle: &ModelBundle, rng: &mut ChaCha8Rng)
     (view, previous, state)
 }
 
+/// The folder's default engine and the task pool of `shape` over `part`'s classes of `dataset`:
+/// what a calibration or a centring runs its tasks on.
+fn engine_and_tasks(
+    bundle: &ModelBundle,
+    dataset: &ViewGridDataset,
+    split: &ClassSplit,
+    part: SplitPart,
+    shape: TaskShape,
+) -> Result<(Box<dyn PerceptionEngine>, TaskPool)> {
+    let (engine, _) = load_engine(bundle, None)?;
+    let classes = split.class_indices(dataset, part)?;
+    let pool = TaskPool::new(dataset, &classes, shape).map_err(ExportError::CalibrationTasks)?;
+    Ok((engine, pool))
+}
+
 /// The open-set tasks a threshold is calibrated on.
 #[derive(Clone, Debug)]
 pub struct CalibrationOptions {
@@ -402,9 +417,7 @@ pub fn calibrate_unknown(
         return Err(ExportError::FalseAcceptRate(rate));
     }
     let bundle = ModelBundle::load(dir)?;
-    let (mut engine, _) = load_engine(&bundle, None)?;
-    let classes = split.class_indices(&dataset, options.part)?;
-    let pool = TaskPool::new(&dataset, &classes, options.shape).map_err(ExportError::CalibrationTasks)?;
+    let (mut engine, pool) = engine_and_tasks(&bundle, &dataset, split, options.part, options.shape)?;
     let (_, scores) = evaluate_open_set(
         &bundle,
         engine.as_mut(),
@@ -475,9 +488,7 @@ pub fn centre_head(
     if bundle.manifest.unknown_score == OpenSetScore::Confidence && bundle.manifest.unknown_below > 0.0 {
         return Err(ExportError::ConfidenceThreshold(dir.to_path_buf()));
     }
-    let (mut engine, _) = load_engine(&bundle, None)?;
-    let classes = split.class_indices(&dataset, options.part)?;
-    let pool = TaskPool::new(&dataset, &classes, options.shape).map_err(ExportError::CalibrationTasks)?;
+    let (mut engine, pool) = engine_and_tasks(&bundle, &dataset, split, options.part, options.shape)?;
     let (centre, spread) =
         mean_state(&bundle, engine.as_mut(), dataset, &pool, options.tasks, options.seed, bundle.manifest.policy)?;
     if !(spread.is_finite() && spread > 0.0) {

@@ -6,13 +6,9 @@
 use metaview_core::native::{Arena, Kernels, NativeEngine, NativeModel, PAPER_ARENA};
 use metaview_core::perception::PerceptionEngine;
 
-/// A weights file, 4-byte aligned so that it can be read as `f32` words in place.
-#[repr(C, align(4))]
-struct Aligned<const N: usize>([u8; N]);
-static WEIGHTS: Aligned<{ include_bytes!("../../../models/default/perception.weights").len() }> =
-    Aligned(*include_bytes!("../../../models/default/perception.weights"));
-static INT8_WEIGHTS: Aligned<{ include_bytes!("../../../models/default/perception.int8.weights").len() }> =
-    Aligned(*include_bytes!("../../../models/default/perception.int8.weights"));
+#[path = "shared/shipped_weights.rs"]
+mod shipped_weights;
+use shipped_weights::{INT8_WEIGHTS, WEIGHTS};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let int8 = std::env::args().any(|a| a == "--int8");

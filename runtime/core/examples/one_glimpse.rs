@@ -13,14 +13,10 @@ use metaview_core::native::{Arena, Kernels, NativeEngine, NativeModel, PAPER_ARE
 mod shared;
 use shared::first_glimpse;
 
-/// The weights file, 4-byte aligned so that it can be read as `f32` words in place.
-#[repr(C, align(4))]
-struct Aligned<const N: usize>([u8; N]);
-static WEIGHTS: Aligned<{ include_bytes!("../../../models/default/perception.weights").len() }> =
-    Aligned(*include_bytes!("../../../models/default/perception.weights"));
-/// The same model's int8 weights (element type 1), for `--int8-portable`.
-static INT8_WEIGHTS: Aligned<{ include_bytes!("../../../models/default/perception.int8.weights").len() }> =
-    Aligned(*include_bytes!("../../../models/default/perception.int8.weights"));
+// The weights files in read-only memory (the int8 one for `--int8-portable`).
+#[path = "shared/shipped_weights.rs"]
+mod shipped_weights;
+use shipped_weights::{INT8_WEIGHTS, WEIGHTS};
 
 /// The activation arena: `Architecture::PAPER.arena_len()` values, computed by a `const fn`.
 static mut ARENA: Arena<PAPER_ARENA> = Arena::new();
