@@ -370,7 +370,9 @@ fn sample(dataset: &ViewGridDataset, bundle: &ModelBundle, rng: &mut ChaCha8Rng)
 }
 
 /// The folder's default engine and the task pool of `shape` over `part`'s classes of `dataset`:
-/// what a calibration or a centring runs its tasks on.
+/// what a calibration or a centring runs its tasks on. Views of another grid or size than the
+/// model's are refused ([`ExportError::ViewsMismatch`]): a threshold or a centre is of the
+/// model's own views.
 fn engine_and_tasks(
     bundle: &ModelBundle,
     dataset: &ViewGridDataset,
@@ -378,6 +380,7 @@ fn engine_and_tasks(
     part: SplitPart,
     shape: TaskShape,
 ) -> Result<(Box<dyn PerceptionEngine>, TaskPool)> {
+    check_views_fit(dataset, bundle)?;
     let (engine, _) = load_engine(bundle, None)?;
     let classes = split.class_indices(dataset, part)?;
     let pool = TaskPool::new(dataset, &classes, shape).map_err(ExportError::CalibrationTasks)?;

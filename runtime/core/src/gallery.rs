@@ -658,17 +658,36 @@ impl<const OBJECTS: usize, const DIM: usize, const CLASSES: usize> Gallery<OBJEC
         }
         // True logits: 2^(exp + k) factor (w . x 2^-shift) + 2^2k bias; factor out the larger
         // power of two, so that neither term overflows.
-        let mut buffer = [0.0f32; DIM];
-        let centre: &[f32] = if self.centred { &self.centre[..self.dim] } else { &[] };
-        let x = centred(embedding, centre, &mut buffer);
+        if self.centred {
+            let mut buffer = [0.0f32; DIM];
+            let x = centred(embedding, &self.centre[..self.dim], &mut buffer);
+            self.decide(x, embedding, rule, scores)
+        } else {
+            self.decide(embedding, embedding, rule, scores)
+        }
+    }
+
+    /// [`Gallery::classify`] of the state `embedding`, seen by the head as `x` (the state less
+    /// the centre, or the state itself).
+    fn decide(
+        &self,
+        x: &[f32],
+        embedding: &[f32],
+        rule: UnknownRule,
+        scores: &mut [f32],
+    ) -> Result<Decision, GalleryError> {
         let (seen, k) = (self.embedding.seen(x), self.exponent);
         let t = (seen.exp + k).max(2 * k);
         self.softmax_into(x, seen, seen.exp + k - t, 2 * k - t, t, scores)?;
         let class = scores.iter().enumerate().fold(0, |best, (i, &p)| if p > scores[best] { i } else { best });
         let confidence = scores[class];
         // The open-set score is of the states as enrolled, centre or none (its threshold is
-        // calibrated on them).
-        let shift = exponent_of(embedding.iter().fold(0f32, |m, v| m.max(v.abs())));
+        // calibrated on them); uncentred, the head saw the state itself and its shift holds.
+        let shift = if core::ptr::eq(x, embedding) {
+            seen.shift
+        } else {
+            exponent_of(embedding.iter().fold(0f32, |m, v| m.max(v.abs())))
+        };
         let support_cosine = nearest_cosine(embedding, shift, self.objects.iter().map(|o| &o.embedding[..self.dim]));
         let mut decision = Decision { class, confidence, support_cosine, known: false };
         decision.known = decision.score(rule.score) >= rule.below;
