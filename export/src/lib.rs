@@ -78,7 +78,7 @@ pub enum ExportError {
     File { path: PathBuf, action: &'static str, source: std::io::Error },
     #[error(
         "{}: the runtime's adaptation step is the deployable variant's (heads only, prototype), \
-         so only runs with optim.objective = meta or contrastive and adaptation.variant = heads export",
+         so only runs with adaptation.variant = heads export",
         .0.display()
     )]
     NotDeployable(PathBuf),
@@ -223,9 +223,10 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
     let trained = TrainedRun::load(&options.run, &dataset)?;
     let c = &trained.config;
     use metaview_trainer::config::Objective;
-    if !matches!(c.optim.objective, Objective::Meta | Objective::Contrastive)
-        || c.adaptation.variant != metaview_trainer::learner::Variant::Heads
-    {
+    // Every objective trains the same network; the deployed head is the prototype head over its
+    // states. A many-shot run's training classifier and fine-tuned rule stay in the trainer, and
+    // its step sizes are those it was initialised with (SimpleShot's nearest prototype).
+    if c.adaptation.variant != metaview_trainer::learner::Variant::Heads {
         return Err(ExportError::NotDeployable(options.run.clone()));
     }
     // The moves the recognizer was trained with; a contrastive run never trains its policy head,

@@ -17,7 +17,8 @@ use metaview_runtime::gallery_file::{load_gallery, save_gallery, HostGallery};
 use metaview_runtime::model_folder::ModelBundle;
 use metaview_runtime::recognizer::{evaluate as runtime_evaluate, observe};
 use metaview_runtime::source::{DatasetSource, RigSource};
-use metaview_trainer::config::TrainConfig;
+use metaview_trainer::config::{Objective, TrainConfig};
+use metaview_trainer::learner::HeadRule;
 use metaview_trainer::run::{self, evaluate as trainer_evaluate, TaskData, TrainedRun};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -257,7 +258,10 @@ fn runtime_agrees_with_the_trainer(f: &Fixture, part: SplitPart) {
 fn runtime_agrees_with_the_trainer_on(f: &Fixture, part: SplitPart, policy: MovePolicy) {
     let config = TrainConfig::load(Some(&f.run.join("config.toml")), &[]).unwrap();
     let data = TaskData::open(&config).unwrap();
-    let trained = TrainedRun::load(&f.run, &data.dataset).unwrap();
+    let mut trained = TrainedRun::load(&f.run, &data.dataset).unwrap();
+    // The runtime's head is the prototype head whatever the objective (a many-shot run's
+    // evaluation in the trainer fine-tunes a layer instead).
+    trained.learner.head_rule = HeadRule::MetaLearned;
     let pool: TaskPool = data.pool(part, config.data.task).unwrap();
     let (tasks, seed) = (200, 11);
     let glimpses = config.model.glimpses;
@@ -341,6 +345,22 @@ fn a_contrastive_run_exports_a_model_that_walks_randomly() {
     assert_eq!(meta.manifest.policy, MovePolicy::Greedy);
     let text = std::fs::read_to_string(procedural_fixture().model.join("manifest.json")).unwrap();
     assert!(!text.contains("\"policy\""), "a learned policy is the manifest's default, not written");
+}
+
+/// A many-shot run (the fine-tuned baseline's network, trained with a classifier over every
+/// training label) exports its network under the prototype head: the classifier stays out of the
+/// folder, the learned policy walks, and the runtime scores the trainer's tasks as the trainer's
+/// prototype head does.
+#[test]
+fn a_many_shot_run_exports_its_network_under_the_prototype_head() {
+    let f = procedural_model(&["optim.objective=\"many-shot\"", "optim.policy=sample"]);
+    let config = TrainConfig::load(Some(&f.run.join("config.toml")), &[]).unwrap();
+    assert_eq!(config.optim.objective, Objective::ManyShot);
+    let bundle = ModelBundle::load(&f.model).unwrap();
+    assert_eq!(bundle.manifest.policy, MovePolicy::Greedy);
+    let graph = std::fs::read(f.model.join("perception.onnx")).unwrap();
+    assert!(!graph.windows(b"classifier".len()).any(|w| w == b"classifier"), "no training classifier in the graph");
+    runtime_agrees_with_the_trainer_on(&f, SplitPart::MetaVal, MovePolicy::Greedy);
 }
 
 /// And with the normalised head: the exported folder carries its rule and learned scale, and the
