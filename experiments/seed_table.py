@@ -11,7 +11,10 @@ seeded class splits 1 and 2 (seed 0), and the mean over the canonical split and 
 A result not there yet is a dash, and a mean over fewer than all of its runs says how many it has.
 Rows are chosen on these means (meta-validation), never on meta-test. With --test: the finalists'
 meta-test accuracy (finalists_test) of each canonical-split seed beside its meta-validation, and
-the means over seeds of both.
+the means over seeds of both. With --series: for each result label pattern with {seed} in it (say
+manyshot-c-48px-32f-seed{seed}-meta-test), its seeds 0, 1 and 2 and their mean and spread.
+
+    python3 experiments/seed_table.py --series 'manyshot-c-48px-32f-seed{seed}-meta-val'
 """
 import json
 import statistics
@@ -25,7 +28,8 @@ def accuracy(label):
     path = RESULTS / f"{label}.json"
     if not path.is_file():
         return None
-    e = json.loads(path.read_text())["evaluation"]
+    result = json.loads(path.read_text())
+    e = result.get("evaluation", result)  # the trainer's results nest it; the runtime's do not
     return 100 * e["accuracy"], 100 * e["ci95"]
 
 
@@ -62,10 +66,25 @@ def test_table(rows):
         print(f"| {row} | " + " | ".join(cell(r) for r in tests) + f" | {summary(tests, 3)} | {summary(vals, 3)} |")
 
 
+def series_table(patterns):
+    for pattern in patterns:
+        if "{seed}" not in pattern:
+            sys.exit(f"seed_table.py: --series {pattern}: the pattern has no {{seed}}")
+    print("| results | seed 0 | seed 1 | seed 2 | mean ± sd |")
+    print("|---|---|---|---|---|")
+    for pattern in patterns:
+        runs = [accuracy(pattern.replace("{seed}", str(s))) for s in (0, 1, 2)]
+        print(f"| {pattern} | " + " | ".join(cell(r) for r in runs) + f" | {summary(runs, 3)} |")
+
+
 if __name__ == "__main__":
     args = sys.argv[1:]
+    if args[:1] == ["--series"]:
+        series_table(args[1:] or sys.exit("usage: seed_table.py --series PATTERN..."))
+        sys.exit(0)
     test = "--test" in args
     rows = [a for a in args if a != "--test"]
     if not rows:
-        sys.exit("usage: seed_table.py [--test] ROW... (the screen run's name after \"screen-\", say b-32px-64f)")
+        sys.exit("usage: seed_table.py [--test] ROW... (the screen run's name after \"screen-\", say b-32px-64f), "
+                 "or seed_table.py --series PATTERN...")
     (test_table if test else main)(rows)
