@@ -225,7 +225,7 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
     use metaview_trainer::config::Objective;
     // Every objective trains the same network; the deployed head is the prototype head over its
     // states. A many-shot run's training classifier and fine-tuned rule stay in the trainer, and
-    // its step sizes are those it was initialised with (SimpleShot's nearest prototype).
+    // its step sizes are as initialised (the many-shot objective does not train them).
     if c.adaptation.variant != metaview_trainer::learner::Variant::Heads {
         return Err(ExportError::NotDeployable(options.run.clone()));
     }
