@@ -682,12 +682,9 @@ impl<const OBJECTS: usize, const DIM: usize, const CLASSES: usize> Gallery<OBJEC
         let class = scores.iter().enumerate().fold(0, |best, (i, &p)| if p > scores[best] { i } else { best });
         let confidence = scores[class];
         // The open-set score is of the states as enrolled, centre or none (its threshold is
-        // calibrated on them); uncentred, the head saw the state itself and its shift holds.
-        let shift = if core::ptr::eq(x, embedding) {
-            seen.shift
-        } else {
-            exponent_of(embedding.iter().fold(0f32, |m, v| m.max(v.abs())))
-        };
+        // calibrated on them); uncentred, `x` is the state itself and its shift holds.
+        let shift =
+            if self.centred { exponent_of(embedding.iter().fold(0f32, |m, v| m.max(v.abs()))) } else { seen.shift };
         let support_cosine = nearest_cosine(embedding, shift, self.objects.iter().map(|o| &o.embedding[..self.dim]));
         let mut decision = Decision { class, confidence, support_cosine, known: false };
         decision.known = decision.score(rule.score) >= rule.below;
