@@ -24,13 +24,21 @@ from pathlib import Path
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
+def fail(message):
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
 def accuracy(label):
     path = RESULTS / f"{label}.json"
     if not path.is_file():
         return None
-    result = json.loads(path.read_text())
-    e = result.get("evaluation", result)  # the trainer's results nest it; the runtime's do not
-    return 100 * e["accuracy"], 100 * e["ci95"]
+    try:
+        result = json.loads(path.read_text())
+        e = result.get("evaluation", result)  # the trainer's results nest it; the runtime's do not
+        return 100 * e["accuracy"], 100 * e["ci95"]
+    except (ValueError, KeyError, TypeError, AttributeError) as err:
+        fail(f"{path}: not a driver result with an accuracy and its interval ({err!r})")
 
 
 def cell(r):
@@ -69,22 +77,22 @@ def test_table(rows):
 def series_table(patterns):
     for pattern in patterns:
         if "{seed}" not in pattern:
-            sys.exit(f"seed_table.py: --series {pattern}: the pattern has no {{seed}}")
+            fail(f"--series {pattern}: the pattern has no {{seed}}")
+    table = [(p, [accuracy(p.replace("{seed}", str(s))) for s in (0, 1, 2)]) for p in patterns]
     print("| results | seed 0 | seed 1 | seed 2 | mean ± sd |")
     print("|---|---|---|---|---|")
-    for pattern in patterns:
-        runs = [accuracy(pattern.replace("{seed}", str(s))) for s in (0, 1, 2)]
+    for pattern, runs in table:
         print(f"| {pattern} | " + " | ".join(cell(r) for r in runs) + f" | {summary(runs, 3)} |")
 
 
 if __name__ == "__main__":
     args = sys.argv[1:]
     if args[:1] == ["--series"]:
-        series_table(args[1:] or sys.exit("usage: seed_table.py --series PATTERN..."))
+        series_table(args[1:] or fail("usage: seed_table.py --series PATTERN..."))
         sys.exit(0)
     test = "--test" in args
     rows = [a for a in args if a != "--test"]
     if not rows:
-        sys.exit("usage: seed_table.py [--test] ROW... (the screen run's name after \"screen-\", say b-32px-64f), "
-                 "or seed_table.py --series PATTERN...")
+        fail("usage: seed_table.py [--test] ROW... (the screen run's name after \"screen-\", say b-32px-64f), "
+             "or seed_table.py --series PATTERN...")
     (test_table if test else main)(rows)
