@@ -377,6 +377,14 @@ mod tests {
         assert_eq!(again.model.blocks, 5);
         let e = TrainConfig::load(None, &["data.dataset=\"d\"".into(), "model.blocks=9".into()]).unwrap_err();
         assert!(e.to_string().contains("model.blocks"), "{e}");
+        assert!(!conv4.contains("form"), "{conv4}");
+        let residual =
+            TrainConfig::load(None, &["data.dataset=\"d\"".into(), "model.form=\"residual\"".into()]).unwrap();
+        assert!(residual.to_toml().contains("form = \"residual\""));
+        let again: TrainConfig = toml::from_str(&residual.to_toml()).unwrap();
+        assert_eq!(again.model.form, crate::network::EncoderForm::Residual);
+        let e = TrainConfig::load(None, &["data.dataset=\"d\"".into(), "model.form=\"dense\"".into()]).unwrap_err();
+        assert!(e.to_string().contains("dense"), "{e}");
     }
 
     #[test]

@@ -10,7 +10,8 @@
 //!
 //! Tensor names (`vb.pp(..)`), shared by checkpoints and exported models:
 //! `encoder.{i}.conv.{weight,bias}`, `encoder.{i}.bn.{weight,bias,running_mean,running_var}` for
-//! every block `i`,
+//! every block `i` (and `encoder.{i}.conv2.*`, `encoder.{i}.bn2.*` for the second convolution of a
+//! [`EncoderForm::Residual`] block),
 //! `move_embedding.{weight,bias}`, `fusion.{weight,bias}`, `gru.input.{weight,bias}`,
 //! `gru.hidden.{weight,bias}`, `policy.{weight,bias}`.
 
@@ -43,6 +44,24 @@ fn is_conv4(blocks: &usize) -> bool {
     *blocks == 4
 }
 
+fn is_plain_form(form: &EncoderForm) -> bool {
+    *form == EncoderForm::Conv
+}
+
+/// How each encoder block is made.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum EncoderForm {
+    /// One Conv3x3-BatchNorm-ReLU-MaxPool2 (the paper's Conv4).
+    #[default]
+    Conv,
+    /// Two convolutions with a skip (the capacity screen's row F):
+    /// `a = BN(conv(x))`, `y = MaxPool2(ReLU(a + BN2(conv2(ReLU(a)))))`. The skip carries the first
+    /// convolution's normalised output around the second, so every block's skip is an identity
+    /// of F channels (the first block's 1 -> F channels would otherwise need a 1x1 projection).
+    Residual,
+}
+
 /// Sizes of the network.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -54,6 +73,10 @@ pub struct ModelConfig {
     /// config at 4, so that the configs of Conv4 runs stay as they were.
     #[serde(skip_serializing_if = "is_conv4")]
     pub blocks: usize,
+    /// The form of every block ([`EncoderForm`]); left out of a written config when plain, so
+    /// that the configs of earlier runs stay as they were.
+    #[serde(skip_serializing_if = "is_plain_form")]
+    pub form: EncoderForm,
     /// GRU state size H.
     pub hidden: usize,
     /// Move embedding size E.
@@ -66,7 +89,15 @@ pub struct ModelConfig {
 
 impl Default for ModelConfig {
     fn default() -> Self {
-        ModelConfig { filters: 32, blocks: 4, hidden: 256, move_embedding: 64, fusion: 256, glimpses: 3 }
+        ModelConfig {
+            filters: 32,
+            blocks: 4,
+            form: EncoderForm::Conv,
+            hidden: 256,
+            move_embedding: 64,
+            fusion: 256,
+            glimpses: 3,
+        }
     }
 }
 
@@ -146,27 +177,50 @@ impl BatchNorm2d {
     }
 }
 
-/// One Conv3x3-BatchNorm-ReLU-MaxPool2 block.
+/// One encoder block: Conv3x3-BatchNorm-ReLU-MaxPool2, or with `second` the two convolutions of
+/// [`EncoderForm::Residual`].
 #[derive(Debug, Clone)]
 pub struct ConvBlock {
     pub conv: Conv2d,
     pub bn: BatchNorm2d,
+    /// The second convolution and batch norm of a residual block.
+    pub second: Option<SecondConv>,
+}
+
+/// A residual block's second Conv3x3-BatchNorm (`conv2`, `bn2`).
+#[derive(Debug, Clone)]
+pub struct SecondConv {
+    pub conv: Conv2d,
+    pub bn: BatchNorm2d,
+}
+
+fn conv_bias(conv: &Conv2d) -> Result<&Tensor> {
+    conv.bias().ok_or_else(|| candle_core::Error::Msg("encoder convolution without bias".into()))
 }
 
 impl ConvBlock {
-    pub fn new(in_channels: usize, out_channels: usize, vb: VarBuilder) -> Result<ConvBlock> {
+    pub fn new(in_channels: usize, out_channels: usize, form: EncoderForm, vb: VarBuilder) -> Result<ConvBlock> {
         let cfg = candle_nn::Conv2dConfig { padding: 1, ..Default::default() };
         let conv = candle_nn::conv2d(in_channels, out_channels, 3, cfg, vb.pp("conv"))?;
         let bn = BatchNorm2d::new(out_channels, vb.pp("bn"))?;
-        Ok(ConvBlock { conv, bn })
+        let second = match form {
+            EncoderForm::Conv => None,
+            EncoderForm::Residual => Some(SecondConv {
+                conv: candle_nn::conv2d(out_channels, out_channels, 3, cfg, vb.pp("conv2"))?,
+                bn: BatchNorm2d::new(out_channels, vb.pp("bn2"))?,
+            }),
+        };
+        Ok(ConvBlock { conv, bn, second })
     }
 
     /// Channel-major `[C_in, B, S, S]` to `[C_out, B, S/2, S/2]`; `train` uses batch statistics
     /// and updates the running ones, otherwise the running statistics are used (as the runtime
     /// does), by the kernels of `ops`.
     pub fn forward(&self, x: &Tensor, train: bool, ops: Ops) -> Result<Tensor> {
-        let bias =
-            self.conv.bias().ok_or_else(|| candle_core::Error::Msg("encoder convolution without bias".into()))?;
+        if let Some(second) = &self.second {
+            return self.forward_residual(second, x, train, ops);
+        }
+        let bias = conv_bias(&self.conv)?;
         let (w, bn) = (self.conv.weight(), &self.bn);
         match (train, ops) {
             (true, _) => {
@@ -181,6 +235,34 @@ impl ConvBlock {
             (false, Ops::Fused) => max_pool2x2(&bn.forward_running(&conv3x3(x, w, bias)?)?.relu()?),
             (false, Ops::Plain) => plain::max_pool2x2(&bn.forward_running(&plain::conv3x3(x, w, bias)?)?.relu()?),
         }
+    }
+
+    /// [`EncoderForm::Residual`]: the convolutions by the kernels of `ops` (the fused
+    /// convolution's backward is two GEMMs and a fold), batch norm and the skip in candle ops.
+    fn forward_residual(&self, second: &SecondConv, x: &Tensor, train: bool, ops: Ops) -> Result<Tensor> {
+        let conv = |x: &Tensor, c: &Conv2d| match ops {
+            Ops::Fused => conv3x3(x, c.weight(), conv_bias(c)?),
+            Ops::Plain => plain::conv3x3(x, c.weight(), conv_bias(c)?),
+        };
+        let norm = |z: &Tensor, bn: &BatchNorm2d| {
+            if !train {
+                return bn.forward_running(z);
+            }
+            let (y, mean, var) = plain::batch_norm_train(z, &bn.weight, &bn.bias, bn.eps)?;
+            bn.record_batch_statistics(&mean, &var, y.elem_count() / y.dim(0)?)?;
+            Ok(y)
+        };
+        let a = norm(&conv(x, &self.conv)?, &self.bn)?;
+        let skipped = (&a + norm(&conv(&a.relu()?, &second.conv)?, &second.bn)?)?.relu()?;
+        match ops {
+            Ops::Fused => max_pool2x2(&skipped),
+            Ops::Plain => plain::max_pool2x2(&skipped),
+        }
+    }
+
+    /// Both batch norms of the block, the second's if residual.
+    fn batch_norms(&self) -> impl Iterator<Item = &BatchNorm2d> {
+        core::iter::once(&self.bn).chain(self.second.as_ref().map(|s| &s.bn))
     }
 }
 
@@ -289,7 +371,7 @@ impl MetaViewNet {
         }
         let f = config.filters;
         let encoder = (0..b)
-            .map(|i| ConvBlock::new(if i == 0 { 1 } else { f }, f, vb.pp("encoder").pp(i)))
+            .map(|i| ConvBlock::new(if i == 0 { 1 } else { f }, f, config.form, vb.pp("encoder").pp(i)))
             .collect::<Result<Vec<_>>>()?;
         let features = f * (image_size / pooled) * (image_size / pooled);
         Ok(MetaViewNet {
@@ -317,10 +399,19 @@ impl MetaViewNet {
             .encoder
             .iter()
             .map(|block| {
-                let c = &block.conv;
-                let conv = Conv2d::new(f(c.weight())?, c.bias().map(&mut *f).transpose()?, *c.config());
-                let bn = BatchNorm2d { weight: f(&block.bn.weight)?, bias: f(&block.bn.bias)?, ..block.bn.clone() };
-                Ok(ConvBlock { conv, bn })
+                let mut conv = |c: &Conv2d| -> Result<Conv2d> {
+                    Ok(Conv2d::new(f(c.weight())?, c.bias().map(&mut *f).transpose()?, *c.config()))
+                };
+                let first = conv(&block.conv)?;
+                let second_conv = block.second.as_ref().map(|s| conv(&s.conv)).transpose()?;
+                let mut bn = |bn: &BatchNorm2d| -> Result<BatchNorm2d> {
+                    Ok(BatchNorm2d { weight: f(&bn.weight)?, bias: f(&bn.bias)?, ..bn.clone() })
+                };
+                let second = match (second_conv, &block.second) {
+                    (Some(conv), Some(s)) => Some(SecondConv { conv, bn: bn(&s.bn)? }),
+                    _ => None,
+                };
+                Ok(ConvBlock { conv: first, bn: bn(&block.bn)?, second })
             })
             .collect::<Result<Vec<_>>>()?;
         Ok(MetaViewNet {
@@ -348,7 +439,13 @@ impl MetaViewNet {
         let encoder = self
             .encoder
             .iter()
-            .map(|block| Ok(ConvBlock { conv: block.conv.clone(), bn: block.bn.with_private_statistics()? }))
+            .map(|block| {
+                let second = match &block.second {
+                    Some(s) => Some(SecondConv { conv: s.conv.clone(), bn: s.bn.with_private_statistics()? }),
+                    None => None,
+                };
+                Ok(ConvBlock { conv: block.conv.clone(), bn: block.bn.with_private_statistics()?, second })
+            })
             .collect::<Result<Vec<_>>>()?;
         Ok(MetaViewNet { encoder, ..self.clone() })
     }
@@ -360,7 +457,9 @@ impl MetaViewNet {
     /// mode, within a task) sees the statistics as of the meta-batch's start.
     pub fn absorb_statistics(&self, copies: &[MetaViewNet]) -> Result<()> {
         for (i, block) in self.encoder.iter().enumerate() {
-            block.bn.absorb_statistics(copies.iter().map(|copy| &copy.encoder[i].bn))?;
+            for (k, bn) in block.batch_norms().enumerate() {
+                bn.absorb_statistics(copies.iter().filter_map(|copy| copy.encoder[i].batch_norms().nth(k)))?;
+            }
         }
         Ok(())
     }

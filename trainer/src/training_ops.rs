@@ -884,7 +884,20 @@ pub mod plain {
         eps: f64,
     ) -> Result<(Tensor, Tensor, Tensor)> {
         super::check_block("plain conv_block_train", x, conv_weight, conv_bias, bn_weight, bn_bias)?;
-        let z = conv3x3(x, conv_weight, conv_bias)?;
+        let (y, mean, var) = batch_norm_train(&conv3x3(x, conv_weight, conv_bias)?, bn_weight, bn_bias, eps)?;
+        Ok((max_pool2x2(&y.relu()?)?, mean, var))
+    }
+
+    /// Training-mode batch normalisation of channel-major `z [O, B, H, W]` in plain ops: per
+    /// channel, the batch's mean and biased variance over `(B, H, W)`, then `bn_weight` and
+    /// `bn_bias`. Returns the normalised `[O, B, H, W]` and the `[O]` mean and variance
+    /// (detached), for the running statistics.
+    pub fn batch_norm_train(
+        z: &Tensor,
+        bn_weight: &Tensor,
+        bn_bias: &Tensor,
+        eps: f64,
+    ) -> Result<(Tensor, Tensor, Tensor)> {
         let (o, b, h, w) = z.dims4()?;
         let flat = z.reshape((o, b * h * w))?;
         let mean = flat.mean_keepdim(1)?;
@@ -892,8 +905,7 @@ pub mod plain {
         let var = centred.sqr()?.mean_keepdim(1)?;
         let normalised = centred.broadcast_div(&(&var + eps)?.sqrt()?)?;
         let y = normalised.broadcast_mul(&bn_weight.reshape((o, 1))?)?.broadcast_add(&bn_bias.reshape((o, 1))?)?;
-        let pooled = max_pool2x2(&y.relu()?.reshape((o, b, h, w))?)?;
-        Ok((pooled, mean.squeeze(1)?.detach(), var.squeeze(1)?.detach()))
+        Ok((y.reshape((o, b, h, w))?, mean.squeeze(1)?.detach(), var.squeeze(1)?.detach()))
     }
 }
 

@@ -107,15 +107,34 @@ fn running_statistics_restorer(learner: &Learner) -> impl Fn() {
 /// training mode) equals central finite differences, in F64 along fixed random directions.
 #[test]
 fn whole_loss_gradient_matches_finite_differences() {
-    whole_loss_gradient_check(&["adaptation.steps=2"], None);
+    whole_loss_gradient_check(&["adaptation.steps=2"], None, STEP);
 }
 
 /// The same with the normalised head, along every variable and along its scale alone.
 #[test]
 fn normalised_head_gradient_matches_finite_differences() {
     let sets = ["adaptation.steps=2", "adaptation.embedding=\"normalised\"", "adaptation.initial_embedding_scale=2.0"];
-    whole_loss_gradient_check(&sets, None);
-    whole_loss_gradient_check(&sets, Some("adapt.embedding_scale"));
+    whole_loss_gradient_check(&sets, None, STEP);
+    whole_loss_gradient_check(&sets, Some("adapt.embedding_scale"), STEP);
+}
+
+/// The residual encoder form (the capacity screen's row F): its second convolution and batch
+/// norm exist under their own names and carry gradient, and the whole loss's gradient through
+/// both convolutions and the skip equals central finite differences, along every variable and
+/// along the second convolution alone.
+#[test]
+fn residual_form_gradient_matches_finite_differences() {
+    let sets = ["adaptation.steps=2", "model.form=\"residual\""];
+    let dir = tempfile::tempdir().unwrap();
+    let (_, _, learner) = tiny_f64_learner(dir.path(), &sets);
+    let names: Vec<String> = learner.named_vars().into_iter().map(|(n, _)| n).collect();
+    for name in ["encoder.0.conv2.weight", "encoder.0.bn2.weight", "encoder.0.bn2.running_var"] {
+        assert!(names.iter().any(|n| n == name), "{name} missing from {names:?}");
+    }
+    // Two ReLUs a block put kinks closer: at the common step one direction crosses one (1.7e-3
+    // off, where steps of 1e-7 and 1e-8 agree with autograd to 1e-8).
+    whole_loss_gradient_check(&sets, None, STEP / 10.0);
+    whole_loss_gradient_check(&sets, Some("encoder.0.conv2.weight"), STEP / 10.0);
 }
 
 /// The paper's all-parameter variant in its second-order form (`adaptation.first_order =
@@ -132,14 +151,14 @@ fn second_order_all_parameter_gradient_matches_finite_differences() {
             ["adaptation.variant=\"all-parameters\"", "adaptation.inner_rate=0.5", "adaptation.first_order=false"];
         let (data, pool, learner) = tiny_f64_learner(dir.path(), &sets);
         let weights = LossWeights { reinforce: 1.0, entropy: 0.5, ..LossWeights::default() };
-        let second = directional_derivatives(&learner, &data.dataset, &pool, weights, false, None);
+        let second = directional_derivatives(&learner, &data.dataset, &pool, weights, false, None, STEP);
         for (task, &(analytic, numeric)) in second.iter().enumerate() {
             assert!(close(analytic, numeric), "task {task}: second-order {analytic} vs finite differences {numeric}");
             assert!(analytic.abs() > 1e-3, "a vanishing gradient proves nothing");
         }
         let mut first_order = learner.clone();
         first_order.all_parameters.as_mut().unwrap().first_order = true;
-        let first = directional_derivatives(&first_order, &data.dataset, &pool, weights, false, None);
+        let first = directional_derivatives(&first_order, &data.dataset, &pool, weights, false, None, STEP);
         assert!(
             first.iter().any(|&(analytic, numeric)| !close(analytic, numeric)),
             "the first-order gradient also matched: the check cannot see the second-order term ({first:?})"
@@ -149,6 +168,10 @@ fn second_order_all_parameter_gradient_matches_finite_differences() {
     .unwrap();
 }
 
+/// The central finite differences' step along a direction of unit-bounded entries. The loss is
+/// sharply curved (BatchNorm over six objects): larger steps see the curvature.
+const STEP: f64 = 1e-6;
+
 /// Whether a directional derivative by autograd and by finite differences agree (relative 1e-3).
 fn close(analytic: f64, numeric: f64) -> bool {
     (analytic - numeric).abs() < 1e-3 * analytic.abs().max(numeric.abs()) + 1e-6
@@ -156,7 +179,7 @@ fn close(analytic: f64, numeric: f64) -> bool {
 
 /// [`whole_loss_gradient_matches_finite_differences`] for the config `sets`, along random
 /// directions of every variable, or of the variable named `only`.
-fn whole_loss_gradient_check(sets: &[&str], only: Option<&str>) {
+fn whole_loss_gradient_check(sets: &[&str], only: Option<&str>, step: f64) {
     let dir = tempfile::tempdir().unwrap();
     let (data, pool, learner) = tiny_f64_learner(dir.path(), sets);
     let weights = LossWeights {
@@ -177,7 +200,7 @@ fn whole_loss_gradient_check(sets: &[&str], only: Option<&str>) {
         distill_temperature: 4.0,
     };
     for (task, (analytic, numeric)) in
-        directional_derivatives(&learner, &data.dataset, &pool, weights, true, only).into_iter().enumerate()
+        directional_derivatives(&learner, &data.dataset, &pool, weights, true, only, step).into_iter().enumerate()
     {
         assert!(close(analytic, numeric), "{only:?} task {task}: autograd {analytic} vs finite differences {numeric}");
         assert!(analytic.abs() > 1e-3, "a vanishing gradient proves nothing");
@@ -195,6 +218,7 @@ fn directional_derivatives(
     weights: LossWeights,
     with_unknown: bool,
     only: Option<&str>,
+    step: f64,
 ) -> Vec<(f64, f64)> {
     let vars: Vec<_> = learner
         .named_vars()
@@ -256,8 +280,7 @@ fn directional_derivatives(
                     .map_or(0.0, |g| (g * dir).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap())
             })
             .sum();
-        // The loss is sharply curved (BatchNorm over six objects): larger steps see the curvature.
-        let eps = 1e-6;
+        let eps = step;
         let numeric = (loss_at(eps, &direction) - loss_at(-eps, &direction)) / (2.0 * eps);
         out.push((analytic, numeric));
     }
