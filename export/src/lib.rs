@@ -82,12 +82,6 @@ pub enum ExportError {
         .0.display()
     )]
     NotDeployable(PathBuf),
-    #[error(
-        "{}: its encoder form is model.form = \"{form}\", which the native engine's weights format and \
-         kernels do not implement, so it cannot be exported (a form that cannot run natively cannot ship)",
-        run.display()
-    )]
-    FormNotNative { run: PathBuf, form: &'static str },
     #[error("verification failed: native engine against tract {diff:.3e}, tolerance {tolerance:.1e}")]
     NativeMismatch { diff: f32, tolerance: f32 },
     #[error(
@@ -234,9 +228,6 @@ pub fn export_run(options: &ExportOptions) -> Result<(Manifest, Differences)> {
     // its step sizes are as initialised (the many-shot objective does not train them).
     if c.adaptation.variant != metaview_trainer::learner::Variant::Heads {
         return Err(ExportError::NotDeployable(options.run.clone()));
-    }
-    if c.model.form != metaview_trainer::network::EncoderForm::Conv {
-        return Err(ExportError::FormNotNative { run: options.run.clone(), form: "residual" });
     }
     // The moves the recognizer was trained with; a contrastive run never trains its policy head,
     // so its walks are random whatever moved it.

@@ -5,11 +5,13 @@
 //! (candle-onnx has no `GRU` op). BatchNorm is folded into the convolutions:
 //! `W' = W * s`, `b' = (b - mean) * s + beta` with `s = gamma / sqrt(var + eps)` per channel.
 //! Initializers keep the checkpoint's tensor names (`encoder.0.conv.weight` holds the folded
-//! kernel).
+//! kernel). A residual block (the trainer's `model.form = "residual"`) is
+//! `Conv -> Relu -> Conv2 -> Add(the first Conv) -> Relu -> MaxPool`, its second convolution's
+//! batch norm folded into `encoder.{i}.conv2.*`.
 
 use candle_core::{DType, Tensor};
 use metaview_runtime::model_folder::{INPUT_PREVIOUS_MOVE, INPUT_STATE, INPUT_VIEW, OUTPUT_POLICY, OUTPUT_STATE};
-use metaview_trainer::network::MetaViewNet;
+use metaview_trainer::network::{BatchNorm2d, MetaViewNet};
 use tract_onnx::pb::{
     attribute_proto::AttributeType, tensor_proto::DataType, tensor_shape_proto, type_proto, AttributeProto, GraphProto,
     ModelProto, NodeProto, OperatorSetIdProto, TensorProto, TensorShapeProto, TypeProto, ValueInfoProto,
@@ -107,6 +109,32 @@ impl GraphBuilder {
         Ok(self.node("Gemm", &[input, &w, &b], name, vec![int("transB", 1)]))
     }
 
+    /// A 3x3 convolution (pad 1) with `bn` (running statistics) folded into its weight and
+    /// bias, the initializers `{name}.weight` and `{name}.bias`, the node `name`.
+    fn folded_conv(
+        &mut self,
+        input: &str,
+        conv: &candle_nn::Conv2d,
+        bn: &BatchNorm2d,
+        name: &str,
+    ) -> candle_core::Result<String> {
+        let scale = (bn.running_var.as_detached_tensor() + bn.eps)?.sqrt()?.recip()?.mul(&bn.weight)?;
+        let shift = (&bn.bias - (bn.running_mean.as_detached_tensor() * &scale)?)?;
+        let w = conv.weight();
+        let (out, inp, kh, kw) = w.dims4()?;
+        let folded_w = w.broadcast_mul(&scale.reshape((out, 1, 1, 1))?)?;
+        let conv_bias = conv.bias().expect("encoder convolutions have a bias");
+        let folded_b = ((conv_bias * &scale)? + shift)?;
+        let w = self.initializer(&format!("{name}.weight"), &[out, inp, kh, kw], values(&folded_w)?);
+        let b = self.initializer(&format!("{name}.bias"), &[out], values(&folded_b)?);
+        Ok(self.node(
+            "Conv",
+            &[input, &w, &b],
+            name,
+            vec![ints("kernel_shape", &[3, 3]), ints("pads", &[1, 1, 1, 1]), ints("strides", &[1, 1])],
+        ))
+    }
+
     /// Columns `[start, start + len)` of a `[1, C]` value.
     fn columns(&mut self, input: &str, start: usize, len: usize, name: &str) -> String {
         let s = self.int_initializer(&format!("{name}.starts"), vec![start as i64]);
@@ -130,23 +158,13 @@ pub fn perception_graph(net: &MetaViewNet, producer_version: &str) -> candle_cor
 
     let mut x = INPUT_VIEW.to_string();
     for (i, block) in net.encoder.iter().enumerate() {
-        let bn = &block.bn;
-        let scale = (bn.running_var.as_detached_tensor() + bn.eps)?.sqrt()?.recip()?.mul(&bn.weight)?;
-        let shift = (&bn.bias - (bn.running_mean.as_detached_tensor() * &scale)?)?;
-        let w = block.conv.weight();
-        let (out, inp, kh, kw) = w.dims4()?;
-        let folded_w = w.broadcast_mul(&scale.reshape((out, 1, 1, 1))?)?;
-        let conv_bias = block.conv.bias().expect("encoder convolutions have a bias");
-        let folded_b = ((conv_bias * &scale)? + shift)?;
         let name = format!("encoder.{i}");
-        let w = g.initializer(&format!("{name}.conv.weight"), &[out, inp, kh, kw], values(&folded_w)?);
-        let b = g.initializer(&format!("{name}.conv.bias"), &[out], values(&folded_b)?);
-        let conv = g.node(
-            "Conv",
-            &[&x, &w, &b],
-            &format!("{name}.conv"),
-            vec![ints("kernel_shape", &[3, 3]), ints("pads", &[1, 1, 1, 1]), ints("strides", &[1, 1])],
-        );
+        let mut conv = g.folded_conv(&x, &block.conv, &block.bn, &format!("{name}.conv"))?;
+        if let Some(second) = &block.second {
+            let rectified = g.node("Relu", &[&conv], &format!("{name}.conv.relu"), vec![]);
+            let conv2 = g.folded_conv(&rectified, &second.conv, &second.bn, &format!("{name}.conv2"))?;
+            conv = g.node("Add", &[&conv, &conv2], &format!("{name}.skip"), vec![]);
+        }
         let relu = g.node("Relu", &[&conv], &format!("{name}.relu"), vec![]);
         x = g.node(
             "MaxPool",

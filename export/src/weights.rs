@@ -5,7 +5,7 @@
 
 use std::collections::HashMap;
 
-use metaview_core::native::format::{crc32_words, header_words, winograd_filter, Architecture};
+use metaview_core::native::format::{crc32_words, header_words, winograd_filter, Architecture, BlockForm};
 use metaview_core::native::WeightsError;
 use tract_onnx::pb::{tensor_proto::DataType, ModelProto, TensorProto};
 
@@ -82,9 +82,12 @@ pub fn architecture(graph: &ModelProto, image: usize) -> Result<Architecture> {
     if embedding.len() != 2 || fusion.len() != 2 || hidden.len() != 2 {
         return Err(GraphWeightsError::NotMatrices);
     }
+    // A residual block's second convolution has its own initializers (see `crate::onnx`).
+    let form = if init.contains_key("encoder.0.conv2.weight") { BlockForm::Residual } else { BlockForm::Conv };
     let arch = Architecture {
         image,
         blocks,
+        form,
         filters,
         moves: embedding[1],
         move_embedding: embedding[0],
@@ -97,6 +100,10 @@ pub fn architecture(graph: &ModelProto, image: usize) -> Result<Architecture> {
     for i in 0..blocks {
         expected.push((format!("encoder.{i}.conv.weight"), vec![f, arch.channels_in(i), 3, 3]));
         expected.push((format!("encoder.{i}.conv.bias"), vec![f]));
+        if form == BlockForm::Residual {
+            expected.push((format!("encoder.{i}.conv2.weight"), vec![f, f, 3, 3]));
+            expected.push((format!("encoder.{i}.conv2.bias"), vec![f]));
+        }
     }
     expected.extend([
         ("move_embedding.bias".to_string(), vec![arch.move_embedding]),
@@ -124,29 +131,33 @@ pub fn weights_file(graph: &ModelProto, arch: &Architecture) -> Result<Vec<u8>> 
     let get = |name: &str| -> &[f32] { &init[name].1 };
     let mut words: Vec<f32> = header_words(arch)?.iter().map(|&w| f32::from_bits(w)).collect();
     let f = arch.filters;
-    for i in 0..arch.blocks {
-        let cin = arch.channels_in(i);
-        let w = get(&format!("encoder.{i}.conv.weight"));
-        // ONNX [out][in][ky][kx].
+    // ONNX [out][in][ky][kx], `cin` inputs: direct [ky][kx][in][out], or the Winograd domain
+    // [16][in][out].
+    let filters = |words: &mut Vec<f32>, w: &[f32], cin: usize, winograd: bool| {
         let filter = |o: usize, c: usize| -> [f32; 9] { std::array::from_fn(|k| w[(o * cin + c) * 9 + k]) };
-        if i == 0 {
-            // Direct: [ky][kx][in][out].
+        if !winograd {
             for k in 0..9 {
                 for c in 0..cin {
                     words.extend((0..f).map(|o| filter(o, c)[k]));
                 }
             }
-        } else {
-            // Winograd domain: [16][in][out].
-            let u: Vec<Vec<[f32; 16]>> =
-                (0..cin).map(|c| (0..f).map(|o| winograd_filter(&filter(o, c))).collect()).collect();
-            for xi in 0..16 {
-                for row in &u {
-                    words.extend(row.iter().map(|t| t[xi]));
-                }
+            return;
+        }
+        let u: Vec<Vec<[f32; 16]>> =
+            (0..cin).map(|c| (0..f).map(|o| winograd_filter(&filter(o, c))).collect()).collect();
+        for xi in 0..16 {
+            for row in &u {
+                words.extend(row.iter().map(|t| t[xi]));
             }
         }
+    };
+    for i in 0..arch.blocks {
+        filters(&mut words, get(&format!("encoder.{i}.conv.weight")), arch.channels_in(i), i > 0);
         words.extend_from_slice(get(&format!("encoder.{i}.conv.bias")));
+        if arch.form == BlockForm::Residual {
+            filters(&mut words, get(&format!("encoder.{i}.conv2.weight")), f, true);
+            words.extend_from_slice(get(&format!("encoder.{i}.conv2.bias")));
+        }
     }
     // [E][M] -> [M][E]: the one-hot previous move picks a row.
     let (e, m) = (arch.move_embedding, arch.moves);

@@ -25,7 +25,7 @@ use std::sync::OnceLock;
 use libfuzzer_sys::fuzz_target;
 use metaview_core::native::format::{crc32_words, header_words};
 use metaview_core::native::Precision;
-use metaview_core::native::{Architecture, Kernels, NativeEngine, NativeModel};
+use metaview_core::native::{Architecture, BlockForm, Kernels, NativeEngine, NativeModel};
 use metaview_core::perception::PerceptionEngine;
 use metaview_runtime::model_folder::{
     check_weights, sha256_hex, Manifest, ModelBundle, ADAPTATION_FILE, INT8_WEIGHTS_FILE, MANIFEST_FILE,
@@ -84,7 +84,7 @@ fn setup() -> &'static Setup {
         let default_text = serde_json::to_vec_pretty(&value).unwrap();
 
         // The tiny model: the default manifest with 8 x 8 views and state 1.
-        let arch = Architecture { image: 8, blocks: 1, filters: 1, moves: 25, move_embedding: 1, fusion: 1, hidden: 1 };
+        let arch = Architecture { image: 8, blocks: 1, form: BlockForm::Conv, filters: 1, moves: 25, move_embedding: 1, fusion: 1, hidden: 1 };
         let tiny = tiny_weights(&arch);
         let mut small = value.clone();
         small["hidden"] = 1.into();

@@ -19,18 +19,19 @@ mod common;
 use libfuzzer_sys::fuzz_target;
 use metaview_core::perception::PerceptionEngine;
 use metaview_core::native::format::{crc32_words, header_words, read_header, words_from_le_bytes};
-use metaview_core::native::{Architecture, Kernels, NativeEngine, NativeModel};
+use metaview_core::native::{Architecture, BlockForm, Kernels, NativeEngine, NativeModel};
 
 fn words_of(bytes: &[u8]) -> Vec<f32> {
     bytes.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect()
 }
 
-fn built(spec: &[u8], payload: &[u8]) -> Option<Vec<f32>> {
+fn built(spec: &[u8], payload: &[u8], form: BlockForm) -> Option<Vec<f32>> {
     let pick = |i: usize, choices: &[usize]| choices[spec[i] as usize % choices.len()];
     let blocks = pick(1, &[1, 2, 3, 4]);
     let arch = Architecture {
         image: (1 << blocks) * pick(0, &[1, 2, 3, 4, 5]),
         blocks,
+        form,
         filters: pick(2, &[1, 2, 3, 4, 8, 16]),
         moves: pick(3, &[1, 2, 5, 9, 25]),
         move_embedding: pick(4, &[1, 2, 3, 8]),
@@ -104,7 +105,9 @@ fuzz_target!(|data: &[u8]| {
         if rest.len() < 8 {
             return;
         }
-        let Some(words) = built(&rest[..7], &rest[8..]) else { return };
+        // The mode's second bit picks the block form.
+        let form = if mode & 2 != 0 { BlockForm::Residual } else { BlockForm::Conv };
+        let Some(words) = built(&rest[..7], &rest[8..], form) else { return };
         run(&words, rest[7] as usize, &rest[8..]);
     }
 });

@@ -363,6 +363,28 @@ fn a_many_shot_run_exports_its_network_under_the_prototype_head() {
     runtime_agrees_with_the_trainer_on(&f, SplitPart::MetaVal, MovePolicy::Greedy);
 }
 
+/// A residual run (the capacity screen's row F: two convolutions a block with a skip) exports
+/// verified three ways, and its native weights file says its form: the native engine (16
+/// filters, so the AVX2 kernels run it where the CPU has them) follows tract within the
+/// tolerance on real glimpses, and the runtime scores the trainer's tasks as the trainer does.
+#[test]
+fn a_residual_run_exports_and_runs_natively_as_tract_does() {
+    use metaview_core::native::{BlockForm, NativeModel};
+    let f = procedural_model(&["model.form=\"residual\"", "model.filters=16"]);
+    let bundle = ModelBundle::load(&f.model).unwrap();
+    let native = bundle.manifest.native.as_ref().expect("a native weights file");
+    assert!(native.samples >= 256 && native.max_abs_diff_tract <= 1e-4, "{native:?}");
+    let bytes = std::fs::read(f.model.join(&native.file)).unwrap();
+    let words = metaview_core::native::format::words_from_le_bytes(&bytes)
+        .map(<[f32]>::to_vec)
+        .unwrap_or_else(|_| bytes.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect());
+    let model = NativeModel::new(words.as_slice()).unwrap();
+    assert_eq!(model.architecture().form, BlockForm::Residual);
+    let graph = std::fs::read(f.model.join("perception.onnx")).unwrap();
+    assert!(graph.windows(b"encoder.3.conv2.weight".len()).any(|w| w == b"encoder.3.conv2.weight"));
+    runtime_agrees_with_the_trainer_on(&f, SplitPart::MetaVal, bundle.manifest.policy);
+}
+
 /// And with the normalised head: the exported folder carries its rule and learned scale, and the
 /// runtime's gallery applies them as the trainer's head does.
 #[test]

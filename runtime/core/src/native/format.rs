@@ -5,9 +5,9 @@
 //! | words | content |
 //! |---|---|
 //! | 0 | magic `MVWT` ([`WEIGHTS_MAGIC`]) |
-//! | 1 | format version ([`WEIGHTS_VERSION`]) |
+//! | 1 | format version: 1, or [`WEIGHTS_VERSION`] (2) for a file of residual blocks |
 //! | 2 | element type ([`Precision`]): 0 = f32, 1 = int8 dense layers, 2 = int8 convolutions and dense layers |
-//! | 3..=9 | the [`Architecture`]: image side S, blocks B, filters F, moves M, move embedding E, fusion U, hidden H |
+//! | 3..=9 | the [`Architecture`]: image side S, blocks B (bits 0..8 of word 4; bits 8..16 hold the [`BlockForm`], 0 in version 1), filters F, moves M, move embedding E, fusion U, hidden H |
 //! | 10 | payload word count P |
 //! | 11..11+P | the payload, tensors in [`TENSOR_ORDER`], f32 |
 //! | 11+P | CRC-32 (IEEE) of the bytes of every word before it |
@@ -18,6 +18,9 @@
 //!   (C_in = 1) as `[3][3][1][F]` (ky, kx, input channel, output channel) for the direct kernel;
 //!   every later block (C_in = F) in the Winograd F(2x2, 3x3) domain, `[16][C_in][F]`, the
 //!   transformed filter `U = G g Gᵀ` ([`winograd_filter`]) position by position;
+//! - with [`BlockForm::Residual`], right after each block's bias, its second convolution
+//!   `encoder.{i}.conv2.weight` in the Winograd domain `[16][F][F]` (C_in = F in every block),
+//!   then `encoder.{i}.conv2.bias` `[F]`, its batch norm folded as the first's;
 //! - `move_embedding.weight` `[M][E]` (one row per move: the one-hot input picks a row), then
 //!   `move_embedding.bias` `[E]`;
 //! - `fusion.weight` `[U][D]` with `D = F * (S / 2^B)^2 + E`: the columns take the pooled features
@@ -53,8 +56,49 @@
 
 /// `MVWT`, little-endian.
 pub const WEIGHTS_MAGIC: u32 = u32::from_le_bytes(*b"MVWT");
-/// The weights format version this build reads and writes.
-pub const WEIGHTS_VERSION: u32 = 1;
+/// The newest weights format version, which this build reads and writes: version 2 adds the
+/// [`BlockForm`] (word 4, bits 8..16). Files of plain blocks are still written as version 1 (the
+/// form bits are 0), so that their bytes, and the readers of version 1, stay as they were.
+pub const WEIGHTS_VERSION: u32 = 2;
+/// The version of files whose blocks are all [`BlockForm::Conv`].
+pub const WEIGHTS_VERSION_PLAIN: u32 = 1;
+
+/// How each convolution block is made (word 4, bits 8..16, of a version 2 file).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BlockForm {
+    /// conv3x3 pad 1 + bias + ReLU + max-pool 2x2 (the paper's Conv4).
+    Conv,
+    /// Two convolutions with a skip: `a = conv(x) + b`, `y = max-pool(ReLU(a + conv2(ReLU(a)) +
+    /// b2))` (batch norms folded); the trainer's `model.form = "residual"`.
+    Residual,
+}
+
+impl BlockForm {
+    /// The header's code.
+    pub const fn code(self) -> u32 {
+        match self {
+            BlockForm::Conv => 0,
+            BlockForm::Residual => 1,
+        }
+    }
+
+    /// The form of a code.
+    pub const fn from_code(code: u32) -> Result<BlockForm, WeightsError> {
+        match code {
+            0 => Ok(BlockForm::Conv),
+            1 => Ok(BlockForm::Residual),
+            other => Err(WeightsError::Form(other)),
+        }
+    }
+
+    /// Name for reports.
+    pub const fn name(self) -> &'static str {
+        match self {
+            BlockForm::Conv => "conv",
+            BlockForm::Residual => "residual",
+        }
+    }
+}
 /// Element type code of f32 payloads.
 pub const DTYPE_F32: u32 = 0;
 /// Element type code of int8 dense layers ([`Precision::Int8Dense`]).
@@ -151,8 +195,11 @@ pub enum WeightsError {
     TooShort(usize),
     #[error("not a MetaView weights file (bad magic)")]
     Magic,
-    #[error("weights format version {0} is not supported (this build reads version {WEIGHTS_VERSION})")]
+    #[error("weights format version {0} is not supported (this build reads versions 1 and {WEIGHTS_VERSION})")]
     Version(u32),
+    /// A block form code this build does not implement.
+    #[error("block form {0} is not supported (0 = conv, 1 = residual)")]
+    Form(u32),
     #[error(
         "element type {0} is not supported (0 = f32, 1 = int8 dense layers, 2 = int8 convolutions and dense layers)"
     )]
@@ -190,6 +237,10 @@ pub enum TensorName {
     ConvWeight(usize),
     /// `encoder.{i}.conv.bias`.
     ConvBias(usize),
+    /// `encoder.{i}.conv2.weight` (a residual block's second convolution).
+    Conv2Weight(usize),
+    /// `encoder.{i}.conv2.bias`.
+    Conv2Bias(usize),
     /// Any other tensor, by its dotted name (`fusion.weight`, `policy.bias`, ...).
     Named(&'static str),
 }
@@ -199,6 +250,8 @@ impl core::fmt::Display for TensorName {
         match self {
             TensorName::ConvWeight(i) => write!(f, "encoder.{i}.conv.weight"),
             TensorName::ConvBias(i) => write!(f, "encoder.{i}.conv.bias"),
+            TensorName::Conv2Weight(i) => write!(f, "encoder.{i}.conv2.weight"),
+            TensorName::Conv2Bias(i) => write!(f, "encoder.{i}.conv2.bias"),
             TensorName::Named(name) => f.write_str(name),
         }
     }
@@ -209,8 +262,10 @@ impl core::fmt::Display for TensorName {
 pub struct Architecture {
     /// Side S of the square input view.
     pub image: usize,
-    /// Convolution blocks B (conv3x3 pad 1 + bias + ReLU + max-pool 2x2).
+    /// Convolution blocks B (conv3x3 pad 1 + bias + ReLU + max-pool 2x2, or as `form` says).
     pub blocks: usize,
+    /// How every block is made.
+    pub form: BlockForm,
     /// Filters F of every block.
     pub filters: usize,
     /// Moves M (the one-hot previous move, and the policy's logits).
@@ -233,6 +288,9 @@ pub struct Layout {
     /// Per-output-channel scales of the int8 convolutions ([`Precision::Int8Conv`]; 0
     /// otherwise).
     pub conv_scale: [usize; MAX_BLOCKS],
+    /// A residual block's second convolution (Winograd domain) and bias (0 for plain blocks).
+    pub conv2_weight: [usize; MAX_BLOCKS],
+    pub conv2_bias: [usize; MAX_BLOCKS],
     pub embedding_weight: usize,
     pub embedding_bias: usize,
     pub fusion_weight: usize,
@@ -300,6 +358,7 @@ const fn word32(v: usize, what: &'static str) -> Result<u32, WeightsError> {
 struct Words {
     image: u32,
     blocks: u32,
+    residual: bool,
     filters: u32,
     moves: u32,
     move_embedding: u32,
@@ -315,8 +374,16 @@ const PAYLOAD: &str = "payload size";
 impl Architecture {
     /// The shipped model's: 32 x 32 views, four blocks of 32 filters, 25 moves, embedding 64,
     /// fusion 256, state 256.
-    pub const PAPER: Architecture =
-        Architecture { image: 32, blocks: 4, filters: 32, moves: 25, move_embedding: 64, fusion: 256, hidden: 256 };
+    pub const PAPER: Architecture = Architecture {
+        image: 32,
+        blocks: 4,
+        form: BlockForm::Conv,
+        filters: 32,
+        moves: 25,
+        move_embedding: 64,
+        fusion: 256,
+        hidden: 256,
+    };
 
     /// Checks every field against the format's limits: positive, at most [`MAX_DIMENSION`],
     /// `1..=MAX_BLOCKS` blocks, and S divisible by `2^B`; and every derived size (features,
@@ -347,6 +414,7 @@ impl Architecture {
         Ok(Words {
             image: tri!(word32(self.image, "image side")),
             blocks: self.blocks as u32,
+            residual: matches!(self.form, BlockForm::Residual),
             filters: tri!(word32(self.filters, "filter count")),
             moves: tri!(word32(self.moves, "move count")),
             move_embedding: tri!(word32(self.move_embedding, "move embedding width")),
@@ -380,6 +448,13 @@ impl Architecture {
         let taps = if block == 0 { 9 } else { 16 };
         let (cin, f) = (word32(self.channels_in(block), WHAT)?, word32(self.filters, WHAT)?);
         Ok(mul32(mul32(taps, cin, WHAT)?, f, WHAT)? as usize)
+    }
+
+    /// Values of a residual block's second filter, `16 F F` (Winograd domain), in checked u32.
+    pub fn conv2_weight_len(&self) -> Result<usize, WeightsError> {
+        const WHAT: &str = "convolution filter size";
+        let f = word32(self.filters, WHAT)?;
+        Ok(mul32(mul32(16, f, WHAT)?, f, WHAT)? as usize)
     }
 
     /// Bytes of block `block`'s int8 filters in a [`Precision::Int8Conv`] file: `12 F` for block
@@ -434,7 +509,7 @@ impl Architecture {
         if dense > len[b] {
             len[b] = dense;
         }
-        if a.blocks > 1 {
+        if a.blocks > 1 || a.residual {
             len[2] = tri!(mul32(16 * WINOGRAD_TILES as u32 * 2, a.filters, BUFFER));
             if matches!(precision, Precision::Int8Conv) {
                 // Or block 1's input (the largest after the view) as zero-padded int8 codes,
@@ -455,7 +530,22 @@ impl Architecture {
                 len[2] = codes;
             }
         }
+        if a.residual {
+            // And, before the Winograd scratch, a block's unpooled first convolution `a` (the
+            // second's input and the skip), block 0's the largest.
+            len[2] = tri!(add32(len[2], tri!(self.checked_skip_len()), BUFFER));
+        }
         Ok(len)
+    }
+
+    /// Values of the skip region of a residual architecture's scratch (block 0's unpooled
+    /// `[S][S][F]`; 0 for plain blocks), in checked u32.
+    pub const fn checked_skip_len(&self) -> Result<u32, WeightsError> {
+        let a = tri!(self.words());
+        if !a.residual {
+            return Ok(0);
+        }
+        mul32(tri!(mul32(a.image, a.image, BUFFER)), a.filters, BUFFER)
     }
 
     /// [`Architecture::arena_len`] in checked u32.
@@ -480,6 +570,10 @@ impl Architecture {
             let cin = if i == 0 { 1 } else { a.filters };
             let block = tri!(mul32(tri!(mul32(tri!(mul32(s, s, MACS)), 9, MACS)), cin, MACS));
             total = tri!(add32(total, tri!(mul32(block, a.filters, MACS)), MACS));
+            if a.residual {
+                let second = tri!(mul32(tri!(mul32(tri!(mul32(s, s, MACS)), 9, MACS)), a.filters, MACS));
+                total = tri!(add32(total, tri!(mul32(second, a.filters, MACS)), MACS));
+            }
             i += 1;
         }
         add32(total, tri!(self.checked_dense_macs()), MACS)
@@ -499,13 +593,15 @@ impl Architecture {
         let a = tri!(self.words());
         let macs = tri!(self.checked_macs());
         let mut saved = 0u32;
-        let mut i = 1;
+        let mut i = 0;
         while i < a.blocks {
             let s = a.image >> i;
             // `s^2 C_in F (36 - 16) / 4`, as `5 s^2 C_in F`: the same count, and no larger than
-            // the block's `9 s^2 C_in F` already counted in `macs`.
+            // the block's `9 s^2 C_in F` already counted in `macs`. Every convolution from F
+            // channels runs by Winograd: every block's but block 0's first.
             let block = tri!(mul32(tri!(mul32(tri!(mul32(s, s, MACS)), a.filters, MACS)), a.filters, MACS));
-            saved = tri!(add32(saved, tri!(mul32(block, 5, MACS)), MACS));
+            let winograd = (i > 0) as u32 + a.residual as u32;
+            saved = tri!(add32(saved, tri!(mul32(block, 5 * winograd, MACS)), MACS));
             i += 1;
         }
         match macs.checked_sub(saved) {
@@ -546,6 +642,9 @@ impl Architecture {
     pub fn layout_for(&self, precision: Precision) -> Result<Layout, WeightsError> {
         self.validate()?;
         let int8 = precision.int8_dense();
+        if int8 && self.form != BlockForm::Conv {
+            return Err(WeightsError::Architecture("int8 files have plain blocks only"));
+        }
         if precision == Precision::Int8Conv && self.blocks > 1 && self.filters % 4 != 0 {
             return Err(WeightsError::Architecture("int8 convolutions need a multiple of 4 filters"));
         }
@@ -560,6 +659,8 @@ impl Architecture {
         let mut conv_weight = [0; MAX_BLOCKS];
         let mut conv_bias = [0; MAX_BLOCKS];
         let mut conv_scale = [0; MAX_BLOCKS];
+        let mut conv2_weight = [0; MAX_BLOCKS];
+        let mut conv2_bias = [0; MAX_BLOCKS];
         for i in 0..self.blocks {
             if precision.int8_conv() {
                 conv_weight[i] = take((self.int8_conv_weight_bytes(i)? as u32).div_ceil(4))?;
@@ -568,6 +669,10 @@ impl Architecture {
                 conv_weight[i] = take(self.conv_weight_len(i)? as u32)?;
             }
             conv_bias[i] = take(a.filters)?;
+            if a.residual {
+                conv2_weight[i] = take(self.conv2_weight_len()? as u32)?;
+                conv2_bias[i] = take(a.filters)?;
+            }
         }
         let embedding_weight = take(mul32(a.moves, a.move_embedding, "`move_embedding.weight` size")?)?;
         let embedding_bias = take(a.move_embedding)?;
@@ -595,6 +700,8 @@ impl Architecture {
             conv_weight,
             conv_bias,
             conv_scale,
+            conv2_weight,
+            conv2_bias,
             embedding_weight,
             embedding_bias,
             fusion_weight,
@@ -815,14 +922,22 @@ pub fn read_header(words: &[f32]) -> Result<(Architecture, Layout), WeightsError
     if word(0) != WEIGHTS_MAGIC {
         return Err(WeightsError::Magic);
     }
-    if word(1) != WEIGHTS_VERSION {
-        return Err(WeightsError::Version(word(1)));
+    let version = word(1);
+    if version != WEIGHTS_VERSION_PLAIN && version != WEIGHTS_VERSION {
+        return Err(WeightsError::Version(version));
     }
     let precision = Precision::from_code(word(2))?;
     let dim = |i: usize| word(i) as usize;
+    // Version 1 has no form bits: its word 4 is the block count alone.
+    let (blocks, form) = if version == WEIGHTS_VERSION_PLAIN {
+        (dim(4), BlockForm::Conv)
+    } else {
+        ((word(4) & 0xFF) as usize, BlockForm::from_code(word(4) >> 8)?)
+    };
     let arch = Architecture {
         image: dim(3),
-        blocks: dim(4),
+        blocks,
+        form,
         filters: dim(5),
         moves: dim(6),
         move_embedding: dim(7),
@@ -845,12 +960,16 @@ pub fn header_words(arch: &Architecture) -> Result<[u32; HEADER_WORDS], WeightsE
 pub fn header_words_for(arch: &Architecture, precision: Precision) -> Result<[u32; HEADER_WORDS], WeightsError> {
     let layout = arch.layout_for(precision)?;
     let as_word = |d: usize| d as u32;
+    let (version, blocks) = match arch.form {
+        BlockForm::Conv => (WEIGHTS_VERSION_PLAIN, as_word(arch.blocks)),
+        form => (WEIGHTS_VERSION, as_word(arch.blocks) | form.code() << 8),
+    };
     Ok([
         WEIGHTS_MAGIC,
-        WEIGHTS_VERSION,
+        version,
         precision.code(),
         as_word(arch.image),
-        as_word(arch.blocks),
+        blocks,
         as_word(arch.filters),
         as_word(arch.moves),
         as_word(arch.move_embedding),
@@ -907,6 +1026,10 @@ pub fn check_values(words: &[f32], arch: &Architecture, layout: &Layout) -> Resu
             finite(TensorName::ConvWeight(i), layout.conv_weight[i], arch.conv_weight_len(i)?)?;
         }
         finite(TensorName::ConvBias(i), layout.conv_bias[i], a.filters as usize)?;
+        if a.residual {
+            finite(TensorName::Conv2Weight(i), layout.conv2_weight[i], arch.conv2_weight_len()?)?;
+            finite(TensorName::Conv2Bias(i), layout.conv2_bias[i], a.filters as usize)?;
+        }
     }
     let embedding = mul32(a.moves, a.move_embedding, PAYLOAD)?;
     finite(TensorName::Named("move_embedding.weight"), layout.embedding_weight, embedding as usize)?;
@@ -1162,7 +1285,7 @@ mod tests {
         let fields = [arch.image, arch.blocks, arch.filters, arch.moves, arch.move_embedding, arch.fusion, arch.hidden];
         let mut words = [0f32; HEADER_WORDS + 1];
         words[0] = f32::from_bits(WEIGHTS_MAGIC);
-        words[1] = f32::from_bits(WEIGHTS_VERSION);
+        words[1] = f32::from_bits(WEIGHTS_VERSION_PLAIN);
         words[2] = f32::from_bits(DTYPE_F32);
         for (w, f) in words[3..10].iter_mut().zip(fields) {
             *w = f32::from_bits(f as u32);
@@ -1211,6 +1334,46 @@ mod tests {
         let (_, layout) = read_header(&crafted_header(&paper, paper.layout().unwrap().payload as u32)).unwrap();
         assert_eq!(layout.payload, 501_817);
         assert_eq!(paper.file_words().unwrap(), HEADER_WORDS + 501_817 + 1);
+    }
+
+    /// A residual file says so in version 2's form bits; a plain file is still written as
+    /// version 1, word for word as before; a form, a version or int8 this build does not
+    /// implement is refused by name.
+    #[test]
+    fn the_block_form_is_in_the_header_and_plain_files_stay_version_1() {
+        let paper = Architecture::PAPER;
+        let residual = Architecture { form: BlockForm::Residual, ..paper };
+        let as_file = |header: [u32; HEADER_WORDS]| -> std::vec::Vec<f32> {
+            header.iter().map(|&w| f32::from_bits(w)).chain([0.0]).collect()
+        };
+        let plain_header = header_words(&paper).unwrap();
+        assert_eq!((plain_header[1], plain_header[4]), (1, 4), "version 1, word 4 the block count alone");
+        let header = header_words(&residual).unwrap();
+        assert_eq!((header[1], header[4]), (WEIGHTS_VERSION, 4 | 1 << 8));
+        assert_eq!(read_header(&as_file(header)).unwrap().0, residual);
+        assert_eq!(read_header(&as_file(plain_header)).unwrap().0, paper);
+        // What the residual blocks add: a second `[16][F][F]` filter and bias a block, and the
+        // skip region (block 0's unpooled `[S][S][F]`).
+        let (l, p) = (residual.layout().unwrap(), paper.layout().unwrap());
+        assert_eq!(l.payload - p.payload, 4 * (16 * 32 * 32 + 32));
+        assert_eq!(l.conv2_weight[0], l.conv_bias[0] + 32);
+        assert_eq!(l.conv_weight[1], l.conv2_bias[0] + 32);
+        assert_eq!(residual.arena_len() - paper.arena_len(), 32 * 32 * 32);
+        assert_eq!(residual.macs() - paper.macs(), (32 * 32 + 16 * 16 + 8 * 8 + 4 * 4) * 9 * 32 * 32);
+        assert!(residual.executed_macs() < residual.macs());
+        let mut v1 = header;
+        v1[1] = 1;
+        assert_eq!(read_header(&as_file(v1)), Err(WeightsError::Architecture("blocks must be in 1..=8")));
+        let mut unknown = header;
+        unknown[4] = 4 | 7 << 8;
+        assert_eq!(read_header(&as_file(unknown)), Err(WeightsError::Form(7)));
+        assert_eq!(std::format!("{}", WeightsError::Form(7)), "block form 7 is not supported (0 = conv, 1 = residual)");
+        let mut future = header;
+        future[1] = 3;
+        assert_eq!(read_header(&as_file(future)), Err(WeightsError::Version(3)));
+        let int8 = WeightsError::Architecture("int8 files have plain blocks only");
+        assert_eq!(residual.layout_for(Precision::Int8Dense), Err(int8));
+        assert_eq!(header_words_for(&residual, Precision::Int8Conv), Err(int8));
     }
 
     #[test]

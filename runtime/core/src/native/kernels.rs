@@ -247,26 +247,148 @@ pub fn winograd_relu_pool(
     out: &mut [f32],
     scratch: &mut [f32],
 ) {
+    winograd(
+        kernels,
+        WinogradInput { values: input, relu: false },
+        side,
+        cin,
+        u,
+        bias,
+        filters,
+        WinogradOut::ReluPool(out),
+        scratch,
+    );
+}
+
+/// A Winograd convolution's input, `[side][side][cin]` with the zero padding implied; with
+/// `relu`, the convolution reads `max(0, x)` of each value (a residual block's second
+/// convolution reads its first's unrectified output, which is also the skip).
+#[derive(Clone, Copy)]
+pub struct WinogradInput<'a> {
+    pub values: &'a [f32],
+    pub relu: bool,
+}
+
+/// What a Winograd convolution writes ([`winograd`]), the bias added to every output.
+pub enum WinogradOut<'a> {
+    /// Each 2x2 window's `max(0, max(y) + bias)`, `[side/2][side/2][filters]` (the plain
+    /// block, [`winograd_relu_pool`]).
+    ReluPool(&'a mut [f32]),
+    /// Every output `y + bias`, unpooled: `[side][side][filters]` (a residual block's first
+    /// convolution).
+    Full(&'a mut [f32]),
+    /// Each 2x2 window's `max(0, max(y + skip) + bias)`, `skip` `[side][side][filters]`, into
+    /// `out` `[side/2][side/2][filters]` (a residual block's second convolution and its skip).
+    SkipReluPool { skip: &'a [f32], out: &'a mut [f32] },
+}
+
+/// [`WinogradOut`]'s cases, as the kernels' const parameter.
+const POOL: u8 = 0;
+const FULL: u8 = 1;
+const SKIP_POOL: u8 = 2;
+
+/// A conv3x3 (stride 1, pad 1) by Winograd F(2x2, 3x3) of `input` with the filters `u` (the
+/// Winograd domain, `[16][cin][filters]`, `format::winograd_filter`) and `bias`, written as
+/// `out` says; `scratch` at least `16 * WINOGRAD_TILES * (cin + filters)` values. See
+/// [`winograd_relu_pool`] for the tiles. The AVX2 set runs every form; the NEON set runs the
+/// plain block's, and the portable set the residual forms on AArch64.
+#[allow(clippy::too_many_arguments)]
+pub fn winograd(
+    kernels: Kernels,
+    input: WinogradInput,
+    side: usize,
+    cin: usize,
+    u: &[f32],
+    bias: &[f32],
+    filters: usize,
+    out: WinogradOut,
+    scratch: &mut [f32],
+) {
     let os = pooled(side);
-    assert!(input.len() >= size(&[side, side, cin]), "winograd input buffer");
+    assert!(side % 2 == 0, "winograd side");
+    assert!(input.values.len() >= size(&[side, side, cin]), "winograd input buffer");
     assert!(u.len() >= size(&[16, cin, filters]) && bias.len() >= filters, "winograd weights");
-    assert!(out.len() >= size(&[os, os, filters]), "winograd output buffer");
     assert!(scratch.len() >= size(&[16, TILES, plus(cin, filters)]), "winograd scratch");
+    let (mode, out, skip): (u8, &mut [f32], &[f32]) = match out {
+        WinogradOut::ReluPool(out) => (POOL, out, &[]),
+        WinogradOut::Full(out) => (FULL, out, &[]),
+        WinogradOut::SkipReluPool { skip, out } => {
+            assert!(skip.len() >= size(&[side, side, filters]), "winograd skip buffer");
+            (SKIP_POOL, out, skip)
+        }
+    };
+    let out_side = if mode == FULL { side } else { os };
+    assert!(out.len() >= size(&[out_side, out_side, filters]), "winograd output buffer");
+    let x = input.values;
     #[cfg(target_arch = "x86_64")]
     if kernels.avx2() && filters % 16 == 0 && cin % 8 == 0 {
         // SAFETY: the token vouches for AVX2 and FMA (detected, or promised by the caller of
         // `avx2_fma_unchecked`); every access is within the lengths asserted above.
-        unsafe { x86::winograd_relu_pool(input, side, cin, u, bias, filters, out, scratch) };
+        unsafe {
+            match (input.relu, mode) {
+                (false, POOL) => x86::winograd::<false, POOL>(x, side, cin, u, bias, filters, out, skip, scratch),
+                (false, FULL) => x86::winograd::<false, FULL>(x, side, cin, u, bias, filters, out, skip, scratch),
+                (false, _) => x86::winograd::<false, SKIP_POOL>(x, side, cin, u, bias, filters, out, skip, scratch),
+                (true, POOL) => x86::winograd::<true, POOL>(x, side, cin, u, bias, filters, out, skip, scratch),
+                (true, FULL) => x86::winograd::<true, FULL>(x, side, cin, u, bias, filters, out, skip, scratch),
+                (true, _) => x86::winograd::<true, SKIP_POOL>(x, side, cin, u, bias, filters, out, skip, scratch),
+            }
+        }
         return;
     }
     #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
-    if kernels.uses_neon() && filters % 16 == 0 && cin % 4 == 0 {
+    if kernels.uses_neon() && filters % 16 == 0 && cin % 4 == 0 && mode == POOL && !input.relu {
         // SAFETY: the target has NEON; every access is within the lengths asserted above.
-        unsafe { neon::winograd_relu_pool(input, side, cin, u, bias, filters, out, scratch) };
+        unsafe { neon::winograd_relu_pool(x, side, cin, u, bias, filters, out, scratch) };
         return;
     }
     let _ = kernels;
-    winograd_portable(input, side, cin, u, bias, filters, out, scratch);
+    match (input.relu, mode) {
+        (false, POOL) => winograd_portable::<false, POOL>(x, side, cin, u, bias, filters, out, skip, scratch),
+        (false, FULL) => winograd_portable::<false, FULL>(x, side, cin, u, bias, filters, out, skip, scratch),
+        (false, _) => winograd_portable::<false, SKIP_POOL>(x, side, cin, u, bias, filters, out, skip, scratch),
+        (true, POOL) => winograd_portable::<true, POOL>(x, side, cin, u, bias, filters, out, skip, scratch),
+        (true, FULL) => winograd_portable::<true, FULL>(x, side, cin, u, bias, filters, out, skip, scratch),
+        (true, _) => winograd_portable::<true, SKIP_POOL>(x, side, cin, u, bias, filters, out, skip, scratch),
+    }
+}
+
+/// An unpooled conv3x3 (stride 1, pad 1) + bias, no ReLU, by direct convolution: `input`
+/// `[side + 2][side + 2][cin]` with a zero border, `weight` `[3][3][cin][filters]`, into `out`
+/// `[side][side][filters]`. A residual block 0's first convolution (one input channel: 9
+/// multiply-adds an output, which the compiler vectorises over the filters); portable on every
+/// set.
+#[allow(clippy::too_many_arguments)]
+pub fn conv3x3_full(
+    input: &[f32],
+    side: usize,
+    cin: usize,
+    weight: &[f32],
+    bias: &[f32],
+    filters: usize,
+    out: &mut [f32],
+) {
+    let iw = plus(side, 2);
+    assert!(input.len() >= size(&[iw, iw, cin]), "conv input buffer");
+    assert!(weight.len() >= size(&[9, cin, filters]) && bias.len() >= filters, "conv weights");
+    assert!(out.len() >= size(&[side, side, filters]), "conv output buffer");
+    for y in 0..side {
+        for x in 0..side {
+            let o = &mut out[(y * side + x) * filters..][..filters];
+            o.copy_from_slice(&bias[..filters]);
+            for ky in 0..3 {
+                for kx in 0..3 {
+                    let pixel = &input[((y + ky) * iw + x + kx) * cin..][..cin];
+                    for (c, &v) in pixel.iter().enumerate() {
+                        let w = &weight[((ky * 3 + kx) * cin + c) * filters..][..filters];
+                        for (a, &w) in o.iter_mut().zip(w) {
+                            *a += v * w;
+                        }
+                    }
+                }
+            }
+        }
+    }
 }
 
 const TILES: usize = super::format::WINOGRAD_TILES;
@@ -292,24 +414,29 @@ fn input_transform(d: &[f32; 16]) -> [f32; 16] {
     v
 }
 
-/// The largest of `Aᵀ m A`'s four values, `Aᵀ = [[1,1,1,0],[0,1,-1,-1]]`.
+/// `Aᵀ m A`'s four values `[y00, y01, y10, y11]` (output row, column), `Aᵀ =
+/// [[1,1,1,0],[0,1,-1,-1]]`.
 #[inline(always)]
-fn output_max(m: &[f32; 16]) -> f32 {
+fn output_tile(m: &[f32; 16]) -> [f32; 4] {
     let mut s0 = [0f32; 4];
     let mut s1 = [0f32; 4];
     for j in 0..4 {
         s0[j] = m[j] + m[4 + j] + m[8 + j];
         s1[j] = m[4 + j] - m[8 + j] - m[12 + j];
     }
-    let y00 = s0[0] + s0[1] + s0[2];
-    let y01 = s0[1] - s0[2] - s0[3];
-    let y10 = s1[0] + s1[1] + s1[2];
-    let y11 = s1[1] - s1[2] - s1[3];
-    y00.max(y01).max(y10).max(y11)
+    [s0[0] + s0[1] + s0[2], s0[1] - s0[2] - s0[3], s1[0] + s1[1] + s1[2], s1[1] - s1[2] - s1[3]]
+}
+
+/// The flat offsets, in a `[side][side][filters]` buffer, of channel `co` at tile `(py, px)`'s
+/// four outputs, in [`output_tile`]'s order.
+#[inline(always)]
+fn tile_offsets(side: usize, filters: usize, py: usize, px: usize, co: usize) -> [usize; 4] {
+    let at = |y: usize, x: usize| (y * side + x) * filters + co;
+    [at(2 * py, 2 * px), at(2 * py, 2 * px + 1), at(2 * py + 1, 2 * px), at(2 * py + 1, 2 * px + 1)]
 }
 
 #[allow(clippy::too_many_arguments)]
-fn winograd_portable(
+fn winograd_portable<const RELU_IN: bool, const MODE: u8>(
     input: &[f32],
     side: usize,
     cin: usize,
@@ -317,6 +444,7 @@ fn winograd_portable(
     bias: &[f32],
     filters: usize,
     out: &mut [f32],
+    skip: &[f32],
     scratch: &mut [f32],
 ) {
     let os = pooled(side);
@@ -336,7 +464,8 @@ fn winograd_portable(
                         for col in 0..4 {
                             let x = (2 * px + col).wrapping_sub(1);
                             if y < side && x < side {
-                                d[4 * r + col] = input[(y * side + x) * cin + c];
+                                let v = input[(y * side + x) * cin + c];
+                                d[4 * r + col] = if RELU_IN { v.max(0.0) } else { v };
                             }
                         }
                     }
@@ -361,12 +490,26 @@ fn winograd_portable(
             }
         }
         for t in 0..nt {
+            let (py, px) = ((t0 + t) / os, (t0 + t) % os);
             for co in 0..filters {
                 let mut mt = [0f32; 16];
                 for (xi, value) in mt.iter_mut().enumerate() {
                     *value = m[(xi * TILES + t) * filters + co];
                 }
-                out[(t0 + t) * filters + co] = (output_max(&mt) + bias[co]).max(0.0);
+                let y = output_tile(&mt);
+                let at = tile_offsets(side, filters, py, px, co);
+                match MODE {
+                    POOL => out[(t0 + t) * filters + co] = (y[0].max(y[1]).max(y[2]).max(y[3]) + bias[co]).max(0.0),
+                    FULL => {
+                        for (&i, v) in at.iter().zip(y) {
+                            out[i] = v + bias[co];
+                        }
+                    }
+                    _ => {
+                        let z: [f32; 4] = core::array::from_fn(|k| y[k] + skip[at[k]]);
+                        out[(t0 + t) * filters + co] = (z[0].max(z[1]).max(z[2]).max(z[3]) + bias[co]).max(0.0);
+                    }
+                }
             }
         }
         t0 += TILES;
@@ -832,12 +975,12 @@ mod x86 {
         }
     }
 
-    /// See [`super::winograd_relu_pool`]; `cin % 8 == 0`, `filters % 16 == 0`. Transforms run
-    /// on 8 channels at a time; the products on 4 tiles times 16 output channels (8
-    /// accumulators).
+    /// See [`super::winograd`] (`MODE` one of its outputs, `skip` read only for
+    /// `SKIP_POOL`); `cin % 8 == 0`, `filters % 16 == 0`. Transforms run on 8 channels at a
+    /// time; the products on 4 tiles times 16 output channels (8 accumulators).
     #[target_feature(enable = "avx2,fma")]
     #[allow(clippy::too_many_arguments)]
-    pub unsafe fn winograd_relu_pool(
+    pub unsafe fn winograd<const RELU_IN: bool, const MODE: u8>(
         input: &[f32],
         side: usize,
         cin: usize,
@@ -845,6 +988,7 @@ mod x86 {
         bias: &[f32],
         filters: usize,
         out: &mut [f32],
+        skip: &[f32],
         scratch: &mut [f32],
     ) {
         const T: usize = super::TILES;
@@ -872,7 +1016,8 @@ mod x86 {
                             for col in 0..4 {
                                 let x = (2 * px + col).wrapping_sub(1);
                                 if x < side {
-                                    d[4 * r + col] = _mm256_loadu_ps(inp.add((y * side + x) * cin + c));
+                                    let v = _mm256_loadu_ps(inp.add((y * side + x) * cin + c));
+                                    d[4 * r + col] = if RELU_IN { _mm256_max_ps(v, zero) } else { v };
                                 }
                             }
                         }
@@ -931,8 +1076,10 @@ mod x86 {
                     cb += 16;
                 }
             }
-            // Y = Aᵀ M A, pooled, biased, rectified; 8 output channels at a time.
+            // Y = Aᵀ M A, pooled, biased, rectified (or as MODE says); 8 output channels at a
+            // time.
             for t in 0..nt {
+                let (py, px) = ((t0 + t) / os, (t0 + t) % os);
                 let mut c = 0;
                 while c < filters {
                     let at = |xi: usize| _mm256_loadu_ps(m.add((xi * T + t) * filters + c));
@@ -947,9 +1094,28 @@ mod x86 {
                     let y01 = _mm256_sub_ps(_mm256_sub_ps(s0[1], s0[2]), s0[3]);
                     let y10 = _mm256_add_ps(_mm256_add_ps(s1[0], s1[1]), s1[2]);
                     let y11 = _mm256_sub_ps(_mm256_sub_ps(s1[1], s1[2]), s1[3]);
-                    let y = _mm256_max_ps(_mm256_max_ps(y00, y01), _mm256_max_ps(y10, y11));
-                    let y = _mm256_max_ps(_mm256_add_ps(y, _mm256_loadu_ps(bp.add(c))), zero);
-                    _mm256_storeu_ps(op.add((t0 + t) * filters + c), y);
+                    let b = _mm256_loadu_ps(bp.add(c));
+                    if MODE == super::POOL {
+                        let y = _mm256_max_ps(_mm256_max_ps(y00, y01), _mm256_max_ps(y10, y11));
+                        let y = _mm256_max_ps(_mm256_add_ps(y, b), zero);
+                        _mm256_storeu_ps(op.add((t0 + t) * filters + c), y);
+                    } else {
+                        let at = super::tile_offsets(side, filters, py, px, c);
+                        let ys = [y00, y01, y10, y11];
+                        if MODE == super::FULL {
+                            for (&i, y) in at.iter().zip(ys) {
+                                _mm256_storeu_ps(op.add(i), _mm256_add_ps(y, b));
+                            }
+                        } else {
+                            let sp = skip.as_ptr();
+                            let z0 = _mm256_add_ps(ys[0], _mm256_loadu_ps(sp.add(at[0])));
+                            let z1 = _mm256_add_ps(ys[1], _mm256_loadu_ps(sp.add(at[1])));
+                            let z2 = _mm256_add_ps(ys[2], _mm256_loadu_ps(sp.add(at[2])));
+                            let z3 = _mm256_add_ps(ys[3], _mm256_loadu_ps(sp.add(at[3])));
+                            let y = _mm256_max_ps(_mm256_max_ps(z0, z1), _mm256_max_ps(z2, z3));
+                            _mm256_storeu_ps(op.add((t0 + t) * filters + c), _mm256_max_ps(_mm256_add_ps(y, b), zero));
+                        }
+                    }
                     c += 8;
                 }
             }
@@ -1839,6 +2005,127 @@ mod tests {
                 for (i, (g, w)) in out.iter().zip(&want).enumerate() {
                     assert!((g - w).abs() < 1e-4, "{k:?} side {side} cin {cin} f {f} at {i}: {g} vs {w}");
                 }
+            }
+        }
+    }
+
+    /// The unpooled convolution `conv(x) + bias` of a zero-padded `[side + 2][side + 2][cin]`
+    /// input, by its definition: `[side][side][f]`.
+    fn reference_conv_full(
+        input: &[f32],
+        side: usize,
+        cin: usize,
+        weight: &[f32],
+        bias: &[f32],
+        f: usize,
+    ) -> std::vec::Vec<f32> {
+        let iw = side + 2;
+        let mut out = std::vec![0f32; side * side * f];
+        for y in 0..side {
+            for x in 0..side {
+                for o in 0..f {
+                    let mut s = bias[o] as f64;
+                    for ky in 0..3 {
+                        for kx in 0..3 {
+                            for c in 0..cin {
+                                s += input[((y + ky) * iw + x + kx) * cin + c] as f64
+                                    * weight[((ky * 3 + kx) * cin + c) * f + o] as f64;
+                            }
+                        }
+                    }
+                    out[(y * side + x) * f + o] = s as f32;
+                }
+            }
+        }
+        out
+    }
+
+    /// The residual block's pieces against their definitions, on every kernel set: the direct
+    /// unpooled convolution, and the Winograd convolution reading its input rectified, writing
+    /// every output unpooled, or adding a skip before the ReLU and the pooling.
+    #[test]
+    fn every_residual_kernel_matches_the_definition() {
+        let sets = all_sets("every_residual_kernel_matches_the_definition");
+        let mut seed = 23;
+        for (side, cin, f) in [(16, 16, 16), (8, 32, 32), (6, 3, 10), (4, 8, 48), (2, 1, 16)] {
+            let mut padded = std::vec![0f32; (side + 2) * (side + 2) * cin];
+            let mut plain = std::vec![0f32; side * side * cin];
+            let mut rectified = std::vec![0f32; (side + 2) * (side + 2) * cin];
+            for y in 0..side {
+                for x in 0..side {
+                    for c in 0..cin {
+                        let v = lcg(&mut seed) - 0.2;
+                        padded[((y + 1) * (side + 2) + x + 1) * cin + c] = v;
+                        rectified[((y + 1) * (side + 2) + x + 1) * cin + c] = v.max(0.0);
+                        plain[(y * side + x) * cin + c] = v;
+                    }
+                }
+            }
+            let weight: std::vec::Vec<f32> = (0..9 * cin * f).map(|_| lcg(&mut seed)).collect();
+            let bias: std::vec::Vec<f32> = (0..f).map(|_| lcg(&mut seed)).collect();
+            let skip: std::vec::Vec<f32> = (0..side * side * f).map(|_| lcg(&mut seed)).collect();
+            let mut u = std::vec![0f32; 16 * cin * f];
+            for c in 0..cin {
+                for o in 0..f {
+                    let g: [f32; 9] = core::array::from_fn(|k| weight[(k * cin + c) * f + o]);
+                    for (xi, value) in super::super::format::winograd_filter(&g).iter().enumerate() {
+                        u[(xi * cin + c) * f + o] = *value;
+                    }
+                }
+            }
+            let full = reference_conv_full(&padded, side, cin, &weight, &bias, f);
+            let full_of_rectified = reference_conv_full(&rectified, side, cin, &weight, &bias, f);
+            let os = side / 2;
+            let mut pooled_with_skip = std::vec![0f32; os * os * f];
+            for py in 0..os {
+                for px in 0..os {
+                    for o in 0..f {
+                        let at = |y: usize, x: usize| (y * side + x) * f + o;
+                        let window = [
+                            at(2 * py, 2 * px),
+                            at(2 * py, 2 * px + 1),
+                            at(2 * py + 1, 2 * px),
+                            at(2 * py + 1, 2 * px + 1),
+                        ];
+                        let m = window.iter().map(|&i| full_of_rectified[i] + skip[i]).fold(f32::MIN, f32::max);
+                        pooled_with_skip[(py * os + px) * f + o] = m.max(0.0);
+                    }
+                }
+            }
+            let close = |what: &str, k: Kernels, got: &[f32], want: &[f32]| {
+                for (i, (g, w)) in got.iter().zip(want).enumerate() {
+                    assert!(
+                        (g - w).abs() < 1e-4,
+                        "{what}, {} side {side} cin {cin} f {f} at {i}: {g} vs {w}",
+                        k.name()
+                    );
+                }
+            };
+            let mut direct = std::vec![0f32; side * side * f];
+            conv3x3_full(&padded, side, cin, &weight, &bias, f, &mut direct);
+            close("direct unpooled", Kernels::PORTABLE, &direct, &full);
+            for &k in &sets {
+                let mut scratch = std::vec![0f32; 16 * TILES * (cin + f)];
+                let mut out = std::vec![0f32; side * side * f];
+                winograd(
+                    k,
+                    WinogradInput { values: &plain, relu: false },
+                    side,
+                    cin,
+                    &u,
+                    &bias,
+                    f,
+                    WinogradOut::Full(&mut out),
+                    &mut scratch,
+                );
+                close("winograd unpooled", k, &out, &full);
+                let mut out = std::vec![0f32; os * os * f];
+                let (input, target) = (
+                    WinogradInput { values: &plain, relu: true },
+                    WinogradOut::SkipReluPool { skip: &skip, out: &mut out },
+                );
+                winograd(k, input, side, cin, &u, &bias, f, target, &mut scratch);
+                close("winograd rectified input, skip, pooled", k, &out, &pooled_with_skip);
             }
         }
     }

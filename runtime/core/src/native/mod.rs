@@ -11,17 +11,21 @@
 //! max-pool 2x2, fused so that the largest activation is a pooled one (block 0 by direct
 //! convolution, later blocks by Winograd F(2x2, 3x3), whose 2x2 output tiles are the pooling
 //! windows); the pooled features
-//! (channels-last) and the previous move's embedding row; `fusion = relu(W_f [features, move] +
+//! (channels-last) and the previous move's embedding row; (a [`format::BlockForm::Residual`]
+//! block runs its first convolution unpooled into the scratch's skip region, by direct
+//! convolution in block 0 and Winograd after, then its second by Winograd reading that region
+//! rectified, adding it back as the skip before the ReLU and the pooling); `fusion = relu(W_f [features, move] +
 //! b_f)`; the GRU cell; `logits = W_p h' + b_p`.
 
 pub mod format;
 pub mod kernels;
 
-pub use format::{Architecture, Precision, WeightsError};
+pub use format::{Architecture, BlockForm, Precision, WeightsError};
 pub use kernels::Kernels;
 
 use crate::perception::{check_step_buffers, EngineError, PerceptionEngine};
 use format::{read_header, Layout, ACTIVATION_SCALES, HEADER_WORDS};
+use kernels::WinogradOut;
 
 /// Arena values for [`Architecture::PAPER`].
 pub const PAPER_ARENA: usize = Architecture::PAPER.arena_len();
@@ -283,6 +287,21 @@ impl<W: AsRef<[f32]>, A: AsMut<[f32]>> PerceptionEngine for NativeEngine<W, A> {
                 } else {
                     kernels::conv_int8_relu_pool(k, block, dst);
                 }
+            } else if arch.form == BlockForm::Residual {
+                let (skip, winograd_scratch) = scratch.split_at_mut(arch.checked_skip_len().unwrap_or(0) as usize);
+                let a = &mut skip[..side * side * f];
+                if i == 0 {
+                    kernels::conv3x3_full(src, side, cin, weight, bias, f, a);
+                } else {
+                    let input = kernels::WinogradInput { values: src, relu: false };
+                    kernels::winograd(k, input, side, cin, weight, bias, f, WinogradOut::Full(a), winograd_scratch);
+                }
+                let a = &*a;
+                let second = model.tensor(layout.conv2_weight[i], arch.conv2_weight_len().unwrap_or(0));
+                let bias2 = model.tensor(layout.conv2_bias[i], f);
+                let input = kernels::WinogradInput { values: a, relu: true };
+                let out = WinogradOut::SkipReluPool { skip: a, out: dst };
+                kernels::winograd(k, input, side, f, second, bias2, f, out, winograd_scratch);
             } else if i == 0 {
                 kernels::conv_relu_pool(k, src, side, cin, weight, bias, f, dst, 0);
             } else {
@@ -349,8 +368,16 @@ mod tests {
         words
     }
 
-    const SMALL: Architecture =
-        Architecture { image: 8, blocks: 2, filters: 16, moves: 5, move_embedding: 8, fusion: 16, hidden: 16 };
+    const SMALL: Architecture = Architecture {
+        image: 8,
+        blocks: 2,
+        form: BlockForm::Conv,
+        filters: 16,
+        moves: 5,
+        move_embedding: 8,
+        fusion: 16,
+        hidden: 16,
+    };
 
     #[test]
     fn portable_and_simd_kernels_agree() {
@@ -468,8 +495,17 @@ mod tests {
         let (layout, f) = (arch.layout().unwrap(), arch.filters);
         let mut out = words.to_vec();
         let mut s = seed;
-        for i in 1..arch.blocks {
-            let cin = arch.channels_in(i);
+        // Every Winograd-domain filter: the later blocks' first, and a residual block's second.
+        let mut filters = std::vec::Vec::new();
+        for i in 0..arch.blocks {
+            if i > 0 {
+                filters.push((layout.conv_weight[i], arch.channels_in(i)));
+            }
+            if arch.form == BlockForm::Residual {
+                filters.push((layout.conv2_weight[i], f));
+            }
+        }
+        for (start, cin) in filters {
             for c in 0..cin {
                 for o in 0..f {
                     let mut g = [0f32; 9];
@@ -478,7 +514,7 @@ mod tests {
                         *v = ((s >> 8) as f32 / (1u32 << 24) as f32 - 0.5) * 0.4;
                     }
                     for (p, u) in format::winograd_filter(&g).iter().enumerate() {
-                        out[layout.conv_weight[i] + (p * cin + c) * f + o] = *u;
+                        out[start + (p * cin + c) * f + o] = *u;
                     }
                 }
             }
@@ -488,11 +524,148 @@ mod tests {
         out
     }
 
+    /// The glimpse step of the f32 file `words` by its definition, in f64: per block, the
+    /// spatial convolutions (the Winograd-domain filters taken back, [`format::winograd_filter_inverse`]),
+    /// [`BlockForm`]'s formula and the pooling; then the dense layers and the GRU (gates r, z,
+    /// n). Returns the new state and the logits.
+    fn reference_step(
+        arch: &Architecture,
+        words: &[f32],
+        view: &[f32],
+        previous: usize,
+        state: &[f32],
+    ) -> (std::vec::Vec<f32>, std::vec::Vec<f32>) {
+        use std::vec::Vec;
+        let (l, f) = (arch.layout().unwrap(), arch.filters);
+        let w = |at: usize| words[at] as f64;
+        // `[9][cin][f]` spatial filters from the file, direct (block 0's first) or Winograd.
+        let spatial = |start: usize, cin: usize, winograd: bool| -> Vec<f64> {
+            let mut g = std::vec![0f64; 9 * cin * f];
+            for c in 0..cin {
+                for o in 0..f {
+                    let taps: [f32; 9] = if winograd {
+                        format::winograd_filter_inverse(&core::array::from_fn(|p| words[start + (p * cin + c) * f + o]))
+                    } else {
+                        core::array::from_fn(|k| words[start + (k * cin + c) * f + o])
+                    };
+                    for (k, t) in taps.iter().enumerate() {
+                        g[(k * cin + c) * f + o] = *t as f64;
+                    }
+                }
+            }
+            g
+        };
+        let conv = |x: &[f64], side: usize, cin: usize, g: &[f64], bias: usize| -> Vec<f64> {
+            let mut out = std::vec![0f64; side * side * f];
+            for y in 0..side {
+                for xx in 0..side {
+                    for o in 0..f {
+                        let mut s = w(bias + o);
+                        for ky in 0..3 {
+                            for kx in 0..3 {
+                                let (iy, ix) = ((y + ky).wrapping_sub(1), (xx + kx).wrapping_sub(1));
+                                if iy < side && ix < side {
+                                    for c in 0..cin {
+                                        s += x[(iy * side + ix) * cin + c] * g[((ky * 3 + kx) * cin + c) * f + o];
+                                    }
+                                }
+                            }
+                        }
+                        out[(y * side + xx) * f + o] = s;
+                    }
+                }
+            }
+            out
+        };
+        let mut x: Vec<f64> = view.iter().map(|&v| v as f64).collect();
+        for i in 0..arch.blocks {
+            let (side, cin) = (arch.side(i), arch.channels_in(i));
+            let a = conv(&x, side, cin, &spatial(l.conv_weight[i], cin, i > 0), l.conv_bias[i]);
+            let z = match arch.form {
+                BlockForm::Conv => a,
+                BlockForm::Residual => {
+                    let rectified: Vec<f64> = a.iter().map(|v| v.max(0.0)).collect();
+                    let c = conv(&rectified, side, f, &spatial(l.conv2_weight[i], f, true), l.conv2_bias[i]);
+                    a.iter().zip(&c).map(|(a, c)| a + c).collect()
+                }
+            };
+            let os = side / 2;
+            x = std::vec![0f64; os * os * f];
+            for py in 0..os {
+                for px in 0..os {
+                    for o in 0..f {
+                        let at = |y: usize, xx: usize| z[(y * side + xx) * f + o];
+                        let m = at(2 * py, 2 * px)
+                            .max(at(2 * py, 2 * px + 1))
+                            .max(at(2 * py + 1, 2 * px))
+                            .max(at(2 * py + 1, 2 * px + 1));
+                        x[(py * os + px) * f + o] = m.max(0.0);
+                    }
+                }
+            }
+        }
+        let (e, u, h, m) = (arch.move_embedding, arch.fusion, arch.hidden, arch.moves);
+        x.extend((0..e).map(|j| w(l.embedding_weight + previous * e + j) + w(l.embedding_bias + j)));
+        let dense = |weight: usize, bias: usize, input: &[f64], rows: usize| -> Vec<f64> {
+            (0..rows)
+                .map(|r| {
+                    w(bias + r)
+                        + input.iter().enumerate().map(|(c, v)| w(weight + r * input.len() + c) * v).sum::<f64>()
+                })
+                .collect()
+        };
+        let fused: Vec<f64> = dense(l.fusion_weight, l.fusion_bias, &x, u).iter().map(|v| v.max(0.0)).collect();
+        let state64: Vec<f64> = state.iter().map(|&v| v as f64).collect();
+        let gi = dense(l.gru_input_weight, l.gru_input_bias, &fused, 3 * h);
+        let gh = dense(l.gru_hidden_weight, l.gru_hidden_bias, &state64, 3 * h);
+        let sigmoid = |v: f64| 1.0 / (1.0 + (-v).exp());
+        let next: Vec<f64> = (0..h)
+            .map(|j| {
+                let (r, z) = (sigmoid(gi[j] + gh[j]), sigmoid(gi[h + j] + gh[h + j]));
+                let n = (gi[2 * h + j] + r * gh[2 * h + j]).tanh();
+                n + z * (state64[j] - n)
+            })
+            .collect();
+        let logits = dense(l.policy_weight, l.policy_bias, &next, m);
+        (next.iter().map(|&v| v as f32).collect(), logits.iter().map(|&v| v as f32).collect())
+    }
+
+    /// A residual file runs on every kernel set as its definition says ([`reference_step`]),
+    /// three glimpses in a row; so does a plain file of the same sizes (the reference checked
+    /// against the engine's shipped form).
+    #[test]
+    fn residual_engine_matches_the_definition_on_every_kernel_set() {
+        let residual = Architecture { image: 16, form: BlockForm::Residual, ..SMALL };
+        let plain = Architecture { image: 16, ..SMALL };
+        let views: std::vec::Vec<std::vec::Vec<f32>> =
+            (0..3).map(|v| (0..256).map(|i| ((i * 7 + v * 13) % 17) as f32 / 17.0).collect()).collect();
+        for arch in [residual, plain] {
+            let words = with_winograd_filters(&arch, &file(&arch, 9), 4);
+            for k in kernels::all_sets("residual_engine_matches_the_definition_on_every_kernel_set") {
+                let model = NativeModel::new(words.as_slice()).unwrap();
+                assert_eq!(model.architecture().form, arch.form);
+                let mut engine = NativeEngine::with_kernels(model, std::vec![0f32; arch.arena_len()], k).unwrap();
+                let (mut state, mut logits) = (std::vec![0.1f32; 16], std::vec![0f32; 5]);
+                for (t, view) in views.iter().enumerate() {
+                    let (want_state, want_logits) = reference_step(&arch, &words, view, t, &state);
+                    engine.step(view, t, &mut state, &mut logits).unwrap();
+                    for (got, want) in state.iter().zip(&want_state).chain(logits.iter().zip(&want_logits)) {
+                        assert!(
+                            (got - want).abs() < 1e-4,
+                            "{:?} on {}, glimpse {t}: {got} vs {want}",
+                            arch.form,
+                            k.name()
+                        );
+                    }
+                }
+            }
+        }
+    }
+
     #[test]
     fn int8_conv_engine_follows_the_f32_engine() {
         use format::TensorName;
-        const MID: Architecture =
-            Architecture { image: 16, blocks: 3, filters: 16, moves: 5, move_embedding: 8, fusion: 16, hidden: 16 };
+        const MID: Architecture = Architecture { image: 16, blocks: 3, ..SMALL };
         let g: [f32; 9] = [0.3, -0.2, 0.1, 0.05, 0.9, -0.4, 0.0, 0.25, -0.7];
         for (a, b) in format::winograd_filter_inverse(&format::winograd_filter(&g)).iter().zip(&g) {
             assert!((a - b).abs() < 1e-6, "the inverse transform: {a} vs {b}");
