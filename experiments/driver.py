@@ -37,7 +37,7 @@ STEP_KINDS = ("train", "eval", "last_checkpoint", "snapshot", "command", "includ
 STEP_KEYS = set(STEP_KINDS) | {"when", "foreach", "threads", "params"}
 RUN_KEYS = {"run", "tasks", "set", "refit", "dataset"}
 EVAL_KEYS = {"label", "run", "flags", "keep_existing", "when"}
-EXPORT_KEYS = {"run", "model", "flags"}
+EXPORT_KEYS = {"run", "model", "flags", "centred", "views_file"}
 RUNTIME_EVAL_KEYS = {"label", "model", "flags", "dataset"}
 EXPERIMENT_KEYS = {"description", "tasks", "dataset", "threads", "params", "vars", "lists", "steps"}
 
@@ -489,6 +489,22 @@ class Driver:
         self.out(f"[ -f {model}/manifest.json ] || {shlex.join(argv)}", depth)
         if not self.dry and not (ROOT / model / "manifest.json").is_file():
             subprocess.run(argv, cwd=ROOT, env=self.env_for(ctx["threads"]), check=True)
+        if "centred" not in e:
+            return
+        # A copy of the folder given a centred head (metaview-export --centre on the canonical
+        # split's meta-training tasks of `views_file`); centring a centred folder changes nothing.
+        if "views_file" not in e:
+            raise ConfigError(f"{ctx['name']}: export {e}: `centred` needs `views_file` (the views to centre on)")
+        centred = f"runs/{expand(e['centred'], env)}"
+        copy = ["cp", "-rT", model, centred]
+        self.out(f"[ -f {centred}/manifest.json ] || {shlex.join(copy)}", depth)
+        if not self.dry and not (ROOT / centred / "manifest.json").is_file():
+            subprocess.run(copy, cwd=ROOT, check=True)
+        centre = [self.settings["export"], "--centre", centred, "--dataset", expand(e["views_file"], env),
+                  "--split", expand("{data}/infomr-split.json", env)]
+        self.out(shlex.join(centre), depth)
+        if not self.dry:
+            subprocess.run(centre, cwd=ROOT, env=self.env_for(ctx["threads"]), check=True)
 
     def do_runtime_eval(self, step, env, ctx, depth):
         for e in self.entries(step, "runtime_eval", RUNTIME_EVAL_KEYS, ctx):
