@@ -355,11 +355,11 @@ pub fn winograd(
 
 /// An unpooled conv3x3 (stride 1, pad 1) + bias, no ReLU, by direct convolution: `input`
 /// `[side + 2][side + 2][cin]` with a zero border, `weight` `[3][3][cin][filters]`, into `out`
-/// `[side][side][filters]`. A residual block 0's first convolution (one input channel: 9
-/// multiply-adds an output, which the compiler vectorises over the filters); portable on every
-/// set.
+/// `[side][side][filters]`: a residual block 0's first convolution (one input channel). AVX2
+/// where the filters are a multiple of 16; otherwise (NEON included) portable.
 #[allow(clippy::too_many_arguments)]
 pub fn conv3x3_full(
+    kernels: Kernels,
     input: &[f32],
     side: usize,
     cin: usize,
@@ -372,6 +372,14 @@ pub fn conv3x3_full(
     assert!(input.len() >= size(&[iw, iw, cin]), "conv input buffer");
     assert!(weight.len() >= size(&[9, cin, filters]) && bias.len() >= filters, "conv weights");
     assert!(out.len() >= size(&[side, side, filters]), "conv output buffer");
+    #[cfg(target_arch = "x86_64")]
+    if kernels.avx2() && filters % 16 == 0 {
+        // SAFETY: the token vouches for AVX2 and FMA (detected, or promised by the caller of
+        // `avx2_fma_unchecked`); every access is within the lengths asserted above.
+        unsafe { x86::conv3x3_full(input, side, cin, weight, bias, filters, out) };
+        return;
+    }
+    let _ = kernels;
     for y in 0..side {
         for x in 0..side {
             let o = &mut out[(y * side + x) * filters..][..filters];
@@ -911,6 +919,45 @@ mod x86 {
         let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
         let s = _mm_add_ss(s, _mm_shuffle_ps(s, s, 1));
         _mm_cvtss_f32(s)
+    }
+
+    /// See [`super::conv3x3_full`]; `filters % 16 == 0`. Per pixel and 16 output channels, two
+    /// accumulators started at the bias.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn conv3x3_full(
+        input: &[f32],
+        side: usize,
+        cin: usize,
+        weight: &[f32],
+        bias: &[f32],
+        filters: usize,
+        out: &mut [f32],
+    ) {
+        let iw = side + 2;
+        let (inp, wp, bp, op) = (input.as_ptr(), weight.as_ptr(), bias.as_ptr(), out.as_mut_ptr());
+        for y in 0..side {
+            for x in 0..side {
+                let mut cb = 0;
+                while cb < filters {
+                    let (mut a, mut b) = (_mm256_loadu_ps(bp.add(cb)), _mm256_loadu_ps(bp.add(cb + 8)));
+                    for ky in 0..3 {
+                        for kx in 0..3 {
+                            let p = inp.add(((y + ky) * iw + x + kx) * cin);
+                            let taps = wp.add((ky * 3 + kx) * cin * filters + cb);
+                            for ci in 0..cin {
+                                let v = _mm256_broadcast_ss(&*p.add(ci));
+                                a = _mm256_fmadd_ps(v, _mm256_loadu_ps(taps.add(ci * filters)), a);
+                                b = _mm256_fmadd_ps(v, _mm256_loadu_ps(taps.add(ci * filters + 8)), b);
+                            }
+                        }
+                    }
+                    let o = op.add((y * side + x) * filters + cb);
+                    _mm256_storeu_ps(o, a);
+                    _mm256_storeu_ps(o.add(8), b);
+                    cb += 16;
+                }
+            }
+        }
     }
 
     /// See [`super::conv_relu_pool`]; `filters % 16 == 0`. Per pooled pixel and 16 output
@@ -2101,10 +2148,10 @@ mod tests {
                     );
                 }
             };
-            let mut direct = std::vec![0f32; side * side * f];
-            conv3x3_full(&padded, side, cin, &weight, &bias, f, &mut direct);
-            close("direct unpooled", Kernels::PORTABLE, &direct, &full);
             for &k in &sets {
+                let mut direct = std::vec![0f32; side * side * f];
+                conv3x3_full(k, &padded, side, cin, &weight, &bias, f, &mut direct);
+                close("direct unpooled", k, &direct, &full);
                 let mut scratch = std::vec![0f32; 16 * TILES * (cin + f)];
                 let mut out = std::vec![0f32; side * side * f];
                 winograd(

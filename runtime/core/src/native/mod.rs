@@ -291,7 +291,7 @@ impl<W: AsRef<[f32]>, A: AsMut<[f32]>> PerceptionEngine for NativeEngine<W, A> {
                 let (skip, winograd_scratch) = scratch.split_at_mut(arch.checked_skip_len().unwrap_or(0) as usize);
                 let a = &mut skip[..side * side * f];
                 if i == 0 {
-                    kernels::conv3x3_full(src, side, cin, weight, bias, f, a);
+                    kernels::conv3x3_full(k, src, side, cin, weight, bias, f, a);
                 } else {
                     let input = kernels::WinogradInput { values: src, relu: false };
                     kernels::winograd(k, input, side, cin, weight, bias, f, WinogradOut::Full(a), winograd_scratch);
