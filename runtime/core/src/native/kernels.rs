@@ -1918,7 +1918,7 @@ mod tests {
         (*seed >> 8) as f32 / (1u32 << 24) as f32 - 0.5
     }
 
-    /// A direct conv + ReLU + pool, written from the definitions.
+    /// conv3x3 + bias + ReLU + max-pool 2x2 of a zero-padded input, by its definition.
     fn reference_conv(
         input: &[f32],
         side: usize,
@@ -1927,32 +1927,91 @@ mod tests {
         bias: &[f32],
         f: usize,
     ) -> std::vec::Vec<f32> {
+        reference_pool(&reference_conv_full(input, side, cin, weight, bias, f), side, f, None)
+    }
+
+    /// The unpooled convolution `conv(x) + bias` of a zero-padded `[side + 2][side + 2][cin]`
+    /// input, by its definition: `[side][side][f]`.
+    fn reference_conv_full(
+        input: &[f32],
+        side: usize,
+        cin: usize,
+        weight: &[f32],
+        bias: &[f32],
+        f: usize,
+    ) -> std::vec::Vec<f32> {
         let iw = side + 2;
-        let conv = |y: usize, x: usize, o: usize| {
-            let mut s = bias[o];
-            for ky in 0..3 {
-                for kx in 0..3 {
-                    for c in 0..cin {
-                        s += input[((y + ky) * iw + x + kx) * cin + c] * weight[((ky * 3 + kx) * cin + c) * f + o];
+        let mut out = std::vec![0f32; side * side * f];
+        for y in 0..side {
+            for x in 0..side {
+                for o in 0..f {
+                    let mut s = bias[o];
+                    for ky in 0..3 {
+                        for kx in 0..3 {
+                            for c in 0..cin {
+                                s += input[((y + ky) * iw + x + kx) * cin + c]
+                                    * weight[((ky * 3 + kx) * cin + c) * f + o];
+                            }
+                        }
                     }
+                    out[(y * side + x) * f + o] = s;
                 }
             }
-            s.max(0.0)
-        };
+        }
+        out
+    }
+
+    /// Each 2x2 window's `max(0, max(full + skip))` of a `[side][side][f]` map.
+    fn reference_pool(full: &[f32], side: usize, f: usize, skip: Option<&[f32]>) -> std::vec::Vec<f32> {
         let os = side / 2;
         let mut out = std::vec![0f32; os * os * f];
         for py in 0..os {
             for px in 0..os {
                 for o in 0..f {
-                    let m = conv(2 * py, 2 * px, o)
-                        .max(conv(2 * py, 2 * px + 1, o))
-                        .max(conv(2 * py + 1, 2 * px, o))
-                        .max(conv(2 * py + 1, 2 * px + 1, o));
-                    out[(py * os + px) * f + o] = m;
+                    let at = |y: usize, x: usize| {
+                        let i = (y * side + x) * f + o;
+                        full[i] + skip.map_or(0.0, |s| s[i])
+                    };
+                    let m = at(2 * py, 2 * px)
+                        .max(at(2 * py, 2 * px + 1))
+                        .max(at(2 * py + 1, 2 * px))
+                        .max(at(2 * py + 1, 2 * px + 1));
+                    out[(py * os + px) * f + o] = m.max(0.0);
                 }
             }
         }
         out
+    }
+
+    /// A random `[side][side][cin]` input, plain and zero-padded by one pixel, its values `lcg`'s
+    /// minus `shift`.
+    fn random_input(side: usize, cin: usize, seed: &mut u32, shift: f32) -> (std::vec::Vec<f32>, std::vec::Vec<f32>) {
+        let mut padded = std::vec![0f32; (side + 2) * (side + 2) * cin];
+        let mut plain = std::vec![0f32; side * side * cin];
+        for y in 0..side {
+            for x in 0..side {
+                for c in 0..cin {
+                    let v = lcg(seed) - shift;
+                    padded[((y + 1) * (side + 2) + x + 1) * cin + c] = v;
+                    plain[(y * side + x) * cin + c] = v;
+                }
+            }
+        }
+        (plain, padded)
+    }
+
+    /// `[3][3][cin][f]` filters in the Winograd domain `[16][cin][f]`, as the export writes them.
+    fn winograd_domain(weight: &[f32], cin: usize, f: usize) -> std::vec::Vec<f32> {
+        let mut u = std::vec![0f32; 16 * cin * f];
+        for c in 0..cin {
+            for o in 0..f {
+                let g: [f32; 9] = core::array::from_fn(|k| weight[(k * cin + c) * f + o]);
+                for (xi, value) in super::super::format::winograd_filter(&g).iter().enumerate() {
+                    u[(xi * cin + c) * f + o] = *value;
+                }
+            }
+        }
+        u
     }
 
     #[test]
@@ -2011,28 +2070,10 @@ mod tests {
         let mut seed = 11;
         for (side, cin, f) in [(16, 32, 32), (8, 8, 16), (4, 32, 32), (2, 16, 16), (6, 3, 10), (6, 4, 16), (10, 12, 48)]
         {
-            let mut padded = std::vec![0f32; (side + 2) * (side + 2) * cin];
-            let mut plain = std::vec![0f32; side * side * cin];
-            for y in 0..side {
-                for x in 0..side {
-                    for c in 0..cin {
-                        let v = lcg(&mut seed);
-                        padded[((y + 1) * (side + 2) + x + 1) * cin + c] = v;
-                        plain[(y * side + x) * cin + c] = v;
-                    }
-                }
-            }
+            let (plain, padded) = random_input(side, cin, &mut seed, 0.0);
             let weight: std::vec::Vec<f32> = (0..9 * cin * f).map(|_| lcg(&mut seed)).collect();
             let bias: std::vec::Vec<f32> = (0..f).map(|_| lcg(&mut seed)).collect();
-            let mut u = std::vec![0f32; 16 * cin * f];
-            for c in 0..cin {
-                for o in 0..f {
-                    let g: [f32; 9] = core::array::from_fn(|k| weight[(k * cin + c) * f + o]);
-                    for (xi, value) in super::super::format::winograd_filter(&g).iter().enumerate() {
-                        u[(xi * cin + c) * f + o] = *value;
-                    }
-                }
-            }
+            let u = winograd_domain(&weight, cin, f);
             let want = reference_conv(&padded, side, cin, &weight, &bias, f);
             let mut portable = std::vec::Vec::new();
             for &k in &sets {
@@ -2056,37 +2097,6 @@ mod tests {
         }
     }
 
-    /// The unpooled convolution `conv(x) + bias` of a zero-padded `[side + 2][side + 2][cin]`
-    /// input, by its definition: `[side][side][f]`.
-    fn reference_conv_full(
-        input: &[f32],
-        side: usize,
-        cin: usize,
-        weight: &[f32],
-        bias: &[f32],
-        f: usize,
-    ) -> std::vec::Vec<f32> {
-        let iw = side + 2;
-        let mut out = std::vec![0f32; side * side * f];
-        for y in 0..side {
-            for x in 0..side {
-                for o in 0..f {
-                    let mut s = bias[o] as f64;
-                    for ky in 0..3 {
-                        for kx in 0..3 {
-                            for c in 0..cin {
-                                s += input[((y + ky) * iw + x + kx) * cin + c] as f64
-                                    * weight[((ky * 3 + kx) * cin + c) * f + o] as f64;
-                            }
-                        }
-                    }
-                    out[(y * side + x) * f + o] = s as f32;
-                }
-            }
-        }
-        out
-    }
-
     /// The residual block's pieces against their definitions, on every kernel set: the direct
     /// unpooled convolution, and the Winograd convolution reading its input rectified, writing
     /// every output unpooled, or adding a skip before the ReLU and the pooling.
@@ -2095,50 +2105,17 @@ mod tests {
         let sets = all_sets("every_residual_kernel_matches_the_definition");
         let mut seed = 23;
         for (side, cin, f) in [(16, 16, 16), (8, 32, 32), (6, 3, 10), (4, 8, 48), (2, 1, 16)] {
-            let mut padded = std::vec![0f32; (side + 2) * (side + 2) * cin];
-            let mut plain = std::vec![0f32; side * side * cin];
-            let mut rectified = std::vec![0f32; (side + 2) * (side + 2) * cin];
-            for y in 0..side {
-                for x in 0..side {
-                    for c in 0..cin {
-                        let v = lcg(&mut seed) - 0.2;
-                        padded[((y + 1) * (side + 2) + x + 1) * cin + c] = v;
-                        rectified[((y + 1) * (side + 2) + x + 1) * cin + c] = v.max(0.0);
-                        plain[(y * side + x) * cin + c] = v;
-                    }
-                }
-            }
+            // Values of both signs, so that the rectified input differs from the plain one.
+            let (plain, padded) = random_input(side, cin, &mut seed, 0.2);
+            let rectified: std::vec::Vec<f32> = padded.iter().map(|v| v.max(0.0)).collect();
             let weight: std::vec::Vec<f32> = (0..9 * cin * f).map(|_| lcg(&mut seed)).collect();
             let bias: std::vec::Vec<f32> = (0..f).map(|_| lcg(&mut seed)).collect();
             let skip: std::vec::Vec<f32> = (0..side * side * f).map(|_| lcg(&mut seed)).collect();
-            let mut u = std::vec![0f32; 16 * cin * f];
-            for c in 0..cin {
-                for o in 0..f {
-                    let g: [f32; 9] = core::array::from_fn(|k| weight[(k * cin + c) * f + o]);
-                    for (xi, value) in super::super::format::winograd_filter(&g).iter().enumerate() {
-                        u[(xi * cin + c) * f + o] = *value;
-                    }
-                }
-            }
+            let u = winograd_domain(&weight, cin, f);
             let full = reference_conv_full(&padded, side, cin, &weight, &bias, f);
-            let full_of_rectified = reference_conv_full(&rectified, side, cin, &weight, &bias, f);
+            let pooled_with_skip =
+                reference_pool(&reference_conv_full(&rectified, side, cin, &weight, &bias, f), side, f, Some(&skip));
             let os = side / 2;
-            let mut pooled_with_skip = std::vec![0f32; os * os * f];
-            for py in 0..os {
-                for px in 0..os {
-                    for o in 0..f {
-                        let at = |y: usize, x: usize| (y * side + x) * f + o;
-                        let window = [
-                            at(2 * py, 2 * px),
-                            at(2 * py, 2 * px + 1),
-                            at(2 * py + 1, 2 * px),
-                            at(2 * py + 1, 2 * px + 1),
-                        ];
-                        let m = window.iter().map(|&i| full_of_rectified[i] + skip[i]).fold(f32::MIN, f32::max);
-                        pooled_with_skip[(py * os + px) * f + o] = m.max(0.0);
-                    }
-                }
-            }
             let close = |what: &str, k: Kernels, got: &[f32], want: &[f32]| {
                 for (i, (g, w)) in got.iter().zip(want).enumerate() {
                     assert!(
