@@ -458,7 +458,15 @@ impl MetaViewNet {
     pub fn absorb_statistics(&self, copies: &[MetaViewNet]) -> Result<()> {
         for (i, block) in self.encoder.iter().enumerate() {
             for (k, bn) in block.batch_norms().enumerate() {
-                bn.absorb_statistics(copies.iter().filter_map(|copy| copy.encoder[i].batch_norms().nth(k)))?;
+                let theirs = copies
+                    .iter()
+                    .map(|copy| {
+                        copy.encoder[i].batch_norms().nth(k).ok_or_else(|| {
+                            candle_core::Error::Msg(format!("a copy's block {i} lacks batch norm {k}: not a copy"))
+                        })
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                bn.absorb_statistics(theirs)?;
             }
         }
         Ok(())

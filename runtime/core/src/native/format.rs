@@ -172,10 +172,14 @@ pub const MAX_BLOCKS: usize = 8;
 /// Largest image side, filter count, width of a dense layer, or move count a file may claim.
 pub const MAX_DIMENSION: usize = 4096;
 
-/// The payload's tensors, in order (`encoder.{i}` repeats for every block).
-pub const TENSOR_ORDER: [&str; 12] = [
+/// The payload's tensors, in order (`encoder.{i}` repeats for every block, its `conv2` tensors in
+/// residual files only).
+pub const TENSOR_ORDER: [&str; 14] = [
     "encoder.{i}.conv.weight",
     "encoder.{i}.conv.bias",
+    // Residual blocks only.
+    "encoder.{i}.conv2.weight",
+    "encoder.{i}.conv2.bias",
     "move_embedding.weight",
     "move_embedding.bias",
     "fusion.weight",
@@ -929,10 +933,15 @@ pub fn read_header(words: &[f32]) -> Result<(Architecture, Layout), WeightsError
     let precision = Precision::from_code(word(2))?;
     let dim = |i: usize| word(i) as usize;
     // Version 1 has no form bits: its word 4 is the block count alone.
+    // Version 1 has no form bits: its word 4 is the block count alone. Version 2 is for the
+    // forms beyond plain blocks, so that a plain file has one encoding.
     let (blocks, form) = if version == WEIGHTS_VERSION_PLAIN {
         (dim(4), BlockForm::Conv)
     } else {
-        ((word(4) & 0xFF) as usize, BlockForm::from_code(word(4) >> 8)?)
+        match BlockForm::from_code(word(4) >> 8)? {
+            BlockForm::Conv => return Err(WeightsError::Architecture("plain blocks are written as version 1")),
+            form => ((word(4) & 0xFF) as usize, form),
+        }
     };
     let arch = Architecture {
         image: dim(3),
@@ -1360,7 +1369,10 @@ mod tests {
         assert_eq!(l.conv_weight[1], l.conv2_bias[0] + 32);
         assert_eq!(residual.arena_len() - paper.arena_len(), 32 * 32 * 32);
         assert_eq!(residual.macs() - paper.macs(), (32 * 32 + 16 * 16 + 8 * 8 + 4 * 4) * 9 * 32 * 32);
-        assert!(residual.executed_macs() < residual.macs());
+        // Winograd saves 5 s^2 F^2 per convolution from F channels: block 0's second, both of
+        // every later block's.
+        assert_eq!(residual.executed_macs(), residual.macs() - 5 * 32 * 32 * (32 * 32 + 2 * (16 * 16 + 8 * 8 + 4 * 4)));
+        assert_eq!(residual.executed_macs(), 7_690_496);
         let mut v1 = header;
         v1[1] = 1;
         assert_eq!(read_header(&as_file(v1)), Err(WeightsError::Architecture("blocks must be in 1..=8")));
@@ -1368,6 +1380,12 @@ mod tests {
         unknown[4] = 4 | 7 << 8;
         assert_eq!(read_header(&as_file(unknown)), Err(WeightsError::Form(7)));
         assert_eq!(std::format!("{}", WeightsError::Form(7)), "block form 7 is not supported (0 = conv, 1 = residual)");
+        let mut plain_as_2 = plain_header;
+        plain_as_2[1] = 2;
+        assert_eq!(
+            read_header(&as_file(plain_as_2)),
+            Err(WeightsError::Architecture("plain blocks are written as version 1"))
+        );
         let mut future = header;
         future[1] = 3;
         assert_eq!(read_header(&as_file(future)), Err(WeightsError::Version(3)));

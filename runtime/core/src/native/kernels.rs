@@ -247,26 +247,7 @@ pub fn winograd_relu_pool(
     out: &mut [f32],
     scratch: &mut [f32],
 ) {
-    winograd(
-        kernels,
-        WinogradInput { values: input, relu: false },
-        side,
-        cin,
-        u,
-        bias,
-        filters,
-        WinogradOut::ReluPool(out),
-        scratch,
-    );
-}
-
-/// A Winograd convolution's input, `[side][side][cin]` with the zero padding implied; with
-/// `relu`, the convolution reads `max(0, x)` of each value (a residual block's second
-/// convolution reads its first's unrectified output, which is also the skip).
-#[derive(Clone, Copy)]
-pub struct WinogradInput<'a> {
-    pub values: &'a [f32],
-    pub relu: bool,
+    winograd(kernels, input, side, cin, u, bias, filters, WinogradOut::ReluPool(out), scratch);
 }
 
 /// What a Winograd convolution writes ([`winograd`]), the bias added to every output.
@@ -277,8 +258,10 @@ pub enum WinogradOut<'a> {
     /// Every output `y + bias`, unpooled: `[side][side][filters]` (a residual block's first
     /// convolution).
     Full(&'a mut [f32]),
-    /// Each 2x2 window's `max(0, max(y + skip) + bias)`, `skip` `[side][side][filters]`, into
-    /// `out` `[side/2][side/2][filters]` (a residual block's second convolution and its skip).
+    /// The convolution of the input rectified (`max(0, x)`), then each 2x2 window's
+    /// `max(0, max(y + skip) + bias)`, `skip` `[side][side][filters]`, into `out`
+    /// `[side/2][side/2][filters]`: a residual block's second convolution, whose input is its
+    /// first's unrectified output, which is also the skip.
     SkipReluPool { skip: &'a [f32], out: &'a mut [f32] },
 }
 
@@ -287,7 +270,8 @@ const POOL: u8 = 0;
 const FULL: u8 = 1;
 const SKIP_POOL: u8 = 2;
 
-/// A conv3x3 (stride 1, pad 1) by Winograd F(2x2, 3x3) of `input` with the filters `u` (the
+/// A conv3x3 (stride 1, pad 1) by Winograd F(2x2, 3x3) of `input` (`[side][side][cin]`, the zero
+/// padding implied) with the filters `u` (the
 /// Winograd domain, `[16][cin][filters]`, `format::winograd_filter`) and `bias`, written as
 /// `out` says; `scratch` at least `16 * WINOGRAD_TILES * (cin + filters)` values. See
 /// [`winograd_relu_pool`] for the tiles. The AVX2 set runs every form; the NEON set runs the
@@ -295,7 +279,7 @@ const SKIP_POOL: u8 = 2;
 #[allow(clippy::too_many_arguments)]
 pub fn winograd(
     kernels: Kernels,
-    input: WinogradInput,
+    input: &[f32],
     side: usize,
     cin: usize,
     u: &[f32],
@@ -305,8 +289,7 @@ pub fn winograd(
     scratch: &mut [f32],
 ) {
     let os = pooled(side);
-    assert!(side % 2 == 0, "winograd side");
-    assert!(input.values.len() >= size(&[side, side, cin]), "winograd input buffer");
+    assert!(input.len() >= size(&[side, side, cin]), "winograd input buffer");
     assert!(u.len() >= size(&[16, cin, filters]) && bias.len() >= filters, "winograd weights");
     assert!(scratch.len() >= size(&[16, TILES, plus(cin, filters)]), "winograd scratch");
     let (mode, out, skip): (u8, &mut [f32], &[f32]) = match out {
@@ -319,37 +302,30 @@ pub fn winograd(
     };
     let out_side = if mode == FULL { side } else { os };
     assert!(out.len() >= size(&[out_side, out_side, filters]), "winograd output buffer");
-    let x = input.values;
     #[cfg(target_arch = "x86_64")]
     if kernels.avx2() && filters % 16 == 0 && cin % 8 == 0 {
         // SAFETY: the token vouches for AVX2 and FMA (detected, or promised by the caller of
         // `avx2_fma_unchecked`); every access is within the lengths asserted above.
         unsafe {
-            match (input.relu, mode) {
-                (false, POOL) => x86::winograd::<false, POOL>(x, side, cin, u, bias, filters, out, skip, scratch),
-                (false, FULL) => x86::winograd::<false, FULL>(x, side, cin, u, bias, filters, out, skip, scratch),
-                (false, _) => x86::winograd::<false, SKIP_POOL>(x, side, cin, u, bias, filters, out, skip, scratch),
-                (true, POOL) => x86::winograd::<true, POOL>(x, side, cin, u, bias, filters, out, skip, scratch),
-                (true, FULL) => x86::winograd::<true, FULL>(x, side, cin, u, bias, filters, out, skip, scratch),
-                (true, _) => x86::winograd::<true, SKIP_POOL>(x, side, cin, u, bias, filters, out, skip, scratch),
+            match mode {
+                POOL => x86::winograd::<POOL>(input, side, cin, u, bias, filters, out, skip, scratch),
+                FULL => x86::winograd::<FULL>(input, side, cin, u, bias, filters, out, skip, scratch),
+                _ => x86::winograd::<SKIP_POOL>(input, side, cin, u, bias, filters, out, skip, scratch),
             }
         }
         return;
     }
     #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
-    if kernels.uses_neon() && filters % 16 == 0 && cin % 4 == 0 && mode == POOL && !input.relu {
+    if kernels.uses_neon() && filters % 16 == 0 && cin % 4 == 0 && mode == POOL {
         // SAFETY: the target has NEON; every access is within the lengths asserted above.
-        unsafe { neon::winograd_relu_pool(x, side, cin, u, bias, filters, out, scratch) };
+        unsafe { neon::winograd_relu_pool(input, side, cin, u, bias, filters, out, scratch) };
         return;
     }
     let _ = kernels;
-    match (input.relu, mode) {
-        (false, POOL) => winograd_portable::<false, POOL>(x, side, cin, u, bias, filters, out, skip, scratch),
-        (false, FULL) => winograd_portable::<false, FULL>(x, side, cin, u, bias, filters, out, skip, scratch),
-        (false, _) => winograd_portable::<false, SKIP_POOL>(x, side, cin, u, bias, filters, out, skip, scratch),
-        (true, POOL) => winograd_portable::<true, POOL>(x, side, cin, u, bias, filters, out, skip, scratch),
-        (true, FULL) => winograd_portable::<true, FULL>(x, side, cin, u, bias, filters, out, skip, scratch),
-        (true, _) => winograd_portable::<true, SKIP_POOL>(x, side, cin, u, bias, filters, out, skip, scratch),
+    match mode {
+        POOL => winograd_portable::<POOL>(input, side, cin, u, bias, filters, out, skip, scratch),
+        FULL => winograd_portable::<FULL>(input, side, cin, u, bias, filters, out, skip, scratch),
+        _ => winograd_portable::<SKIP_POOL>(input, side, cin, u, bias, filters, out, skip, scratch),
     }
 }
 
@@ -444,7 +420,7 @@ fn tile_offsets(side: usize, filters: usize, py: usize, px: usize, co: usize) ->
 }
 
 #[allow(clippy::too_many_arguments)]
-fn winograd_portable<const RELU_IN: bool, const MODE: u8>(
+fn winograd_portable<const MODE: u8>(
     input: &[f32],
     side: usize,
     cin: usize,
@@ -473,7 +449,7 @@ fn winograd_portable<const RELU_IN: bool, const MODE: u8>(
                             let x = (2 * px + col).wrapping_sub(1);
                             if y < side && x < side {
                                 let v = input[(y * side + x) * cin + c];
-                                d[4 * r + col] = if RELU_IN { v.max(0.0) } else { v };
+                                d[4 * r + col] = if MODE == SKIP_POOL { v.max(0.0) } else { v };
                             }
                         }
                     }
@@ -1027,7 +1003,7 @@ mod x86 {
     /// time; the products on 4 tiles times 16 output channels (8 accumulators).
     #[target_feature(enable = "avx2,fma")]
     #[allow(clippy::too_many_arguments)]
-    pub unsafe fn winograd<const RELU_IN: bool, const MODE: u8>(
+    pub unsafe fn winograd<const MODE: u8>(
         input: &[f32],
         side: usize,
         cin: usize,
@@ -1064,7 +1040,7 @@ mod x86 {
                                 let x = (2 * px + col).wrapping_sub(1);
                                 if x < side {
                                     let v = _mm256_loadu_ps(inp.add((y * side + x) * cin + c));
-                                    d[4 * r + col] = if RELU_IN { _mm256_max_ps(v, zero) } else { v };
+                                    d[4 * r + col] = if MODE == super::SKIP_POOL { _mm256_max_ps(v, zero) } else { v };
                                 }
                             }
                         }
@@ -2131,24 +2107,11 @@ mod tests {
                 close("direct unpooled", k, &direct, &full);
                 let mut scratch = std::vec![0f32; 16 * TILES * (cin + f)];
                 let mut out = std::vec![0f32; side * side * f];
-                winograd(
-                    k,
-                    WinogradInput { values: &plain, relu: false },
-                    side,
-                    cin,
-                    &u,
-                    &bias,
-                    f,
-                    WinogradOut::Full(&mut out),
-                    &mut scratch,
-                );
+                winograd(k, &plain, side, cin, &u, &bias, f, WinogradOut::Full(&mut out), &mut scratch);
                 close("winograd unpooled", k, &out, &full);
                 let mut out = std::vec![0f32; os * os * f];
-                let (input, target) = (
-                    WinogradInput { values: &plain, relu: true },
-                    WinogradOut::SkipReluPool { skip: &skip, out: &mut out },
-                );
-                winograd(k, input, side, cin, &u, &bias, f, target, &mut scratch);
+                let target = WinogradOut::SkipReluPool { skip: &skip, out: &mut out };
+                winograd(k, &plain, side, cin, &u, &bias, f, target, &mut scratch);
                 close("winograd rectified input, skip, pooled", k, &out, &pooled_with_skip);
             }
         }

@@ -293,15 +293,14 @@ impl<W: AsRef<[f32]>, A: AsMut<[f32]>> PerceptionEngine for NativeEngine<W, A> {
                 if i == 0 {
                     kernels::conv3x3_full(k, src, side, cin, weight, bias, f, a);
                 } else {
-                    let input = kernels::WinogradInput { values: src, relu: false };
-                    kernels::winograd(k, input, side, cin, weight, bias, f, WinogradOut::Full(a), winograd_scratch);
+                    kernels::winograd(k, src, side, cin, weight, bias, f, WinogradOut::Full(a), winograd_scratch);
                 }
                 let a = &*a;
                 let second = model.tensor(layout.conv2_weight[i], arch.conv2_weight_len().unwrap_or(0));
                 let bias2 = model.tensor(layout.conv2_bias[i], f);
-                let input = kernels::WinogradInput { values: a, relu: true };
+                // The second convolution reads `a` rectified; `a` is also the skip.
                 let out = WinogradOut::SkipReluPool { skip: a, out: dst };
-                kernels::winograd(k, input, side, f, second, bias2, f, out, winograd_scratch);
+                kernels::winograd(k, a, side, f, second, bias2, f, out, winograd_scratch);
             } else if i == 0 {
                 kernels::conv_relu_pool(k, src, side, cin, weight, bias, f, dst, 0);
             } else {
