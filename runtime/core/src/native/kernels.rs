@@ -223,37 +223,10 @@ fn conv_relu_pool_portable(
     }
 }
 
-/// Fused conv3x3 (stride 1, pad 1) + bias + ReLU + max-pool 2x2 by Winograd F(2x2, 3x3): each
-/// 2x2 output tile is one pooling window, so each tile's four outputs become one pooled value.
-///
-/// - `input`: `[side][side][cin]`, no border (the zero padding is implied);
-/// - `u`: the filters in the Winograd domain, `[16][cin][filters]` (`format::winograd_filter`);
-///   `bias`: `[filters]`;
-/// - `out`: `[side/2][side/2][filters]`;
-/// - `scratch`: at least `16 * WINOGRAD_TILES * (cin + filters)` values.
-///
-/// Per tile: `V = Bᵀ d B` of its 4x4 input patch per channel, `M = Σ_c U_c ⊙ V_c` (16 small
-/// matrix products over the channels), `Y = Aᵀ M A`, then the pooled value
-/// `max(0, max(Y) + bias)`.
-#[allow(clippy::too_many_arguments)]
-pub fn winograd_relu_pool(
-    kernels: Kernels,
-    input: &[f32],
-    side: usize,
-    cin: usize,
-    u: &[f32],
-    bias: &[f32],
-    filters: usize,
-    out: &mut [f32],
-    scratch: &mut [f32],
-) {
-    winograd(kernels, input, side, cin, u, bias, filters, WinogradOut::ReluPool(out), scratch);
-}
-
 /// What a Winograd convolution writes ([`winograd`]), the bias added to every output.
 pub enum WinogradOut<'a> {
     /// Each 2x2 window's `max(0, max(y) + bias)`, `[side/2][side/2][filters]` (the plain
-    /// block, [`winograd_relu_pool`]).
+    /// block).
     ReluPool(&'a mut [f32]),
     /// Every output `y + bias`, unpooled: `[side][side][filters]` (a residual block's first
     /// convolution).
@@ -270,12 +243,17 @@ const POOL: u8 = 0;
 const FULL: u8 = 1;
 const SKIP_POOL: u8 = 2;
 
-/// A conv3x3 (stride 1, pad 1) by Winograd F(2x2, 3x3) of `input` (`[side][side][cin]`, the zero
-/// padding implied) with the filters `u` (the
-/// Winograd domain, `[16][cin][filters]`, `format::winograd_filter`) and `bias`, written as
-/// `out` says; `scratch` at least `16 * WINOGRAD_TILES * (cin + filters)` values. See
-/// [`winograd_relu_pool`] for the tiles. The AVX2 set runs every form; the NEON set runs the
-/// plain block's, and the portable set the residual forms on AArch64.
+/// A conv3x3 (stride 1, pad 1) + bias by Winograd F(2x2, 3x3), written as `out` says.
+///
+/// - `input`: `[side][side][cin]`, no border (the zero padding is implied);
+/// - `u`: the filters in the Winograd domain, `[16][cin][filters]` (`format::winograd_filter`);
+///   `bias`: `[filters]`;
+/// - `scratch`: at least `16 * WINOGRAD_TILES * (cin + filters)` values.
+///
+/// Per 2x2 output tile: `V = Bᵀ d B` of its 4x4 input patch per channel, `M = Σ_c U_c ⊙ V_c` (16
+/// small matrix products over the channels), `Y = Aᵀ M A`; a pooled output takes the tile as its
+/// window, so the unpooled activations never exist. The AVX2 set runs every output; the NEON
+/// set runs [`WinogradOut::ReluPool`], and the portable set the residual outputs on AArch64.
 #[allow(clippy::too_many_arguments)]
 pub fn winograd(
     kernels: Kernels,
@@ -1312,7 +1290,7 @@ mod neon {
         }
     }
 
-    /// See [`super::winograd_relu_pool`]; `cin % 4 == 0`, `filters % 16 == 0`. Transforms run
+    /// See [`super::winograd`] ([`super::WinogradOut::ReluPool`]); `cin % 4 == 0`, `filters % 16 == 0`. Transforms run
     /// on 4 channels at a time; the products on 4 tiles times 16 output channels (16
     /// accumulators).
     #[allow(clippy::too_many_arguments)]
@@ -2055,7 +2033,7 @@ mod tests {
             for &k in &sets {
                 let mut out = std::vec![0f32; (side / 2) * (side / 2) * f];
                 let mut scratch = std::vec![0f32; 16 * TILES * (cin + f)];
-                winograd_relu_pool(k, &plain, side, cin, &u, &bias, f, &mut out, &mut scratch);
+                winograd(k, &plain, side, cin, &u, &bias, f, WinogradOut::ReluPool(&mut out), &mut scratch);
                 if k == Kernels::PORTABLE {
                     portable = out.clone();
                 }

@@ -304,7 +304,7 @@ impl<W: AsRef<[f32]>, A: AsMut<[f32]>> PerceptionEngine for NativeEngine<W, A> {
             } else if i == 0 {
                 kernels::conv_relu_pool(k, src, side, cin, weight, bias, f, dst, 0);
             } else {
-                kernels::winograd_relu_pool(k, src, side, cin, weight, bias, f, dst, scratch);
+                kernels::winograd(k, src, side, cin, weight, bias, f, WinogradOut::ReluPool(dst), scratch);
             }
         }
 
