@@ -122,6 +122,12 @@ pub struct OptimConfig {
     pub validate_every: u64,
     /// Meta-validation tasks per validation.
     pub validation_tasks: u64,
+    /// Average the weights over about this many tasks (0: off): validation reads, and
+    /// `best.safetensors` keeps, an exponential moving average of every variable (Polyak
+    /// averaging), while training goes on from the live weights. It damps the swings of several
+    /// points between checkpoints that a constant learning rate leaves.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub average_tasks: u64,
 }
 
 impl Default for OptimConfig {
@@ -139,6 +145,7 @@ impl Default for OptimConfig {
             no_revisit: true,
             validate_every: 1_000,
             validation_tasks: 200,
+            average_tasks: 0,
         }
     }
 }
@@ -146,6 +153,11 @@ impl Default for OptimConfig {
 // A configuration without a teacher keeps its bytes (and so its hashes).
 fn path_is_empty(path: &PathBuf) -> bool {
     path.as_os_str().is_empty()
+}
+
+// A configuration without weight averaging keeps its bytes too.
+fn is_zero(n: &u64) -> bool {
+    *n == 0
 }
 
 /// `optim.policy` in the TOML: the core's [`MovePolicy`] by its name, one of `sample`, `greedy`,
@@ -348,6 +360,7 @@ impl TrainConfig {
         range(o.seed <= MAX_SEED, "optim.seed", "0 to 2^63 - 1")?;
         range(self.data.split_seed <= MAX_SEED, "data.split_seed", "0 to 2^63 - 1")?;
         range((1..=MAX_EVAL_TASKS).contains(&o.validation_tasks), "optim.validation_tasks", "1 to 10^6")?;
+        range(o.average_tasks <= MAX_TASKS, "optim.average_tasks", "0 (off) to 10^9")?;
         range(!self.data.dataset.as_os_str().is_empty(), "data.dataset", "a dataset file is required")?;
         let fractions_ok = self.data.instance_fractions.iter().all(|f| (0.0..1.0).contains(f) && *f > 0.0);
         range(fractions_ok, "data.instance_fractions", "two fractions in (0, 1)")?;
@@ -385,6 +398,15 @@ mod tests {
         assert_eq!(again.model.form, crate::network::EncoderForm::Residual);
         let e = TrainConfig::load(None, &["data.dataset=\"d\"".into(), "model.form=\"dense\"".into()]).unwrap_err();
         assert!(e.to_string().contains("dense"), "{e}");
+    }
+
+    #[test]
+    fn weight_averaging_is_written_only_when_on() {
+        let off = TrainConfig::default().to_toml();
+        assert!(!off.contains("average_tasks"), "{off}");
+        let on = TrainConfig::load(None, &["data.dataset=\"d\"".into(), "optim.average_tasks=500".into()]).unwrap();
+        assert!(on.to_toml().contains("average_tasks = 500"), "{}", on.to_toml());
+        assert_eq!(toml::from_str::<TrainConfig>(&on.to_toml()).unwrap().optim.average_tasks, 500);
     }
 
     #[test]
@@ -510,6 +532,7 @@ mod tests {
             ("optim.tasks=9223372036854775807", "optim.tasks"),
             ("optim.tasks_per_batch=1025", "optim.tasks_per_batch"),
             ("optim.validate_every=1000000001", "optim.validate_every"),
+            ("optim.average_tasks=1000000001", "optim.average_tasks"),
             ("adaptation.fine_tune_iterations=1000000000000", "adaptation.fine_tune_iterations"),
             ("adaptation.steps=21", "adaptation.steps"),
             ("loss.lookahead_objects=1025", "loss.lookahead_objects"),

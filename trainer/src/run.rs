@@ -40,8 +40,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::{ConfigError, Objective, TrainConfig};
 use crate::learner::{
-    checkpoint_metadata, load_checkpoint, save_checkpoint, save_checkpoint_with, Adam, HeadRule, Learner, TaskStats,
-    Variant,
+    checkpoint_metadata, load_checkpoint, load_checkpoint_with, save_checkpoint, save_checkpoint_with, Adam, HeadRule,
+    Learner, TaskStats, Variant, WeightAverage,
 };
 use metaview_core::selection::{MovePolicy, WalkSettings};
 use metaview_runtime::data::dataset::DatasetError;
@@ -771,9 +771,15 @@ fn train(dir: &Path, config: &TrainConfig, saved: Option<SavedCheckpoint>, progr
     let metrics_path = dir.join("metrics.csv");
     let write_metrics =
         |rows: &[String]| write_text(&metrics_path, &format!("{METRICS_HEADER}\n{}\n", rows.join("\n")));
+    let o = &config.optim;
+    // The average starts from the weights the run starts from (a checkpoint's replaces it).
+    let mut average = match o.average_tasks {
+        0 => None,
+        horizon => Some(WeightAverage::new(&learner, horizon, o.tasks_per_batch)?),
+    };
     let (mut state, mut rows) = match saved {
         Some(saved) => {
-            load_checkpoint(&learner, Some(&mut adam), &dir.join("latest.safetensors"))?;
+            load_checkpoint_with(&learner, Some(&mut adam), average.as_mut(), &dir.join("latest.safetensors"))?;
             let rows = match saved.metrics {
                 Some(rows) => rows,
                 None => metrics_rows_until(dir, saved.state.tasks_done)?,
@@ -788,6 +794,9 @@ fn train(dir: &Path, config: &TrainConfig, saved: Option<SavedCheckpoint>, progr
             if !config.optim.init_from.as_os_str().is_empty() {
                 load_checkpoint(&learner, None, &config.optim.init_from.join("best.safetensors"))
                     .map_err(RunError::InitFrom)?;
+                if average.is_some() {
+                    average = Some(WeightAverage::new(&learner, o.average_tasks, o.tasks_per_batch)?);
+                }
             }
             // The run can begin: what describes it goes into the folder.
             write_text(&dir.join("config.toml"), &config.to_toml())?;
@@ -795,7 +804,6 @@ fn train(dir: &Path, config: &TrainConfig, saved: Option<SavedCheckpoint>, progr
         }
     };
     data.partition.save(&data.dataset, dir)?;
-    let o = &config.optim;
     let bar = if progress { indicatif::ProgressBar::new(o.tasks) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(
         indicatif::ProgressStyle::with_template(
@@ -823,6 +831,9 @@ fn train(dir: &Path, config: &TrainConfig, saved: Option<SavedCheckpoint>, progr
             let what = format!("weight `{name}` after the outer step of its batch");
             return Err(RunError::NonFinite { task: state.tasks_done + batch, what });
         }
+        if let Some(average) = average.as_mut() {
+            average.update()?;
+        }
         let before = state.tasks_done;
         state.tasks_done += batch;
         bar.set_position(state.tasks_done);
@@ -842,6 +853,11 @@ fn train(dir: &Path, config: &TrainConfig, saved: Option<SavedCheckpoint>, progr
                     glimpses: config.model.glimpses,
                 },
             };
+            // Validation reads the average, and the best checkpoint keeps it; then the live
+            // weights come back for the next step and for `latest.safetensors`.
+            if let Some(average) = average.as_mut() {
+                average.swap()?;
+            }
             let eval = evaluate(&learner, &on)?;
             let s = interval.0;
             let row = MetricsRow {
@@ -864,12 +880,16 @@ fn train(dir: &Path, config: &TrainConfig, saved: Option<SavedCheckpoint>, progr
                 state.best_at_tasks = state.tasks_done;
                 save_checkpoint(&learner, None, &dir.join("best.safetensors"))?;
             }
+            if let Some(average) = average.as_mut() {
+                average.swap()?;
+            }
             let progress = HashMap::from([
                 (RUN_STATE_ENTRY.to_string(), serde_json::to_string(&state)?),
                 (METRICS_ENTRY.to_string(), rows.join("\n")),
                 (CONFIG_ENTRY.to_string(), config.to_toml()),
             ]);
-            save_checkpoint_with(&learner, Some(&adam), Some(progress), &dir.join("latest.safetensors"))?;
+            let latest = dir.join("latest.safetensors");
+            save_checkpoint_with(&learner, Some(&adam), average.as_ref(), Some(progress), &latest)?;
             write_metrics(&rows)?;
             crate::plot::draw_run_plots(dir)?;
             write_text(&state_path, &serde_json::to_string_pretty(&state)?)?;

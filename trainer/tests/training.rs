@@ -487,12 +487,40 @@ fn end_of_walk_teacher_follows_the_greedy_policy_to_the_last_glimpse() {
 /// without stopping; an extension below the tasks already trained is refused.
 #[test]
 fn resume_repeats_an_uninterrupted_run() {
+    resume_repeats(&[]);
+}
+
+/// With weight averaging the average resumes too, and the best checkpoint keeps the average
+/// that validation read while `latest.safetensors` goes on from the live weights.
+#[test]
+fn resume_repeats_an_uninterrupted_run_with_its_weight_average() {
+    let (_, dir) = resume_repeats(&["optim.average_tasks=4"]);
+    // One validation, at the end: the best checkpoint is the average then.
+    let once = dir.path().join("once");
+    let sets = ["optim.tasks=2", "optim.validate_every=2", "optim.average_tasks=4"];
+    run::start(tiny_config(&dir.path().join("procedural.safetensors"), &sets), &once, false).unwrap();
+    let load = |f: &str| candle_core::safetensors::load(once.join(f), &candle_core::Device::Cpu).unwrap();
+    let (latest, best) = (load("latest.safetensors"), load("best.safetensors"));
+    assert!(latest.contains_key("average.updates"), "latest.safetensors keeps the average");
+    assert!(!best.keys().any(|k| k.starts_with("average.") || k.starts_with("adam.")), "best holds weights only");
+    let mut moved = 0;
+    for (name, weights) in &best {
+        assert_eq!(max_abs_diff(weights, &latest[&format!("average.{name}")]), 0.0, "{name}: best is the average");
+        moved += usize::from(max_abs_diff(weights, &latest[name]) > 0.0);
+    }
+    assert!(moved > 5, "only {moved} variables differ between the average and the live weights");
+}
+
+/// Trains 4 tasks straight and 2 + 2 resumed with `extra` set, checks that the two end alike,
+/// and returns the straight run's folder (and the temporary folder that holds it).
+fn resume_repeats(extra: &[&str]) -> (PathBuf, tempfile::TempDir) {
     let dir = tempfile::tempdir().unwrap();
     let dataset = procedural(dir.path(), 4);
+    let sets = |tasks: &'static str| [&["optim.validate_every=2", tasks][..], extra].concat();
     let straight = dir.path().join("straight");
-    run::start(tiny_config(&dataset, &["optim.tasks=4", "optim.validate_every=2"]), &straight, false).unwrap();
+    run::start(tiny_config(&dataset, &sets("optim.tasks=4")), &straight, false).unwrap();
     let resumed = dir.path().join("resumed");
-    run::start(tiny_config(&dataset, &["optim.tasks=2", "optim.validate_every=2"]), &resumed, false).unwrap();
+    run::start(tiny_config(&dataset, &sets("optim.tasks=2")), &resumed, false).unwrap();
     let refused = run::resume(&resumed, Some(1), false).unwrap_err();
     assert!(format!("{refused:#}").contains("fewer than the 2 tasks"), "{refused:#}");
     let state = run::resume(&resumed, Some(4), false).unwrap();
@@ -516,6 +544,7 @@ fn resume_repeats_an_uninterrupted_run() {
     assert_eq!(rows(&straight), rows(&resumed));
     // A run folder is never overwritten by a new start.
     assert!(run::start(tiny_config(&dataset, &["optim.tasks=2"]), &straight, false).is_err());
+    (straight, dir)
 }
 
 /// A meta-batch on two threads gives, task for task, the gradients of the tasks run one after

@@ -8,7 +8,7 @@ use candle_core::{DType, Device, Result, Tensor};
 use metaview_runtime::atomic::write_atomically;
 use metaview_runtime::limits::{read_limited, ReadError};
 
-use super::{Adam, Learner};
+use super::{Adam, Learner, WeightAverage};
 
 /// Largest checkpoint read, in bytes: a regular file (a FIFO is refused, not waited on) of at
 /// most 8 GiB, twice the weights and Adam moments of the largest configured recurrent core
@@ -28,14 +28,15 @@ fn read_checkpoint(path: &Path) -> Result<Option<Vec<u8>>> {
 /// Writes the learner's variables (and optimizer state, when given) to a safetensors file,
 /// atomically.
 pub fn save_checkpoint(learner: &Learner, adam: Option<&Adam>, path: &Path) -> Result<()> {
-    save_checkpoint_with(learner, adam, None, path)
+    save_checkpoint_with(learner, adam, None, None, path)
 }
 
-/// [`save_checkpoint`] with `metadata` in the file's header: what must change in the same atomic
-/// write as the weights (a run's progress, say) goes there.
+/// [`save_checkpoint`] with the weight average (when given) and `metadata` in the file's header:
+/// what must change in the same atomic write as the weights (a run's progress, say) goes there.
 pub fn save_checkpoint_with(
     learner: &Learner,
     adam: Option<&Adam>,
+    average: Option<&WeightAverage>,
     metadata: Option<HashMap<String, String>>,
     path: &Path,
 ) -> Result<()> {
@@ -45,6 +46,9 @@ pub fn save_checkpoint_with(
         let (state, step) = adam.state();
         tensors.extend(state);
         tensors.insert("adam.step".into(), Tensor::new(&[step as u32], &Device::Cpu)?);
+    }
+    if let Some(average) = average {
+        tensors.extend(average.state()?);
     }
     let bytes = safetensors::serialize(tensors.iter(), metadata)
         .map_err(|e| candle_core::Error::Msg(format!("{}: cannot encode the checkpoint: {e}", path.display())))?;
@@ -63,6 +67,16 @@ pub fn checkpoint_metadata(path: &Path) -> Result<Option<HashMap<String, String>
 /// Loads a checkpoint into `learner` (and `adam`, when given). Every variable must be present
 /// with its shape.
 pub fn load_checkpoint(learner: &Learner, adam: Option<&mut Adam>, path: &Path) -> Result<()> {
+    load_checkpoint_with(learner, adam, None, path)
+}
+
+/// [`load_checkpoint`], and the weight average, when given, from the same file.
+pub fn load_checkpoint_with(
+    learner: &Learner,
+    adam: Option<&mut Adam>,
+    average: Option<&mut WeightAverage>,
+    path: &Path,
+) -> Result<()> {
     let Some(bytes) = read_checkpoint(path)? else {
         candle_core::bail!("{}: cannot read: no such file", path.display())
     };
@@ -91,6 +105,9 @@ pub fn load_checkpoint(learner: &Learner, adam: Option<&mut Adam>, path: &Path) 
         }
         let step = step.to_vec1::<u32>()?[0] as usize;
         adam.restore(&tensors, step).map_err(|e| candle_core::Error::Msg(format!("{}: {e}", path.display())))?;
+    }
+    if let Some(average) = average {
+        average.restore(&tensors).map_err(|e| candle_core::Error::Msg(format!("{}: {e}", path.display())))?;
     }
     Ok(())
 }

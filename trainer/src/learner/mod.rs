@@ -644,6 +644,7 @@ impl Learner {
     /// The name of the first variable (in name order) with a NaN or infinite value, if any: a
     /// value `x` is finite exactly when `x - x` is 0, and the sum of those is 0 exactly when
     /// every one is.
+    #[allow(clippy::eq_op, reason = "x - x is the finiteness test itself")]
     pub fn first_non_finite_var(&self) -> Result<Option<String>> {
         for (name, var) in self.named_vars() {
             let t = var.as_tensor();
