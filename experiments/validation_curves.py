@@ -70,7 +70,7 @@ def table(names):
 
 def pair(a, b):
     pa, pb = curve(a), curve(b)
-    print(f"| tasks | {a} | {b} | {b} minus {a} | training columns |")
+    print(f"| tasks | {a} | {b} | second minus first | training columns |")
     print("|---|---|---|---|---|")
     for (ta, va, _, ra), (tb, vb, _, rb) in zip(pa, pb):
         if ta != tb:
