@@ -92,4 +92,8 @@ def main(args):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    try:
+        main(sys.argv[1:])
+    except BrokenPipeError:  # a reader that stopped early (`| head`)
+        sys.stderr.close()
+        sys.exit(0)
