@@ -115,22 +115,7 @@ pub fn load_checkpoint_with(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::network::ModelConfig;
-
-    fn tiny_learner() -> Learner {
-        let model = ModelConfig {
-            filters: 2,
-            blocks: 1,
-            hidden: 4,
-            move_embedding: 2,
-            fusion: 4,
-            glimpses: 2,
-            ..Default::default()
-        };
-        let grid = metaview_core::GridSpec::PAPER;
-        let moves = metaview_core::MoveSet::for_grid(&grid);
-        Learner::new(model, Default::default(), grid, moves, 4, 0).unwrap()
-    }
+    use crate::learner::tiny_learner;
 
     /// Rewrites the checkpoint at `path` with `adam.step` replaced by `step`.
     fn with_step(path: &Path, step: Tensor) {

@@ -656,3 +656,20 @@ impl Learner {
         Ok(None)
     }
 }
+/// A learner of 2 filters, 1 block and a 4-wide core on the paper's grid (seed 0), for unit
+/// tests of what holds its variables.
+#[cfg(test)]
+pub(crate) fn tiny_learner() -> Learner {
+    let model = crate::network::ModelConfig {
+        filters: 2,
+        blocks: 1,
+        hidden: 4,
+        move_embedding: 2,
+        fusion: 4,
+        glimpses: 2,
+        ..Default::default()
+    };
+    let grid = metaview_core::GridSpec::PAPER;
+    let moves = metaview_core::MoveSet::for_grid(&grid);
+    Learner::new(model, Default::default(), grid, moves, 4, 0).unwrap()
+}

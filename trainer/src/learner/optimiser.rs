@@ -188,22 +188,7 @@ impl WeightAverage {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::network::ModelConfig;
-
-    fn tiny_learner() -> Learner {
-        let model = ModelConfig {
-            filters: 2,
-            blocks: 1,
-            hidden: 4,
-            move_embedding: 2,
-            fusion: 4,
-            glimpses: 2,
-            ..Default::default()
-        };
-        let grid = metaview_core::GridSpec::PAPER;
-        let moves = metaview_core::MoveSet::for_grid(&grid);
-        Learner::new(model, Default::default(), grid, moves, 4, 0).unwrap()
-    }
+    use crate::learner::tiny_learner;
 
     fn values(learner: &Learner) -> Vec<Vec<f32>> {
         learner
