@@ -772,6 +772,9 @@ fn train(dir: &Path, config: &TrainConfig, saved: Option<SavedCheckpoint>, progr
     let write_metrics =
         |rows: &[String]| write_text(&metrics_path, &format!("{METRICS_HEADER}\n{}\n", rows.join("\n")));
     let o = &config.optim;
+    if saved.is_none() && !o.init_from.as_os_str().is_empty() {
+        load_checkpoint(&learner, None, &o.init_from.join("best.safetensors")).map_err(RunError::InitFrom)?;
+    }
     // The average starts from the weights the run starts from (a checkpoint's replaces it).
     let mut average = match o.average_tasks {
         0 => None,
@@ -791,13 +794,6 @@ fn train(dir: &Path, config: &TrainConfig, saved: Option<SavedCheckpoint>, progr
             (saved.state, rows)
         }
         None => {
-            if !config.optim.init_from.as_os_str().is_empty() {
-                load_checkpoint(&learner, None, &config.optim.init_from.join("best.safetensors"))
-                    .map_err(RunError::InitFrom)?;
-                if average.is_some() {
-                    average = Some(WeightAverage::new(&learner, o.average_tasks, o.tasks_per_batch)?);
-                }
-            }
             // The run can begin: what describes it goes into the folder.
             write_text(&dir.join("config.toml"), &config.to_toml())?;
             (RunState::default(), Vec::new())
