@@ -37,7 +37,7 @@ STEP_KINDS = ("train", "eval", "last_checkpoint", "snapshot", "command", "includ
 STEP_KEYS = set(STEP_KINDS) | {"when", "foreach", "threads", "params"}
 RUN_KEYS = {"run", "tasks", "set", "refit", "dataset"}
 EVAL_KEYS = {"label", "run", "flags", "keep_existing", "when"}
-EXPORT_KEYS = {"run", "model", "flags", "centred", "views_file"}
+EXPORT_KEYS = {"run", "model", "flags", "centred", "centre_on"}
 RUNTIME_EVAL_KEYS = {"label", "model", "flags", "dataset"}
 EXPERIMENT_KEYS = {"description", "tasks", "dataset", "threads", "params", "vars", "lists", "steps"}
 
@@ -484,6 +484,8 @@ class Driver:
     def do_export(self, step, env, ctx, depth):
         [e] = self.entries(step, "export", EXPORT_KEYS, ctx)
         model = f"runs/{expand(e['model'], env)}"
+        if "centre_on" in e:  # the views, rendered first: the export's verification reads the run's views too
+            self.render(expand(e["centre_on"], env), depth)
         argv = [self.settings["export"], "--checkpoint", f"runs/{expand(e['run'], env)}", "--out", model]
         argv += [expand(f, env) for f in e.get("flags", [])]
         self.out(f"[ -f {model}/manifest.json ] || {shlex.join(argv)}", depth)
@@ -492,15 +494,17 @@ class Driver:
         if "centred" not in e:
             return
         # A copy of the folder given a centred head (metaview-export --centre on the canonical
-        # split's meta-training tasks of `views_file`); centring a centred folder changes nothing.
-        if "views_file" not in e:
-            raise ConfigError(f"{ctx['name']}: export {e}: `centred` needs `views_file` (the views to centre on)")
+        # split's meta-training tasks of the dataset `centre_on`, rendered first if missing);
+        # centring a centred folder changes nothing.
+        if "centre_on" not in e:
+            raise ConfigError(f"{ctx['name']}: export {e}: `centred` needs `centre_on` (the dataset to centre on)")
+        views = expand(e["centre_on"], env)
         centred = f"runs/{expand(e['centred'], env)}"
         copy = ["cp", "-rT", model, centred]
         self.out(f"[ -f {centred}/manifest.json ] || {shlex.join(copy)}", depth)
         if not self.dry and not (ROOT / centred / "manifest.json").is_file():
             subprocess.run(copy, cwd=ROOT, check=True)
-        centre = [self.settings["export"], "--centre", centred, "--dataset", expand(e["views_file"], env),
+        centre = [self.settings["export"], "--centre", centred, "--dataset", self.dataset_path(views),
                   "--split", expand("{data}/infomr-split.json", env)]
         self.out(shlex.join(centre), depth)
         if not self.dry:
@@ -511,8 +515,11 @@ class Driver:
             model = expand(e["model"], env)
             model = model if "/" in model else f"runs/{model}"  # a run's export, or a path such as models/default
             out = f"{RESULTS}/{expand(e['label'], env)}.json"
-            # The views of the model's size: the pca renders unless the entry names another dataset.
-            dataset = self.dataset_path(expand(e.get("dataset", "pca"), env))
+            # The views of the model's size: the pca renders unless the entry names another dataset
+            # (rendered first if missing).
+            name = expand(e.get("dataset", "pca"), env)
+            self.render(name, depth)
+            dataset = self.dataset_path(name)
             argv = [self.settings["runtime"], "eval", "--model", model, "--dataset", dataset,
                     "--split", expand(self.settings["split"], env), "--tasks", str(self.settings["eval_tasks"]),
                     "--seed", str(self.settings["eval_seed"]), "--json"] + [expand(f, env) for f in e.get("flags", [])]
