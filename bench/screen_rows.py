@@ -1,32 +1,44 @@
 #!/usr/bin/env python3
 """The capacity screen's device-cost columns, measured side by side (the recognizer issue, item 2).
 
-    python3 bench/screen_rows.py [--rounds 3] RUN [RUN ...]     # RUN: screen-a-32px-32f, ... (row A first)
+    python3 bench/screen_rows.py [--rounds 3] [--no-times] ROW [ROW ...]   # row A first
 
-Each RUN is a trainer run folder under runs/ whose export is runs/RUN-model (metaview-export
---checkpoint runs/RUN --out runs/RUN-model) and whose meta-validation result is
-experiments/results/RUN-meta-val.json (capacity_screen). For each row it reports:
+ROW is RUN or RUN=MODEL. RUN names a screen run (screen-a-32px-32f, ...): its meta-validation
+result is experiments/results/RUN-meta-val.json (capacity_screen), and its config.toml and
+metrics.csv are read from runs/RUN, or from experiments/checkpoints/RUN where runs/ lost it.
+MODEL is the export whose device cost is measured, by default runs/RUN-model (metaview-export
+--checkpoint runs/RUN --out runs/RUN-model). A glimpse's cost does not depend on the weights, so
+any verified export of the row's architecture stands in for a run whose weights are lost
+(models/default for row A, an architecture_probes export); the row's record names the one used.
+For each row it reports:
 - meta-validation accuracy (1,000 tasks, 95 % interval) and the training rate (tasks / s, from
-  the run's metrics.csv: its last row's tasks over its seconds);
+  the run's metrics.csv: its last row's tasks over its seconds; none where metrics.csv is lost);
 - instructions per native glimpse: valgrind's callgrind, (110 glimpses - 10 glimpses) / 100;
 - the native glimpse time: `metaview-runtime bench --json --model M`, run alternately with the first
-  RUN's model in each round, the median over rounds of each row's median and of its ratio to the first row;
+  ROW's model in each round, the median over rounds of each row's median and of its ratio to the
+  first row (skipped with --no-times, for a machine that is busy: instruction counts do not
+  depend on the load);
 - arena bytes and f32 weights bytes (the model's manifest).
-It prints a Markdown table, writes the raw figures to runs/screen-rows/rows.json and draws the
-front (validation accuracy against instructions per glimpse) as docs/images/capacity-front.svg.
+It prints a Markdown table and merges the rows, each with its date, machine and git revision, into
+experiments/results/screen-rows.json (a row measured again replaces its record; times left out
+with --no-times keep the record's earlier ones), then draws the front from every row of that file
+(validation accuracy against instructions per glimpse) as docs/images/capacity-front.svg.
 Standard library only; needs valgrind and target/release/metaview-runtime. Not part of CI.
 """
 import argparse
+import datetime
 import json
 import re
 import statistics
 import subprocess
+import sys
 import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 RUNTIME = ROOT / "target/release/metaview-runtime"
 OUT = ROOT / "runs/screen-rows"
+RECORD = ROOT / "experiments/results/screen-rows.json"
 
 
 def bench(model):
@@ -48,11 +60,48 @@ def instructions(model, name):
     return (counts[110] - counts[10]) / 100
 
 
-def row_facts(run):
-    folder, model = ROOT / "runs" / run, ROOT / "runs" / f"{run}-model"
-    config = tomllib.loads((folder / "config.toml").read_text())
+def run_file(run, name):
+    """A file of the run folder, from runs/ or, where runs/ lost it, its committed copy."""
+    for folder in (ROOT / "runs" / run, ROOT / "experiments/checkpoints" / run):
+        if (folder / name).is_file():
+            return folder / name
+    return None
+
+
+def machine():
+    cpu = re.search(r"^model name\s*: *(.*)$", Path("/proc/cpuinfo").read_text(), re.M)
+    return cpu.group(1).strip() if cpu else "unknown"
+
+
+def git_revision():
+    rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                           capture_output=True, text=True).stdout.strip()
+    return rev + ("-dirty" if dirty else "")
+
+
+def row_facts(run, model):
     manifest = json.loads((model / "manifest.json").read_text())
-    rows = (folder / "metrics.csv").read_text().split("\n")
+    result = ROOT / "experiments/results" / f"{run}-meta-val.json"
+    evaluation = json.loads(result.read_text())["evaluation"] if result.is_file() else None
+    facts = {
+        "run": run,
+        "cost_model": str(model.relative_to(ROOT)) if model.is_relative_to(ROOT) else str(model),
+        "side": manifest["image"]["size"],
+        "meta_val": 100 * evaluation["accuracy"] if evaluation else None,
+        "meta_val_ci95": 100 * evaluation["ci95"] if evaluation else None,
+        "training": None,
+        "tasks_per_s": None,
+        "arena_bytes": manifest["native"]["arena_bytes"],
+        "weights_bytes": manifest["native"]["weights_bytes"],
+    }
+    config, metrics = run_file(run, "config.toml"), run_file(run, "metrics.csv")
+    if config is None or metrics is None:
+        return facts
+    config = tomllib.loads(config.read_text())
+    facts["filters"] = config["model"].get("filters", 32)
+    facts["blocks"] = config["model"].get("blocks", 4)
+    rows = metrics.read_text().split("\n")
     last = [r for r in rows[1:] if r.strip()][-1].split(",")
     # `seconds` counts from the start of the process that trained the row: a resumed run starts
     # again from 0, so the training time is summed over the segments.
@@ -62,24 +111,14 @@ def row_facts(run):
             t = float(r.split(",")[1])
             seconds += t - before if t > before else t
             before = t
-    result = ROOT / "experiments/results" / f"{run}-meta-val.json"
-    evaluation = json.loads(result.read_text())["evaluation"] if result.is_file() else None
     # A run still training has no result yet: its best checkpoint's validation so far is shown.
     header = rows[0].split(",")
     best = max(([int(r.split(",")[0]), float(r.split(",")[header.index("val_accuracy")])]
                 for r in rows[1:] if r.strip()), key=lambda t: t[1])
-    return {
-        "run": run,
-        "side": manifest["image"]["size"],
-        "filters": config["model"].get("filters", 32),
-        "blocks": config["model"].get("blocks", 4),
-        "meta_val": 100 * evaluation["accuracy"] if evaluation else None,
-        "meta_val_ci95": 100 * evaluation["ci95"] if evaluation else None,
-        "training": None if evaluation else {"tasks_done": int(last[0]), "best_val": 100 * best[1], "best_at": best[0]},
-        "tasks_per_s": int(last[0]) / seconds,
-        "arena_bytes": manifest["native"]["arena_bytes"],
-        "weights_bytes": manifest["native"]["weights_bytes"],
-    }
+    if evaluation is None:
+        facts["training"] = {"tasks_done": int(last[0]), "best_val": 100 * best[1], "best_at": best[0]}
+    facts["tasks_per_s"] = int(last[0]) / seconds
+    return facts
 
 
 def front(rows, path):
@@ -118,42 +157,71 @@ def front(rows, path):
     path.write_text("\n".join(svg) + "\n")
 
 
+def parse_row(arg):
+    run, _, model = arg.partition("=")
+    model = Path(model) if model else ROOT / "runs" / f"{run}-model"
+    model = model if model.is_absolute() else ROOT / model
+    if not (model / "manifest.json").is_file():
+        sys.exit(f"error: {model}: no manifest.json (export the run, or name a stand-in export as RUN=MODEL)")
+    return run, model
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("runs", nargs="+")
+    ap.add_argument("--no-times", action="store_true", help="instruction counts only (a busy machine)")
+    ap.add_argument("rows", nargs="+", metavar="ROW", help="RUN or RUN=MODEL (row A first)")
     args = ap.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
-    rows = [row_facts(r) for r in args.runs]
+    parsed = [parse_row(a) for a in args.rows]
+    rows = [row_facts(run, model) for run, model in parsed]
+    models = {run: str(model) for run, model in parsed}
+    stamp = {"date": datetime.date.today().isoformat(), "machine": machine(), "git_revision": git_revision()}
     for r in rows:
         r["label"] = r["run"].split("-")[1].upper()
-    base = str(ROOT / "runs" / f"{args.runs[0]}-model")
-    times = {r["run"]: [] for r in rows}
-    ratios = {r["run"]: [] for r in rows}
-    for _ in range(args.rounds):
+        r["instructions"] = instructions(models[r["run"]], r["run"])
+        r["measured"] = dict(stamp)
+    if not args.no_times:
+        base = models[rows[0]["run"]]
+        times = {r["run"]: [] for r in rows}
+        ratios = {r["run"]: [] for r in rows}
+        for _ in range(args.rounds):
+            for r in rows:
+                a, m = bench(base), bench(models[r["run"]])
+                times[r["run"]].append(m)
+                ratios[r["run"]].append(m / a)
         for r in rows:
-            model = str(ROOT / "runs" / f"{r['run']}-model")
-            a, m = bench(base), bench(model)
-            times[r["run"]].append(m)
-            ratios[r["run"]].append(m / a)
+            r["glimpse_us"] = statistics.median(times[r["run"]])
+            r["glimpse_us_range"] = [min(times[r["run"]]), max(times[r["run"]])]
+            r["over_first"] = statistics.median(ratios[r["run"]])
+            r["times_measured"] = dict(stamp)
+    record = {r["run"]: r for r in json.loads(RECORD.read_text())["rows"]} if RECORD.is_file() else {}
     for r in rows:
-        r["glimpse_us"] = statistics.median(times[r["run"]])
-        r["glimpse_us_range"] = [min(times[r["run"]]), max(times[r["run"]])]
-        r["over_first"] = statistics.median(ratios[r["run"]])
-        r["instructions"] = instructions(str(ROOT / "runs" / f"{r['run']}-model"), r["run"])
-    (OUT / "rows.json").write_text(json.dumps(rows, indent=1) + "\n")
-    front(rows, ROOT / "docs/images/capacity-front.svg")
+        if args.no_times and r["run"] in record:
+            for key in ("glimpse_us", "glimpse_us_range", "over_first", "times_measured"):
+                if key in record[r["run"]]:
+                    r[key] = record[r["run"]][key]
+        record[r["run"]] = r
+    merged = sorted(record.values(), key=lambda r: r["label"])
+    partial = RECORD.with_suffix(".json.partial")
+    partial.write_text(json.dumps({"rows": merged}, indent=1) + "\n")
+    partial.replace(RECORD)
+    front(merged, ROOT / "docs/images/capacity-front.svg")
     print("| row | side | filters | blocks | meta-val (1,000 tasks) | training tasks/s | instructions / glimpse "
           "| glimpse (us) | / row A | arena | f32 weights |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for r in rows:
+    for r in merged:
         t = r["training"]
-        accuracy = (f"{r['meta_val']:.2f} ± {r['meta_val_ci95']:.2f} %" if t is None else
+        accuracy = ("—" if r["meta_val"] is None and t is None else
+                    f"{r['meta_val']:.2f} ± {r['meta_val_ci95']:.2f} %" if t is None else
                     f"training ({t['tasks_done']:,} tasks; best so far {t['best_val']:.1f} % at {t['best_at']:,})")
-        print(f"| {r['label']} | {r['side']} | {r['filters']} | {r['blocks']} | {accuracy} | "
-              f"{r['tasks_per_s']:.2f} | {r['instructions'] / 1e6:.2f} M | "
-              f"{r['glimpse_us']:.0f} ({r['glimpse_us_range'][0]:.0f}-{r['glimpse_us_range'][1]:.0f}) | "
-              f"{r['over_first']:.2f} | {r['arena_bytes'] // 1024} KiB | {r['weights_bytes'] / 1e6:.2f} MB |")
+        rate = "—" if r["tasks_per_s"] is None else f"{r['tasks_per_s']:.2f}"
+        time = ("—" if "glimpse_us" not in r else
+                f"{r['glimpse_us']:.0f} ({r['glimpse_us_range'][0]:.0f}-{r['glimpse_us_range'][1]:.0f}) | {r['over_first']:.2f}")
+        time = time if "glimpse_us" in r else "— | —"
+        print(f"| {r['label']} | {r['side']} | {r.get('filters', '—')} | {r.get('blocks', '—')} | {accuracy} | "
+              f"{rate} | {r['instructions'] / 1e6:.2f} M | {time} | "
+              f"{r['arena_bytes'] // 1024} KiB | {r['weights_bytes'] / 1e6:.2f} MB |")
 
 
 if __name__ == "__main__":
