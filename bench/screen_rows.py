@@ -21,7 +21,8 @@ For each row it reports:
 - arena bytes and f32 weights bytes (the model's manifest).
 It prints a Markdown table and merges the rows, each with its date, machine and git revision, into
 experiments/results/screen-rows.json (a row measured again replaces its record; times left out
-with --no-times keep the record's earlier ones), then draws the front from every row of that file
+with --no-times keep the record's earlier ones; the file's provenance stamp is its latest
+invocation's, each row's is under `measured`), then draws the front from every row of that file
 (validation accuracy against instructions per glimpse) as docs/images/capacity-front.svg.
 Standard library only; needs valgrind and target/release/metaview-runtime. Not part of CI.
 """
@@ -176,7 +177,9 @@ def main():
     parsed = [parse_row(a) for a in args.rows]
     rows = [row_facts(run, model) for run, model in parsed]
     models = {run: str(model) for run, model in parsed}
-    stamp = {"date": datetime.date.today().isoformat(), "machine": machine(), "git_revision": git_revision()}
+    command = ["python3", "bench/screen_rows.py"] + sys.argv[1:]
+    stamp = {"date": datetime.date.today().isoformat(), "machine": machine(), "git_revision": git_revision(),
+             "command": command}
     for r in rows:
         r["label"] = r["run"].split("-")[1].upper()
         r["instructions"] = instructions(models[r["run"]], r["run"])
@@ -204,7 +207,10 @@ def main():
         record[r["run"]] = r
     merged = sorted(record.values(), key=lambda r: r["label"])
     partial = RECORD.with_suffix(".json.partial")
-    partial.write_text(json.dumps({"rows": merged}, indent=1) + "\n")
+    # The file's provenance is its latest invocation's; each row keeps its own in `measured`.
+    provenance = {"git_revision": stamp["git_revision"], "config_hash": None, "experiment": "screen_rows",
+                  "command": command}
+    partial.write_text(json.dumps({"provenance": provenance, "rows": merged}, indent=1) + "\n")
     partial.replace(RECORD)
     front(merged, ROOT / "docs/images/capacity-front.svg")
     print("| row | side | filters | blocks | meta-val (1,000 tasks) | training tasks/s | instructions / glimpse "
