@@ -114,7 +114,10 @@ def parse_condition(cond, env):
 def run_trained(folder):
     """Whether the run folder has finished its training: its state.json's tasks_done at least its
     config's optim.tasks (a run still training, or stopped, has a best checkpoint that is not
-    its last word)."""
+    its last word). A run absent from runs/ is read from its committed copy
+    (experiments/checkpoints/NAME), which the step's restore puts there."""
+    if not folder.exists() and folder.parent == ROOT / "runs":
+        folder = CHECKPOINTS / folder.name
     try:
         done = json.loads((folder / "state.json").read_text())["tasks_done"]
         tasks = tomllib.loads((folder / "config.toml").read_text())["optim"]["tasks"]
@@ -484,6 +487,7 @@ class Driver:
     def do_export(self, step, env, ctx, depth):
         [e] = self.entries(step, "export", EXPORT_KEYS, ctx)
         model = f"runs/{expand(e['model'], env)}"
+        self.restore(expand(e["run"], env), depth)
         if "centre_on" in e:  # the views, rendered first: the export's verification reads the run's views too
             self.render(expand(e["centre_on"], env), depth)
         argv = [self.settings["export"], "--checkpoint", f"runs/{expand(e['run'], env)}", "--out", model]
