@@ -222,9 +222,8 @@ def main():
                     f"{r['meta_val']:.2f} ± {r['meta_val_ci95']:.2f} %" if t is None else
                     f"training ({t['tasks_done']:,} tasks; best so far {t['best_val']:.1f} % at {t['best_at']:,})")
         rate = "—" if r["tasks_per_s"] is None else f"{r['tasks_per_s']:.2f}"
-        time = ("—" if "glimpse_us" not in r else
+        time = ("— | —" if "glimpse_us" not in r else
                 f"{r['glimpse_us']:.0f} ({r['glimpse_us_range'][0]:.0f}-{r['glimpse_us_range'][1]:.0f}) | {r['over_first']:.2f}")
-        time = time if "glimpse_us" in r else "— | —"
         print(f"| {r['label']} | {r['side']} | {r.get('filters', '—')} | {r.get('blocks', '—')} | {accuracy} | "
               f"{rate} | {r['instructions'] / 1e6:.2f} M | {time} | "
               f"{r['arena_bytes'] // 1024} KiB | {r['weights_bytes'] / 1e6:.2f} MB |")
