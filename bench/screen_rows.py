@@ -163,7 +163,9 @@ def parse_row(arg):
     model = Path(model) if model else ROOT / "runs" / f"{run}-model"
     model = model if model.is_absolute() else ROOT / model
     if not (model / "manifest.json").is_file():
-        sys.exit(f"error: {model}: no manifest.json (export the run, or name a stand-in export as RUN=MODEL)")
+        print(f"error: {model}: no manifest.json (export the run, or name a stand-in export as RUN=MODEL)",
+              file=sys.stderr)
+        sys.exit(2)
     return run, model
 
 
