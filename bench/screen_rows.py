@@ -81,20 +81,33 @@ def git_revision():
     return rev + ("-dirty" if dirty else "")
 
 
+def read_json(path, *keys):
+    """The JSON object at `path` (its `keys`, in turn), or one `error:` line naming the file and exit 2."""
+    try:
+        value = json.loads(Path(path).read_text())
+        for key in keys:
+            value = value[key]
+        return value
+    except (OSError, ValueError, KeyError, TypeError, IndexError) as e:
+        what = f"no {'/'.join(keys)}" if isinstance(e, (KeyError, TypeError, IndexError)) else e
+        print(f"error: {path}: {what}", file=sys.stderr)
+        sys.exit(2)
+
+
 def row_facts(run, model):
-    manifest = json.loads((model / "manifest.json").read_text())
+    manifest = model / "manifest.json"
     result = ROOT / "experiments/results" / f"{run}-meta-val.json"
-    evaluation = json.loads(result.read_text())["evaluation"] if result.is_file() else None
+    evaluation = read_json(result, "evaluation") if result.is_file() else None
     facts = {
         "run": run,
         "cost_model": str(model.relative_to(ROOT)) if model.is_relative_to(ROOT) else str(model),
-        "side": manifest["image"]["size"],
+        "side": read_json(manifest, "image", "size"),
         "meta_val": 100 * evaluation["accuracy"] if evaluation else None,
         "meta_val_ci95": 100 * evaluation["ci95"] if evaluation else None,
         "training": None,
         "tasks_per_s": None,
-        "arena_bytes": manifest["native"]["arena_bytes"],
-        "weights_bytes": manifest["native"]["weights_bytes"],
+        "arena_bytes": read_json(manifest, "native", "arena_bytes"),
+        "weights_bytes": read_json(manifest, "native", "weights_bytes"),
     }
     config, metrics = run_file(run, "config.toml"), run_file(run, "metrics.csv")
     if config is None or metrics is None:
@@ -200,7 +213,7 @@ def main():
             r["glimpse_us_range"] = [min(times[r["run"]]), max(times[r["run"]])]
             r["over_first"] = statistics.median(ratios[r["run"]])
             r["times_measured"] = dict(stamp)
-    record = {r["run"]: r for r in json.loads(RECORD.read_text())["rows"]} if RECORD.is_file() else {}
+    record = {r["run"]: r for r in read_json(RECORD, "rows")} if RECORD.is_file() else {}
     for r in rows:
         if args.no_times and r["run"] in record:
             for key in ("glimpse_us", "glimpse_us_range", "over_first", "times_measured"):
