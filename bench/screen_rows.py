@@ -82,32 +82,41 @@ def git_revision():
 
 
 def read_json(path, *keys):
-    """The JSON object at `path` (its `keys`, in turn), or one `error:` line naming the file and exit 2."""
+    """The JSON value at `path` (then its `keys`, in turn), or one `error:` line naming the file and exit 2."""
     try:
         value = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as e:
+        print(f"error: {path}: {e}", file=sys.stderr)
+        sys.exit(2)
+    return pick(value, path, *keys)
+
+
+def pick(value, path, *keys):
+    """`value[k0][k1]...` of the file at `path`, or one `error:` line naming the missing field and exit 2."""
+    try:
         for key in keys:
             value = value[key]
         return value
-    except (OSError, ValueError, KeyError, TypeError, IndexError) as e:
-        what = f"no {'/'.join(keys)}" if isinstance(e, (KeyError, TypeError, IndexError)) else e
-        print(f"error: {path}: {what}", file=sys.stderr)
+    except (KeyError, TypeError, IndexError):
+        print(f"error: {path}: no {'/'.join(map(str, keys))}", file=sys.stderr)
         sys.exit(2)
 
 
 def row_facts(run, model):
-    manifest = model / "manifest.json"
+    manifest_path = model / "manifest.json"
+    manifest = read_json(manifest_path)
     result = ROOT / "experiments/results" / f"{run}-meta-val.json"
     evaluation = read_json(result, "evaluation") if result.is_file() else None
     facts = {
         "run": run,
         "cost_model": str(model.relative_to(ROOT)) if model.is_relative_to(ROOT) else str(model),
-        "side": read_json(manifest, "image", "size"),
+        "side": pick(manifest, manifest_path, "image", "size"),
         "meta_val": 100 * evaluation["accuracy"] if evaluation else None,
         "meta_val_ci95": 100 * evaluation["ci95"] if evaluation else None,
         "training": None,
         "tasks_per_s": None,
-        "arena_bytes": read_json(manifest, "native", "arena_bytes"),
-        "weights_bytes": read_json(manifest, "native", "weights_bytes"),
+        "arena_bytes": pick(manifest, manifest_path, "native", "arena_bytes"),
+        "weights_bytes": pick(manifest, manifest_path, "native", "weights_bytes"),
     }
     config, metrics = run_file(run, "config.toml"), run_file(run, "metrics.csv")
     if config is None or metrics is None:
